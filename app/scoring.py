@@ -1,0 +1,86 @@
+"""Scoring trajectories with a surrogate: the one path shared by the CLI, evaluator and service.
+
+A :class:`ServedModel` is what every consumer holds: a fitted surrogate (anything with
+``predict(dh, return_std=True)`` and ``out_of_domain(dh)``), the bundle's identity and
+manifest, the nominal trajectory and the default tolerance. :func:`score` turns a batch of
+DH matrices into every per-step and per-trajectory figure the API promises.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.kinematics import N_COLUMNS, N_STEPS
+from app.reliability import FailureEstimate, deviation_mm, failure_probability, p_fail
+
+__all__ = ["Scores", "ServedModel", "Surrogate", "score"]
+
+
+class Surrogate(Protocol):
+    """What a fitted surrogate offers; :class:`app.model.ATGPRegressor` is one."""
+
+    def predict(
+        self, dh: NDArray[np.floating], return_std: bool = ...
+    ) -> Any: ...  # (mean_mm, std_mm), each (n, 10, 3), when return_std
+
+    def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]: ...  # (n,)
+
+
+@dataclass(frozen=True)
+class ServedModel:
+    """A loaded, verified bundle ready to score."""
+
+    name: str
+    version: str
+    surrogate: Surrogate
+    nominal_mm: NDArray[np.float64]  # (10, 3)
+    tolerance_mm: float
+    manifest: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Per-step and per-trajectory results for n trajectories."""
+
+    tolerance_mm: float
+    mean_mm: NDArray[np.float64]  # (n, 10, 3)
+    std_mm: NDArray[np.float64]  # (n, 10, 3)
+    deviation_mm: NDArray[np.float64]  # (n, 10): ‖mean − nominal‖
+    p_fail: NDArray[np.float64]  # (n, 10)
+    step_pass: NDArray[np.bool_]  # (n, 10): deviation ≤ tolerance
+    trajectory_pass: NDArray[np.bool_]  # (n,)
+    out_of_domain: NDArray[np.bool_]  # (n,)
+
+    @property
+    def summary(self) -> FailureEstimate:
+        return failure_probability(self.trajectory_pass)
+
+
+def score(model: ServedModel, dh: NDArray[np.floating], tolerance_mm: float | None = None) -> Scores:
+    """Predict and classify DH matrices of shape (n, 10, 15).
+
+    ``tolerance_mm`` defaults to the model's; it must be > 0.
+    """
+    dh = np.asarray(dh, dtype=np.float64)
+    if dh.ndim != 3 or dh.shape[1:] != (N_STEPS, N_COLUMNS):
+        raise ValueError(f"dh must have shape (n, {N_STEPS}, {N_COLUMNS}), got {dh.shape}")
+    tol = model.tolerance_mm if tolerance_mm is None else float(tolerance_mm)
+    if not tol > 0:
+        raise ValueError("tolerance_mm must be > 0")
+    mean, std = model.surrogate.predict(dh, return_std=True)
+    dev = deviation_mm(mean, model.nominal_mm)
+    passed = dev <= tol
+    return Scores(
+        tolerance_mm=tol,
+        mean_mm=mean,
+        std_mm=std,
+        deviation_mm=dev,
+        p_fail=p_fail(mean, std, model.nominal_mm, tol),
+        step_pass=passed,
+        trajectory_pass=passed.all(axis=1),
+        out_of_domain=model.surrogate.out_of_domain(dh),
+    )
