@@ -7,8 +7,16 @@ kinematics returns the end-effector position in millimetres, base at the origin,
 Only the position is needed, so instead of multiplying 4×4 matrices the origin of the
 tool frame is carried back through ``T_6 … T_1``: each ``T_i = Rz(θ) Tz(d) Tx(a) Rx(α)``
 acts on a point as "rotate about x by α, add a to x, add d to z, rotate about z by θ".
-That is a handful of element-wise operations per joint on (N, 10) arrays: no Python loop
-over samples or steps, and no (N, 10, 4, 4) temporaries.
+That is a handful of element-wise operations per joint: no Python loop over samples or
+steps, and no (N, 10, 4, 4) temporaries.
+
+For speed the poses are processed in cache-sized chunks of :data:`CHUNK_POSES`: each
+chunk's columns are transposed once into a preallocated buffer, every operation writes
+into preallocated work vectors (``out=``), and the trig of a column that is constant over
+the chunk (the fixed joints and twists of a sampled data set) is evaluated once. None of
+this changes a result: the arithmetic is the same sequence of IEEE operations as the plain
+expression, so the output is bit-identical to it (checked on sampled, nominal and
+far-from-nominal inputs, including NaN/inf propagation).
 """
 
 from __future__ import annotations
@@ -18,12 +26,13 @@ from numpy.typing import NDArray
 
 __all__ = [
     "ANGLE_COLUMNS",
+    "CHUNK_POSES",
     "COLUMNS",
     "COMMANDED_THETA5_DEG",
     "LENGTH_COLUMNS",
+    "NOMINAL_DH",
     "N_COLUMNS",
     "N_STEPS",
-    "NOMINAL_DH",
     "OUTPUT_COLUMNS",
     "forward_kinematics",
     "nominal_dh",
@@ -60,17 +69,92 @@ def nominal_dh() -> NDArray[np.float64]:
     return dh
 
 
-def _joint_table(dh: NDArray[np.float64]) -> list[tuple[object, object, object, object]]:
-    """(theta, d, a, alpha) per joint; zeros where the UR5 has no parameter."""
-    col = lambda name: dh[..., _INDEX[name]]  # noqa: E731
-    return [
-        (col("theta1"), col("d1"), 0.0, col("alpha1")),
-        (col("theta2"), 0.0, col("a2"), 0.0),
-        (col("theta3"), 0.0, col("a3"), 0.0),
-        (col("theta4"), col("d4"), 0.0, col("alpha4")),
-        (col("theta5"), col("d5"), 0.0, col("alpha5")),
-        (col("theta6"), col("d6"), 0.0, 0.0),
-    ]
+# Joints in DH order as column indices (theta, d, a, alpha); None where the UR5 has no
+# such parameter (it is 0, and adding or rotating by 0 is skipped exactly).
+_JOINTS: tuple[tuple[int, int | None, int | None, int | None], ...] = (
+    (_INDEX["theta1"], _INDEX["d1"], None, _INDEX["alpha1"]),
+    (_INDEX["theta2"], None, _INDEX["a2"], None),
+    (_INDEX["theta3"], None, _INDEX["a3"], None),
+    (_INDEX["theta4"], _INDEX["d4"], None, _INDEX["alpha4"]),
+    (_INDEX["theta5"], _INDEX["d5"], None, _INDEX["alpha5"]),
+    (_INDEX["theta6"], _INDEX["d6"], None, None),
+)
+# Poses per internal chunk: the chunk's 15 transposed columns plus seven work vectors
+# (~1.4 MB) stay in a 2 MB L2 cache. Measured fastest of 4k..64k on the reference machine.
+CHUNK_POSES = 8192
+
+_Trig = tuple[float, float] | tuple[NDArray[np.float64], NDArray[np.float64]]
+
+
+class _Workspace:
+    """Preallocated buffers for one chunk of ``size`` poses."""
+
+    def __init__(self, size: int) -> None:
+        self.columns = np.empty((N_COLUMNS, size))
+        self.vectors = [np.empty(size) for _ in range(7)]
+
+
+def _trig(
+    columns: NDArray[np.float64], j: int, constant: bool, c: NDArray[np.float64], s: NDArray[np.float64]
+) -> _Trig:
+    """cos and sin of column ``j`` (degrees): scalars when it is constant over the chunk.
+
+    A constant column gets the same ``cos(deg2rad(·))`` as every one of its elements
+    would, evaluated once; otherwise the trig is written into ``c`` and ``s``.
+    """
+    if constant:
+        radians = np.deg2rad(columns[j, :1])
+        return float(np.cos(radians)[0]), float(np.sin(radians)[0])
+    np.deg2rad(columns[j], out=s)
+    np.cos(s, out=c)
+    np.sin(s, out=s)
+    return c, s
+
+
+def _rotate(
+    trig: _Trig,
+    u: NDArray[np.float64],
+    v: NDArray[np.float64],
+    t: NDArray[np.float64],
+    w: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], ...]:
+    """``(u, v) ← (c u − s v, s u + c v)`` with the operations of the plain expression.
+
+    ``t`` and ``w`` are scratch; returns the buffers now holding ``(u, v, scratch1, scratch2)``.
+    """
+    c, s = trig
+    np.multiply(c, u, out=t)
+    np.multiply(s, v, out=w)
+    np.subtract(t, w, out=t)  # new u
+    np.multiply(s, u, out=w)
+    np.multiply(c, v, out=v)
+    np.add(w, v, out=v)  # new v
+    return t, v, u, w
+
+
+def _fk_chunk(rows: NDArray[np.float64], out: NDArray[np.float64], ws: _Workspace) -> None:
+    """FK of ``rows`` (m, 15) into ``out`` (m, 3), carrying the tool origin back to the base."""
+    m = rows.shape[0]
+    columns = ws.columns[:, :m]
+    np.copyto(columns, rows.T)
+    constant = columns.min(axis=1) == columns.max(axis=1)  # False for NaN
+    x, y, z, t, w, c, s = (v[:m] for v in ws.vectors)
+    x.fill(0.0)
+    y.fill(0.0)
+    z.fill(0.0)
+    for number, (i_theta, i_d, i_a, i_alpha) in zip(range(6, 0, -1), reversed(_JOINTS), strict=True):
+        if i_alpha is not None:
+            y, z, t, w = _rotate(_trig(columns, i_alpha, bool(constant[i_alpha]), c, s), y, z, t, w)
+        if i_a is not None:
+            np.add(x, columns[i_a], out=x)
+        if i_d is not None:
+            np.add(z, columns[i_d], out=z)
+        if number == 6 and np.isfinite(columns[i_theta]).all():
+            continue  # the tool origin is on joint 6's z axis: rotating (0, 0, d6) about z is exact
+        x, y, t, w = _rotate(_trig(columns, i_theta, bool(constant[i_theta]), c, s), x, y, t, w)
+    out[:, 0] = x
+    out[:, 1] = y
+    out[:, 2] = z
 
 
 def forward_kinematics(dh: NDArray[np.floating]) -> NDArray[np.float64]:
@@ -86,22 +170,19 @@ def forward_kinematics(dh: NDArray[np.floating]) -> NDArray[np.float64]:
     position_mm : ndarray of shape (..., 3)
         End-effector (x, y, z) in millimetres.
     """
-    dh = np.asarray(dh, dtype=np.float64)
-    if dh.shape[-1] != N_COLUMNS:
-        raise ValueError(f"last axis must hold the {N_COLUMNS} DH columns, got shape {dh.shape}")
-    shape = dh.shape[:-1]
-    x = np.zeros(shape)
-    y = np.zeros(shape)
-    z = np.zeros(shape)
-    for theta, d, a, alpha in reversed(_joint_table(dh)):
-        if not (isinstance(alpha, float) and alpha == 0.0):
-            ca, sa = np.cos(np.deg2rad(alpha)), np.sin(np.deg2rad(alpha))
-            y, z = ca * y - sa * z, sa * y + ca * z
-        x = x + a
-        z = z + d
-        ct, st = np.cos(np.deg2rad(theta)), np.sin(np.deg2rad(theta))
-        x, y = ct * x - st * y, st * x + ct * y
-    return np.stack([x, y, z], axis=-1)
+    arr: NDArray[np.float64] = np.asarray(dh, dtype=np.float64)
+    if arr.ndim == 0 or arr.shape[-1] != N_COLUMNS:
+        raise ValueError(f"last axis must hold the {N_COLUMNS} DH columns, got shape {arr.shape}")
+    shape = arr.shape[:-1]
+    rows = arr.reshape(-1, N_COLUMNS)
+    n = rows.shape[0]
+    out = np.empty((n, 3))
+    if n:
+        ws = _Workspace(min(n, CHUNK_POSES))
+        for start in range(0, n, CHUNK_POSES):
+            stop = min(start + CHUNK_POSES, n)
+            _fk_chunk(rows[start:stop], out[start:stop], ws)
+    return out.reshape(*shape, 3)
 
 
 def nominal_trajectory_mm() -> NDArray[np.float64]:
