@@ -1,0 +1,150 @@
+"""The active enrichment loop (SPEC pipeline step 4) and its selection rules.
+
+Start from a few labelled target samples; fit; score every remaining candidate; label the
+best one with the true FK; refit; stop at the label budget or when the rule's accuracy
+target is met. Rules:
+
+``max_error`` (the paper's)
+    the candidate whose prediction is furthest from its true position. This is an oracle:
+    it needs the true FK of every candidate at every iteration, so it suits simulated data
+    only, and "labels used" then counts training samples, not FK calls.
+``max_std``
+    the candidate with the largest predictive std over its 30 outputs; stop when that is
+    below ``stop_std_mm``. Only the chosen point is labelled.
+``u``
+    AK-MCS's learning function on the failure margin: ``U = |tolerance − deviation| / σ``
+    per step (σ: predictive std of the deviation, to first order), the smallest over the
+    steps per trajectory; label the smallest U; stop when every U is above ``stop_u``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.config import TrainConfig
+from app.kinematics import nominal_trajectory_mm
+from app.model import ATGPRegressor
+from app.preprocessing import PreprocessingChain
+from app.reliability import deviation_mm
+from app.source_domain import synthetic_source
+
+__all__ = ["Iteration", "LoopResult", "run_active_loop", "selection_scores"]
+
+Labeller = Callable[[NDArray[np.intp]], NDArray[np.float64]]
+
+
+@dataclass(frozen=True)
+class Iteration:
+    labels: int  # target samples in the training set at this fit
+    criterion: float  # the rule's figure over the remaining candidates (mm, or U)
+    chosen: int | None  # pool index labelled next (None: stopped)
+    seconds: float  # since the loop started
+
+
+@dataclass
+class LoopResult:
+    model: ATGPRegressor
+    labelled: NDArray[np.intp]
+    history: list[Iteration] = field(default_factory=list)
+    stopped: str = "budget"
+    source_samples: int = 0
+    candidates: int = 0
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "target_labels": len(self.labelled),
+            "source_samples": self.source_samples,
+            "candidates": self.candidates,
+            "stopped": self.stopped,
+            "history": [asdict(it) for it in self.history],
+            "seconds": self.history[-1].seconds if self.history else 0.0,
+        }
+
+
+def selection_scores(
+    model: ATGPRegressor,
+    dh: NDArray[np.float64],
+    rule: str,
+    tolerance_mm: float,
+    truth_mm: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
+    """Per-candidate score, larger = more worth labelling (U is negated)."""
+    if rule == "max_error":
+        if truth_mm is None:
+            raise ValueError("max_error selection needs the candidates' true positions")
+        mean = model.predict(dh)
+        return np.asarray(np.linalg.norm((mean - truth_mm).reshape(len(dh), -1), axis=1))
+    mean, std = model.predict(dh, return_std=True)
+    if rule == "max_std":
+        return np.asarray(std.reshape(len(dh), -1).max(axis=1))
+    offset = mean - nominal_trajectory_mm()
+    dev = deviation_mm(mean, nominal_trajectory_mm())
+    sigma = np.sqrt(np.sum(np.square(offset * std), axis=-1)) / np.maximum(dev, 1e-12)
+    u = np.abs(tolerance_mm - dev) / np.maximum(sigma, 1e-300)
+    return np.asarray(-u.min(axis=1))
+
+
+def run_active_loop(
+    config: TrainConfig,
+    pool_dh: NDArray[np.float64],
+    label: Labeller,
+    pool_truth_mm: NDArray[np.float64] | None = None,
+    progress: Callable[[Iteration], None] | None = None,
+) -> LoopResult:
+    """Train an :class:`ATGPRegressor` by active enrichment from a candidate pool.
+
+    ``label(indices)`` returns the true positions (n, 10, 3) of pool samples; it is called
+    once per labelled sample. ``pool_truth_mm`` is needed by the ``max_error`` rule only.
+    """
+    start = time.perf_counter()
+    chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(pool_dh, pool_truth_mm)
+    candidates = np.flatnonzero(chain.inlier_mask(pool_dh, pool_truth_mm))
+    rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(2,)))
+    labelled = np.sort(rng.choice(candidates, config.initial_samples, replace=False))
+    labels = label(labelled)
+    source_dh, source_mm = (None, None)
+    if config.source_samples:
+        source_dh, source_mm = synthetic_source(chain, config.source_samples, config.source_noise_std_mm, config.seed)
+    result = LoopResult(
+        model=ATGPRegressor(chain=chain),
+        labelled=labelled,
+        source_samples=config.source_samples,
+        candidates=len(candidates),
+    )
+    while True:
+        model = ATGPRegressor(
+            chain=chain,
+            features=config.features,
+            kernel=config.kernel,
+            angle_squares=config.angle_squares,
+            n_restarts_optimizer=config.n_restarts_optimizer,
+            weight_source=config.weight_source,
+            random_state=config.seed,
+        ).fit(pool_dh[labelled], labels, source_dh, source_mm)
+        remaining = np.setdiff1d(candidates, labelled)
+        truth = pool_truth_mm[remaining] if pool_truth_mm is not None else None
+        scores = selection_scores(model, pool_dh[remaining], config.selection, config.tolerance_mm, truth)
+        best = int(np.argmax(scores))
+        criterion = float(-scores[best]) if config.selection == "u" else float(scores[best])
+        met = (config.selection == "max_std" and config.stop_std_mm is not None and criterion < config.stop_std_mm) or (
+            config.selection == "u" and config.stop_u is not None and criterion > config.stop_u
+        )
+        done = met or len(labelled) >= config.max_labels or len(remaining) == 0
+        chosen = None if done else int(remaining[best])
+        iteration = Iteration(len(labelled), criterion, chosen, time.perf_counter() - start)
+        result.history.append(iteration)
+        if progress is not None:
+            progress(iteration)
+        if done:
+            result.model, result.labelled = model, labelled
+            result.stopped = "target" if met else "budget"
+            return result
+        assert chosen is not None
+        labelled = np.append(labelled, chosen)
+        labels = np.concatenate([labels, label(np.array([chosen]))])

@@ -1,0 +1,115 @@
+"""One typed training configuration; presets are named configurations.
+
+A config file (JSON) can override any field of a preset: ``atgp train --preset default
+--config overrides.json``. Unknown fields and out-of-range values are refused.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+__all__ = ["PRESETS", "ConfigError", "TrainConfig", "load_config"]
+
+EVALUATION_SIZE = 550_000  # the paper's evaluation set; its target pool is 15 % of it
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used; the message is one line."""
+
+
+class TrainConfig(BaseModel):
+    """Everything that decides a trained bundle (with the seed)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    preset: str = Field(description="Name of the preset this config started from.")
+    name: str = Field(description="Bundle name in the store.", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+    seed: int = Field(0, ge=0, description="Seed of every random draw in training.")
+    tolerance_mm: float = Field(1.35, gt=0, description="Default failure tolerance served with the bundle.")
+    # Target domain
+    pool_size: int = Field(ge=10, description="Candidate target trajectories (simulated unless --target-data).")
+    initial_samples: int = Field(10, ge=2, description="Target samples labelled before the active loop.")
+    max_labels: int = Field(ge=2, description="Label budget: calls of the true FK on target samples.")
+    # Preprocessing
+    z_threshold: float = Field(3.5, gt=0, description="Modified Z-score threshold for outliers.")
+    variance_share: float = Field(0.95, gt=0, le=1, description="PCA keeps this share of the variance.")
+    # Source domain
+    source_samples: int = Field(100, ge=0, description="Synthetic source samples (0: no transfer).")
+    source_noise_std_mm: float = Field(0.1, ge=0, description="Gaussian noise added to source labels.")
+    weight_source: bool = Field(description="Give source labels the noise their misfit shows.")
+    # Model
+    features: Literal["pca", "kinematic"]
+    kernel: Literal["rbf", "linear"]
+    angle_squares: Literal["none", "theta1", "all"] = Field("none", description="Second-order angle features (kinematic).")
+    n_restarts_optimizer: int = Field(0, ge=0)
+    # Active loop
+    selection: Literal["max_error", "max_std", "u"] = Field(
+        description="max_error: the paper's oracle (needs every candidate's true FK); "
+        "max_std: largest predictive std; u: AK-MCS U = |margin| / std."
+    )
+    stop_std_mm: float | None = Field(None, gt=0, description="max_std: stop when every candidate's std is below.")
+    stop_u: float | None = Field(None, gt=0, description="u: stop when every candidate's U is above.")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TrainConfig:
+        if self.initial_samples > self.max_labels:
+            raise ValueError("initial_samples must not exceed max_labels")
+        if self.max_labels > self.pool_size:
+            raise ValueError("max_labels must not exceed pool_size")
+        return self
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # The paper's settings (SPEC "The paper's pipeline").
+    "paper": TrainConfig(
+        preset="paper",
+        name="paper",
+        pool_size=EVALUATION_SIZE * 15 // 100,
+        max_labels=27,
+        weight_source=False,
+        features="pca",
+        kernel="rbf",
+        selection="max_error",
+    ),
+    # What the service ships: kinematic features, linear kernel, std-driven active loop.
+    "default": TrainConfig(
+        preset="default",
+        name="default",
+        pool_size=20_000,
+        max_labels=30,
+        weight_source=True,
+        features="kinematic",
+        kernel="linear",
+        angle_squares="theta1",
+        selection="max_std",
+        stop_std_mm=1e-4,
+    ),
+}
+
+
+def load_config(preset: str, config_file: Path | None = None, **overrides: Any) -> TrainConfig:
+    """The preset, updated by the config file's fields, then by explicit overrides."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(sorted(PRESETS))}")
+    fields = PRESETS[preset].model_dump()
+    if config_file is not None:
+        try:
+            loaded = json.loads(Path(config_file).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"cannot read config file {config_file}: {exc}") from None
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"config file {config_file} is not valid JSON: {exc}") from None
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"config file {config_file} must hold a JSON object")
+        fields.update(loaded)
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return TrainConfig(**fields)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "config"
+        raise ConfigError(f"invalid config: {where}: {first['msg']}") from None

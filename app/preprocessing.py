@@ -1,0 +1,147 @@
+"""The paper's preprocessing chain as scikit-learn transformers.
+
+Modified Z-score outlier removal (on inputs and outputs), robust scaling by median and
+IQR, and PCA keeping a share of the variance. :class:`PreprocessingChain` fits all three
+on DH matrices and is saved and loaded as one object.
+
+A sample's 150 inputs are its (10, 15) DH matrix flattened row-major, as in the paper.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Self
+
+import numpy as np
+from numpy.typing import NDArray
+from sklearn.base import BaseEstimator, TransformerMixin
+from sklearn.decomposition import PCA
+from sklearn.utils.validation import check_is_fitted
+
+from app.kinematics import N_COLUMNS, N_STEPS
+
+__all__ = ["ModifiedZScoreFilter", "PreprocessingChain", "RobustScaler", "flatten"]
+
+_MAD_TO_Z = 0.6745  # the paper's constant: MAD of a standard normal ≈ 0.6745
+
+
+def flatten(x: NDArray[np.floating]) -> NDArray[np.float64]:
+    """(n, 10, 15) or (n, 10, 3) → (n, 150) or (n, 30), row-major (the paper's features)."""
+    x = np.asarray(x, dtype=np.float64)
+    return x.reshape(len(x), -1)
+
+
+class ModifiedZScoreFilter(BaseEstimator):  # type: ignore[misc]
+    """Flags samples whose modified Z-score ``|0.6745 (x − median) / MAD|`` exceeds a threshold.
+
+    Columns whose MAD is zero (constant in the fitted data) cannot flag anything.
+
+    Parameters
+    ----------
+    threshold : float, default 3.5
+    """
+
+    def __init__(self, threshold: float = 3.5) -> None:
+        self.threshold = threshold
+
+    def fit(self, X: NDArray[np.floating], y: Any = None) -> Self:
+        X = np.asarray(X, dtype=np.float64)
+        self.median_ = np.median(X, axis=0)
+        self.mad_ = np.median(np.abs(X - self.median_), axis=0)
+        return self
+
+    def zscore(self, X: NDArray[np.floating]) -> NDArray[np.float64]:
+        """Modified Z-score per entry; 0 in columns with zero MAD."""
+        check_is_fitted(self, "mad_")
+        X = np.asarray(X, dtype=np.float64)
+        safe = np.where(self.mad_ > 0, self.mad_, 1.0)
+        z = _MAD_TO_Z * (X - self.median_) / safe
+        return np.where(self.mad_ > 0, np.abs(z), 0.0)
+
+    def inlier_mask(self, X: NDArray[np.floating]) -> NDArray[np.bool_]:
+        """True for samples (rows) with no entry above the threshold."""
+        return np.asarray(~(self.zscore(X) > self.threshold).any(axis=1))
+
+
+class RobustScaler(TransformerMixin, BaseEstimator):  # type: ignore[misc]
+    """``(x − median) / IQR`` per column; a zero IQR scales by 1."""
+
+    def fit(self, X: NDArray[np.floating], y: Any = None) -> Self:
+        X = np.asarray(X, dtype=np.float64)
+        q25, self.center_, q75 = np.percentile(X, [25.0, 50.0, 75.0], axis=0)
+        iqr = q75 - q25
+        self.scale_ = np.where(iqr > 0, iqr, 1.0)
+        return self
+
+    def transform(self, X: NDArray[np.floating]) -> NDArray[np.float64]:
+        check_is_fitted(self, "scale_")
+        return np.asarray((np.asarray(X, dtype=np.float64) - self.center_) / self.scale_)
+
+    def inverse_transform(self, X: NDArray[np.floating]) -> NDArray[np.float64]:
+        check_is_fitted(self, "scale_")
+        return np.asarray(np.asarray(X, dtype=np.float64) * self.scale_ + self.center_)
+
+
+class PreprocessingChain(TransformerMixin, BaseEstimator):  # type: ignore[misc]
+    """Outlier filter, robust scaler and PCA fitted on DH matrices (and, optionally, outputs).
+
+    ``fit`` drops the samples the Z-score filter flags (on inputs, and on outputs when
+    given), then fits the scaler and the PCA on the rest. ``transform`` maps DH matrices
+    to principal components; :meth:`scale` stops after the scaler.
+
+    Parameters
+    ----------
+    z_threshold : float, default 3.5
+    variance_share : float, default 0.95
+        Keep the fewest components whose cumulative explained variance reaches this share.
+    """
+
+    def __init__(self, z_threshold: float = 3.5, variance_share: float = 0.95) -> None:
+        self.z_threshold = z_threshold
+        self.variance_share = variance_share
+
+    def fit(self, dh: NDArray[np.floating], position_mm: NDArray[np.floating] | None = None) -> Self:
+        """Fit on ``dh`` of shape (n, 10, 15) and optional ``position_mm`` (n, 10, 3)."""
+        X = flatten(dh)
+        self.input_filter_ = ModifiedZScoreFilter(self.z_threshold).fit(X)
+        keep = self.input_filter_.inlier_mask(X)
+        self.output_filter_: ModifiedZScoreFilter | None = None
+        if position_mm is not None:
+            Y = flatten(position_mm)
+            self.output_filter_ = ModifiedZScoreFilter(self.z_threshold).fit(Y)
+            keep &= self.output_filter_.inlier_mask(Y)
+        self.n_fitted_, self.n_removed_ = int(keep.sum()), int((~keep).sum())
+        self.scaler_ = RobustScaler().fit(X[keep])
+        scaled = self.scaler_.transform(X[keep])
+        full = PCA(svd_solver="full").fit(scaled)
+        self.cumulative_variance_ = np.cumsum(full.explained_variance_ratio_)
+        k = int(np.searchsorted(self.cumulative_variance_, self.variance_share - 1e-12) + 1)
+        self.pca_ = PCA(n_components=min(k, scaled.shape[1], scaled.shape[0]), svd_solver="full").fit(scaled)
+        self.n_components_ = int(self.pca_.n_components_)
+        components = self.pca_.transform(scaled)
+        self.pca_min_, self.pca_max_ = components.min(axis=0), components.max(axis=0)
+        return self
+
+    def inlier_mask(
+        self, dh: NDArray[np.floating], position_mm: NDArray[np.floating] | None = None
+    ) -> NDArray[np.bool_]:
+        """The fitted filters applied to new samples: True where no entry is an outlier."""
+        check_is_fitted(self, "scaler_")
+        keep = self.input_filter_.inlier_mask(flatten(dh))
+        if position_mm is not None and self.output_filter_ is not None:
+            keep &= self.output_filter_.inlier_mask(flatten(position_mm))
+        return keep
+
+    def scale(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
+        """Robust-scaled inputs, shape (n, 150)."""
+        check_is_fitted(self, "scaler_")
+        return self.scaler_.transform(flatten(dh))
+
+    def transform(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
+        """Principal components, shape (n, n_components_)."""
+        return np.asarray(self.pca_.transform(self.scale(dh)))
+
+    def inverse_transform(self, components: NDArray[np.floating]) -> NDArray[np.float64]:
+        """Principal components back to DH matrices, shape (n, 10, 15)."""
+        check_is_fitted(self, "pca_")
+        scaled = self.pca_.inverse_transform(np.asarray(components, dtype=np.float64))
+        return self.scaler_.inverse_transform(scaled).reshape(-1, N_STEPS, N_COLUMNS)

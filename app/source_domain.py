@@ -1,0 +1,45 @@
+"""The paper's physics-informed synthetic source domain (SPEC, pipeline step 3).
+
+Points are drawn uniformly inside the bounding box of the target's principal components,
+mapped back through inverse PCA and inverse robust scaling to DH matrices, and labelled
+with a *simplified* forward kinematics: only theta1 is taken from the synthetic matrix,
+every other parameter at its nominal (commanded) value, plus Gaussian noise. The labels
+are therefore deliberately approximate: they carry the shape of the motion, not the
+effect of the uncertain lengths.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.kinematics import COLUMNS, forward_kinematics, nominal_dh
+from app.preprocessing import PreprocessingChain
+
+__all__ = ["simplified_forward_kinematics", "synthetic_source"]
+
+_THETA1 = COLUMNS.index("theta1")
+
+
+def simplified_forward_kinematics(dh: NDArray[np.floating]) -> NDArray[np.float64]:
+    """FK with every parameter nominal except theta1: (n, 10, 15) → (n, 10, 3)."""
+    simple = np.broadcast_to(nominal_dh(), np.shape(dh)).copy()
+    simple[..., _THETA1] = np.asarray(dh)[..., _THETA1]
+    return forward_kinematics(simple)
+
+
+def synthetic_source(
+    chain: PreprocessingChain, n_samples: int, noise_std_mm: float, seed: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``n_samples`` synthetic (dh, position_mm) pairs from a fitted chain.
+
+    Returns
+    -------
+    dh : ndarray of shape (n_samples, 10, 15)
+    position_mm : ndarray of shape (n_samples, 10, 3)
+    """
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
+    components = rng.uniform(chain.pca_min_, chain.pca_max_, (n_samples, chain.n_components_))
+    dh = chain.inverse_transform(components)
+    position = simplified_forward_kinematics(dh) + rng.normal(0.0, noise_std_mm, (n_samples, *dh.shape[1:2], 3))
+    return dh, position
