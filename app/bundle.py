@@ -1,0 +1,31 @@
+"""From a verified bundle on disk to a :class:`~app.scoring.ServedModel`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from app import store
+from app.model import ATGPRegressor
+from app.scoring import ServedModel
+
+__all__ = ["load_served_model"]
+
+
+def load_served_model(store_dir: Path | str, name: str | None = None, version: str | None = None) -> ServedModel:
+    """Load, verify (hashes, libraries, signature if a key is set) and assemble a bundle.
+
+    Raises :class:`app.store.StoreError` subclasses with a one-line reason.
+    """
+    bundle = store.load(store_dir, name, version)
+    where = f"bundle {bundle.name}/{bundle.version}"
+    try:
+        surrogate = ATGPRegressor.from_parts(
+            dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
+        )
+        nominal = np.asarray(bundle.manifest["nominal_mm"], dtype=np.float64).reshape(10, 3)
+        tolerance = float(bundle.manifest["tolerance_mm"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise store.BundleInvalid(f"{where}: manifest or artifacts do not describe an ATGP model ({exc})") from None
+    return ServedModel(bundle.name, bundle.version, surrogate, nominal, tolerance, bundle.manifest)
