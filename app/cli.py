@@ -1,0 +1,311 @@
+"""`atgp`: simulate, train, evaluate, score and serve (thin: parse, call, print).
+
+Errors the user can fix print one line to stderr and exit 1 (2 for bad arguments, from
+argparse); nothing half-written is left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from app.config import PRESETS, ConfigError, load_config
+from app.datasets import DataError
+
+__all__ = ["main"]
+
+STORE_ENV = "ATGP_STORE"
+
+
+class Progress:
+    """A one-line progress bar on stderr (redrawn in place on a terminal); silent if quiet."""
+
+    def __init__(self, label: str, total: int, quiet: bool, stream: TextIO | None = None) -> None:
+        self.label, self.total, self.quiet = label, max(total, 1), quiet
+        self.stream = stream or sys.stderr
+        self.start = time.perf_counter()
+        self._last = -1.0
+
+    def update(self, done: int, note: str = "") -> None:
+        if self.quiet:
+            return
+        now = time.perf_counter()
+        tty = self.stream.isatty()
+        if not tty and done < self.total and now - self._last < 2.0:
+            return
+        self._last = now
+        share = min(done / self.total, 1.0)
+        bar = "#" * int(share * 30)
+        line = f"{self.label} [{bar:<30}] {done}/{self.total} {now - self.start:6.1f}s {note}"
+        self.stream.write(("\r" + line) if tty else line + "\n")
+        if tty and done >= self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _store(args: argparse.Namespace) -> Path:
+    return Path(args.store or os.environ.get(STORE_ENV) or "model_store")
+
+
+@contextmanager
+def _atomic_path(target: Path) -> Iterator[Path]:
+    """A temporary path beside ``target``, renamed onto it only if the block succeeds."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix, dir=target.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+# -- subcommands ------------------------------------------------------------------------
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from app.kinematics import forward_kinematics
+    from app.uncertainty import iter_dh
+
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise DataError(f"{out}: --out must end in .npz")
+    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
+        dh_mm = np.lib.format.open_memmap(Path(tmpdir) / "dh.npy", "w+", np.float64, (args.samples, 10, 15))
+        pos_mm = np.lib.format.open_memmap(Path(tmpdir) / "pos.npy", "w+", np.float64, (args.samples, 10, 3))
+        bar = Progress("simulate", args.samples, args.quiet)
+        done = 0
+        for chunk in iter_dh(args.samples, args.seed):
+            dh_mm[done : done + len(chunk)] = chunk
+            pos_mm[done : done + len(chunk)] = forward_kinematics(chunk)
+            done += len(chunk)
+            bar.update(done)
+        with _atomic_path(out) as tmp:
+            np.savez(tmp, dh=dh_mm, position_mm=pos_mm)
+    if not args.quiet:
+        print(f"wrote {out}: {args.samples} trajectories, seed {args.seed}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from app.train import train
+
+    config = load_config(
+        args.preset, Path(args.config) if args.config else None, seed=args.seed, name=args.name
+    )
+    bar = Progress(f"train {config.preset}", config.max_labels, args.quiet)
+    bundle = train(
+        config,
+        _store(args),
+        Path(args.target_data) if args.target_data else None,
+        progress=lambda it: bar.update(it.labels, f"criterion {it.criterion:.3g}"),
+    )
+    t = bundle.manifest["training"]
+    if not args.quiet:
+        print(
+            f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
+            f"{t['target_labels']} target labels, {t['source_samples']} source samples, "
+            f"stopped on {t['stopped']}, {t['seconds']:.1f} s"
+        )
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from app.bundle import load_served_model
+    from app.report import evaluate, write_report
+
+    model = load_served_model(_store(args), args.model, args.version)
+    bar = Progress("evaluate", args.samples, args.quiet)
+    report = evaluate(model, args.samples, args.seed, args.tolerance_mm, progress=bar.update)
+    paths = write_report(report, Path(args.out), model, figures=not args.no_figures)
+    if not args.quiet:
+        mcs, sur = report["mcs"], report["surrogate"]
+        print(
+            f"{args.samples} samples: MCS Pf {mcs['pf']:.4%} ({mcs['failures']}), surrogate Pf "
+            f"{sur['pf']:.4%} ({sur['failures']}), misclassified {report['misclassified']}, "
+            f"MAE {report['errors_mm']['mae']:.3g} mm, max {report['errors_mm']['max']:.3g} mm, "
+            f"coverage {report['interval_coverage_95']:.3f}"
+        )
+        print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def cmd_score(args: argparse.Namespace) -> int:
+    from app.bundle import load_served_model
+    from app.datasets import check_dh, load_dh
+    from app.reliability import failure_probability
+    from app.scoring import score
+
+    model = load_served_model(_store(args), args.model, args.version)
+    dh = load_dh(Path(args.input))
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise DataError(f"{out}: --out must end in .npz")
+    n = len(dh)
+    names = {"mean_mm": (n, 10, 3), "std_mm": (n, 10, 3), "deviation_mm": (n, 10), "p_fail": (n, 10)}
+    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
+        arrays: dict[str, Any] = {
+            k: np.lib.format.open_memmap(Path(tmpdir) / f"{k}.npy", "w+", np.float64, s) for k, s in names.items()
+        }
+        arrays["pass"] = np.lib.format.open_memmap(Path(tmpdir) / "pass.npy", "w+", np.bool_, (n, 10))
+        arrays["out_of_domain"] = np.lib.format.open_memmap(Path(tmpdir) / "ood.npy", "w+", np.bool_, (n,))
+        bar = Progress("score", n, args.quiet)
+        tolerance = args.tolerance_mm
+        for start in range(0, n, args.chunk):
+            stop = min(start + args.chunk, n)
+            part = check_dh(np.asarray(dh[start:stop]), f"{args.input}: trajectories {start}..{stop - 1}")
+            s = score(model, part, tolerance)
+            arrays["mean_mm"][start:stop], arrays["std_mm"][start:stop] = s.mean_mm, s.std_mm
+            arrays["deviation_mm"][start:stop], arrays["p_fail"][start:stop] = s.deviation_mm, s.p_fail
+            arrays["pass"][start:stop], arrays["out_of_domain"][start:stop] = s.step_pass, s.out_of_domain
+            tolerance = s.tolerance_mm
+            bar.update(stop)
+        trajectory_pass = np.asarray(arrays["pass"]).all(axis=1)
+        summary = failure_probability(trajectory_pass).as_dict() | {
+            "model": {"name": model.name, "version": model.version},
+            "tolerance_mm": tolerance if tolerance is not None else model.tolerance_mm,
+            "out_of_domain": int(np.count_nonzero(arrays["out_of_domain"])),
+        }
+        with _atomic_path(out) as tmp:
+            np.savez(tmp, **arrays, trajectory_pass=trajectory_pass, summary_json=np.array(json.dumps(summary)))
+    if not args.quiet:
+        print(json.dumps(summary))
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from app import store
+    from app.train import train
+
+    store_dir = _store(args)
+    if not args.model and not store.list_bundles(store_dir):
+        if not args.quiet:
+            print(f"no bundle in {store_dir}: training the default preset first", file=sys.stderr)
+        train(load_config("default"), store_dir)
+    env = {
+        "ATGP_STORE": str(store_dir),
+        "ATGP_MODEL": args.model,
+        "ATGP_MODEL_VERSION": args.model_version,
+        "ATGP_HOST": args.host,
+        "ATGP_PORT": None if args.port is None else str(args.port),
+        "ATGP_WORKERS": None if args.workers is None else str(args.workers),
+        "ATGP_TOLERANCE_MM": None if args.tolerance_mm is None else str(args.tolerance_mm),
+        "ATGP_LOG_LEVEL": args.log_level,
+    }
+    os.environ.update({k: v for k, v in env.items() if v is not None})
+    from app.api.server import serve
+    from app.api.settings import Settings
+
+    serve(Settings())
+    return 0
+
+
+# -- parser -----------------------------------------------------------------------------
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not (value > 0 and np.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="atgp", description="UR5 ATGP surrogate: simulate data, train, evaluate, score files, serve."
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(p: argparse.ArgumentParser, store: bool = True) -> None:
+        p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+        if store:
+            p.add_argument("--store", help=f"model store directory (default ${STORE_ENV} or model_store/)")
+
+    p = sub.add_parser("simulate", help="write a seeded data set of DH matrices and exact positions")
+    p.add_argument("--samples", type=_positive_int, required=True, help="number of trajectories")
+    p.add_argument("--seed", type=_nonneg_int, required=True)
+    p.add_argument("--out", required=True, help="output .npz (keys dh, position_mm)")
+    common(p, store=False)
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("train", help="train a preset and publish a bundle to the store")
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    p.add_argument("--config", help="JSON file overriding any config field")
+    p.add_argument("--seed", type=_nonneg_int, help="training seed (default: the preset's)")
+    p.add_argument("--name", help="bundle name (default: the preset's)")
+    p.add_argument("--target-data", help="your own labelled pool (.npz with dh, position_mm) instead of simulating")
+    common(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="crude Monte Carlo vs the surrogate: report.json, figures, reliability.md")
+    p.add_argument("--model", help="bundle name (default: the store's latest)")
+    p.add_argument("--version", help="bundle version (default: the name's latest)")
+    p.add_argument("--samples", type=_positive_int, required=True)
+    p.add_argument("--seed", type=_nonneg_int, required=True, help="evaluation seed (must differ from training)")
+    p.add_argument("--tolerance-mm", type=_positive_float, help="default: the bundle's")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    common(p)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("score", help="score a file of DH matrices (.npy or .npz key dh), streaming")
+    p.add_argument("--input", required=True)
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--tolerance-mm", type=_positive_float)
+    p.add_argument("--model")
+    p.add_argument("--version")
+    p.add_argument("--chunk", type=_positive_int, default=65536, help="trajectories per chunk")
+    common(p)
+    p.set_defaults(func=cmd_score)
+
+    p = sub.add_parser("serve", help="serve the HTTP API (trains the default bundle first if the store is empty)")
+    p.add_argument("--model", help="bundle name (ATGP_MODEL)")
+    p.add_argument("--model-version", help="bundle version (ATGP_MODEL_VERSION)")
+    p.add_argument("--host", help="ATGP_HOST (default 127.0.0.1)")
+    p.add_argument("--port", type=_positive_int, help="ATGP_PORT (default 8000)")
+    p.add_argument("--workers", type=_positive_int, help="ATGP_WORKERS (default 1)")
+    p.add_argument("--tolerance-mm", type=_positive_float, help="override the bundle's default tolerance")
+    p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
+    common(p)
+    p.set_defaults(func=cmd_serve)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from app.store import StoreError
+
+    args = build_parser().parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except (ConfigError, DataError, StoreError, ValueError, OSError) as exc:
+        print(f"atgp {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"atgp {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
