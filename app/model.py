@@ -274,8 +274,9 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         assert wt is not None
         psi = np.concatenate([np.full((*inputs.shape[:2], 1), wt["sigma0"]), inputs], axis=-1)
         for t in range(N_STEPS):
-            mean[:, t] = psi[:, t] @ wt["w"][t].T * wt["y_std"][t] + wt["y_mean"][t]
-            proj = psi[:, t] @ wt["r"][t].transpose(1, 0, 2).reshape(psi.shape[-1], -1)
+            step = psi[:, min(t, psi.shape[1] - 1)]  # PCA inputs are shared by every step
+            mean[:, t] = step @ wt["w"][t].T * wt["y_std"][t] + wt["y_mean"][t]
+            proj = step @ wt["r"][t].transpose(1, 0, 2).reshape(psi.shape[-1], -1)
             var = np.square(proj).reshape(len(psi), 3, -1).sum(axis=-1) + wt["noise"][t]
             std[:, t] = np.sqrt(var) * wt["y_std"][t]
 
