@@ -1,0 +1,376 @@
+"""The evaluator against direct computation on the same population, and the written report."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from app.bundle import load_served_model
+from app.config import load_config
+from app.kinematics import OUTPUT_COLUMNS, forward_kinematics
+from app.reliability import FailureEstimate, step_pass
+from app.report import RELIABILITY_MD, REPORT_JSON, Z95, evaluate, write_report
+from app.scoring import Scores, ServedModel, score
+from app.store import SIGNING_KEY_ENV
+from app.train import train
+from app.uncertainty import sample_dh
+
+N = 20_000
+SEED = 1  # the bundle is trained on seed 0
+CHUNK = 7_000  # not a multiple of the accumulation block, nor a divisor of N
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@dataclass(frozen=True)
+class Direct:
+    """Everything computed at once on the whole population, without the evaluator."""
+
+    dh: NDArray[np.float64]
+    truth: NDArray[np.float64]
+    truth_pass: NDArray[np.bool_]
+    scores: Scores
+
+    @property
+    def error(self) -> NDArray[np.float64]:
+        return self.scores.mean_mm - self.truth
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory: pytest.TempPathFactory) -> ServedModel:
+    store_dir = tmp_path_factory.mktemp("store")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.delenv(SIGNING_KEY_ENV, raising=False)
+        train(load_config("default", pool_size=2000), store_dir)
+        return load_served_model(store_dir)
+
+
+@pytest.fixture(scope="module")
+def direct(model: ServedModel) -> Direct:
+    dh = sample_dh(N, SEED)
+    truth = forward_kinematics(dh)
+    truth_pass = np.asarray(step_pass(truth, model.nominal_mm, model.tolerance_mm).all(axis=1))
+    return Direct(dh, truth, truth_pass, score(model, dh))
+
+
+@pytest.fixture(scope="module")
+def progress_calls() -> list[tuple[int, int]]:
+    return []
+
+
+@pytest.fixture(scope="module")
+def report(model: ServedModel, progress_calls: list[tuple[int, int]]) -> dict[str, Any]:
+    return evaluate(
+        model, N, SEED, chunk=CHUNK, progress=lambda done, total: progress_calls.append((done, total))
+    )
+
+
+def _without_seconds(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _without_seconds(v) for k, v in value.items() if k != "seconds"}
+    if isinstance(value, list):
+        return [_without_seconds(v) for v in value]
+    return value
+
+
+def _plain_types(value: Any, where: str = "report") -> Iterator[str]:
+    """Paths of values that are not plain JSON types (numpy scalars, tuples, NaN, ...)."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str):
+                yield f"{where}: key {k!r}"
+            yield from _plain_types(v, f"{where}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _plain_types(v, f"{where}[{i}]")
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            yield f"{where}: {value}"
+    elif value is not None and type(value) not in (int, str, bool):
+        yield f"{where}: {type(value).__name__}"
+
+
+# -- layout ----------------------------------------------------------------------------------
+
+
+def test_report_keys_and_types(report: dict[str, Any], model: ServedModel) -> None:
+    assert list(_plain_types(report)) == []
+    assert json.loads(json.dumps(report, allow_nan=False)) == report
+    assert report["samples"] == N and report["seed"] == SEED
+    assert report["tolerance_mm"] == model.tolerance_mm
+    assert report["model"] == {"name": model.name, "version": model.version}
+    for method in ("mcs", "surrogate"):
+        est = report[method]
+        assert set(est) == {"failures", "pf", "reliability", "pf_ci95", "seconds"}
+        assert isinstance(est["failures"], int) and isinstance(est["pf"], float)
+        assert len(est["pf_ci95"]) == 2 and est["seconds"] > 0
+    assert set(report["misclassified_breakdown"]) == {"false_pass", "false_fail"}
+    errors = report["errors_mm"]
+    assert {"mae", "rmse", "max", "std"} <= set(errors)
+    assert set(errors["per_axis"]) == set(OUTPUT_COLUMNS)
+    for axis in OUTPUT_COLUMNS:
+        assert {"mae", "rmse", "std"} <= set(errors["per_axis"][axis])
+    assert len(errors["per_step"]) == 10
+    assert all({"mae", "rmse"} <= set(s) for s in errors["per_step"])
+    assert isinstance(report["interval_coverage_95"], float)
+    assert isinstance(report["out_of_domain"], int)
+    assert set(report["training"]) == {
+        "preset",
+        "target_labels",
+        "source_samples",
+        "seconds",
+        "label_calls",
+        "pca_components",
+    }
+    t = model.manifest["training"]
+    assert report["training"]["preset"] == "default"
+    assert report["training"]["target_labels"] == t["target_labels"]
+    assert report["training"]["pca_components"] == t["pca_components"]
+
+
+def test_progress_after_every_chunk(report: dict[str, Any], progress_calls: list[tuple[int, int]]) -> None:
+    assert progress_calls == [(7_000, N), (14_000, N), (20_000, N)]
+
+
+# -- accounting --------------------------------------------------------------------------------
+
+
+def test_accounting_identities(report: dict[str, Any]) -> None:
+    for method in ("mcs", "surrogate"):
+        est = report[method]
+        assert 0 <= est["failures"] <= N
+        assert est["pf"] == est["failures"] / N
+        assert est["reliability"] == 1 - est["pf"]
+        lo, hi = est["pf_ci95"]
+        assert 0 <= lo <= est["pf"] <= hi <= 1
+    br = report["misclassified_breakdown"]
+    assert report["misclassified"] == br["false_pass"] + br["false_fail"]
+    # failures differ by exactly the misclassifications that point each way
+    assert report["surrogate"]["failures"] - report["mcs"]["failures"] == br["false_fail"] - br["false_pass"]
+    pf_m, pf_s = report["mcs"]["pf"], report["surrogate"]["pf"]
+    assert report["pf_relative_error"] == pytest.approx(abs(pf_s - pf_m) / pf_m, rel=1e-12)
+
+
+def test_mcs_equals_direct_computation(report: dict[str, Any], direct: Direct) -> None:
+    failures = int(np.count_nonzero(~direct.truth_pass))
+    assert failures > 0  # the population has failures to count at 1.35 mm
+    expected = FailureEstimate(N, failures)
+    assert report["mcs"]["failures"] == failures
+    assert report["mcs"]["pf"] == expected.pf
+    assert report["mcs"]["pf_ci95"] == list(expected.pf_ci95)
+
+
+def test_surrogate_classification_equals_score(report: dict[str, Any], direct: Direct) -> None:
+    s = direct.scores
+    assert report["surrogate"]["failures"] == int(np.count_nonzero(~s.trajectory_pass))
+    fp = int(np.count_nonzero(s.trajectory_pass & ~direct.truth_pass))
+    ff = int(np.count_nonzero(~s.trajectory_pass & direct.truth_pass))
+    assert report["misclassified_breakdown"] == {"false_pass": fp, "false_fail": ff}
+    assert report["out_of_domain"] == int(np.count_nonzero(s.out_of_domain))
+
+
+def test_errors_equal_direct_computation(report: dict[str, Any], direct: Direct) -> None:
+    e = direct.error
+    got = report["errors_mm"]
+    assert got["mae"] == pytest.approx(np.abs(e).mean(), rel=1e-10)
+    assert got["rmse"] == pytest.approx(np.sqrt(np.square(e).mean()), rel=1e-10)
+    assert got["max"] == float(np.abs(e).max())
+    assert got["std"] == pytest.approx(e.std(), rel=1e-9)
+    for k, axis in enumerate(OUTPUT_COLUMNS):
+        ek = e[..., k]
+        assert got["per_axis"][axis]["mae"] == pytest.approx(np.abs(ek).mean(), rel=1e-10)
+        assert got["per_axis"][axis]["rmse"] == pytest.approx(np.sqrt(np.square(ek).mean()), rel=1e-10)
+        assert got["per_axis"][axis]["std"] == pytest.approx(ek.std(), rel=1e-9)
+    for t, step in enumerate(got["per_step"]):
+        assert step["step"] == t + 1
+        assert step["mae"] == pytest.approx(np.abs(e[:, t]).mean(), rel=1e-10)
+        assert step["rmse"] == pytest.approx(np.sqrt(np.square(e[:, t]).mean()), rel=1e-10)
+    covered = np.abs(e) <= Z95 * direct.scores.std_mm
+    assert report["interval_coverage_95"] == int(covered.sum()) / covered.size
+
+
+def test_error_summaries_are_consistent(report: dict[str, Any]) -> None:
+    errors = report["errors_mm"]
+    axes = [errors["per_axis"][a] for a in OUTPUT_COLUMNS]
+    steps = errors["per_step"]
+    assert errors["mae"] == pytest.approx(np.mean([a["mae"] for a in axes]), rel=1e-12)
+    assert errors["mae"] == pytest.approx(np.mean([s["mae"] for s in steps]), rel=1e-12)
+    assert errors["rmse"] ** 2 == pytest.approx(np.mean([a["rmse"] ** 2 for a in axes]), rel=1e-12)
+    assert errors["rmse"] ** 2 == pytest.approx(np.mean([s["rmse"] ** 2 for s in steps]), rel=1e-12)
+    for a in OUTPUT_COLUMNS:
+        assert errors["per_axis"][a]["mae"] == pytest.approx(
+            np.mean([s["mae_per_axis"][a] for s in steps]), rel=1e-12
+        )
+    for a in axes:
+        assert a["std"] <= a["rmse"] * (1 + 1e-12)  # rmse² = std² + bias²
+        assert a["mae"] <= a["rmse"] * (1 + 1e-12)
+    assert errors["mae"] <= errors["rmse"] <= errors["max"]
+    cov = report["interval_coverage_95_per_axis"]
+    assert report["interval_coverage_95"] == pytest.approx(
+        np.mean([cov[a] for a in OUTPUT_COLUMNS]), rel=1e-12
+    )
+
+
+def test_sample_trajectories_are_the_population_s(
+    report: dict[str, Any], direct: Direct, model: ServedModel
+) -> None:
+    trajectories = report["trajectories"]
+    assert [t["index"] for t in trajectories[:3]] == [0, 1, 2]
+    worst = int(np.argmax(np.abs(direct.error).reshape(N, -1).max(axis=1)))
+    assert trajectories[-1]["index"] == worst and trajectories[-1]["label"] == "largest error"
+    for t in trajectories:
+        i = t["index"]
+        assert np.array_equal(t["truth_mm"], direct.truth[i])
+        assert np.array_equal(t["mean_mm"], direct.scores.mean_mm[i])
+        assert np.array_equal(t["std_mm"], direct.scores.std_mm[i])
+        assert t["truth_pass"] == bool(direct.truth_pass[i])
+    assert np.array_equal(report["nominal_mm"], model.nominal_mm)
+
+
+@pytest.mark.parametrize("chunk", [N, 3_333, 8_192])
+def test_chunk_size_does_not_change_the_report(
+    model: ServedModel, report: dict[str, Any], chunk: int
+) -> None:
+    other = evaluate(model, N, SEED, chunk=chunk)
+    assert _without_seconds(other) == _without_seconds(report)
+
+
+# -- the default model's quality on a small population ------------------------------------------
+
+
+def test_default_model_classifies_every_trajectory_right(report: dict[str, Any]) -> None:
+    assert report["mcs"]["failures"] > 100  # enough failures for this to mean something
+    assert report["misclassified"] == 0
+    assert report["pf_relative_error"] == 0.0
+
+
+def test_default_model_interval_coverage(report: dict[str, Any]) -> None:
+    assert 0.90 <= report["interval_coverage_95"] <= 0.99
+
+
+# -- arguments ------------------------------------------------------------------------------------
+
+
+def test_training_seed_is_refused(model: ServedModel) -> None:
+    with pytest.raises(ValueError, match="training seed") as info:
+        evaluate(model, 100, model.manifest["seed"])
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"samples": 0}, "samples"),
+        ({"chunk": 0}, "chunk"),
+        ({"tolerance_mm": 0.0}, "tolerance"),
+        ({"tolerance_mm": -1.0}, "tolerance"),
+    ],
+)
+def test_bad_arguments_are_refused(model: ServedModel, kwargs: dict[str, Any], match: str) -> None:
+    args: dict[str, Any] = {"samples": 100, "seed": SEED} | kwargs
+    with pytest.raises(ValueError, match=match):
+        evaluate(model, **args)
+
+
+def test_tolerance_override(model: ServedModel, direct: Direct) -> None:
+    n, tol = 5_000, 1.0
+    got = evaluate(model, n, SEED, tolerance_mm=tol, chunk=2_000)
+    truth_pass = step_pass(direct.truth[:n], model.nominal_mm, tol).all(axis=1)
+    s = score(model, direct.dh[:n], tol)
+    assert got["tolerance_mm"] == tol
+    assert got["mcs"]["failures"] == int(np.count_nonzero(~truth_pass))
+    assert got["mcs"]["failures"] > int(np.count_nonzero(~direct.truth_pass[:n]))  # tighter: more failures
+    assert got["surrogate"]["failures"] == int(np.count_nonzero(~s.trajectory_pass))
+
+
+def test_no_mcs_failure_gives_null_relative_error(model: ServedModel) -> None:
+    got = evaluate(model, 2_000, SEED, tolerance_mm=50.0)
+    assert got["mcs"]["failures"] == 0 and got["surrogate"]["failures"] == 0
+    assert got["pf_relative_error"] is None
+    json.dumps(got, allow_nan=False)
+
+
+# -- writing ---------------------------------------------------------------------------------------
+
+
+def test_write_report_with_figures(report: dict[str, Any], model: ServedModel, tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "out"
+    paths = write_report(report, out, model)
+    names = ["report.json", "reliability.md", "pca_variance.png", "trajectory.png", "errors.png"]
+    assert [p.name for p in paths] == names
+    assert sorted(p.name for p in out.iterdir()) == sorted(names)  # nothing temporary left behind
+    assert json.loads((out / REPORT_JSON).read_text(encoding="utf-8")) == report
+    for p in paths[2:]:
+        data = p.read_bytes()
+        assert data.startswith(PNG_SIGNATURE) and len(data) > 20_000, p.name
+        width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        assert width >= 600 and height >= 400, p.name
+
+
+def test_reliability_table(report: dict[str, Any], model: ServedModel, tmp_path: Path) -> None:
+    write_report(report, tmp_path, model, figures=False)
+    text = (tmp_path / RELIABILITY_MD).read_text(encoding="utf-8")
+    rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("| ")}
+    assert {"crude MCS (ours)", "this surrogate (ours)", "MCS (paper)", "ATGP (paper)"} <= set(rows)
+    mcs, sur = report["mcs"], report["surrogate"]
+    assert f"| {mcs['failures']:,} |" in rows["crude MCS (ours)"]
+    assert f"{100 * mcs['pf']:.3f} %" in rows["crude MCS (ours)"]
+    assert f"| {sur['failures']:,} |" in rows["this surrogate (ours)"]
+    assert "7,410" in rows["MCS (paper)"] and "1.35 %" in rows["MCS (paper)"]
+    assert "11,175" in rows["ATGP (paper)"] and "2.04 %" in rows["ATGP (paper)"]
+    assert "13 min" in rows["ATGP (paper)"]
+    header = rows["method"]
+    for column in ("failures", "Pf", "Pf 95 % CI", "R", "relative error vs MCS", "seconds"):
+        assert f"| {column} |" in header
+    for fact in (
+        f"Tolerance {report['tolerance_mm']:g} mm",
+        f"{N:,} trajectories",
+        f"seed {SEED}",
+        f"{model.name}/{model.version}",
+        f"misclassified trajectories {report['misclassified']:,}",
+    ):
+        assert fact in text
+
+
+def test_write_report_without_matplotlib(
+    report: dict[str, Any], model: ServedModel, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib → ImportError
+    paths = write_report(report, tmp_path, model)
+    assert [p.name for p in paths] == [REPORT_JSON, RELIABILITY_MD]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([REPORT_JSON, RELIABILITY_MD])
+
+
+def test_write_report_figures_off(report: dict[str, Any], model: ServedModel, tmp_path: Path) -> None:
+    paths = write_report(report, tmp_path, model, figures=False)
+    assert [p.name for p in paths] == [REPORT_JSON, RELIABILITY_MD]
+
+
+def test_report_json_is_replaced_atomically(
+    report: dict[str, Any], model: ServedModel, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    target = tmp_path / REPORT_JSON
+    target.write_text("old", encoding="utf-8")
+
+    def fail(src: str, dst: str) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", fail)
+    with pytest.raises(OSError, match="disk full"):
+        write_report(report, tmp_path, model, figures=False)
+    assert target.read_text(encoding="utf-8") == "old"  # the old report is intact
+    assert [p.name for p in tmp_path.iterdir()] == [REPORT_JSON]  # and no temporary file is left
+    monkeypatch.undo()
+    write_report(report, tmp_path, model, figures=False)
+    assert json.loads(target.read_text(encoding="utf-8")) == report
+    assert os.stat(target).st_mode & 0o777 == 0o644
