@@ -37,6 +37,11 @@ def check_dh(dh: NDArray[np.generic], what: str = "dh") -> NDArray[np.float64]:
 
 def _open(path: Path, mmap: bool) -> object:
     try:
+        # np.load leaks its file handle when a file that starts like a zip is not one.
+        with open(path, "rb") as head:
+            zipped = head.read(4) in (b"PK\x03\x04", b"PK\x05\x06")
+        if zipped and not zipfile.is_zipfile(path):
+            raise zipfile.BadZipFile("File is not a zip file")
         return np.load(path, allow_pickle=False, mmap_mode="r" if mmap else None)
     except FileNotFoundError:
         raise DataError(f"{path}: no such file") from None
