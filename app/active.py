@@ -110,7 +110,9 @@ def run_active_loop(
     labels = label(labelled)
     source_dh, source_mm = (None, None)
     if config.source_samples:
-        source_dh, source_mm = synthetic_source(chain, config.source_samples, config.source_noise_std_mm, config.seed)
+        source_dh, source_mm = synthetic_source(
+            chain, config.source_samples, config.source_noise_std_mm, config.seed
+        )
     result = LoopResult(
         model=ATGPRegressor(chain=chain),
         labelled=labelled,
@@ -132,9 +134,11 @@ def run_active_loop(
         scores = selection_scores(model, pool_dh[remaining], config.selection, config.tolerance_mm, truth)
         best = int(np.argmax(scores))
         criterion = float(-scores[best]) if config.selection == "u" else float(scores[best])
-        met = (config.selection == "max_std" and config.stop_std_mm is not None and criterion < config.stop_std_mm) or (
-            config.selection == "u" and config.stop_u is not None and criterion > config.stop_u
-        )
+        met = (
+            config.selection == "max_std"
+            and config.stop_std_mm is not None
+            and criterion < config.stop_std_mm
+        ) or (config.selection == "u" and config.stop_u is not None and criterion > config.stop_u)
         done = met or len(labelled) >= config.max_labels or len(remaining) == 0
         chosen = None if done else int(remaining[best])
         iteration = Iteration(len(labelled), criterion, chosen, time.perf_counter() - start)

@@ -13,7 +13,9 @@ from app.scoring import ServedModel
 __all__ = ["load_served_model"]
 
 
-def load_served_model(store_dir: Path | str, name: str | None = None, version: str | None = None) -> ServedModel:
+def load_served_model(
+    store_dir: Path | str, name: str | None = None, version: str | None = None
+) -> ServedModel:
     """Load, verify (hashes, libraries, signature if a key is set) and assemble a bundle.
 
     Raises :class:`app.store.StoreError` subclasses with a one-line reason.
@@ -27,5 +29,7 @@ def load_served_model(store_dir: Path | str, name: str | None = None, version: s
         nominal = np.asarray(bundle.manifest["nominal_mm"], dtype=np.float64).reshape(10, 3)
         tolerance = float(bundle.manifest["tolerance_mm"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise store.BundleInvalid(f"{where}: manifest or artifacts do not describe an ATGP model ({exc})") from None
+        raise store.BundleInvalid(
+            f"{where}: manifest or artifacts do not describe an ATGP model ({exc})"
+        ) from None
     return ServedModel(bundle.name, bundle.version, surrogate, nominal, tolerance, bundle.manifest)

@@ -125,7 +125,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     model = load_served_model(_store(args), args.model, args.version)
     bar = Progress("evaluate", args.samples, args.quiet)
-    report = evaluate(model, args.samples, args.seed, args.tolerance_mm, progress=bar.update)
+    report = evaluate(
+        model, args.samples, args.seed, args.tolerance_mm, progress=lambda done, _total: bar.update(done)
+    )
     paths = write_report(report, Path(args.out), model, figures=not args.no_figures)
     if not args.quiet:
         mcs, sur = report["mcs"], report["surrogate"]
@@ -154,7 +156,8 @@ def cmd_score(args: argparse.Namespace) -> int:
     names = {"mean_mm": (n, 10, 3), "std_mm": (n, 10, 3), "deviation_mm": (n, 10), "p_fail": (n, 10)}
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
         arrays: dict[str, Any] = {
-            k: np.lib.format.open_memmap(Path(tmpdir) / f"{k}.npy", "w+", np.float64, s) for k, s in names.items()
+            k: np.lib.format.open_memmap(Path(tmpdir) / f"{k}.npy", "w+", np.float64, s)
+            for k, s in names.items()
         }
         arrays["pass"] = np.lib.format.open_memmap(Path(tmpdir) / "pass.npy", "w+", np.bool_, (n, 10))
         arrays["out_of_domain"] = np.lib.format.open_memmap(Path(tmpdir) / "ood.npy", "w+", np.bool_, (n,))
@@ -169,14 +172,16 @@ def cmd_score(args: argparse.Namespace) -> int:
             arrays["pass"][start:stop], arrays["out_of_domain"][start:stop] = s.step_pass, s.out_of_domain
             tolerance = s.tolerance_mm
             bar.update(stop)
-        trajectory_pass = np.asarray(arrays["pass"]).all(axis=1)
+        trajectory_pass = np.asarray(np.asarray(arrays["pass"]).all(axis=1))
         summary = failure_probability(trajectory_pass).as_dict() | {
             "model": {"name": model.name, "version": model.version},
             "tolerance_mm": tolerance if tolerance is not None else model.tolerance_mm,
             "out_of_domain": int(np.count_nonzero(arrays["out_of_domain"])),
         }
         with _atomic_path(out) as tmp:
-            np.savez(tmp, **arrays, trajectory_pass=trajectory_pass, summary_json=np.array(json.dumps(summary)))
+            np.savez(
+                tmp, **arrays, trajectory_pass=trajectory_pass, summary_json=np.array(json.dumps(summary))
+            )
     if not args.quiet:
         print(json.dumps(summary))
     return 0
@@ -254,15 +259,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="JSON file overriding any config field")
     p.add_argument("--seed", type=_nonneg_int, help="training seed (default: the preset's)")
     p.add_argument("--name", help="bundle name (default: the preset's)")
-    p.add_argument("--target-data", help="your own labelled pool (.npz with dh, position_mm) instead of simulating")
+    p.add_argument(
+        "--target-data", help="your own labelled pool (.npz with dh, position_mm) instead of simulating"
+    )
     common(p)
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("evaluate", help="crude Monte Carlo vs the surrogate: report.json, figures, reliability.md")
+    p = sub.add_parser(
+        "evaluate", help="crude Monte Carlo vs the surrogate: report.json, figures, reliability.md"
+    )
     p.add_argument("--model", help="bundle name (default: the store's latest)")
     p.add_argument("--version", help="bundle version (default: the name's latest)")
     p.add_argument("--samples", type=_positive_int, required=True)
-    p.add_argument("--seed", type=_nonneg_int, required=True, help="evaluation seed (must differ from training)")
+    p.add_argument(
+        "--seed", type=_nonneg_int, required=True, help="evaluation seed (must differ from training)"
+    )
     p.add_argument("--tolerance-mm", type=_positive_float, help="default: the bundle's")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -279,7 +290,9 @@ def build_parser() -> argparse.ArgumentParser:
     common(p)
     p.set_defaults(func=cmd_score)
 
-    p = sub.add_parser("serve", help="serve the HTTP API (trains the default bundle first if the store is empty)")
+    p = sub.add_parser(
+        "serve", help="serve the HTTP API (trains the default bundle first if the store is empty)"
+    )
     p.add_argument("--model", help="bundle name (ATGP_MODEL)")
     p.add_argument("--model-version", help="bundle version (ATGP_MODEL_VERSION)")
     p.add_argument("--host", help="ATGP_HOST (default 127.0.0.1)")
@@ -293,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from pydantic import ValidationError
+
     from app.store import StoreError
 
     args = build_parser().parse_args(argv)
@@ -301,6 +316,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return func(args)
     except (ConfigError, DataError, StoreError, ValueError, OSError) as exc:
         print(f"atgp {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except ValidationError as exc:  # settings from ATGP_* variables
+        first = exc.errors()[0]
+        print(
+            f"atgp {args.command}: error: {'.'.join(map(str, first['loc']))}: {first['msg']}", file=sys.stderr
+        )
         return 1
     except KeyboardInterrupt:
         print(f"atgp {args.command}: interrupted", file=sys.stderr)

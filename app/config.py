@@ -31,7 +31,9 @@ class TrainConfig(BaseModel):
     seed: int = Field(0, ge=0, description="Seed of every random draw in training.")
     tolerance_mm: float = Field(1.35, gt=0, description="Default failure tolerance served with the bundle.")
     # Target domain
-    pool_size: int = Field(ge=10, description="Candidate target trajectories (simulated unless --target-data).")
+    pool_size: int = Field(
+        ge=10, description="Candidate target trajectories (simulated unless --target-data)."
+    )
     initial_samples: int = Field(10, ge=2, description="Target samples labelled before the active loop.")
     max_labels: int = Field(ge=2, description="Label budget: calls of the true FK on target samples.")
     # Preprocessing
@@ -44,14 +46,18 @@ class TrainConfig(BaseModel):
     # Model
     features: Literal["pca", "kinematic"]
     kernel: Literal["rbf", "linear"]
-    angle_squares: Literal["none", "theta1", "all"] = Field("none", description="Second-order angle features (kinematic).")
+    angle_squares: Literal["none", "theta1", "all"] = Field(
+        "none", description="Second-order angle features (kinematic)."
+    )
     n_restarts_optimizer: int = Field(0, ge=0)
     # Active loop
     selection: Literal["max_error", "max_std", "u"] = Field(
         description="max_error: the paper's oracle (needs every candidate's true FK); "
         "max_std: largest predictive std; u: AK-MCS U = |margin| / std."
     )
-    stop_std_mm: float | None = Field(None, gt=0, description="max_std: stop when every candidate's std is below.")
+    stop_std_mm: float | None = Field(
+        None, gt=0, description="max_std: stop when every candidate's std is below."
+    )
     stop_u: float | None = Field(None, gt=0, description="u: stop when every candidate's U is above.")
 
     @model_validator(mode="after")

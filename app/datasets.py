@@ -70,11 +70,14 @@ def load_labelled(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]
         dh = check_dh(_member(npz, "dh", path), f"{path}: dh")
         pos = _member(npz, "position_mm", path)
     if pos.dtype.kind not in "fiu" or pos.shape != (len(dh), N_STEPS, 3):
-        raise DataError(f"{path}: position_mm must be a float array of shape ({len(dh)}, {N_STEPS}, 3), got {pos.dtype} {pos.shape}")
-    pos = np.asarray(pos, dtype=np.float64)
-    if not np.isfinite(pos).all():
+        raise DataError(
+            f"{path}: position_mm must be a float array of shape ({len(dh)}, {N_STEPS}, 3), "
+            f"got {pos.dtype} {pos.shape}"
+        )
+    position: NDArray[np.float64] = np.asarray(pos, dtype=np.float64)
+    if not np.isfinite(position).all():
         raise DataError(f"{path}: position_mm contains NaN or infinite values")
-    return dh, pos
+    return dh, position
 
 
 def load_dh(path: Path) -> NDArray[np.generic]:

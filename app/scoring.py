@@ -81,6 +81,6 @@ def score(model: ServedModel, dh: NDArray[np.floating], tolerance_mm: float | No
         deviation_mm=dev,
         p_fail=p_fail(mean, std, model.nominal_mm, tol),
         step_pass=passed,
-        trajectory_pass=passed.all(axis=1),
+        trajectory_pass=np.asarray(passed.all(axis=1)),
         out_of_domain=model.surrogate.out_of_domain(dh),
     )

@@ -41,5 +41,7 @@ def synthetic_source(
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
     components = rng.uniform(chain.pca_min_, chain.pca_max_, (n_samples, chain.n_components_))
     dh = chain.inverse_transform(components)
-    position = simplified_forward_kinematics(dh) + rng.normal(0.0, noise_std_mm, (n_samples, *dh.shape[1:2], 3))
+    position = simplified_forward_kinematics(dh) + rng.normal(
+        0.0, noise_std_mm, (n_samples, *dh.shape[1:2], 3)
+    )
     return dh, position

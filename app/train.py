@@ -14,7 +14,14 @@ from app import store
 from app.active import Iteration, run_active_loop
 from app.config import TrainConfig
 from app.datasets import load_labelled
-from app.kinematics import COLUMNS, N_COLUMNS, N_STEPS, OUTPUT_COLUMNS, forward_kinematics, nominal_trajectory_mm
+from app.kinematics import (
+    COLUMNS,
+    N_COLUMNS,
+    N_STEPS,
+    OUTPUT_COLUMNS,
+    forward_kinematics,
+    nominal_trajectory_mm,
+)
 from app.uncertainty import sample_dh
 
 __all__ = ["SCHEMA", "train"]
@@ -48,7 +55,9 @@ def train(
     if target_data is not None:
         pool_dh, pool_mm = load_labelled(target_data)
         if len(pool_dh) < config.max_labels:
-            raise ValueError(f"{target_data}: {len(pool_dh)} trajectories, fewer than max_labels={config.max_labels}")
+            raise ValueError(
+                f"{target_data}: {len(pool_dh)} trajectories, fewer than max_labels={config.max_labels}"
+            )
         source = str(target_data)
     else:
         pool_dh = sample_dh(config.pool_size, config.seed)
