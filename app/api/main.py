@@ -1,0 +1,112 @@
+"""The app factory and its lifespan: load the model once, reload it on SIGHUP.
+
+``uvicorn --factory app.api.main:create_app`` builds the app from ``ATGP_*`` variables;
+tests pass :class:`~app.api.settings.Settings` and a loader directly.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+from collections.abc import AsyncIterator, Callable, Coroutine
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+
+from app.api.errors import install_handlers
+from app.api.logs import RequestMiddleware, configure_logging
+from app.api.metrics import Metrics
+from app.api.oip import InferRequest
+from app.api.openapi import install as install_openapi
+from app.api.routes import ops, v1, v2
+from app.api.runtime import Loader, Runtime, resolve_loader
+from app.api.schemas import BatchRequest, BatchResponse, PredictRequest, PredictResponse, SummaryOnlyResponse
+from app.api.settings import Settings
+
+__all__ = ["create_app"]
+
+VERSION = "0.1.0"
+_log = logging.getLogger("atgp.app")
+
+_DESCRIPTION = """Gaussian-process surrogate of UR5 forward kinematics under DH-parameter uncertainty.
+
+A trajectory is a 10 × 15 matrix: 10 time steps, the 15 DH parameters in the order
+theta1 theta2 theta3 theta4 theta5 theta6 d1 d4 d5 d6 a2 a3 alpha1 alpha4 alpha5
+(degrees, millimetres). The service predicts the end-effector positions (10 × 3, mm) with
+their uncertainty, and whether each step stays within the tolerance of the nominal one.
+
+Errors are RFC 9457 `application/problem+json`, except under `/v2`, where the Open
+Inference Protocol's `{"error": "..."}` applies.
+"""
+
+
+def create_app(settings: Settings | None = None, loader: Loader | None = None) -> FastAPI:
+    """Build the service. ``loader`` turns settings into a ServedModel (default: the bundle
+    loader, or the ``ATGP_LOADER`` testing hook); it runs at startup and on every reload."""
+    settings = settings or Settings()
+    configure_logging(settings.log_level)
+    metrics = Metrics()
+    runtime = Runtime(settings, loader or resolve_loader(settings), metrics)
+
+    app = FastAPI(
+        title="UR5 ATGP surrogate",
+        version=VERSION,
+        description=_DESCRIPTION,
+        lifespan=_lifespan,
+        # FastAPI's OpenTelemetry hooks cost the hot path ~15 µs a request even with no
+        # provider configured; this service reports through /metrics and its JSON logs.
+        telemetry={"tracing": False, "metrics": False, "logs": False, "operation_spans": False},
+    )
+    app.state.runtime = runtime
+    install_handlers(app)
+    app.add_middleware(RequestMiddleware, metrics=metrics)
+    app.router.routes.extend(v1.HOT_ROUTES)
+    app.include_router(v1.router)
+    app.include_router(v2.router)
+    app.include_router(ops.router)
+    if settings.admin_token is not None:
+        app.include_router(ops.admin_router)
+    install_openapi(
+        app,
+        (PredictRequest, PredictResponse, BatchRequest, BatchResponse, SummaryOnlyResponse, InferRequest),
+        v1.OPENAPI_PATHS,
+    )
+    return app
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    runtime: Runtime = app.state.runtime
+    await runtime.reload("startup")  # a failure leaves the app up, live and not ready
+    remove_handler = _on_sighup(lambda: runtime.reload("signal"))
+    try:
+        yield
+    finally:
+        remove_handler()
+
+
+def _on_sighup(reload: Callable[[], Coroutine[Any, Any, object]]) -> Callable[[], None]:
+    """Run ``reload()`` (a coroutine) on SIGHUP where the platform and thread allow it."""
+    loop = asyncio.get_running_loop()
+    tasks: set[asyncio.Task[object]] = set()  # strong references until done
+
+    def handle() -> None:
+        task = loop.create_task(reload())
+        tasks.add(task)
+        task.add_done_callback(tasks.discard)
+
+    sighup = getattr(signal, "SIGHUP", None)
+    try:
+        if sighup is None:
+            raise NotImplementedError("no SIGHUP on this platform")
+        loop.add_signal_handler(sighup, handle)
+    except (NotImplementedError, RuntimeError, ValueError) as exc:  # e.g. not the main thread
+        _log.debug("no SIGHUP reload", extra={"reason": str(exc)})
+        return lambda: None
+
+    def remove() -> None:
+        loop.remove_signal_handler(sighup)
+
+    return remove

@@ -1,0 +1,54 @@
+"""Prometheus metrics, in a registry of the app's own (never the process-global one)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
+
+__all__ = ["Metrics"]
+
+# Requests take from ~0.3 ms (one trajectory) to seconds (100,000 from NPY).
+_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        self.requests = Counter(
+            "atgp_http_requests", "HTTP requests.", ["route", "method", "status"], registry=self.registry
+        )
+        self.latency = Histogram(
+            "atgp_http_request_duration_seconds",
+            "HTTP request latency, from the first byte in to the last byte out.",
+            ["route", "method", "status"],
+            buckets=_BUCKETS,
+            registry=self.registry,
+        )
+        self.trajectories = Counter(
+            "atgp_trajectories_scored", "Trajectories scored.", registry=self.registry
+        )
+        self.model = Info("atgp_model", "The model being served.", registry=self.registry)
+        self.ready = Gauge(
+            "atgp_model_ready", "1 when a model is loaded and serving.", registry=self.registry
+        )
+        self.reloads = Counter(
+            "atgp_model_reloads", "Model load attempts.", ["trigger", "result"], registry=self.registry
+        )
+        # labels() costs a lock and a dict lookup; the hot path reuses the children.
+        self._children: dict[tuple[str, str, int], tuple[Counter, Histogram]] = {}
+
+    def observe(self, route: str, method: str, status: int, seconds: float) -> None:
+        key = (route, method, status)
+        children = self._children.get(key)
+        if children is None:
+            labels = {"route": route, "method": method, "status": str(status)}
+            children = (self.requests.labels(**labels), self.latency.labels(**labels))
+            self._children[key] = children
+        children[0].inc()
+        children[1].observe(seconds)
+
+    def model_loaded(self, name: str, version: str) -> None:
+        self.model.info({"name": name, "version": version})
+        self.ready.set(1)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

@@ -1,0 +1,55 @@
+"""Run the service with uvicorn: ``python -m app.api.server`` (settings from ``ATGP_*``)."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import uvicorn
+from pydantic import ValidationError
+
+from app.api.logs import uvicorn_log_config
+from app.api.settings import ENV_PREFIX, Settings
+
+__all__ = ["serve"]
+
+
+def serve(settings: Settings) -> None:
+    """Serve ``settings`` until interrupted.
+
+    Every worker builds its app with ``create_app()`` from the environment, so the settings
+    are exported as ``ATGP_*`` first (fields left unset are removed, so that stale
+    variables cannot override them). Access logs are ours (JSON), not uvicorn's.
+    """
+    env = settings.to_env()
+    for name in type(settings).model_fields:
+        key = ENV_PREFIX + name.upper()
+        if key in env:
+            os.environ[key] = env[key]
+        else:
+            os.environ.pop(key, None)
+    uvicorn.run(
+        "app.api.main:create_app",
+        factory=True,
+        host=settings.host,
+        port=settings.port,
+        workers=settings.workers,
+        log_level=settings.log_level,
+        log_config=uvicorn_log_config(settings.log_level),
+        access_log=False,
+    )
+
+
+def main() -> None:
+    try:
+        settings = Settings()
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{ENV_PREFIX}{'.'.join(map(str, e['loc'])).upper()}: {e['msg']}" for e in exc.errors()
+        )
+        sys.exit(f"invalid settings: {problems}")
+    serve(settings)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,61 @@
+"""The service's settings: one pydantic-settings class, read from ``ATGP_*`` variables.
+
+Every worker process builds its own :class:`Settings` from the environment, so
+:func:`app.api.server.serve` exports the parent's settings with :meth:`Settings.to_env`
+before uvicorn spawns them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import AllowInfNan, Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["ENV_PREFIX", "Settings"]
+
+ENV_PREFIX = "ATGP_"
+
+_MiB = 2**20
+
+
+class Settings(BaseSettings):
+    """Service configuration; each field ``x`` is read from ``ATGP_X``."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore", protected_namespaces=())
+
+    store: Path = Field(default=Path("model_store"), description="Directory holding the model bundles.")
+    model: str | None = Field(
+        default=None, description="Bundle name to serve; the store's default when unset."
+    )
+    model_version: str | None = Field(default=None, description="Bundle version; the latest when unset.")
+    tolerance_mm: Annotated[float, AllowInfNan(False), Field(gt=0)] | None = Field(
+        default=None, description="Overrides the bundle's default tolerance (mm)."
+    )
+    max_batch_json: int = Field(default=10_000, gt=0, description="Most trajectories in one JSON request.")
+    max_batch_npy: int = Field(default=100_000, gt=0, description="Most trajectories in one NPY request.")
+    # 100,000 x 10 x 15 float64 is 120,000,000 bytes; 10,000 JSON trajectories are ~30 MB.
+    max_body_bytes: int = Field(default=128 * _MiB, gt=0, description="Largest request body, in bytes.")
+    log_level: Literal["debug", "info", "warning", "error", "critical"] = "info"
+    workers: int = Field(default=1, gt=0)
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    admin_token: SecretStr | None = Field(
+        default=None, description="Enables POST /admin/reload, guarded by 'Authorization: Bearer <token>'."
+    )
+    # Testing hook, not for production: "module:function" taking Settings and returning a
+    # ServedModel, used instead of the bundle loader (e.g. tests.api.fake:load).
+    loader: str | None = None
+
+    def to_env(self) -> dict[str, str]:
+        """The ``ATGP_*`` variables that rebuild these settings in another process."""
+        env: dict[str, str] = {}
+        for name in type(self).model_fields:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if isinstance(value, SecretStr):
+                value = value.get_secret_value()
+            env[ENV_PREFIX + name.upper()] = str(value)
+        return env

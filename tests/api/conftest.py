@@ -1,0 +1,60 @@
+"""Fixtures for the service tests.
+
+Everything is built on ``served_model``: swap it for a loaded bundle
+(``app.bundle.load_served_model``) to run the whole suite against a trained model.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+from pydantic import SecretStr
+
+from app.api.main import create_app
+from app.api.runtime import Loader
+from app.api.settings import ENV_PREFIX, Settings
+from app.scoring import ServedModel
+
+from . import fake
+from .helpers import ADMIN_TOKEN, TestClient
+
+MakeClient = Callable[..., TestClient]
+
+
+@pytest.fixture(autouse=True)
+def _no_atgp_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Settings come from the test, never from the caller's ATGP_* variables."""
+    for key in list(os.environ):
+        if key.startswith(ENV_PREFIX):
+            monkeypatch.delenv(key)
+
+
+@pytest.fixture(scope="session")
+def served_model() -> ServedModel:
+    """The model every test serves (immutable, so shared)."""
+    return fake.served_model()
+
+
+@pytest.fixture
+def settings(tmp_path: Any) -> Settings:
+    return Settings(store=tmp_path, admin_token=SecretStr(ADMIN_TOKEN))
+
+
+@pytest.fixture
+def make_client(settings: Settings, served_model: ServedModel) -> MakeClient:
+    """``make_client(loader=None, **settings)`` → a TestClient, to enter with ``with``."""
+
+    def make(loader: Loader | None = None, **overrides: Any) -> TestClient:
+        app = create_app(settings.model_copy(update=overrides), loader or (lambda _: served_model))
+        return TestClient(app)
+
+    return make
+
+
+@pytest.fixture
+def client(make_client: MakeClient) -> Iterator[TestClient]:
+    with make_client() as test_client:
+        yield test_client

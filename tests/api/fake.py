@@ -1,0 +1,70 @@
+"""A stand-in for a trained bundle: exact kinematics, constant 1e-3 mm uncertainty.
+
+``load`` is also the ``ATGP_LOADER=tests.api.fake:load`` testing hook for a real server
+process; each call serves a new version (fake-1, fake-2, ...) so that reloads show.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.api.settings import Settings
+from app.kinematics import COLUMNS, forward_kinematics, nominal_dh, nominal_trajectory_mm
+from app.scoring import ServedModel
+
+NAME = "ur5-atgp"
+STD_MM = 1e-3
+DOMAIN_HALF_WIDTH = 1.0  # deg or mm from nominal
+
+
+class FakeSurrogate:
+    def predict(
+        self, dh: NDArray[np.floating], return_std: bool = False
+    ) -> NDArray[np.float64] | tuple[NDArray[np.float64], NDArray[np.float64]]:
+        mean = forward_kinematics(dh)
+        return (mean, np.full(mean.shape, STD_MM)) if return_std else mean
+
+    def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]:
+        return np.asarray((np.abs(np.asarray(dh) - nominal_dh()) > DOMAIN_HALF_WIDTH).any(axis=(1, 2)))
+
+
+def manifest(name: str, version: str) -> dict[str, Any]:
+    """Shaped like the trainer's manifest (store.publish adds libraries and artifacts)."""
+    return {
+        "name": name,
+        "version": version,
+        "created": "2026-01-01T00:00:00.000000Z",
+        "config": {"preset": "fake", "seed": 0},
+        "schema": {
+            "input": {"shape": [10, 15], "columns": list(COLUMNS)},
+            "output": {"shape": [10, 3], "columns": ["x", "y", "z"], "units": "mm"},
+        },
+        "nominal_mm": nominal_trajectory_mm(),  # an array, as a careless trainer might leave it
+        "tolerance_mm": 1.35,
+        "training": {"n_target": 27, "seconds": 0.0},
+        "evaluation": {"rmse_mm": [0.0, 0.0, 0.0], "pf_mcs": float("nan")},
+        "libraries": {"numpy": np.__version__},
+        "artifacts": {},
+    }
+
+
+def served_model(version: str = "fake-1", name: str = NAME) -> ServedModel:
+    return ServedModel(
+        name=name,
+        version=version,
+        surrogate=FakeSurrogate(),
+        nominal_mm=nominal_trajectory_mm(),
+        tolerance_mm=1.35,
+        manifest=manifest(name, version),
+    )
+
+
+_loads = itertools.count(1)
+
+
+def load(settings: Settings) -> ServedModel:
+    return served_model(version=f"fake-{next(_loads)}")

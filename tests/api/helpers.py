@@ -1,0 +1,56 @@
+"""Helpers shared by the service tests."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.api.runtime import Loader
+from app.api.settings import Settings
+from app.kinematics import nominal_dh
+from app.scoring import ServedModel
+from app.uncertainty import sample_dh
+
+with warnings.catch_warnings():
+    # Starlette 1.x deprecates its TestClient on httpx in favour of httpx2, which the
+    # project does not depend on yet; the client works the same either way.
+    warnings.filterwarnings("ignore", r"Using `httpx` with `starlette.testclient` is deprecated")
+    from fastapi.testclient import TestClient
+
+__all__ = ["ADMIN_TOKEN", "TestClient", "assert_problem", "failing_loader", "nominal", "perturbed"]
+
+ADMIN_TOKEN = "test-admin-token"
+
+
+def nominal() -> list[list[float]]:
+    result: list[list[float]] = nominal_dh().tolist()
+    return result
+
+
+def perturbed(n: int, seed: int = 0) -> NDArray[np.float64]:
+    """SPEC-distributed DH matrices; a few fail the default tolerance."""
+    return sample_dh(n, seed)
+
+
+def failing_loader(message: str = "no bundle in the store") -> Loader:
+    def load(_: Settings) -> ServedModel:
+        raise RuntimeError(message)
+
+    return load
+
+
+def assert_problem(response: Any, status: int, loc: list[Any] | None = None) -> dict[str, Any]:
+    """The response is problem+json with ``status`` (and an error at ``loc``, when given)."""
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"] == "application/problem+json"
+    body: dict[str, Any] = response.json()
+    assert set(body) == {"type", "title", "status", "detail", "instance", "errors"}
+    assert body["status"] == status
+    assert body["detail"]
+    if loc is not None:
+        locs = [e["loc"] for e in body["errors"]]
+        assert loc in locs, locs
+    return body
