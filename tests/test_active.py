@@ -1,0 +1,169 @@
+"""The active loop on a tiny pool: each rule picks the candidate it should, labels are counted."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app.active import Iteration, LoopResult, run_active_loop, selection_scores
+from app.config import TrainConfig, load_config
+from app.kinematics import nominal_trajectory_mm
+from app.model import ATGPRegressor
+from app.preprocessing import PreprocessingChain
+from app.source_domain import synthetic_source
+from app.uncertainty import simulate
+
+POOL = 80
+
+
+@pytest.fixture(scope="module")
+def pool() -> tuple[np.ndarray, np.ndarray]:
+    return simulate(POOL, 5)
+
+
+def _config(**changes: Any) -> TrainConfig:
+    base = load_config("default").model_dump()
+    base |= {
+        "pool_size": POOL,
+        "max_labels": 14,
+        "initial_samples": 10,
+        "source_samples": 20,
+        "stop_std_mm": None,
+    }
+    return TrainConfig(**(base | changes))
+
+
+class Spy:
+    """A labeller that records every call."""
+
+    def __init__(self, truth: np.ndarray) -> None:
+        self.truth = truth
+        self.calls: list[list[int]] = []
+
+    def __call__(self, indices: np.ndarray) -> np.ndarray:
+        self.calls.append([int(i) for i in indices])
+        return self.truth[indices]
+
+    @property
+    def labelled(self) -> list[int]:
+        return [i for call in self.calls for i in call]
+
+
+def _run(config: TrainConfig, pool: tuple[np.ndarray, np.ndarray]) -> tuple[LoopResult, Spy, list[Iteration]]:
+    dh, truth = pool
+    spy = Spy(truth)
+    seen: list[Iteration] = []
+    oracle = truth if config.selection == "max_error" else None
+    result = run_active_loop(config, dh, spy, oracle, progress=seen.append)
+    return result, spy, seen
+
+
+def _independent_choice(
+    config: TrainConfig, pool: tuple[np.ndarray, np.ndarray], labelled: list[int]
+) -> tuple[int, float]:
+    """Refit the model the loop fits at this point and apply the rule's definition directly."""
+    dh, truth = pool
+    oracle = truth if config.selection == "max_error" else None
+    chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(dh, oracle)
+    source = synthetic_source(chain, config.source_samples, config.source_noise_std_mm, config.seed)
+    model = ATGPRegressor(
+        chain=chain,
+        features=config.features,
+        kernel=config.kernel,
+        angle_squares=config.angle_squares,
+        weight_source=config.weight_source,
+        random_state=config.seed,
+    ).fit(dh[labelled], truth[labelled], *source)
+    candidates = np.flatnonzero(chain.inlier_mask(dh, oracle))
+    remaining = np.array([i for i in candidates if i not in set(labelled)])
+    mean, std = model.predict(dh[remaining], return_std=True)
+    if config.selection == "max_error":
+        error = np.sqrt(((mean - truth[remaining]) ** 2).sum(axis=(1, 2)))
+        k = int(np.argmax(error))
+        return int(remaining[k]), float(error[k])
+    if config.selection == "max_std":
+        worst = std.max(axis=(1, 2))
+        k = int(np.argmax(worst))
+        return int(remaining[k]), float(worst[k])
+    # U = |tolerance − deviation| / σ_deviation with σ² = Σ_k (∂dev/∂p_k)² std_k², min over steps.
+    offset = mean - nominal_trajectory_mm()
+    dev = np.sqrt((offset**2).sum(axis=-1))
+    sigma = np.sqrt((((offset / dev[..., None]) * std) ** 2).sum(axis=-1))
+    u = (np.abs(config.tolerance_mm - dev) / sigma).min(axis=1)
+    k = int(np.argmin(u))
+    return int(remaining[k]), float(u[k])
+
+
+@pytest.mark.parametrize("rule", ["max_error", "max_std", "u"])
+def test_each_rule_picks_its_candidate_and_stops_at_the_budget(
+    rule: str, pool: tuple[np.ndarray, np.ndarray]
+) -> None:
+    config = _config(selection=rule)
+    result, spy, seen = _run(config, pool)
+    history = result.history
+    assert seen == history
+    assert result.stopped == "budget"
+    assert len(result.labelled) == config.max_labels
+    assert [it.labels for it in history] == list(range(config.initial_samples, config.max_labels + 1))
+    assert history[-1].chosen is None and all(it.chosen is not None for it in history[:-1])
+    # The labeller: once with the initial sample, then once per chosen candidate, nothing else.
+    assert len(spy.calls[0]) == config.initial_samples and spy.calls[0] == sorted(spy.calls[0])
+    assert spy.calls[1:] == [[it.chosen] for it in history[:-1]]
+    assert spy.labelled == result.labelled.tolist()
+    assert len(set(spy.labelled)) == config.max_labels
+    # Every choice is the rule's own, computed from a refit of the same training set.
+    labelled = list(spy.calls[0])
+    for it in history[:-1]:
+        expected, criterion = _independent_choice(config, pool, labelled)
+        assert it.chosen == expected
+        assert it.criterion == pytest.approx(criterion, rel=1e-9)
+        labelled.append(expected)
+    # The returned model is the last fit: trained on exactly the labelled samples + source.
+    assert result.model.n_target_ == config.max_labels and result.model.n_source_ == config.source_samples
+
+
+def test_initial_sample_is_seeded(pool: tuple[np.ndarray, np.ndarray]) -> None:
+    a = _run(_config(max_labels=10), pool)[1].calls
+    b = _run(_config(max_labels=10), pool)[1].calls
+    c = _run(_config(max_labels=10, seed=1), pool)[1].calls
+    assert a == b and a != c
+    assert len(a) == 1 and len(a[0]) == 10
+
+
+@pytest.mark.parametrize(("rule", "stop"), [("max_std", {"stop_std_mm": 1e9}), ("u", {"stop_u": 1e-9})])
+def test_stops_early_when_the_target_is_met(
+    rule: str, stop: dict[str, float], pool: tuple[np.ndarray, np.ndarray]
+) -> None:
+    config = _config(selection=rule, **stop)
+    result, spy, _ = _run(config, pool)
+    assert result.stopped == "target"
+    assert len(result.history) == 1 and result.history[0].chosen is None
+    assert len(result.labelled) == config.initial_samples
+    assert len(spy.calls) == 1 and len(spy.calls[0]) == config.initial_samples
+    summary = result.summary()
+    assert summary["target_labels"] == config.initial_samples and summary["stopped"] == "target"
+
+
+def test_std_target_stops_at_the_first_fit_below_it(pool: tuple[np.ndarray, np.ndarray]) -> None:
+    # A target between the criteria of two iterations stops exactly where it is first met.
+    budget = _run(_config(max_labels=14), pool)[0].history
+    criteria = [it.criterion for it in budget]
+    k = next(i for i in range(1, len(criteria)) if criteria[i] < min(criteria[:i]))
+    target = (criteria[k] + min(criteria[:k])) / 2
+    result = _run(_config(max_labels=14, stop_std_mm=target), pool)[0]
+    assert result.stopped == "target"
+    assert len(result.history) == k + 1
+    assert result.history[-1].criterion < target <= min(it.criterion for it in result.history[:-1])
+
+
+def test_max_error_needs_the_truth(pool: tuple[np.ndarray, np.ndarray]) -> None:
+    dh, truth = pool
+    chain = PreprocessingChain().fit(dh)
+    model = ATGPRegressor(chain=chain).fit(dh[:12], truth[:12])
+    with pytest.raises(ValueError, match="true positions"):
+        selection_scores(model, dh[12:], "max_error", 1.35)
+    scores = selection_scores(model, dh[12:], "max_std", 1.35)
+    _, std = model.predict(dh[12:], return_std=True)
+    np.testing.assert_array_equal(scores, std.reshape(len(std), -1).max(axis=1))

@@ -1,0 +1,101 @@
+"""From a published bundle to a ServedModel, and scoring with it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app import store
+from app.bundle import load_served_model
+from app.kinematics import nominal_trajectory_mm
+from app.model import ATGPRegressor
+from app.reliability import p_fail
+from app.scoring import score
+from app.uncertainty import sample_dh, simulate
+
+
+def _in_memory(bundle: store.Bundle) -> ATGPRegressor:
+    return ATGPRegressor.from_parts(
+        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
+    )
+
+
+def test_loaded_model_predicts_what_the_trained_one_does(
+    default_bundle: store.Bundle, default_store: Path
+) -> None:
+    served = load_served_model(default_store)
+    assert (served.name, served.version) == (default_bundle.name, default_bundle.version)
+    assert served.tolerance_mm == 1.35
+    np.testing.assert_array_equal(served.nominal_mm, nominal_trajectory_mm())
+    assert served.manifest == default_bundle.manifest
+    dh = sample_dh(3000, 99)
+    mean, std = served.surrogate.predict(dh, return_std=True)
+    ref_mean, ref_std = _in_memory(default_bundle).predict(dh, return_std=True)
+    np.testing.assert_array_equal(mean, ref_mean)
+    np.testing.assert_array_equal(std, ref_std)
+    explicit = load_served_model(default_store, default_bundle.name, default_bundle.version)
+    np.testing.assert_array_equal(explicit.surrogate.predict(dh), mean)
+
+
+def test_score_agrees_with_its_definitions(default_store: Path) -> None:
+    served = load_served_model(default_store)
+    dh, truth = simulate(4000, 2024)
+    s = score(served, dh)
+    mean, std = served.surrogate.predict(dh, return_std=True)
+    np.testing.assert_array_equal(s.mean_mm, mean)
+    np.testing.assert_array_equal(s.std_mm, std)
+    dev = np.linalg.norm(mean - nominal_trajectory_mm(), axis=-1)
+    np.testing.assert_allclose(s.deviation_mm, dev, rtol=1e-15)
+    np.testing.assert_array_equal(s.step_pass, s.deviation_mm <= 1.35)
+    np.testing.assert_array_equal(s.trajectory_pass, s.step_pass.all(axis=1))
+    np.testing.assert_array_equal(s.p_fail, p_fail(mean, std, nominal_trajectory_mm(), 1.35))
+    assert not s.out_of_domain.any()
+    true_pass = (np.linalg.norm(truth - nominal_trajectory_mm(), axis=-1) <= 1.35).all(axis=1)
+    assert s.summary.failures == int((~s.trajectory_pass).sum()) == int((~true_pass).sum())
+    assert s.summary.n == 4000
+    # A request's tolerance overrides the bundle's.
+    loose = score(served, dh, tolerance_mm=5.0)
+    assert loose.tolerance_mm == 5.0 and loose.trajectory_pass.all()
+    with pytest.raises(ValueError, match="tolerance_mm must be > 0"):
+        score(served, dh, tolerance_mm=0.0)
+    with pytest.raises(ValueError, match="shape"):
+        score(served, dh[:, :, :14])
+
+
+def _republish(root: Path, bundle: store.Bundle, artifacts: dict[str, Any], **manifest: Any) -> None:
+    reserved = {"name", "version", "created", "libraries", "artifacts"}
+    fields = {k: v for k, v in bundle.manifest.items() if k not in reserved} | manifest
+    store.publish(root, "broken", artifacts, {k: v for k, v in fields.items() if v is not None})
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"regressors": 29}, "do not describe an ATGP model"),
+        ({"nominal_mm": None}, "do not describe an ATGP model"),
+        ({"model": {"kernel": "linear", "bogus": 1}}, "do not describe an ATGP model"),
+    ],
+    ids=["29 regressors", "no nominal", "unknown model parameter"],
+)
+def test_bundles_that_are_not_atgp_models_are_invalid(
+    tmp_path: Path, default_bundle: store.Bundle, change: dict[str, Any], match: str
+) -> None:
+    artifacts = dict(default_bundle.artifacts)
+    manifest = {k: v for k, v in change.items() if k != "regressors"}
+    if "regressors" in change:
+        artifacts["regressors"] = artifacts["regressors"][: change["regressors"]]
+    _republish(tmp_path, default_bundle, artifacts, **manifest)
+    with pytest.raises(store.BundleInvalid, match=match) as info:
+        load_served_model(tmp_path, "broken")
+    assert "\n" not in str(info.value)
+
+
+def test_missing_bundles_are_one_line_errors(tmp_path: Path, default_store: Path) -> None:
+    with pytest.raises(store.StoreError) as info:
+        load_served_model(tmp_path / "empty")
+    assert "\n" not in str(info.value)
+    with pytest.raises(store.BundleNotFound):
+        load_served_model(default_store, "default", "20000101T000000000000Z")

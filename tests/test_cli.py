@@ -1,0 +1,338 @@
+"""`atgp` in process (and once as the installed console script): outputs, round trip, errors."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.bundle import load_served_model
+from app.cli import main
+from app.kinematics import forward_kinematics, nominal_trajectory_mm
+from app.scoring import score
+from app.uncertainty import simulate
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:  # argparse
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_one_line_error(err: str, command: str, needle: str = "") -> None:
+    lines = err.strip().splitlines()
+    assert "Traceback" not in err
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"atgp {command}: error: "), err
+    assert needle in lines[0], err
+
+
+@pytest.fixture(scope="module")
+def cli_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small default-preset bundle named "cli", trained through the command line."""
+    root = tmp_path_factory.mktemp("cli")
+    config = root / "small.json"
+    config.write_text(json.dumps({"pool_size": 300}))
+    store = root / "store"
+    assert (
+        main(
+            [
+                "train",
+                "--config",
+                str(config),
+                "--name",
+                "cli",
+                "--seed",
+                "3",
+                "--store",
+                str(store),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    return store
+
+
+def _simulate(tmp_path: Path, n: int, seed: int, name: str = "data.npz") -> Path:
+    path = tmp_path / name
+    assert main(["simulate", "--samples", str(n), "--seed", str(seed), "--out", str(path), "--quiet"]) == 0
+    return path
+
+
+# -- help and the console script ----------------------------------------------------------------
+@pytest.mark.parametrize("command", [[], ["simulate"], ["train"], ["evaluate"], ["score"], ["serve"]])
+def test_help(capsys: pytest.CaptureFixture[str], command: list[str]) -> None:
+    code, out, err = run(capsys, *command, "--help")
+    assert code == 0 and err == ""
+    assert out.startswith(f"usage: atgp {' '.join(command)}".rstrip())
+
+
+def test_console_script(tmp_path: Path) -> None:
+    script = Path(sys.executable).with_name("atgp")
+    out = tmp_path / "p.npz"
+    env = os.environ | {"OPENBLAS_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [str(script), "simulate", "--samples", "7", "--seed", "3", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == f"wrote {out}: 7 trajectories, seed 3"
+    dh, pos = simulate(7, 3)
+    with np.load(out) as f:
+        np.testing.assert_array_equal(f["dh"], dh)
+        np.testing.assert_array_equal(f["position_mm"], pos)
+
+
+# -- simulate -----------------------------------------------------------------------------------
+def test_simulate_writes_the_seeded_data_set(tmp_path: Path) -> None:
+    a, b, c = (_simulate(tmp_path, 5000, s, f"{i}.npz") for i, s in enumerate((8, 8, 9)))
+    with np.load(a) as fa, np.load(b) as fb, np.load(c) as fc:
+        assert sorted(fa.files) == ["dh", "position_mm"]
+        dh, pos = fa["dh"], fa["position_mm"]
+        assert dh.dtype == pos.dtype == np.float64
+        assert dh.shape == (5000, 10, 15) and pos.shape == (5000, 10, 3)
+        assert dh.tobytes() == fb["dh"].tobytes() and pos.tobytes() == fb["position_mm"].tobytes()
+        assert not np.array_equal(dh, fc["dh"])
+    ref_dh, ref_pos = simulate(5000, 8)
+    np.testing.assert_array_equal(dh, ref_dh)
+    np.testing.assert_array_equal(pos, forward_kinematics(dh))
+    np.testing.assert_array_equal(pos, ref_pos)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["0.npz", "1.npz", "2.npz"]  # no leftovers
+
+
+# -- train → evaluate → score -------------------------------------------------------------------
+def test_train_publishes_to_the_store(cli_store: Path) -> None:
+    served = load_served_model(cli_store)
+    assert served.name == "cli"
+    assert served.manifest["seed"] == 3 and served.manifest["config"]["pool_size"] == 300
+    assert served.manifest["training"]["pool"]["size"] == 300
+
+
+@pytest.mark.skipif(importlib.util.find_spec("app.report") is None, reason="app/report.py not written yet")
+def test_evaluate(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
+    out = tmp_path / "report"
+    code, stdout, err = run(
+        capsys,
+        "evaluate",
+        "--samples",
+        "3000",
+        "--seed",
+        "99",
+        "--out",
+        str(out),
+        "--no-figures",
+        "--store",
+        str(cli_store),
+    )
+    assert code == 0, err
+    report = json.loads((out / "report.json").read_text())
+    _, truth = simulate(3000, 99)
+    failures = int((~(np.linalg.norm(truth - nominal_trajectory_mm(), axis=-1) <= 1.35).all(axis=1)).sum())
+    assert report["samples"] == 3000 and report["tolerance_mm"] == 1.35
+    assert report["mcs"]["failures"] == failures > 10
+    assert report["misclassified"] == 0
+    assert report["surrogate"]["failures"] == failures
+    assert (out / "reliability.md").exists()
+    assert "misclassified 0" in stdout
+    # The training seed is refused: the evaluation set must be independent of the pool.
+    again = tmp_path / "again"
+    code, _, err = run(
+        capsys, "evaluate", "--samples", "10", "--seed", "3", "--out", str(again), "--store", str(cli_store)
+    )
+    assert code == 1
+    assert_one_line_error(err, "evaluate", "training seed")
+    assert not (again / "report.json").exists()
+
+
+def test_score_round_trip(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
+    data = _simulate(tmp_path, 2500, 17)
+    out = tmp_path / "scores.npz"
+    code, stdout, err = run(
+        capsys, "score", "--input", str(data), "--out", str(out), "--store", str(cli_store), "--chunk", "1000"
+    )
+    assert code == 0, err
+    served = load_served_model(cli_store)
+    with np.load(data) as f:
+        dh = f["dh"]
+    expected = score(served, dh)
+    with np.load(out) as f:
+        assert {"mean_mm", "std_mm", "p_fail", "pass", "summary_json"} <= set(f.files)
+        np.testing.assert_array_equal(f["mean_mm"], expected.mean_mm)
+        np.testing.assert_array_equal(f["std_mm"], expected.std_mm)
+        np.testing.assert_array_equal(f["p_fail"], expected.p_fail)
+        np.testing.assert_array_equal(f["pass"], expected.step_pass)
+        np.testing.assert_array_equal(f["deviation_mm"], expected.deviation_mm)
+        np.testing.assert_array_equal(f["trajectory_pass"], expected.trajectory_pass)
+        np.testing.assert_array_equal(f["out_of_domain"], expected.out_of_domain)
+        summary = json.loads(str(f["summary_json"]))
+    assert summary == json.loads(stdout)
+    assert summary["n"] == 2500 and summary["failures"] == expected.summary.failures
+    assert summary["model"] == {"name": served.name, "version": served.version}
+    assert summary["tolerance_mm"] == 1.35 and summary["out_of_domain"] == 0
+    # A tolerance from the command line, and the default chunking, give the same numbers as score().
+    loose = tmp_path / "loose.npz"
+    code, _, _ = run(
+        capsys,
+        "score",
+        "--input",
+        str(data),
+        "--out",
+        str(loose),
+        "--store",
+        str(cli_store),
+        "--tolerance-mm",
+        "0.5",
+        "--quiet",
+    )
+    assert code == 0
+    with np.load(loose) as f:
+        np.testing.assert_array_equal(f["pass"], score(served, dh, 0.5).step_pass)
+        assert json.loads(str(f["summary_json"]))["tolerance_mm"] == 0.5
+
+
+def test_atgp_store_env_is_honoured(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    data = _simulate(tmp_path, 20, 5)
+    monkeypatch.setenv("ATGP_STORE", str(cli_store))
+    code, stdout, err = run(capsys, "score", "--input", str(data), "--out", str(tmp_path / "s.npz"))
+    assert code == 0, err
+    assert json.loads(stdout)["model"]["name"] == "cli"
+    # --store wins over the variable.
+    code, _, err = run(
+        capsys,
+        "score",
+        "--input",
+        str(data),
+        "--out",
+        str(tmp_path / "t.npz"),
+        "--store",
+        str(tmp_path / "none"),
+    )
+    assert code == 1
+    assert_one_line_error(err, "score")
+    monkeypatch.setenv("ATGP_STORE", str(tmp_path / "empty"))
+    code, _, err = run(capsys, "score", "--input", str(data), "--out", str(tmp_path / "u.npz"))
+    assert code == 1 and not (tmp_path / "u.npz").exists()
+    assert_one_line_error(err, "score", "empty")
+
+
+# -- bad inputs: exit 1 (2 from argparse), one line, no output ----------------------------------
+def _bad_input(kind: str, path: Path) -> tuple[Path, list[str]]:
+    dh, _ = simulate(30, 1)
+    if kind == "missing":
+        return path / "absent.npz", []
+    if kind == "wrong keys":
+        np.savez(path / "in.npz", x=dh)
+    elif kind == "wrong shape":
+        np.save(path / "in.npy", dh[..., :14])
+    elif kind == "nan in chunk 2 of 3":
+        dh[15, 4, 10] = np.nan
+        np.save(path / "in.npy", dh)
+        return path / "in.npy", ["--chunk", "10"]
+    elif kind == "pickle":
+        np.save(path / "in.npy", dh.astype(object), allow_pickle=True)
+    elif kind == "empty":
+        np.save(path / "in.npy", dh[:0])
+    return next(path.glob("in.*")), []
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+@pytest.mark.parametrize(
+    ("kind", "needle"),
+    [
+        ("missing", "no such file"),
+        ("wrong keys", "missing key 'dh'"),
+        ("wrong shape", "(30, 10, 14)"),
+        ("nan in chunk 2 of 3", "trajectories 10..19: contains NaN"),
+        ("pickle", "not a plain numeric"),
+        ("empty", "n ≥ 1"),
+    ],
+)
+def test_score_refuses_bad_input(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path, kind: str, needle: str, quiet: bool
+) -> None:
+    data, extra = _bad_input(kind, tmp_path)
+    before = set(tmp_path.iterdir())
+    out = tmp_path / "out.npz"
+    argv = ["score", "--input", str(data), "--out", str(out), "--store", str(cli_store), *extra]
+    code, stdout, err = run(capsys, *argv, *(["--quiet"] if quiet else []))
+    assert code == 1 and stdout == ""
+    if not quiet:  # a progress line may precede the error; it is never an error line
+        err = "\n".join(line for line in err.splitlines() if not line.startswith("score ["))
+    assert_one_line_error(err, "score", needle)
+    assert not out.exists() and set(tmp_path.iterdir()) == before
+
+
+def test_out_must_be_npz(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
+    data = _simulate(tmp_path, 5, 1)
+    for argv in (
+        ["simulate", "--samples", "5", "--seed", "1", "--out", str(tmp_path / "x.csv")],
+        ["score", "--input", str(data), "--out", str(tmp_path / "y.csv"), "--store", str(cli_store)],
+    ):
+        code, _, err = run(capsys, *argv)
+        assert code == 1
+        assert_one_line_error(err, argv[0], "--out must end in .npz")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data.npz"]
+
+
+@pytest.mark.parametrize(
+    ("content", "needle"),
+    [
+        ("{oops", "not valid JSON"),
+        ('{"bogus": 1}', "bogus"),
+        ('{"max_labels": 5}', "initial_samples"),
+        (None, "cannot read"),
+    ],
+    ids=["bad JSON", "unknown field", "inconsistent", "missing file"],
+)
+def test_train_refuses_bad_config(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, content: str | None, needle: str
+) -> None:
+    config = tmp_path / "c.json"
+    if content is not None:
+        config.write_text(content)
+    store = tmp_path / "store"
+    code, stdout, err = run(capsys, "train", "--config", str(config), "--store", str(store))
+    assert code == 1 and stdout == ""
+    assert_one_line_error(err, "train", needle)
+    assert not store.exists()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "--preset", "nope"],
+        ["simulate", "--samples", "-5", "--seed", "1", "--out", "x.npz"],
+        ["simulate", "--samples", "0", "--seed", "1", "--out", "x.npz"],
+        ["simulate", "--samples", "many", "--seed", "1", "--out", "x.npz"],
+        ["simulate", "--samples", "5", "--seed", "-1", "--out", "x.npz"],
+        ["score", "--input", "x.npz", "--out", "y.npz", "--tolerance-mm", "nan"],
+        ["score", "--input", "x.npz", "--out", "y.npz", "--chunk", "0"],
+        ["bogus"],
+    ],
+)
+def test_argument_errors_exit_2(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, argv: list[str]
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    code, stdout, err = run(capsys, *argv)
+    assert code == 2 and stdout == ""
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("atgp")  # argparse: usage, then one error line
+    assert " error: " in err.strip().splitlines()[-1]
+    assert list(tmp_path.iterdir()) == []

@@ -1,0 +1,236 @@
+"""The 30-output ATGP model: fused predict vs scikit-learn's, encodings, domain, and quality."""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import joblib
+import numpy as np
+import pytest
+
+from app.kinematics import COLUMNS, nominal_dh, nominal_trajectory_mm
+from app.model import ATGPRegressor, kinematic_features
+from app.preprocessing import PreprocessingChain
+from app.reliability import deviation_mm
+from app.source_domain import synthetic_source
+from app.store import Bundle
+from app.uncertainty import LENGTH_REL_STD, UNCERTAIN_LENGTHS, sample_dh, simulate
+
+EPS = np.finfo(np.float64).eps
+TOLERANCE_MM = 1.35
+
+
+@pytest.fixture(scope="module")
+def tiny() -> dict[str, Any]:
+    dh, pos = simulate(400, 3)
+    chain = PreprocessingChain().fit(dh, pos)
+    source_dh, source_mm = synthetic_source(chain, 30, 0.1, seed=0)
+    test_dh, test_mm = simulate(300, 9)
+    return {
+        "dh": dh,
+        "pos": pos,
+        "chain": chain,
+        "source": (source_dh, source_mm),
+        "test": (test_dh, test_mm),
+    }
+
+
+def _fit(tiny: dict[str, Any], n: int, **params: Any) -> ATGPRegressor:
+    return ATGPRegressor(chain=tiny["chain"], **params).fit(tiny["dh"][:n], tiny["pos"][:n], *tiny["source"])
+
+
+def _prior_variance_mm2(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray:
+    """k(x, x) of every regressor in mm²: the scale both forms subtract the explained variance from."""
+    inputs = model._inputs(dh)
+    out = np.empty((len(dh), 10, 3))
+    for j, gpr in enumerate(model.regressors_):
+        out[:, j // 3, j % 3] = gpr.kernel_.diag(model._step_inputs(inputs, j)) * gpr._y_train_std**2
+    return out
+
+
+def _mean_rounding_bound_mm(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray:
+    """Both means evaluate the bilinear form c ψ(x)ᵀ Ψᵀ α with the same α, in two association
+    orders; each has rounding error ≤ (n + p + 2) eps c |ψ|ᵀ |Ψ|ᵀ |α| (times y_std, in mm)."""
+    inputs = model._inputs(dh)
+    out = np.empty((len(dh), 10, 3))
+    for j, gpr in enumerate(model.regressors_):
+        p = gpr.kernel_.get_params()
+        c, s0 = p["k1__k1__constant_value"], p["k1__k2__sigma_0"]
+        X = model._step_inputs(inputs, j)
+        psi = np.abs(np.column_stack([np.full(len(X), s0), X]))
+        Psi = np.abs(np.column_stack([np.full(len(gpr.X_train_), s0), gpr.X_train_]))
+        n_terms = Psi.shape[0] + Psi.shape[1] + 2
+        out[:, j // 3, j % 3] = 2 * n_terms * EPS * c * psi @ (Psi.T @ np.abs(gpr.alpha_)) * gpr._y_train_std
+    return out + 4 * EPS * np.abs(nominal_trajectory_mm()).max()
+
+
+# -- fused predict ----------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("n", "features", "squares"),
+    [
+        (12, "kinematic", "none"),  # fewer target samples than features: noise at the floor
+        (12, "kinematic", "theta1"),
+        (25, "kinematic", "theta1"),  # noise estimated at ~1e-12: ill-conditioned kernel matrix
+        (25, "kinematic", "all"),
+        (25, "pca", "none"),
+    ],
+)
+def test_fused_predict_equals_one_by_one(tiny: dict[str, Any], n: int, features: str, squares: str) -> None:
+    model = _fit(tiny, n, features=features, angle_squares=squares)
+    dh = tiny["test"][0]
+    mean, std = model.predict(dh, return_std=True)
+    ref_mean, ref_std = model.predict_one_by_one(dh)
+    assert mean.shape == std.shape == (len(dh), 10, 3)
+    # Measured max |Δmean| ≤ 7e-10 mm (1e-13 for n = 12) on positions of ~700 mm.
+    assert np.abs(mean - ref_mean).max() <= 1e-9
+    np.testing.assert_array_equal(model.predict(dh), mean)
+    # Variances: prior k(x, x) minus explained variance, in two forms; the cancellation
+    # costs a few hundred ulps of k(x, x) (measured ≤ 292 ulps, std ≤ 6.4e-9 mm apart).
+    prior = _prior_variance_mm2(model, dh)
+    assert np.all(np.abs(std**2 - ref_std**2) <= 1e3 * EPS * prior)
+    assert np.all(std > 0)
+
+
+def test_fused_predict_matches_on_the_trained_default_model(default_bundle: Bundle) -> None:
+    model = _served(default_bundle)
+    dh = sample_dh(2000, 77)
+    mean, std = model.predict(dh, return_std=True)
+    ref_mean, ref_std = model.predict_one_by_one(dh)
+    # Measured ~1.5e-9 mm: the ill-conditioned weights make 1e-9 too tight here, but the
+    # difference stays within the rounding bound of the two evaluation orders.
+    assert np.all(np.abs(mean - ref_mean) <= _mean_rounding_bound_mm(model, dh))
+    assert np.abs(mean - ref_mean).max() <= 1e-8
+    assert np.all(np.abs(std**2 - ref_std**2) <= 1e3 * EPS * _prior_variance_mm2(model, dh))
+
+
+# -- encodings and kernels ----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("features", "kernel"), [("kinematic", "linear"), ("pca", "linear"), ("kinematic", "rbf"), ("pca", "rbf")]
+)
+def test_every_encoding_and_kernel_fits_and_predicts(
+    tiny: dict[str, Any], features: str, kernel: str
+) -> None:
+    model = _fit(tiny, 12, features=features, kernel=kernel)
+    assert len(model.regressors_) == 30
+    dh = tiny["test"][0][:50]
+    mean, std = model.predict(dh, return_std=True)
+    assert mean.shape == std.shape == (50, 10, 3)
+    assert np.isfinite(mean).all() and np.all(std > 0)
+    np.testing.assert_array_equal(model.predict(dh), mean)
+    ref_mean, ref_std = model.predict_one_by_one(dh)
+    np.testing.assert_allclose(mean, ref_mean, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(std, ref_std, rtol=1e-6)
+    # Every regressor of the same step sees the same inputs of the right width.
+    width = {"kinematic": 8 + 12, "pca": tiny["chain"].n_components_}[features]
+    assert {g.X_train_.shape for g in model.regressors_} == {(12 + 30, width)}
+    # Coarse sanity: within a few mm of the truth (the lengths alone move it by ~1 mm).
+    assert np.abs(mean - tiny["test"][1][:50]).max() < 5.0
+
+
+def test_kinematic_features_layout() -> None:
+    scaled = np.arange(2 * 150, dtype=np.float64).reshape(2, 150)
+    x = scaled.reshape(2, 10, 15)
+    lengths = x[..., [COLUMNS.index(c) for c in ("a2", "a3", "d1", "d4", "d5", "d6")]]
+    t1, t5 = x[..., COLUMNS.index("theta1")], x[..., COLUMNS.index("theta5")]
+    for squares, extra in [("none", 0), ("theta1", 1), ("all", 3)]:
+        f = kinematic_features(scaled, squares)  # type: ignore[arg-type]
+        assert f.shape == (2, 10, 20 + extra)
+        np.testing.assert_array_equal(f[..., :6], lengths)
+        np.testing.assert_array_equal(f[..., 6], t1)
+        np.testing.assert_array_equal(f[..., 7], t5)
+        np.testing.assert_array_equal(f[..., 8], lengths[..., 0] * t1)  # a2 · theta1
+        np.testing.assert_array_equal(f[..., 19], lengths[..., 5] * t5)  # d6 · theta5
+    np.testing.assert_array_equal(kinematic_features(scaled, "theta1")[..., 20], t1 * t1)
+    np.testing.assert_array_equal(
+        kinematic_features(scaled, "all")[..., 20:], np.stack([t1 * t1, t5 * t5, t1 * t5], -1)
+    )
+
+
+# -- rebuilding ---------------------------------------------------------------------------------
+def test_from_parts_and_pickle_round_trips_are_exact(tiny: dict[str, Any]) -> None:
+    model = _fit(tiny, 25, angle_squares="theta1")
+    params = model.get_model_params()
+    assert "chain" not in params and params["angle_squares"] == "theta1" and params["kernel"] == "linear"
+    rebuilt = ATGPRegressor.from_parts(params, model.chain_, model.regressors_)
+    buffer = io.BytesIO()
+    joblib.dump({"chain": model.chain_, "regressors": model.regressors_}, buffer)
+    buffer.seek(0)
+    parts = joblib.load(buffer)
+    reloaded = ATGPRegressor.from_parts(params, parts["chain"], parts["regressors"])
+    dh = tiny["test"][0]
+    mean, std = model.predict(dh, return_std=True)
+    for other in (rebuilt, reloaded):
+        m2, s2 = other.predict(dh, return_std=True)
+        np.testing.assert_array_equal(m2, mean)
+        np.testing.assert_array_equal(s2, std)
+        np.testing.assert_array_equal(other.out_of_domain(dh), model.out_of_domain(dh))
+
+
+def test_from_parts_refuses_wrong_regressors(tiny: dict[str, Any]) -> None:
+    model = _fit(tiny, 12)
+    params = model.get_model_params()
+    with pytest.raises(ValueError, match="30"):
+        ATGPRegressor.from_parts(params, model.chain_, model.regressors_[:29])
+    with pytest.raises(ValueError, match="GaussianProcessRegressor"):
+        ATGPRegressor.from_parts(params, model.chain_, [*model.regressors_[:29], object()])  # type: ignore[list-item]
+
+
+# -- the trained default model ------------------------------------------------------------------
+def _served(bundle: Bundle) -> ATGPRegressor:
+    return ATGPRegressor.from_parts(
+        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
+    )
+
+
+@pytest.fixture(scope="module")
+def fresh() -> tuple[np.ndarray, np.ndarray]:
+    return simulate(20_000, 12_345)  # the training pool is seed 0
+
+
+def test_out_of_domain(default_bundle: Bundle, fresh: tuple[np.ndarray, np.ndarray]) -> None:
+    model = _served(default_bundle)
+    dh = fresh[0]
+    assert not model.out_of_domain(dh).any()
+
+    def moved(column: str, delta: float, rows: slice | int = slice(None)) -> np.ndarray:
+        out = np.repeat(nominal_dh()[None], 3, axis=0)
+        out[1, rows, COLUMNS.index(column)] += delta
+        return model.out_of_domain(out)
+
+    assert moved("theta2", 1.0, 4).tolist() == [False, True, False]
+    assert moved("theta2", 1e-5, 4).tolist() == [False, True, False]  # fixed joints: 1e-6
+    assert moved("theta2", 1e-7).tolist() == [False, False, False]
+    assert moved("a2", 50.0).tolist() == [False, True, False]
+    assert moved("alpha4", -0.5).tolist() == [False, True, False]
+    # Varying inputs: 6 IQRs ≈ 8.1 σ of a Gaussian length.
+    sigma_a2 = LENGTH_REL_STD * 425.0
+    assert moved("a2", 7 * sigma_a2).tolist() == [False, False, False]
+    assert moved("a2", -9.5 * sigma_a2).tolist() == [False, True, False]
+    for sign in (1.0, -1.0):
+        at3 = np.repeat(nominal_dh()[None], 1, axis=0)
+        for name in UNCERTAIN_LENGTHS:
+            i = COLUMNS.index(name)
+            at3[..., i] += sign * 3 * LENGTH_REL_STD * at3[..., i]
+        half = 0.0183 * np.sqrt(3.0)
+        at3[..., COLUMNS.index("theta1")] += sign * half
+        at3[..., COLUMNS.index("theta5")] -= sign * half
+        assert not model.out_of_domain(at3)[0]
+
+
+def test_default_preset_quality_on_fresh_samples(
+    default_bundle: Bundle, fresh: tuple[np.ndarray, np.ndarray]
+) -> None:
+    model = _served(default_bundle)
+    dh, truth = fresh
+    mean, std = model.predict(dh, return_std=True)
+    nominal = nominal_trajectory_mm()
+    true_pass = (deviation_mm(truth, nominal) <= TOLERANCE_MM).all(axis=1)
+    predicted_pass = (deviation_mm(mean, nominal) <= TOLERANCE_MM).all(axis=1)
+    assert (~true_pass).sum() > 150  # SPEC: Pf ≈ 1.4 %, so the comparison is not vacuous
+    assert int((true_pass != predicted_pass).sum()) == 0
+    error = np.abs(mean - truth)
+    assert error.mean() <= 1e-3  # measured 5.3e-6 mm
+    assert error.max() <= 1e-2  # measured 1.1e-4 mm
+    coverage = float(np.mean(error <= 1.959963984540054 * std))
+    assert 0.90 <= coverage <= 0.99  # measured 0.967

@@ -1,0 +1,138 @@
+"""Offline training: the published manifest, bit-for-bit reproducibility, user-supplied pools."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import re
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app import store
+from app.cli import main
+from app.config import TrainConfig, load_config
+from app.kinematics import forward_kinematics, nominal_dh
+from app.model import ATGPRegressor, kinematic_features
+from app.train import train
+from app.uncertainty import sample_dh
+
+# SPEC "Inputs and outputs": the API contract, never reordered.
+SPEC_COLUMNS = [
+    "theta1", "theta2", "theta3", "theta4", "theta5", "theta6",
+    "d1", "d4", "d5", "d6", "a2", "a3", "alpha1", "alpha4", "alpha5",
+]  # fmt: skip
+
+
+def _model(bundle: store.Bundle) -> ATGPRegressor:
+    return ATGPRegressor.from_parts(
+        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
+    )
+
+
+def test_manifest(default_bundle: store.Bundle, default_config: TrainConfig, default_store: Path) -> None:
+    m = default_bundle.manifest
+    assert store.load(default_store, artifacts=False).manifest == m  # what is on disk
+    assert m["name"] == "default" == default_bundle.name
+    assert re.fullmatch(r"\d{8}T\d{12}Z", m["version"]) and m["version"] == default_bundle.version
+    assert m["created"].endswith("Z") and datetime.fromisoformat(m["created"]).tzinfo is not None
+    for lib in ("numpy", "scipy", "scikit-learn", "joblib"):
+        assert m["libraries"][lib] == importlib.metadata.version(lib)
+    assert m["config"] == default_config.model_dump()
+    assert m["seed"] == default_config.seed == 0
+    assert m["model"] == {**_model(default_bundle).get_model_params()}
+    assert (m["model"]["features"], m["model"]["kernel"], m["model"]["angle_squares"]) == (
+        "kinematic",
+        "linear",
+        "theta1",
+    )
+    # Schema: 15 columns in SPEC order with units; 3 outputs in mm.
+    schema = m["schema"]
+    assert schema["input"]["columns"] == SPEC_COLUMNS and schema["input"]["shape"] == [10, 15]
+    units = schema["input"]["units"]
+    assert {c for c in SPEC_COLUMNS if units[c] == "deg"} == {
+        c for c in SPEC_COLUMNS if c.startswith(("theta", "alpha"))
+    }
+    assert {c for c in SPEC_COLUMNS if units[c] == "mm"} == {"d1", "d4", "d5", "d6", "a2", "a3"}
+    assert schema["output"]["columns"] == ["x", "y", "z"] and schema["output"]["shape"] == [10, 3]
+    assert schema["output"]["units"] == "mm"
+    # Nominal trajectory: FK of the nominal matrix; SPEC quotes its ends.
+    nominal = np.array(m["nominal_mm"])
+    assert nominal.shape == (10, 3)
+    np.testing.assert_array_equal(nominal, forward_kinematics(nominal_dh()))
+    np.testing.assert_allclose(nominal[0], [109.4, 602.0, 350.2], atol=0.1)
+    np.testing.assert_allclose(nominal[-1], [109.4, 684.7, 207.4], atol=0.1)
+    assert m["tolerance_mm"] == 1.35
+    t = m["training"]
+    assert 10 <= t["target_labels"] <= default_config.max_labels
+    assert t["label_calls"] == t["target_labels"]  # max_std labels only what it trains on
+    assert t["source_samples"] == 100 and t["oracle"] is False
+    assert [h["labels"] for h in t["history"]] == list(range(10, t["target_labels"] + 1))
+    assert t["stopped"] in ("target", "budget") and t["seconds"] > 0
+    assert t["pool"] == {"size": 3000, "source": "simulated, seed 0"}
+    assert 15 <= t["pca_components"] <= 25
+
+
+@pytest.fixture(scope="module")
+def small() -> TrainConfig:
+    return load_config("default", pool_size=300, name="small")
+
+
+def _fresh_predictions(bundle: store.Bundle) -> tuple[np.ndarray, np.ndarray]:
+    result: tuple[np.ndarray, np.ndarray] = _model(bundle).predict(sample_dh(500, 4242), return_std=True)
+    return result
+
+
+def _without_timings(training: dict[str, Any]) -> dict[str, Any]:
+    out = {k: v for k, v in training.items() if k != "seconds"}
+    out["history"] = [{k: v for k, v in h.items() if k != "seconds"} for h in training["history"]]
+    return out
+
+
+def test_same_seed_and_config_give_identical_models(tmp_path: Path, small: TrainConfig) -> None:
+    a = train(small, tmp_path / "a")
+    b = train(small, tmp_path / "b")
+    (ma, sa), (mb, sb) = _fresh_predictions(a), _fresh_predictions(b)
+    np.testing.assert_array_equal(ma, mb)  # bit for bit
+    np.testing.assert_array_equal(sa, sb)
+    assert _without_timings(a.manifest["training"]) == _without_timings(b.manifest["training"])
+    for ga, gb in zip(a.artifacts["regressors"], b.artifacts["regressors"], strict=True):
+        np.testing.assert_array_equal(ga.X_train_, gb.X_train_)
+    # ...and a different seed gives a different model (the comparison can fail).
+    c = train(small.model_copy(update={"seed": 1}), tmp_path / "c")
+    assert not np.array_equal(_fresh_predictions(c)[0], ma)
+
+
+def test_training_from_target_data_picks_only_from_that_pool(tmp_path: Path, small: TrainConfig) -> None:
+    path = tmp_path / "pool.npz"
+    assert main(["simulate", "--samples", "250", "--seed", "31", "--out", str(path), "--quiet"]) == 0
+    with np.load(path) as f:
+        pool_dh = f["dh"]
+    bundle = train(small, tmp_path / "store", target_data=path)
+    t = bundle.manifest["training"]
+    assert t["pool"] == {"size": 250, "source": str(path)}
+    assert t["label_calls"] == t["target_labels"]
+    chain = bundle.artifacts["preprocessing"]
+    # Inputs the regressors were trained on: every target row is a row of the file's pool.
+    features = kinematic_features(chain.scale(pool_dh), small.angle_squares)
+    simulated = kinematic_features(chain.scale(sample_dh(small.pool_size, small.seed)), small.angle_squares)
+    for j, gpr in enumerate(bundle.artifacts["regressors"]):
+        if j % 3:
+            continue
+        step = j // 3
+        rows = {r.tobytes() for r in features[:, step]}
+        target = gpr.X_train_[: t["target_labels"]]
+        assert all(r.tobytes() in rows for r in target)
+        assert not {r.tobytes() for r in simulated[:, step]} & {r.tobytes() for r in target}
+    chosen = [h["chosen"] for h in t["history"] if h["chosen"] is not None]
+    assert chosen and all(0 <= i < 250 for i in chosen)
+
+
+def test_target_data_smaller_than_the_budget_is_refused(tmp_path: Path, small: TrainConfig) -> None:
+    path = tmp_path / "few.npz"
+    assert main(["simulate", "--samples", "12", "--seed", "3", "--out", str(path), "--quiet"]) == 0
+    with pytest.raises(ValueError, match="fewer than max_labels=30"):
+        train(small, tmp_path / "store", target_data=path)
+    assert not (tmp_path / "store").exists() or not store.list_bundles(tmp_path / "store")
