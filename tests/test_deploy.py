@@ -67,12 +67,14 @@ def test_start_command_trains_the_default_bundle_then_serves(tmp_path: Path) -> 
     env = {k: v for k, v in os.environ.items() if not k.startswith("ATGP_")}
     env |= {"ATGP_STORE": str(tmp_path / "store"), "ATGP_PORT": str(port)}
     atgp = Path(sys.executable).with_name("atgp")
-    proc = subprocess.Popen([str(atgp), "serve"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    log = tmp_path / "serve.log"
+    with log.open("wb") as err:
+        proc = subprocess.Popen([str(atgp), "serve"], env=env, stdout=subprocess.DEVNULL, stderr=err)
     try:
         url = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 180
         while True:
-            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else "server exited"
+            assert proc.poll() is None, log.read_text(errors="replace")
             try:
                 if httpx.get(f"{url}/v2/health/ready", timeout=1).status_code == 200:
                     break
