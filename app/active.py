@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from app.config import TrainConfig
 from app.kinematics import nominal_trajectory_mm
-from app.model import ATGPRegressor
+from app.model import ATGPRegressor, Prepared, single_threaded_blas
 from app.preprocessing import PreprocessingChain
 from app.reliability import deviation_mm
 from app.source_domain import synthetic_source
@@ -75,14 +75,32 @@ def selection_scores(
     truth_mm: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """Per-candidate score, larger = more worth labelling (U is negated)."""
+    if rule == "max_error" and truth_mm is None:
+        raise ValueError("max_error selection needs the candidates' true positions")
+    return _prepared_scores(model, model._prepare(dh), rule, tolerance_mm, truth_mm)
+
+
+def _prepared_scores(
+    model: ATGPRegressor,
+    prepared: Prepared,
+    rule: str,
+    tolerance_mm: float,
+    truth_mm: NDArray[np.float64] | None,
+) -> NDArray[np.float64]:
+    """:func:`selection_scores` of inputs built once; predicts only what the rule reads."""
+    n = prepared.n
     if rule == "max_error":
         if truth_mm is None:
             raise ValueError("max_error selection needs the candidates' true positions")
-        mean = model.predict(dh)
-        return np.asarray(np.linalg.norm((mean - truth_mm).reshape(len(dh), -1), axis=1))
-    mean, std = model.predict(dh, return_std=True)
+        mean, _ = model._predict_prepared(prepared, mean=True, std=False)
+        assert mean is not None
+        return np.asarray(np.linalg.norm((mean - truth_mm).reshape(n, -1), axis=1))
     if rule == "max_std":
-        return np.asarray(std.reshape(len(dh), -1).max(axis=1))
+        _, std = model._predict_prepared(prepared, mean=False, std=True)
+        assert std is not None
+        return np.asarray(std.reshape(n, -1).max(axis=1))
+    mean, std = model._predict_prepared(prepared, mean=True, std=True)
+    assert mean is not None and std is not None
     offset = mean - nominal_trajectory_mm()
     dev = deviation_mm(mean, nominal_trajectory_mm())
     sigma = np.sqrt(np.sum(np.square(offset * std), axis=-1)) / np.maximum(dev, 1e-12)
@@ -101,7 +119,24 @@ def run_active_loop(
 
     ``label(indices)`` returns the true positions (n, 10, 3) of pool samples; it is called
     once per labelled sample. ``pool_truth_mm`` is needed by the ``max_error`` rule only.
+
+    The chain is fitted once and fixed, so the candidates' model inputs are built once
+    (``ATGPRegressor._prepare``) and every iteration scores all candidates, the labelled
+    ones masked out: the same picks as scoring ``setdiff1d(candidates, labelled)`` (the
+    first maximum in candidate order) without rebuilding inputs or index sets. BLAS runs
+    single-threaded throughout (see :func:`app.model.single_threaded_blas`).
     """
+    with single_threaded_blas():
+        return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress)
+
+
+def _run_active_loop(
+    config: TrainConfig,
+    pool_dh: NDArray[np.float64],
+    label: Labeller,
+    pool_truth_mm: NDArray[np.float64] | None,
+    progress: Callable[[Iteration], None] | None,
+) -> LoopResult:
     start = time.perf_counter()
     chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(pool_dh, pool_truth_mm)
     candidates = np.flatnonzero(chain.inlier_mask(pool_dh, pool_truth_mm))
@@ -119,6 +154,9 @@ def run_active_loop(
         source_samples=config.source_samples,
         candidates=len(candidates),
     )
+    truth = pool_truth_mm[candidates] if pool_truth_mm is not None else None
+    is_labelled = np.isin(candidates, labelled)  # labelled ⊂ candidates, no repeats
+    prepared: Prepared | None = None
     while True:
         model = ATGPRegressor(
             chain=chain,
@@ -129,18 +167,23 @@ def run_active_loop(
             weight_source=config.weight_source,
             random_state=config.seed,
         ).fit(pool_dh[labelled], labels, source_dh, source_mm)
-        remaining = np.setdiff1d(candidates, labelled)
-        truth = pool_truth_mm[remaining] if pool_truth_mm is not None else None
-        scores = selection_scores(model, pool_dh[remaining], config.selection, config.tolerance_mm, truth)
-        best = int(np.argmax(scores))
-        criterion = float(-scores[best]) if config.selection == "u" else float(scores[best])
+        if prepared is None:
+            prepared = model._prepare(pool_dh[candidates])
+        n_remaining = len(candidates) - len(labelled)
+        scores = _prepared_scores(model, prepared, config.selection, config.tolerance_mm, truth)
+        scores[is_labelled] = -np.inf
+        best = int(np.argmax(scores)) if n_remaining else -1
+        if n_remaining == 0:
+            criterion = float("nan")
+        else:
+            criterion = float(-scores[best]) if config.selection == "u" else float(scores[best])
         met = (
             config.selection == "max_std"
             and config.stop_std_mm is not None
             and criterion < config.stop_std_mm
         ) or (config.selection == "u" and config.stop_u is not None and criterion > config.stop_u)
-        done = met or len(labelled) >= config.max_labels or len(remaining) == 0
-        chosen = None if done else int(remaining[best])
+        done = met or len(labelled) >= config.max_labels or n_remaining == 0
+        chosen = None if done else int(candidates[best])
         iteration = Iteration(len(labelled), criterion, chosen, time.perf_counter() - start)
         result.history.append(iteration)
         if progress is not None:
@@ -150,5 +193,6 @@ def run_active_loop(
             result.stopped = "target" if met else "budget"
             return result
         assert chosen is not None
+        is_labelled[best] = True
         labelled = np.append(labelled, chosen)
         labels = np.concatenate([labels, label(np.array([chosen]))])

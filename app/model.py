@@ -21,14 +21,31 @@ both leaves the mean unchanged. The ``rbf`` kernel (the paper's squared exponent
 learns its hyperparameters by maximum marginal likelihood.
 
 The fused :meth:`ATGPRegressor.predict` computes the same numbers as calling the 30
-regressors one by one, from the same fitted state: for the linear kernel in weight space
-(one matrix product per step for all three axes), otherwise by reusing one feature matrix
-across the regressors.
+regressors one by one, from the same fitted state: for the linear kernel in weight space,
+otherwise by reusing one feature matrix across the regressors. The weight-space path works
+feature-major on chunks of :data:`_FAST_CHUNK` trajectories (each step's design ``Ψᵀ`` is a
+(p, k) block, so every feature is one contiguous vector): it scales only the 80 inputs the
+kinematic features use, builds the products as whole-vector multiplies, and per step does
+one (3, p) @ (p, k) product for the means and one (3p, p) @ (p, k) product for the three
+``Rᵀψ``, whose squared norms come from one ``einsum`` pass. It equals the row-major form it
+replaced to ~1e-16 relative (``tests/test_model_speedpaths.py`` pins 1e-12).
+
+Fitting, compiling and predicting run BLAS single-threaded (:func:`single_threaded_blas`):
+every matrix here is small (p ≤ ~25, n ≤ ~130 training points, k-row chunks), where a
+multi-threaded OpenBLAS only adds synchronisation, and on a loaded machine its spinning
+threads cost 10-100× (a 126 × 126 solve took 57 ms instead of 0.2 ms). It also makes a fit
+independent of the core count: OpenBLAS's threaded LAPACK rounds differently with each
+thread count, and the ill-conditioned kernel matrices (noise ~1e-12 of the signal) turn
+that into ~1e-9 mm in the predictions.
 """
 
 from __future__ import annotations
 
+import threading
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any, Literal, Self
 
 import numpy as np
@@ -39,12 +56,13 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Kernel, WhiteKernel
 from sklearn.utils.validation import check_is_fitted
+from threadpoolctl import ThreadpoolController
 
 from app.kinematics import COLUMNS, N_COLUMNS, N_STEPS
 from app.preprocessing import PreprocessingChain, flatten
 from app.source_domain import simplified_forward_kinematics
 
-__all__ = ["ATGPRegressor", "kinematic_features"]
+__all__ = ["ATGPRegressor", "kinematic_features", "single_threaded_blas"]
 
 Features = Literal["pca", "kinematic"]
 KernelName = Literal["rbf", "linear"]
@@ -52,8 +70,15 @@ AngleSquares = Literal["none", "theta1", "all"]
 
 _LENGTHS = [COLUMNS.index(c) for c in ("a2", "a3", "d1", "d4", "d5", "d6")]
 _ANGLES = [COLUMNS.index(c) for c in ("theta1", "theta5")]
+# Per step t, the flat (150-column) indices of the inputs the kinematic features use: the
+# six lengths, then theta1 and theta5 (the order of kinematic_features).
+_STEP_COLUMNS = np.array([[t * N_COLUMNS + c for c in (*_LENGTHS, *_ANGLES)] for t in range(N_STEPS)], dtype=np.intp)
 _Z975 = 1.959963984540054
-_CHUNK = 16384
+_CHUNK = 16384  # rows per scikit-learn predict call (non-linear kernels)
+# Trajectories per chunk of the weight-space path: the (3p, k) projections of one step
+# (~1.1 MB at p = 22) and the (10, p, k) design (~3.6 MB) stay in a 4 MiB L2.
+_FAST_CHUNK = 2048
+_OOD_CHUNK = 4096
 # Smallest noise variance (normalised units) a kernel-space Cholesky of ~30 points stays
 # positive definite with in float64; it bounds the std below at ~1e-6 of the output spread.
 _NOISE_FLOOR = 1e-12
@@ -64,6 +89,45 @@ _DOMAIN_IQRS = 6.0
 _FIXED_ATOL = 1e-6
 
 
+_blas_lock = threading.Lock()
+_blas_state: dict[str, Any] = {"controller": None, "limiter": None, "depth": 0}
+
+
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Run BLAS and LAPACK on one thread inside the block.
+
+    Process-wide (OpenBLAS has one thread setting), re-entrant and thread-safe: the first
+    block to enter sets the limit, the last to leave restores the previous setting.
+    """
+    with _blas_lock:
+        if _blas_state["depth"] == 0:
+            if _blas_state["controller"] is None:
+                _blas_state["controller"] = ThreadpoolController()
+            _blas_state["limiter"] = _blas_state["controller"].limit(limits=1, user_api="blas")
+        _blas_state["depth"] += 1
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_state["depth"] -= 1
+            if _blas_state["depth"] == 0:
+                _blas_state["limiter"].restore_original_limits()
+                _blas_state["limiter"] = None
+
+
+def _product_features(
+    lengths: NDArray[np.float64], angles: NDArray[np.float64], angle_squares: AngleSquares
+) -> NDArray[np.float64]:
+    parts = [lengths, angles, (lengths[..., :, None] * angles[..., None, :]).reshape(*lengths.shape[:-1], -1)]
+    a, b = angles[..., 0], angles[..., 1]
+    if angle_squares == "theta1":
+        parts.append((a * a)[..., None])
+    elif angle_squares == "all":
+        parts.append(np.stack([a * a, b * b, a * b], axis=-1))
+    return np.concatenate(parts, axis=-1)
+
+
 def kinematic_features(scaled: NDArray[np.float64], angle_squares: AngleSquares = "none") -> NDArray[np.float64]:
     """Per-step kinematic features from robust-scaled inputs (n, 150) → (n, 10, p).
 
@@ -71,14 +135,7 @@ def kinematic_features(scaled: NDArray[np.float64], angle_squares: AngleSquares 
     and theta1·theta5 ("all").
     """
     x = scaled.reshape(len(scaled), N_STEPS, N_COLUMNS)
-    lengths, angles = x[..., _LENGTHS], x[..., _ANGLES]
-    parts = [lengths, angles, (lengths[..., :, None] * angles[..., None, :]).reshape(*x.shape[:2], -1)]
-    a, b = angles[..., 0], angles[..., 1]
-    if angle_squares == "theta1":
-        parts.append((a * a)[..., None])
-    elif angle_squares == "all":
-        parts.append(np.stack([a * a, b * b, a * b], axis=-1))
-    return np.concatenate(parts, axis=-1)
+    return _product_features(x[..., _LENGTHS], x[..., _ANGLES], angle_squares)
 
 
 class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
@@ -128,7 +185,22 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         assert self.chain_ is not None
         if self.features == "pca":
             return self.chain_.transform(dh)[:, None, :]
-        return kinematic_features(self.chain_.scale(dh), self.angle_squares)
+        # kinematic_features(chain.scale(dh)) restricted to the 80 columns it reads: the
+        # same element-wise arithmetic, so the same bits, without scaling the other 70.
+        scaled = self._scaled_step_inputs(flatten(dh))
+        return _product_features(scaled[..., :6], scaled[..., 6:], self.angle_squares)
+
+    def _scaled_step_inputs(self, flat: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Robust-scaled lengths and angles per step, (n, 10, 8), from flat (n, 150) inputs."""
+        assert self.chain_ is not None
+        check_is_fitted(self.chain_, "scaler_")
+        if flat.shape[1:] != (N_STEPS * N_COLUMNS,):
+            raise ValueError(f"expected {N_STEPS} x {N_COLUMNS} DH matrices, got {flat.shape[1]} values each")
+        scaler = self.chain_.scaler_
+        scaled: NDArray[np.float64] = (flat[:, _STEP_COLUMNS] - scaler.center_[_STEP_COLUMNS]) / scaler.scale_[
+            _STEP_COLUMNS
+        ]
+        return scaled
 
     def _step_inputs(self, inputs: NDArray[np.float64], output: int) -> NDArray[np.float64]:
         return inputs[:, min(output // 3, inputs.shape[1] - 1), :]
@@ -149,6 +221,16 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         position_mm : ndarray of shape (n, 10, 3)
         source_dh, source_position_mm : ndarrays of shape (m, 10, 15), (m, 10, 3), optional
         """
+        with single_threaded_blas():
+            return self._fit(dh, position_mm, source_dh, source_position_mm)
+
+    def _fit(
+        self,
+        dh: NDArray[np.floating],
+        position_mm: NDArray[np.floating],
+        source_dh: NDArray[np.floating] | None,
+        source_position_mm: NDArray[np.floating] | None,
+    ) -> Self:
         chain = self.chain if self.chain is not None else PreprocessingChain()
         if not hasattr(chain, "scaler_"):
             chain.fit(dh)
@@ -218,7 +300,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         model = cls(chain=chain, **params)
         model.chain_ = chain
         model.regressors_ = list(regressors)
-        model._compile()
+        with single_threaded_blas():
+            model._compile()
         return model
 
     def get_model_params(self) -> dict[str, Any]:
@@ -228,6 +311,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
     # -- fused prediction -------------------------------------------------------------
     def _compile(self) -> None:
         """Weight-space form of each linear regressor: mean = ψ·w, var = ‖Rᵀψ‖² + noise."""
+        self._plan: _LinearPlan | None = None
         if self.kernel != "linear":
             self.weights_ = None
             return
@@ -255,6 +339,36 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             "y_mean": np.array(y_mean).reshape(N_STEPS, 3),
             "y_std": np.array(y_std).reshape(N_STEPS, 3),
         }
+        self._plan = self._linear_plan()
+
+    def _linear_plan(self) -> _LinearPlan:
+        """``weights_`` laid out for the feature-major products of :meth:`_predict_design`."""
+        wt: dict[str, Any] | None = self.weights_
+        assert wt is not None and self.chain_ is not None
+        p = wt["w"].shape[-1]
+        r = wt["r"]  # (10, 3, p, p): Rᵀψ of axis a is row block a of r[t, a]ᵀ
+        center = scale = np.empty((N_STEPS, 8, 1))
+        if self.features == "kinematic":
+            center = self.chain_.scaler_.center_[_STEP_COLUMNS][..., None]
+            scale = self.chain_.scaler_.scale_[_STEP_COLUMNS][..., None]
+        return _LinearPlan(
+            p=p,
+            sigma0=wt["sigma0"],
+            w=np.ascontiguousarray(wt["w"]),
+            r=np.ascontiguousarray(r.transpose(0, 1, 3, 2).reshape(N_STEPS, 3 * p, p)),
+            noise=wt["noise"][..., None].copy(),
+            y_mean=wt["y_mean"][..., None].copy(),
+            y_std=wt["y_std"][..., None].copy(),
+            center=np.ascontiguousarray(center),
+            scale=np.ascontiguousarray(scale),
+        )
+
+    def _get_plan(self) -> _LinearPlan | None:
+        if getattr(self, "weights_", None) is None:
+            return None
+        if getattr(self, "_plan", None) is None:  # e.g. unpickled from an older version
+            self._plan = self._linear_plan()
+        return self._plan
 
     def predict(self, dh: NDArray[np.floating], return_std: bool = False) -> Any:
         """Predictive mean (and std) in mm, each of shape (n, 10, 3)."""
@@ -262,31 +376,138 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         dh = np.asarray(dh, dtype=np.float64)
         n = len(dh)
         mean = np.empty((n, N_STEPS, 3))
-        std = np.empty((n, N_STEPS, 3))
-        for start in range(0, n, _CHUNK):
-            part = slice(start, min(start + _CHUNK, n))
-            inputs = self._inputs(dh[part])
-            if self.weights_ is not None:
-                self._predict_linear(inputs, mean[part], std[part])
+        std = np.empty((n, N_STEPS, 3)) if return_std else None
+        with single_threaded_blas():
+            if self._get_plan() is not None:
+                for part in _chunks(n, _FAST_CHUNK):
+                    self._predict_design(self._design(dh[part]), mean[part], None if std is None else std[part])
             else:
-                for j, gpr in enumerate(self.regressors_):
-                    X = self._step_inputs(inputs, j)
-                    if return_std:
-                        mean[part, j // 3, j % 3], std[part, j // 3, j % 3] = gpr.predict(X, return_std=True)
-                    else:
-                        mean[part, j // 3, j % 3] = gpr.predict(X)
+                for part in _chunks(n, _CHUNK):
+                    self._predict_inputs(self._inputs(dh[part]), mean[part], None if std is None else std[part])
         return (mean, std) if return_std else mean
 
-    def _predict_linear(self, inputs: NDArray[np.float64], mean: NDArray[np.float64], std: NDArray[np.float64]) -> None:
-        wt = self.weights_
-        assert wt is not None
-        psi = np.concatenate([np.full((*inputs.shape[:2], 1), wt["sigma0"]), inputs], axis=-1)
+    def _predict_inputs(
+        self, inputs: NDArray[np.float64], mean: NDArray[np.float64], std: NDArray[np.float64] | None
+    ) -> None:
+        """Each regressor's own predict on the shared inputs (the non-linear kernels)."""
+        for j, gpr in enumerate(self.regressors_):
+            X = self._step_inputs(inputs, j)
+            if std is not None:
+                mean[:, j // 3, j % 3], std[:, j // 3, j % 3] = gpr.predict(X, return_std=True)
+            else:
+                mean[:, j // 3, j % 3] = gpr.predict(X)
+
+    def _design(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
+        """Feature-major designs Ψᵀ = [σ0; features], (10, p, k) kinematic or (1, p, k) PCA."""
+        plan = self._get_plan()
+        assert plan is not None and self.chain_ is not None
+        k = len(dh)
+        if self.features == "pca":
+            psi = np.empty((1, plan.p, k))
+            psi[0, 0] = plan.sigma0
+            psi[0, 1:] = self.chain_.transform(dh).T
+            return psi
+        flat = flatten(dh)
+        if flat.shape[1:] != (N_STEPS * N_COLUMNS,):
+            raise ValueError(f"expected {N_STEPS} x {N_COLUMNS} DH matrices, got {flat.shape[1]} values each")
+        psi, x = np.empty((N_STEPS, plan.p, k)), flat[:, _STEP_COLUMNS.ravel()]
+        psi[:, 0] = plan.sigma0
+        # Rows 1-8: (x − median) / IQR of the six lengths and two angles, as RobustScaler.
+        base = psi[:, 1:9]
+        np.subtract(x.T.reshape(N_STEPS, 8, k), plan.center, out=base)
+        np.divide(base, plan.scale, out=base)
+        lengths, angles = base[:, :6], base[:, 6:]
+        # Rows 9-20: length i × angle j at 9 + 2i + j, as kinematic_features orders them.
+        np.multiply(lengths[:, :, None], angles[:, None], out=psi[:, 9:21].reshape(N_STEPS, 6, 2, k))
+        a, b = angles[:, 0], angles[:, 1]
+        if self.angle_squares == "theta1":
+            np.multiply(a, a, out=psi[:, 21])
+        elif self.angle_squares == "all":
+            np.multiply(a, a, out=psi[:, 21])
+            np.multiply(b, b, out=psi[:, 22])
+            np.multiply(a, b, out=psi[:, 23])
+        return psi
+
+    def _predict_design(
+        self,
+        psi: NDArray[np.float64],
+        mean: NDArray[np.float64] | None,
+        std: NDArray[np.float64] | None,
+    ) -> None:
+        """Weight-space mean and/or std of k trajectories from their designs (S, p, k).
+
+        ``mean`` and ``std`` are (k, 10, 3) views to fill; either may be None (not computed).
+        """
+        plan = self._get_plan()
+        assert plan is not None
+        k = psi.shape[-1]
+        if psi.shape[1] != plan.p:
+            raise ValueError(f"designs have {psi.shape[1]} features, the model {plan.p}")
+        if k and psi[0, 0, 0] != plan.sigma0:
+            raise ValueError("designs were built for a different bias term")
+        v, proj = np.empty((3, k)), np.empty((3 * plan.p, k))
+        blocks = proj.reshape(3, plan.p, k)
         for t in range(N_STEPS):
-            step = psi[:, min(t, psi.shape[1] - 1)]  # PCA inputs are shared by every step
-            mean[:, t] = step @ wt["w"][t].T * wt["y_std"][t] + wt["y_mean"][t]
-            proj = step @ wt["r"][t].transpose(1, 0, 2).reshape(psi.shape[-1], -1)
-            var = np.square(proj).reshape(len(psi), 3, -1).sum(axis=-1) + wt["noise"][t]
-            std[:, t] = np.sqrt(var) * wt["y_std"][t]
+            step = psi[min(t, psi.shape[0] - 1)]  # PCA designs are shared by every step
+            if mean is not None:
+                np.matmul(plan.w[t], step, out=v)
+                np.multiply(v, plan.y_std[t], out=v)
+                np.add(v, plan.y_mean[t], out=mean[:, t].T)
+            if std is not None:
+                np.matmul(plan.r[t], step, out=proj)
+                np.einsum("ajk,ajk->ak", blocks, blocks, out=v)  # ‖Rᵀψ‖² per axis
+                np.add(v, plan.noise[t], out=v)
+                np.sqrt(v, out=v)
+                np.multiply(v, plan.y_std[t], out=std[:, t].T)
+
+    def _predict_linear(
+        self, inputs: NDArray[np.float64], mean: NDArray[np.float64], std: NDArray[np.float64]
+    ) -> None:
+        """Weight-space mean and std from row-major inputs (n, S, p − 1) as :meth:`_inputs` gives."""
+        plan = self._get_plan()
+        assert plan is not None
+        psi = np.empty((inputs.shape[1], plan.p, len(inputs)))
+        psi[:, 0] = plan.sigma0
+        psi[:, 1:] = inputs.transpose(1, 2, 0)
+        with single_threaded_blas():
+            self._predict_design(psi, mean, std)
+
+    # -- reusable inputs (the active loop scores one fixed pool with a model per iteration) ----
+    def _prepare(self, dh: NDArray[np.floating]) -> Prepared:
+        """What :meth:`predict` builds from ``dh`` before its products, chunk by chunk.
+
+        Valid for any model fitted with the same chain and feature settings.
+        """
+        check_is_fitted(self, "regressors_")
+        dh = np.asarray(dh, dtype=np.float64)
+        n = len(dh)
+        linear = self._get_plan() is not None
+        parts = list(_chunks(n, _FAST_CHUNK if linear else _CHUNK))
+        with single_threaded_blas():
+            chunks = [self._design(dh[part]) if linear else self._inputs(dh[part]) for part in parts]
+        return Prepared(self._input_key(), n, parts, chunks)
+
+    def _predict_prepared(
+        self, prepared: Prepared, mean: bool = True, std: bool = True
+    ) -> tuple[NDArray[np.float64] | None, NDArray[np.float64] | None]:
+        """Mean and/or std of prepared inputs, as :meth:`predict` would return them."""
+        if prepared.key != self._input_key():
+            raise ValueError("inputs were prepared for a model with another chain or other features")
+        linear = self._get_plan() is not None
+        out_mean = np.empty((prepared.n, N_STEPS, 3)) if mean or not linear else None
+        out_std = np.empty((prepared.n, N_STEPS, 3)) if std else None
+        with single_threaded_blas():
+            for part, chunk in zip(prepared.parts, prepared.chunks, strict=True):
+                s = None if out_std is None else out_std[part]
+                if linear:
+                    self._predict_design(chunk, None if out_mean is None else out_mean[part], s)
+                else:
+                    assert out_mean is not None
+                    self._predict_inputs(chunk, out_mean[part], s)
+        return (out_mean if mean else None), out_std
+
+    def _input_key(self) -> tuple[int, str, str, bool]:
+        return (id(self.chain_), self.features, self.angle_squares, self._get_plan() is not None)
 
     def predict_one_by_one(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The reference: each scikit-learn regressor's own ``predict(return_std=True)``."""
@@ -310,5 +531,47 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         scaler = self.chain_.scaler_
         X = flatten(dh)
         varying = self.chain_.input_filter_.mad_ > 0
-        far = np.where(varying, np.abs(X - scaler.center_) > _DOMAIN_IQRS * scaler.scale_, np.abs(X - scaler.center_) > _FIXED_ATOL)
-        return np.asarray(far.any(axis=1))
+        # |x − median| > limit per column, limit = 6 IQR (varying) or 1e-6 (fixed): the same
+        # comparisons as np.where(varying, |Δ| > 6 IQR, |Δ| > 1e-6), in cache-sized chunks.
+        limit = np.where(varying, _DOMAIN_IQRS * scaler.scale_, _FIXED_ATOL)
+        n = len(X)
+        far = np.empty(n, dtype=bool)
+        buf = np.empty((min(n, _OOD_CHUNK), *X.shape[1:]))
+        flags = np.empty(buf.shape, dtype=bool)
+        for part in _chunks(n, _OOD_CHUNK):
+            k = part.stop - part.start
+            delta = np.subtract(X[part], scaler.center_, out=buf[:k])
+            np.abs(delta, out=delta)
+            np.greater(delta, limit, out=flags[:k])
+            far[part] = flags[:k].any(axis=1)
+        return far
+
+
+@dataclass(frozen=True)
+class _LinearPlan:
+    """Weight-space arrays per step: means ``w[t] @ Ψᵀ``, projections ``r[t] @ Ψᵀ``."""
+
+    p: int
+    sigma0: float
+    w: NDArray[np.float64]  # (10, 3, p)
+    r: NDArray[np.float64]  # (10, 3p, p); rows a p … a p + p − 1: axis a's Rᵀ
+    noise: NDArray[np.float64]  # (10, 3, 1), normalised units
+    y_mean: NDArray[np.float64]  # (10, 3, 1), mm
+    y_std: NDArray[np.float64]  # (10, 3, 1), mm
+    center: NDArray[np.float64]  # (10, 8, 1): medians of each step's lengths and angles
+    scale: NDArray[np.float64]  # (10, 8, 1): their IQRs
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """Inputs of a fixed set of trajectories, built once (``ATGPRegressor._prepare``)."""
+
+    key: tuple[int, str, str, bool]
+    n: int
+    parts: list[slice]
+    chunks: list[NDArray[np.float64]]
+
+
+def _chunks(n: int, size: int) -> Iterator[slice]:
+    for start in range(0, n, size):
+        yield slice(start, min(start + size, n))

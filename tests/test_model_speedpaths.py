@@ -1,0 +1,298 @@
+"""The fast paths of app.model and app.active against the implementations they replaced.
+
+Each reference below is the replaced code, verbatim in substance (commit 5d368e1): the
+row-major weight-space predict on ``kinematic_features(chain.scale(dh))``, the
+``np.where`` domain test, and the active loop that rebuilt inputs and
+``setdiff1d(candidates, labelled)`` every iteration. The fast paths must give the same
+numbers (1e-12 relative; most are bit-identical) and the loop the same picks and model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
+
+import app.model as model_module
+from app.active import run_active_loop, selection_scores
+from app.config import TrainConfig, load_config
+from app.kinematics import N_STEPS, forward_kinematics, nominal_trajectory_mm
+from app.model import ATGPRegressor, kinematic_features, single_threaded_blas
+from app.preprocessing import PreprocessingChain, flatten
+from app.reliability import deviation_mm
+from app.source_domain import synthetic_source
+from app.uncertainty import sample_dh, simulate
+
+REL = 1e-12
+
+
+# -- the replaced implementations ---------------------------------------------------------
+def _reference_inputs(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray:
+    if model.features == "pca":
+        return model.chain_.transform(dh)[:, None, :]
+    return kinematic_features(model.chain_.scale(dh), model.angle_squares)
+
+
+def _reference_linear(model: ATGPRegressor, inputs: np.ndarray, mean: np.ndarray, std: np.ndarray) -> None:
+    wt = model.weights_
+    psi = np.concatenate([np.full((*inputs.shape[:2], 1), wt["sigma0"]), inputs], axis=-1)
+    for t in range(N_STEPS):
+        step = psi[:, min(t, psi.shape[1] - 1)]
+        mean[:, t] = step @ wt["w"][t].T * wt["y_std"][t] + wt["y_mean"][t]
+        proj = step @ wt["r"][t].transpose(1, 0, 2).reshape(psi.shape[-1], -1)
+        var = np.square(proj).reshape(len(psi), 3, -1).sum(axis=-1) + wt["noise"][t]
+        std[:, t] = np.sqrt(var) * wt["y_std"][t]
+
+
+def _reference_predict(model: ATGPRegressor, dh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    dh = np.asarray(dh, dtype=np.float64)
+    n = len(dh)
+    mean, std = np.empty((n, N_STEPS, 3)), np.empty((n, N_STEPS, 3))
+    for start in range(0, n, 16384):
+        part = slice(start, min(start + 16384, n))
+        inputs = _reference_inputs(model, dh[part])
+        if model.weights_ is not None:
+            _reference_linear(model, inputs, mean[part], std[part])
+        else:
+            for j, gpr in enumerate(model.regressors_):
+                X = model._step_inputs(inputs, j)
+                mean[part, j // 3, j % 3], std[part, j // 3, j % 3] = gpr.predict(X, return_std=True)
+    return mean, std
+
+
+def _reference_out_of_domain(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray:
+    scaler = model.chain_.scaler_
+    X = flatten(dh)
+    varying = model.chain_.input_filter_.mad_ > 0
+    far = np.where(
+        varying,
+        np.abs(X - scaler.center_) > model_module._DOMAIN_IQRS * scaler.scale_,
+        np.abs(X - scaler.center_) > model_module._FIXED_ATOL,
+    )
+    return np.asarray(far.any(axis=1))
+
+
+def _reference_scores(
+    model: ATGPRegressor, dh: np.ndarray, rule: str, tolerance_mm: float, truth: np.ndarray | None
+) -> np.ndarray:
+    mean, std = _reference_predict(model, dh)
+    if rule == "max_error":
+        assert truth is not None
+        return np.asarray(np.linalg.norm((mean - truth).reshape(len(dh), -1), axis=1))
+    if rule == "max_std":
+        return np.asarray(std.reshape(len(dh), -1).max(axis=1))
+    offset = mean - nominal_trajectory_mm()
+    dev = deviation_mm(mean, nominal_trajectory_mm())
+    sigma = np.sqrt(np.sum(np.square(offset * std), axis=-1)) / np.maximum(dev, 1e-12)
+    u = np.abs(tolerance_mm - dev) / np.maximum(sigma, 1e-300)
+    return np.asarray(-u.min(axis=1))
+
+
+def _reference_loop(
+    config: TrainConfig,
+    pool_dh: np.ndarray,
+    label: Callable[[np.ndarray], np.ndarray],
+    pool_truth_mm: np.ndarray | None,
+) -> dict[str, Any]:
+    chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(pool_dh, pool_truth_mm)
+    candidates = np.flatnonzero(chain.inlier_mask(pool_dh, pool_truth_mm))
+    rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(2,)))
+    labelled = np.sort(rng.choice(candidates, config.initial_samples, replace=False))
+    labels = label(labelled)
+    source_dh, source_mm = (None, None)
+    if config.source_samples:
+        source_dh, source_mm = synthetic_source(
+            chain, config.source_samples, config.source_noise_std_mm, config.seed
+        )
+    criteria, chosen_all = [], []
+    while True:
+        model = ATGPRegressor(
+            chain=chain,
+            features=config.features,
+            kernel=config.kernel,
+            angle_squares=config.angle_squares,
+            n_restarts_optimizer=config.n_restarts_optimizer,
+            weight_source=config.weight_source,
+            random_state=config.seed,
+        ).fit(pool_dh[labelled], labels, source_dh, source_mm)
+        remaining = np.setdiff1d(candidates, labelled)
+        truth = pool_truth_mm[remaining] if pool_truth_mm is not None else None
+        scores = _reference_scores(model, pool_dh[remaining], config.selection, config.tolerance_mm, truth)
+        best = int(np.argmax(scores))
+        criterion = float(-scores[best]) if config.selection == "u" else float(scores[best])
+        met = (
+            config.selection == "max_std" and config.stop_std_mm is not None and criterion < config.stop_std_mm
+        ) or (config.selection == "u" and config.stop_u is not None and criterion > config.stop_u)
+        done = met or len(labelled) >= config.max_labels or len(remaining) == 0
+        chosen = None if done else int(remaining[best])
+        criteria.append(criterion)
+        chosen_all.append(chosen)
+        if done:
+            return {"model": model, "labelled": labelled, "criteria": criteria, "chosen": chosen_all}
+        labelled = np.append(labelled, chosen)
+        labels = np.concatenate([labels, label(np.array([chosen]))])
+
+
+# -- fixtures --------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def small() -> dict[str, Any]:
+    dh, pos = simulate(400, 3)
+    chain = PreprocessingChain().fit(dh, pos)
+    return {"dh": dh, "pos": pos, "chain": chain, "source": synthetic_source(chain, 30, 0.1, seed=0)}
+
+
+def _fit(small: dict[str, Any], n: int, **params: Any) -> ATGPRegressor:
+    return ATGPRegressor(chain=small["chain"], **params).fit(small["dh"][:n], small["pos"][:n], *small["source"])
+
+
+def _assert_close(actual: np.ndarray, expected: np.ndarray, rel: float = REL) -> None:
+    assert actual.shape == expected.shape
+    assert np.all(np.abs(actual - expected) <= rel * np.abs(expected)), float(
+        np.max(np.abs(actual - expected) / np.abs(expected))
+    )
+
+
+# -- predict ---------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("n", "features", "squares"),
+    [
+        (12, "kinematic", "none"),
+        (25, "kinematic", "theta1"),  # the default preset's encoding, ill-conditioned kernel
+        (25, "kinematic", "all"),
+        (25, "pca", "none"),
+    ],
+)
+def test_fast_predict_equals_the_replaced_predict(small: dict[str, Any], n: int, features: str, squares: str) -> None:
+    model = _fit(small, n, features=features, angle_squares=squares)
+    # Crosses a chunk boundary of the fast path, with a partial last chunk.
+    dh = sample_dh(model_module._FAST_CHUNK + 37, 21)
+    mean, std = model.predict(dh, return_std=True)
+    ref_mean, ref_std = _reference_predict(model, dh)
+    _assert_close(mean, ref_mean)
+    _assert_close(std, ref_std)
+    np.testing.assert_array_equal(model.predict(dh), mean)
+    # Row-major inputs through _predict_linear give the same numbers too.
+    lin_mean, lin_std = np.empty_like(mean), np.empty_like(std)
+    model._predict_linear(model._inputs(dh[:300]), lin_mean[:300], lin_std[:300])
+    _assert_close(lin_mean[:300], ref_mean[:300])
+    _assert_close(lin_std[:300], ref_std[:300])
+
+
+def test_fast_inputs_are_bit_identical(small: dict[str, Any]) -> None:
+    dh = sample_dh(500, 4)
+    for squares in ("none", "theta1", "all"):
+        model = _fit(small, 12, angle_squares=squares)
+        np.testing.assert_array_equal(model._inputs(dh), _reference_inputs(model, dh))
+
+
+def test_empty_and_single_inputs(small: dict[str, Any]) -> None:
+    model = _fit(small, 25, angle_squares="theta1")
+    mean, std = model.predict(sample_dh(0, 1), return_std=True)
+    assert mean.shape == std.shape == (0, N_STEPS, 3)
+    one = sample_dh(1, 2)
+    ref_mean, ref_std = _reference_predict(model, one)
+    mean, std = model.predict(one, return_std=True)
+    _assert_close(mean, ref_mean)
+    _assert_close(std, ref_std)
+    with pytest.raises(ValueError, match="DH matrices"):
+        model.predict(one[:, :, :14])
+
+
+def test_non_linear_kernel_is_unchanged(small: dict[str, Any]) -> None:
+    model = _fit(small, 12, features="pca", kernel="rbf")
+    dh = sample_dh(300, 6)
+    mean, std = model.predict(dh, return_std=True)
+    ref_mean, ref_std = _reference_predict(model, dh)
+    np.testing.assert_array_equal(mean, ref_mean)
+    np.testing.assert_array_equal(std, ref_std)
+
+
+def test_prepared_inputs_give_predict_numbers(small: dict[str, Any]) -> None:
+    model = _fit(small, 25, angle_squares="theta1")
+    dh = sample_dh(model_module._FAST_CHUNK + 5, 8)
+    prepared = model._prepare(dh)
+    mean, std = model.predict(dh, return_std=True)
+    p_mean, p_std = model._predict_prepared(prepared)
+    assert p_mean is not None and p_std is not None
+    np.testing.assert_array_equal(p_mean, mean)
+    np.testing.assert_array_equal(p_std, std)
+    only_std = model._predict_prepared(prepared, mean=False)[1]
+    assert only_std is not None
+    np.testing.assert_array_equal(only_std, std)
+    other = _fit(small, 25, angle_squares="all")
+    with pytest.raises(ValueError, match="prepared"):
+        other._predict_prepared(prepared)
+
+
+# -- domain ----------------------------------------------------------------------------------
+def test_out_of_domain_equals_the_replaced_test(small: dict[str, Any]) -> None:
+    model = _fit(small, 12)
+    dh = sample_dh(model_module._OOD_CHUNK + 300, 5)
+    dh[::7, 3, 6] += 0.5  # a length 5.6 sd away: inside 6 IQR for some, outside for others
+    dh[::11, 2, 1] += 2e-6  # a fixed joint moved beyond 1e-6
+    dh[::13, 4, 12] += 5e-7  # a fixed twist moved within 1e-6
+    dh[5, 0, 0] = np.nan
+    far = model.out_of_domain(dh)
+    ref = _reference_out_of_domain(model, dh)
+    np.testing.assert_array_equal(far, ref)
+    assert 0 < far.sum() < len(far)
+
+
+# -- the active loop -------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"pool_size": 1500, "max_labels": 16},  # default: max_std, kinematic, linear
+        {"pool_size": 1500, "max_labels": 14, "selection": "u"},
+        {"pool_size": 1500, "max_labels": 30, "stop_std_mm": 3e-4},  # stops on target
+        {"pool_size": 300, "max_labels": 12, "features": "pca", "kernel": "rbf", "selection": "max_error"},
+    ],
+)
+def test_active_loop_makes_the_same_picks_and_model(overrides: dict[str, Any]) -> None:
+    config = load_config("default", **overrides)
+    pool = sample_dh(config.pool_size, config.seed)
+    truth = forward_kinematics(pool) if config.selection == "max_error" else None
+
+    def label(indices: np.ndarray) -> np.ndarray:
+        return np.asarray(forward_kinematics(pool[indices]))
+
+    result = run_active_loop(config, pool, label, truth)
+    ref = _reference_loop(config, pool, label, truth)
+    np.testing.assert_array_equal(result.labelled, ref["labelled"])
+    assert [it.chosen for it in result.history] == ref["chosen"]
+    np.testing.assert_allclose([it.criterion for it in result.history], ref["criteria"], rtol=REL, atol=0)
+    for fast, slow in zip(result.model.regressors_, ref["model"].regressors_, strict=True):
+        np.testing.assert_array_equal(fast.alpha_, slow.alpha_)
+        np.testing.assert_array_equal(fast.X_train_, slow.X_train_)
+    dh = sample_dh(200, 12)
+    ref_mean, ref_std = _reference_predict(ref["model"], dh)
+    mean, std = result.model.predict(dh, return_std=True)
+    _assert_close(mean, ref_mean)
+    _assert_close(std, ref_std)
+
+
+def test_selection_scores_equal_the_replaced_scores(small: dict[str, Any]) -> None:
+    model = _fit(small, 25, angle_squares="theta1")
+    dh, truth = simulate(600, 13)
+    for rule in ("max_error", "max_std", "u"):
+        scores = selection_scores(model, dh, rule, 1.35, truth)
+        _assert_close(scores, _reference_scores(model, dh, rule, 1.35, truth), rel=1e-10)
+
+
+# -- BLAS threads ----------------------------------------------------------------------------
+def _blas_threads() -> set[int]:
+    return {int(lib["num_threads"]) for lib in threadpool_info() if lib["user_api"] == "blas"}
+
+
+def test_single_threaded_blas_nests_and_restores() -> None:
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = _blas_threads()
+        with single_threaded_blas():
+            assert _blas_threads() == {1}
+            with single_threaded_blas():
+                assert _blas_threads() == {1}
+            assert _blas_threads() == {1}
+        assert _blas_threads() == before
