@@ -83,7 +83,7 @@ _OOD_CHUNK = 4096
 # positive definite with in float64; it bounds the std below at ~1e-6 of the output spread.
 _NOISE_FLOOR = 1e-12
 # Out of domain: a varying input further than this many IQRs from the training median
-# (≈ 8.9 standard deviations of a Gaussian length, 6 half-widths of a uniform angle), or a
+# (≈ 8.1 standard deviations of a Gaussian length, 6 half-widths of a uniform angle), or a
 # parameter that was constant in training moved by more than _FIXED_ATOL (deg or mm).
 _DOMAIN_IQRS = 6.0
 _FIXED_ATOL = 1e-6
@@ -269,7 +269,16 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
                 # failure: count it (fit_warnings_) instead of failing a warnings-as-errors run.
                 warnings.simplefilter("always", ConvergenceWarning)
                 self.regressors_.append(gpr.fit(X, y))
-            self.fit_warnings_ += sum(issubclass(w.category, ConvergenceWarning) for w in caught)
+            for caught_warning in caught:  # anything else is not ours to swallow
+                if issubclass(caught_warning.category, ConvergenceWarning):
+                    self.fit_warnings_ += 1
+                else:
+                    warnings.warn_explicit(
+                        caught_warning.message,
+                        caught_warning.category,
+                        caught_warning.filename,
+                        caught_warning.lineno,
+                    )
         self._compile()
         return self
 
