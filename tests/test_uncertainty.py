@@ -6,9 +6,20 @@ import hashlib
 
 import numpy as np
 import pytest
+from scipy import stats
 
-from app.kinematics import COLUMNS, nominal_dh
-from app.uncertainty import sample_dh
+from app.kinematics import COLUMNS, N_STEPS, nominal_dh, nominal_trajectory_mm
+from app.reliability import failure_probability, step_pass
+from app.uncertainty import (
+    ANGLE_STD_DEG,
+    BLOCK,
+    LENGTH_REL_STD,
+    UNCERTAIN_ANGLES,
+    UNCERTAIN_LENGTHS,
+    iter_dh,
+    sample_dh,
+    simulate,
+)
 
 # Values of seed 0 recorded from the original (pre-optimisation) sampler, commit a39ca58.
 # (trajectory, step, column) -> value. Any change to the drawn data breaks these.
@@ -43,5 +54,124 @@ def test_seed0_values_are_pinned() -> None:
     assert np.array_equal(dh[:, :, 1], np.broadcast_to(nominal_dh()[:, 1], (5000, 10)))
 
 
-if __name__ == "__main__":  # pragma: no cover
-    pytest.main([__file__])
+# --- statistics against SPEC (paper Table 3) -----------------------------------------------
+
+N_STATS = 200_000
+
+
+@pytest.fixture(scope="module")
+def sample() -> np.ndarray:
+    return sample_dh(N_STATS, 11)
+
+
+def test_lengths_normal_per_trajectory(sample: np.ndarray) -> None:
+    nominal = nominal_dh()[0]
+    for name in UNCERTAIN_LENGTHS:
+        k = COLUMNS.index(name)
+        col = sample[:, :, k]
+        assert np.all(col == col[:, :1]), name  # one robot: the same length at every step
+        values = col[:, 0]
+        sigma = LENGTH_REL_STD * nominal[k]
+        se_mean = sigma / np.sqrt(N_STATS)
+        se_std = sigma / np.sqrt(2 * N_STATS)
+        assert abs(values.mean() - nominal[k]) <= 4 * se_mean, name
+        assert abs(values.std(ddof=1) - sigma) <= 4 * se_std, name
+        assert abs(float(np.mean(np.abs(values - nominal[k]) > 2 * sigma)) - 0.0455) <= 0.003  # normal tails
+    # SPEC's figures, spelled out
+    assert LENGTH_REL_STD * nominal[COLUMNS.index("a2")] == pytest.approx(0.425)
+    assert LENGTH_REL_STD * nominal[COLUMNS.index("d5")] == pytest.approx(0.09475)
+
+
+def test_lengths_independent(sample: np.ndarray) -> None:
+    lengths = sample[:, 0, [COLUMNS.index(n) for n in UNCERTAIN_LENGTHS]]
+    corr = np.corrcoef(lengths, rowvar=False)
+    assert np.abs(corr - np.eye(len(UNCERTAIN_LENGTHS))).max() <= 4 / np.sqrt(N_STATS)
+
+
+def test_angles_uniform_per_step(sample: np.ndarray) -> None:
+    nominal = nominal_dh()
+    half = ANGLE_STD_DEG * np.sqrt(3.0)
+    assert half == pytest.approx(0.0317, abs=1e-4)
+    for name in UNCERTAIN_ANGLES:
+        k = COLUMNS.index(name)
+        offset = sample[:, :, k] - nominal[:, k]  # centred on the commanded angle, per step
+        assert np.abs(offset).max() <= half
+        assert np.abs(offset).max() >= 0.999 * half  # fills the interval
+        flat = offset.ravel()
+        n = flat.size
+        assert abs(flat.mean()) <= 4 * ANGLE_STD_DEG / np.sqrt(n)
+        assert abs(flat.std() - ANGLE_STD_DEG) <= 4 * ANGLE_STD_DEG * np.sqrt(0.8 / 4 / n) + 1e-6
+        counts, _ = np.histogram(flat, bins=20, range=(-half, half))
+        assert stats.chisquare(counts).pvalue > 1e-4  # flat, not normal
+        assert stats.kurtosis(flat) == pytest.approx(-1.2, abs=0.02)  # uniform's excess kurtosis
+        # independent across steps (and of the other angle)
+        corr = np.corrcoef(offset, rowvar=False)
+        assert np.abs(corr - np.eye(N_STEPS)).max() <= 4 / np.sqrt(N_STATS)
+    t1 = sample[:, :, COLUMNS.index("theta1")].ravel()
+    t5 = sample[:, :, COLUMNS.index("theta5")].ravel()
+    assert abs(np.corrcoef(t1, t5 - np.tile(nominal_dh()[:, 4], N_STATS))[0, 1]) <= 4 / np.sqrt(t1.size)
+
+
+def test_everything_else_exactly_nominal(sample: np.ndarray) -> None:
+    nominal = nominal_dh()
+    fixed = [k for k, c in enumerate(COLUMNS) if c not in UNCERTAIN_LENGTHS + UNCERTAIN_ANGLES]
+    assert [COLUMNS[k] for k in fixed] == [
+        "theta2",
+        "theta3",
+        "theta4",
+        "theta6",
+        "alpha1",
+        "alpha4",
+        "alpha5",
+    ]
+    assert np.array_equal(
+        sample[:, :, fixed], np.broadcast_to(nominal[:, fixed], (N_STATS, N_STEPS, len(fixed)))
+    )
+
+
+# --- determinism ---------------------------------------------------------------------------
+
+
+def test_same_seed_same_data_other_seed_other_data() -> None:
+    a, b, c = sample_dh(3000, 5), sample_dh(3000, 5), sample_dh(3000, 6)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a[:, :, 0], c[:, :, 0])
+    assert np.mean(a == c) < 0.6  # only the fixed columns coincide
+
+
+def test_prefix_property_and_chunking() -> None:
+    n = 2 * BLOCK + 321
+    full = sample_dh(n, 9)
+    for m in (1, 17, BLOCK, BLOCK + 1, n - 1):
+        assert np.array_equal(sample_dh(m, 9), full[:m]), m
+    for chunk in (1, 100, BLOCK - 1, BLOCK, 5000, 65536):
+        parts = list(iter_dh(n, 9, chunk=chunk))
+        assert all(len(p) == chunk for p in parts[:-1]) and 0 < len(parts[-1]) <= chunk
+        assert np.array_equal(np.concatenate(parts), full), chunk
+    assert sample_dh(0, 9).shape == (0, N_STEPS, len(COLUMNS))
+    assert list(iter_dh(0, 9)) == []
+    with pytest.raises(ValueError):
+        sample_dh(-1, 9)
+    with pytest.raises(ValueError):
+        next(iter_dh(10, 9, chunk=0))
+
+
+def test_simulate_returns_exact_positions() -> None:
+    dh, pos = simulate(50, 4)
+    assert np.array_equal(dh, sample_dh(50, 4))
+    assert pos.shape == (50, N_STEPS, 3)
+    assert np.abs(pos - nominal_trajectory_mm()).max() < 5.0  # perturbations of ~0.1 %, a few mm at most
+
+
+# --- SPEC's crude Monte Carlo figure -------------------------------------------------------
+
+
+def test_crude_monte_carlo_pf_near_spec() -> None:
+    """SPEC: tolerance 1.35 mm gives Pf near 1.4 % (paper MCS: 1.35 %)."""
+    n = 200_000
+    _, pos = simulate(n, 0)
+    est = failure_probability(step_pass(pos, nominal_trajectory_mm(), 1.35).all(axis=1))
+    se = np.sqrt(0.014 * 0.986 / n)
+    assert abs(est.pf - 0.014) <= 4 * se + 0.0005, est.pf
+    lo, hi = est.pf_ci95
+    assert lo < 0.0145 and hi > 0.0135

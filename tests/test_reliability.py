@@ -1,0 +1,225 @@
+"""Deviation, pass/fail, p_fail against sampling and closed forms, and FailureEstimate."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+from scipy import stats
+from scipy.special import ndtr
+
+from app.reliability import FailureEstimate, deviation_mm, failure_probability, p_fail, step_pass
+
+TOL = 1.35
+ORIGIN = np.zeros(3)
+
+# p_fail's accuracy. Measured while building it, on 6,600 random unsaturated steps against
+# order-40 quadrature or a 262,144-direction integral: worst 4.5e-5 (Gauss–Hermite path),
+# 9.6e-5 (order-16 path), 3.7e-4 (directional path). Asserted here with margin:
+P_FAIL_BOUND = 1e-3
+# against closed forms (isotropic std, a single uncertain axis), where only the
+# Gauss–Hermite / directional error enters:
+P_FAIL_EXACT_BOUND = 5e-4
+
+
+def _sampled(mean: NDArray[np.float64], std: NDArray[np.float64], n: int, seed: int) -> tuple[float, float]:
+    """Crude Monte Carlo P(‖p‖ > TOL), p ~ N(mean, diag(std²)); its standard error."""
+    rng = np.random.default_rng(seed)
+    p = mean + std * rng.standard_normal((n, 3))
+    pf = float(np.mean(np.einsum("ij,ij->i", p, p) > TOL * TOL))
+    return pf, float(np.sqrt(max(pf * (1 - pf), 1.0 / n) / n))
+
+
+def _isotropic_exact(d: float, sigma: float, r: float) -> float:
+    """P(‖p‖ > r) for p ~ N(μ, σ² I₃), ‖μ‖ = d > 0 (the 3-D non-central chi closed form)."""
+    a, b = (r - d) / sigma, (r + d) / sigma
+    pdf = stats.norm.pdf
+    return float(1.0 - (ndtr(a) - ndtr(-b) - sigma / d * (pdf(a) - pdf(b))))
+
+
+# --- deviation and pass/fail -------------------------------------------------------------------
+
+
+def test_deviation_and_step_pass_on_known_inputs() -> None:
+    nominal = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    position = np.array([[[3.0, 4.0, 0.0], [1.0, 1.0, 2.35]], [[0.0, 0.0, 0.0], [1.0, 2.0, 1.0]]])
+    dev = deviation_mm(position, nominal)
+    assert dev.shape == (2, 2)
+    assert np.allclose(dev, [[5.0, 1.35], [0.0, 1.0]])
+    assert step_pass(position, nominal, 1.35).tolist() == [[False, True], [True, True]]  # ≤ passes
+    assert step_pass(position, nominal, 1.0).tolist() == [[False, False], [True, True]]
+
+
+# --- p_fail against sampling -------------------------------------------------------------------
+
+REGIMES = {
+    # name: (mean − nominal, std)
+    "std << tol, just inside": ([0.0, 1.33, 0.0], [0.01, 0.01, 0.01]),
+    "std << tol, just outside": ([0.7, 0.7, 0.8], [0.02, 0.005, 0.01]),
+    "std << tol, on the boundary": ([1.35 / np.sqrt(3)] * 3, [0.03, 0.03, 0.03]),
+    "std ~ tol, isotropic": ([0.5, 0.2, 0.1], [0.9, 0.9, 0.9]),
+    "std ~ tol, anisotropic": ([0.5, 0.2, 0.1], [0.3, 0.6, 0.9]),
+    "needle across the sphere (Pearson: 0.646)": ([1.34, 0.1, 0.0], [0.01, 0.01, 0.3]),
+    "slab: one axis nearly exact": ([-0.12, 0.617, -0.687], [0.669, 0.004, 0.415]),
+    "one axis exactly known": ([-0.76, -0.611, 0.274], [0.652, 0.0, 0.652]),
+    "mean at nominal, isotropic": ([0.0, 0.0, 0.0], [0.5, 0.5, 0.5]),
+    "mean at nominal, anisotropic": ([0.0, 0.0, 0.0], [0.56, 0.04, 0.95]),
+    "mean at nominal, huge std": ([0.0, 0.0, 0.0], [4.7, 0.17, 4.3]),
+    "far outside, broad": ([1.2, 1.3, 0.1], [0.74, 0.74, 0.74]),
+}
+
+
+@pytest.mark.parametrize("name", list(REGIMES))
+def test_p_fail_matches_sampling(name: str) -> None:
+    mean, std = (np.array(v, dtype=np.float64) for v in REGIMES[name])
+    got = float(p_fail(mean[None], std[None], ORIGIN, TOL)[0])
+    sampled, se = _sampled(mean, std, 1_000_000, seed=sum(map(ord, name)))
+    assert abs(got - sampled) <= P_FAIL_BOUND + 4 * se, (name, got, sampled, se)
+
+
+def test_the_needle_case_to_its_reference() -> None:
+    """The case Pearson's approximation got wrong (0.646): reference 0.709950, from a
+    262,144-direction integral and adaptive quadrature agreeing to 5e-7."""
+    got = float(p_fail(np.array([[1.34, 0.1, 0.0]]), np.array([[0.01, 0.01, 0.3]]), ORIGIN, TOL)[0])
+    assert abs(got - 0.709950) <= 1e-4
+
+
+def test_p_fail_over_random_regimes_against_sampling() -> None:
+    """Random means and stds (each case sampled 200,000 times); the worst error is reported."""
+    rng = np.random.default_rng(7)
+    n_cases, n_draws = 40, 200_000
+    direction = rng.normal(size=(n_cases, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    std = np.exp(rng.uniform(np.log(0.005), np.log(0.8), (n_cases, 1))) * np.exp(
+        rng.normal(0, 0.7, (n_cases, 3))
+    )
+    spread = np.sqrt(np.sum((direction * std) ** 2, axis=1))
+    mean = direction * np.maximum(TOL + rng.uniform(-3, 3, n_cases) * spread, 0.0)[:, None]
+    got = p_fail(mean, std, ORIGIN, TOL)
+    worst = 0.0
+    for i in range(n_cases):
+        sampled, se = _sampled(mean[i], std[i], n_draws, seed=100 + i)
+        assert abs(got[i] - sampled) <= P_FAIL_BOUND + 4 * se, (i, mean[i], std[i], got[i], sampled)
+        worst = max(worst, abs(got[i] - sampled) - 4 * se)
+    assert worst <= P_FAIL_BOUND
+
+
+# --- p_fail against closed forms ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sigma", [0.003, 0.03, 0.2, 0.6, 1.5])
+def test_p_fail_isotropic_closed_form(sigma: float) -> None:
+    d = np.linspace(0.05, 3.0, 60)
+    direction = np.array([0.48, -0.6, 0.64])
+    mean = d[:, None] * direction / np.linalg.norm(direction)
+    got = p_fail(mean, np.full_like(mean, sigma), ORIGIN, TOL)
+    exact = np.array([_isotropic_exact(float(di), sigma, TOL) for di in d])
+    assert np.abs(got - exact).max() <= P_FAIL_EXACT_BOUND
+
+
+@pytest.mark.parametrize("sigma", [0.2, 0.7, 2.0])
+def test_p_fail_mean_at_nominal_is_chi_square(sigma: float) -> None:
+    got = float(p_fail(np.zeros((1, 3)), np.full((1, 3), sigma), ORIGIN, TOL)[0])
+    assert abs(got - stats.chi2.sf((TOL / sigma) ** 2, 3)) <= P_FAIL_EXACT_BOUND
+
+
+def test_p_fail_single_uncertain_axis_is_exact_normal() -> None:
+    rng = np.random.default_rng(3)
+    mean = rng.uniform(-1.5, 1.5, (200, 3))
+    std = np.zeros((200, 3))
+    std[:, 1] = rng.uniform(0.01, 1.0, 200)
+    h2 = TOL**2 - mean[:, 0] ** 2 - mean[:, 2] ** 2
+    h = np.sqrt(np.maximum(h2, 0.0))
+    inside = np.where(h2 > 0, ndtr((h - mean[:, 1]) / std[:, 1]) - ndtr((-h - mean[:, 1]) / std[:, 1]), 0.0)
+    assert np.abs(p_fail(mean, std, ORIGIN, TOL) - (1.0 - inside)).max() <= 1e-6
+
+
+# --- exact and saturated cases, shapes ---------------------------------------------------------
+
+
+def test_zero_std_is_exactly_zero_or_one() -> None:
+    mean = np.array([[1.0, 0.0, 0.0], [1.35, 0.0, 0.0], [1.36, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 0.0]])
+    got = p_fail(mean, np.zeros_like(mean), ORIGIN, TOL)
+    assert got.tolist() == [0.0, 0.0, 1.0, 1.0, 0.0]  # the boundary itself passes, as in step_pass
+
+
+def test_far_from_the_boundary_is_saturated_exactly() -> None:
+    mean = np.array([[0.3, 0.2, 0.1], [2.0, 1.0, 0.5], [0.0, 1.35 - 0.2, 0.0], [0.0, 1.35 + 0.2, 0.0]])
+    std = np.full_like(mean, 0.01)
+    assert p_fail(mean, std, ORIGIN, TOL).tolist() == [0.0, 1.0, 0.0, 1.0]
+
+
+def test_exactly_known_axes_fold_into_the_radius() -> None:
+    # z fixed at 1.3: the step fails unless x² + y² ≤ 1.35² − 1.3² ≈ 0.1325 (radius 0.364)
+    mean = np.array([[0.0, 0.0, 1.3], [0.5, 0.0, 1.3], [0.0, 0.0, 1.36]])
+    std = np.array([[0.05, 0.05, 0.0], [0.01, 0.01, 0.0], [1.0, 1.0, 0.0]])
+    got = p_fail(mean, std, ORIGIN, TOL)
+    r2 = TOL**2 - 1.3**2
+    assert abs(got[0] - stats.chi2.sf(r2 / 0.05**2, 2)) <= P_FAIL_EXACT_BOUND  # central, 2-D isotropic
+    assert got[1] == 1.0 and got[2] == 1.0
+
+
+def test_shapes_broadcasting_and_bad_input() -> None:
+    rng = np.random.default_rng(5)
+    nominal = rng.normal(0.0, 100.0, (10, 3))
+    mean = nominal + rng.normal(0.0, 0.8, (4, 10, 3))
+    std = rng.uniform(0.01, 0.3, (4, 10, 3))
+    got = p_fail(mean, std, nominal, TOL)
+    assert got.shape == (4, 10)
+    assert np.all((got >= 0.0) & (got <= 1.0))
+    assert np.allclose(got[2], p_fail(mean[2], std[2], nominal, TOL), rtol=0, atol=1e-12)  # (10, 3) → (10,)
+    assert p_fail(mean, 0.05, nominal, TOL).shape == (4, 10)  # a scalar std broadcasts
+    one = p_fail(mean[0, 0], std[0, 0], nominal[0], TOL)
+    assert one.shape == () and abs(float(one) - got[0, 0]) <= 1e-12
+    assert p_fail(np.empty((0, 10, 3)), np.empty((0, 10, 3)), nominal, TOL).shape == (0, 10)
+    bad = mean.copy()
+    bad[1, 3, 0] = np.nan
+    flagged = p_fail(bad, std, nominal, TOL)
+    assert np.isnan(flagged[1, 3]) and np.isfinite(np.delete(flagged.ravel(), 13)).all()
+    with pytest.raises(ValueError, match="last axis of 3"):
+        p_fail(np.zeros((10, 2)), np.zeros((10, 2)), np.zeros((10, 2)), TOL)
+
+
+def test_p_fail_is_monotone_in_the_tolerance() -> None:
+    mean, std = np.array([[0.9, 0.5, -0.4]]), np.array([[0.2, 0.05, 0.4]])
+    values = [float(p_fail(mean, std, ORIGIN, tol)[0]) for tol in np.linspace(0.5, 2.5, 21)]
+    assert all(b <= a + 1e-6 for a, b in itertools.pairwise(values))
+    assert values[0] > 0.99 and values[-1] < 0.01
+
+
+# --- FailureEstimate ---------------------------------------------------------------------------
+
+
+def test_failure_estimate_basics() -> None:
+    est = failure_probability(np.array([True] * 986 + [False] * 14))
+    assert (est.n, est.failures) == (1000, 14)
+    assert est.pf == pytest.approx(0.014)
+    assert est.reliability == pytest.approx(0.986)
+    lo, hi = est.pf_ci95
+    assert 0.0 <= lo < est.pf < hi <= 1.0
+    assert (lo, hi) == pytest.approx((0.00836, 0.02337), abs=1e-4)  # Wilson 95 % for 14 / 1000
+    d = est.as_dict()
+    assert d["failures"] == 14 and d["pf_ci95"] == [lo, hi]
+
+
+def test_wilson_interval_narrows_and_stays_in_bounds() -> None:
+    widths = []
+    for n in (10, 100, 1_000, 10_000, 100_000):
+        est = FailureEstimate(n=n, failures=round(0.014 * n))
+        lo, hi = est.pf_ci95
+        assert 0.0 <= lo <= est.pf <= hi <= 1.0
+        widths.append(hi - lo)
+    assert all(b < a for a, b in itertools.pairwise(widths))
+    for failures in (0, 5):  # all pass, all fail
+        lo, hi = FailureEstimate(n=5, failures=failures).pf_ci95
+        assert 0.0 <= lo <= hi <= 1.0
+    assert FailureEstimate(n=5, failures=0).pf_ci95[0] == 0.0
+    assert FailureEstimate(n=5, failures=5).pf_ci95[1] == 1.0
+
+
+def test_failure_estimate_of_nothing() -> None:
+    est = failure_probability(np.array([], dtype=bool))
+    assert (est.n, est.failures, est.pf, est.reliability) == (0, 0, 0.0, 1.0)
+    assert est.pf_ci95 == (0.0, 1.0)
