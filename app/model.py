@@ -41,6 +41,7 @@ that into ~1e-9 mm in the predictions.
 
 from __future__ import annotations
 
+import ctypes
 import threading
 import warnings
 from collections.abc import Iterator
@@ -90,7 +91,35 @@ _FIXED_ATOL = 1e-6
 
 
 _blas_lock = threading.Lock()
-_blas_state: dict[str, Any] = {"controller": None, "limiter": None, "depth": 0}
+_blas_state: dict[str, Any] = {"setters": None, "saved": None, "limiter": None, "depth": 0}
+
+
+def _openblas_thread_setters() -> list[tuple[Any, Any]] | None:
+    """(get, set) of every loaded pthreads OpenBLAS, or None to fall back on threadpoolctl.
+
+    OpenBLAS's thread count is process-wide. threadpoolctl lets only the first Python
+    thread that set it change it again (others are ignored), so a limit taken in a worker
+    thread would silently do nothing; calling OpenBLAS's own setter, serialised by the
+    lock and depth count of :func:`single_threaded_blas`, works from any thread.
+    """
+    setters = []
+    for lib in ThreadpoolController().lib_controllers:
+        if lib.user_api != "blas":
+            continue
+        if lib.internal_api != "openblas" or getattr(lib, "threading_layer", "") != "pthreads":
+            return None
+        dll = ctypes.CDLL(lib.filepath)
+        for prefix, suffix in (("", ""), ("scipy_", "64_"), ("scipy_", "")):
+            get = getattr(dll, f"{prefix}openblas_get_num_threads{suffix}", None)
+            put = getattr(dll, f"{prefix}openblas_set_num_threads{suffix}", None)
+            if get is not None and put is not None:
+                get.restype, put.restype = ctypes.c_int, None
+                put.argtypes = [ctypes.c_int]
+                setters.append((get, put))
+                break
+        else:
+            return None
+    return setters
 
 
 @contextmanager
@@ -98,13 +127,19 @@ def single_threaded_blas() -> Iterator[None]:
     """Run BLAS and LAPACK on one thread inside the block.
 
     Process-wide (OpenBLAS has one thread setting), re-entrant and thread-safe: the first
-    block to enter sets the limit, the last to leave restores the previous setting.
+    block to enter, from any thread, sets the limit; the last to leave restores the
+    previous setting.
     """
     with _blas_lock:
         if _blas_state["depth"] == 0:
-            if _blas_state["controller"] is None:
-                _blas_state["controller"] = ThreadpoolController()
-            _blas_state["limiter"] = _blas_state["controller"].limit(limits=1, user_api="blas")
+            if _blas_state["setters"] is None:
+                _blas_state["setters"] = _openblas_thread_setters() or []
+            if _blas_state["setters"]:
+                _blas_state["saved"] = [get() for get, _ in _blas_state["setters"]]
+                for _, put in _blas_state["setters"]:
+                    put(1)
+            else:
+                _blas_state["limiter"] = ThreadpoolController().limit(limits=1, user_api="blas")
         _blas_state["depth"] += 1
     try:
         yield
@@ -112,8 +147,12 @@ def single_threaded_blas() -> Iterator[None]:
         with _blas_lock:
             _blas_state["depth"] -= 1
             if _blas_state["depth"] == 0:
-                _blas_state["limiter"].restore_original_limits()
-                _blas_state["limiter"] = None
+                if _blas_state["limiter"] is not None:
+                    _blas_state["limiter"].restore_original_limits()
+                    _blas_state["limiter"] = None
+                else:
+                    for (_, put), n in zip(_blas_state["setters"], _blas_state["saved"], strict=True):
+                        put(n)
 
 
 def _product_features(

@@ -296,3 +296,29 @@ def test_single_threaded_blas_nests_and_restores() -> None:
                 assert _blas_threads() == {1}
             assert _blas_threads() == {1}
         assert _blas_threads() == before
+
+
+def test_single_threaded_blas_holds_until_the_last_thread_leaves() -> None:
+    import threading
+
+    entered = [threading.Event(), threading.Event()]
+    release = [threading.Event(), threading.Event()]
+
+    def worker(k: int) -> None:
+        with single_threaded_blas():
+            entered[k].set()
+            release[k].wait(10)
+
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = _blas_threads()
+        threads = [threading.Thread(target=worker, args=(k,)) for k in range(2)]
+        threads[0].start()
+        assert entered[0].wait(10)
+        threads[1].start()
+        assert entered[1].wait(10)
+        release[0].set()  # the first to enter leaves first: the limit must stay
+        threads[0].join(10)
+        assert _blas_threads() == {1}
+        release[1].set()
+        threads[1].join(10)
+        assert _blas_threads() == before
