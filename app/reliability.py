@@ -272,14 +272,17 @@ def _saturation(
     Returns p_fail (NaN where not decided or not finite), the undecided steps and their
     x and s with the zero-std axes folded into t (x zeroed there), and t.
     """
-    finite = np.isfinite(x).all(axis=0) & np.isfinite(s).all(axis=0)
     fixed = s == 0.0
-    t = r2 - np.where(fixed, x * x, 0.0).sum(axis=0)  # fold the exactly known axes into the radius
-    x = np.where(fixed, 0.0, x)
+    if fixed.any():  # fold the exactly known axes into the radius
+        t = r2 - np.where(fixed, x * x, 0.0).sum(axis=0)
+        x = np.where(fixed, 0.0, x)
+    else:
+        t = np.full(x.shape[1], r2)
     d2 = _dot(x, x)
     v = s * x
     g = np.sqrt(_dot(v, v))  # ‖s∘x‖
     s_max = np.maximum(np.maximum(s[0], s[1]), s[2])
+    finite = np.isfinite(d2 + g + s_max + t)  # NaN or inf anywhere in x or s reaches one of these
     d, rho = np.sqrt(d2), np.sqrt(np.maximum(t, 0.0))
     # Each bound ≤ eps. Outside (d > ρ): P(in) ≤ P(x̂·(s∘z) ≤ ρ − d) = Φ((ρ − d) d / g).
     # Inside: P(out) ≤ P(‖z‖ ≥ (ρ − d) / s_max), and, splitting ‖x + s∘z‖² = d² + 2x·(s∘z) + ‖s∘z‖²,
@@ -356,7 +359,8 @@ def p_fail(
         x = (mean[part] - nominal[part]).reshape(-1, 3).T.copy()  # (3, m): component-wise arithmetic
         sd = np.abs(std[part]).reshape(-1, 3).T.copy()
         first = start * per_row
-        flat_out[first : first + x.shape[1]], rows, x_u, s_u, t_u = _saturation(x, sd, r2)
+        with np.errstate(invalid="ignore", over="ignore"):  # non-finite input: NaN, no warning
+            flat_out[first : first + x.shape[1]], rows, x_u, s_u, t_u = _saturation(x, sd, r2)
         todo.append(rows + first)
         xs.append(x_u)
         ss.append(s_u)

@@ -178,6 +178,9 @@ def test_shapes_broadcasting_and_bad_input() -> None:
     bad[1, 3, 0] = np.nan
     flagged = p_fail(bad, std, nominal, TOL)
     assert np.isnan(flagged[1, 3]) and np.isfinite(np.delete(flagged.ravel(), 13)).all()
+    infinite = np.array([[np.inf, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    infinite_std = np.array([[0.1, 0.1, 0.1], [np.inf, 0.1, 0.1], [-np.inf, 0.0, 0.0]])
+    assert np.isnan(p_fail(infinite, infinite_std, ORIGIN, TOL)).all()  # and no warning (pytest: errors)
     with pytest.raises(ValueError, match="last axis of 3"):
         p_fail(np.zeros((10, 2)), np.zeros((10, 2)), np.zeros((10, 2)), TOL)
 
