@@ -316,11 +316,11 @@ def p_fail(
     folded into the radius exactly; zero std on every axis gives exactly 0 or 1 (the
     boundary passes, as in :func:`step_pass`); a non-finite input gives NaN.
 
-    Accuracy, measured on 6,600 random unsaturated steps (std 1e-3…1 mm, isotropic to
+    Accuracy, measured on 9,800 random unsaturated steps (std 1e-3…1 mm, isotropic to
     strongly anisotropic, some zero, mean near and far from the boundary and at the
-    nominal; tolerance 1.35) against order-40 quadrature or a 262,144-direction integral:
-    worst absolute error 4.5e-5 on the Gauss–Hermite path, 9.6e-5 on the order-16 path,
-    3.7e-4 on the directional path; ≤ 1e-9 from saturation. ``tests/test_reliability.py``
+    nominal; tolerance 1.35) against order-32/40 quadrature or a 262,144-direction
+    integral: worst absolute error 5.3e-5 on the Gauss–Hermite path, 9.6e-5 on the
+    order-16 path, 3.7e-4 on the directional path; ≤ 1e-9 from saturation. ``tests/test_reliability.py``
     checks it against sampling and closed forms. The Pearson three-moment approximation
     used before was off by up to 0.068 on the same kind of steps (0.646 instead of 0.70995
     for mean − nominal = (1.34, 0.1, 0), std = (0.01, 0.01, 0.3), tolerance 1.35; now

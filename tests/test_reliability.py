@@ -15,9 +15,11 @@ from app.reliability import FailureEstimate, deviation_mm, failure_probability, 
 TOL = 1.35
 ORIGIN = np.zeros(3)
 
-# p_fail's accuracy. Measured while building it, on 6,600 random unsaturated steps against
-# order-40 quadrature or a 262,144-direction integral: worst 4.5e-5 (Gauss–Hermite path),
-# 9.6e-5 (order-16 path), 3.7e-4 (directional path). Asserted here with margin:
+# p_fail's accuracy. Measured while building it, on 9,800 random unsaturated steps against
+# order-32/40 quadrature or a 262,144-direction integral: worst 5.3e-5 (Gauss–Hermite path),
+# 9.6e-5 (order-16 path), 3.7e-4 (directional path). Against 10⁶ draws per regime below the
+# worst difference found was 8.1e-4 at 1.6 standard errors (sampling noise), and against the
+# isotropic closed form 2.6e-4. Asserted here with margin:
 P_FAIL_BOUND = 1e-3
 # against closed forms (isotropic std, a single uncertain axis), where only the
 # Gauss–Hermite / directional error enters:
