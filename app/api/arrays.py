@@ -108,7 +108,7 @@ def dh_from_npy(body: bytes, limit: int) -> NDArray[np.float64]:
             shape, _, dtype = np.lib.format.read_array_header_2_0(stream)
         else:
             raise ValueError(f"unsupported NPY format version {version[0]}.{version[1]}")
-    except (ValueError, SyntaxError, TypeError) as exc:
+    except Exception as exc:  # numpy's header parser: ValueError, IndexError, tokenize.TokenError...
         raise ApiProblem(
             400,
             "malformed-npy",
