@@ -229,10 +229,13 @@ def _nonneg_int(text: str) -> int:
     return value
 
 
-def _positive_float(text: str) -> float:
+TOLERANCE_MAX_MM = 1e6  # as the service (app.api.schemas); p_fail squares the tolerance
+
+
+def _tolerance_mm(text: str) -> float:
     value = float(text)
-    if not (value > 0 and np.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    if not (0 < value <= TOLERANCE_MAX_MM):  # NaN fails too
+        raise argparse.ArgumentTypeError(f"must be a number of mm in (0, {TOLERANCE_MAX_MM:g}], got {text}")
     return value
 
 
@@ -274,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--seed", type=_nonneg_int, required=True, help="evaluation seed (must differ from training)"
     )
-    p.add_argument("--tolerance-mm", type=_positive_float, help="default: the bundle's")
+    p.add_argument("--tolerance-mm", type=_tolerance_mm, help="default: the bundle's")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     common(p)
@@ -283,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("score", help="score a file of DH matrices (.npy or .npz key dh), streaming")
     p.add_argument("--input", required=True)
     p.add_argument("--out", required=True, help="output .npz")
-    p.add_argument("--tolerance-mm", type=_positive_float)
+    p.add_argument("--tolerance-mm", type=_tolerance_mm)
     p.add_argument("--model")
     p.add_argument("--version")
     p.add_argument("--chunk", type=_positive_int, default=65536, help="trajectories per chunk")
@@ -298,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", help="ATGP_HOST (default 127.0.0.1)")
     p.add_argument("--port", type=_positive_int, help="ATGP_PORT (default 8000)")
     p.add_argument("--workers", type=_positive_int, help="ATGP_WORKERS (default 1)")
-    p.add_argument("--tolerance-mm", type=_positive_float, help="override the bundle's default tolerance")
+    p.add_argument("--tolerance-mm", type=_tolerance_mm, help="override the bundle's default tolerance")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
     common(p)
     p.set_defaults(func=cmd_serve)

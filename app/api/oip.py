@@ -95,7 +95,7 @@ class InferRequest(_Strict):
 
     id: str | None = None
     parameters: dict[str, Any] | None = Field(
-        None, description="tolerance_mm (> 0) is honoured; others are ignored."
+        None, description="tolerance_mm (0 < tolerance_mm ≤ 1e6) is honoured; others are ignored."
     )
     inputs: list[InferInput] = Field(min_length=1)
     outputs: list[RequestedOutput] | None = Field(

@@ -21,6 +21,7 @@ from app.kinematics import ANGLE_COLUMNS, COLUMNS, N_COLUMNS, N_STEPS, nominal_d
 __all__ = [
     "ANGLE_LIMIT_DEG",
     "LENGTH_MAX_MM",
+    "TOLERANCE_MAX_MM",
     "ApiSchema",
     "BatchRequest",
     "BatchResponse",
@@ -58,11 +59,18 @@ Trajectory = Annotated[
     ),
     FailFast(),
 ]
+# A kilometre: far beyond any deviation a UR5 can show, and small enough to square (p_fail
+# works with tolerance², which overflows float64 above ~1.3e154 mm).
+TOLERANCE_MAX_MM = 1e6
 Tolerance = Annotated[
     float,
     Strict(),
     AllowInfNan(False),
-    Field(gt=0, description="Step tolerance in mm (> 0, finite); the model's default when omitted."),
+    Field(
+        gt=0,
+        le=TOLERANCE_MAX_MM,
+        description="Step tolerance in mm (0 < tolerance ≤ 1e6); the model's default when omitted.",
+    ),
 ]
 
 _NOMINAL_DH = nominal_dh().tolist()

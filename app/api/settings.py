@@ -13,6 +13,8 @@ from typing import Annotated, Literal
 from pydantic import AllowInfNan, Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from app.api.schemas import TOLERANCE_MAX_MM
+
 __all__ = ["ENV_PREFIX", "Settings"]
 
 ENV_PREFIX = "ATGP_"
@@ -30,7 +32,7 @@ class Settings(BaseSettings):
         default=None, description="Bundle name to serve; the store's default when unset."
     )
     model_version: str | None = Field(default=None, description="Bundle version; the latest when unset.")
-    tolerance_mm: Annotated[float, AllowInfNan(False), Field(gt=0)] | None = Field(
+    tolerance_mm: Annotated[float, AllowInfNan(False), Field(gt=0, le=TOLERANCE_MAX_MM)] | None = Field(
         default=None, description="Overrides the bundle's default tolerance (mm)."
     )
     max_batch_json: int = Field(default=10_000, gt=0, description="Most trajectories in one JSON request.")

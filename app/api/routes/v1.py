@@ -26,6 +26,7 @@ from app.api.schemas import (
     BATCH_EXAMPLE,
     PREDICT_EXAMPLE,
     SCHEMA,
+    TOLERANCE_MAX_MM,
     ApiSchema,
     BatchRequest,
     ModelManifest,
@@ -132,7 +133,12 @@ async def predict_batch(
     summary_only: Annotated[bool, Query(description="Return only the model and the summary.")] = False,
     tolerance_mm: Annotated[
         float | None,
-        Query(gt=0, allow_inf_nan=False, description="Tolerance (mm), for NPY bodies especially."),
+        Query(
+            gt=0,
+            le=TOLERANCE_MAX_MM,
+            allow_inf_nan=False,
+            description="Tolerance (mm), for NPY bodies especially.",
+        ),
     ] = None,
 ) -> Response:
     kind = require_media(request, (JSON, NPY))
