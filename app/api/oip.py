@@ -218,7 +218,8 @@ def _dh(tensor: InferInput, limit: int) -> NDArray[np.float64]:
         values = (_NESTED if nested else _FLAT).validate_python(tensor.data)
     except ValidationError as exc:
         raise from_validation_error(exc, _DATA_LOC) from None
-    dh = np.asarray(values, dtype=dtype)
+    with np.errstate(over="ignore"):  # FP32 overflow becomes inf, which check_dh refuses
+        dh = np.asarray(values, dtype=dtype)
     if dh.size != math.prod(shape) or (nested and dh.shape != shape):
         got = list(dh.shape) if nested else f"{dh.size} values"
         raise _bad(f"data ({got}) does not match shape {list(shape)}", *_DATA_LOC[1:])
