@@ -6,6 +6,7 @@ from typing import TypeVar
 
 from fastapi import Request
 from pydantic import BaseModel, ValidationError
+from starlette.requests import ClientDisconnect
 
 from app.api.errors import ApiProblem, from_validation_error
 
@@ -49,11 +50,20 @@ async def read_body(request: Request, limit: int) -> bytes:
             raise _too_large(int(declared), limit)
     chunks: list[bytes] = []
     received = 0
-    async for chunk in request.stream():
-        received += len(chunk)
-        if received > limit:
-            raise _too_large(received, limit)
-        chunks.append(chunk)
+    try:
+        async for chunk in request.stream():
+            received += len(chunk)
+            if received > limit:
+                raise _too_large(received, limit)
+            chunks.append(chunk)
+    except ClientDisconnect:  # the client's fault, not a bug; nobody is left to read the answer
+        raise ApiProblem(
+            400,
+            "incomplete-body",
+            f"the client closed the connection after {received} bytes of the body"
+            + (f" (Content-Length {declared})" if declared is not None else ""),
+            errors=[{"loc": ["body"], "msg": "incomplete body"}],
+        ) from None
     return b"".join(chunks)
 
 
