@@ -57,6 +57,7 @@ __all__ = [
     "SignatureError",
     "StoreBusy",
     "StoreError",
+    "check_name",
     "library_versions",
     "list_bundles",
     "load",
@@ -148,6 +149,11 @@ def _check_token(value: object, what: str, *, pointer_name: bool = True) -> str:
         )
     assert isinstance(value, str)
     return value
+
+
+def check_name(name: object) -> str:
+    """``name`` if it can name a bundle (what :func:`publish` will accept), else InvalidName."""
+    return _check_token(name, "bundle name")
 
 
 def _check_inside(root: Path, path: Path, what: str) -> None:

@@ -51,6 +51,7 @@ def train(
     progress: Callable[[Iteration], None] | None = None,
 ) -> store.Bundle:
     """Run the config's pipeline and publish the bundle; returns it."""
+    store.check_name(config.name)  # refuse a name publish would refuse before training, not after
     start = time.perf_counter()
     if target_data is not None:
         pool_dh, pool_mm = load_labelled(target_data)
