@@ -11,7 +11,9 @@ from pydantic import ValidationError
 from app.api.logs import uvicorn_log_config
 from app.api.settings import ENV_PREFIX, Settings
 
-__all__ = ["serve"]
+__all__ = ["WORKER_HEALTHCHECK_S", "serve"]
+
+WORKER_HEALTHCHECK_S = 60
 
 
 def serve(settings: Settings) -> None:
@@ -37,6 +39,11 @@ def serve(settings: Settings) -> None:
         log_level=settings.log_level,
         log_config=uvicorn_log_config(settings.log_level),
         access_log=False,
+        # With workers > 1, uvicorn's supervisor waits this long for a replacement worker to be
+        # ready (SIGHUP to the supervisor) or for a worker to answer its health ping. Its default,
+        # 5 s, is less than a new worker takes to import, load and check a bundle on a busy
+        # machine: the restart was then aborted and the old model kept serving.
+        timeout_worker_healthcheck=WORKER_HEALTHCHECK_S,
     )
 
 
