@@ -10,14 +10,13 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-import numpy as np
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from starlette.routing import Match, Route
 from starlette.types import Scope
 
 from app.api import arrays
-from app.api.body import JSON, NPY, NPZ, parse_json, read_body, require_media, wants_npz
+from app.api.body import JSON, NPY, NPZ, read_body, require_media, wants_npz
 from app.api.deps import LoadedDep, RuntimeDep, serving
 from app.api.errors import invalid_input
 from app.api.openapi import problems, ref, request_body
@@ -60,10 +59,11 @@ async def predict(request: Request) -> Response:
     """Predicted positions, their uncertainty and pass/fail per step for one (10, 15) DH matrix."""
     runtime, loaded = serving(request)
     require_media(request, (JSON,))
-    body = parse_json(PredictRequest, await read_body(request, runtime.settings.max_body_bytes))
-    dh = np.asarray(body.dh, dtype=np.float64)[None]
+    dh, tolerance_mm = arrays.dh_from_json(
+        PredictRequest, await read_body(request, runtime.settings.max_body_bytes)
+    )
     arrays.check_dh(dh, ("body", "dh"), layout="single")
-    scores = runtime.score(loaded, dh, body.tolerance_mm)
+    scores = runtime.score(loaded, dh, tolerance_mm)
     return Response(arrays.json_bytes(arrays.result_fields(loaded, scores, single=True)), media_type=JSON)
 
 
@@ -160,23 +160,20 @@ def _score_batch(
     if kind == NPY:
         dh, tolerance_mm = arrays.dh_from_npy(body, settings.max_batch_npy), query_tolerance_mm
     else:
-        request = parse_json(BatchRequest, body)
-        arrays.check_batch_size(
-            len(request.dh), settings.max_batch_json, ["body", "dh"], "ATGP_MAX_BATCH_JSON"
-        )
-        if query_tolerance_mm is not None and request.tolerance_mm is not None:
+        dh, body_tolerance_mm = arrays.dh_from_json(BatchRequest, body)
+        arrays.check_batch_size(len(dh), settings.max_batch_json, ["body", "dh"], "ATGP_MAX_BATCH_JSON")
+        if query_tolerance_mm is not None and body_tolerance_mm is not None:
             msg = "give tolerance_mm in the body or in the query, not both"
             raise invalid_input([{"loc": ["query", "tolerance_mm"], "msg": msg, "type": "conflict"}])
-        dh = np.asarray(request.dh, dtype=np.float64)
         arrays.check_dh(dh, ("body", "dh"))
-        tolerance_mm = request.tolerance_mm if request.tolerance_mm is not None else query_tolerance_mm
+        tolerance_mm = body_tolerance_mm if body_tolerance_mm is not None else query_tolerance_mm
     scores = runtime.score(loaded, dh, tolerance_mm)
     if summary_only:
         return Response(
             arrays.json_bytes({"model": loaded.ref, "summary": scores.summary.as_dict()}), media_type=JSON
         )
     if npz:
-        return Response(arrays.npz_bytes(loaded, scores), media_type=NPZ)
+        return Response(arrays.npz_body(loaded, scores), media_type=NPZ)
     fields = arrays.result_fields(loaded, scores, single=False)
     return Response(arrays.json_bytes({**fields, "summary": scores.summary.as_dict()}), media_type=JSON)
 
