@@ -179,7 +179,8 @@ def test_arbitrary_npy_is_never_a_500(
     method=st.sampled_from(["GET", "POST", "PUT", "DELETE", "PATCH", "OPTIONS"]),
 )
 def test_arbitrary_routes_are_never_a_500(client: TestClient, path: str, method: str) -> None:
-    response = client.request(method, "/" + path.replace("?", "").replace("#", ""))
+    # A path starting "//" would be a network-path reference: the client reads a host from it.
+    response = client.request(method, "/" + path.replace("?", "").replace("#", "").lstrip("/"))
     if response.status_code >= 400:
         check(response)
 
