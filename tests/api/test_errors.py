@@ -6,6 +6,7 @@ import io
 import json
 from collections.abc import Iterator
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 import pytest
@@ -179,8 +180,9 @@ def test_arbitrary_npy_is_never_a_500(
     method=st.sampled_from(["GET", "POST", "PUT", "DELETE", "PATCH", "OPTIONS"]),
 )
 def test_arbitrary_routes_are_never_a_500(client: TestClient, path: str, method: str) -> None:
-    # A path starting "//" would be a network-path reference: the client reads a host from it.
-    response = client.request(method, "/" + path.replace("?", "").replace("#", "").lstrip("/"))
+    # Percent-encoded, so that every generated path reaches the server as a path: raw, a
+    # leading "//" or a space the client strips would be read as a host instead.
+    response = client.request(method, "/" + quote(path.lstrip("/"), safe="/"))
     if response.status_code >= 400:
         check(response)
 
