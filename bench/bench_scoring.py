@@ -222,16 +222,21 @@ def run(args: argparse.Namespace) -> str:
     score_all(served, dh[: args.chunk], args.chunk)  # warm-up
 
     print("timing score() ...", flush=True)
-    seq_times, thr_times, cpu_seq = [], [], []
+    load_start = load_average()
+    seq_times, thr_times, cpu_seq, cpu_thr = [], [], [], []
     for _ in range(args.repeats):
         c0 = time.process_time()
         seq_times.append(timed(lambda: score_all(served, dh, args.chunk))[0])
-        cpu_seq.append(time.process_time() - c0)
+        c1 = time.process_time()
         thr_times.append(timed(lambda: score_all(served, dh, args.chunk, args.workers))[0])
+        cpu_seq.append(c1 - c0)
+        cpu_thr.append(time.process_time() - c1)
     t_seq, t_thr = statistics.median(seq_times), statistics.median(thr_times)
     fast = score_all(served, dh, args.chunk)
     one_call_runs = max(1, min(3, args.repeats))
+    c0 = time.process_time()
     t_one, _ = median_time(lambda: score(served, dh), one_call_runs)
+    cpu_one = (time.process_time() - c0) / one_call_runs
     parts = [breakdown(served, dh, args.chunk) for _ in range(max(1, min(3, args.repeats)))]
     spent = {k: statistics.median(p[k] for p in parts) for k in parts[0]}
 
@@ -344,8 +349,11 @@ def run(args: argparse.Namespace) -> str:
     ok = lambda c: "met" if c else "**NOT met**"  # noqa: E731
     lines.append(
         f"- Target ≤ {TARGET_S:g} s for {n:,}: sequential {fmt_s(t_seq)} ({ok(t_seq <= TARGET_S)}; runs "
-        f"{fmt_runs(seq_times)} s, CPU time {statistics.median(cpu_seq):.2f} s), on {args.workers} threads "
-        f"{fmt_s(t_thr)} ({ok(t_thr <= TARGET_S)}; runs {fmt_runs(thr_times)} s)."
+        f"{fmt_runs(seq_times)} s; CPU time {statistics.median(cpu_seq):.2f} s), on {args.workers} threads "
+        f"{fmt_s(t_thr)} ({ok(t_thr <= TARGET_S)}; runs {fmt_runs(thr_times)} s; CPU time "
+        f"{statistics.median(cpu_thr):.2f} s), in one call {fmt_s(t_one)} (CPU time {cpu_one:.2f} s). "
+        f"Load average {load_start} at the start of these timings, {load_average()} at the end of the run: "
+        "wall time above CPU time is time spent waiting for a core that other jobs held."
         + ("" if n == 550_000 else " (Not the target's size.)")
     )
     naive_how = (
@@ -424,7 +432,7 @@ def run(args: argparse.Namespace) -> str:
         "Means are bit-identical to the replaced form and stds within ~4e-16 relative "
         "(tests/test_model_speedpaths.py pins 1e-12). `out_of_domain` does the same comparisons on 4,096-row "
         f"chunks instead of four (n, 150) temporaries. Of the sequential `score()`, predict is "
-        f"{spent['predict'] / t_seq:.0%}, `p_fail` and `deviation_mm` (app/reliability.py, {reliability_state()}) "
+        f"{spent['predict'] / t_seq:.0%}, `p_fail` and `deviation_mm` (app/reliability.py, {RELIABILITY_AT_IMPORT}) "
         f"{(spent['p_fail'] + spent['deviation']) / t_seq:.0%}, `out_of_domain` {spent['out_of_domain'] / t_seq:.0%}. "
         f"The {args.workers}-thread figure calls `score()` on the chunks from a thread pool (numpy releases "
         "the GIL; BLAS stays at one thread)."
@@ -440,23 +448,31 @@ def conditioning(model: ATGPRegressor) -> dict[str, float]:
         conds.append(float(np.linalg.cond(gpr.L_)) ** 2)
         k = gpr.L_ @ gpr.L_.T
         ratios.append(float(gpr.kernel_.get_params()["k2__noise_level"]) / float(np.mean(np.diag(k))))
-    return {"cond_min": min(conds), "cond_max": max(conds), "noise_min": min(ratios), "noise_max": max(ratios)}
+    return {
+        "cond_min": min(conds),
+        "cond_max": max(conds),
+        "noise_min": min(ratios),
+        "noise_max": max(ratios),
+    }
 
 
 def reliability_state() -> str:
-    """Whether app/reliability.py was the committed file or someone's uncommitted edit."""
+    """Which app/reliability.py this process imported: HEAD's blob or an uncommitted edit."""
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*cmd: str) -> str:
+        return subprocess.run(["git", "-C", str(root), *cmd], capture_output=True, text=True, check=True).stdout.strip()
+
     try:
-        dirty = subprocess.run(
-            ["git", "-C", str(Path(__file__).resolve().parents[1]), "diff", "--quiet", "HEAD", "--", "app/reliability.py"],
-            check=False,
-        ).returncode
-        head = subprocess.run(
-            ["git", "-C", str(Path(__file__).resolve().parents[1]), "rev-parse", "--short", "HEAD"],
-            capture_output=True, text=True, check=True,
-        ).stdout.strip()
+        head = git("rev-parse", "--short", "HEAD")
+        same = git("hash-object", "app/reliability.py") == git("rev-parse", "HEAD:app/reliability.py")
     except (OSError, subprocess.CalledProcessError):
         return "version unknown"
-    return f"as committed at {head}" if dirty == 0 else f"with uncommitted changes on top of {head}"
+    return f"as committed at {head}" if same else f"with uncommitted changes on top of {head}"
+
+
+# Taken when the modules are imported: the file may change on disk during a long run.
+RELIABILITY_AT_IMPORT = reliability_state()
 
 
 def _cores() -> int:

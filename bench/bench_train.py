@@ -112,7 +112,7 @@ PARTS = [
     ("source", "synthetic source domain"),
     ("fit", "fits: 30 scikit-learn GPRs + weight-space compile"),
     ("prepare", "candidate inputs, built once"),
-    ("select", "selection (std of every candidate)"),
+    ("select", "selection (predict every candidate: std for `max_std`, mean for the oracle)"),
     ("fk", "true FK (labels; every candidate for the oracle)"),
     ("publish", "publish the bundle"),
 ]
