@@ -26,8 +26,8 @@ _MAD_TO_Z = 0.6745  # the paper's constant: MAD of a standard normal ≈ 0.6745
 
 def flatten(x: NDArray[np.floating]) -> NDArray[np.float64]:
     """(n, 10, 15) or (n, 10, 3) → (n, 150) or (n, 30), row-major (the paper's features)."""
-    x = np.asarray(x, dtype=np.float64)
-    flat: NDArray[np.float64] = x.reshape(len(x), int(np.prod(x.shape[1:])))  # also for n = 0
+    arr: NDArray[np.float64] = np.asarray(x, dtype=np.float64)
+    flat: NDArray[np.float64] = arr.reshape(len(arr), int(np.prod(arr.shape[1:])))  # also for n = 0
     return flat
 
 
