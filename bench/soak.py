@@ -8,11 +8,18 @@ default-preset bundle trained into a temporary store unless ``--store``), then
 
 1. **maximum**: ``wrk`` (Debian's; closed loop, 2 threads, 16 keep-alive connections) for
    ``--max-seconds`` (20 s) against /v1/predict with the nominal trajectory;
-2. **soak**: hold ``--fraction`` (80 %) of that maximum for ``--minutes`` with this script's
-   open-loop client: asyncio (uvloop when installed) over raw HTTP/1.1 keep-alive
-   connections, request *k* due at ``start + k / rate`` whatever happened before, latency
-   measured from that due time (so a stall shows as latency instead of silently lowering
-   the rate: no coordinated omission). wrk2 is not packaged in Debian, hence the client.
+2. **soak**: hold ``--fraction`` (80 %) of that maximum for ``--minutes`` with an open-loop,
+   rate-limited client (wrk2 is not packaged in Debian):
+
+   - ``--client wrk`` (default): wrk with a Lua script that paces it (``delay()``), 2 threads,
+     256 connections (so that one is free at nearly every due time): each thread keeps a schedule of due times, rate / 2 a second, and hands
+     the next one to whichever connection asks; a send more than 2 ms after its due time
+     (every connection waiting on the server) is counted as late, so the latency wrk reports
+     (send to response) is the latency from the due time exactly when ``late_starts`` is 0.
+   - ``--client python``: asyncio (uvloop) over raw HTTP/1.1 keep-alive connections, request
+     *k* due at ``start + k / rate``, latency measured from the due time. It costs the
+     machine ~150-200 us of CPU a request, which 2 workers at 80 % on 2 cores cannot spare.
+
    Every response must be a 200 whose body names the model; anything else, a reset or a
    10 s timeout is an error;
 3. **memory**: VmRSS from /proc/PID/status every ``--sample-seconds`` (5 s) of the server
@@ -203,6 +210,97 @@ def _ms(value: str, unit: str) -> float:
     return float(value) * {"us": 1e-3, "ms": 1.0, "s": 1e3}[unit]
 
 
+# Open-loop pacing inside wrk (LuaJIT): each thread keeps a schedule of due times, rate/threads
+# a second; delay() gives the next request of whichever connection asks the next due time, so
+# sends follow the schedule while a connection is free. request() measures each send against
+# its due time: a late send (every connection waiting on the server) is counted, so the
+# latency wrk reports (send to response) is the latency from the due time exactly when
+# ``late`` is zero. response() checks every body names the model.
+_PACED_LUA = """local ffi = require("ffi")
+ffi.cdef[[ typedef struct {{ long tv_sec; long tv_nsec; }} timespec_t; int clock_gettime(int, timespec_t*); ]]
+local ts = ffi.new("timespec_t")
+local function now_us() ffi.C.clock_gettime(1, ts); return tonumber(ts.tv_sec) * 1e6 + tonumber(ts.tv_nsec) / 1e3 end
+
+local threads = {{}}
+function setup(thread) table.insert(threads, thread) end
+
+function init(args)
+  interval = 1e6 * {threads} / {rate}
+  next_due, dues, head, tail = nil, {{}}, 1, 0
+  sent, late, late10, late100, late1000, late_max_us, bad_body, statuses = 0, 0, 0, 0, 0, 0, 0, 0
+  payload = wrk.format("POST", nil, {{["Content-Type"] = "application/json"}}, [==[{body}]==])
+end
+
+function delay()
+  local now = now_us()
+  if next_due == nil then next_due = now end
+  local due = next_due
+  next_due = next_due + interval
+  tail = tail + 1; dues[tail] = due
+  local wait = (due - now) / 1000
+  if wait < 0 then return 0 end
+  return math.floor(wait)
+end
+
+function request()
+  local now = now_us()
+  if head <= tail then
+    local lateness = now - dues[head]; dues[head] = nil; head = head + 1
+    if lateness > 2000 then late = late + 1 end
+    if lateness > 10000 then late10 = late10 + 1 end
+    if lateness > 100000 then late100 = late100 + 1 end
+    if lateness > 1000000 then late1000 = late1000 + 1 end
+    if lateness > late_max_us then late_max_us = lateness end
+  end
+  sent = sent + 1
+  return payload
+end
+
+function response(status, headers, body)
+  if status ~= 200 then statuses = statuses + 1
+  elseif body:sub(1, 9) ~= '{{"model":' then bad_body = bad_body + 1 end
+end
+
+function done(summary, latency, requests)
+  local t = {{sent = 0, late = 0, late10 = 0, late100 = 0, late1000 = 0, late_max_us = 0, bad_body = 0, statuses = 0}}
+  for _, thread in ipairs(threads) do
+    t.sent = t.sent + thread:get("sent"); t.late = t.late + thread:get("late")
+    t.late10 = t.late10 + thread:get("late10"); t.late100 = t.late100 + thread:get("late100")
+    t.late1000 = t.late1000 + thread:get("late1000")
+    t.bad_body = t.bad_body + thread:get("bad_body"); t.statuses = t.statuses + thread:get("statuses")
+    t.late_max_us = math.max(t.late_max_us, thread:get("late_max_us"))
+  end
+  local e = summary.errors
+  io.write(string.format(
+    'SOAK_JSON {{"requests": %d, "duration_us": %d, "sent": %d, "late": %d, "late10": %d, "late100": %d, ' ..
+    '"late1000": %d, "late_max_us": %.0f, ' ..
+    '"bad_body": %d, "non_200": %d, "connect": %d, "read": %d, "write": %d, "timeout": %d, ' ..
+    '"p50_us": %d, "p90_us": %d, "p99_us": %d, "p999_us": %d, "max_us": %d}}\\n',
+    summary.requests, summary.duration, t.sent, t.late, t.late10, t.late100, t.late1000, t.late_max_us,
+    t.bad_body, t.statuses,
+    e.connect, e.read, e.write, e.timeout, latency:percentile(50), latency:percentile(90),
+    latency:percentile(99), latency:percentile(99.9), latency.max))
+end
+"""
+
+
+def wrk_paced(
+    port: int, rate: float, seconds: float, work: Path, threads: int = 2, connections: int = 256
+) -> dict[str, Any]:
+    wrk = shutil.which("wrk")
+    if wrk is None:
+        raise RuntimeError("wrk is not installed (Debian: apt-get install wrk)")
+    script = work / "paced.lua"
+    script.write_text(_PACED_LUA.format(threads=threads, rate=rate, body=BODY.decode()))
+    command = [wrk, f"-t{threads}", f"-c{connections}", f"-d{max(1, round(seconds))}s", "--timeout", f"{TIMEOUT_S:g}s",
+               "-s", str(script), f"http://127.0.0.1:{port}/v1/predict"]  # fmt: skip
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=seconds + 120, check=True)
+    line = next((line for line in proc.stdout.splitlines() if line.startswith("SOAK_JSON ")), None)
+    if line is None:
+        raise RuntimeError(f"wrk gave no SOAK_JSON line:\n{proc.stdout}\n{proc.stderr}")
+    return {"tool": "wrk " + " ".join(command[1:5]), **json.loads(line.removeprefix("SOAK_JSON "))}
+
+
 # -- phase 2: the soak, open loop at a fixed rate -------------------------------------------------------
 @dataclass
 class Soak:
@@ -291,7 +389,7 @@ async def _sample_rss(
 
 
 async def soak(
-    port: int, pids: list[int], rate: float, seconds: float, sample_every: float
+    port: int, pids: list[int], rate: float, seconds: float, sample_every: float, client: str, work: Path
 ) -> dict[str, Any]:
     run = Soak(rate=rate, seconds=seconds, connections=32)
     samples: list[tuple[float, int]] = []
@@ -299,22 +397,24 @@ async def soak(
     sampler = asyncio.create_task(_sample_rss(pids, sample_every, stop, samples))
     cpu0, client0 = sum(cpu_seconds(pid) for pid in pids), time.process_time()
     t0 = time.perf_counter()
-    await run.run(port)
+    paced: dict[str, Any] = {}
+    if client == "wrk":
+        paced = await asyncio.to_thread(wrk_paced, port, rate, seconds, work)
+    else:
+        await run.run(port)
     elapsed = time.perf_counter() - t0
     cpu1, client1 = sum(cpu_seconds(pid) for pid in pids), time.process_time()
     stop.set()
     await sampler
     samples.append((round(elapsed, 2), sum(rss_kib(pid) for pid in pids)))
+    if client == "wrk":
+        return _paced_result(paced, rate, elapsed, samples, cpu1 - cpu0, seconds)
     lat = sorted(run.latencies)
     done = len(lat)
 
     def pct(p: float) -> float:
         return round(lat[min(done - 1, int(p / 100 * done))] * 1e3, 3) if done else math.nan
 
-    minute = min(60.0, seconds / 5)  # "minute 1" and "the last minute" (shorter in a smoke run)
-    first = [kib for t, kib in samples if t <= minute]
-    last = [kib for t, kib in samples if t >= elapsed - minute]
-    growth = (statistics.fmean(last) / statistics.fmean(first) - 1) * 100 if first and last else math.nan
     return {
         "client": "open loop, asyncio over raw HTTP/1.1 keep-alive, 32 connections, latency from the due time",
         "target_rate": round(rate, 1),
@@ -328,11 +428,62 @@ async def soak(
         "latency_ms": {"p50": pct(50), "p90": pct(90), "p99": pct(99), "p99.9": pct(99.9), "max": pct(100)},
         "server_cpu_us_per_request": round((cpu1 - cpu0) / max(done, 1) * 1e6, 1),
         "client_cpu_us_per_request": round((client1 - client0) / max(done, 1) * 1e6, 1),
+        **_rss_growth(samples, elapsed, seconds),
+    }
+
+
+def _rss_growth(samples: list[tuple[float, int]], elapsed: float, seconds: float) -> dict[str, Any]:
+    minute = min(60.0, seconds / 5)  # "minute 1" and "the last minute" (shorter in a smoke run)
+    first = [kib for t, kib in samples if t <= minute]
+    last = [kib for t, kib in samples if t >= elapsed - minute]
+    growth = (statistics.fmean(last) / statistics.fmean(first) - 1) * 100 if first and last else math.nan
+    return {
         "rss_kib": samples,
         "rss_window_s": minute,
         "rss_first_window_mib": round(statistics.fmean(first) / 1024, 1) if first else None,
         "rss_last_window_mib": round(statistics.fmean(last) / 1024, 1) if last else None,
         "rss_growth_pct": round(growth, 2),
+    }
+
+
+def _paced_result(
+    paced: dict[str, Any],
+    rate: float,
+    elapsed: float,
+    samples: list[tuple[float, int]],
+    cpu: float,
+    seconds: float,
+) -> dict[str, Any]:
+    kinds = ("bad_body", "non_200", "connect", "read", "write", "timeout")
+    duration = paced["duration_us"] / 1e6
+    return {
+        "client": f"{paced['tool']}: open loop paced in Lua; latency from the send, which is the latency "
+        "from the due time while late_starts == 0",
+        "target_rate": round(rate, 1),
+        "seconds": round(duration, 1),
+        "sent": paced["sent"],
+        "ok": paced["requests"] - paced["non_200"] - paced["bad_body"],
+        "achieved_rate": round(paced["requests"] / duration, 1),
+        "errors": sum(paced[k] for k in kinds),
+        "error_samples": {k: paced[k] for k in kinds},
+        "late_starts": paced["late"],
+        "late_starts_over_ms": {
+            "2": paced["late"],
+            "10": paced["late10"],
+            "100": paced["late100"],
+            "1000": paced["late1000"],
+        },
+        "late_max_ms": round(paced["late_max_us"] / 1e3, 1),
+        "latency_ms": {
+            "p50": paced["p50_us"] / 1e3,
+            "p90": paced["p90_us"] / 1e3,
+            "p99": paced["p99_us"] / 1e3,
+            "p99.9": paced["p999_us"] / 1e3,
+            "max": paced["max_us"] / 1e3,
+        },
+        "server_cpu_us_per_request": round(cpu / max(paced["requests"], 1) * 1e6, 1),
+        "client_cpu_us_per_request": None,
+        **_rss_growth(samples, elapsed, seconds),
     }
 
 
@@ -361,9 +512,9 @@ def run_one(store: Path, workers: int, args: argparse.Namespace, work: Path) -> 
         try:
             import uvloop
 
-            result = uvloop.run(soak(port, pids, rate, seconds, args.sample_seconds))
+            result = uvloop.run(soak(port, pids, rate, seconds, args.sample_seconds, args.client, work))
         except ImportError:
-            result = asyncio.run(soak(port, pids, rate, seconds, args.sample_seconds))
+            result = asyncio.run(soak(port, pids, rate, seconds, args.sample_seconds, args.client, work))
         alive = proc.poll() is None and (workers == 1 or worker_pids(proc.pid) == pids)
     server_errors = sum(
         1 for line in log.read_text(errors="replace").splitlines() if '"level": "error"' in line
@@ -418,6 +569,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sample-seconds", type=float, default=5.0, help="RSS sampling period (default 5)")
     parser.add_argument("--store", type=Path, help="model store to serve (default: train a tiny bundle)")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
+    parser.add_argument(
+        "--client",
+        choices=["wrk", "python"],
+        default="wrk",
+        help="the soak's rate-limited client: wrk paced in Lua (default; far cheaper in CPU, which "
+        "matters with 2 workers on 2 cores) or this script's asyncio client",
+    )
     parser.add_argument("--smoke", action="store_true", help="~15 s: 1 worker, 3 s of wrk, 6 s of soak")
     args = parser.parse_args(argv)
     if args.smoke:

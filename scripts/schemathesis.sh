@@ -6,16 +6,23 @@
 #   scripts/schemathesis.sh            (from the repository root or anywhere)
 #
 # Environment: PYTHON (default .venv/bin/python), ST_MAX_EXAMPLES (default 25),
-# ST_MAX_TIME (seconds, default 60), ST_SEED (default 1).
+# ST_MAX_TIME (seconds, default 45), ST_SEED (default 1), ST_CHECKS (default: every check but
+# positive_data_acceptance, which cannot hold: the per-column DH bounds (angles |x| <= 360,
+# lengths 0 < x <= 10,000) are documented in the schema's text and /v1/schema, not as JSON
+# Schema keywords, so schema-valid bodies such as all-zero matrices are rightly refused).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PYTHON="${PYTHON:-.venv/bin/python}"
+[[ "$PYTHON" == /* ]] || PYTHON="$PWD/$PYTHON"  # absolute (not resolved: it must stay the venv's)
 SCHEMATHESIS="$(dirname "$PYTHON")/schemathesis"
 MAX_EXAMPLES="${ST_MAX_EXAMPLES:-25}"
-MAX_TIME="${ST_MAX_TIME:-60}"
+MAX_TIME="${ST_MAX_TIME:-45}"
 SEED="${ST_SEED:-1}"
 TOKEN="schemathesis-admin-token"
+CHECKS="not_a_server_error,status_code_conformance,content_type_conformance,response_headers_conformance"
+CHECKS="$CHECKS,response_schema_conformance,negative_data_rejection,missing_required_header,unsupported_method"
+CHECKS="$CHECKS,allow_header_conformance,ignored_auth"
 
 work="$(mktemp -d)"
 server_pid=""
@@ -60,9 +67,10 @@ done
 
 echo "schemathesis: server ready on $base; running (max $MAX_EXAMPLES examples per operation, ${MAX_TIME}s)"
 status=0
+cd "$work"  # schemathesis writes its files (.schemathesis/) in the current directory
 timeout --signal=INT --kill-after=15 "$((MAX_TIME + 60))" \
     "$SCHEMATHESIS" run "$base/openapi.json" \
-    --checks "${ST_CHECKS:-not_a_server_error,status_code_conformance,content_type_conformance,response_headers_conformance,response_schema_conformance,negative_data_rejection}" \
+    --checks "${ST_CHECKS:-$CHECKS}" \
     --max-examples "$MAX_EXAMPLES" --max-time "$MAX_TIME" --seed "$SEED" \
     --request-timeout 30 --workers 1 --generation-database none \
     --header "Authorization: Bearer $TOKEN" \

@@ -305,6 +305,8 @@ def test_non_finite_numbers(service: Service, data: st.DataObject, route: str) -
     doc = data.draw(valid_doc(route))
     slots = number_slots(route, doc)
     picked = data.draw(st.lists(st.sampled_from(slots), min_size=1, max_size=3, unique=True))
+    if slots[-1] not in picked and data.draw(st.booleans()):
+        picked.append(slots[-1])  # the tolerance, half the time
     raws = [data.draw(st.sampled_from(NON_FINITE)) for _ in picked]
     for i, path in enumerate(picked):
         set_path(doc, path, _RAW.format(i))
@@ -339,6 +341,8 @@ def test_huge_tiny_and_boundary_numbers(service: Service, data: st.DataObject, r
     doc = data.draw(valid_doc(route))
     slots = number_slots(route, doc)
     picked = data.draw(st.lists(st.sampled_from(slots), min_size=1, max_size=5, unique=True))
+    if slots[-1] not in picked and data.draw(st.booleans()):
+        picked.append(slots[-1])  # the tolerance, one slot among ~150, half the time
     raws = [data.draw(numeric_texts) for _ in picked]
     for i, path in enumerate(picked):
         set_path(doc, path, _RAW.format(i))
