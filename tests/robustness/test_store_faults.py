@@ -420,4 +420,4 @@ def test_trainer_sigkilled_at_random_moments(default_store: Path, tmp_path: Path
     # Whatever the kills left in .staging, the next publish sweeps it away.
     republish(store_dir)
     assert list((store_dir / store.STAGING).iterdir()) == []
-    print(outcomes, file=sys.stderr)
+    print(f"full run {duration:.2f} s; kills: {outcomes}", file=sys.stderr)
