@@ -43,9 +43,9 @@ def test_soak_smoke(default_store: Path, tmp_path: Path) -> None:
     assert maximum["errors"] == 0 and maximum["rate"] > 0
     assert soak["target_rate"] == pytest.approx(0.8 * maximum["rate"], rel=0.01)
     # Every answer was a 200 naming the model; only those in flight when wrk stopped are missing.
-    assert soak["errors"] == 0 and 0 < soak["sent"] - 256 <= soak["ok"] <= soak["sent"], {
-        k: v for k, v in soak.items() if k != "rss_kib"
-    }
+    shown = json.dumps({k: v for k, v in soak.items() if k != "rss_kib"})
+    assert soak["errors"] == 0, shown
+    assert 0 < soak["sent"] - 256 <= soak["ok"] <= soak["sent"], shown
     assert all(math.isfinite(v) and v > 0 for v in soak["latency_ms"].values())
     assert len(soak["rss_kib"]) >= 5 and all(kib > 10_000 for _, kib in soak["rss_kib"])
     assert result["server_alive_same_processes"] and result["server_error_log_lines"] == 0
