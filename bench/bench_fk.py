@@ -24,12 +24,9 @@ Prints a markdown table and writes it to ``docs/benchmarks.md`` under
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import os
-import platform
 import re
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -41,6 +38,8 @@ from numpy.typing import NDArray
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+from common import machine_note as common_machine_note  # noqa: E402
 
 from app.kinematics import COLUMNS, N_COLUMNS, N_STEPS, forward_kinematics  # noqa: E402
 from app.uncertainty import sample_dh  # noqa: E402
@@ -186,25 +185,10 @@ def _matrix_product_reference(rows: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def machine_note() -> str:
-    model = "unknown CPU"
-    try:
-        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        if m := re.search(r"^Model name:\s*(.+)$", lscpu, re.MULTILINE):
-            model = m.group(1).strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    mem = "unknown"
-    try:
-        meminfo = Path("/proc/meminfo").read_text()
-        if m := re.search(r"^MemTotal:\s*(\d+) kB", meminfo, re.MULTILINE):
-            mem = f"{int(m.group(1)) / 2**20:.1f} GiB"
-    except OSError:
-        pass
+    """The shared machine line (bench/common.py) plus how to read the figures."""
     return (
-        f"{model}, {os.cpu_count()} logical cores, {mem} RAM; Python {platform.python_version()}, "
-        f"numpy {np.__version__}; {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d')} (UTC). "
-        "The machine is shared and noisy: figures are medians of repeated runs, and speed-ups "
-        "are ratios of timings taken in the same run."
+        f"{common_machine_note()}. The machine is shared and noisy: figures are medians of "
+        "repeated runs, and speed-ups are ratios of timings taken in the same run."
     )
 
 
