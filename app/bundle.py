@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from app import store
-from app.model import ATGPRegressor
+from app.learning.model import ATGPRegressor
 from app.scoring import ServedModel
 
 __all__ = ["load_served_model"]

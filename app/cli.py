@@ -19,8 +19,8 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from app.config import PRESETS, ConfigError, load_config
 from app.datasets import DataError
+from app.learning.config import PRESETS, ConfigError, load_config
 
 __all__ = ["main"]
 
@@ -73,8 +73,8 @@ def _atomic_path(target: Path) -> Iterator[Path]:
 
 # -- subcommands ------------------------------------------------------------------------
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from app.kinematics import forward_kinematics
-    from app.uncertainty import iter_dh
+    from app.domain.kinematics import forward_kinematics
+    from app.domain.uncertainty import iter_dh
 
     out = Path(args.out)
     if out.suffix != ".npz":
@@ -120,8 +120,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from app.analysis.report import evaluate, write_report
     from app.bundle import load_served_model
-    from app.report import evaluate, write_report
 
     model = load_served_model(_store(args), args.model, args.version)
     bar = Progress("evaluate", args.samples, args.quiet)
@@ -144,7 +144,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_score(args: argparse.Namespace) -> int:
     from app.bundle import load_served_model
     from app.datasets import check_dh, load_dh
-    from app.reliability import failure_probability
+    from app.domain.failure import failure_probability
     from app.scoring import score
 
     model = load_served_model(_store(args), args.model, args.version)

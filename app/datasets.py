@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from app.kinematics import N_COLUMNS, N_STEPS
+from app.domain.kinematics import N_COLUMNS, N_STEPS
 
 __all__ = ["DataError", "check_dh", "load_dh", "load_labelled"]
 

@@ -14,14 +14,14 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from app.kinematics import N_COLUMNS, N_STEPS
-from app.reliability import FailureEstimate, deviation_mm, failure_probability, p_fail
+from app.domain.failure import FailureEstimate, deviation_mm, failure_probability, p_fail
+from app.domain.kinematics import N_COLUMNS, N_STEPS
 
 __all__ = ["Scores", "ServedModel", "Surrogate", "score"]
 
 
 class Surrogate(Protocol):
-    """What a fitted surrogate offers; :class:`app.model.ATGPRegressor` is one."""
+    """What a fitted surrogate offers; :class:`app.learning.model.ATGPRegressor` is one."""
 
     def predict(
         self, dh: NDArray[np.floating], return_std: bool = ...

@@ -11,10 +11,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app import store
-from app.active import Iteration, run_active_loop
-from app.config import TrainConfig
 from app.datasets import load_labelled
-from app.kinematics import (
+from app.domain.kinematics import (
     COLUMNS,
     N_COLUMNS,
     N_STEPS,
@@ -22,7 +20,9 @@ from app.kinematics import (
     forward_kinematics,
     nominal_trajectory_mm,
 )
-from app.uncertainty import sample_dh
+from app.domain.uncertainty import sample_dh
+from app.learning.active import Iteration, run_active_loop
+from app.learning.config import TrainConfig
 
 __all__ = ["SCHEMA", "train"]
 

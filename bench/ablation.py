@@ -2,7 +2,7 @@
 
 Rows: the paper preset; the default; the default without the source domain; the default
 with the paper's (oracle) selection rule. Each is trained into one store and evaluated with
-`app.report.evaluate` on the same population (same seed, same tolerance), then the table
+`app.analysis.report.evaluate` on the same population (same seed, same tolerance), then the table
 goes to docs/ablation.md.
 
     python bench/ablation.py [--samples 550000] [--seed 2026] [--store runs/ablation]
@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from app import store
+from app.analysis.report import evaluate
 from app.bundle import load_served_model
-from app.config import load_config
-from app.report import evaluate
+from app.learning.config import load_config
 from app.train import train
 
 ROWS: dict[str, tuple[str, str, dict[str, Any]]] = {

@@ -5,9 +5,9 @@
 
 Measures, in one run on the same data (seed 0 of SPEC's uncertainty model):
 
-1. ``app.kinematics.forward_kinematics`` on ``--n`` trajectories (10 poses each), median of
+1. ``app.domain.kinematics.forward_kinematics`` on ``--n`` trajectories (10 poses each), median of
    ``--repeats`` runs, next to the first (unchunked) implementation as a baseline ratio;
-   also ``app.uncertainty.sample_dh`` for the same ``--n``.
+   also ``app.domain.uncertainty.sample_dh`` for the same ``--n``.
 2. roboticstoolbox-python on the first ``--subset`` poses. The DH parameters differ per
    pose, so the toolbox must be given them pose by pose; three honest ways are timed:
    ``DHRobot.fkine`` with the six ``RevoluteDH`` links updated for every pose (works for
@@ -41,8 +41,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 from common import machine_note as common_machine_note  # noqa: E402
 
-from app.kinematics import COLUMNS, N_COLUMNS, N_STEPS, forward_kinematics  # noqa: E402
-from app.uncertainty import sample_dh  # noqa: E402
+from app.domain.kinematics import COLUMNS, N_COLUMNS, N_STEPS, forward_kinematics  # noqa: E402
+from app.domain.uncertainty import sample_dh  # noqa: E402
 
 SECTION = "## Exact forward kinematics"
 AGREEMENT_MM = 1e-9
@@ -213,7 +213,7 @@ def run(args: argparse.Namespace) -> str:
     ours = forward_kinematics(dh)
     t_ours, all_ours = _median_time(lambda: forward_kinematics(dh), repeats)
     rows: list[tuple[str, int, float, int, str, str]] = [
-        ("`app.uncertainty.sample_dh` (data, for scale)", n_poses, t_sample, max(1, min(repeats, 3)), "", ""),
+        ("`app.domain.uncertainty.sample_dh` (data, for scale)", n_poses, t_sample, max(1, min(repeats, 3)), "", ""),
         ("**ours**: `forward_kinematics`", n_poses, t_ours, repeats, "1", ""),
     ]
     baseline_note = ""

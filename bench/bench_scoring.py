@@ -56,12 +56,12 @@ from common import (
 )
 
 from app.bundle import load_served_model
-from app.config import load_config
-from app.model import ATGPRegressor, single_threaded_blas
-from app.reliability import deviation_mm, p_fail
+from app.domain.failure import deviation_mm, p_fail
+from app.domain.uncertainty import sample_dh
+from app.learning.config import load_config
+from app.learning.model import ATGPRegressor, single_threaded_blas
 from app.scoring import ServedModel, score
 from app.train import train
-from app.uncertainty import sample_dh
 
 SECTION = "## Surrogate scoring"
 TARGET_S, TARGET_GIB, TARGET_RATIO, TARGET_MM = 3.0, 2.0, 10.0, 1e-9
@@ -328,8 +328,8 @@ def run(args: argparse.Namespace) -> str:
     row("`score()` in one call on the whole array", n, t_one, one_call_runs, f"{naive_full / t_one:.1f}")
     for key, label in (
         ("predict", "… of the sequential run: fused `predict(return_std=True)`"),
-        ("deviation", "… `deviation_mm` (app/reliability.py)"),
-        ("p_fail", "… `p_fail` (app/reliability.py)"),
+        ("deviation", "… `deviation_mm` (app/domain/failure.py)"),
+        ("p_fail", "… `p_fail` (app/domain/failure.py)"),
         ("out_of_domain", "… `out_of_domain`"),
     ):
         row(label, n, spent[key], len(parts))
@@ -422,7 +422,7 @@ def run(args: argparse.Namespace) -> str:
         )
     lines.append("")
     lines.append(
-        "What changed (app/model.py): the replaced fused predict robust-scaled all 150 inputs to use 80, "
+        "What changed (app/learning/model.py): the replaced fused predict robust-scaled all 150 inputs to use 80, "
         "concatenated row-major (n, 10, p) features, and per step multiplied strided (n, p) views, then "
         f"squared and summed 22-element rows (in this run {fmt_s(t_old1)} with one BLAS thread, "
         f"{fmt_s(t_old_default)} with OpenBLAS's default threads). The fast path scales only the 80 inputs, builds "
@@ -430,9 +430,9 @@ def run(args: argparse.Namespace) -> str:
         "whole-vector multiplies), does one (3, p) @ (p, k) product for the means and one (3p, p) @ (p, k) for "
         "the three Rᵀψ per step, and takes the squared norms in one `einsum` pass; BLAS runs single-threaded. "
         "Means are bit-identical to the replaced form and stds within ~4e-16 relative "
-        "(tests/test_model_speedpaths.py pins 1e-12). `out_of_domain` does the same comparisons on 4,096-row "
+        "(tests/learning/test_model_speedpaths.py pins 1e-12). `out_of_domain` does the same comparisons on 4,096-row "
         f"chunks instead of four (n, 150) temporaries. Of the sequential `score()`, predict is "
-        f"{spent['predict'] / t_seq:.0%}, `p_fail` and `deviation_mm` (app/reliability.py, {RELIABILITY_AT_IMPORT}) "
+        f"{spent['predict'] / t_seq:.0%}, `p_fail` and `deviation_mm` (app/domain/failure.py, {RELIABILITY_AT_IMPORT}) "
         f"{(spent['p_fail'] + spent['deviation']) / t_seq:.0%}, `out_of_domain` {spent['out_of_domain'] / t_seq:.0%}. "
         f"The {args.workers}-thread figure calls `score()` on the chunks from a thread pool (numpy releases "
         "the GIL; BLAS stays at one thread)."
@@ -457,7 +457,7 @@ def conditioning(model: ATGPRegressor) -> dict[str, float]:
 
 
 def reliability_state() -> str:
-    """Which app/reliability.py this process imported: HEAD's blob or an uncommitted edit."""
+    """Which app/domain/failure.py this process imported: HEAD's blob or an uncommitted edit."""
     root = Path(__file__).resolve().parents[1]
 
     def git(*cmd: str) -> str:
@@ -465,7 +465,7 @@ def reliability_state() -> str:
 
     try:
         head = git("rev-parse", "--short", "HEAD")
-        same = git("hash-object", "app/reliability.py") == git("rev-parse", "HEAD:app/reliability.py")
+        same = git("hash-object", "app/domain/failure.py") == git("rev-parse", "HEAD:app/domain/failure.py")
     except (OSError, subprocess.CalledProcessError):
         return "version unknown"
     return f"as committed at {head}" if same else f"with uncommitted changes on top of {head}"

@@ -526,13 +526,13 @@ def write_section(path: Path, section: str) -> None:
 
 
 def run(args: argparse.Namespace, workdir: Path) -> str:
-    from app.uncertainty import sample_dh
+    from app.domain.uncertainty import sample_dh
 
     started = dt.datetime.now(dt.UTC)
     loads = [os.getloadavg()[0]]
     store = args.store
     if store is None:
-        from app.config import load_config
+        from app.learning.config import load_config
         from app.train import train
 
         store = workdir / "store"

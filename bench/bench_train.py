@@ -47,8 +47,8 @@ CHILD = r"""
 import json, sys, tempfile, time, resource
 from collections import defaultdict
 from pathlib import Path
-import app, app.active as A, app.model as M, app.preprocessing as P, app.store as S, app.train as T
-from app.config import load_config
+import app, app.learning.active as A, app.learning.model as M, app.learning.preprocessing as P, app.store as S, app.train as T
+from app.learning.config import load_config
 
 preset = sys.argv[1]
 spent, calls = defaultdict(float), defaultdict(int)
@@ -257,13 +257,13 @@ def run(args: argparse.Namespace) -> str:
         "of the weight-space compile, the selection products); with one thread, in selection (a full predict, "
         "means included, of every remaining candidate, rebuilding their features and `setdiff1d` each "
         "iteration) and the 30 scikit-learn fits. Now: BLAS runs single-threaded in the loop and the model "
-        "(`app.model.single_threaded_blas`), the candidates' inputs are built once, selection computes only "
+        "(`app.learning.model.single_threaded_blas`), the candidates' inputs are built once, selection computes only "
         "the stds `max_std` reads, and the labelled candidates are masked instead of removed."
     )
     lines.append(
         f"- What is left ({t_ours:.2f} s): the 30 scikit-learn GPR fits per iteration, {share['fit']:.0%} "
         "(input validation, Cholesky, log-marginal likelihood inside scikit-learn, then the weight-space "
-        f"compile); the preprocessing chain, {share['chain']:.0%} (app/preprocessing.py fits a full PCA twice "
+        f"compile); the preprocessing chain, {share['chain']:.0%} (app/learning/preprocessing.py fits a full PCA twice "
         f"on the 20,000 × 150 pool, once to choose k and once with k components); selection {share['select']:.0%}."
     )
     if paper is not None:

@@ -27,11 +27,11 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from app.kinematics import N_STEPS  # noqa: E402
-from app.model import ATGPRegressor, kinematic_features  # noqa: E402
+from app.domain.kinematics import N_STEPS  # noqa: E402
+from app.learning.model import ATGPRegressor, kinematic_features  # noqa: E402
 
 DOC = ROOT / "docs" / "benchmarks.md"
-# The commit whose app/model.py and app/active.py the fast paths replaced.
+# The commit whose app/learning/model.py and app/learning/active.py the fast paths replaced.
 BASELINE_COMMIT = "5d368e1"
 
 

@@ -58,7 +58,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from app.kinematics import nominal_dh  # noqa: E402
+from app.domain.kinematics import nominal_dh  # noqa: E402
 
 BODY = json.dumps({"dh": nominal_dh().tolist()}).encode()
 REQUEST = (
@@ -533,7 +533,7 @@ def run_one(store: Path, workers: int, args: argparse.Namespace, work: Path) -> 
 def train_tiny(store: Path) -> None:
     from threadpoolctl import threadpool_limits
 
-    from app.config import load_config
+    from app.learning.config import load_config
     from app.train import train
 
     with threadpool_limits(limits=1):

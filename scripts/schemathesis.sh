@@ -40,7 +40,7 @@ trap cleanup EXIT
 echo "schemathesis: training a tiny bundle into $work/store"
 OPENBLAS_NUM_THREADS=1 "$PYTHON" -c '
 import sys
-from app.config import load_config
+from app.learning.config import load_config
 from app.train import train
 bundle = train(load_config("default", pool_size=2000), sys.argv[1])
 print(f"published {bundle.name}/{bundle.version}")

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from threadpoolctl import threadpool_limits
 
-from app.config import TrainConfig, load_config
+from app.learning.config import TrainConfig, load_config
 from app.store import Bundle
 
 

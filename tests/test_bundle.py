@@ -10,11 +10,11 @@ import pytest
 
 from app import store
 from app.bundle import load_served_model
-from app.kinematics import nominal_trajectory_mm
-from app.model import ATGPRegressor
-from app.reliability import p_fail
+from app.domain.failure import p_fail
+from app.domain.kinematics import nominal_trajectory_mm
+from app.domain.uncertainty import sample_dh, simulate
+from app.learning.model import ATGPRegressor
 from app.scoring import score
-from app.uncertainty import sample_dh, simulate
 
 
 def _in_memory(bundle: store.Bundle) -> ATGPRegressor:

@@ -14,9 +14,9 @@ import pytest
 
 from app.bundle import load_served_model
 from app.cli import main
-from app.kinematics import forward_kinematics, nominal_trajectory_mm
+from app.domain.kinematics import forward_kinematics, nominal_trajectory_mm
+from app.domain.uncertainty import simulate
 from app.scoring import score
-from app.uncertainty import simulate
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -122,7 +122,7 @@ def test_train_publishes_to_the_store(cli_store: Path) -> None:
     assert served.manifest["training"]["pool"]["size"] == 300
 
 
-@pytest.mark.skipif(importlib.util.find_spec("app.report") is None, reason="app/report.py not written yet")
+@pytest.mark.skipif(importlib.util.find_spec("app.analysis.report") is None, reason="app/analysis/report.py not written yet")
 def test_evaluate(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
     out = tmp_path / "report"
     code, stdout, err = run(

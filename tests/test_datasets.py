@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.datasets import DataError, check_dh, load_dh, load_labelled
-from app.uncertainty import simulate
+from app.domain.uncertainty import simulate
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 import pytest
 
-from app.kinematics import nominal_dh
+from app.domain.kinematics import nominal_dh
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -13,11 +13,11 @@ import pytest
 
 from app import store
 from app.cli import main
-from app.config import TrainConfig, load_config
-from app.kinematics import forward_kinematics, nominal_dh
-from app.model import ATGPRegressor, kinematic_features
+from app.domain.kinematics import forward_kinematics, nominal_dh
+from app.domain.uncertainty import sample_dh
+from app.learning.config import TrainConfig, load_config
+from app.learning.model import ATGPRegressor, kinematic_features
 from app.train import train
-from app.uncertainty import sample_dh
 
 # SPEC "Inputs and outputs": the API contract, never reordered.
 SPEC_COLUMNS = [

@@ -26,7 +26,7 @@ from app.api.body import parse_json
 from app.api.errors import ApiProblem, FieldError, invalid_input
 from app.api.runtime import Loaded
 from app.api.schemas import ANGLE_LIMIT_DEG, LENGTH_MAX_MM, BatchRequest, PredictRequest
-from app.kinematics import ANGLE_COLUMNS, COLUMNS, N_COLUMNS, N_STEPS, nominal_dh
+from app.domain.kinematics import ANGLE_COLUMNS, COLUMNS, N_COLUMNS, N_STEPS, nominal_dh
 from app.scoring import Scores
 
 __all__ = [

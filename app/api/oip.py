@@ -22,7 +22,7 @@ from app.api.arrays import OUTPUTS, check_batch_size, check_dh
 from app.api.errors import ApiProblem, from_validation_error, invalid_input
 from app.api.runtime import Loaded
 from app.api.schemas import BOUNDS_TEXT, Number, Tolerance, Trajectory
-from app.kinematics import N_COLUMNS, N_STEPS, nominal_dh
+from app.domain.kinematics import N_COLUMNS, N_STEPS, nominal_dh
 from app.scoring import Scores
 
 __all__ = [

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from app.api.metrics import Metrics
 from app.api.settings import Settings
-from app.kinematics import N_STEPS, nominal_dh
+from app.domain.kinematics import N_STEPS, nominal_dh
 from app.scoring import Scores, ServedModel, score
 
 __all__ = ["Loaded", "Loader", "ReloadOutcome", "Runtime", "default_loader", "resolve_loader"]

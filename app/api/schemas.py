@@ -16,7 +16,14 @@ import numpy as np
 from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, Strict
 from pydantic.types import FailFast
 
-from app.kinematics import ANGLE_COLUMNS, COLUMNS, N_COLUMNS, N_STEPS, nominal_dh, nominal_trajectory_mm
+from app.domain.kinematics import (
+    ANGLE_COLUMNS,
+    COLUMNS,
+    N_COLUMNS,
+    N_STEPS,
+    nominal_dh,
+    nominal_trajectory_mm,
+)
 
 __all__ = [
     "ANGLE_LIMIT_DEG",

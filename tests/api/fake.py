@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.api.settings import Settings
-from app.kinematics import COLUMNS, forward_kinematics, nominal_dh, nominal_trajectory_mm
+from app.domain.kinematics import COLUMNS, forward_kinematics, nominal_dh, nominal_trajectory_mm
 from app.scoring import ServedModel
 
 NAME = "ur5-atgp"

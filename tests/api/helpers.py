@@ -10,9 +10,9 @@ from numpy.typing import NDArray
 
 from app.api.runtime import Loader
 from app.api.settings import Settings
-from app.kinematics import nominal_dh
+from app.domain.kinematics import nominal_dh
+from app.domain.uncertainty import sample_dh
 from app.scoring import ServedModel
-from app.uncertainty import sample_dh
 
 with warnings.catch_warnings():
     # Starlette 1.x deprecates its TestClient on httpx in favour of httpx2, which the

@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from app.api.arrays import check_dh
 from app.api.errors import ApiProblem
-from app.kinematics import COLUMNS, nominal_dh
+from app.domain.kinematics import COLUMNS, nominal_dh
 
 
 def _errors(

@@ -17,7 +17,7 @@ from app.api import arrays
 from app.api.body import parse_json
 from app.api.errors import ApiProblem
 from app.api.schemas import BatchRequest, PredictRequest
-from app.kinematics import nominal_dh
+from app.domain.kinematics import nominal_dh
 
 from .helpers import perturbed
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.kinematics import COLUMNS
+from app.domain.kinematics import COLUMNS
 
 ANGLES = np.array([c.startswith(("theta", "alpha")) for c in COLUMNS])
 OUTPUTS = ("mean_mm", "std_mm", "deviation_mm", "p_fail", "pass", "trajectory_pass", "out_of_domain")

@@ -35,9 +35,9 @@ from hypothesis.extra import numpy as hnp
 from app.api.main import create_app
 from app.api.settings import Settings
 from app.bundle import load_served_model
-from app.kinematics import nominal_dh
+from app.domain.kinematics import nominal_dh
+from app.domain.uncertainty import sample_dh
 from app.scoring import ServedModel, score
-from app.uncertainty import sample_dh
 
 from . import oracle
 from .support import TestClient, record

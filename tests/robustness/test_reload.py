@@ -18,7 +18,7 @@ import pytest
 from app import store
 from app.api.server import WORKER_HEALTHCHECK_S, serve
 from app.api.settings import Settings
-from app.kinematics import nominal_dh
+from app.domain.kinematics import nominal_dh
 
 from .support import EXTENDED_ENV, Server, copy_store, flip_byte, metric, record, republish, worker_pids
 

@@ -17,9 +17,9 @@ import pytest
 
 from app import store
 from app.bundle import load_served_model
-from app.config import TrainConfig
+from app.domain.uncertainty import sample_dh
+from app.learning.config import TrainConfig
 from app.scoring import ServedModel
-from app.uncertainty import sample_dh
 
 from .support import ROOT, atgp, child_env, record
 

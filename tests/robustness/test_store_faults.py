@@ -33,7 +33,7 @@ from app.api.main import create_app
 from app.api.settings import Settings
 from app.bundle import load_served_model
 from app.cli import main as cli
-from app.kinematics import nominal_dh
+from app.domain.kinematics import nominal_dh
 
 from .support import (
     ROOT,

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.kinematics import nominal_dh
+from app.domain.kinematics import nominal_dh
 
 from .support import Server, record
 

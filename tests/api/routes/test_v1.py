@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.api.schemas import SCHEMA
-from app.kinematics import ANGLE_COLUMNS, COLUMNS, LENGTH_COLUMNS, nominal_dh
+from app.domain.kinematics import ANGLE_COLUMNS, COLUMNS, LENGTH_COLUMNS, nominal_dh
 from app.scoring import ServedModel, score
 
 from ..conftest import MakeClient

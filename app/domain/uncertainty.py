@@ -10,7 +10,7 @@ child of ``SeedSequence(seed)``. So the first ``n`` trajectories of a seed are t
 whatever the total size or the chunking a caller streams with, bit for bit. The output is
 preallocated and filled column by column from each block's draws (no concatenation, no
 fancy indexing); the draws themselves, and so the data, are those of the first version
-(pinned by ``tests/test_uncertainty.py``).
+(pinned by ``tests/domain/test_uncertainty.py``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from collections.abc import Iterator
 import numpy as np
 from numpy.typing import NDArray
 
-from app.kinematics import COLUMNS, N_STEPS, forward_kinematics, nominal_dh
+from app.domain.kinematics import COLUMNS, N_STEPS, forward_kinematics, nominal_dh
 
 __all__ = [
     "ANGLE_STD_DEG",

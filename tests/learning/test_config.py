@@ -9,7 +9,7 @@ from typing import Any
 import pydantic
 import pytest
 
-from app.config import EVALUATION_SIZE, PRESETS, ConfigError, TrainConfig, load_config
+from app.learning.config import EVALUATION_SIZE, PRESETS, ConfigError, TrainConfig, load_config
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

@@ -1,4 +1,4 @@
-"""The fast paths of app.model and app.active against the implementations they replaced.
+"""The fast paths of app.learning.model and app.learning.active against the implementations they replaced.
 
 Each reference below is the replaced code, verbatim in substance (commit 5d368e1): the
 row-major weight-space predict on ``kinematic_features(chain.scale(dh))``, the
@@ -16,15 +16,15 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
-import app.model as model_module
-from app.active import run_active_loop, selection_scores
-from app.config import TrainConfig, load_config
-from app.kinematics import N_STEPS, forward_kinematics, nominal_trajectory_mm
-from app.model import ATGPRegressor, kinematic_features, single_threaded_blas
-from app.preprocessing import PreprocessingChain, flatten
-from app.reliability import deviation_mm
-from app.source_domain import synthetic_source
-from app.uncertainty import sample_dh, simulate
+import app.learning.model as model_module
+from app.domain.failure import deviation_mm
+from app.domain.kinematics import N_STEPS, forward_kinematics, nominal_trajectory_mm
+from app.domain.uncertainty import sample_dh, simulate
+from app.learning.active import run_active_loop, selection_scores
+from app.learning.config import TrainConfig, load_config
+from app.learning.model import ATGPRegressor, kinematic_features, single_threaded_blas
+from app.learning.preprocessing import PreprocessingChain, flatten
+from app.learning.source_domain import synthetic_source
 
 REL = 1e-12
 

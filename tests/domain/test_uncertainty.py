@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from app.kinematics import COLUMNS, N_STEPS, nominal_dh, nominal_trajectory_mm
-from app.reliability import failure_probability, step_pass
-from app.uncertainty import (
+from app.domain.failure import failure_probability, step_pass
+from app.domain.kinematics import COLUMNS, N_STEPS, nominal_dh, nominal_trajectory_mm
+from app.domain.uncertainty import (
     ANGLE_STD_DEG,
     BLOCK,
     LENGTH_REL_STD,

@@ -9,13 +9,13 @@ import joblib
 import numpy as np
 import pytest
 
-from app.kinematics import COLUMNS, nominal_dh, nominal_trajectory_mm
-from app.model import ATGPRegressor, kinematic_features
-from app.preprocessing import PreprocessingChain
-from app.reliability import deviation_mm
-from app.source_domain import synthetic_source
+from app.domain.failure import deviation_mm
+from app.domain.kinematics import COLUMNS, nominal_dh, nominal_trajectory_mm
+from app.domain.uncertainty import LENGTH_REL_STD, UNCERTAIN_LENGTHS, sample_dh, simulate
+from app.learning.model import ATGPRegressor, kinematic_features
+from app.learning.preprocessing import PreprocessingChain
+from app.learning.source_domain import synthetic_source
 from app.store import Bundle
-from app.uncertainty import LENGTH_REL_STD, UNCERTAIN_LENGTHS, sample_dh, simulate
 
 EPS = np.finfo(np.float64).eps
 TOLERANCE_MM = 1.35

@@ -14,7 +14,7 @@ output for a trajectory does not depend on the chunk it was scored in, so the re
 the same, bit for bit, whatever ``chunk`` is, apart from the timings.
 
 :func:`write_report` writes ``report.json`` and ``reliability.md`` atomically and, when
-matplotlib is installed, the PNG figures of :mod:`app.figures`.
+matplotlib is installed, the PNG figures of :mod:`app.analysis.figures`.
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.kinematics import N_STEPS, OUTPUT_COLUMNS, forward_kinematics
-from app.reliability import FailureEstimate, step_pass
+from app.domain.failure import FailureEstimate, step_pass
+from app.domain.kinematics import N_STEPS, OUTPUT_COLUMNS, forward_kinematics
+from app.domain.uncertainty import iter_dh
 from app.scoring import ServedModel, score
-from app.uncertainty import iter_dh
 
 __all__ = ["BLOCK", "FIGURE_SAMPLES", "RELIABILITY_MD", "REPORT_JSON", "Z95", "evaluate", "write_report"]
 
@@ -433,7 +433,7 @@ def write_report(
     atomic_write(written[0], text.encode("utf-8"))
     atomic_write(written[1], reliability_markdown(report).encode("utf-8"))
     if figures:
-        from app import figures as fig
+        from app.analysis import figures as fig
 
         if fig.available():
             written += fig.write_figures(report, out_dir, model)

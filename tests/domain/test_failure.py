@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 from scipy import stats
 from scipy.special import ndtr
 
-from app.reliability import FailureEstimate, deviation_mm, failure_probability, p_fail, step_pass
+from app.domain.failure import FailureEstimate, deviation_mm, failure_probability, p_fail, step_pass
 
 TOL = 1.35
 ORIGIN = np.zeros(3)

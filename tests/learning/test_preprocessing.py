@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.preprocessing import ModifiedZScoreFilter, PreprocessingChain, RobustScaler, flatten
-from app.uncertainty import simulate
+from app.domain.uncertainty import simulate
+from app.learning.preprocessing import ModifiedZScoreFilter, PreprocessingChain, RobustScaler, flatten
 
 # -- modified Z-score filter ----------------------------------------------------------------
 _MAD_ONE = np.array([[-1.0], [-1.0], [0.0], [1.0], [1.0]])  # median 0, MAD 1 exactly

@@ -27,12 +27,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.config import TrainConfig
-from app.kinematics import nominal_trajectory_mm
-from app.model import ATGPRegressor, Prepared, single_threaded_blas
-from app.preprocessing import PreprocessingChain
-from app.reliability import deviation_mm
-from app.source_domain import synthetic_source
+from app.domain.failure import deviation_mm
+from app.domain.kinematics import nominal_trajectory_mm
+from app.learning.config import TrainConfig
+from app.learning.model import ATGPRegressor, Prepared, single_threaded_blas
+from app.learning.preprocessing import PreprocessingChain
+from app.learning.source_domain import synthetic_source
 
 __all__ = ["Iteration", "LoopResult", "run_active_loop", "selection_scores"]
 
@@ -124,7 +124,7 @@ def run_active_loop(
     (``ATGPRegressor._prepare``) and every iteration scores all candidates, the labelled
     ones masked out: the same picks as scoring ``setdiff1d(candidates, labelled)`` (the
     first maximum in candidate order) without rebuilding inputs or index sets. BLAS runs
-    single-threaded throughout (see :func:`app.model.single_threaded_blas`).
+    single-threaded throughout (see :func:`app.learning.model.single_threaded_blas`).
     """
     with single_threaded_blas():
         return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress)

@@ -17,7 +17,7 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from sklearn.decomposition import PCA
 from sklearn.utils.validation import check_is_fitted
 
-from app.kinematics import N_COLUMNS, N_STEPS
+from app.domain.kinematics import N_COLUMNS, N_STEPS
 
 __all__ = ["ModifiedZScoreFilter", "PreprocessingChain", "RobustScaler", "flatten"]
 

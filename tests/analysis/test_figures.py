@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from app import figures
-from app.kinematics import forward_kinematics, nominal_trajectory_mm
-from app.report import evaluate
+from app.analysis import figures
+from app.analysis.report import evaluate
+from app.domain.kinematics import forward_kinematics, nominal_trajectory_mm
 from app.scoring import ServedModel
 
 pytest.importorskip("matplotlib")

@@ -28,7 +28,7 @@ feature-major on chunks of :data:`_FAST_CHUNK` trajectories (each step's design 
 kinematic features use, builds the products as whole-vector multiplies, and per step does
 one (3, p) @ (p, k) product for the means and one (3p, p) @ (p, k) product for the three
 ``Rᵀψ``, whose squared norms come from one ``einsum`` pass. It equals the row-major form it
-replaced to ~1e-16 relative (``tests/test_model_speedpaths.py`` pins 1e-12).
+replaced to ~1e-16 relative (``tests/learning/test_model_speedpaths.py`` pins 1e-12).
 
 Fitting, compiling and predicting run BLAS single-threaded (:func:`single_threaded_blas`):
 every matrix here is small (p ≤ ~25, n ≤ ~130 training points, k-row chunks), where a
@@ -59,9 +59,9 @@ from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Ke
 from sklearn.utils.validation import check_is_fitted
 from threadpoolctl import ThreadpoolController
 
-from app.kinematics import COLUMNS, N_COLUMNS, N_STEPS
-from app.preprocessing import PreprocessingChain, flatten
-from app.source_domain import simplified_forward_kinematics
+from app.domain.kinematics import COLUMNS, N_COLUMNS, N_STEPS
+from app.learning.preprocessing import PreprocessingChain, flatten
+from app.learning.source_domain import simplified_forward_kinematics
 
 __all__ = ["ATGPRegressor", "kinematic_features", "single_threaded_blas"]
 

@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from app.kinematics import COLUMNS, forward_kinematics, nominal_dh
-from app.preprocessing import PreprocessingChain
+from app.domain.kinematics import COLUMNS, forward_kinematics, nominal_dh
+from app.learning.preprocessing import PreprocessingChain
 
 __all__ = ["simplified_forward_kinematics", "synthetic_source"]
 

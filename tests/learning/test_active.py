@@ -7,13 +7,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.active import Iteration, LoopResult, run_active_loop, selection_scores
-from app.config import TrainConfig, load_config
-from app.kinematics import nominal_trajectory_mm
-from app.model import ATGPRegressor
-from app.preprocessing import PreprocessingChain
-from app.source_domain import synthetic_source
-from app.uncertainty import simulate
+from app.domain.kinematics import nominal_trajectory_mm
+from app.domain.uncertainty import simulate
+from app.learning.active import Iteration, LoopResult, run_active_loop, selection_scores
+from app.learning.config import TrainConfig, load_config
+from app.learning.model import ATGPRegressor
+from app.learning.preprocessing import PreprocessingChain
+from app.learning.source_domain import synthetic_source
 
 POOL = 80
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from app.kinematics import (
+from app.domain.kinematics import (
     CHUNK_POSES,
     COLUMNS,
     N_COLUMNS,
@@ -141,7 +141,7 @@ def test_independent_matrix_product_agrees_far_from_nominal() -> None:
 
 def test_pinned_values_of_the_first_implementation() -> None:
     """Seed-0 samples 0, 4096, 4999, steps 1 and 10, from the pre-optimisation FK (a39ca58)."""
-    from app.uncertainty import sample_dh
+    from app.domain.uncertainty import sample_dh
 
     pinned = np.array(
         [

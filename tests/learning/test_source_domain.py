@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.kinematics import COLUMNS, forward_kinematics, nominal_dh, nominal_trajectory_mm
-from app.preprocessing import PreprocessingChain
-from app.source_domain import simplified_forward_kinematics, synthetic_source
-from app.uncertainty import UNCERTAIN_ANGLES, UNCERTAIN_LENGTHS, simulate
+from app.domain.kinematics import COLUMNS, forward_kinematics, nominal_dh, nominal_trajectory_mm
+from app.domain.uncertainty import UNCERTAIN_ANGLES, UNCERTAIN_LENGTHS, simulate
+from app.learning.preprocessing import PreprocessingChain
+from app.learning.source_domain import simplified_forward_kinematics, synthetic_source
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.kinematics import N_STEPS, OUTPUT_COLUMNS
+from app.domain.kinematics import N_STEPS, OUTPUT_COLUMNS
 from app.scoring import ServedModel
 
 if TYPE_CHECKING:
@@ -64,7 +64,7 @@ def _new_figure(width: float, height: float) -> Figure:
 
 def _save(fig: Figure, path: Path) -> Path:
     """Render to PNG in memory, then write it atomically (temporary file + os.replace)."""
-    from app.report import atomic_write  # app.report imports this module lazily
+    from app.analysis.report import atomic_write  # app.analysis.report imports this module lazily
 
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=_DPI)
