@@ -32,7 +32,9 @@ def _fixture_path() -> Path | None:
     candidates = []
     if env := os.environ.get("ATGP_SHARED_DIR"):
         candidates += [Path(env) / "fixtures" / FIXTURE_NAME, Path(env) / FIXTURE_NAME]
-    candidates.append(Path(__file__).resolve().parents[2] / "shared" / "fixtures" / FIXTURE_NAME)
+    here = Path(__file__).resolve()
+    # a copy kept with the tests, so that CI never skips them; the shared original beside the repo
+    candidates += [here.parents[1] / "fixtures" / FIXTURE_NAME, here.parents[3] / "shared" / "fixtures" / FIXTURE_NAME]
     return next((p for p in candidates if p.is_file()), None)
 
 
@@ -40,7 +42,7 @@ def _fixture_path() -> Path | None:
 def fixture() -> dict[str, Any]:
     path = _fixture_path()
     if path is None:
-        pytest.skip(f"{FIXTURE_NAME} not found under $ATGP_SHARED_DIR or ../shared/fixtures beside the repo")
+        pytest.fail(f"{FIXTURE_NAME} not found in tests/fixtures, $ATGP_SHARED_DIR or ../shared/fixtures")
     data: dict[str, Any] = json.loads(path.read_text())
     assert tuple(data["columns"]) == COLUMNS
     assert len(data["cases"]) >= 1
