@@ -1,8 +1,10 @@
-"""Standard (distal) Denavit–Hartenberg forward kinematics of the UR5, vectorised.
+"""Standard (distal) Denavit–Hartenberg forward kinematics of any revolute arm, vectorised.
 
-A sample is a (10, 15) matrix: one row per time step, the 15 non-zero DH parameters in
-the order of :data:`COLUMNS` (degrees for angles, millimetres for lengths). The forward
-kinematics returns the end-effector position in millimetres, base at the origin, no tool.
+A sample is a (T, C) matrix: one row per time step, C DH parameters whose names say where
+they go (``theta3``, ``d4``, ``a2``, ``alpha1``: degrees for angles, millimetres for
+lengths); a :class:`DHLayout` reads the names once. A parameter that is not a column is
+zero. The forward kinematics returns the end-effector position in millimetres, base at
+the origin, no tool. SPEC's UR5 (:data:`COLUMNS`, :data:`UR5_LAYOUT`) is the default.
 
 Only the position is needed, so instead of multiplying 4×4 matrices the origin of the
 tool frame is carried back through ``T_6 … T_1``: each ``T_i = Rz(θ) Tz(d) Tx(a) Rx(α)``
@@ -21,6 +23,10 @@ far-from-nominal inputs, including NaN/inf propagation).
 
 from __future__ import annotations
 
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -34,6 +40,8 @@ __all__ = [
     "N_COLUMNS",
     "N_STEPS",
     "OUTPUT_COLUMNS",
+    "UR5_LAYOUT",
+    "DHLayout",
     "forward_kinematics",
     "nominal_dh",
     "nominal_trajectory_mm",
@@ -69,16 +77,46 @@ def nominal_dh() -> NDArray[np.float64]:
     return dh
 
 
-# Joints in DH order as column indices (theta, d, a, alpha); None where the UR5 has no
-# such parameter (it is 0, and adding or rotating by 0 is skipped exactly).
-_JOINTS: tuple[tuple[int, int | None, int | None, int | None], ...] = (
-    (_INDEX["theta1"], _INDEX["d1"], None, _INDEX["alpha1"]),
-    (_INDEX["theta2"], None, _INDEX["a2"], None),
-    (_INDEX["theta3"], None, _INDEX["a3"], None),
-    (_INDEX["theta4"], _INDEX["d4"], None, _INDEX["alpha4"]),
-    (_INDEX["theta5"], _INDEX["d5"], None, _INDEX["alpha5"]),
-    (_INDEX["theta6"], _INDEX["d6"], None, None),
-)
+_COLUMN_NAME = re.compile(r"(theta|d|a|alpha)([1-9][0-9]*)")
+_Joint = tuple[int, int | None, int | None, int | None]  # column of theta, d, a, alpha (None: zero)
+
+
+@dataclass(frozen=True)
+class DHLayout:
+    """Where each joint's (theta, d, a, alpha) sits among a DH matrix's named columns.
+
+    ``joints[i]`` holds the column indices of joint i + 1's theta, d, a and alpha, ``None``
+    where the parameter is not a column (it is zero, and adding or rotating by zero is
+    skipped exactly). Every joint's theta is a column.
+    """
+
+    columns: tuple[str, ...]
+    joints: tuple[_Joint, ...]
+
+    @classmethod
+    def from_columns(cls, columns: Sequence[str]) -> DHLayout:
+        """Read a layout from column names such as ``theta1 … theta6 d1 d4 a2 alpha1``."""
+        found: dict[tuple[str, int], int] = {}
+        for index, name in enumerate(columns):
+            m = _COLUMN_NAME.fullmatch(name)
+            if m is None or (m.group(1), int(m.group(2))) in found:
+                raise ValueError(f"column {name!r} is not a DH parameter name, or repeats one")
+            found[m.group(1), int(m.group(2))] = index
+        n = sum(1 for kind, _ in found if kind == "theta")
+        if n == 0 or any(i > n for _, i in found) or any(("theta", i) not in found for i in range(1, n + 1)):
+            raise ValueError(f"columns {list(columns)} must hold theta1 … theta{n} and parameters of those joints")
+        joints = tuple(
+            (found["theta", i], found.get(("d", i)), found.get(("a", i)), found.get(("alpha", i)))
+            for i in range(1, n + 1)
+        )
+        return cls(tuple(columns), joints)
+
+    @property
+    def n_columns(self) -> int:
+        return len(self.columns)
+
+
+UR5_LAYOUT = DHLayout.from_columns(COLUMNS)
 # Poses per internal chunk: the chunk's 15 transposed columns plus seven work vectors
 # (~1.4 MB) stay in a 2 MB L2 cache. Measured fastest of 4k..64k on the reference machine.
 CHUNK_POSES = 8192
@@ -87,10 +125,10 @@ _Trig = tuple[float, float] | tuple[NDArray[np.float64], NDArray[np.float64]]
 
 
 class _Workspace:
-    """Preallocated buffers for one chunk of ``size`` poses."""
+    """Preallocated buffers for one chunk of ``size`` poses of ``n_columns`` columns."""
 
-    def __init__(self, size: int) -> None:
-        self.columns = np.empty((N_COLUMNS, size))
+    def __init__(self, size: int, n_columns: int) -> None:
+        self.columns = np.empty((n_columns, size))
         self.vectors = [np.empty(size) for _ in range(7)]
 
 
@@ -132,8 +170,8 @@ def _rotate(
     return t, v, u, w
 
 
-def _fk_chunk(rows: NDArray[np.float64], out: NDArray[np.float64], ws: _Workspace) -> None:
-    """FK of ``rows`` (m, 15) into ``out`` (m, 3), carrying the tool origin back to the base."""
+def _fk_chunk(rows: NDArray[np.float64], out: NDArray[np.float64], ws: _Workspace, layout: DHLayout) -> None:
+    """FK of ``rows`` (m, C) into ``out`` (m, 3), carrying the tool origin back to the base."""
     m = rows.shape[0]
     columns = ws.columns[:, :m]
     np.copyto(columns, rows.T)
@@ -142,28 +180,32 @@ def _fk_chunk(rows: NDArray[np.float64], out: NDArray[np.float64], ws: _Workspac
     x.fill(0.0)
     y.fill(0.0)
     z.fill(0.0)
-    for number, (i_theta, i_d, i_a, i_alpha) in zip(range(6, 0, -1), reversed(_JOINTS), strict=True):
+    for last, (i_theta, i_d, i_a, i_alpha) in zip(
+        (True, *(False,) * (len(layout.joints) - 1)), reversed(layout.joints), strict=True
+    ):
         if i_alpha is not None:
             y, z, t, w = _rotate(_trig(columns, i_alpha, bool(constant[i_alpha]), c, s), y, z, t, w)
         if i_a is not None:
             np.add(x, columns[i_a], out=x)
         if i_d is not None:
             np.add(z, columns[i_d], out=z)
-        if number == 6 and np.isfinite(columns[i_theta]).all():
-            continue  # the tool origin is on joint 6's z axis: rotating (0, 0, d6) about z is exact
+        if last and i_a is None and np.isfinite(columns[i_theta]).all():
+            continue  # the tool origin is on the last joint's z axis: rotating (0, 0, d) about z is exact
         x, y, t, w = _rotate(_trig(columns, i_theta, bool(constant[i_theta]), c, s), x, y, t, w)
     out[:, 0] = x
     out[:, 1] = y
     out[:, 2] = z
 
 
-def forward_kinematics(dh: NDArray[np.floating]) -> NDArray[np.float64]:
+def forward_kinematics(dh: NDArray[np.floating], layout: DHLayout = UR5_LAYOUT) -> NDArray[np.float64]:
     """End-effector positions of DH matrices.
 
     Parameters
     ----------
-    dh : ndarray of shape (..., 15)
-        DH parameters in :data:`COLUMNS` order, usually (n_samples, 10, 15).
+    dh : ndarray of shape (..., C)
+        DH parameters in ``layout.columns`` order, usually (n_samples, T, C).
+    layout : DHLayout
+        The columns' meaning; default SPEC's UR5 (:data:`COLUMNS`).
 
     Returns
     -------
@@ -171,17 +213,18 @@ def forward_kinematics(dh: NDArray[np.floating]) -> NDArray[np.float64]:
         End-effector (x, y, z) in millimetres.
     """
     arr: NDArray[np.float64] = np.asarray(dh, dtype=np.float64)
-    if arr.ndim == 0 or arr.shape[-1] != N_COLUMNS:
-        raise ValueError(f"last axis must hold the {N_COLUMNS} DH columns, got shape {arr.shape}")
+    width = layout.n_columns
+    if arr.ndim == 0 or arr.shape[-1] != width:
+        raise ValueError(f"last axis must hold the {width} DH columns, got shape {arr.shape}")
     shape = arr.shape[:-1]
-    rows = arr.reshape(-1, N_COLUMNS)
+    rows = arr.reshape(-1, width)
     n = rows.shape[0]
     out = np.empty((n, 3))
     if n:
-        ws = _Workspace(min(n, CHUNK_POSES))
+        ws = _Workspace(min(n, CHUNK_POSES), width)
         for start in range(0, n, CHUNK_POSES):
             stop = min(start + CHUNK_POSES, n)
-            _fk_chunk(rows[start:stop], out[start:stop], ws)
+            _fk_chunk(rows[start:stop], out[start:stop], ws, layout)
     return out.reshape(*shape, 3)
 
 

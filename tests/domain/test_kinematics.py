@@ -1,4 +1,5 @@
-"""Forward kinematics against the toolbox fixture, an independent 4×4 product, and SPEC."""
+"""Forward kinematics against the toolbox fixture, an independent 4×4 product, SPEC, and
+roboticstoolbox-python for every robot preset and random tables."""
 
 from __future__ import annotations
 
@@ -16,10 +17,14 @@ from app.domain.kinematics import (
     COLUMNS,
     N_COLUMNS,
     N_STEPS,
+    DHLayout,
     forward_kinematics,
     nominal_dh,
     nominal_trajectory_mm,
 )
+from app.domain.robots import ROBOTS
+from app.domain.study import Study
+from app.domain.uncertainty import sample_dh as _sample
 
 FIXTURE_NAME = "ur5_fk_reference.json"
 # The fixture's DH inputs are written rounded to 10 decimals, so each is within this of the
@@ -224,3 +229,71 @@ def test_nominal_trajectory_matches_spec() -> None:
     assert np.all(np.diff(p[:, 1]) > 0)
     assert np.all(np.diff(p[:, 2]) < 0)
     assert np.array_equal(nominal_dh()[:, COLUMNS.index("theta5")], np.linspace(-90, 90, N_STEPS))
+
+
+# --- any n-joint standard-DH arm, against roboticstoolbox-python ---------------------------------
+
+
+
+def _rtb_positions(layout: DHLayout, dh: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Positions from roboticstoolbox-python's DHRobot, built per pose (its own 4×4 products)."""
+    import roboticstoolbox as rtb
+
+    flat = dh.reshape(-1, layout.n_columns)
+    out = np.empty((len(flat), 3))
+    for k, row in enumerate(flat):
+        links = []
+        for _theta, i_d, i_a, i_alpha in layout.joints:
+            d = row[i_d] / 1000 if i_d is not None else 0.0
+            a = row[i_a] / 1000 if i_a is not None else 0.0
+            alpha = np.deg2rad(row[i_alpha]) if i_alpha is not None else 0.0
+            links.append(rtb.RevoluteDH(d=d, a=a, alpha=alpha))
+        q = np.deg2rad([row[j[0]] for j in layout.joints])
+        out[k] = rtb.DHRobot(links).fkine(q).t * 1000
+    return out.reshape(*dh.shape[:-1], 3)
+
+
+def _wide_study(robot: Any, n: int, rng: np.random.Generator) -> Study:
+    """A study of ``robot`` with a random path and spreads on every parameter of every joint."""
+    spreads = {f"theta{i}": {"dist": "normal", "std": 2.0} for i in range(1, n + 1)}
+    spreads |= {f"d{i}": {"dist": "uniform", "std": 3.0} for i in range(1, n + 1)}
+    spreads |= {f"alpha{i}": {"dist": "normal", "std": 1.0} for i in range(1, n + 1)}
+    doc = {
+        "name": "wide",
+        "robot": robot,
+        "path": rng.uniform(-180, 180, (3, n)).round(3).tolist(),
+        "uncertainty": spreads,
+        "tolerance_mm": 1.0,
+    }
+    return Study.from_dict(doc)
+
+
+@pytest.mark.parametrize("preset", sorted(ROBOTS))
+def test_every_preset_matches_roboticstoolbox(preset: str) -> None:
+    rng = np.random.default_rng(sum(map(ord, preset)))
+    study = _wide_study(preset, len(ROBOTS[preset].joints), rng)
+    dh = _sample(8, 1, study)
+    np.testing.assert_allclose(forward_kinematics(dh, study.layout), _rtb_positions(study.layout, dh), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("n_joints", [1, 2, 3, 5, 7, 9])
+def test_random_tables_match_roboticstoolbox(n_joints: int) -> None:
+    rng = np.random.default_rng(n_joints)
+    joints = [
+        {"d": float(rng.choice([0.0, rng.uniform(-500, 500)])), "a": float(rng.choice([0.0, rng.uniform(-800, 800)])),
+         "alpha": float(rng.choice([0.0, 90.0, -90.0, rng.uniform(-180, 180)]))}
+        for _ in range(n_joints)
+    ]  # fmt: skip
+    study = _wide_study({"dh": joints}, n_joints, rng)
+    dh = _sample(6, 2, study)
+    np.testing.assert_allclose(forward_kinematics(dh, study.layout), _rtb_positions(study.layout, dh), rtol=0, atol=1e-9)
+    # the last joint's shortcut (no rotation of an on-axis origin) must hold with and without a_n
+    assert study.forward_kinematics(dh).shape == (6, 3, 3)
+
+
+def test_layout_reads_names_and_refuses_others() -> None:
+    layout = DHLayout.from_columns(("theta1", "theta2", "a2", "alpha1"))
+    assert layout.joints == ((0, None, None, 3), (1, None, 2, None))
+    for bad in [("theta1", "x1"), ("theta1", "theta1"), ("theta2",), ("theta1", "d2")]:
+        with pytest.raises(ValueError):
+            DHLayout.from_columns(bad)

@@ -10,6 +10,7 @@ from scipy import stats
 
 from app.domain.failure import failure_probability, step_pass
 from app.domain.kinematics import COLUMNS, N_STEPS, nominal_dh, nominal_trajectory_mm
+from app.domain.study import Study
 from app.domain.uncertainty import (
     ANGLE_STD_DEG,
     BLOCK,
@@ -175,3 +176,62 @@ def test_crude_monte_carlo_pf_near_spec() -> None:
     assert abs(est.pf - 0.014) <= 4 * se + 0.0005, est.pf
     lo, hi = est.pf_ci95
     assert lo < 0.0145 and hi > 0.0135
+
+
+# --- any study ----------------------------------------------------------------------------------
+
+
+MIXED = Study.from_dict(
+    {
+        "name": "mixed",
+        "robot": "UR10e",
+        "path": {"from": [0, -90, 90, -90, -90, 0], "to": [40, -60, 70, -100, -50, 30], "steps": 8},
+        "uncertainty": {
+            "theta2": {"dist": "normal", "std": 0.02},
+            "theta6": {"dist": "uniform", "std": 0.01},
+            "theta3": {"dist": "normal", "std": 0.05, "per": "trajectory"},
+            "a2": {"dist": "normal", "rel_std": 0.001},
+            "d4": {"dist": "uniform", "std": 0.2},
+            "alpha2": {"dist": "uniform", "std": 0.005},
+        },
+        "tolerance_mm": 1.0,
+    }
+)
+
+
+def test_any_study_prefix_and_chunk_invariant() -> None:
+    whole = sample_dh(BLOCK + 100, 9, MIXED)
+    assert whole.shape == (BLOCK + 100, 8, MIXED.n_columns)
+    assert np.array_equal(sample_dh(37, 9, MIXED), whole[:37])
+    assert np.array_equal(np.concatenate(list(iter_dh(BLOCK + 100, 9, chunk=777, study=MIXED))), whole)
+    assert not np.array_equal(sample_dh(37, 10, MIXED), whole[:37])
+
+
+def test_any_study_spreads_and_per() -> None:
+    dh = sample_dh(100_000, 4, MIXED)
+    nominal = MIXED.nominal_dh()
+    off = dh - nominal
+    col = MIXED.columns.index
+    # per trajectory: one value in every row, of the given law
+    for name, std, uniform in (("a2", 0.6127, False), ("d4", 0.2, True), ("alpha2", 0.005, True), ("theta3", 0.05, False)):
+        x = off[:, :, col(name)]
+        assert np.allclose(x, x[:, :1], rtol=0, atol=1e-12), name  # (nominal + offset) − nominal rounds
+        assert abs(x[:, 0].std() / std - 1) < 0.01, name
+        if uniform:
+            assert np.abs(x).max() <= std * np.sqrt(3) and np.abs(x).max() > 0.99 * std * np.sqrt(3), name
+        else:
+            assert abs(stats.kurtosis(x[:, 0])) < 0.05, name
+    # per step: independent across steps
+    for name, std in (("theta2", 0.02), ("theta6", 0.01)):
+        x = off[:, :, col(name)]
+        assert abs(x.std() / std - 1) < 0.01, name
+        assert abs(np.corrcoef(x[:, 0], x[:, 1])[0, 1]) < 0.01, name
+    # everything else is nominal
+    fixed = [j for j, c in enumerate(MIXED.columns) if c not in {s.column for s in MIXED.spreads}]
+    assert np.array_equal(dh[:, :, fixed], np.broadcast_to(nominal[:, fixed], (len(dh), 8, len(fixed))))
+
+
+def test_simulate_uses_the_studys_kinematics() -> None:
+    dh, pos = simulate(50, 3, MIXED)
+    assert np.array_equal(pos, MIXED.forward_kinematics(dh))
+    assert pos.shape == (50, 8, 3)
