@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from app import store
+from app.domain.study import Study, StudyError
 from app.learning.model import ATGPRegressor
 from app.scoring import ServedModel
 
@@ -22,14 +23,23 @@ def load_served_model(
     """
     bundle = store.load(store_dir, name, version)
     where = f"bundle {bundle.name}/{bundle.version}"
+    if "study" not in bundle.manifest:
+        raise store.BundleInvalid(f"{where}: manifest holds no study (written by an older version: retrain it)")
+    try:
+        study = Study.from_dict(bundle.manifest["study"])
+    except StudyError as exc:
+        raise store.BundleInvalid(f"{where}: manifest's study is not valid: {exc}") from None
     try:
         surrogate = ATGPRegressor.from_parts(
-            dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
+            dict(bundle.manifest["model"]),
+            bundle.artifacts["preprocessing"],
+            bundle.artifacts["regressors"],
+            study,
         )
-        nominal = np.asarray(bundle.manifest["nominal_mm"], dtype=np.float64).reshape(10, 3)
+        nominal = np.asarray(bundle.manifest["nominal_mm"], dtype=np.float64).reshape(study.n_steps, 3)
         tolerance = float(bundle.manifest["tolerance_mm"])
     except (KeyError, TypeError, ValueError) as exc:
         raise store.BundleInvalid(
             f"{where}: manifest or artifacts do not describe an ATGP model ({exc})"
         ) from None
-    return ServedModel(bundle.name, bundle.version, surrogate, nominal, tolerance, bundle.manifest)
+    return ServedModel(bundle.name, bundle.version, surrogate, nominal, tolerance, bundle.manifest, study)

@@ -20,6 +20,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from app.datasets import DataError
+from app.domain.study import SPEC_STUDY, Study, StudyError, load_study
 from app.learning.config import PRESETS, ConfigError, load_config
 
 __all__ = ["main"]
@@ -72,42 +73,50 @@ def _atomic_path(target: Path) -> Iterator[Path]:
 
 
 # -- subcommands ------------------------------------------------------------------------
+def _study(args: argparse.Namespace) -> Study:
+    """The study of ``--study FILE``, else SPEC's built-in one."""
+    return load_study(args.study) if args.study else SPEC_STUDY
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from app.domain.kinematics import forward_kinematics
     from app.domain.uncertainty import iter_dh
 
+    study = _study(args)
     out = Path(args.out)
     if out.suffix != ".npz":
         raise DataError(f"{out}: --out must end in .npz")
+    shape = (args.samples, study.n_steps, study.n_columns)
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
-        dh_mm = np.lib.format.open_memmap(Path(tmpdir) / "dh.npy", "w+", np.float64, (args.samples, 10, 15))
-        pos_mm = np.lib.format.open_memmap(Path(tmpdir) / "pos.npy", "w+", np.float64, (args.samples, 10, 3))
+        dh_mm = np.lib.format.open_memmap(Path(tmpdir) / "dh.npy", "w+", np.float64, shape)
+        pos_mm = np.lib.format.open_memmap(Path(tmpdir) / "pos.npy", "w+", np.float64, (*shape[:2], 3))
         bar = Progress("simulate", args.samples, args.quiet)
         done = 0
-        for chunk in iter_dh(args.samples, args.seed):
+        for chunk in iter_dh(args.samples, args.seed, study=study):
             dh_mm[done : done + len(chunk)] = chunk
-            pos_mm[done : done + len(chunk)] = forward_kinematics(chunk)
+            pos_mm[done : done + len(chunk)] = study.forward_kinematics(chunk)
             done += len(chunk)
             bar.update(done)
         with _atomic_path(out) as tmp:
             np.savez(tmp, dh=dh_mm, position_mm=pos_mm)
     if not args.quiet:
-        print(f"wrote {out}: {args.samples} trajectories, seed {args.seed}")
+        print(f"wrote {out}: {args.samples} trajectories of study {study.name}, seed {args.seed}")
     return 0
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     from app.train import train
 
-    config = load_config(
-        args.preset, Path(args.config) if args.config else None, seed=args.seed, name=args.name
-    )
+    study = _study(args)
+    config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
     bar = Progress(f"train {config.preset}", config.max_labels, args.quiet)
     bundle = train(
         config,
         _store(args),
         Path(args.target_data) if args.target_data else None,
         progress=lambda it: bar.update(it.labels, f"criterion {it.criterion:.3g}"),
+        study=study,
+        # a study's bundle is published under the study's name (STUDY.md)
+        name=args.name or (study.name if args.study else None),
     )
     t = bundle.manifest["training"]
     if not args.quiet:
@@ -148,24 +157,25 @@ def cmd_score(args: argparse.Namespace) -> int:
     from app.scoring import score
 
     model = load_served_model(_store(args), args.model, args.version)
-    dh = load_dh(Path(args.input))
+    study = model.study
+    dh = load_dh(Path(args.input), study)
     out = Path(args.out)
     if out.suffix != ".npz":
         raise DataError(f"{out}: --out must end in .npz")
-    n = len(dh)
-    names = {"mean_mm": (n, 10, 3), "std_mm": (n, 10, 3), "deviation_mm": (n, 10), "p_fail": (n, 10)}
+    n, steps = len(dh), study.n_steps
+    names = {"mean_mm": (n, steps, 3), "std_mm": (n, steps, 3), "deviation_mm": (n, steps), "p_fail": (n, steps)}
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
         arrays: dict[str, Any] = {
             k: np.lib.format.open_memmap(Path(tmpdir) / f"{k}.npy", "w+", np.float64, s)
             for k, s in names.items()
         }
-        arrays["pass"] = np.lib.format.open_memmap(Path(tmpdir) / "pass.npy", "w+", np.bool_, (n, 10))
+        arrays["pass"] = np.lib.format.open_memmap(Path(tmpdir) / "pass.npy", "w+", np.bool_, (n, steps))
         arrays["out_of_domain"] = np.lib.format.open_memmap(Path(tmpdir) / "ood.npy", "w+", np.bool_, (n,))
         bar = Progress("score", n, args.quiet)
         tolerance = args.tolerance_mm
         for start in range(0, n, args.chunk):
             stop = min(start + args.chunk, n)
-            part = check_dh(np.asarray(dh[start:stop]), f"{args.input}: trajectories {start}..{stop - 1}")
+            part = check_dh(np.asarray(dh[start:stop]), args.input, study, first=start)
             s = score(model, part, tolerance)
             arrays["mean_mm"][start:stop], arrays["std_mm"][start:stop] = s.mean_mm, s.std_mm
             arrays["deviation_mm"][start:stop], arrays["p_fail"][start:stop] = s.deviation_mm, s.p_fail
@@ -254,14 +264,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=_positive_int, required=True, help="number of trajectories")
     p.add_argument("--seed", type=_nonneg_int, required=True)
     p.add_argument("--out", required=True, help="output .npz (keys dh, position_mm)")
+    p.add_argument("--study", help="study file (STUDY.md); default: SPEC's UR5 problem")
     common(p, store=False)
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("train", help="train a preset and publish a bundle to the store")
-    p.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    p = sub.add_parser("train", help="train a preset on a study and publish a bundle to the store")
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="how to train")
     p.add_argument("--config", help="JSON file overriding any config field")
+    p.add_argument("--study", help="study file (STUDY.md): what to train; default: SPEC's UR5 problem")
     p.add_argument("--seed", type=_nonneg_int, help="training seed (default: the preset's)")
-    p.add_argument("--name", help="bundle name (default: the preset's)")
+    p.add_argument("--name", help="bundle name (default: the study's name with --study, else the preset's)")
     p.add_argument(
         "--target-data", help="your own labelled pool (.npz with dh, position_mm) instead of simulating"
     )
@@ -317,7 +329,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)
-    except (ConfigError, DataError, StoreError, ValueError, OSError) as exc:
+    except (ConfigError, DataError, StudyError, StoreError, ValueError, OSError) as exc:
         print(f"atgp {args.command}: error: {exc}", file=sys.stderr)
         return 1
     except ValidationError as exc:  # settings from ATGP_* variables

@@ -2,6 +2,8 @@
 
 Files are loaded with ``allow_pickle=False`` so a pickle inside is refused, never run.
 Every problem is a :class:`DataError` whose message is one line naming the file and why.
+Values are checked by the study (:meth:`app.domain.study.Study.check_dh`), the same check
+as the service's.
 """
 
 from __future__ import annotations
@@ -12,27 +14,26 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.kinematics import N_COLUMNS, N_STEPS
+from app.domain.study import SPEC_STUDY, InputError, Study
 
-__all__ = ["DataError", "check_dh", "load_dh", "load_labelled"]
+__all__ = ["DataError", "check_dh", "check_positions", "load_dh", "load_labelled"]
 
 
 class DataError(ValueError):
     """A data file or array that cannot be used."""
 
 
-def check_dh(dh: NDArray[np.generic], what: str = "dh") -> NDArray[np.float64]:
-    """Validate an (n, 10, 15) real, finite array; return it as float64."""
-    if dh.dtype.kind not in "fiu" or dh.dtype.kind == "c":
-        raise DataError(f"{what}: expected a float array, got dtype {dh.dtype}")
-    if dh.ndim != 3 or dh.shape[1:] != (N_STEPS, N_COLUMNS):
-        raise DataError(f"{what}: expected shape (n, {N_STEPS}, {N_COLUMNS}), got {dh.shape}")
-    if len(dh) == 0:
+def check_dh(
+    dh: NDArray[np.generic], what: str = "dh", study: Study = SPEC_STUDY, first: int = 0
+) -> NDArray[np.float64]:
+    """``dh`` as float64 if ``study`` accepts it (shape, finiteness, bounds), else DataError
+    naming ``what`` and the first offending entry (trajectories numbered from ``first``)."""
+    if len(dh) == 0 and dh.ndim == 3:
         raise DataError(f"{what}: holds no trajectories")
-    out = np.asarray(dh, dtype=np.float64)
-    if not np.isfinite(out).all():
-        raise DataError(f"{what}: contains NaN or infinite values")
-    return out
+    try:
+        return study.check_dh(dh, first=first)
+    except InputError as exc:
+        raise DataError(f"{what}: {exc}") from None
 
 
 def _open(path: Path, mmap: bool) -> object:
@@ -61,27 +62,30 @@ def _member(npz: object, key: str, path: Path) -> NDArray[np.generic]:
         raise DataError(f"{path}: key {key!r} is not a plain numeric array ({exc})") from None
 
 
-def load_labelled(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``dh`` (n, 10, 15) and ``position_mm`` (n, 10, 3) from an NPZ written by ``atgp simulate``."""
+def check_positions(position: NDArray[np.generic], n: int, what: str, study: Study) -> NDArray[np.float64]:
+    """Positions (n, T, 3) as float64, real and finite, else DataError naming ``what``."""
+    shape = (n, study.n_steps, 3)
+    if position.dtype.kind not in "fiu" or position.shape != shape:
+        raise DataError(f"{what} must be a float array of shape {shape}, got {position.dtype} {position.shape}")
+    out: NDArray[np.float64] = np.asarray(position, dtype=np.float64)
+    if not np.isfinite(out).all():
+        raise DataError(f"{what} contains NaN or infinite values")
+    return out
+
+
+def load_labelled(path: Path, study: Study = SPEC_STUDY) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``dh`` (n, T, C) and ``position_mm`` (n, T, 3) from an NPZ written by ``atgp simulate``."""
     npz = _open(path, mmap=False)
     if not isinstance(npz, np.lib.npyio.NpzFile):
         raise DataError(f"{path}: expected an NPZ file with keys 'dh' and 'position_mm'")
     with npz:
-        dh = check_dh(_member(npz, "dh", path), f"{path}: dh")
+        dh = check_dh(_member(npz, "dh", path), f"{path}: dh", study)
         pos = _member(npz, "position_mm", path)
-    if pos.dtype.kind not in "fiu" or pos.shape != (len(dh), N_STEPS, 3):
-        raise DataError(
-            f"{path}: position_mm must be a float array of shape ({len(dh)}, {N_STEPS}, 3), "
-            f"got {pos.dtype} {pos.shape}"
-        )
-    position: NDArray[np.float64] = np.asarray(pos, dtype=np.float64)
-    if not np.isfinite(position).all():
-        raise DataError(f"{path}: position_mm contains NaN or infinite values")
-    return dh, position
+    return dh, check_positions(pos, len(dh), f"{path}: position_mm", study)
 
 
-def load_dh(path: Path) -> NDArray[np.generic]:
-    """The (n, 10, 15) DH array of an NPY file (memory-mapped) or of an NPZ's ``dh`` key.
+def load_dh(path: Path, study: Study = SPEC_STUDY) -> NDArray[np.generic]:
+    """The (n, T, C) DH array of an NPY file (memory-mapped) or of an NPZ's ``dh`` key.
 
     Only the dtype and shape are checked here; values are checked chunk by chunk as they
     are read (see :func:`check_dh`), so files larger than memory can be streamed.
@@ -94,6 +98,9 @@ def load_dh(path: Path) -> NDArray[np.generic]:
         arr = np.asarray(loaded) if not isinstance(loaded, np.memmap) else loaded
     if arr.dtype.kind not in "fiu":
         raise DataError(f"{path}: expected a float array, got dtype {arr.dtype}")
-    if arr.ndim != 3 or arr.shape[1:] != (N_STEPS, N_COLUMNS) or len(arr) == 0:
-        raise DataError(f"{path}: expected shape (n, {N_STEPS}, {N_COLUMNS}) with n ≥ 1, got {arr.shape}")
+    shape = (study.n_steps, study.n_columns)
+    if arr.ndim != 3 or arr.shape[1:] != shape or len(arr) == 0:
+        raise DataError(
+            f"{path}: expected shape (n, {shape[0]}, {shape[1]}) with n ≥ 1 for study {study.name}, got {arr.shape}"
+        )
     return arr

@@ -2,7 +2,7 @@
 
 A :class:`ServedModel` is what every consumer holds: a fitted surrogate (anything with
 ``predict(dh, return_std=True)`` and ``out_of_domain(dh)``), the bundle's identity and
-manifest, the nominal trajectory and the default tolerance. :func:`score` turns a batch of
+manifest, its study, the nominal trajectory and the default tolerance. :func:`score` turns a batch of
 DH matrices into every per-step and per-trajectory figure the API promises.
 """
 
@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.failure import FailureEstimate, deviation_mm, failure_probability, p_fail
-from app.domain.kinematics import N_COLUMNS, N_STEPS
+from app.domain.study import SPEC_STUDY, Study
 
 __all__ = ["Scores", "ServedModel", "Surrogate", "score"]
 
@@ -25,7 +25,7 @@ class Surrogate(Protocol):
 
     def predict(
         self, dh: NDArray[np.floating], return_std: bool = ...
-    ) -> Any: ...  # (mean_mm, std_mm), each (n, 10, 3), when return_std
+    ) -> Any: ...  # (mean_mm, std_mm), each (n, T, 3), when return_std
 
     def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]: ...  # (n,)
 
@@ -37,9 +37,10 @@ class ServedModel:
     name: str
     version: str
     surrogate: Surrogate
-    nominal_mm: NDArray[np.float64]  # (10, 3)
+    nominal_mm: NDArray[np.float64]  # (T, 3)
     tolerance_mm: float
     manifest: dict[str, Any] = field(default_factory=dict)
+    study: Study = SPEC_STUDY
 
 
 @dataclass(frozen=True)
@@ -47,11 +48,11 @@ class Scores:
     """Per-step and per-trajectory results for n trajectories."""
 
     tolerance_mm: float
-    mean_mm: NDArray[np.float64]  # (n, 10, 3)
-    std_mm: NDArray[np.float64]  # (n, 10, 3)
-    deviation_mm: NDArray[np.float64]  # (n, 10): ‖mean − nominal‖
-    p_fail: NDArray[np.float64]  # (n, 10)
-    step_pass: NDArray[np.bool_]  # (n, 10): deviation ≤ tolerance
+    mean_mm: NDArray[np.float64]  # (n, T, 3)
+    std_mm: NDArray[np.float64]  # (n, T, 3)
+    deviation_mm: NDArray[np.float64]  # (n, T): ‖mean − nominal‖
+    p_fail: NDArray[np.float64]  # (n, T)
+    step_pass: NDArray[np.bool_]  # (n, T): deviation ≤ tolerance
     trajectory_pass: NDArray[np.bool_]  # (n,)
     out_of_domain: NDArray[np.bool_]  # (n,)
 
@@ -61,13 +62,15 @@ class Scores:
 
 
 def score(model: ServedModel, dh: NDArray[np.floating], tolerance_mm: float | None = None) -> Scores:
-    """Predict and classify DH matrices of shape (n, 10, 15).
+    """Predict and classify DH matrices of shape (n, T, C) of the model's study.
 
-    ``tolerance_mm`` defaults to the model's; it must be > 0.
+    ``tolerance_mm`` defaults to the model's; it must be > 0. Values are not checked here
+    (:meth:`app.domain.study.Study.check_dh` does, at every edge).
     """
     dh = np.asarray(dh, dtype=np.float64)
-    if dh.ndim != 3 or dh.shape[1:] != (N_STEPS, N_COLUMNS):
-        raise ValueError(f"dh must have shape (n, {N_STEPS}, {N_COLUMNS}), got {dh.shape}")
+    shape = (model.study.n_steps, model.study.n_columns)
+    if dh.ndim != 3 or dh.shape[1:] != shape:
+        raise ValueError(f"dh must have shape (n, {shape[0]}, {shape[1]}), got {dh.shape}")
     tol = model.tolerance_mm if tolerance_mm is None else float(tolerance_mm)
     if not tol > 0:
         raise ValueError("tolerance_mm must be > 0")

@@ -182,7 +182,7 @@ def exact_linear_posterior(
         for a in range(p)
     ]
     b_vec = [sum(weighted[i][a] * Fraction(y[i]) for i in range(len(X))) for a in range(p)]
-    test = [[Fraction(s0), *map(Fraction, row)] for row in model._step_inputs(model._inputs(dh), output)]
+    test = [[Fraction(s0), *map(Fraction, row)] for row in model.step_inputs(model.regressor_inputs(dh), output)]
     m = len(test)
     aug = [a_mat[a] + [test[k][a] for k in range(m)] + [b_vec[a]] for a in range(p)]
     for col in range(p):  # A is symmetric positive definite: no pivoting needed

@@ -90,7 +90,7 @@ def test_console_script(tmp_path: Path) -> None:
         check=False,
     )
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == f"wrote {out}: 7 trajectories, seed 3"
+    assert proc.stdout.strip() == f"wrote {out}: 7 trajectories of study ur5-paper, seed 3"
     dh, pos = simulate(7, 3)
     with np.load(out) as f:
         np.testing.assert_array_equal(f["dh"], dh)
@@ -258,7 +258,7 @@ def _bad_input(kind: str, path: Path) -> tuple[Path, list[str]]:
         ("missing", "no such file"),
         ("wrong keys", "missing key 'dh'"),
         ("wrong shape", "(30, 10, 14)"),
-        ("nan in chunk 2 of 3", "trajectories 10..19: contains NaN"),
+        ("nan in chunk 2 of 3", "in.npy: trajectory 15, step 4: a2 must be a finite number, got nan"),
         ("pickle", "not a plain numeric"),
         ("empty", "n ≥ 1"),
     ],

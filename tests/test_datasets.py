@@ -54,10 +54,10 @@ def test_integer_dh_is_accepted_as_float() -> None:
     ("array", "match"),
     [
         (np.zeros((2, 10, 15), dtype=np.complex128), "dtype complex128"),
-        (np.full((2, 10, 15), "1.0"), "expected a float array"),
+        (np.full((2, 10, 15), "1.0"), "expected real numbers, got dtype <U3"),
         (np.zeros((2, 10, 15), dtype=bool), "dtype bool"),
         (np.zeros((2, 10, 15), dtype=object), "dtype object"),
-        (np.zeros((2, 10, 14)), r"shape \(n, 10, 15\), got \(2, 10, 14\)"),
+        (np.zeros((2, 10, 14)), r"shape \(n, 10, 15\) for study ur5-paper, got \(2, 10, 14\)"),
         (np.zeros((10, 15)), "got \\(10, 15\\)"),
         (np.zeros((0, 10, 15)), "no trajectories"),
     ],
@@ -70,7 +70,7 @@ def test_check_dh_refuses(array: np.ndarray, match: str) -> None:
 def test_check_dh_refuses_non_finite(bad: float, data: tuple[np.ndarray, np.ndarray]) -> None:
     dh = data[0].copy()
     dh[3, 4, 10] = bad
-    _refused(check_dh, dh, match="NaN or infinite")
+    _refused(check_dh, dh, match=r"trajectory 3, step 4: a2 must be a finite number")
 
 
 def _npz(tmp_path: Path, **arrays: Any) -> Path:
@@ -102,7 +102,7 @@ def test_labelled_refuses_bad_arrays(tmp_path: Path, data: tuple[np.ndarray, np.
         _refused(load_labelled, _npz(tmp_path, **arrays), match=match)
     bad_dh, bad_pos = dh.copy(), pos.copy()
     bad_dh[5, 9, 0], bad_pos[2, 1, 2] = np.nan, np.inf
-    _refused(load_labelled, _npz(tmp_path, dh=bad_dh, position_mm=pos), match="dh: contains NaN")
+    _refused(load_labelled, _npz(tmp_path, dh=bad_dh, position_mm=pos), match="dh: trajectory 5, step 9: theta1 must be a finite number, got nan")
     _refused(load_labelled, _npz(tmp_path, dh=dh, position_mm=bad_pos), match="position_mm contains NaN")
 
 

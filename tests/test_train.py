@@ -16,7 +16,8 @@ from app.cli import main
 from app.domain.kinematics import forward_kinematics, nominal_dh
 from app.domain.uncertainty import sample_dh
 from app.learning.config import TrainConfig, load_config
-from app.learning.model import ATGPRegressor, kinematic_features
+from app.domain.study import SPEC_STUDY
+from app.learning.model import ATGPRegressor
 from app.train import train
 
 # SPEC "Inputs and outputs": the API contract, never reordered.
@@ -44,10 +45,13 @@ def test_manifest(default_bundle: store.Bundle, default_config: TrainConfig, def
     assert m["seed"] == default_config.seed == 0
     assert m["model"] == {**_model(default_bundle).get_model_params()}
     assert (m["model"]["features"], m["model"]["kernel"], m["model"]["angle_squares"]) == (
-        "kinematic",
+        "kinematic",  # what auto derives for SPEC's study: today's 8 inputs, 12 products, theta1²
         "linear",
-        "theta1",
+        "largest",
     )
+    assert m["study"] == SPEC_STUDY.to_dict()
+    assert m["training"]["structure"]["inputs"] == ["a2", "a3", "d1", "d4", "d5", "d6", "theta1", "theta5"]
+    assert m["training"]["structure"]["features"][-1] == "theta1*theta1"
     # Schema: 15 columns in SPEC order with units; 3 outputs in mm.
     schema = m["schema"]
     assert schema["input"]["columns"] == SPEC_COLUMNS and schema["input"]["shape"] == [10, 15]
@@ -114,10 +118,10 @@ def test_training_from_target_data_picks_only_from_that_pool(tmp_path: Path, sma
     t = bundle.manifest["training"]
     assert t["pool"] == {"size": 250, "source": str(path)}
     assert t["label_calls"] == t["target_labels"]
-    chain = bundle.artifacts["preprocessing"]
+    model = _model(bundle)
     # Inputs the regressors were trained on: every target row is a row of the file's pool.
-    features = kinematic_features(chain.scale(pool_dh), small.angle_squares)
-    simulated = kinematic_features(chain.scale(sample_dh(small.pool_size, small.seed)), small.angle_squares)
+    features = model.regressor_inputs(pool_dh)
+    simulated = model.regressor_inputs(sample_dh(small.pool_size, small.seed))
     for j, gpr in enumerate(bundle.artifacts["regressors"]):
         if j % 3:
             continue

@@ -286,11 +286,12 @@ class Study:
         unit = self.units[j]
         return f"{'(' if low_x else '['}{low:g}, {high:g}{')' if high_x else ']'} {unit}"
 
-    def check_dh(self, dh: NDArray[np.generic], max_errors: int = 10) -> NDArray[np.float64]:
+    def check_dh(self, dh: NDArray[np.generic], max_errors: int = 10, first: int = 0) -> NDArray[np.float64]:
         """``dh`` as float64 if it is (n, T, C), real, finite and in bounds; else InputError.
 
         The one check of a study's input, for the service and the command line alike. The
-        error lists up to ``max_errors`` offending entries, each naming its column.
+        error lists up to ``max_errors`` offending entries, each naming its column;
+        trajectories are numbered from ``first`` (a chunk's offset in a larger file).
         """
         shape = (self.n_steps, self.n_columns)
         if dh.dtype.kind not in "fiu":
@@ -306,15 +307,15 @@ class Study:
         for i, t, j in np.argwhere(bad)[:max_errors].tolist():
             value, name = float(arr[i, t, j]), self.columns[j]
             if not math.isfinite(value):
-                errors.append(_err([i, t, j], f"{name} must be a finite number, got {value}", "finite_number"))
+                errors.append(_err([first + i, t, j], f"{name} must be a finite number, got {value}", "finite_number"))
             else:
                 msg = f"{name} = {value:g} {self.units[j]} is outside {self.describe_bounds(j)}"
-                errors.append(_err([i, t, j], msg, "out_of_range"))
+                errors.append(_err([first + i, t, j], msg, "out_of_range"))
         count = int(np.count_nonzero(bad))
-        first = errors[0]
+        head = errors[0]
         more = f" (and {count - 1} more)" if count > 1 else ""
-        where = "trajectory {}, step {}".format(*first["loc"][:2])
-        raise InputError(f"{where}: {first['msg']}{more}", errors)
+        where = "trajectory {}, step {}".format(*head["loc"][:2])
+        raise InputError(f"{where}: {head['msg']}{more}", errors)
 
     def _out_of_bounds(self, arr: NDArray[np.float64]) -> NDArray[np.bool_] | None:
         """Mask of bad entries, or None when every entry is finite and in bounds (the common
@@ -350,6 +351,26 @@ class Study:
     def uncertain_columns(self) -> tuple[str, ...]:
         """Columns with a non-zero spread, in column order."""
         return tuple(s.column for s in self.spreads if s.std > 0)
+
+    def io_schema(self) -> dict[str, Any]:
+        """The input and output of a surrogate of this study: names, units, shapes."""
+        return {
+            "input": {
+                "name": "dh",
+                "shape": [self.n_steps, self.n_columns],
+                "columns": list(self.columns),
+                "units": dict(zip(self.columns, self.units, strict=True)),
+                "bounds": {c: self.describe_bounds(j) for j, c in enumerate(self.columns)},
+                "convention": "standard DH, T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i); row t = time step t",
+            },
+            "output": {
+                "name": "position_mm",
+                "shape": [self.n_steps, 3],
+                "columns": ["x", "y", "z"],
+                "units": "mm",
+                "frame": "base at the origin, no tool offset",
+            },
+        }
 
     # -- serialisation --------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

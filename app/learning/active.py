@@ -28,9 +28,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.failure import deviation_mm
-from app.domain.kinematics import nominal_trajectory_mm
+from app.domain.study import SPEC_STUDY, Study
+from app.learning.blas import single_threaded_blas
 from app.learning.config import TrainConfig
-from app.learning.model import ATGPRegressor, Prepared, single_threaded_blas
+from app.learning.features import choose_features
+from app.learning.model import ATGPRegressor, Prepared
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.source_domain import synthetic_source
 
@@ -77,7 +79,7 @@ def selection_scores(
     """Per-candidate score, larger = more worth labelling (U is negated)."""
     if rule == "max_error" and truth_mm is None:
         raise ValueError("max_error selection needs the candidates' true positions")
-    return _prepared_scores(model, model._prepare(dh), rule, tolerance_mm, truth_mm)
+    return _prepared_scores(model, model.prepare(dh), rule, tolerance_mm, truth_mm)
 
 
 def _prepared_scores(
@@ -92,17 +94,18 @@ def _prepared_scores(
     if rule == "max_error":
         if truth_mm is None:
             raise ValueError("max_error selection needs the candidates' true positions")
-        mean, _ = model._predict_prepared(prepared, mean=True, std=False)
+        mean, _ = model.predict_prepared(prepared, mean=True, std=False)
         assert mean is not None
         return np.asarray(np.linalg.norm((mean - truth_mm).reshape(n, -1), axis=1))
     if rule == "max_std":
-        _, std = model._predict_prepared(prepared, mean=False, std=True)
+        _, std = model.predict_prepared(prepared, mean=False, std=True)
         assert std is not None
         return np.asarray(std.reshape(n, -1).max(axis=1))
-    mean, std = model._predict_prepared(prepared, mean=True, std=True)
+    mean, std = model.predict_prepared(prepared, mean=True, std=True)
     assert mean is not None and std is not None
-    offset = mean - nominal_trajectory_mm()
-    dev = deviation_mm(mean, nominal_trajectory_mm())
+    nominal = model.study.nominal_trajectory_mm()
+    offset = mean - nominal
+    dev = deviation_mm(mean, nominal)
     sigma = np.sqrt(np.sum(np.square(offset * std), axis=-1)) / np.maximum(dev, 1e-12)
     u = np.abs(tolerance_mm - dev) / np.maximum(sigma, 1e-300)
     return np.asarray(-u.min(axis=1))
@@ -114,20 +117,23 @@ def run_active_loop(
     label: Labeller,
     pool_truth_mm: NDArray[np.float64] | None = None,
     progress: Callable[[Iteration], None] | None = None,
+    study: Study = SPEC_STUDY,
 ) -> LoopResult:
     """Train an :class:`ATGPRegressor` by active enrichment from a candidate pool.
 
-    ``label(indices)`` returns the true positions (n, 10, 3) of pool samples; it is called
-    once per labelled sample. ``pool_truth_mm`` is needed by the ``max_error`` rule only.
+    ``label(indices)`` returns the true positions (n, T, 3) of pool samples of ``study``;
+    it is called once for the initial design, then once per labelled sample.
+    ``pool_truth_mm`` is needed by the ``max_error`` rule only. ``features: auto`` is
+    resolved here, once the chain is fitted (:func:`app.learning.features.choose_features`).
 
     The chain is fitted once and fixed, so the candidates' model inputs are built once
-    (``ATGPRegressor._prepare``) and every iteration scores all candidates, the labelled
+    (:meth:`ATGPRegressor.prepare`) and every iteration scores all candidates, the labelled
     ones masked out: the same picks as scoring ``setdiff1d(candidates, labelled)`` (the
     first maximum in candidate order) without rebuilding inputs or index sets. BLAS runs
-    single-threaded throughout (see :func:`app.learning.model.single_threaded_blas`).
+    single-threaded throughout (see :mod:`app.learning.blas`).
     """
     with single_threaded_blas():
-        return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress)
+        return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study)
 
 
 def _run_active_loop(
@@ -136,6 +142,7 @@ def _run_active_loop(
     label: Labeller,
     pool_truth_mm: NDArray[np.float64] | None,
     progress: Callable[[Iteration], None] | None,
+    study: Study,
 ) -> LoopResult:
     start = time.perf_counter()
     chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(pool_dh, pool_truth_mm)
@@ -146,10 +153,13 @@ def _run_active_loop(
     source_dh, source_mm = (None, None)
     if config.source_samples:
         source_dh, source_mm = synthetic_source(
-            chain, config.source_samples, config.source_noise_std_mm, config.seed
+            chain, config.source_samples, config.source_noise_std_mm, config.seed, study
         )
+    features = config.features
+    if features == "auto":
+        features = choose_features(chain, study, config.angle_squares, config.max_labels)
     result = LoopResult(
-        model=ATGPRegressor(chain=chain),
+        model=ATGPRegressor(chain=chain, study=study),
         labelled=labelled,
         source_samples=config.source_samples,
         candidates=len(candidates),
@@ -160,7 +170,8 @@ def _run_active_loop(
     while True:
         model = ATGPRegressor(
             chain=chain,
-            features=config.features,
+            study=study,
+            features=features,
             kernel=config.kernel,
             angle_squares=config.angle_squares,
             n_restarts_optimizer=config.n_restarts_optimizer,
@@ -168,9 +179,9 @@ def _run_active_loop(
             random_state=config.seed,
         ).fit(pool_dh[labelled], labels, source_dh, source_mm)
         if prepared is None:
-            prepared = model._prepare(pool_dh[candidates])
+            prepared = model.prepare(pool_dh[candidates])
         n_remaining = len(candidates) - len(labelled)
-        scores = _prepared_scores(model, prepared, config.selection, config.tolerance_mm, truth)
+        scores = _prepared_scores(model, prepared, config.selection, study.tolerance_mm, truth)
         scores[is_labelled] = -np.inf
         best = int(np.argmax(scores)) if n_remaining else -1
         if n_remaining == 0:

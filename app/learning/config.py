@@ -1,5 +1,8 @@
 """One typed training configuration; presets are named configurations.
 
+A config says *how* to train; the study (:mod:`app.domain.study`) says *what*: the arm,
+the path, the spreads and the tolerance.
+
 A config file (JSON) can override any field of a preset: ``atgp train --preset default
 --config overrides.json``. Unknown fields and out-of-range values are refused.
 """
@@ -29,7 +32,6 @@ class TrainConfig(BaseModel):
     preset: str = Field(description="Name of the preset this config started from.")
     name: str = Field(description="Bundle name in the store.", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
     seed: int = Field(0, ge=0, description="Seed of every random draw in training.")
-    tolerance_mm: float = Field(1.35, gt=0, description="Default failure tolerance served with the bundle.")
     # Target domain
     pool_size: int = Field(
         ge=10, description="Candidate target trajectories (simulated unless --target-data)."
@@ -44,10 +46,15 @@ class TrainConfig(BaseModel):
     source_noise_std_mm: float = Field(0.1, ge=0, description="Gaussian noise added to source labels.")
     weight_source: bool = Field(description="Give source labels the noise their misfit shows.")
     # Model
-    features: Literal["pca", "kinematic"]
+    features: Literal["pca", "kinematic", "taylor", "auto"] = Field(
+        description="pca: the paper's principal components; kinematic: each step's varying inputs, "
+        "their length x angle products and angle squares; taylor: the inputs and the DH model's "
+        "second-order form; auto: kinematic while it leaves 8 degrees of freedom in the label "
+        "budget, else taylor (app.learning.features)."
+    )
     kernel: Literal["rbf", "linear"]
-    angle_squares: Literal["none", "theta1", "all"] = Field(
-        "none", description="Second-order angle features (kinematic)."
+    angle_squares: Literal["none", "largest", "all"] = Field(
+        "none", description="Second-order angle features (kinematic): the largest by the DH model, all, or none."
     )
     n_restarts_optimizer: int = Field(0, ge=0)
     # Active loop
@@ -81,16 +88,16 @@ PRESETS: dict[str, TrainConfig] = {
         kernel="rbf",
         selection="max_error",
     ),
-    # What the service ships: kinematic features, linear kernel, std-driven active loop.
+    # What the service ships: structure from the study, linear kernel, std-driven active loop.
     "default": TrainConfig(
         preset="default",
         name="default",
         pool_size=20_000,
         max_labels=30,
         weight_source=True,
-        features="kinematic",
+        features="auto",
         kernel="linear",
-        angle_squares="theta1",
+        angle_squares="largest",
         selection="max_std",
         stop_std_mm=1e-4,
     ),

@@ -4,7 +4,7 @@ Modified Z-score outlier removal (on inputs and outputs), robust scaling by medi
 IQR, and PCA keeping a share of the variance. :class:`PreprocessingChain` fits all three
 on DH matrices and is saved and loaded as one object.
 
-A sample's 150 inputs are its (10, 15) DH matrix flattened row-major, as in the paper.
+A sample's T·C inputs are its (T, C) DH matrix flattened row-major, as in the paper (150 for SPEC's 10 × 15).
 """
 
 from __future__ import annotations
@@ -17,15 +17,13 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from sklearn.decomposition import PCA
 from sklearn.utils.validation import check_is_fitted
 
-from app.domain.kinematics import N_COLUMNS, N_STEPS
-
 __all__ = ["ModifiedZScoreFilter", "PreprocessingChain", "RobustScaler", "flatten"]
 
 _MAD_TO_Z = 0.6745  # the paper's constant: MAD of a standard normal ≈ 0.6745
 
 
 def flatten(x: NDArray[np.floating]) -> NDArray[np.float64]:
-    """(n, 10, 15) or (n, 10, 3) → (n, 150) or (n, 30), row-major (the paper's features)."""
+    """(n, T, C) or (n, T, 3) → (n, T·C) or (n, 3T), row-major (the paper's features)."""
     arr: NDArray[np.float64] = np.asarray(x, dtype=np.float64)
     flat: NDArray[np.float64] = arr.reshape(len(arr), int(np.prod(arr.shape[1:])))  # also for n = 0
     return flat
@@ -101,8 +99,9 @@ class PreprocessingChain(TransformerMixin, BaseEstimator):  # type: ignore[misc]
         self.variance_share = variance_share
 
     def fit(self, dh: NDArray[np.floating], position_mm: NDArray[np.floating] | None = None) -> Self:
-        """Fit on ``dh`` of shape (n, 10, 15) and optional ``position_mm`` (n, 10, 3)."""
+        """Fit on ``dh`` of shape (n, T, C) and optional ``position_mm`` (n, T, 3)."""
         X = flatten(dh)
+        self.input_shape_ = tuple(np.shape(dh)[1:])
         self.input_filter_ = ModifiedZScoreFilter(self.z_threshold).fit(X)
         keep = self.input_filter_.inlier_mask(X)
         self.output_filter_: ModifiedZScoreFilter | None = None
@@ -133,7 +132,7 @@ class PreprocessingChain(TransformerMixin, BaseEstimator):  # type: ignore[misc]
         return keep
 
     def scale(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
-        """Robust-scaled inputs, shape (n, 150)."""
+        """Robust-scaled inputs, shape (n, T·C)."""
         check_is_fitted(self, "scaler_")
         return self.scaler_.transform(flatten(dh))
 
@@ -142,7 +141,7 @@ class PreprocessingChain(TransformerMixin, BaseEstimator):  # type: ignore[misc]
         return np.asarray(self.pca_.transform(self.scale(dh)))
 
     def inverse_transform(self, components: NDArray[np.floating]) -> NDArray[np.float64]:
-        """Principal components back to DH matrices, shape (n, 10, 15)."""
+        """Principal components back to DH matrices, shape (n, T, C)."""
         check_is_fitted(self, "pca_")
         scaled = self.pca_.inverse_transform(np.asarray(components, dtype=np.float64))
-        return self.scaler_.inverse_transform(scaled).reshape(-1, N_STEPS, N_COLUMNS)
+        return self.scaler_.inverse_transform(scaled).reshape(-1, *self.input_shape_)

@@ -13,35 +13,34 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.kinematics import COLUMNS, forward_kinematics, nominal_dh
+from app.domain.study import SPEC_STUDY, Study
 from app.learning.preprocessing import PreprocessingChain
 
 __all__ = ["simplified_forward_kinematics", "synthetic_source"]
 
-_THETA1 = COLUMNS.index("theta1")
 
-
-def simplified_forward_kinematics(dh: NDArray[np.floating]) -> NDArray[np.float64]:
-    """FK with every parameter nominal except theta1: (n, 10, 15) → (n, 10, 3)."""
-    simple = np.broadcast_to(nominal_dh(), np.shape(dh)).copy()
-    simple[..., _THETA1] = np.asarray(dh)[..., _THETA1]
-    return forward_kinematics(simple)
+def simplified_forward_kinematics(dh: NDArray[np.floating], study: Study = SPEC_STUDY) -> NDArray[np.float64]:
+    """FK with every parameter nominal except theta1: (n, T, C) → (n, T, 3)."""
+    theta1 = study.columns.index("theta1")
+    simple = np.broadcast_to(study.nominal_dh(), np.shape(dh)).copy()
+    simple[..., theta1] = np.asarray(dh)[..., theta1]
+    return study.forward_kinematics(simple)
 
 
 def synthetic_source(
-    chain: PreprocessingChain, n_samples: int, noise_std_mm: float, seed: int
+    chain: PreprocessingChain, n_samples: int, noise_std_mm: float, seed: int, study: Study = SPEC_STUDY
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``n_samples`` synthetic (dh, position_mm) pairs from a fitted chain.
+    """``n_samples`` synthetic (dh, position_mm) pairs from a chain fitted on ``study``'s pool.
 
     Returns
     -------
-    dh : ndarray of shape (n_samples, 10, 15)
-    position_mm : ndarray of shape (n_samples, 10, 3)
+    dh : ndarray of shape (n_samples, T, C)
+    position_mm : ndarray of shape (n_samples, T, 3)
     """
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
     components = rng.uniform(chain.pca_min_, chain.pca_max_, (n_samples, chain.n_components_))
     dh = chain.inverse_transform(components)
-    position = simplified_forward_kinematics(dh) + rng.normal(
+    position = simplified_forward_kinematics(dh, study) + rng.normal(
         0.0, noise_std_mm, (n_samples, *dh.shape[1:2], 3)
     )
     return dh, position

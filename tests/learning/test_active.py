@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from app.domain.kinematics import nominal_trajectory_mm
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import simulate
 from app.learning.active import Iteration, LoopResult, run_active_loop, selection_scores
 from app.learning.config import TrainConfig, load_config
@@ -31,6 +32,7 @@ def _config(**changes: Any) -> TrainConfig:
         "initial_samples": 10,
         "source_samples": 20,
         "stop_std_mm": None,
+        "features": "kinematic",  # what auto picks with the default's 30 labels; 14 would give taylor
     }
     return TrainConfig(**(base | changes))
 
@@ -91,7 +93,7 @@ def _independent_choice(
     offset = mean - nominal_trajectory_mm()
     dev = np.sqrt((offset**2).sum(axis=-1))
     sigma = np.sqrt((((offset / dev[..., None]) * std) ** 2).sum(axis=-1))
-    u = (np.abs(config.tolerance_mm - dev) / sigma).min(axis=1)
+    u = (np.abs(SPEC_STUDY.tolerance_mm - dev) / sigma).min(axis=1)
     k = int(np.argmin(u))
     return int(remaining[k]), float(u[k])
 

@@ -26,7 +26,7 @@ def test_paper_preset_is_the_papers_pipeline() -> None:
     assert paper.pool_size == 82_500 == EVALUATION_SIZE * 15 // 100  # 15 % of 550,000
     assert (paper.initial_samples, paper.max_labels, paper.source_samples) == (10, 27, 100)
     assert (paper.features, paper.kernel, paper.selection) == ("pca", "rbf", "max_error")
-    assert (paper.z_threshold, paper.variance_share, paper.tolerance_mm) == (3.5, 0.95, 1.35)
+    assert (paper.z_threshold, paper.variance_share) == (3.5, 0.95)
 
 
 def test_json_file_overrides_and_explicit_overrides_win(tmp_path: Path) -> None:

@@ -11,9 +11,12 @@ import pytest
 
 from app.domain.failure import deviation_mm
 from app.domain.kinematics import COLUMNS, nominal_dh, nominal_trajectory_mm
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import LENGTH_REL_STD, UNCERTAIN_LENGTHS, sample_dh, simulate
-from app.learning.model import ATGPRegressor, kinematic_features
+from app.learning.features import derive_structure
+from app.learning.model import ATGPRegressor
 from app.learning.preprocessing import PreprocessingChain
+from app.learning.reference import predict_one_by_one
 from app.learning.source_domain import synthetic_source
 from app.store import Bundle
 
@@ -42,22 +45,22 @@ def _fit(tiny: dict[str, Any], n: int, **params: Any) -> ATGPRegressor:
 
 def _prior_variance_mm2(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray:
     """k(x, x) of every regressor in mm²: the scale both forms subtract the explained variance from."""
-    inputs = model._inputs(dh)
+    inputs = model.regressor_inputs(dh)
     out = np.empty((len(dh), 10, 3))
     for j, gpr in enumerate(model.regressors_):
-        out[:, j // 3, j % 3] = gpr.kernel_.diag(model._step_inputs(inputs, j)) * gpr._y_train_std**2
+        out[:, j // 3, j % 3] = gpr.kernel_.diag(model.step_inputs(inputs, j)) * gpr._y_train_std**2
     return out
 
 
 def _mean_rounding_bound_mm(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray:
     """Both means evaluate the bilinear form c ψ(x)ᵀ Ψᵀ α with the same α, in two association
     orders; each has rounding error ≤ (n + p + 2) eps c |ψ|ᵀ |Ψ|ᵀ |α| (times y_std, in mm)."""
-    inputs = model._inputs(dh)
+    inputs = model.regressor_inputs(dh)
     out = np.empty((len(dh), 10, 3))
     for j, gpr in enumerate(model.regressors_):
         p = gpr.kernel_.get_params()
         c, s0 = p["k1__k1__constant_value"], p["k1__k2__sigma_0"]
-        X = model._step_inputs(inputs, j)
+        X = model.step_inputs(inputs, j)
         psi = np.abs(np.column_stack([np.full(len(X), s0), X]))
         Psi = np.abs(np.column_stack([np.full(len(gpr.X_train_), s0), gpr.X_train_]))
         n_terms = Psi.shape[0] + Psi.shape[1] + 2
@@ -70,8 +73,8 @@ def _mean_rounding_bound_mm(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray:
     ("n", "features", "squares"),
     [
         (12, "kinematic", "none"),  # fewer target samples than features: noise at the floor
-        (12, "kinematic", "theta1"),
-        (25, "kinematic", "theta1"),  # noise estimated at ~1e-12: ill-conditioned kernel matrix
+        (12, "kinematic", "largest"),
+        (25, "kinematic", "largest"),  # noise estimated at ~1e-12: ill-conditioned kernel matrix
         (25, "kinematic", "all"),
         (25, "pca", "none"),
     ],
@@ -80,7 +83,7 @@ def test_fused_predict_equals_one_by_one(tiny: dict[str, Any], n: int, features:
     model = _fit(tiny, n, features=features, angle_squares=squares)
     dh = tiny["test"][0]
     mean, std = model.predict(dh, return_std=True)
-    ref_mean, ref_std = model.predict_one_by_one(dh)
+    ref_mean, ref_std = predict_one_by_one(model, dh)
     assert mean.shape == std.shape == (len(dh), 10, 3)
     # Measured max |Δmean| ≤ 7e-10 mm (1e-13 for n = 12) on positions of ~700 mm.
     assert np.abs(mean - ref_mean).max() <= 1e-9
@@ -96,7 +99,7 @@ def test_fused_predict_matches_on_the_trained_default_model(default_bundle: Bund
     model = _served(default_bundle)
     dh = sample_dh(2000, 77)
     mean, std = model.predict(dh, return_std=True)
-    ref_mean, ref_std = model.predict_one_by_one(dh)
+    ref_mean, ref_std = predict_one_by_one(model, dh)
     # Measured ~1.5e-9 mm: the ill-conditioned weights make 1e-9 too tight here, but the
     # difference stays within the rounding bound of the two evaluation orders.
     assert np.all(np.abs(mean - ref_mean) <= _mean_rounding_bound_mm(model, dh))
@@ -118,7 +121,7 @@ def test_every_encoding_and_kernel_fits_and_predicts(
     assert mean.shape == std.shape == (50, 10, 3)
     assert np.isfinite(mean).all() and np.all(std > 0)
     np.testing.assert_array_equal(model.predict(dh), mean)
-    ref_mean, ref_std = model.predict_one_by_one(dh)
+    ref_mean, ref_std = predict_one_by_one(model, dh)
     np.testing.assert_allclose(mean, ref_mean, rtol=0, atol=1e-9)
     np.testing.assert_allclose(std, ref_std, rtol=1e-6)
     # Every regressor of the same step sees the same inputs of the right width.
@@ -128,30 +131,38 @@ def test_every_encoding_and_kernel_fits_and_predicts(
     assert np.abs(mean - tiny["test"][1][:50]).max() < 5.0
 
 
-def test_kinematic_features_layout() -> None:
-    scaled = np.arange(2 * 150, dtype=np.float64).reshape(2, 150)
-    x = scaled.reshape(2, 10, 15)
-    lengths = x[..., [COLUMNS.index(c) for c in ("a2", "a3", "d1", "d4", "d5", "d6")]]
-    t1, t5 = x[..., COLUMNS.index("theta1")], x[..., COLUMNS.index("theta5")]
-    for squares, extra in [("none", 0), ("theta1", 1), ("all", 3)]:
-        f = kinematic_features(scaled, squares)  # type: ignore[arg-type]
-        assert f.shape == (2, 10, 20 + extra)
+def test_kinematic_features_layout(tiny: dict[str, Any]) -> None:
+    """SPEC's derived structure: the six lengths and theta1, theta5; every length × angle
+    product; "largest" is theta1² (rotation about the base at ~600 mm), "all" adds theta5²
+    and theta1·theta5."""
+    chain = tiny["chain"]
+    dh = tiny["test"][0][:2]
+    scaled = chain.scale(dh).reshape(2, 10, 15)
+    lengths = scaled[..., [COLUMNS.index(c) for c in ("a2", "a3", "d1", "d4", "d5", "d6")]]
+    t1, t5 = scaled[..., COLUMNS.index("theta1")], scaled[..., COLUMNS.index("theta5")]
+    for squares, extra in [("none", 0), ("largest", 1), ("all", 3)]:
+        structure = derive_structure("kinematic", chain, SPEC_STUDY, squares)  # type: ignore[arg-type]
+        assert structure.inputs == ("a2", "a3", "d1", "d4", "d5", "d6", "theta1", "theta5")
+        f = structure.row_features(dh.reshape(2, -1))
+        assert f.shape == (2, 10, 20 + extra) and structure.n_features == 20 + extra
         np.testing.assert_array_equal(f[..., :6], lengths)
         np.testing.assert_array_equal(f[..., 6], t1)
         np.testing.assert_array_equal(f[..., 7], t5)
         np.testing.assert_array_equal(f[..., 8], lengths[..., 0] * t1)  # a2 · theta1
         np.testing.assert_array_equal(f[..., 19], lengths[..., 5] * t5)  # d6 · theta5
-    np.testing.assert_array_equal(kinematic_features(scaled, "theta1")[..., 20], t1 * t1)
-    np.testing.assert_array_equal(
-        kinematic_features(scaled, "all")[..., 20:], np.stack([t1 * t1, t5 * t5, t1 * t5], -1)
-    )
+        design = structure.design(dh.reshape(2, -1), 1.0)  # feature-major, the same numbers
+        np.testing.assert_array_equal(design[:, 1:].transpose(2, 0, 1), f)
+    largest = derive_structure("kinematic", chain, SPEC_STUDY, "largest")
+    np.testing.assert_array_equal(largest.row_features(dh.reshape(2, -1))[..., 20], t1 * t1)
+    every = derive_structure("kinematic", chain, SPEC_STUDY, "all").row_features(dh.reshape(2, -1))
+    np.testing.assert_array_equal(every[..., 20:], np.stack([t1 * t1, t5 * t5, t1 * t5], -1))
 
 
 # -- rebuilding ---------------------------------------------------------------------------------
 def test_from_parts_and_pickle_round_trips_are_exact(tiny: dict[str, Any]) -> None:
-    model = _fit(tiny, 25, angle_squares="theta1")
+    model = _fit(tiny, 25, angle_squares="largest")
     params = model.get_model_params()
-    assert "chain" not in params and params["angle_squares"] == "theta1" and params["kernel"] == "linear"
+    assert "chain" not in params and params["angle_squares"] == "largest" and params["kernel"] == "linear"
     rebuilt = ATGPRegressor.from_parts(params, model.chain_, model.regressors_)
     buffer = io.BytesIO()
     joblib.dump({"chain": model.chain_, "regressors": model.regressors_}, buffer)

@@ -1,7 +1,7 @@
 """The fast paths of app.learning.model and app.learning.active against the implementations they replaced.
 
 Each reference below is the replaced code, verbatim in substance (commit 5d368e1): the
-row-major weight-space predict on ``kinematic_features(chain.scale(dh))``, the
+row-major weight-space predict on SPEC's hand-written kinematic features, the
 ``np.where`` domain test, and the active loop that rebuilt inputs and
 ``setdiff1d(candidates, labelled)`` every iteration. The fast paths must give the same
 numbers (1e-12 relative; most are bit-identical) and the loop the same picks and model.
@@ -18,33 +18,57 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 import app.learning.model as model_module
 from app.domain.failure import deviation_mm
-from app.domain.kinematics import N_STEPS, forward_kinematics, nominal_trajectory_mm
+from app.domain.kinematics import COLUMNS, N_STEPS, forward_kinematics, nominal_trajectory_mm
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh, simulate
 from app.learning.active import run_active_loop, selection_scores
+from app.learning.blas import single_threaded_blas
 from app.learning.config import TrainConfig, load_config
-from app.learning.model import ATGPRegressor, kinematic_features, single_threaded_blas
+from app.learning.model import ATGPRegressor
 from app.learning.preprocessing import PreprocessingChain, flatten
+from app.learning.reference import predict_row_major
 from app.learning.source_domain import synthetic_source
 
 REL = 1e-12
 
 
 # -- the replaced implementations ---------------------------------------------------------
+_LENGTHS = [COLUMNS.index(c) for c in ("a2", "a3", "d1", "d4", "d5", "d6")]
+_ANGLES = [COLUMNS.index(c) for c in ("theta1", "theta5")]
+
+
+def _kinematic_features(scaled: np.ndarray, angle_squares: str) -> np.ndarray:
+    """SPEC's kinematic features as first written, by hand for its 6 lengths and 2 angles:
+    (n, 150) robust-scaled → (n, 10, p); "largest" was "theta1" then."""
+    x = scaled.reshape(len(scaled), N_STEPS, 15)
+    lengths, angles = x[..., _LENGTHS], x[..., _ANGLES]
+    parts = [lengths, angles, (lengths[..., :, None] * angles[..., None, :]).reshape(*lengths.shape[:-1], -1)]
+    a, b = angles[..., 0], angles[..., 1]
+    if angle_squares == "largest":
+        parts.append((a * a)[..., None])
+    elif angle_squares == "all":
+        parts.append(np.stack([a * a, b * b, a * b], axis=-1))
+    return np.concatenate(parts, axis=-1)
+
+
 def _reference_inputs(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray:
     if model.features == "pca":
         return model.chain_.transform(dh)[:, None, :]
-    return kinematic_features(model.chain_.scale(dh), model.angle_squares)
+    return _kinematic_features(model.chain_.scale(dh), model.angle_squares)
 
 
 def _reference_linear(model: ATGPRegressor, inputs: np.ndarray, mean: np.ndarray, std: np.ndarray) -> None:
-    wt = model.weights_
-    psi = np.concatenate([np.full((*inputs.shape[:2], 1), wt["sigma0"]), inputs], axis=-1)
+    plan = model.plan_
+    assert plan is not None
+    p = plan.p
+    psi = np.concatenate([np.full((*inputs.shape[:2], 1), plan.sigma0), inputs], axis=-1)
     for t in range(N_STEPS):
         step = psi[:, min(t, psi.shape[1] - 1)]
-        mean[:, t] = step @ wt["w"][t].T * wt["y_std"][t] + wt["y_mean"][t]
-        proj = step @ wt["r"][t].transpose(1, 0, 2).reshape(psi.shape[-1], -1)
-        var = np.square(proj).reshape(len(psi), 3, -1).sum(axis=-1) + wt["noise"][t]
-        std[:, t] = np.sqrt(var) * wt["y_std"][t]
+        mean[:, t] = step @ plan.w[t].T * plan.y_std[t, :, 0] + plan.y_mean[t, :, 0]
+        r = plan.r[t].reshape(3, p, p).transpose(0, 2, 1)  # axis a's R, (p, p)
+        proj = step @ r.transpose(1, 0, 2).reshape(p, -1)
+        var = np.square(proj).reshape(len(psi), 3, -1).sum(axis=-1) + plan.noise[t, :, 0]
+        std[:, t] = np.sqrt(var) * plan.y_std[t, :, 0]
 
 
 def _reference_predict(model: ATGPRegressor, dh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -54,11 +78,11 @@ def _reference_predict(model: ATGPRegressor, dh: np.ndarray) -> tuple[np.ndarray
     for start in range(0, n, 16384):
         part = slice(start, min(start + 16384, n))
         inputs = _reference_inputs(model, dh[part])
-        if model.weights_ is not None:
+        if model.plan_ is not None:
             _reference_linear(model, inputs, mean[part], std[part])
         else:
             for j, gpr in enumerate(model.regressors_):
-                X = model._step_inputs(inputs, j)
+                X = model.step_inputs(inputs, j)
                 mean[part, j // 3, j % 3], std[part, j // 3, j % 3] = gpr.predict(X, return_std=True)
     return mean, std
 
@@ -120,7 +144,7 @@ def _reference_loop(
         ).fit(pool_dh[labelled], labels, source_dh, source_mm)
         remaining = np.setdiff1d(candidates, labelled)
         truth = pool_truth_mm[remaining] if pool_truth_mm is not None else None
-        scores = _reference_scores(model, pool_dh[remaining], config.selection, config.tolerance_mm, truth)
+        scores = _reference_scores(model, pool_dh[remaining], config.selection, SPEC_STUDY.tolerance_mm, truth)
         best = int(np.argmax(scores))
         criterion = float(-scores[best]) if config.selection == "u" else float(scores[best])
         met = (
@@ -160,7 +184,7 @@ def _assert_close(actual: np.ndarray, expected: np.ndarray, rel: float = REL) ->
     ("n", "features", "squares"),
     [
         (12, "kinematic", "none"),
-        (25, "kinematic", "theta1"),  # the default preset's encoding, ill-conditioned kernel
+        (25, "kinematic", "largest"),  # the default preset's encoding, ill-conditioned kernel
         (25, "kinematic", "all"),
         (25, "pca", "none"),
     ],
@@ -174,22 +198,21 @@ def test_fast_predict_equals_the_replaced_predict(small: dict[str, Any], n: int,
     _assert_close(mean, ref_mean)
     _assert_close(std, ref_std)
     np.testing.assert_array_equal(model.predict(dh), mean)
-    # Row-major inputs through _predict_linear give the same numbers too.
-    lin_mean, lin_std = np.empty_like(mean), np.empty_like(std)
-    model._predict_linear(model._inputs(dh[:300]), lin_mean[:300], lin_std[:300])
-    _assert_close(lin_mean[:300], ref_mean[:300])
-    _assert_close(lin_std[:300], ref_std[:300])
+    # Row-major inputs through the weight space give the same numbers too.
+    lin_mean, lin_std = predict_row_major(model, model.regressor_inputs(dh[:300]))
+    _assert_close(lin_mean, ref_mean[:300])
+    _assert_close(lin_std, ref_std[:300])
 
 
 def test_fast_inputs_are_bit_identical(small: dict[str, Any]) -> None:
     dh = sample_dh(500, 4)
-    for squares in ("none", "theta1", "all"):
+    for squares in ("none", "largest", "all"):
         model = _fit(small, 12, angle_squares=squares)
-        np.testing.assert_array_equal(model._inputs(dh), _reference_inputs(model, dh))
+        np.testing.assert_array_equal(model.regressor_inputs(dh), _reference_inputs(model, dh))
 
 
 def test_empty_and_single_inputs(small: dict[str, Any]) -> None:
-    model = _fit(small, 25, angle_squares="theta1")
+    model = _fit(small, 25, angle_squares="largest")
     mean, std = model.predict(sample_dh(0, 1), return_std=True)
     assert mean.shape == std.shape == (0, N_STEPS, 3)
     one = sample_dh(1, 2)
@@ -211,20 +234,20 @@ def test_non_linear_kernel_is_unchanged(small: dict[str, Any]) -> None:
 
 
 def test_prepared_inputs_give_predict_numbers(small: dict[str, Any]) -> None:
-    model = _fit(small, 25, angle_squares="theta1")
+    model = _fit(small, 25, angle_squares="largest")
     dh = sample_dh(model_module._FAST_CHUNK + 5, 8)
-    prepared = model._prepare(dh)
+    prepared = model.prepare(dh)
     mean, std = model.predict(dh, return_std=True)
-    p_mean, p_std = model._predict_prepared(prepared)
+    p_mean, p_std = model.predict_prepared(prepared)
     assert p_mean is not None and p_std is not None
     np.testing.assert_array_equal(p_mean, mean)
     np.testing.assert_array_equal(p_std, std)
-    only_std = model._predict_prepared(prepared, mean=False)[1]
+    only_std = model.predict_prepared(prepared, mean=False)[1]
     assert only_std is not None
     np.testing.assert_array_equal(only_std, std)
     other = _fit(small, 25, angle_squares="all")
     with pytest.raises(ValueError, match="prepared"):
-        other._predict_prepared(prepared)
+        other.predict_prepared(prepared)
 
 
 # -- domain ----------------------------------------------------------------------------------
@@ -245,9 +268,10 @@ def test_out_of_domain_equals_the_replaced_test(small: dict[str, Any]) -> None:
 @pytest.mark.parametrize(
     "overrides",
     [
-        {"pool_size": 1500, "max_labels": 16},  # default: max_std, kinematic, linear
-        {"pool_size": 1500, "max_labels": 14, "selection": "u"},
-        {"pool_size": 1500, "max_labels": 30, "stop_std_mm": 3e-4},  # stops on target
+        # the default's max_std and linear kernel, with the kinematic features auto picks for SPEC
+        {"pool_size": 1500, "max_labels": 16, "features": "kinematic"},
+        {"pool_size": 1500, "max_labels": 14, "selection": "u", "features": "kinematic"},
+        {"pool_size": 1500, "max_labels": 30, "stop_std_mm": 3e-4, "features": "kinematic"},  # stops on target
         {"pool_size": 300, "max_labels": 12, "features": "pca", "kernel": "rbf", "selection": "max_error"},
     ],
 )
@@ -275,7 +299,7 @@ def test_active_loop_makes_the_same_picks_and_model(overrides: dict[str, Any]) -
 
 
 def test_selection_scores_equal_the_replaced_scores(small: dict[str, Any]) -> None:
-    model = _fit(small, 25, angle_squares="theta1")
+    model = _fit(small, 25, angle_squares="largest")
     dh, truth = simulate(600, 13)
     for rule in ("max_error", "max_std", "u"):
         scores = selection_scores(model, dh, rule, 1.35, truth)

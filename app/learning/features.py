@@ -1,0 +1,254 @@
+"""Which inputs can move which output, and the per-step features built from them.
+
+A :class:`Structure` is derived, never written down: from the fitted preprocessing chain
+(which DH entries vary in the candidate pool, their medians and IQRs) and the study's DH
+model (which of those can move the end-effector at each step, and how curved the map is
+there). Regressor ``(t, axis)`` then sees only step ``t``'s row of those inputs,
+robust-scaled, and features of them:
+
+``kinematic``
+    the inputs, every length × angle product (the FK is affine in the lengths, with
+    coefficients that move with the angles), and the second-order angle terms
+    ``angle_squares`` asks for: ``largest`` (the one whose coefficient in the DH model's
+    Taylor expansion, in scaled units, is largest), ``all`` (every square and cross
+    product) or ``none``. Its size grows as lengths × angles.
+``taylor``
+    the inputs and, per axis, the DH model's own second-order form at the pool's median,
+    ``q_k = ½ δᵀ H_k δ`` (δ the scaled inputs), whose weights are learned with the rest:
+    the labels fit the first-order terms, the physics supplies the shape of the
+    second-order ones. Its size is inputs + 3, whatever the arm.
+
+Physics enters only through derivatives of the DH model at the pool's median, by central
+differences of the exact FK one IQR apart (exact for the lengths, ~1e-7 relative for the
+angles, whose IQRs are hundredths of a degree).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.domain.study import Study
+from app.learning.preprocessing import PreprocessingChain
+
+__all__ = ["AngleSquares", "Structure", "choose_features", "derive_structure"]
+
+AngleSquares = Literal["none", "largest", "all"]
+StructureKind = Literal["kinematic", "taylor"]
+
+# An input "moves" an output when one IQR of it moves the position, to first or second
+# order, by more than this (mm): far below any tolerance, far above FK rounding (~1e-13).
+_MOVES_MM = 1e-9
+_DRAW_ORDER = ("a", "d", "alpha", "theta")
+
+
+def _kind_and_joint(column: str) -> tuple[str, int]:
+    for kind in ("theta", "alpha", "d", "a"):
+        if column.startswith(kind) and column[len(kind) :].isdigit():
+            return kind, int(column[len(kind) :])
+    raise ValueError(f"not a DH column name: {column!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class Structure:
+    """The inputs of every step's regressors and how their features are built.
+
+    ``index`` holds the inputs' column numbers within a row (lengths first, then angles,
+    each in the order a, d, alpha, theta by joint); ``center`` and ``scale`` (T, m) their
+    medians and IQRs per step; ``pairs`` the kinematic second-order angle terms as pairs
+    of angle positions; ``hessian`` (T, 3m, m) the taylor forms, already halved and
+    normalised so that each ``q_k`` is O(1) over the pool.
+    """
+
+    kind: StructureKind
+    columns: tuple[str, ...]  # the DH matrix's columns
+    n_steps: int
+    inputs: tuple[str, ...]
+    index: NDArray[np.intp]
+    n_lengths: int
+    center: NDArray[np.float64]
+    scale: NDArray[np.float64]
+    pairs: tuple[tuple[int, int], ...] = ()
+    hessian: NDArray[np.float64] | None = None
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.inputs)
+
+    @property
+    def n_angles(self) -> int:
+        return self.n_inputs - self.n_lengths
+
+    @property
+    def n_features(self) -> int:
+        """Features per regressor, without the bias term."""
+        m, lengths, angles = self.n_inputs, self.n_lengths, self.n_angles
+        if self.kind == "taylor":
+            return m + 3
+        return m + lengths * angles + len(self.pairs)
+
+    @property
+    def flat_index(self) -> NDArray[np.intp]:
+        """(T, m) indices of step t's inputs in a flattened (T·C) DH matrix."""
+        width = len(self.columns)
+        return np.asarray(np.arange(self.n_steps)[:, None] * width + self.index[None, :], dtype=np.intp)
+
+    def feature_names(self) -> list[str]:
+        lengths, angles = self.inputs[: self.n_lengths], self.inputs[self.n_lengths :]
+        names = list(self.inputs)
+        if self.kind == "taylor":
+            return [*names, "q_x", "q_y", "q_z"]
+        names += [f"{a}*{b}" for a in lengths for b in angles]
+        names += [f"{angles[i]}*{angles[j]}" for i, j in self.pairs]
+        return names
+
+    def describe(self) -> dict[str, Any]:
+        """What a manifest records: plain JSON."""
+        return {"kind": self.kind, "inputs": list(self.inputs), "features": self.feature_names()}
+
+    # -- features -------------------------------------------------------------------------
+    def row_features(self, flat: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Row-major features (n, T, n_features) from flattened DH matrices (n, T·C)."""
+        scaled = (flat[:, self.flat_index] - self.center) / self.scale
+        lengths, angles = scaled[..., : self.n_lengths], scaled[..., self.n_lengths :]
+        if self.kind == "taylor":
+            return np.concatenate([scaled, self._forms_row(scaled)], axis=-1)
+        products = (lengths[..., :, None] * angles[..., None, :]).reshape(*lengths.shape[:-1], -1)
+        parts = [lengths, angles, products]
+        parts += [(angles[..., i] * angles[..., j])[..., None] for i, j in self.pairs]
+        return np.concatenate(parts, axis=-1)
+
+    def _forms_row(self, scaled: NDArray[np.float64]) -> NDArray[np.float64]:
+        assert self.hessian is not None
+        m = self.n_inputs
+        h = self.hessian.reshape(self.n_steps, 3, m, m)
+        return np.asarray(np.einsum("nti,tkij,ntj->ntk", scaled, h, scaled))
+
+    def design(self, flat: NDArray[np.float64], sigma0: float) -> NDArray[np.float64]:
+        """Feature-major designs Ψᵀ = [σ0; features] of shape (T, 1 + n_features, k).
+
+        The same element-wise arithmetic as :meth:`row_features`, laid out so that every
+        feature is one contiguous vector of the k trajectories.
+        """
+        k, m, n_len = len(flat), self.n_inputs, self.n_lengths
+        psi = np.empty((self.n_steps, 1 + self.n_features, k))
+        psi[:, 0] = sigma0
+        base = psi[:, 1 : 1 + m]
+        np.subtract(flat[:, self.flat_index.ravel()].T.reshape(self.n_steps, m, k), self.center[..., None], out=base)
+        np.divide(base, self.scale[..., None], out=base)
+        if self.kind == "taylor":
+            assert self.hessian is not None
+            forms = np.empty((3 * m, k))
+            for t in range(self.n_steps):
+                np.matmul(self.hessian[t], base[t], out=forms)
+                np.einsum("akj,kj->aj", forms.reshape(3, m, k), base[t], out=psi[t, 1 + m :])
+            return psi
+        lengths, angles = base[:, :n_len], base[:, n_len:]
+        row = 1 + m
+        width = n_len * self.n_angles
+        np.multiply(lengths[:, :, None], angles[:, None], out=psi[:, row : row + width].reshape(self.n_steps, n_len, -1, k))
+        row += width
+        for i, j in self.pairs:
+            np.multiply(angles[:, i], angles[:, j], out=psi[:, row])
+            row += 1
+        return psi
+
+
+# --- derivation ------------------------------------------------------------------------------
+
+
+def _derivatives(
+    study: Study, center: NDArray[np.float64], scale: NDArray[np.float64], index: list[int]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Jacobian (T, 3, m) and Hessian (T, 3, m, m) of the DH model in scaled units at ``center``.
+
+    ``center`` is the (T, C) median matrix; one unit of input i is ``scale[t, i]``.
+    """
+    m, steps = len(index), study.n_steps
+    pairs = [(i, j) for i in range(m) for j in range(i, m)]
+    signs = ((1, 1), (1, -1), (-1, 1), (-1, -1))
+    rows = np.repeat(center[None], 1 + 2 * m + 4 * len(pairs), axis=0)  # (R, T, C)
+    r = 1
+    for i in range(m):
+        for sign in (1, -1):
+            rows[r, :, index[i]] += sign * scale[:, i]
+            r += 1
+    for i, j in pairs:
+        for a, b in signs:
+            rows[r, :, index[i]] += a * scale[:, i]
+            rows[r, :, index[j]] += b * scale[:, j]
+            r += 1
+    f = study.forward_kinematics(rows)  # (R, T, 3)
+    f0, single, double = f[0], f[1 : 1 + 2 * m].reshape(m, 2, steps, 3), f[1 + 2 * m :].reshape(-1, 4, steps, 3)
+    jac = ((single[:, 0] - single[:, 1]) / 2).transpose(1, 2, 0)  # (T, 3, m)
+    hess = np.empty((steps, 3, m, m))
+    for p, (i, j) in enumerate(pairs):
+        if i == j:
+            value = single[i, 0] - 2 * f0 + single[i, 1]
+        else:
+            value = (double[p, 0] - double[p, 1] - double[p, 2] + double[p, 3]) / 4
+        hess[:, :, i, j] = hess[:, :, j, i] = value
+    return jac, hess
+
+
+def _candidate_inputs(chain: PreprocessingChain, study: Study) -> list[int]:
+    """Columns that vary in the pool, lengths first then angles, each in a, d, alpha, theta order."""
+    varying = (chain.input_filter_.mad_ > 0).reshape(study.n_steps, study.n_columns).any(axis=0)
+    names = [c for c, v in zip(study.columns, varying, strict=True) if v]
+    key = {c: (_DRAW_ORDER.index(_kind_and_joint(c)[0]) >= 2, _DRAW_ORDER.index(_kind_and_joint(c)[0]),
+               _kind_and_joint(c)[1]) for c in names}  # fmt: skip
+    return [study.columns.index(c) for c in sorted(names, key=lambda c: key[c])]
+
+
+def derive_structure(
+    kind: StructureKind, chain: PreprocessingChain, study: Study, angle_squares: AngleSquares = "none"
+) -> Structure:
+    """The structure of ``kind`` for a chain fitted on a pool of ``study``'s DH matrices."""
+    steps, width = study.n_steps, study.n_columns
+    candidates = _candidate_inputs(chain, study)
+    median = chain.scaler_.center_.reshape(steps, width)
+    iqr = chain.scaler_.scale_.reshape(steps, width)
+    jac, hess = _derivatives(study, median, iqr[:, candidates], candidates)
+    moves = (np.abs(jac).max(axis=(0, 1)) > _MOVES_MM) | (np.abs(hess).max(axis=(0, 1, 2)) > _MOVES_MM)
+    keep = [k for k, m in enumerate(moves) if m]
+    index = [candidates[k] for k in keep]
+    jac, hess = jac[:, :, keep], hess[:, :, keep][:, :, :, keep]
+    names = tuple(study.columns[i] for i in index)
+    n_lengths = sum(1 for c in names if not c.startswith(("theta", "alpha")))
+    center, scale = median[:, index], iqr[:, index]
+    if kind == "taylor":
+        m = len(index)
+        norm = 0.5 * np.sqrt(np.sum(hess * hess, axis=(2, 3)))  # (T, 3): typical |q| at unit inputs
+        forms = 0.5 * hess / np.where(norm > 0, norm, 1.0)[..., None, None]
+        return Structure(kind, study.columns, steps, names, np.array(index, dtype=np.intp), n_lengths,
+                         center, scale, hessian=np.ascontiguousarray(forms.reshape(steps, 3 * m, m)))  # fmt: skip
+    n_angles = len(index) - n_lengths
+    all_pairs = [(i, i) for i in range(n_angles)] + [(i, j) for i in range(n_angles) for j in range(i + 1, n_angles)]
+    if angle_squares == "all":
+        pairs = all_pairs
+    elif angle_squares == "largest" and all_pairs:
+        # the Taylor coefficient of each term: ½ H_ii for a square, H_ij for a product
+        size = [np.abs(hess[:, :, n_lengths + i, n_lengths + j]).max() * (0.5 if i == j else 1.0) for i, j in all_pairs]
+        pairs = [all_pairs[int(np.argmax(size))]]
+    else:
+        pairs = []
+    return Structure(kind, study.columns, steps, names, np.array(index, dtype=np.intp), n_lengths, center, scale,
+                     tuple(pairs))  # fmt: skip
+
+
+# The kinematic basis is chosen only while it leaves this many residual degrees of freedom
+# in the label budget: its noise estimate and Student-t interval (t_0.975,8 = 2.31 against
+# 1.96) stay usable. Beyond that its length × angle products outgrow what the labels can
+# identify, and the taylor basis, inputs + 3 whatever the arm, takes over.
+_MIN_DOF = 8
+
+
+def choose_features(
+    chain: PreprocessingChain, study: Study, angle_squares: AngleSquares, max_labels: int
+) -> StructureKind:
+    """``auto``: kinematic if its coefficients (bias included) fit ``max_labels − 8``, else taylor."""
+    size = 1 + derive_structure("kinematic", chain, study, angle_squares).n_features
+    return "kinematic" if size <= max_labels - _MIN_DOF else "taylor"
