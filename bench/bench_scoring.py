@@ -58,9 +58,10 @@ from common import (
 from app.bundle import load_served_model
 from app.domain.failure import deviation_mm, p_fail
 from app.domain.uncertainty import sample_dh
-from app.learning.config import load_config
 from app.learning.blas import single_threaded_blas
-from app.learning.model import ATGPRegressor, 
+from app.learning.config import load_config
+from app.learning.model import ATGPRegressor
+from app.learning.reference import predict_one_by_one
 from app.scoring import ServedModel, score
 from app.train import train
 
@@ -76,7 +77,7 @@ class NaiveSurrogate:
         self.model = model
 
     def predict(self, dh: NDArray[np.floating], return_std: bool = False) -> Any:
-        mean, std = self.predict_one_by_one(model, dh)
+        mean, std = predict_one_by_one(self.model, dh)
         return (mean, std) if return_std else mean
 
     def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]:

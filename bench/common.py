@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from app.domain.kinematics import N_STEPS  # noqa: E402
-from app.learning.model import ATGPRegressor, kinematic_features  # noqa: E402
+from app.learning.model import ATGPRegressor  # noqa: E402
+from app.learning.reference import predict_row_major  # noqa: E402
 
 DOC = ROOT / "docs" / "benchmarks.md"
 # The commit whose app/learning/model.py and app/learning/active.py the fast paths replaced.
@@ -115,25 +115,13 @@ def write_section(section: str, path: Path = DOC) -> None:
 
 # -- the replaced implementations -----------------------------------------------------------------
 def replaced_predict(model: ATGPRegressor, dh: NDArray[np.float64]) -> tuple[NDArray[Any], NDArray[Any]]:
-    """``ATGPRegressor.predict(dh, return_std=True)`` as of commit 5d368e1 (linear kernel): all
-    150 columns robust-scaled, row-major features, 16,384-row chunks, per-step products."""
-    wt = model.weights_
-    assert wt is not None and model.chain_ is not None
+    """``ATGPRegressor.predict(dh, return_std=True)`` as of commit 5d368e1 (linear kernel):
+    row-major features, 16,384-row chunks, per-step products (app.learning.reference)."""
     n = len(dh)
-    mean, std = np.empty((n, N_STEPS, 3)), np.empty((n, N_STEPS, 3))
+    mean, std = np.empty((n, model.study.n_steps, 3)), np.empty((n, model.study.n_steps, 3))
     for start in range(0, n, 16384):
         part = slice(start, min(start + 16384, n))
-        if model.features == "pca":
-            inputs = model.chain_.transform(dh[part])[:, None, :]
-        else:
-            inputs = kinematic_features(model.chain_.scale(dh[part]), model.angle_squares)
-        psi = np.concatenate([np.full((*inputs.shape[:2], 1), wt["sigma0"]), inputs], axis=-1)
-        for t in range(N_STEPS):
-            step = psi[:, min(t, psi.shape[1] - 1)]
-            mean[part, t] = step @ wt["w"][t].T * wt["y_std"][t] + wt["y_mean"][t]
-            proj = step @ wt["r"][t].transpose(1, 0, 2).reshape(psi.shape[-1], -1)
-            var = np.square(proj).reshape(len(psi), 3, -1).sum(axis=-1) + wt["noise"][t]
-            std[part, t] = np.sqrt(var) * wt["y_std"][t]
+        mean[part], std[part] = predict_row_major(model, model.regressor_inputs(dh[part]))
     return mean, std
 
 

@@ -14,9 +14,9 @@ import pytest
 from app import store
 from app.cli import main
 from app.domain.kinematics import forward_kinematics, nominal_dh
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.config import TrainConfig, load_config
-from app.domain.study import SPEC_STUDY
 from app.learning.model import ATGPRegressor
 from app.train import train
 
