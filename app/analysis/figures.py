@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.kinematics import N_STEPS, OUTPUT_COLUMNS
+from app.domain.kinematics import OUTPUT_COLUMNS
 from app.scoring import ServedModel
 
 if TYPE_CHECKING:
@@ -122,7 +122,7 @@ def pca_variance_figure(
     ax.set_xlim(0.5, shown + 0.5)
     ax.set_ylim(0, 102)
     ax.grid(alpha=0.3)
-    subtitle = "robust-scaled 150 inputs of the training pool"
+    subtitle = "robust-scaled inputs of the training pool"
     if features is not None and features != "pca":
         subtitle += f"\n(this model's regressors use {features} features; the PCA is the paper's step)"
     ax.set_title(f"Cumulative variance explained by PCA (paper Fig. 1)\n{subtitle}", fontsize=10)
@@ -140,7 +140,7 @@ def trajectory_figure(
     from matplotlib.lines import Line2D
 
     nominal = np.asarray(nominal_mm, dtype=np.float64)
-    steps = np.arange(1, N_STEPS + 1)
+    steps = np.arange(1, len(nominal) + 1)
     colours = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown"]
     data = [
         (
@@ -265,7 +265,7 @@ def errors_figure(errors_mm: dict[str, Any], samples: int, path: Path) -> Path:
     ax.margins(y=0.15)
     ax.grid(axis="y", alpha=0.3)
     ax.legend()
-    ax.set_title(f"(a) coordinate-wise error of the surrogate mean\n{samples:,} trajectories, all 10 steps")
+    ax.set_title(f"(a) coordinate-wise error of the surrogate mean\n{samples:,} trajectories, all {len(per_step)} steps")
 
     ax = fig.add_subplot(1, 2, 2)
     steps = np.array([s["step"] for s in per_step])

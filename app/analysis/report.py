@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.failure import FailureEstimate, step_pass
-from app.domain.kinematics import N_STEPS, OUTPUT_COLUMNS, forward_kinematics
+from app.domain.kinematics import OUTPUT_COLUMNS
 from app.domain.uncertainty import iter_dh
 from app.scoring import ServedModel, score
 
@@ -54,12 +54,12 @@ PAPER: dict[str, Any] = {
 class _Moments:
     """Per (step, axis) cell: count, Σ|e|, Σe², and mean and M2 of e (Chan's update)."""
 
-    def __init__(self) -> None:
+    def __init__(self, steps: int) -> None:
         self.n = 0
-        self.abs_sum = np.zeros((N_STEPS, 3))
-        self.sq_sum = np.zeros((N_STEPS, 3))
-        self.mean = np.zeros((N_STEPS, 3))
-        self.m2 = np.zeros((N_STEPS, 3))
+        self.abs_sum = np.zeros((steps, 3))
+        self.sq_sum = np.zeros((steps, 3))
+        self.mean = np.zeros((steps, 3))
+        self.m2 = np.zeros((steps, 3))
 
     def add_block(self, e: NDArray[np.float64]) -> None:
         m = len(e)
@@ -81,7 +81,8 @@ class _Blocks:
 
     def __init__(self, moments: _Moments) -> None:
         self.moments = moments
-        self.pending: NDArray[np.float64] = np.empty((0, N_STEPS, 3))
+        self.empty: NDArray[np.float64] = np.empty((0, *moments.mean.shape))
+        self.pending = self.empty
 
     def feed(self, e: NDArray[np.float64]) -> None:
         if len(self.pending):
@@ -91,7 +92,7 @@ class _Blocks:
             if len(self.pending) < BLOCK:
                 return
             self.moments.add_block(self.pending)
-            self.pending = np.empty((0, N_STEPS, 3))
+            self.pending = self.empty
         full = len(e) - len(e) % BLOCK
         for start in range(0, full, BLOCK):
             self.moments.add_block(np.ascontiguousarray(e[start : start + BLOCK]))
@@ -100,7 +101,7 @@ class _Blocks:
 
     def finish(self) -> None:
         self.moments.add_block(self.pending)
-        self.pending = np.empty((0, N_STEPS, 3))
+        self.pending = self.empty
 
 
 def _pooled(n: int, mean: NDArray[np.float64], m2: NDArray[np.float64]) -> float:
@@ -112,11 +113,11 @@ def _pooled(n: int, mean: NDArray[np.float64], m2: NDArray[np.float64]) -> float
 
 
 def _error_summary(mom: _Moments, max_abs: float) -> dict[str, Any]:
-    n = mom.n
+    n, steps = mom.n, len(mom.mean)
     per_axis = {
         axis: {
-            "mae": float(mom.abs_sum[:, k].sum() / (n * N_STEPS)),
-            "rmse": float(np.sqrt(mom.sq_sum[:, k].sum() / (n * N_STEPS))),
+            "mae": float(mom.abs_sum[:, k].sum() / (n * steps)),
+            "rmse": float(np.sqrt(mom.sq_sum[:, k].sum() / (n * steps))),
             "std": _pooled(n, mom.mean[:, k], mom.m2[:, k]),
             "bias": float(mom.mean[:, k].mean()),
         }
@@ -129,11 +130,11 @@ def _error_summary(mom: _Moments, max_abs: float) -> dict[str, Any]:
             "rmse": float(np.sqrt(mom.sq_sum[t].sum() / (3 * n))),
             "mae_per_axis": {axis: float(mom.abs_sum[t, k] / n) for k, axis in enumerate(OUTPUT_COLUMNS)},
         }
-        for t in range(N_STEPS)
+        for t in range(steps)
     ]
     return {
-        "mae": float(mom.abs_sum.sum() / (30 * n)),
-        "rmse": float(np.sqrt(mom.sq_sum.sum() / (30 * n))),
+        "mae": float(mom.abs_sum.sum() / (3 * steps * n)),
+        "rmse": float(np.sqrt(mom.sq_sum.sum() / (3 * steps * n))),
         "max": max_abs,
         "std": _pooled(n, mom.mean, mom.m2),
         "bias": float(mom.mean.mean()),
@@ -216,7 +217,8 @@ def evaluate(
     if not tol > 0:
         raise ValueError(f"tolerance_mm must be > 0, got {tolerance_mm}")
 
-    moments = _Moments()
+    study = model.study
+    moments = _Moments(study.n_steps)
     blocks = _Blocks(moments)
     seconds = {"sampling": 0.0, "mcs": 0.0, "surrogate": 0.0}
     mcs_failures = surrogate_failures = false_pass = false_fail = out_of_domain = 0
@@ -226,7 +228,7 @@ def evaluate(
     worst: dict[str, Any] | None = None
     done = 0
     start_all = time.perf_counter()
-    iterator = iter_dh(samples, seed, chunk)
+    iterator = iter_dh(samples, seed, chunk, study)
     while True:
         t0 = time.perf_counter()
         dh = next(iterator, None)
@@ -234,7 +236,7 @@ def evaluate(
         seconds["sampling"] += t1 - t0
         if dh is None:
             break
-        truth = forward_kinematics(dh)
+        truth = study.forward_kinematics(dh)
         truth_pass: NDArray[np.bool_] = np.asarray(step_pass(truth, model.nominal_mm, tol).all(axis=1))
         t2 = time.perf_counter()
         scores = score(model, dh, tol)
@@ -286,7 +288,7 @@ def evaluate(
     mcs = FailureEstimate(samples, mcs_failures)
     surrogate = FailureEstimate(samples, surrogate_failures)
     training = model.manifest.get("training", {})
-    outputs = 30 * samples
+    outputs = 3 * study.n_steps * samples
     trajectories = first + ([worst] if worst is not None and worst["index"] >= len(first) else [])
     return {
         "samples": samples,
