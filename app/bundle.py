@@ -35,6 +35,7 @@ def load_served_model(
             bundle.artifacts["preprocessing"],
             bundle.artifacts["regressors"],
             study,
+            bundle.manifest.get("fallback_std_mm"),
         )
         nominal = np.asarray(bundle.manifest["nominal_mm"], dtype=np.float64).reshape(study.n_steps, 3)
         tolerance = float(bundle.manifest["tolerance_mm"])

@@ -29,6 +29,10 @@ class Surrogate(Protocol):
 
     def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]: ...  # (n,)
 
+    def fallback(
+        self, dh: NDArray[np.floating]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]: ...  # physics mean and std where out of domain
+
 
 @dataclass(frozen=True)
 class ServedModel:
@@ -75,6 +79,9 @@ def score(model: ServedModel, dh: NDArray[np.floating], tolerance_mm: float | No
     if not tol > 0:
         raise ValueError("tolerance_mm must be > 0")
     mean, std = model.surrogate.predict(dh, return_std=True)
+    far = model.surrogate.out_of_domain(dh)
+    if far.any():  # nothing learnt applies there: the DH model, with a wide std (app.learning.model)
+        mean[far], std[far] = model.surrogate.fallback(dh[far])
     dev = deviation_mm(mean, model.nominal_mm)
     passed = dev <= tol
     return Scores(
@@ -85,5 +92,5 @@ def score(model: ServedModel, dh: NDArray[np.floating], tolerance_mm: float | No
         p_fail=p_fail(mean, std, model.nominal_mm, tol),
         step_pass=passed,
         trajectory_pass=np.asarray(passed.all(axis=1)),
-        out_of_domain=model.surrogate.out_of_domain(dh),
+        out_of_domain=far,
     )

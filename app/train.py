@@ -76,6 +76,7 @@ def train(
         "schema": study.io_schema(),
         "nominal_mm": study.nominal_trajectory_mm().tolist(),
         "tolerance_mm": study.tolerance_mm,
+        "fallback_std_mm": model.fallback_std_mm_.tolist(),
         "training": summary,
     }
     artifacts = {"preprocessing": chain, "regressors": model.regressors_}

@@ -83,6 +83,9 @@ class NaiveSurrogate:
     def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]:
         return self.model.out_of_domain(dh)
 
+    def fallback(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        return self.model.fallback(dh)
+
 
 class Results:
     """Every array score() returns, for n trajectories, filled chunk by chunk."""

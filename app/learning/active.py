@@ -32,11 +32,11 @@ from app.domain.study import SPEC_STUDY, Study
 from app.learning.blas import single_threaded_blas
 from app.learning.config import TrainConfig
 from app.learning.features import choose_features
-from app.learning.model import ATGPRegressor, Prepared
+from app.learning.model import ATGPRegressor, Features, Prepared, Prior
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.source_domain import synthetic_source
 
-__all__ = ["Iteration", "LoopResult", "run_active_loop", "selection_scores"]
+__all__ = ["Iteration", "LoopResult", "resolve_prior", "run_active_loop", "selection_scores"]
 
 Labeller = Callable[[NDArray[np.intp]], NDArray[np.float64]]
 
@@ -111,6 +111,18 @@ def _prepared_scores(
     return np.asarray(-u.min(axis=1))
 
 
+# Labels within this of the DH model's FK are the study's own simulator's (FK rounding is
+# ~1e-13 mm; any measurement is noisier by orders of magnitude).
+_SIMULATED_MM = 1e-9
+
+
+def resolve_prior(prior: str, labels: NDArray[np.float64], physics_mm: NDArray[np.float64]) -> Prior:
+    """``auto``: ``none`` when the labels are the DH model's own FK, else ``dh``."""
+    if prior != "auto":
+        return prior  # type: ignore[return-value]
+    return "none" if float(np.abs(labels - physics_mm).max(initial=0.0)) <= _SIMULATED_MM else "dh"
+
+
 def run_active_loop(
     config: TrainConfig,
     pool_dh: NDArray[np.float64],
@@ -150,18 +162,23 @@ def _run_active_loop(
     rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(2,)))
     labelled = np.sort(rng.choice(candidates, config.initial_samples, replace=False))
     labels = label(labelled)
+    prior = resolve_prior(config.prior, labels, study.forward_kinematics(pool_dh[labelled]))
     source_dh, source_mm = (None, None)
-    if config.source_samples:
+    if config.source_samples and prior == "none":  # with the DH model as prior, it is the source
         source_dh, source_mm = synthetic_source(
             chain, config.source_samples, config.source_noise_std_mm, config.seed, study
         )
-    features = config.features
-    if features == "auto":
+    features: Features
+    if config.features != "auto":
+        features = config.features
+    elif prior == "dh":  # the discrepancy from the DH model is nearly affine over the spreads
+        features = "linear"
+    else:
         features = choose_features(chain, study, config.angle_squares, config.max_labels)
     result = LoopResult(
         model=ATGPRegressor(chain=chain, study=study),
         labelled=labelled,
-        source_samples=config.source_samples,
+        source_samples=0 if source_dh is None else len(source_dh),
         candidates=len(candidates),
     )
     truth = pool_truth_mm[candidates] if pool_truth_mm is not None else None
@@ -177,6 +194,7 @@ def _run_active_loop(
             n_restarts_optimizer=config.n_restarts_optimizer,
             weight_source=config.weight_source,
             random_state=config.seed,
+            prior=prior,
         ).fit(pool_dh[labelled], labels, source_dh, source_mm)
         if prepared is None:
             prepared = model.prepare(pool_dh[candidates])

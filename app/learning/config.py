@@ -46,11 +46,17 @@ class TrainConfig(BaseModel):
     source_noise_std_mm: float = Field(0.1, ge=0, description="Gaussian noise added to source labels.")
     weight_source: bool = Field(description="Give source labels the noise their misfit shows.")
     # Model
-    features: Literal["pca", "kinematic", "taylor", "auto"] = Field(
+    features: Literal["pca", "kinematic", "taylor", "linear", "auto"] = Field(
         description="pca: the paper's principal components; kinematic: each step's varying inputs, "
         "their length x angle products and angle squares; taylor: the inputs and the DH model's "
-        "second-order form; auto: kinematic while it leaves 8 degrees of freedom in the label "
-        "budget, else taylor (app.learning.features)."
+        "second-order form; linear: the inputs alone; auto: with prior dh linear, else kinematic "
+        "while it leaves 8 degrees of freedom in the label budget, else taylor (app.learning.features)."
+    )
+    prior: Literal["auto", "none", "dh"] = Field(
+        "none",
+        description="none: learn the positions; dh: learn the discrepancy from the study's DH model "
+        "(labels measured on a real arm); auto: dh unless the initial labels equal the DH model's FK "
+        "to 1e-9 mm (labels from the study's own simulator).",
     )
     kernel: Literal["rbf", "linear"]
     angle_squares: Literal["none", "largest", "all"] = Field(
@@ -98,6 +104,7 @@ PRESETS: dict[str, TrainConfig] = {
         features="auto",
         kernel="linear",
         angle_squares="largest",
+        prior="auto",
         selection="max_std",
         stop_std_mm=1e-4,
     ),

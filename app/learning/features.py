@@ -12,6 +12,10 @@ robust-scaled, and features of them:
     ``angle_squares`` asks for: ``largest`` (the one whose coefficient in the DH model's
     Taylor expansion, in scaled units, is largest), ``all`` (every square and cross
     product) or ``none``. Its size grows as lengths × angles.
+``linear``
+    the inputs alone, all that vary in the pool (none pruned by the DH model: a real arm
+    may depend on what its DH model ignores). For the discrepancy between measurements
+    and the DH model (``prior: dh``), which is nearly affine over the spreads.
 ``taylor``
     the inputs and, per axis, the DH model's own second-order form at the pool's median,
     ``q_k = ½ δᵀ H_k δ`` (δ the scaled inputs), whose weights are learned with the rest:
@@ -37,7 +41,7 @@ from app.learning.preprocessing import PreprocessingChain
 __all__ = ["AngleSquares", "Structure", "choose_features", "derive_structure"]
 
 AngleSquares = Literal["none", "largest", "all"]
-StructureKind = Literal["kinematic", "taylor"]
+StructureKind = Literal["kinematic", "taylor", "linear"]
 
 # An input "moves" an output when one IQR of it moves the position, to first or second
 # order, by more than this (mm): far below any tolerance, far above FK rounding (~1e-13).
@@ -88,6 +92,8 @@ class Structure:
         m, lengths, angles = self.n_inputs, self.n_lengths, self.n_angles
         if self.kind == "taylor":
             return m + 3
+        if self.kind == "linear":
+            return m
         return m + lengths * angles + len(self.pairs)
 
     @property
@@ -101,6 +107,8 @@ class Structure:
         names = list(self.inputs)
         if self.kind == "taylor":
             return [*names, "q_x", "q_y", "q_z"]
+        if self.kind == "linear":
+            return names
         names += [f"{a}*{b}" for a in lengths for b in angles]
         names += [f"{angles[i]}*{angles[j]}" for i, j in self.pairs]
         return names
@@ -114,6 +122,8 @@ class Structure:
         """Row-major features (n, T, n_features) from flattened DH matrices (n, T·C)."""
         scaled = (flat[:, self.flat_index] - self.center) / self.scale
         lengths, angles = scaled[..., : self.n_lengths], scaled[..., self.n_lengths :]
+        if self.kind == "linear":
+            return np.asarray(scaled)
         if self.kind == "taylor":
             return np.concatenate([scaled, self._forms_row(scaled)], axis=-1)
         products = (lengths[..., :, None] * angles[..., None, :]).reshape(*lengths.shape[:-1], -1)
@@ -139,6 +149,8 @@ class Structure:
         base = psi[:, 1 : 1 + m]
         np.subtract(flat[:, self.flat_index.ravel()].T.reshape(self.n_steps, m, k), self.center[..., None], out=base)
         np.divide(base, self.scale[..., None], out=base)
+        if self.kind == "linear":
+            return psi
         if self.kind == "taylor":
             assert self.hessian is not None
             forms = np.empty((3 * m, k))
@@ -213,7 +225,7 @@ def derive_structure(
     iqr = chain.scaler_.scale_.reshape(steps, width)
     jac, hess = _derivatives(study, median, iqr[:, candidates], candidates)
     moves = (np.abs(jac).max(axis=(0, 1)) > _MOVES_MM) | (np.abs(hess).max(axis=(0, 1, 2)) > _MOVES_MM)
-    keep = [k for k, m in enumerate(moves) if m]
+    keep = [k for k, m in enumerate(moves) if m or kind == "linear"]
     index = [candidates[k] for k in keep]
     jac, hess = jac[:, :, keep], hess[:, :, keep][:, :, :, keep]
     names = tuple(study.columns[i] for i in index)

@@ -5,10 +5,22 @@ For a study of T steps there are 3T outputs; output ``j = 3 t + k`` is coordinat
 
 ``pca`` (the paper's)
     every regressor sees the same principal components of the robust-scaled T·C inputs.
-``kinematic``, ``taylor``
+``kinematic``, ``taylor``, ``linear``
     regressor ``(t, k)`` sees only step ``t``'s row of the inputs that can move it, and
     features of them; which inputs and which features is derived from the pool and the
     study's DH model (:mod:`app.learning.features`).
+
+``prior``
+    ``none``: the regressors learn the positions themselves (labels from the study's own
+    FK: a surrogate of it). ``dh``: the study's DH model, the exact FK of the input
+    matrix, is the prior mean and the regressors learn the discrepancy between it and the
+    labels (measurements of a real arm); their white noise is then the measurement noise,
+    and the predictive std is that of the true position, without it.
+
+Far from the training data (:meth:`ATGPRegressor.out_of_domain`) nothing the regressors
+learnt applies; :meth:`ATGPRegressor.fallback` gives the DH model's FK there, with a std
+of twice the largest discrepancy the labels showed between the arm and that model
+(``fallback_std_mm_``), never below 1e-6 mm.
 
 With the ``linear`` kernel (``C · DotProduct + White``) each regressor is Bayesian linear
 regression on its features; its noise is the restricted-maximum-likelihood estimate
@@ -50,7 +62,8 @@ from app.learning.source_domain import simplified_forward_kinematics
 
 __all__ = ["ATGPRegressor", "Prepared"]
 
-Features = Literal["pca", "kinematic", "taylor"]
+Features = Literal["pca", "kinematic", "taylor", "linear"]
+Prior = Literal["none", "dh"]
 KernelName = Literal["rbf", "linear"]
 
 _Z975 = 1.959963984540054
@@ -69,6 +82,8 @@ _UNDETERMINED_NOISE = 1e-8
 # parameter that was constant in training moved by more than _FIXED_ATOL (deg or mm).
 _DOMAIN_IQRS = 6.0
 _FIXED_ATOL = 1e-6
+_FALLBACK_FACTOR = 2.0  # the fallback std: this times the largest discrepancy seen (mm)
+_FALLBACK_FLOOR_MM = 1e-6
 
 
 class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
@@ -82,7 +97,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
     study : Study
         The problem: its DH model gives the structure of the kinematic and taylor features
         and the source domain's misfit.
-    features : {"kinematic", "taylor", "pca"}
+    features : {"kinematic", "taylor", "linear", "pca"}
     kernel : {"linear", "rbf"}
     angle_squares : {"none", "largest", "all"}
         Second-order angle terms added to the kinematic features.
@@ -92,6 +107,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         Give source samples the noise their labels carry (their measured misfit on the
         labelled target samples) instead of treating them as exact.
     random_state : int
+    prior : {"none", "dh"}
+        ``dh``: learn the discrepancy from the study's DH model (see the module docstring).
     """
 
     def __init__(
@@ -104,6 +121,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         n_restarts_optimizer: int = 0,
         weight_source: bool = True,
         random_state: int = 0,
+        prior: Prior = "none",
     ) -> None:
         self.chain = chain
         self.study = study
@@ -113,6 +131,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         self.n_restarts_optimizer = n_restarts_optimizer
         self.weight_source = weight_source
         self.random_state = random_state
+        self.prior = prior
 
     @property
     def n_outputs(self) -> int:
@@ -166,8 +185,10 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         source_dh: NDArray[np.floating] | None,
         source_position_mm: NDArray[np.floating] | None,
     ) -> Self:
-        if self.features not in ("pca", "kinematic", "taylor"):
-            raise ValueError(f"features must be pca, kinematic or taylor, got {self.features!r}")
+        if self.features not in ("pca", "kinematic", "taylor", "linear"):
+            raise ValueError(f"features must be pca, kinematic, taylor or linear, got {self.features!r}")
+        if self.prior not in ("none", "dh"):
+            raise ValueError(f"prior must be none or dh, got {self.prior!r}")
         chain = self.chain if self.chain is not None else PreprocessingChain()
         if not hasattr(chain, "scaler_"):
             chain = clone(chain).fit(dh)
@@ -177,6 +198,9 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         dh = np.asarray(dh, dtype=np.float64)
         y_target = flatten(position_mm)
         n_target = len(dh)
+        physics = flatten(self.study.forward_kinematics(dh))
+        discrepancy = np.abs(y_target - physics).reshape(n_target, -1, 3).max(axis=(0, 1), initial=0.0)
+        self.fallback_std_mm_ = np.maximum(_FALLBACK_FACTOR * discrepancy, _FALLBACK_FLOOR_MM)
         if source_dh is not None and source_position_mm is not None and len(source_dh):
             all_dh = np.concatenate([dh, source_dh])
             y_all = np.concatenate([y_target, flatten(source_position_mm)])
@@ -184,6 +208,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             source_misfit = np.mean(misfit**2, axis=0)
         else:
             all_dh, y_all, source_misfit = dh, y_target, np.zeros(y_target.shape[1])
+        if self.prior == "dh":  # learn what the DH model misses
+            y_all = y_all - flatten(self.study.forward_kinematics(all_dh))
         inputs = self.regressor_inputs(all_dh)
         self.n_target_, self.n_source_ = n_target, len(all_dh) - n_target
         self.regressors_: list[GaussianProcessRegressor] = []
@@ -246,8 +272,10 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         chain: PreprocessingChain,
         regressors: list[GaussianProcessRegressor],
         study: Study = SPEC_STUDY,
+        fallback_std_mm: Any = None,
     ) -> ATGPRegressor:
-        """Rebuild a fitted estimator from its saved chain and regressors (a bundle's artifacts)."""
+        """Rebuild a fitted estimator from its saved chain and regressors (a bundle's
+        artifacts) and its fallback std (the manifest's; default the floor)."""
         n = 3 * study.n_steps
         if len(regressors) != n or not all(isinstance(g, GaussianProcessRegressor) for g in regressors):
             raise ValueError(f"expected {n} fitted GaussianProcessRegressor objects")
@@ -256,6 +284,10 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         if model.features != "pca":
             model.structure_ = derive_structure(model.features, chain, study, model.angle_squares)
         model.regressors_ = list(regressors)
+        fallback = np.full(3, _FALLBACK_FLOOR_MM) if fallback_std_mm is None else np.asarray(fallback_std_mm, float)
+        if fallback.shape != (3,) or not np.all(np.isfinite(fallback)) or not np.all(fallback > 0):
+            raise ValueError(f"fallback_std_mm must be 3 positive numbers, got {fallback_std_mm!r}")
+        model.fallback_std_mm_ = fallback
         with single_threaded_blas():
             model._compile()
         return model
@@ -283,7 +315,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             cov = (cov + cov.T) / 2
             vals, vecs = np.linalg.eigh(cov)
             r.append(vecs * np.sqrt(np.clip(vals, 0.0, None)))
-            noise.append(white)
+            noise.append(0.0 if self.prior == "dh" else white)  # dh: the std of the true position
             y_mean.append(float(gpr._y_train_mean))
             y_std.append(float(gpr._y_train_std))
         steps, p = self.study.n_steps, len(w[0])
@@ -309,12 +341,22 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             if self.plan_ is not None:
                 for part in _chunks(n, _FAST_CHUNK):
                     self.predict_design(self.design(dh[part]), mean[part], None if std is None else std[part])
+                    if self.prior == "dh":
+                        mean[part] += self.study.forward_kinematics(dh[part])
             else:
                 for part in _chunks(n, _CHUNK):
                     self._predict_inputs(
                         self.regressor_inputs(dh[part]), mean[part], None if std is None else std[part]
                     )
+                    if self.prior == "dh":
+                        mean[part] += self.study.forward_kinematics(dh[part])
         return (mean, std) if return_std else mean
+
+    def fallback(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The DH model's positions (n, T, 3) and the fallback std, for trajectories out of domain."""
+        check_is_fitted(self, "fallback_std_mm_")
+        mean = self.study.forward_kinematics(dh)
+        return mean, np.broadcast_to(self.fallback_std_mm_, mean.shape).copy()
 
     def _predict_inputs(
         self, inputs: NDArray[np.float64], mean: NDArray[np.float64], std: NDArray[np.float64] | None
@@ -382,7 +424,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         parts = list(_chunks(len(dh), _FAST_CHUNK if linear else _CHUNK))
         with single_threaded_blas():
             chunks = [self.design(dh[part]) if linear else self.regressor_inputs(dh[part]) for part in parts]
-        return Prepared(self._input_key(), len(dh), parts, chunks)
+        prior = [self.study.forward_kinematics(dh[part]) for part in parts] if self.prior == "dh" else None
+        return Prepared(self._input_key(), len(dh), parts, chunks, prior)
 
     def predict_prepared(
         self, prepared: Prepared, mean: bool = True, std: bool = True
@@ -402,10 +445,13 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
                 else:
                     assert out_mean is not None
                     self._predict_inputs(chunk, out_mean[part], s)
+        if out_mean is not None and prepared.prior_mm is not None:
+            for part, prior in zip(prepared.parts, prepared.prior_mm, strict=True):
+                out_mean[part] += prior
         return (out_mean if mean else None), out_std
 
-    def _input_key(self) -> tuple[int, int, str, str, bool]:
-        return (id(self.chain_), id(self.study), self.features, self.angle_squares, self.plan_ is not None)
+    def _input_key(self) -> tuple[int, int, str, str, str, bool]:
+        return (id(self.chain_), id(self.study), self.features, self.angle_squares, self.prior, self.plan_ is not None)
 
     # -- domain -----------------------------------------------------------------------
     def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]:
@@ -451,10 +497,11 @@ class _LinearPlan:
 class Prepared:
     """Inputs of a fixed set of trajectories, built once (:meth:`ATGPRegressor.prepare`)."""
 
-    key: tuple[int, int, str, str, bool]
+    key: tuple[int, int, str, str, str, bool]
     n: int
     parts: list[slice]
     chunks: list[NDArray[np.float64]]
+    prior_mm: list[NDArray[np.float64]] | None = None  # prior dh: the DH model's positions per part
 
 
 def _chunks(n: int, size: int) -> Iterator[slice]:

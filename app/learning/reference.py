@@ -19,13 +19,24 @@ __all__ = ["predict_one_by_one", "predict_row_major"]
 def predict_one_by_one(
     model: ATGPRegressor, dh: NDArray[np.floating]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Each scikit-learn regressor's own ``predict(return_std=True)``, one output at a time."""
+    """Each scikit-learn regressor's own ``predict(return_std=True)``, one output at a time.
+
+    With ``prior="dh"`` the DH model's positions are added to the means and the white
+    noise (the measurements') taken out of the variances, as the model defines them.
+    """
     check_is_fitted(model, "regressors_")
-    inputs = model.regressor_inputs(np.asarray(dh, dtype=np.float64))
+    dh = np.asarray(dh, dtype=np.float64)
+    inputs = model.regressor_inputs(dh)
     mean = np.empty((len(inputs), model.study.n_steps, 3))
     std = np.empty_like(mean)
     for j, gpr in enumerate(model.regressors_):
-        mean[:, j // 3, j % 3], std[:, j // 3, j % 3] = gpr.predict(model.step_inputs(inputs, j), return_std=True)
+        m, s = gpr.predict(model.step_inputs(inputs, j), return_std=True)
+        if model.prior == "dh":
+            noise = gpr.kernel_.get_params()["k2__noise_level"] * gpr._y_train_std**2
+            s = np.sqrt(np.maximum(s * s - noise, 0.0))
+        mean[:, j // 3, j % 3], std[:, j // 3, j % 3] = m, s
+    if model.prior == "dh":
+        mean += model.study.forward_kinematics(dh)
     return mean, std
 
 

@@ -19,6 +19,7 @@ from app.scoring import ServedModel
 NAME = "ur5-atgp"
 STD_MM = 1e-3
 DOMAIN_HALF_WIDTH = 1.0  # deg or mm from nominal
+FALLBACK_STD_MM = 0.5  # out of domain
 
 
 class FakeSurrogate:
@@ -30,6 +31,10 @@ class FakeSurrogate:
 
     def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]:
         return np.asarray((np.abs(np.asarray(dh) - nominal_dh()) > DOMAIN_HALF_WIDTH).any(axis=(1, 2)))
+
+    def fallback(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        mean = forward_kinematics(dh)
+        return mean, np.full(mean.shape, FALLBACK_STD_MM)
 
 
 def manifest(name: str, version: str) -> dict[str, Any]:

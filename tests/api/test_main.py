@@ -95,6 +95,9 @@ class _Exploding:
     def out_of_domain(self, dh: Any) -> Any:
         return self.surrogate.out_of_domain(dh)
 
+    def fallback(self, dh: Any) -> Any:
+        return self.surrogate.fallback(dh)
+
 
 def test_a_bug_is_a_logged_500_problem_and_the_server_goes_on(
     settings: Settings, served_model: ServedModel, caplog: pytest.LogCaptureFixture

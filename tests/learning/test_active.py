@@ -10,7 +10,7 @@ import pytest
 from app.domain.kinematics import nominal_trajectory_mm
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import simulate
-from app.learning.active import Iteration, LoopResult, run_active_loop, selection_scores
+from app.learning.active import Iteration, LoopResult, resolve_prior, run_active_loop, selection_scores
 from app.learning.config import TrainConfig, load_config
 from app.learning.model import ATGPRegressor
 from app.learning.preprocessing import PreprocessingChain
@@ -169,3 +169,17 @@ def test_max_error_needs_the_truth(pool: tuple[np.ndarray, np.ndarray]) -> None:
     scores = selection_scores(model, dh[12:], "max_std", 1.35)
     _, std = model.predict(dh[12:], return_std=True)
     np.testing.assert_array_equal(scores, std.reshape(len(std), -1).max(axis=1))
+
+
+def test_auto_prior_tells_the_studys_simulator_from_measurements(pool: tuple[np.ndarray, np.ndarray]) -> None:
+    dh, truth = pool
+    assert resolve_prior("auto", truth[:10], SPEC_STUDY.forward_kinematics(dh[:10])) == "none"
+    assert resolve_prior("auto", truth[:10] + 1e-6, SPEC_STUDY.forward_kinematics(dh[:10])) == "dh"
+    assert resolve_prior("dh", truth[:10], truth[:10]) == "dh"
+    assert resolve_prior("none", truth[:10] + 1.0, truth[:10]) == "none"
+    # measured labels: the loop learns the discrepancy with linear features and no synthetic source
+    config = _config(features="auto", prior="auto", max_labels=12)
+    measured = truth + 0.2
+    result = run_active_loop(config, dh, lambda idx: measured[idx], None)
+    assert (result.model.prior, result.model.features, result.source_samples) == ("dh", "linear", 0)
+    assert result.model.n_source_ == 0

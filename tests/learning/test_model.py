@@ -245,3 +245,54 @@ def test_default_preset_quality_on_fresh_samples(
     assert error.max() <= 1e-2  # measured 1.1e-4 mm
     coverage = float(np.mean(error <= 1.959963984540054 * std))
     assert 0.90 <= coverage <= 0.99  # measured 0.967
+
+
+# -- the DH model as prior, and the fallback out of domain -----------------------------------
+def _arm(dh: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+    """A 'real' UR5: a2 0.3 mm long, the tool 0.4 mm further out, joint 2 sagging by
+    0.03 deg · cos(theta2); tracker noise 0.005 mm when ``rng`` is given."""
+    x = np.array(dh, dtype=np.float64)
+    x[..., COLUMNS.index("a2")] += 0.3
+    x[..., COLUMNS.index("d6")] += 0.4
+    x[..., COLUMNS.index("theta2")] += 0.03 * np.cos(np.deg2rad(x[..., COLUMNS.index("theta2")]))
+    pos = SPEC_STUDY.forward_kinematics(x)
+    return pos if rng is None else pos + rng.normal(0.0, 0.005, pos.shape)
+
+
+def test_prior_dh_learns_the_discrepancy_and_its_std_is_the_true_positions(tiny: dict[str, Any]) -> None:
+    dh = tiny["dh"][:30]
+    measured = _arm(dh, np.random.default_rng(7))
+    model = ATGPRegressor(chain=tiny["chain"], features="linear", prior="dh").fit(dh, measured)
+    test_dh = sample_dh(4000, 99)
+    truth = _arm(test_dh)
+    mean, std = model.predict(test_dh, return_std=True)
+    ref_mean, ref_std = predict_one_by_one(model, test_dh)
+    np.testing.assert_allclose(mean, ref_mean, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(std, ref_std, rtol=1e-6)
+    error = np.abs(mean - truth)
+    dh_alone = np.abs(SPEC_STUDY.forward_kinematics(test_dh) - truth)
+    assert dh_alone.mean() > 0.1 and error.mean() < 0.005  # what the transfer buys
+    # the std is the true position's, without the tracker's 0.005 mm: intervals hold the
+    # noiseless truth about 95 % of the time
+    assert float(np.median(std)) < 0.005
+    assert 0.90 <= float(np.mean(error <= 1.96 * std)) <= 0.99
+    # the fallback std: twice the largest discrepancy the labels showed
+    largest = np.abs(measured - SPEC_STUDY.forward_kinematics(dh)).max(axis=(0, 1))
+    np.testing.assert_allclose(model.fallback_std_mm_, 2 * largest)
+
+
+def test_fallback_is_the_dh_model_with_the_fitted_std(tiny: dict[str, Any]) -> None:
+    model = _fit(tiny, 25, angle_squares="largest")
+    np.testing.assert_array_equal(model.fallback_std_mm_, [1e-6] * 3)  # exact labels: the floor
+    far = nominal_dh()[None].copy()
+    far[0, :, COLUMNS.index("theta2")] += 5.0
+    assert model.out_of_domain(far).all()
+    mean, std = model.fallback(far)
+    np.testing.assert_array_equal(mean, SPEC_STUDY.forward_kinematics(far))
+    assert std.shape == mean.shape and np.all(std == 1e-6)
+    params = model.get_model_params()
+    rebuilt = ATGPRegressor.from_parts(params, model.chain_, model.regressors_, SPEC_STUDY, [0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(rebuilt.fallback(far)[1][0, 0], [0.1, 0.2, 0.3])
+    for bad in ([0.1, 0.2], [0.1, -1.0, 0.3], [np.nan, 1.0, 1.0]):
+        with pytest.raises(ValueError, match="fallback_std_mm"):
+            ATGPRegressor.from_parts(params, model.chain_, model.regressors_, SPEC_STUDY, bad)

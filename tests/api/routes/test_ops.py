@@ -159,6 +159,9 @@ class _Gate:
     def out_of_domain(self, dh: Any) -> Any:
         return self.surrogate.out_of_domain(dh)
 
+    def fallback(self, dh: Any) -> Any:
+        return self.surrogate.fallback(dh)
+
 
 def test_in_flight_requests_finish_with_the_model_they_started_with(
     make_client: MakeClient, served_model: ServedModel

@@ -1,0 +1,42 @@
+"""score(): the one scoring path; out of the training domain it gives the DH model's verdict."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.domain.kinematics import COLUMNS
+from app.domain.study import SPEC_STUDY
+from app.domain.uncertainty import simulate
+from app.learning.model import ATGPRegressor
+from app.learning.preprocessing import PreprocessingChain
+from app.scoring import ServedModel, score
+
+
+@pytest.fixture(scope="module")
+def served() -> ServedModel:
+    dh, pos = simulate(300, 3)
+    model = ATGPRegressor(chain=PreprocessingChain().fit(dh), angle_squares="largest").fit(dh[:25], pos[:25])
+    return ServedModel("m", "v", model, SPEC_STUDY.nominal_trajectory_mm(), 1.35, {}, SPEC_STUDY)
+
+
+def test_out_of_domain_falls_back_to_the_dh_model(served: ServedModel) -> None:
+    """SPEC's nominal with theta2 moved by 5 deg: the arm is tens of mm away. The regressors
+    never saw theta2 move (it was fixed in training) and would say ~0 mm; the fallback says
+    what the DH model says, and the verdict is a failure."""
+    dh = np.repeat(SPEC_STUDY.nominal_dh()[None], 2, axis=0)
+    dh[1, :, COLUMNS.index("theta2")] += 5.0
+    s = score(served, dh)
+    assert s.out_of_domain.tolist() == [False, True]
+    np.testing.assert_array_equal(s.mean_mm[1], SPEC_STUDY.forward_kinematics(dh[1]))
+    assert s.deviation_mm[1].min() > 40 and not s.trajectory_pass[1] and np.all(s.p_fail[1] == 1.0)
+    raw_mean, _ = served.surrogate.predict(dh[1:], return_std=True)
+    assert np.abs(raw_mean[0] - SPEC_STUDY.nominal_trajectory_mm()).max() < 1.0  # what it would have said
+    assert s.trajectory_pass[0] and s.deviation_mm[0].max() < 1e-3  # in domain: the surrogate
+
+
+def test_shape_is_the_studys(served: ServedModel) -> None:
+    with pytest.raises(ValueError, match=r"shape \(n, 10, 15\)"):
+        score(served, np.zeros((1, 10, 14)))
+    with pytest.raises(ValueError, match="tolerance_mm"):
+        score(served, SPEC_STUDY.nominal_dh()[None], tolerance_mm=0.0)
