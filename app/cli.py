@@ -12,13 +12,13 @@ import os
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
+from app.atomic import replacing
 from app.datasets import DataError
 from app.domain.study import SPEC_STUDY, Study, StudyError, load_study
 from app.learning.config import PRESETS, ConfigError, load_config
@@ -58,20 +58,6 @@ def _store(args: argparse.Namespace) -> Path:
     return Path(args.store or os.environ.get(STORE_ENV) or "model_store")
 
 
-@contextmanager
-def _atomic_path(target: Path) -> Iterator[Path]:
-    """A temporary path beside ``target``, renamed onto it only if the block succeeds."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix, dir=target.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 # -- subcommands ------------------------------------------------------------------------
 def _study(args: argparse.Namespace) -> Study:
     """The study of ``--study FILE``, else SPEC's built-in one."""
@@ -96,7 +82,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             pos_mm[done : done + len(chunk)] = study.forward_kinematics(chunk)
             done += len(chunk)
             bar.update(done)
-        with _atomic_path(out) as tmp:
+        with replacing(out) as tmp:
             np.savez(tmp, dh=dh_mm, position_mm=pos_mm)
     if not args.quiet:
         print(f"wrote {out}: {args.samples} trajectories of study {study.name}, seed {args.seed}")
@@ -188,7 +174,7 @@ def cmd_score(args: argparse.Namespace) -> int:
             "tolerance_mm": tolerance if tolerance is not None else model.tolerance_mm,
             "out_of_domain": int(np.count_nonzero(arrays["out_of_domain"])),
         }
-        with _atomic_path(out) as tmp:
+        with replacing(out) as tmp:
             np.savez(
                 tmp, **arrays, trajectory_pass=trajectory_pass, summary_json=np.array(json.dumps(summary))
             )

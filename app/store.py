@@ -47,6 +47,8 @@ from typing import Any
 
 import joblib
 
+from app.atomic import fsync_dir, new_file, write_atomic, write_new
+
 __all__ = [
     "SIGNING_KEY_ENV",
     "Bundle",
@@ -162,29 +164,11 @@ def _check_inside(root: Path, path: Path, what: str) -> None:
         raise InvalidName(f"{what}: {path} resolves to {path.resolve()}, outside the store {root.resolve()}")
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_new(path: Path, data: bytes) -> None:
-    with open(path, "xb") as f:  # "x": a name collision is a bug, never an overwrite
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def _write_pointer(root: Path, target: Path, text: str) -> None:
     # The temporary lives in .staging so that a crash between write and replace leaves
     # debris only where the next publish cleans up; rename across directories of one
     # filesystem is still atomic.
-    tmp = root / STAGING / f"pointer-{os.getpid()}-{os.urandom(8).hex()}"
-    _write_new(tmp, text.encode("ascii"))
-    os.replace(tmp, target)
-    _fsync_dir(target.parent)
+    write_atomic(target, text.encode("ascii"), staging=root / STAGING)
 
 
 def _read_pointer(path: Path) -> str | None:
@@ -338,10 +322,8 @@ def _dump(directory: Path, key: str, obj: Any, name: str) -> dict[str, Any]:
     file = f"{key}.joblib"
     path = directory / file
     try:
-        with open(path, "xb") as f:
+        with new_file(path) as f:
             joblib.dump(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
     except OSError:
         raise  # disk trouble: publish reports it with the path
     except Exception as e:  # pickling errors come in many types
@@ -410,7 +392,7 @@ def publish(
                 name_dir = root / name
                 if not name_dir.exists():
                     name_dir.mkdir()
-                    _fsync_dir(root)
+                    fsync_dir(root)
                 _check_inside(root, name_dir, f"bundle name {name!r}")
                 when, version = _new_version(name_dir)
                 doc = {
@@ -424,15 +406,15 @@ def publish(
                 # The manifest is written under the lock because it carries the version,
                 # which is only unique once chosen under the lock; it is small.
                 raw = _to_json(doc, f"manifest for {name}")
-                _write_new(stage.path / MANIFEST, raw)
+                write_new(stage.path / MANIFEST, raw)
                 if key is not None:
-                    _write_new(stage.path / SIGNATURE, _sign(raw, key).encode("ascii"))
-                _fsync_dir(stage.path)
+                    write_new(stage.path / SIGNATURE, _sign(raw, key).encode("ascii"))
+                fsync_dir(stage.path)
                 target = name_dir / version
                 os.rename(stage.path, target)
                 stage.published = True
-                _fsync_dir(name_dir)
-                _fsync_dir(staging_root)
+                fsync_dir(name_dir)
+                fsync_dir(staging_root)
                 _write_pointer(root, name_dir / LATEST, version)
                 _write_pointer(root, root / LATEST, f"{name}/{version}")
         finally:

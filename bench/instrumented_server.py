@@ -26,6 +26,7 @@ import os
 import signal
 import time
 from collections.abc import Awaitable, Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 from starlette.types import ASGIApp, Receive, Scope, Send
@@ -33,6 +34,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 import app.api.main as api_main
 from app.api import arrays, runtime, server
 from app.api.routes import v1
+from app.atomic import write_atomic
 
 F = TypeVar("F", bound=Callable[..., Any])
 COUNTERS: dict[str, list[int]] = {}
@@ -90,10 +92,7 @@ def snapshot(seq: list[int]) -> None:
     path = os.environ.get("BENCH_COUNTERS")
     if path:
         seq[0] += 1
-        tmp = f"{path}.tmp"
-        with open(tmp, "w") as out:
-            json.dump({"seq": seq[0], "counters": COUNTERS}, out)
-        os.replace(tmp, path)
+        write_atomic(Path(path), json.dumps({"seq": seq[0], "counters": COUNTERS}).encode())
 
 
 def main() -> None:

@@ -48,7 +48,7 @@ print(f"published {bundle.name}/{bundle.version}")
 
 port="$("$PYTHON" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
 base="http://127.0.0.1:$port"
-env -u ATGP_LOADER -u ATGP_MODEL -u ATGP_MODEL_VERSION -u ATGP_SIGNING_KEY \
+env -u ATGP_MODEL -u ATGP_MODEL_VERSION -u ATGP_SIGNING_KEY \
     ATGP_STORE="$work/store" ATGP_PORT="$port" ATGP_HOST=127.0.0.1 ATGP_WORKERS=1 \
     ATGP_ADMIN_TOKEN="$TOKEN" ATGP_LOG_LEVEL=warning OPENBLAS_NUM_THREADS=1 \
     "$PYTHON" -m app.api.server 2>"$work/server.log" &

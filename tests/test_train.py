@@ -43,7 +43,15 @@ def test_manifest(default_bundle: store.Bundle, default_config: TrainConfig, def
         assert m["libraries"][lib] == importlib.metadata.version(lib)
     assert m["config"] == default_config.model_dump()
     assert m["seed"] == default_config.seed == 0
-    assert m["model"] == {**_model(default_bundle).get_model_params()}
+    c = default_config  # the estimator's parameters are the config's choices, "auto" resolved
+    assert m["model"] == {
+        "features": m["training"]["structure"]["kind"] if c.features == "auto" else c.features,
+        "kernel": c.kernel,
+        "angle_squares": c.angle_squares,
+        "n_restarts_optimizer": c.n_restarts_optimizer,
+        "weight_source": c.weight_source,
+        "random_state": c.seed,
+    }
     assert (m["model"]["features"], m["model"]["kernel"], m["model"]["angle_squares"]) == (
         "kinematic",  # what auto derives for SPEC's study: today's 8 inputs, 12 products, theta1²
         "linear",

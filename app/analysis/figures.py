@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from app.atomic import write_atomic
 from app.domain.kinematics import OUTPUT_COLUMNS
 from app.scoring import ServedModel
 
@@ -63,12 +64,10 @@ def _new_figure(width: float, height: float) -> Figure:
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    """Render to PNG in memory, then write it atomically (temporary file + os.replace)."""
-    from app.analysis.report import atomic_write  # app.analysis.report imports this module lazily
-
+    """Render to PNG in memory, then write it atomically."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=_DPI)
-    atomic_write(path, buffer.getvalue())
+    write_atomic(path, buffer.getvalue())
     return path
 
 

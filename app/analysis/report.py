@@ -20,8 +20,6 @@ matplotlib is installed, the PNG figures of :mod:`app.analysis.figures`.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,6 +28,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from app.analysis import figures as fig
+from app.atomic import write_atomic
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
 from app.domain.uncertainty import iter_dh
@@ -326,21 +326,6 @@ def evaluate(
 # -- writing ----------------------------------------------------------------------------
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same directory + os.replace."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _pct(p: float | None, digits: int = 3) -> str:
     return "n/a" if p is None else f"{100 * p:.{digits}f} %"
 
@@ -426,17 +411,14 @@ def write_report(
     """Write ``report.json``, ``reliability.md`` and (matplotlib permitting) the figures.
 
     Every file is written atomically. Returns the written paths; the figures are skipped
-    silently when ``figures`` is false or matplotlib is not installed.
+    when ``figures`` is false or matplotlib is not installed (``figures.available()``).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     text = json.dumps(report, indent=2, allow_nan=False) + "\n"
     written = [out_dir / REPORT_JSON, out_dir / RELIABILITY_MD]
-    atomic_write(written[0], text.encode("utf-8"))
-    atomic_write(written[1], reliability_markdown(report).encode("utf-8"))
-    if figures:
-        from app.analysis import figures as fig
-
-        if fig.available():
-            written += fig.write_figures(report, out_dir, model)
+    write_atomic(written[0], text.encode("utf-8"))
+    write_atomic(written[1], reliability_markdown(report).encode("utf-8"))
+    if figures and fig.available():
+        written += fig.write_figures(report, out_dir, model)
     return written

@@ -21,7 +21,7 @@ from app.api.metrics import Metrics
 from app.api.oip import InferRequest
 from app.api.openapi import install as install_openapi
 from app.api.routes import ops, v1, v2
-from app.api.runtime import Loader, Runtime, resolve_loader
+from app.api.runtime import Loader, Runtime, default_loader
 from app.api.schemas import BatchRequest, BatchResponse, PredictRequest, PredictResponse, SummaryOnlyResponse
 from app.api.settings import Settings
 
@@ -44,11 +44,11 @@ Inference Protocol's `{"error": "..."}` applies.
 
 def create_app(settings: Settings | None = None, loader: Loader | None = None) -> FastAPI:
     """Build the service. ``loader`` turns settings into a ServedModel (default: the bundle
-    loader, or the ``ATGP_LOADER`` testing hook); it runs at startup and on every reload."""
+    loader); it runs at startup and on every reload."""
     settings = settings or Settings()
     configure_logging(settings.log_level)
     metrics = Metrics()
-    runtime = Runtime(settings, loader or resolve_loader(settings), metrics)
+    runtime = Runtime(settings, loader or default_loader, metrics)
 
     app = FastAPI(
         title="UR5 ATGP surrogate",

@@ -9,7 +9,6 @@ finishes with it, and a failed reload leaves the old one serving.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import json
 import logging
 import math
@@ -29,7 +28,7 @@ from app.api.settings import Settings
 from app.domain.kinematics import N_STEPS, nominal_dh
 from app.scoring import Scores, ServedModel, score
 
-__all__ = ["Loaded", "Loader", "ReloadOutcome", "Runtime", "default_loader", "resolve_loader"]
+__all__ = ["Loaded", "Loader", "ReloadOutcome", "Runtime", "default_loader"]
 
 Loader = Callable[[Settings], ServedModel]
 
@@ -42,15 +41,6 @@ def default_loader(settings: Settings) -> ServedModel:
 
     served: ServedModel = load_served_model(settings.store, settings.model, settings.model_version)
     return served
-
-
-def resolve_loader(settings: Settings) -> Loader:
-    """``settings.loader`` ("module:function", a testing hook) or :func:`default_loader`."""
-    if not settings.loader:
-        return default_loader
-    module, _, attr = settings.loader.partition(":")
-    loader: Loader = getattr(importlib.import_module(module), attr)
-    return loader
 
 
 @dataclass(frozen=True)
@@ -130,25 +120,23 @@ class Runtime:
         ref = {"name": str(model.name), "version": str(model.version)}
         manifest = {**_jsonable(model.manifest), **ref, "tolerance_mm": model.tolerance_mm}
         manifest.setdefault("nominal_mm", nominal.tolist())
-        return Loaded(
-            model=model,
-            ref=ref,
-            nominal_mm=nominal.tolist(),
-            manifest_json=json.dumps(manifest, allow_nan=False).encode(),
-        )
+        try:
+            manifest_json = json.dumps(manifest, allow_nan=False).encode()
+        except ValueError as exc:  # NaN or infinity
+            raise ValueError(f"the manifest is not strict JSON: {exc}") from None
+        return Loaded(model=model, ref=ref, nominal_mm=nominal.tolist(), manifest_json=manifest_json)
 
 
 def _jsonable(value: Any) -> Any:
-    """Manifest values as plain JSON: arrays to lists, non-finite floats to null."""
+    """Manifest values as plain JSON types: arrays to lists, paths and dates to text (NaN and
+    infinity stay, and fail the load: the store refuses them in a manifest too)."""
     if isinstance(value, dict):
         return {str(k): _jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [_jsonable(v) for v in value]
     if isinstance(value, np.ndarray | np.generic):
         return _jsonable(value.tolist())
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if value is None or isinstance(value, str | int | bool):
+    if value is None or isinstance(value, str | int | float | bool):
         return value
     if isinstance(value, Path | datetime):
         return str(value)

@@ -11,15 +11,17 @@ from pydantic import ValidationError
 from app.api.logs import uvicorn_log_config
 from app.api.settings import ENV_PREFIX, Settings
 
-__all__ = ["WORKER_HEALTHCHECK_S", "serve"]
+__all__ = ["APP_FACTORY", "WORKER_HEALTHCHECK_S", "serve"]
 
+APP_FACTORY = "app.api.main:create_app"
 WORKER_HEALTHCHECK_S = 60
 
 
-def serve(settings: Settings) -> None:
-    """Serve ``settings`` until interrupted.
+def serve(settings: Settings, factory: str = APP_FACTORY) -> None:
+    """Serve ``settings`` until interrupted, with the app that ``factory`` ("module:function")
+    builds.
 
-    Every worker builds its app with ``create_app()`` from the environment, so the settings
+    Every worker builds its app with ``factory()`` from the environment, so the settings
     are exported as ``ATGP_*`` first (fields left unset are removed, so that stale
     variables cannot override them). Access logs are ours (JSON), not uvicorn's.
     """
@@ -31,7 +33,7 @@ def serve(settings: Settings) -> None:
         else:
             os.environ.pop(key, None)
     uvicorn.run(
-        "app.api.main:create_app",
+        factory,
         factory=True,
         host=settings.host,
         port=settings.port,

@@ -46,9 +46,6 @@ class Settings(BaseSettings):
     admin_token: SecretStr | None = Field(
         default=None, description="Enables POST /admin/reload, guarded by 'Authorization: Bearer <token>'."
     )
-    # Testing hook, not for production: "module:function" taking Settings and returning a
-    # ServedModel, used instead of the bundle loader (e.g. tests.api.fake:load).
-    loader: str | None = None
 
     def to_env(self) -> dict[str, str]:
         """The ``ATGP_*`` variables that rebuild these settings in another process."""

@@ -1,7 +1,7 @@
 """A stand-in for a trained bundle: exact kinematics, constant 1e-3 mm uncertainty.
 
-``load`` is also the ``ATGP_LOADER=tests.api.fake:load`` testing hook for a real server
-process; each call serves a new version (fake-1, fake-2, ...) so that reloads show.
+``load`` serves a new version at each call (fake-1, fake-2, ...) so that reloads show;
+``create_app`` is the service on it, the app factory of a real server process in tests.
 """
 
 from __future__ import annotations
@@ -10,8 +10,10 @@ import itertools
 from typing import Any
 
 import numpy as np
+from fastapi import FastAPI
 from numpy.typing import NDArray
 
+from app.api import main
 from app.api.settings import Settings
 from app.domain.kinematics import COLUMNS, forward_kinematics, nominal_dh, nominal_trajectory_mm
 from app.scoring import ServedModel
@@ -46,7 +48,7 @@ def manifest(name: str, version: str) -> dict[str, Any]:
         "nominal_mm": nominal_trajectory_mm(),  # an array, as a careless trainer might leave it
         "tolerance_mm": 1.35,
         "training": {"n_target": 27, "seconds": 0.0},
-        "evaluation": {"rmse_mm": [0.0, 0.0, 0.0], "pf_mcs": float("nan")},
+        "evaluation": {"rmse_mm": [0.0, 0.0, 0.0], "pf_mcs": 0.0135},
         "libraries": {"numpy": np.__version__},
         "artifacts": {},
     }
@@ -68,3 +70,8 @@ _loads = itertools.count(1)
 
 def load(settings: Settings) -> ServedModel:
     return served_model(version=f"fake-{next(_loads)}")
+
+
+def create_app() -> FastAPI:
+    """``app.api.main.create_app`` (settings from ``ATGP_*``) serving :func:`load`."""
+    return main.create_app(loader=load)

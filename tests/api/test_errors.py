@@ -42,11 +42,9 @@ fuzz = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCh
 
 @pytest.fixture(scope="module")
 def client(served_model: ServedModel, tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
-    with pytest.MonkeyPatch.context() as patch:
-        patch.delenv("ATGP_LOADER", raising=False)
-        app = create_app(Settings(store=tmp_path_factory.mktemp("store")), lambda _: served_model)
-        with TestClient(app, raise_server_exceptions=False) as test_client:
-            yield test_client
+    app = create_app(Settings(store=tmp_path_factory.mktemp("store")), lambda _: served_model)
+    with TestClient(app, raise_server_exceptions=False) as test_client:
+        yield test_client
 
 
 def check(response: Any) -> None:

@@ -23,10 +23,9 @@ from .helpers import TestClient, assert_problem, nominal
 
 
 def test_create_app_reads_the_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Any) -> None:
-    monkeypatch.setenv("ATGP_LOADER", f"{fake.__name__}:load")
     monkeypatch.setenv("ATGP_STORE", str(tmp_path))
     monkeypatch.setenv("ATGP_TOLERANCE_MM", "2.5")
-    with TestClient(create_app()) as client:
+    with TestClient(create_app(loader=fake.load)) as client:
         manifest = client.get("/v1/model").json()
         assert manifest["version"].startswith("fake-") and manifest["tolerance_mm"] == 2.5
 

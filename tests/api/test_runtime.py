@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from app.api.metrics import Metrics
-from app.api.runtime import Runtime, default_loader, resolve_loader
+from app.api.runtime import Runtime
 from app.api.settings import Settings
 from app.scoring import ServedModel
 
@@ -67,7 +67,6 @@ def test_the_manifest_becomes_plain_json(served_model: ServedModel) -> None:
         "path": Path("/models/x"),
         "counts": np.arange(3),
         "scalar": np.float32(0.5),
-        "inf": float("inf"),
         "odd": {1: object()},
     }
     rt = runtime(lambda _: dataclasses.replace(served_model, manifest=manifest))
@@ -75,9 +74,18 @@ def test_the_manifest_becomes_plain_json(served_model: ServedModel) -> None:
     assert rt.current is not None
     doc = json.loads(rt.current.manifest_json)
     assert doc["path"] == "/models/x" and doc["counts"] == [0, 1, 2] and doc["scalar"] == 0.5
-    assert doc["inf"] is None and doc["evaluation"]["pf_mcs"] is None
     assert doc["odd"]["1"].startswith("<object")
     assert np.shape(doc["nominal_mm"]) == (10, 3)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_manifest_that_is_not_strict_json_fails_the_load(served_model: ServedModel, bad: float) -> None:
+    """The store refuses such a manifest at publish; from any other loader it is not served."""
+    manifest = {**served_model.manifest, "evaluation": {"pf_mcs": bad}}
+    rt = runtime(lambda _: dataclasses.replace(served_model, manifest=manifest))
+    outcome = rt.reload_sync("startup")
+    assert not outcome.ok and rt.current is None
+    assert outcome.error is not None and outcome.error.startswith("ValueError: the manifest is not strict JSON")
 
 
 def test_loads_are_serialised() -> None:
@@ -97,10 +105,3 @@ def test_loads_are_serialised() -> None:
     for thread in threads:
         thread.join()
     assert overlaps[0] == 1
-
-
-def test_resolve_loader() -> None:
-    assert resolve_loader(Settings()) is default_loader
-    assert resolve_loader(Settings(loader=f"{fake.__name__}:load")) is fake.load
-    with pytest.raises(AttributeError):
-        resolve_loader(Settings(loader=f"{fake.__name__}:missing"))

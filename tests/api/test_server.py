@@ -69,12 +69,13 @@ def live_server(tmp_path: Path) -> Iterator[tuple[str, subprocess.Popen[bytes], 
     env = {
         **{k: v for k, v in os.environ.items() if not k.startswith("ATGP_")},
         "PYTHONPATH": str(ROOT),
-        "ATGP_LOADER": "tests.api.fake:load",  # the testing hook: no trained bundle needed
         "ATGP_STORE": str(tmp_path),
         "ATGP_PORT": str(port),
     }
+    # The service on tests.api.fake's model: no trained bundle needed.
+    command = "from app.api import server, settings; server.serve(settings.Settings(), 'tests.api.fake:create_app')"
     with log.open("wb") as stderr:
-        process = subprocess.Popen([sys.executable, "-m", "app.api.server"], cwd=ROOT, env=env, stderr=stderr)
+        process = subprocess.Popen([sys.executable, "-c", command], cwd=ROOT, env=env, stderr=stderr)
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 20

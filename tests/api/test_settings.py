@@ -13,7 +13,7 @@ from app.api.settings import Settings
 def test_defaults() -> None:
     s = Settings()
     assert s.store == Path("model_store") and s.model is None and s.model_version is None
-    assert s.tolerance_mm is None and s.admin_token is None and s.loader is None
+    assert s.tolerance_mm is None and s.admin_token is None
     assert (s.max_batch_json, s.max_batch_npy) == (10_000, 100_000)
     assert s.max_body_bytes >= 100_000 * 10 * 15 * 8 + 128  # 100,000 float64 trajectories as NPY
     assert (s.host, s.port, s.workers, s.log_level) == ("127.0.0.1", 8000, 1, "info")

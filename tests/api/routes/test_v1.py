@@ -489,7 +489,7 @@ def test_model_returns_the_manifest(client: TestClient, served_model: ServedMode
     np.testing.assert_allclose(
         body["nominal_mm"], served_model.nominal_mm
     )  # an array in the manifest, JSON here
-    assert body["evaluation"]["pf_mcs"] is None  # NaN is not JSON
+    assert body["evaluation"] == {"rmse_mm": [0.0, 0.0, 0.0], "pf_mcs": 0.0135}
 
 
 def test_model_reports_the_tolerance_override(make_client: MakeClient) -> None:

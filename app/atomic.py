@@ -1,0 +1,84 @@
+"""Crash-safe file writes: a file is either absent, its old self, or complete and on disk.
+
+:func:`replacing` is the one way to replace a file: the new content goes to a temporary
+file (beside the target, or in a staging directory on the same filesystem), which is
+fsynced, given mode 0644, renamed onto the target with ``os.replace`` and the target's
+directory fsynced; if the block fails, the temporary is removed and the target is
+untouched. :func:`new_file` creates a file that must not exist yet (a name collision is
+a bug, never an overwrite) and fsyncs it on close. This module imports nothing of the
+project, so every layer may use it.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import BinaryIO
+
+__all__ = ["fsync_dir", "new_file", "replacing", "write_atomic", "write_new"]
+
+FILE_MODE = 0o644
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a directory's entries (a rename, a new file) durable."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def replacing(target: Path, *, staging: Path | None = None) -> Iterator[Path]:
+    """A temporary path to write (the file exists, empty); it becomes ``target`` when the
+    block succeeds. It sits in ``staging`` if given, else beside ``target`` (whose parent
+    directories are created), and ends in ``target``'s suffix (``np.savez`` insists)."""
+    target = Path(target)
+    if staging is None:
+        target.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(
+        prefix=f".{target.name}.", suffix=target.suffix, dir=staging if staging is not None else target.parent
+    )
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        _fsync_file(tmp)
+        os.chmod(tmp, FILE_MODE)
+        os.replace(tmp, target)
+        fsync_dir(target.parent)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_atomic(target: Path, data: bytes, *, staging: Path | None = None) -> None:
+    """Replace ``target`` with ``data`` through :func:`replacing`."""
+    with replacing(target, staging=staging) as tmp:
+        tmp.write_bytes(data)
+
+
+@contextmanager
+def new_file(path: Path) -> Iterator[BinaryIO]:
+    """``path`` created for writing (it must not exist: FileExistsError), fsynced on close."""
+    with open(path, "xb") as f:
+        yield f
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def write_new(path: Path, data: bytes) -> None:
+    """Create ``path`` holding ``data``, fsynced (see :func:`new_file`)."""
+    with new_file(path) as f:
+        f.write(data)

@@ -1,0 +1,59 @@
+"""Crash-safe writes: replace whole or not at all, no leftovers, exclusive creation."""
+
+from __future__ import annotations
+
+import stat
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.atomic import new_file, replacing, write_atomic, write_new
+
+
+def test_write_atomic_replaces_the_file_whole(tmp_path: Path) -> None:
+    target = tmp_path / "deep" / "er" / "report.json"  # parents are created
+    write_atomic(target, b"old")
+    write_atomic(target, b"new")
+    assert target.read_bytes() == b"new"
+    assert stat.S_IMODE(target.stat().st_mode) == 0o644
+    assert [p.name for p in target.parent.iterdir()] == ["report.json"]
+
+
+def test_a_failed_block_leaves_the_target_and_no_temporary(tmp_path: Path) -> None:
+    target = tmp_path / "out.npz"
+    target.write_bytes(b"before")
+    with pytest.raises(RuntimeError), replacing(target) as tmp:
+        tmp.write_bytes(b"half")
+        raise RuntimeError("disk full")
+    assert target.read_bytes() == b"before"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.npz"]
+
+
+def test_the_temporary_keeps_the_suffix_that_savez_needs(tmp_path: Path) -> None:
+    target = tmp_path / "scores.npz"
+    with replacing(target) as tmp:
+        assert tmp.parent == tmp_path and tmp.suffix == ".npz"
+        np.savez(tmp, x=np.arange(3))  # would write tmp + ".npz" for any other suffix
+    with np.load(target) as f:
+        assert f["x"].tolist() == [0, 1, 2]
+    assert [p.name for p in tmp_path.iterdir()] == ["scores.npz"]
+
+
+def test_a_staging_directory_holds_the_temporary(tmp_path: Path) -> None:
+    staging, target = tmp_path / ".staging", tmp_path / "latest"
+    staging.mkdir()
+    with replacing(target, staging=staging) as tmp:
+        assert tmp.parent == staging
+        tmp.write_bytes(b"v2")
+    assert target.read_bytes() == b"v2" and list(staging.iterdir()) == []
+
+
+def test_new_files_are_never_overwrites(tmp_path: Path) -> None:
+    path = tmp_path / "manifest.json"
+    write_new(path, b"{}")
+    with pytest.raises(FileExistsError):
+        write_new(path, b"other")
+    with pytest.raises(FileExistsError), new_file(path):
+        pass
+    assert path.read_bytes() == b"{}"
