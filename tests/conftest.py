@@ -1,7 +1,9 @@
-"""Shared fixtures: one BLAS thread, and one small default-preset bundle for the whole session."""
+"""Shared fixtures: one BLAS thread, one small default-preset bundle for the whole session,
+and a headless browser (tests/browser.py)."""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -10,6 +12,8 @@ from threadpoolctl import threadpool_limits
 
 from app.learning.config import TrainConfig, load_config
 from app.store import Bundle
+
+from browser import REQUIRE_ENV, Browser, find_chromium
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -36,3 +40,16 @@ def default_bundle(tmp_path_factory: pytest.TempPathFactory, default_config: Tra
 @pytest.fixture(scope="session")
 def default_store(default_bundle: Bundle) -> Path:
     return default_bundle.path.parent.parent
+
+
+@pytest.fixture(scope="session")
+def browser(tmp_path_factory: pytest.TempPathFactory) -> Browser:
+    """Headless Chromium; missing, it fails the test where $TESTS_REQUIRE_BROWSER is set (CI)
+    and skips it elsewhere."""
+    executable = find_chromium()
+    if executable is None:
+        message = "no chromium on PATH (Debian: apt-get install chromium)"
+        if os.environ.get(REQUIRE_ENV):
+            pytest.fail(f"{message}, and ${REQUIRE_ENV} requires it")
+        pytest.skip(message)
+    return Browser(executable, tmp_path_factory.mktemp("chromium"))

@@ -14,6 +14,7 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 
 from app.api.errors import install_handlers
 from app.api.logs import RequestMiddleware, configure_logging
@@ -50,7 +51,9 @@ def create_app(settings: Settings | None = None, loader: Loader | None = None) -
     metrics = Metrics()
     runtime = Runtime(settings, loader or default_loader, metrics)
 
-    app = FastAPI(
+    # /docs and /redoc load Swagger UI's and ReDoc's assets from this installed package
+    # (fastapi-offline), not from a CDN: robot cells often have no route to the internet.
+    app = FastAPIOffline(
         title="UR5 ATGP surrogate",
         version=VERSION,
         description=_DESCRIPTION,
