@@ -11,10 +11,9 @@ import json
 import os
 import sys
 import tempfile
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
 
@@ -22,36 +21,11 @@ from app.atomic import replacing
 from app.datasets import DataError
 from app.domain.study import SPEC_STUDY, Study, StudyError, load_study
 from app.learning.config import PRESETS, ConfigError, load_config
+from app.progress import Progress
 
 __all__ = ["main"]
 
 STORE_ENV = "ATGP_STORE"
-
-
-class Progress:
-    """A one-line progress bar on stderr (redrawn in place on a terminal); silent if quiet."""
-
-    def __init__(self, label: str, total: int, quiet: bool, stream: TextIO | None = None) -> None:
-        self.label, self.total, self.quiet = label, max(total, 1), quiet
-        self.stream = stream or sys.stderr
-        self.start = time.perf_counter()
-        self._last = -1.0
-
-    def update(self, done: int, note: str = "") -> None:
-        if self.quiet:
-            return
-        now = time.perf_counter()
-        tty = self.stream.isatty()
-        if not tty and done < self.total and now - self._last < 2.0:
-            return
-        self._last = now
-        share = min(done / self.total, 1.0)
-        bar = "#" * int(share * 30)
-        line = f"{self.label} [{bar:<30}] {done}/{self.total} {now - self.start:6.1f}s {note}"
-        self.stream.write(("\r" + line) if tty else line + "\n")
-        if tty and done >= self.total:
-            self.stream.write("\n")
-        self.stream.flush()
 
 
 def _store(args: argparse.Namespace) -> Path:
@@ -75,7 +49,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
         dh_mm = np.lib.format.open_memmap(Path(tmpdir) / "dh.npy", "w+", np.float64, shape)
         pos_mm = np.lib.format.open_memmap(Path(tmpdir) / "pos.npy", "w+", np.float64, (*shape[:2], 3))
-        bar = Progress("simulate", args.samples, args.quiet)
+        bar = Progress("simulate", args.samples, args.quiet, unit="trajectories")
         done = 0
         for chunk in iter_dh(args.samples, args.seed, study=study):
             dh_mm[done : done + len(chunk)] = chunk
@@ -94,7 +68,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     study = _study(args)
     config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
-    bar = Progress(f"train {config.preset}", config.max_labels, args.quiet)
+    bar = Progress(f"train {config.preset}", config.max_labels, args.quiet, unit="labels")
     bundle = train(
         config,
         _store(args),
@@ -104,6 +78,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         # a study's bundle is published under the study's name (STUDY.md)
         name=args.name or (study.name if args.study else None),
     )
+    bar.close()  # the loop may stop before its label budget
     t = bundle.manifest["training"]
     if not args.quiet:
         print(
@@ -115,11 +90,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from app.analysis import figures
     from app.analysis.report import evaluate, write_report
     from app.bundle import load_served_model
 
     model = load_served_model(_store(args), args.model, args.version)
-    bar = Progress("evaluate", args.samples, args.quiet)
+    bar = Progress("evaluate", args.samples, args.quiet, unit="trajectories")
     report = evaluate(
         model, args.samples, args.seed, args.tolerance_mm, progress=lambda done, _total: bar.update(done)
     )
@@ -133,6 +109,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"coverage {report['interval_coverage_95']:.3f}"
         )
         print("wrote " + ", ".join(str(p) for p in paths))
+        if not args.no_figures and not figures.available():
+            print("figures skipped: matplotlib is not installed (pip install '.[report]')", file=sys.stderr)
     return 0
 
 
@@ -157,7 +135,7 @@ def cmd_score(args: argparse.Namespace) -> int:
         }
         arrays["pass"] = np.lib.format.open_memmap(Path(tmpdir) / "pass.npy", "w+", np.bool_, (n, steps))
         arrays["out_of_domain"] = np.lib.format.open_memmap(Path(tmpdir) / "ood.npy", "w+", np.bool_, (n,))
-        bar = Progress("score", n, args.quiet)
+        bar = Progress("score", n, args.quiet, unit="trajectories")
         tolerance = args.tolerance_mm
         for start in range(0, n, args.chunk):
             stop = min(start + args.chunk, n)

@@ -158,6 +158,20 @@ def test_evaluate(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store:
     assert not (again / "report.json").exists()
 
 
+def test_evaluate_without_matplotlib_says_the_figures_were_skipped(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as after the README's `pip install .`
+    argv = ["evaluate", "--samples", "200", "--seed", "99", "--store", str(cli_store), "--out"]
+    code, _, err = run(capsys, *argv, str(tmp_path / "a"))
+    assert code == 0, err
+    assert err.splitlines()[-1] == "figures skipped: matplotlib is not installed (pip install '.[report]')"
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["reliability.md", "report.json"]
+    for flag in ("--no-figures", "--quiet"):  # asked for none, or for silence: no such line
+        code, _, err = run(capsys, *argv, str(tmp_path / flag), flag)
+        assert code == 0 and "figures skipped" not in err, err
+
+
 def test_score_round_trip(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
     data = _simulate(tmp_path, 2500, 17)
     out = tmp_path / "scores.npz"
@@ -273,7 +287,7 @@ def test_score_refuses_bad_input(
     code, stdout, err = run(capsys, *argv, *(["--quiet"] if quiet else []))
     assert code == 1 and stdout == ""
     if not quiet:  # a progress line may precede the error; it is never an error line
-        err = "\n".join(line for line in err.splitlines() if not line.startswith("score ["))
+        err = "\n".join(line for line in err.splitlines() if not line.startswith("score: "))
     assert_one_line_error(err, "score", needle)
     assert not out.exists() and set(tmp_path.iterdir()) == before
 
