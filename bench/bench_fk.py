@@ -25,10 +25,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
-import statistics
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -39,6 +36,7 @@ from numpy.typing import NDArray
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
+from common import fmt_s, median_time, publish  # noqa: E402
 from common import machine_note as common_machine_note  # noqa: E402
 
 from app.domain.kinematics import COLUMNS, N_COLUMNS, N_STEPS, forward_kinematics  # noqa: E402
@@ -48,15 +46,6 @@ SECTION = "## Exact forward kinematics"
 AGREEMENT_MM = 1e-9
 _I = {name: k for k, name in enumerate(COLUMNS)}
 _THETA_IDX = [_I[f"theta{k}"] for k in range(1, 7)]
-
-
-def _median_time(fn: Callable[[], object], repeats: int) -> tuple[float, list[float]]:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times
 
 
 def _first_implementation(dh: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -192,10 +181,6 @@ def machine_note() -> str:
     )
 
 
-def _fmt_s(seconds: float) -> str:
-    return f"{seconds:.3f} s" if seconds >= 0.1 else f"{seconds * 1e3:.2f} ms"
-
-
 def _fmt_pose(seconds: float) -> str:
     return f"{seconds * 1e6:.2f} µs" if seconds >= 1e-6 else f"{seconds * 1e9:.1f} ns"
 
@@ -205,13 +190,13 @@ def run(args: argparse.Namespace) -> str:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     lines: list[str] = []
     print(f"sampling {n_traj} trajectories ...", flush=True)
-    t_sample, _ = _median_time(lambda: sample_dh(n_traj, args.seed), max(1, min(repeats, 3)))
+    t_sample, _ = median_time(lambda: sample_dh(n_traj, args.seed), max(1, min(repeats, 3)))
     dh = sample_dh(n_traj, args.seed)
     n_poses = n_traj * N_STEPS
 
     print("timing ours ...", flush=True)
     ours = forward_kinematics(dh)
-    t_ours, all_ours = _median_time(lambda: forward_kinematics(dh), repeats)
+    t_ours, all_ours = median_time(lambda: forward_kinematics(dh), repeats)
     rows: list[tuple[str, int, float, int, str, str]] = [
         ("`app.domain.uncertainty.sample_dh` (data, for scale)", n_poses, t_sample, max(1, min(repeats, 3)), "", ""),
         ("**ours**: `forward_kinematics`", n_poses, t_ours, repeats, "1", ""),
@@ -222,7 +207,7 @@ def run(args: argparse.Namespace) -> str:
         first = _first_implementation(dh)
         diff = float(np.abs(first - ours).max())
         assert diff <= 1e-12, diff
-        t_first, _ = _median_time(lambda: _first_implementation(dh), repeats)
+        t_first, _ = median_time(lambda: _first_implementation(dh), repeats)
         rows.append(
             (
                 "first implementation (a39ca58, unchunked)",
@@ -240,7 +225,7 @@ def run(args: argparse.Namespace) -> str:
     sub_rows = sub_dh.reshape(-1, N_COLUMNS)
     n_sub = len(sub_rows)
     sub_ours = forward_kinematics(sub_dh).reshape(-1, 3)
-    t_sub_ours, _ = _median_time(lambda: forward_kinematics(sub_dh), max(repeats, 20))
+    t_sub_ours, _ = median_time(lambda: forward_kinematics(sub_dh), max(repeats, 20))
     per_pose_ours_sub = t_sub_ours / n_sub
     per_pose_ours_big = t_ours / n_poses
 
@@ -279,7 +264,7 @@ def run(args: argparse.Namespace) -> str:
         err = float(np.abs(pos - sub_ours).max())
         assert err <= AGREEMENT_MM, f"{label}: disagrees with ours by {err:.3e} mm"
         worst = max(worst, err)
-        t_ref, _ = _median_time(fn, ref_repeats)
+        t_ref, _ = median_time(fn, ref_repeats)
         ratio = (t_ref / n_sub) / per_pose_ours_sub
         best_ratio = ratio if best_ratio == 0.0 else min(best_ratio, ratio)
         rows.append((label, n_sub, t_ref, ref_repeats, f"{ratio:,.0f}", f"{err:.1e}"))
@@ -297,13 +282,13 @@ def run(args: argparse.Namespace) -> str:
     )
     lines.append("|---|---:|---:|---:|---:|---:|---:|")
     for label, n, t, k, ratio_txt, err_mm in rows:
-        lines.append(f"| {label} | {n:,} | {_fmt_s(t)} | {k} | {_fmt_pose(t / n)} | {ratio_txt} | {err_mm} |")
+        lines.append(f"| {label} | {n:,} | {fmt_s(t)} | {k} | {_fmt_pose(t / n)} | {ratio_txt} | {err_mm} |")
     lines.append("")
     ref_kind = "reference (NOT rtb)" if toolbox_note else "toolbox way"
     target_fk = "met" if t_ours <= 2.0 else "NOT met"
     target_ratio = "met" if best_ratio >= 100 else "NOT met"
     lines.append(
-        f"- Ours: {_fmt_s(t_ours)} for {n_traj:,} trajectories ({n_poses:,} poses), median of {repeats} "
+        f"- Ours: {fmt_s(t_ours)} for {n_traj:,} trajectories ({n_poses:,} poses), median of {repeats} "
         f"(runs: {', '.join(f'{t:.3f}' for t in all_ours)} s). Target ≤ 2 s for 550,000: "
         f"{target_fk if n_traj == 550_000 else 'not applicable at this size'}.{baseline_note}"
     )
@@ -323,21 +308,6 @@ def run(args: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
-def write_section(path: Path, section: str) -> None:
-    if path.exists():
-        text = path.read_text()
-        pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-        text = (
-            pattern.sub(lambda _: section + "\n", text)
-            if pattern.search(text)
-            else text.rstrip() + "\n\n" + section
-        )
-    else:
-        text = f"# Benchmarks\n\nMachine of the latest run: {machine_note()}\n\n{section}"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text.rstrip() + "\n")
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=550_000, help="trajectories for the full-size timing")
@@ -350,11 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.n < 1 or args.repeats < 1 or args.subset < 1:
         parser.error("--n, --repeats and --subset must be >= 1")
-    section = run(args)
-    print(section)
-    if not args.no_write:
-        write_section(args.output, section)
-        print(f"written to {args.output}")
+    publish(run(args), args.output, not args.no_write)
     return 0
 
 

@@ -17,7 +17,8 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_service import free_port, running, wrk
+from bench_service import running, wrk
+from common import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 

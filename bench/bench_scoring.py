@@ -50,9 +50,9 @@ from common import (
     machine_note,
     median_time,
     peak_rss_mib,
+    publish,
     replaced_predict,
     timed,
-    write_section,
 )
 
 from app.bundle import load_served_model
@@ -513,12 +513,8 @@ def main(argv: list[str] | None = None) -> int:
         args.store = Path(tempfile.mkdtemp(prefix="atgp-bench-store-"))
         print(f"training the default preset into {args.store} ...", flush=True)
         args.trained_seconds, _ = timed(lambda: train(load_config("default"), args.store))
-    section = run(args)
-    print(section)
+    publish(run(args), args.output, not args.no_write)
     print(machine_note())
-    if not args.no_write:
-        write_section(section, args.output)
-        print(f"written to {args.output}")
     return 0
 
 

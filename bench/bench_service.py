@@ -44,8 +44,6 @@ import platform
 import re
 import shutil
 import signal
-import socket
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -55,10 +53,12 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
+from statistics import median as med
 from typing import Any
 
 import httpx
 import numpy as np
+from common import cpu_model, cpu_seconds, free_port, publish
 
 ROOT = Path(__file__).resolve().parent.parent
 LUA = ROOT / "bench" / "wrk" / "predict.lua"
@@ -71,19 +71,6 @@ TARGETS = {"rps": 1000.0, "p50_ms": 2.0, "p99_ms": 10.0, "json_s": 1.5, "npy_s":
 
 # ---------------------------------------------------------------------------------------
 # processes
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind((HOST, 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process and all its threads (Linux ``/proc``)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def loaded_libraries(pid: int) -> dict[str, bool]:
@@ -312,15 +299,6 @@ def per_call(
 # report
 
 
-def lscpu_model() -> str:
-    try:
-        text = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return platform.processor() or "unknown CPU"
-    match = re.search(r"^Model name:\s*(.+)$", text, re.MULTILINE)
-    return match.group(1).strip() if match else "unknown CPU"
-
-
 def versions() -> str:
     names = ["uvicorn", "uvloop", "httptools", "fastapi", "starlette", "pydantic", "numpy"]
     found = []
@@ -331,10 +309,6 @@ def versions() -> str:
             found.append(f"{name} missing")
     wrk_version = subprocess.run(["wrk", "-v"], capture_output=True, text=True).stdout.split(" [")[0]
     return f"Python {platform.python_version()}, " + ", ".join(found) + f", {wrk_version.strip()}"
-
-
-def med(values: list[float]) -> float:
-    return statistics.median(values)
 
 
 def off(value: float, target: float) -> str:
@@ -376,7 +350,7 @@ def report(
         "Written by `python bench/bench_service.py "
         f"--duration {args.duration:g} --connections {args.connections} --repeats {args.repeats} "
         f"--batch-requests {args.batch_requests}` "
-        f"on {started:%Y-%m-%d %H:%M} UTC. Machine: {lscpu_model()}, {os.cpu_count()} cores, "
+        f"on {started:%Y-%m-%d %H:%M} UTC. Machine: {cpu_model()}, {os.cpu_count()} cores, "
         f"shared with other jobs: load average (1 min) {min(loads):.1f}–{max(loads):.1f} during the run "
         f"(median {med(loads):.1f}). {versions()}. Bundle: {bundle}. One uvicorn worker "
         f"(`python -m app.api.server`, log level warning; uvloop {'loaded' if libs['uvloop'] else 'NOT loaded'}, "
@@ -503,22 +477,6 @@ def report(
     for i, label in enumerate(labels):
         lines.append(f"| {label} | " + " | ".join(f"{c[i]:.3f} s" for c in cells) + " |")
     return "\n".join(lines) + "\n"
-
-
-def write_section(path: Path, section: str) -> None:
-    """Replace only this section of the file (other benchmarks write the others)."""
-    if path.exists():
-        text = path.read_text()
-        pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-        text = (
-            pattern.sub(lambda _: section.rstrip() + "\n\n", text)
-            if pattern.search(text)
-            else text.rstrip() + "\n\n" + section
-        )
-    else:
-        text = f"# Benchmarks\n\n{section}"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text.rstrip() + "\n")
 
 
 # ---------------------------------------------------------------------------------------
@@ -670,10 +628,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--threads must not exceed --connections")
     with tempfile.TemporaryDirectory(prefix="bench-service-") as tmp:
         section = run(args, Path(tmp))
-    print(section)
-    if not args.no_write:
-        write_section(args.output, section)
-        print(f"wrote {SECTION!r} of {args.output}")
+    publish(section, args.output, not args.no_write)
     return 0
 
 

@@ -36,7 +36,7 @@ from common import (
     fmt_runs,
     load_average,
     machine_note,
-    write_section,
+    publish,
 )
 
 SECTION = "## Training"
@@ -287,12 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
-    section = run(args)
-    print(section)
+    publish(run(args), args.output, not args.no_write)
     print(machine_note())
-    if not args.no_write:
-        write_section(section, args.output)
-        print(f"written to {args.output}")
     return 0
 
 

@@ -1,5 +1,6 @@
-"""Helpers of bench_scoring.py and bench_train.py: machine note, timing, doc sections,
-the replaced implementations (baselines timed in the same run) and an exact reference.
+"""What every benchmark under bench/ shares: the machine note, processes and ports, timing,
+the sections of docs/benchmarks.md; and, for bench_scoring.py and bench_train.py, the
+replaced implementations (baselines timed in the same run) and an exact reference.
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ import os
 import platform
 import re
 import resource
+import socket
 import statistics
 import subprocess
 import sys
@@ -18,7 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from fractions import Fraction
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,8 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from app.learning.model import ATGPRegressor  # noqa: E402
-from app.learning.reference import predict_row_major  # noqa: E402
+if TYPE_CHECKING:  # imported where used: the service benchmarks need no scikit-learn
+    from app.learning.model import ATGPRegressor
 
 DOC = ROOT / "docs" / "benchmarks.md"
 # The commit whose app/learning/model.py and app/learning/active.py the fast paths replaced.
@@ -36,18 +38,22 @@ BASELINE_COMMIT = "5d368e1"
 
 
 # -- machine -----------------------------------------------------------------------------------
+def cpu_model() -> str:
+    """The CPU's model name (lscpu), or "unknown CPU"."""
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return platform.processor() or "unknown CPU"
+    m = re.search(r"^Model name:\s*(.+)$", lscpu, re.MULTILINE)
+    return m.group(1).strip() if m else "unknown CPU"
+
+
 def machine_note() -> str:
-    """CPU model, cores, RAM, versions, date and load: one line for a doc or a log."""
+    """CPU model, cores, RAM, versions and date: one line for a doc or a log."""
     import scipy
     import sklearn
 
-    model = "unknown CPU"
-    try:
-        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        if m := re.search(r"^Model name:\s*(.+)$", lscpu, re.MULTILINE):
-            model = m.group(1).strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
+    model = cpu_model()
     mem = "unknown"
     try:
         if m := re.search(r"^MemTotal:\s*(\d+) kB", Path("/proc/meminfo").read_text(), re.MULTILINE):
@@ -71,6 +77,21 @@ def load_average() -> str:
 def peak_rss_mib() -> float:
     """This process's peak resident set (Linux reports ru_maxrss in KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+# -- processes ---------------------------------------------------------------------------------
+def free_port(host: str = "127.0.0.1") -> int:
+    """A port free on ``host`` now (the OS's pick)."""
+    with socket.socket() as sock:
+        sock.bind((host, 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process and all its threads (Linux ``/proc``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 # -- timing ------------------------------------------------------------------------------------
@@ -113,10 +134,20 @@ def write_section(section: str, path: Path = DOC) -> None:
     path.write_text(text.rstrip() + "\n")
 
 
+def publish(section: str, path: Path, write: bool) -> None:
+    """Print ``section`` and, if ``write``, put it into ``path`` (:func:`write_section`)."""
+    print(section)
+    if write:
+        write_section(section, path)
+        print(f"written to {path}")
+
+
 # -- the replaced implementations -----------------------------------------------------------------
 def replaced_predict(model: ATGPRegressor, dh: NDArray[np.float64]) -> tuple[NDArray[Any], NDArray[Any]]:
     """``ATGPRegressor.predict(dh, return_std=True)`` as of commit 5d368e1 (linear kernel):
     row-major features, 16,384-row chunks, per-step products (app.learning.reference)."""
+    from app.learning.reference import predict_row_major
+
     n = len(dh)
     mean, std = np.empty((n, model.study.n_steps, 3)), np.empty((n, model.study.n_steps, 3))
     for start in range(0, n, 16384):
