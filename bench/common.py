@@ -109,7 +109,7 @@ def median_time(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float]
 def fmt_s(seconds: float) -> str:
     if seconds >= 100:
         return f"{seconds:.0f} s"
-    return f"{seconds:.2f} s" if seconds >= 0.1 else f"{seconds * 1e3:.1f} ms"
+    return f"{seconds:.2f} s" if seconds >= 0.1 else f"{seconds * 1e3:.3g} ms"
 
 
 def fmt_runs(times: Sequence[float]) -> str:
