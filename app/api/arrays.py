@@ -272,9 +272,10 @@ def npz(arrays: dict[str, NDArray[Any]]) -> memoryview:
     """``numpy.savez`` of ``arrays`` (no compression, no pickles) into one buffer.
 
     Writes the ZIP container itself: one CRC-32 pass and one copy of each array into a
-    buffer allocated once, where ``savez`` copies each array three times (``tobytes``, the
-    ZIP stream, ``getvalue``): 100,000 trajectories make a 65 MB file. ``numpy.load`` and
-    ``zipfile`` read it as they read savez's. Files that would need ZIP64 (a member or the
+    buffer allocated once. Kept because it still beats numpy's own ``savez``: for 100,000
+    trajectories (a 65 MB file) 1.75× faster and 14 MiB less peak memory than savez into a
+    BytesIO (``bench/bench_npz.py``, docs/benchmarks.md). ``numpy.load`` and ``zipfile``
+    read it as they read savez's. Files that would need ZIP64 (a member or the
     archive over 4 GiB) are left to ``savez``.
     """
     members: list[tuple[bytes, bytes, NDArray[Any]]] = []
