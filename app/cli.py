@@ -11,65 +11,25 @@ import json
 import os
 import sys
 import tempfile
-import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
 
+from app.atomic import replacing
 from app.datasets import DataError
 from app.domain.study import SPEC_STUDY, Study, StudyError, load_study
 from app.learning.config import PRESETS, ConfigError, load_config
+from app.progress import Progress
 
 __all__ = ["main"]
 
 STORE_ENV = "ATGP_STORE"
 
 
-class Progress:
-    """A one-line progress bar on stderr (redrawn in place on a terminal); silent if quiet."""
-
-    def __init__(self, label: str, total: int, quiet: bool, stream: TextIO | None = None) -> None:
-        self.label, self.total, self.quiet = label, max(total, 1), quiet
-        self.stream = stream or sys.stderr
-        self.start = time.perf_counter()
-        self._last = -1.0
-
-    def update(self, done: int, note: str = "") -> None:
-        if self.quiet:
-            return
-        now = time.perf_counter()
-        tty = self.stream.isatty()
-        if not tty and done < self.total and now - self._last < 2.0:
-            return
-        self._last = now
-        share = min(done / self.total, 1.0)
-        bar = "#" * int(share * 30)
-        line = f"{self.label} [{bar:<30}] {done}/{self.total} {now - self.start:6.1f}s {note}"
-        self.stream.write(("\r" + line) if tty else line + "\n")
-        if tty and done >= self.total:
-            self.stream.write("\n")
-        self.stream.flush()
-
-
 def _store(args: argparse.Namespace) -> Path:
     return Path(args.store or os.environ.get(STORE_ENV) or "model_store")
-
-
-@contextmanager
-def _atomic_path(target: Path) -> Iterator[Path]:
-    """A temporary path beside ``target``, renamed onto it only if the block succeeds."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix, dir=target.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 # -- subcommands ------------------------------------------------------------------------
@@ -89,14 +49,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
         dh_mm = np.lib.format.open_memmap(Path(tmpdir) / "dh.npy", "w+", np.float64, shape)
         pos_mm = np.lib.format.open_memmap(Path(tmpdir) / "pos.npy", "w+", np.float64, (*shape[:2], 3))
-        bar = Progress("simulate", args.samples, args.quiet)
+        bar = Progress("simulate", args.samples, args.quiet, unit="trajectories")
         done = 0
         for chunk in iter_dh(args.samples, args.seed, study=study):
             dh_mm[done : done + len(chunk)] = chunk
             pos_mm[done : done + len(chunk)] = study.forward_kinematics(chunk)
             done += len(chunk)
             bar.update(done)
-        with _atomic_path(out) as tmp:
+        with replacing(out) as tmp:
             np.savez(tmp, dh=dh_mm, position_mm=pos_mm)
     if not args.quiet:
         print(f"wrote {out}: {args.samples} trajectories of study {study.name}, seed {args.seed}")
@@ -108,7 +68,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     study = _study(args)
     config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
-    bar = Progress(f"train {config.preset}", config.max_labels, args.quiet)
+    bar = Progress(f"train {config.preset}", config.max_labels, args.quiet, unit="labels")
     bundle = train(
         config,
         _store(args),
@@ -118,6 +78,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         # a study's bundle is published under the study's name (STUDY.md)
         name=args.name or (study.name if args.study else None),
     )
+    bar.close()  # the loop may stop before its label budget
     t = bundle.manifest["training"]
     if not args.quiet:
         print(
@@ -129,11 +90,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from app.analysis import figures
     from app.analysis.report import evaluate, write_report
     from app.bundle import load_served_model
 
     model = load_served_model(_store(args), args.model, args.version)
-    bar = Progress("evaluate", args.samples, args.quiet)
+    bar = Progress("evaluate", args.samples, args.quiet, unit="trajectories")
     report = evaluate(
         model, args.samples, args.seed, args.tolerance_mm, progress=lambda done, _total: bar.update(done)
     )
@@ -147,6 +109,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"coverage {report['interval_coverage_95']:.3f}"
         )
         print("wrote " + ", ".join(str(p) for p in paths))
+        if not args.no_figures and not figures.available():
+            print("figures skipped: matplotlib is not installed (pip install '.[report]')", file=sys.stderr)
     return 0
 
 
@@ -171,7 +135,7 @@ def cmd_score(args: argparse.Namespace) -> int:
         }
         arrays["pass"] = np.lib.format.open_memmap(Path(tmpdir) / "pass.npy", "w+", np.bool_, (n, steps))
         arrays["out_of_domain"] = np.lib.format.open_memmap(Path(tmpdir) / "ood.npy", "w+", np.bool_, (n,))
-        bar = Progress("score", n, args.quiet)
+        bar = Progress("score", n, args.quiet, unit="trajectories")
         tolerance = args.tolerance_mm
         for start in range(0, n, args.chunk):
             stop = min(start + args.chunk, n)
@@ -188,7 +152,7 @@ def cmd_score(args: argparse.Namespace) -> int:
             "tolerance_mm": tolerance if tolerance is not None else model.tolerance_mm,
             "out_of_domain": int(np.count_nonzero(arrays["out_of_domain"])),
         }
-        with _atomic_path(out) as tmp:
+        with replacing(out) as tmp:
             np.savez(
                 tmp, **arrays, trajectory_pass=trajectory_pass, summary_json=np.array(json.dumps(summary))
             )

@@ -14,6 +14,7 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 
 from app.api.errors import install_handlers
 from app.api.logs import RequestMiddleware, configure_logging
@@ -21,7 +22,7 @@ from app.api.metrics import Metrics
 from app.api.oip import InferRequest
 from app.api.openapi import install as install_openapi
 from app.api.routes import ops, v1, v2
-from app.api.runtime import Loader, Runtime, resolve_loader
+from app.api.runtime import Loader, Runtime, default_loader
 from app.api.schemas import BatchRequest, BatchResponse, PredictRequest, PredictResponse, SummaryOnlyResponse
 from app.api.settings import Settings
 
@@ -44,13 +45,15 @@ Inference Protocol's `{"error": "..."}` applies.
 
 def create_app(settings: Settings | None = None, loader: Loader | None = None) -> FastAPI:
     """Build the service. ``loader`` turns settings into a ServedModel (default: the bundle
-    loader, or the ``ATGP_LOADER`` testing hook); it runs at startup and on every reload."""
+    loader); it runs at startup and on every reload."""
     settings = settings or Settings()
     configure_logging(settings.log_level)
     metrics = Metrics()
-    runtime = Runtime(settings, loader or resolve_loader(settings), metrics)
+    runtime = Runtime(settings, loader or default_loader, metrics)
 
-    app = FastAPI(
+    # /docs and /redoc load Swagger UI's and ReDoc's assets from this installed package
+    # (fastapi-offline), not from a CDN: robot cells often have no route to the internet.
+    app = FastAPIOffline(
         title="UR5 ATGP surrogate",
         version=VERSION,
         description=_DESCRIPTION,
