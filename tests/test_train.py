@@ -51,7 +51,9 @@ def test_manifest(default_bundle: store.Bundle, default_config: TrainConfig, def
         "n_restarts_optimizer": c.n_restarts_optimizer,
         "weight_source": c.weight_source,
         "random_state": c.seed,
+        "prior": "none" if c.prior == "auto" else c.prior,  # auto: the study's own FK labels → none
     }
+    assert m["fallback_std_mm"] == [1e-6] * 3  # exact labels: the floor
     assert (m["model"]["features"], m["model"]["kernel"], m["model"]["angle_squares"]) == (
         "kinematic",  # what auto derives for SPEC's study: today's 8 inputs, 12 products, theta1²
         "linear",
