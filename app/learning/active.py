@@ -206,11 +206,12 @@ def _run_active_loop(
             criterion = float("nan")
         else:
             criterion = float(-scores[best]) if config.selection == "u" else float(scores[best])
-        met = (
-            config.selection == "max_std"
-            and config.stop_std_mm is not None
-            and criterion < config.stop_std_mm
-        ) or (config.selection == "u" and config.stop_u is not None and criterion > config.stop_u)
+        # A std target is met only by a model the targets determine: an undetermined
+        # regressor's std is a prior's (or, for taylor's, the float64 floor), not an estimate.
+        met = bool(model.determined_.all()) and (
+            (config.selection == "max_std" and config.stop_std_mm is not None and criterion < config.stop_std_mm)
+            or (config.selection == "u" and config.stop_u is not None and criterion > config.stop_u)
+        )
         done = met or len(labelled) >= config.max_labels or n_remaining == 0
         chosen = None if done else int(candidates[best])
         iteration = Iteration(len(labelled), criterion, chosen, time.perf_counter() - start)

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from app.domain.study import Study
 from app.learning.preprocessing import PreprocessingChain
 
-__all__ = ["AngleSquares", "Structure", "choose_features", "derive_structure"]
+__all__ = ["MIN_DOF", "AngleSquares", "Structure", "choose_features", "derive_structure"]
 
 AngleSquares = Literal["none", "largest", "all"]
 StructureKind = Literal["kinematic", "taylor", "linear"]
@@ -251,11 +251,13 @@ def derive_structure(
                      tuple(pairs))  # fmt: skip
 
 
-# The kinematic basis is chosen only while it leaves this many residual degrees of freedom
-# in the label budget: its noise estimate and Student-t interval (t_0.975,8 = 2.31 against
-# 1.96) stay usable. Beyond that its length × angle products outgrow what the labels can
-# identify, and the taylor basis, inputs + 3 whatever the arm, takes over.
-_MIN_DOF = 8
+# Residual degrees of freedom for a usable noise estimate and Student-t interval
+# (t_0.975,8 = 2.31 against 1.96; the residual std within [0.52, 1.45] of the truth with
+# 95 % probability). The kinematic basis is chosen only while it leaves this many in the
+# label budget (beyond that its length × angle products outgrow what the labels can
+# identify, and the taylor basis, inputs + 3 whatever the arm, takes over), and the
+# taylor regressors estimate their residual once they have this many.
+MIN_DOF = 8
 
 
 def choose_features(
@@ -263,4 +265,4 @@ def choose_features(
 ) -> StructureKind:
     """``auto``: kinematic if its coefficients (bias included) fit ``max_labels − 8``, else taylor."""
     size = 1 + derive_structure("kinematic", chain, study, angle_squares).n_features
-    return "kinematic" if size <= max_labels - _MIN_DOF else "taylor"
+    return "kinematic" if size <= max_labels - MIN_DOF else "taylor"

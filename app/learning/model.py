@@ -58,6 +58,7 @@ from app.domain.study import SPEC_STUDY, Study
 from app.learning.blas import single_threaded_blas
 from app.learning.features import AngleSquares, derive_structure
 from app.learning.preprocessing import PreprocessingChain, flatten
+from app.learning.residual_gp import ResidualGPR
 from app.learning.source_domain import simplified_forward_kinematics
 
 __all__ = ["ATGPRegressor", "Prepared"]
@@ -82,6 +83,12 @@ _UNDETERMINED_NOISE = 1e-8
 # parameter that was constant in training moved by more than _FIXED_ATOL (deg or mm).
 _DOMAIN_IQRS = 6.0
 _FIXED_ATOL = 1e-6
+_RESIDUAL_FLOOR_MM = 1e-12  # below FK rounding at arm scale (~1e-13 of ~1e3 mm)
+# Residual degrees of freedom before a taylor regressor estimates its residual's scale
+# (until then its std is the conservative float64 floor and it counts as undetermined).
+# Measured on four studies (docs/benchmarks.md, "Studies"): at 8, 95 % coverage
+# 0.904-0.939; at 10, 0.926-0.949, with 23-26 labels.
+_RESIDUAL_DOF = 10
 _FALLBACK_FACTOR = 2.0  # the fallback std: this times the largest discrepancy seen (mm)
 _FALLBACK_FLOOR_MM = 1e-6
 
@@ -214,22 +221,31 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         self.n_target_, self.n_source_ = n_target, len(all_dh) - n_target
         self.regressors_: list[GaussianProcessRegressor] = []
         self.fit_warnings_ = 0
+        estimated: list[bool] = []  # per regressor: do the targets determine it?
         for j in range(y_all.shape[1]):
             X = self.step_inputs(inputs, j)
             y = y_all[:, j]
-            scale = float(np.std(y)) or 1.0
-            alpha = np.zeros(len(y))
-            if self.weight_source:
-                alpha[n_target:] = source_misfit[j] / scale**2
-            alpha[:n_target] = 1e-10 if self.kernel == "rbf" else 0.0
-            gpr = GaussianProcessRegressor(
-                kernel=self._kernel(X[:n_target], (y[:n_target] - np.mean(y)) / scale),
-                alpha=alpha if self.weight_source or self.kernel == "linear" else 1e-10,
-                normalize_y=True,
-                optimizer="fmin_l_bfgs_b" if self.kernel == "rbf" else None,
-                n_restarts_optimizer=self.n_restarts_optimizer,
-                random_state=self.random_state,
-            )
+            residual = self._residual_gp(X[:n_target], y[:n_target])
+            if residual is not None:  # determined by the targets: the source adds nothing
+                (gpr, known), X, y = residual, X[:n_target], y[:n_target]
+            else:
+                scale = float(np.std(y)) or 1.0
+                alpha = np.zeros(len(y))
+                if self.weight_source:
+                    alpha[n_target:] = source_misfit[j] / scale**2
+                alpha[:n_target] = 1e-10 if self.kernel == "rbf" else 0.0
+                kernel, known = self._kernel(X[:n_target], (y[:n_target] - np.mean(y)) / scale)
+                # a taylor regressor's std is the float64 floor until its residual is estimable
+                known = known and not (self.features == "taylor" and self.kernel == "linear")
+                gpr = GaussianProcessRegressor(
+                    kernel=kernel,
+                    alpha=alpha if self.weight_source or self.kernel == "linear" else 1e-10,
+                    normalize_y=True,
+                    optimizer="fmin_l_bfgs_b" if self.kernel == "rbf" else None,
+                    n_restarts_optimizer=self.n_restarts_optimizer,
+                    random_state=self.random_state,
+                )
+            estimated.append(known)
             with warnings.catch_warnings(record=True) as caught:
                 # The optimiser may stop at a hyperparameter bound; that is a fit, not a
                 # failure: count it (fit_warnings_) instead of failing a warnings-as-errors run.
@@ -245,12 +261,30 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
                         caught_warning.filename,
                         caught_warning.lineno,
                     )
+        self.determined_ = np.array(estimated, dtype=bool)
         self._compile()
         return self
 
-    def _kernel(self, X: NDArray[np.float64], y: NDArray[np.float64]) -> Kernel:
-        if self.kernel == "rbf":
-            return ConstantKernel(1.0, (1e-3, 1e5)) * RBF(1.0, (1e-2, 1e4)) + WhiteKernel(1e-4, (1e-10, 1.0))
+    def _residual_gp(self, X: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[ResidualGPR, bool] | None:
+        """The taylor regressors' GP on the residual of a least-squares fit, once the target
+        samples determine it (n > rank): see :mod:`app.learning.residual_gp`."""
+        if self.features != "taylor" or self.kernel != "linear":
+            return None
+        design = np.column_stack([np.ones(len(X)), X])
+        dof = len(X) - int(np.linalg.matrix_rank(design))
+        if dof < _RESIDUAL_DOF:  # below, the residual's scale is a guess: keep the conservative floor
+            return None
+        coef, *_ = np.linalg.lstsq(design, y, rcond=None)
+        residual = y - design @ coef
+        scale = max(float(np.sqrt(residual @ residual / dof)), _RESIDUAL_FLOOR_MM)
+        kernel, known = self._kernel(X, residual / scale)
+        gpr = ResidualGPR(kernel=kernel, mean_coef=np.asarray(coef, dtype=np.float64), scale=scale, alpha=0.0, optimizer=None)
+        return gpr, known
+
+    def _kernel(self, X: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[Kernel, bool]:
+        """The kernel of one regressor, and whether the target samples determine it (n > rank)."""
+        if self.kernel == "rbf":  # learns its noise by marginal likelihood
+            return ConstantKernel(1.0, (1e-3, 1e5)) * RBF(1.0, (1e-2, 1e4)) + WhiteKernel(1e-4, (1e-10, 1.0)), True
         # Restricted maximum likelihood of the noise on the target samples, then the
         # Student-t correction folded into one scale of the whole kernel.
         design = np.column_stack([np.ones(len(X)), X])
@@ -259,11 +293,13 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         dof = len(X) - rank
         if dof >= 1:
             residual = y - design @ coef
-            noise = max(float(residual @ residual) / dof, _NOISE_FLOOR)
+            estimate = float(residual @ residual) / dof
+            noise = max(estimate, _NOISE_FLOOR)
             inflate = (float(student_t.ppf(0.975, dof)) / _Z975) ** 2
         else:
             noise, inflate = _UNDETERMINED_NOISE, 1.0
-        return ConstantKernel(inflate, "fixed") * DotProduct(1.0, "fixed") + WhiteKernel(noise * inflate, "fixed")
+        kernel = ConstantKernel(inflate, "fixed") * DotProduct(1.0, "fixed") + WhiteKernel(noise * inflate, "fixed")
+        return kernel, dof >= 1
 
     @classmethod
     def from_parts(
@@ -307,7 +343,13 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             params = gpr.kernel_.get_params()
             c, sigma0, white = params["k1__k1__constant_value"], params["k1__k2__sigma_0"], params["k2__noise_level"]
             psi = np.column_stack([np.full(len(gpr.X_train_), sigma0), gpr.X_train_])
-            w.append(c * psi.T @ gpr.alpha_)
+            weights = c * psi.T @ gpr.alpha_
+            mean_at, scale = float(np.ravel(gpr._y_train_mean)[0]), float(np.ravel(gpr._y_train_std)[0])
+            if isinstance(gpr, ResidualGPR):  # its linear mean, in the GP's units: ψ = [σ0, x]
+                coef = np.asarray(gpr.mean_coef, dtype=np.float64)
+                weights = weights + np.concatenate([[coef[0] / sigma0], coef[1:]]) / gpr.scale
+                scale *= gpr.scale
+            w.append(weights)
             # Posterior covariance of the weights, c I − c² Ψᵀ K⁻¹ Ψ, through the Cholesky
             # factor sklearn fitted: the same arithmetic as its predict, done once.
             v = np.linalg.solve(gpr.L_, psi)  # L⁻¹ Ψ
@@ -316,8 +358,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             vals, vecs = np.linalg.eigh(cov)
             r.append(vecs * np.sqrt(np.clip(vals, 0.0, None)))
             noise.append(0.0 if self.prior == "dh" else white)  # dh: the std of the true position
-            y_mean.append(float(gpr._y_train_mean))
-            y_std.append(float(gpr._y_train_std))
+            y_mean.append(mean_at)
+            y_std.append(scale)
         steps, p = self.study.n_steps, len(w[0])
         rr = np.array(r).reshape(steps, 3, p, p)  # Rᵀψ of axis a is row block a of r[t, a]ᵀ
         self.plan_ = _LinearPlan(

@@ -126,6 +126,15 @@ def test_each_rule_picks_its_candidate_and_stops_at_the_budget(
     assert result.model.n_target_ == config.max_labels and result.model.n_source_ == config.source_samples
 
 
+def test_an_undetermined_model_never_meets_the_target(pool: tuple[np.ndarray, np.ndarray]) -> None:
+    """22 kinematic coefficients: with fewer labels the std is a prior's, not an estimate."""
+    config = _config(stop_std_mm=1e9, max_labels=30)
+    result, _, history = _run(config, pool)
+    assert result.stopped == "target" and len(result.labelled) == 23  # the first determined fit
+    assert all(it.chosen is not None for it in history[:-1])
+    assert result.model.determined_.all()
+
+
 def test_initial_sample_is_seeded(pool: tuple[np.ndarray, np.ndarray]) -> None:
     a = _run(_config(max_labels=10), pool)[1].calls
     b = _run(_config(max_labels=10), pool)[1].calls
@@ -138,7 +147,7 @@ def test_initial_sample_is_seeded(pool: tuple[np.ndarray, np.ndarray]) -> None:
 def test_stops_early_when_the_target_is_met(
     rule: str, stop: dict[str, float], pool: tuple[np.ndarray, np.ndarray]
 ) -> None:
-    config = _config(selection=rule, **stop)
+    config = _config(selection=rule, features="linear", **stop)  # 9 coefficients: 10 labels determine it
     result, spy, _ = _run(config, pool)
     assert result.stopped == "target"
     assert len(result.history) == 1 and result.history[0].chosen is None
@@ -150,11 +159,12 @@ def test_stops_early_when_the_target_is_met(
 
 def test_std_target_stops_at_the_first_fit_below_it(pool: tuple[np.ndarray, np.ndarray]) -> None:
     # A target between the criteria of two iterations stops exactly where it is first met.
-    budget = _run(_config(max_labels=14), pool)[0].history
+    # linear features (9 coefficients) are determined from the first fit on
+    budget = _run(_config(max_labels=14, features="linear"), pool)[0].history
     criteria = [it.criterion for it in budget]
     k = next(i for i in range(1, len(criteria)) if criteria[i] < min(criteria[:i]))
     target = (criteria[k] + min(criteria[:k])) / 2
-    result = _run(_config(max_labels=14, stop_std_mm=target), pool)[0]
+    result = _run(_config(max_labels=14, stop_std_mm=target, features="linear"), pool)[0]
     assert result.stopped == "target"
     assert len(result.history) == k + 1
     assert result.history[-1].criterion < target <= min(it.criterion for it in result.history[:-1])
