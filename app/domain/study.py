@@ -8,6 +8,10 @@ canonical JSON form for manifests (:meth:`Study.to_dict`). :data:`SPEC_STUDY` is
 problem as a study, the built-in default.
 
 Every problem with a file is a :class:`StudyError` whose message is one line naming the key.
+
+One module (~500 lines) because the file's rules and the study they define are one
+contract, STUDY.md's: the columns rule, the sign rule and the bounds are read by the parser
+and by :meth:`Study.check_dh` alike.
 """
 
 from __future__ import annotations

@@ -36,6 +36,10 @@ fitted state: for the linear kernel in weight space, feature-major on chunks of
 one (3p, p) @ (p, k) product for the three ``Rᵀψ``, whose squared norms come from one
 ``einsum`` pass), otherwise by reusing one feature matrix across the regressors. Fitting,
 compiling and predicting run BLAS single-threaded (:mod:`app.learning.blas`).
+
+One module (~550 lines) because fit, the weight-space plan it compiles, and the predicts
+that read the plan are one estimator: splitting them would make the plan a second public
+object that every caller must keep consistent with the regressors.
 """
 
 from __future__ import annotations
