@@ -15,6 +15,12 @@ uniform, per-step normal, per-step uniform; within a group the columns go a, d, 
 theta, each by joint (:meth:`app.domain.study.Study.draw_groups`). With SPEC's study these
 are the draws and calls of the first version of this sampler, so its data are unchanged
 (pinned by ``tests/domain/test_uncertainty.py``).
+
+:class:`FactorSpace` gives the same random inputs as independent standard normal
+variates, for the methods that need to choose their inputs (subset simulation,
+importance sampling, Sobol designs): a normal offset is ``std · u``, a uniform one
+``half_width · erf(u / √2)`` (= ``half_width · (2Φ(u) − 1)``), assembled into DH matrices by
+the sampler's own assembly, so a factor draw and a sampler draw mean the same matrix.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.special import erf
 
 from app.domain.study import SPEC_STUDY, Study
 
@@ -33,6 +40,7 @@ __all__ = [
     "LENGTH_REL_STD",
     "UNCERTAIN_ANGLES",
     "UNCERTAIN_LENGTHS",
+    "FactorSpace",
     "iter_dh",
     "sample_dh",
     "simulate",
@@ -105,6 +113,52 @@ class _Plan:
                 np.add(self.nominal[:, g.columns], ordered, out=out[:, :, g.columns])
             else:
                 out[:, :, g.columns] = self.nominal[:, g.columns] + ordered
+
+
+class FactorSpace:
+    """A study's random inputs as ``dim`` independent standard normal variates.
+
+    The variates come group by group in the sampler's draw order: a per-trajectory group
+    of k columns holds k variates, a per-step group T·k (step-major: step 0's k columns,
+    then step 1's, ...). :attr:`factors` are the uncertain columns (column order), one
+    factor each, whatever their ``per``: a column drawn at every step is one factor whose T
+    variates move together; :attr:`factor_of` maps each variate to its factor.
+    """
+
+    def __init__(self, study: Study) -> None:
+        self.study = study
+        self._plan = _Plan(study)
+        self.factors: tuple[str, ...] = study.uncertain_columns
+        factor_of: list[int] = []
+        self._sizes: list[int] = []
+        for (_, _, spreads), g in zip(study.draw_groups(), self._plan.groups, strict=True):
+            names = [self.factors.index(s.column) for s in spreads]
+            block = names * study.n_steps if g.per_step else names
+            factor_of += block
+            self._sizes.append(len(block))
+        self.factor_of: NDArray[np.intp] = np.array(factor_of, dtype=np.intp)
+        self.dim = len(factor_of)
+
+    def variates(self, factor: int) -> NDArray[np.intp]:
+        """Indices of the variates of ``factor`` (an index into :attr:`factors`)."""
+        return np.flatnonzero(self.factor_of == factor)
+
+    def to_dh(self, u: NDArray[np.floating]) -> NDArray[np.float64]:
+        """DH matrices (n, T, C) of standard normal variates ``u`` of shape (n, dim)."""
+        u = np.asarray(u, dtype=np.float64)
+        if u.ndim != 2 or u.shape[1] != self.dim:
+            raise ValueError(f"u must have shape (n, {self.dim}), got {u.shape}")
+        n, steps = len(u), self.study.n_steps
+        offsets, start = [], 0
+        for g, size in zip(self._plan.groups, self._sizes, strict=True):
+            part = u[:, start : start + size]
+            start += size
+            if g.per_step:
+                part = part.reshape(n, steps, len(g.scale))
+            offsets.append(g.scale * (erf(part / np.sqrt(2.0)) if g.uniform else part))
+        out = np.empty((n, steps, self.study.n_columns))
+        self._plan.assemble(offsets, out)
+        return out
 
 
 class _Filler:

@@ -1,4 +1,4 @@
-"""SPEC's uncertainty model: pinned data, statistics, determinism, crude-MC Pf."""
+"""SPEC's uncertainty model: pinned data, statistics, determinism, crude-MC Pf; the factor space."""
 
 from __future__ import annotations
 
@@ -10,13 +10,14 @@ from scipy import stats
 
 from app.domain.failure import failure_probability, step_pass
 from app.domain.kinematics import COLUMNS, N_STEPS, nominal_dh, nominal_trajectory_mm
-from app.domain.study import Study
+from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import (
     ANGLE_STD_DEG,
     BLOCK,
     LENGTH_REL_STD,
     UNCERTAIN_ANGLES,
     UNCERTAIN_LENGTHS,
+    FactorSpace,
     iter_dh,
     sample_dh,
     simulate,
@@ -235,3 +236,68 @@ def test_simulate_uses_the_studys_kinematics() -> None:
     dh, pos = simulate(50, 3, MIXED)
     assert np.array_equal(pos, MIXED.forward_kinematics(dh))
     assert pos.shape == (50, 8, 3)
+
+
+# --- the factor space ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("study", [SPEC_STUDY, MIXED], ids=["spec", "mixed"])
+def test_factor_space_layout(study: Study) -> None:
+    space = FactorSpace(study)
+    assert space.factors == study.uncertain_columns
+    per_step = {s.column for s in study.spreads if s.per == "step"}
+    assert space.dim == sum(study.n_steps if f in per_step else 1 for f in space.factors)
+    for i, name in enumerate(space.factors):
+        assert len(space.variates(i)) == (study.n_steps if name in per_step else 1), name
+    assert np.array_equal(space.to_dh(np.zeros((1, space.dim)))[0], study.nominal_dh())
+
+
+@pytest.mark.parametrize("study", [SPEC_STUDY, MIXED], ids=["spec", "mixed"])
+def test_factor_space_moves_only_a_factors_column(study: Study) -> None:
+    """Changing one factor's variates changes its column (at every step for per-step
+    columns, one value for per-trajectory ones) and nothing else."""
+    space = FactorSpace(study)
+    u = np.random.default_rng(0).standard_normal((5, space.dim))
+    base = space.to_dh(u)
+    for i, name in enumerate(space.factors):
+        moved = u.copy()
+        moved[:, space.variates(i)] += 0.5
+        diff = space.to_dh(moved) != base
+        j = study.columns.index(name)
+        assert diff[:, :, j].all(), name
+        assert not np.delete(diff, j, axis=2).any(), name
+
+
+@pytest.mark.parametrize("study", [SPEC_STUDY, MIXED], ids=["spec", "mixed"])
+def test_factor_space_maps_standard_normals_to_the_samplers_law(study: Study) -> None:
+    """Normal columns are nominal + std · u exactly; uniform ones stay inside ±std·√3; and
+    the matrices of N(0, I) draws have the sampler's distribution (two-sample KS per
+    uncertain column and step, against sample_dh)."""
+    space = FactorSpace(study)
+    n = 40_000
+    u = np.random.default_rng(1).standard_normal((n, space.dim))
+    dh, ref = space.to_dh(u), sample_dh(n, 2, study)
+    nominal = study.nominal_dh()
+    pvalues = []
+    for i, name in enumerate(space.factors):
+        j = study.columns.index(name)
+        spread = next(s for s in study.spreads if s.column == name)
+        variates = u[:, space.variates(i)]
+        if spread.per == "trajectory":  # one offset in every row ((nominal + offset) − nominal rounds)
+            offset = dh[:, :, j] - nominal[:, j]
+            assert np.allclose(offset, offset[:, :1], rtol=0, atol=1e-12), name
+        if spread.dist == "normal":
+            expected = nominal[:, j] + spread.std * (variates if spread.per == "step" else variates[:, :1])
+            assert np.array_equal(dh[:, :, j], np.broadcast_to(expected, (n, study.n_steps))), name
+        else:
+            assert np.abs(dh[:, :, j] - nominal[:, j]).max() <= spread.half_width * (1 + 1e-12), name
+        for t in (0, study.n_steps - 1):
+            pvalues.append(stats.ks_2samp(dh[:, t, j], ref[:, t, j]).pvalue)
+    # independent tests: Bonferroni at 1e-3 overall (seeded, so deterministic)
+    assert min(pvalues) > 1e-3 / len(pvalues), pvalues
+
+
+def test_factor_space_refuses_wrong_shapes() -> None:
+    space = FactorSpace(SPEC_STUDY)
+    with pytest.raises(ValueError, match=r"\(n, 26\)"):
+        space.to_dh(np.zeros((3, 25)))
