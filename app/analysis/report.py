@@ -13,8 +13,10 @@ Chan's pairwise update of mean and M2, not from ``Σe²`` − ``(Σe)²``). The 
 output for a trajectory does not depend on the chunk it was scored in, so the report is
 the same, bit for bit, whatever ``chunk`` is, apart from the timings.
 
-:func:`write_report` writes ``report.json`` and ``reliability.md`` atomically and, when
-matplotlib is installed, the PNG figures of :mod:`app.analysis.figures`.
+:func:`write_report` writes ``report.json``, ``reliability.md`` and ``report.html``
+(:mod:`app.analysis.html`) atomically and, when matplotlib is installed, the PNG figures of
+:mod:`app.analysis.figures`, which the page embeds. The report also holds crude-MC Pf
+against tolerance on the same set, exact FK and surrogate (``curve``).
 """
 
 from __future__ import annotations
@@ -29,15 +31,27 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.analysis import figures as fig
+from app.analysis import html
+from app.analysis.curve import default_tolerances, mc_point
 from app.atomic import write_atomic
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
 from app.domain.uncertainty import iter_dh
 from app.scoring import ServedModel, score
 
-__all__ = ["BLOCK", "FIGURE_SAMPLES", "RELIABILITY_MD", "REPORT_JSON", "Z95", "evaluate", "write_report"]
+__all__ = [
+    "BLOCK",
+    "FIGURE_SAMPLES",
+    "RELIABILITY_MD",
+    "REPORT_HTML",
+    "REPORT_JSON",
+    "Z95",
+    "evaluate",
+    "write_report",
+]
 
 REPORT_JSON = "report.json"
+REPORT_HTML = "report.html"
 RELIABILITY_MD = "reliability.md"
 BLOCK = 8192  # trajectories per accumulation block (fixed: keeps the sums chunk-independent)
 FIGURE_SAMPLES = 3  # the first trajectories of the set kept for the trajectory figure
@@ -227,6 +241,8 @@ def evaluate(
     first: list[dict[str, Any]] = []
     worst: dict[str, Any] | None = None
     done = 0
+    grid = np.array(default_tolerances(tol))
+    exceed = {"mcs": np.zeros(len(grid), np.int64), "surrogate": np.zeros(len(grid), np.int64)}
     start_all = time.perf_counter()
     iterator = iter_dh(samples, seed, chunk, study)
     while True:
@@ -251,6 +267,11 @@ def evaluate(
         false_fail += int(np.count_nonzero(~surrogate_pass & truth_pass))
         out_of_domain += int(np.count_nonzero(scores.out_of_domain))
 
+        for key, dev in (
+            ("mcs", np.linalg.norm(truth - model.nominal_mm, axis=-1)),
+            ("surrogate", scores.deviation_mm),
+        ):
+            exceed[key] += len(dev) - np.searchsorted(np.sort(dev.max(axis=1)), grid, side="right")
         e = scores.mean_mm - truth
         abs_e = np.abs(e)
         covered += np.count_nonzero(abs_e <= Z95 * scores.std_mm, axis=(0, 1))
@@ -320,6 +341,11 @@ def evaluate(
         "seconds": {"sampling": seconds["sampling"], "total": time.perf_counter() - start_all},
         "nominal_mm": np.asarray(model.nominal_mm, dtype=np.float64).tolist(),
         "trajectories": trajectories,
+        # Pf against tolerance on the same set: crude MC, exact FK and surrogate
+        "curve": {
+            key: [mc_point(float(t), samples, int(k)).as_dict() for t, k in zip(grid, counts, strict=True)]
+            for key, counts in exceed.items()
+        },
     }
 
 
@@ -408,10 +434,11 @@ def reliability_markdown(report: dict[str, Any]) -> str:
 def write_report(
     report: dict[str, Any], out_dir: Path, model: ServedModel, figures: bool = True
 ) -> list[Path]:
-    """Write ``report.json``, ``reliability.md`` and (matplotlib permitting) the figures.
+    """Write ``report.json``, ``reliability.md``, (matplotlib permitting) the PNG figures
+    and ``report.html`` (:mod:`app.analysis.html`), which embeds them.
 
-    Every file is written atomically. Returns the written paths; the figures are skipped
-    when ``figures`` is false or matplotlib is not installed (``figures.available()``).
+    Every file is written atomically. Returns the written paths; the PNG figures are
+    skipped when ``figures`` is false or matplotlib is not installed (``figures.available()``).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -419,6 +446,10 @@ def write_report(
     written = [out_dir / REPORT_JSON, out_dir / RELIABILITY_MD]
     write_atomic(written[0], text.encode("utf-8"))
     write_atomic(written[1], reliability_markdown(report).encode("utf-8"))
+    pngs: list[Path] = []
     if figures and fig.available():
-        written += fig.write_figures(report, out_dir, model)
-    return written
+        pngs = fig.write_figures(report, out_dir, model)
+        written += pngs
+    page = html.evaluation_page(report, model, pngs)
+    write_atomic(out_dir / REPORT_HTML, page.encode("utf-8"))
+    return [*written, out_dir / REPORT_HTML]

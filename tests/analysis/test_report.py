@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from app.analysis.report import RELIABILITY_MD, REPORT_JSON, Z95, evaluate, write_report
+from app.analysis.report import RELIABILITY_MD, REPORT_HTML, REPORT_JSON, Z95, evaluate, write_report
 from app.bundle import load_served_model
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS, forward_kinematics
@@ -292,6 +292,23 @@ def test_tolerance_override(model: ServedModel, direct: Direct) -> None:
     assert got["surrogate"]["failures"] == int(np.count_nonzero(~s.trajectory_pass))
 
 
+def test_curve_counts_every_grid_tolerance(report: dict[str, Any], model: ServedModel, direct: Direct) -> None:
+    """Pf against tolerance from the same set: exact FK and surrogate counts at each tolerance."""
+    truth_y = np.linalg.norm(direct.truth - model.nominal_mm, axis=-1).max(axis=1)
+    surrogate_y = direct.scores.deviation_mm.max(axis=1)
+    tolerances = [p["tolerance_mm"] for p in report["curve"]["mcs"]]
+    assert model.tolerance_mm in tolerances and len(tolerances) >= 25
+    for key, y in (("mcs", truth_y), ("surrogate", surrogate_y)):
+        for point in report["curve"][key]:
+            failures = int(np.count_nonzero(y > point["tolerance_mm"]))
+            assert point["pf"] == failures / N, (key, point)
+            assert point["pf_ci95"] == list(FailureEstimate(N, failures).pf_ci95)
+            assert point["method"] == "mc" and point["evaluations"] == N
+    at_study = tolerances.index(model.tolerance_mm)
+    assert report["curve"]["mcs"][at_study]["pf"] == report["mcs"]["pf"]
+    assert report["curve"]["surrogate"][at_study]["pf"] == report["surrogate"]["pf"]
+
+
 def test_no_mcs_failure_gives_null_relative_error(model: ServedModel) -> None:
     got = evaluate(model, 2_000, SEED, tolerance_mm=50.0)
     assert got["mcs"]["failures"] == 0 and got["surrogate"]["failures"] == 0
@@ -306,11 +323,13 @@ def test_write_report_with_figures(report: dict[str, Any], model: ServedModel, t
     pytest.importorskip("matplotlib")
     out = tmp_path / "out"
     paths = write_report(report, out, model)
-    names = ["report.json", "reliability.md", "pca_variance.png", "trajectory.png", "errors.png"]
+    names = ["report.json", "reliability.md", "pca_variance.png", "trajectory.png", "errors.png", "report.html"]
     assert [p.name for p in paths] == names
     assert sorted(p.name for p in out.iterdir()) == sorted(names)  # nothing temporary left behind
     assert json.loads((out / REPORT_JSON).read_text(encoding="utf-8")) == report
-    for p in paths[2:]:
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert page.count('src="data:image/png;base64,') == 3  # the PNGs embedded, not linked
+    for p in paths[2:5]:
         data = p.read_bytes()
         assert data.startswith(PNG_SIGNATURE) and len(data) > 20_000, p.name
         width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
@@ -347,13 +366,14 @@ def test_write_report_without_matplotlib(
 ) -> None:
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib → ImportError
     paths = write_report(report, tmp_path, model)
-    assert [p.name for p in paths] == [REPORT_JSON, RELIABILITY_MD]
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([REPORT_JSON, RELIABILITY_MD])
+    assert [p.name for p in paths] == [REPORT_JSON, RELIABILITY_MD, REPORT_HTML]  # the page's charts are SVG
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([REPORT_JSON, RELIABILITY_MD, REPORT_HTML])
+    assert "<svg" in (tmp_path / REPORT_HTML).read_text(encoding="utf-8")
 
 
 def test_write_report_figures_off(report: dict[str, Any], model: ServedModel, tmp_path: Path) -> None:
     paths = write_report(report, tmp_path, model, figures=False)
-    assert [p.name for p in paths] == [REPORT_JSON, RELIABILITY_MD]
+    assert [p.name for p in paths] == [REPORT_JSON, RELIABILITY_MD, REPORT_HTML]
 
 
 def test_report_json_is_replaced_atomically(
