@@ -11,10 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from analysis.helpers import exact_model  # tests/ is on sys.path (the rootdir conftest)
 
 from app.bundle import load_served_model
 from app.cli import main
 from app.domain.kinematics import forward_kinematics, nominal_trajectory_mm
+from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import simulate
 from app.scoring import score
 
@@ -70,7 +72,9 @@ def _simulate(tmp_path: Path, n: int, seed: int, name: str = "data.npz") -> Path
 
 
 # -- help and the console script ----------------------------------------------------------------
-@pytest.mark.parametrize("command", [[], ["simulate"], ["train"], ["evaluate"], ["score"], ["serve"]])
+@pytest.mark.parametrize(
+    "command", [[], ["simulate"], ["train"], ["evaluate"], ["reliability"], ["score"], ["serve"]]
+)
 def test_help(capsys: pytest.CaptureFixture[str], command: list[str]) -> None:
     code, out, err = run(capsys, *command, "--help")
     assert code == 0 and err == ""
@@ -166,10 +170,51 @@ def test_evaluate_without_matplotlib_says_the_figures_were_skipped(
     code, _, err = run(capsys, *argv, str(tmp_path / "a"))
     assert code == 0, err
     assert err.splitlines()[-1] == "figures skipped: matplotlib is not installed (pip install '.[report]')"
-    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["reliability.md", "report.json"]
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["reliability.md", "report.html", "report.json"]
     for flag in ("--no-figures", "--quiet"):  # asked for none, or for silence: no such line
         code, _, err = run(capsys, *argv, str(tmp_path / flag), flag)
         assert code == 0 and "figures skipped" not in err, err
+
+
+def test_reliability(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
+    out = tmp_path / "rel"
+    argv = ["reliability", "--tolerance-mm", "1.35", "2.3", "--samples", "20000", "--sensitivity"]
+    code, stdout, err = run(capsys, *argv, "--seed", "4", "--out", str(out), "--store", str(cli_store))
+    assert code == 0, err
+    doc = json.loads((out / "reliability.json").read_text())
+    assert list(doc) == ["model", "study", "curve", "sensitivity", "details"]
+    assert doc["model"]["name"] == "cli" and [p["tolerance_mm"] for p in doc["curve"]] == [1.35, 2.3]
+    assert doc["curve"][0]["method"] == "mc" and doc["curve"][1]["method"] == "is"
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        ["reliability.json", "pf_curve.svg", "sensitivity.svg", "trajectory.svg", "report.html"]
+    )
+    lines = stdout.splitlines()
+    assert lines[0].startswith("cli/") and "2 tolerances" in lines[0]
+    assert f"Pf {doc['curve'][0]['pf']:.4g}" in lines[1] and lines[2].endswith(" is")
+    assert any(line.split()[:1] == ["a2"] for line in lines) and lines[-1].startswith("wrote ")
+    assert "reliability" in err and "evaluations" in err and "Traceback" not in err  # the progress
+
+
+def test_reliability_refuses_bad_input(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "rel"
+    base = ["reliability", "--out", str(out), "--store", str(cli_store)]
+    for bad in (["--tolerance-mm", "0"], ["--tolerance-mm", "nan"], ["--tolerance-mm", "-1"],
+                ["--method", "quasi"], ["--samples", "0"]):  # fmt: skip
+        code, stdout, err = run(capsys, *base, *bad)
+        assert code == 2 and stdout == "" and "Traceback" not in err, bad
+        assert " error: " in err.strip().splitlines()[-1], bad
+    code, _, err = run(capsys, *base, "--samples", str(10**9))
+    assert code == 1
+    assert_one_line_error(err, "reliability", "samples must be between 1 and")
+    # a study with no uncertain column has no sensitivity
+    fixed = Study.from_dict({**SPEC_STUDY.to_dict(), "name": "fixed", "uncertainty": {}})
+    monkeypatch.setattr("app.bundle.load_served_model", lambda *a: exact_model(fixed))
+    code, _, err = run(capsys, *base, "--sensitivity", "--samples", "100")
+    assert code == 1
+    assert_one_line_error(err, "reliability", "no uncertain column")
+    assert not out.exists()
 
 
 def test_score_round_trip(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:

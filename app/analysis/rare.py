@@ -47,7 +47,7 @@ P0 = 0.1  # conditional probability per subset level
 MAX_LEVELS = 9  # conditional levels after crude MC: with samples // 10 per level, ≤ samples evaluations
 ACCEPT_TARGET = 0.44  # aCS's target acceptance rate
 LAMBDA_START = 0.6  # aCS's initial scaling
-GROUP_CHAINS = 1000  # chains per aCS adaptation group (each group one batch of the response)
+ADAPT_GROUPS = 10  # aCS adapts λ after each tenth of a level's chains (Papaioannou et al.'s N_a = 0.1 N_c)
 CE_RHO = 0.1  # cross-entropy elite share
 CE_MIN_LEVEL = 5000  # samples per cross-entropy level: ≥ 500 elites for a 26 × 26 Σ
 CE_MAX_LEVELS = 10
@@ -108,8 +108,8 @@ def _acs_level(
     """Chains of ``length`` states (seeds first) distributed as u | Y(u) > threshold.
 
     Returns every state (chains, length, dim), its response (chains, length) and the
-    adapted λ. Chains run in groups of about :data:`GROUP_CHAINS`, all chains of a group in
-    one batch per step; λ is adapted after each group (aCS).
+    adapted λ. Chains run in :data:`ADAPT_GROUPS` groups, all chains of a group in one
+    batch per step; λ is adapted after each group (aCS).
     """
     chains, dim = seeds.shape
     sigma_hat = np.std(seeds, axis=0) if chains > 1 else np.ones(dim)
@@ -117,7 +117,7 @@ def _acs_level(
     us = np.empty((chains, length, dim))
     ys = np.empty((chains, length))
     us[:, 0], ys[:, 0] = seeds[order], seed_y[order]
-    groups = max(1, chains // GROUP_CHAINS)
+    groups = min(ADAPT_GROUPS, chains)
     for g, rows in enumerate(np.array_split(np.arange(chains), groups)):
         sigma = np.minimum(lam * sigma_hat, 1.0)
         rho = np.sqrt(1.0 - sigma * sigma)
