@@ -4,7 +4,6 @@ numbers of reliability.json (atgp reliability) and report.json (atgp evaluate)."
 from __future__ import annotations
 
 import json
-import os
 from html.parser import HTMLParser
 from pathlib import Path
 from typing import Any
@@ -18,18 +17,7 @@ from app.analysis.report import evaluate, write_report
 from app.bundle import load_served_model
 from app.scoring import ServedModel
 
-from . import chromium
-
-
-@pytest.fixture(scope="module")
-def browser() -> str:
-    executable = chromium.find()
-    if executable is None:
-        message = "no chromium on PATH (Debian: apt-get install chromium)"
-        if os.environ.get(chromium.REQUIRE_ENV):
-            pytest.fail(f"{message}, and ${chromium.REQUIRE_ENV} requires it")
-        pytest.skip(message)
-    return executable
+from browser import Browser, Page
 
 
 @pytest.fixture(scope="module")
@@ -86,28 +74,33 @@ def close(text: str, value: float | None) -> bool:
     return text == fmt(value) and abs(float(text) - value) <= 5e-4 * abs(value)
 
 
-def assert_renders(browser: str, page: Path, tmp_path: Path) -> None:
+def assert_renders(browser: Browser, page: Path, tmp_path: Path) -> None:
     """The browser draws a page of text and charts: a tall screenshot, far from blank."""
     from PIL import Image
 
-    png = chromium.screenshot(browser, page, tmp_path / "shot.png")
+    png = browser.screenshot(page, tmp_path / "shot.png", size=(1200, 2400))
     with Image.open(png) as image:
         pixels = np.asarray(image.convert("L"))
     assert pixels.shape[0] >= 2000
     assert (pixels < 128).mean() > 0.01  # text, lines and bars, not an empty page
 
 
-def assert_self_contained(dom: Dom) -> None:
+def load(browser: Browser, page: Path) -> Dom:
+    """The page as the browser built it, which must be self-contained: it asked the network
+    for nothing, and refers to nothing but data: URIs; no script, no stylesheet link."""
+    rendered: Page = browser.render(page)
+    assert rendered.requested == (), rendered.requested
+    dom = Dom(rendered.dom)
     assert all(s.startswith("data:") for s in dom.sources), dom.sources
     assert dom.tags.get("script", 0) == 0 and dom.tags.get("link", 0) == 0
+    return dom
 
 
-def test_reliability_page(browser: str, model: ServedModel, tmp_path: Path) -> None:
+def test_reliability_page(browser: Browser, model: ServedModel, tmp_path: Path) -> None:
     doc = reliability(model, [1.0, 1.35, 1.8, 2.4], samples=50_000, sensitivity=True, seed=8)
     write_reliability(doc, tmp_path, model)
     saved = json.loads((tmp_path / "reliability.json").read_text())
-    dom = Dom(chromium.render(browser, tmp_path / "report.html"))
-    assert_self_contained(dom)
+    dom = load(browser, tmp_path / "report.html")
     assert dom.tags.get("svg") == 3 and dom.tags.get("polyline", 0) >= 3 and dom.tags.get("rect", 0) >= 16
 
     rows = body_rows(dom, "curve")
@@ -137,13 +130,12 @@ def test_reliability_page(browser: str, model: ServedModel, tmp_path: Path) -> N
     assert_renders(browser, tmp_path / "report.html", tmp_path)
 
 
-def test_evaluation_page(browser: str, model: ServedModel, tmp_path: Path) -> None:
+def test_evaluation_page(browser: Browser, model: ServedModel, tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     report = evaluate(model, 20_000, seed=9)
     write_report(report, tmp_path, model)
     saved: dict[str, Any] = json.loads((tmp_path / "report.json").read_text())
-    dom = Dom(chromium.render(browser, tmp_path / "report.html"))
-    assert_self_contained(dom)
+    dom = load(browser, tmp_path / "report.html")
     assert dom.tags.get("img") == 3 and dom.tags.get("svg") == 2  # the PNGs embedded; curve and trajectories
     table4 = {r[0]: r for r in body_rows(dom, "table4")}
     for label, key in (("crude MCS, exact FK (ours)", "mcs"), ("this surrogate (ours)", "surrogate")):
