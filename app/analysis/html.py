@@ -258,7 +258,8 @@ def reliability_page(doc: dict[str, Any], model: ServedModel) -> str:
     sections = [
         f'<p class="note">{details["evaluations"]:,} surrogate evaluations in {details["seconds"]:.1f} s, '
         f"method {escape(details['method'])}, seed {details['seed']}, {details['samples']:,} samples a stage; "
-        f"{details['out_of_domain']:,} evaluations outside the surrogate's training domain.</p>",
+        f"{details['out_of_domain']:,} of the rare-event and Sobol evaluations outside the surrogate's "
+        "training domain (where it extrapolates).</p>",
         _model_section(model),
         _study_section(study),
     ]

@@ -6,10 +6,10 @@ passes, as in :func:`app.domain.failure.step_pass`). :class:`MaxDeviation` compu
 DH matrices or from standard factor draws (:class:`app.domain.uncertainty.FactorSpace`),
 through the surrogate's predictive mean (``surrogate.predict``, the mean that
 :func:`app.scoring.score` classifies with) or, for the benchmarks' and tests' references,
-the exact forward kinematics. It counts its evaluations and out-of-domain trajectories,
-keeps the most extreme trajectory it saw and the most probable failure among its factor
-draws, reports progress and enforces a deadline between
-chunks.
+the exact forward kinematics. It counts its evaluations and, of its factor draws (the
+rare-event and Sobol stages, which reach the tails), those outside the surrogate's domain;
+it keeps the most extreme trajectory it saw and the most probable failure among its factor
+draws, reports progress, and enforces a deadline between chunks.
 """
 
 from __future__ import annotations
@@ -93,8 +93,6 @@ class MaxDeviation:
             i = int(np.argmax(y)) if len(y) else 0
             if len(y) and y[i] > self.worst_mm:
                 self.worst_mm, self.worst_dh = float(y[i]), part[i].copy()
-            if not self.exact:
-                self.out_of_domain += int(np.count_nonzero(self.model.surrogate.out_of_domain(part)))
             self.evaluations += len(part)
             if self.progress is not None:
                 self.progress(self.evaluations)
@@ -107,6 +105,8 @@ class MaxDeviation:
             part = u[start : start + self.chunk]
             dh = self.space.to_dh(part)
             y = out[start : start + len(part)] = self.of_dh(dh)
+            if not self.exact:  # factor draws reach the tails, where the surrogate may extrapolate
+                self.out_of_domain += int(np.count_nonzero(self.model.surrogate.out_of_domain(dh)))
             if self.watch_mm is not None and (failed := np.flatnonzero(y > self.watch_mm)).size:
                 radius = np.einsum("ni,ni->n", part[failed], part[failed])
                 i = int(np.argmin(radius))

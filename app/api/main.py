@@ -21,7 +21,7 @@ from app.api.logs import RequestMiddleware, configure_logging
 from app.api.metrics import Metrics
 from app.api.oip import InferRequest
 from app.api.openapi import install as install_openapi
-from app.api.routes import ops, v1, v2
+from app.api.routes import ops, reliability, v1, v2
 from app.api.runtime import Loader, Runtime, default_loader
 from app.api.schemas import BatchRequest, BatchResponse, PredictRequest, PredictResponse, SummaryOnlyResponse
 from app.api.settings import Settings
@@ -67,13 +67,22 @@ def create_app(settings: Settings | None = None, loader: Loader | None = None) -
     app.add_middleware(RequestMiddleware, metrics=metrics)
     app.router.routes.extend(v1.HOT_ROUTES)
     app.include_router(v1.router)
+    app.include_router(reliability.router)
     app.include_router(v2.router)
     app.include_router(ops.router)
     if settings.admin_token is not None:
         app.include_router(ops.admin_router)
     install_openapi(
         app,
-        (PredictRequest, PredictResponse, BatchRequest, BatchResponse, SummaryOnlyResponse, InferRequest),
+        (
+            PredictRequest,
+            PredictResponse,
+            BatchRequest,
+            BatchResponse,
+            SummaryOnlyResponse,
+            InferRequest,
+            reliability.ReliabilityRequest,
+        ),
         v1.OPENAPI_PATHS,
     )
     return app

@@ -30,6 +30,7 @@ _PHRASES = {
     413: "Body or batch over its limit.",
     415: "Unsupported Content-Type.",
     422: "Invalid input: wrong shape, non-numeric, non-finite or out-of-range value, unknown field.",
+    429: "Too many analyses running at once; retry after the Retry-After seconds.",
     503: "No model loaded (yet, or its load failed); the detail says why.",
 }
 

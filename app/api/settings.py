@@ -39,6 +39,15 @@ class Settings(BaseSettings):
     max_batch_npy: int = Field(default=100_000, gt=0, description="Most trajectories in one NPY request.")
     # 100,000 x 10 x 15 float64 is 120,000,000 bytes; 10,000 JSON trajectories are ~30 MB.
     max_body_bytes: int = Field(default=128 * _MiB, gt=0, description="Largest request body, in bytes.")
+    reliability_max_samples: int = Field(
+        default=1_000_000, gt=0, description="Most samples a stage of one reliability analysis."
+    )
+    reliability_max_seconds: Annotated[float, AllowInfNan(False)] = Field(
+        default=60.0, gt=0, description="Most seconds of work of one reliability analysis."
+    )
+    reliability_concurrency: int = Field(
+        default=1, gt=0, description="Reliability analyses at a time per worker process (429 beyond)."
+    )
     log_level: Literal["debug", "info", "warning", "error", "critical"] = "info"
     workers: int = Field(default=1, gt=0)
     host: str = "127.0.0.1"

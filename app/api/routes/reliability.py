@@ -1,0 +1,243 @@
+"""``POST /v1/reliability`` and ``POST /v1/models/{name}/reliability``: the reliability analysis
+of ``atgp reliability`` over HTTP, returning the document of ``reliability.json``.
+
+The work is :func:`analyse` (plain, synchronous: a served model, the request, the settings
+→ the document), run in a worker thread so the event loop keeps serving. It is bounded by
+the settings: at most ``ATGP_RELIABILITY_MAX_SAMPLES`` samples a stage and
+``ATGP_RELIABILITY_MAX_SECONDS`` seconds (a request may ask for less with ``max_seconds``;
+the deadline is checked between chunks of work), and at most
+``ATGP_RELIABILITY_CONCURRENCY`` analyses at a time per process (429 beyond). Options past
+the limits get 422 before any work; an analysis that runs past its time gets 422
+``work-limit-exceeded``.
+
+Until the service serves several models, ``/v1/models/{name}/reliability`` answers for the
+one it serves (404 for any other name); :func:`analyse` is where a per-model route plugs in.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Path, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Field
+
+from app.analysis.reliability import DEFAULT_SAMPLES, MAX_SAMPLES, MAX_TOLERANCES, reliability
+from app.analysis.response import WorkLimitExceeded
+from app.api import arrays
+from app.api.body import JSON, parse_json, read_body, require_media
+from app.api.deps import LoadedDep, RuntimeDep
+from app.api.errors import ApiProblem, invalid_input
+from app.api.openapi import problems, request_body
+from app.api.schemas import TOLERANCE_MAX_MM
+from app.api.settings import Settings
+from app.scoring import ServedModel
+
+__all__ = ["ReliabilityDocument", "ReliabilityRequest", "analyse", "router"]
+
+router = APIRouter(prefix="/v1", tags=["reliability"])
+
+Tolerance = Annotated[float, AllowInfNan(False), Field(gt=0, le=TOLERANCE_MAX_MM)]
+
+
+class ReliabilityRequest(BaseModel):
+    """The options of ``atgp reliability``, with the same defaults."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        strict=True,  # JSON's own types: no "1" for 1, no false for 0
+        json_schema_extra={"examples": [{"tolerance_mm": [1.35, 2.0, 2.4], "samples": 200_000, "sensitivity": True}]},
+    )
+
+    tolerance_mm: list[Tolerance] | None = Field(
+        None,
+        min_length=1,
+        max_length=MAX_TOLERANCES,
+        description="Tolerances (mm); default: 25 over [0.5, 2] × the study's, the study's among them.",
+    )
+    samples: int = Field(
+        DEFAULT_SAMPLES,
+        ge=1,
+        le=MAX_SAMPLES,
+        description="Surrogate evaluations of each stage (crude MC, each rare-event run, the Sobol "
+        "design); at most ATGP_RELIABILITY_MAX_SAMPLES.",
+    )
+    method: Literal["auto", "mc", "subset", "is"] = Field(
+        "auto",
+        description="mc: crude Monte Carlo; is: cross-entropy importance sampling; subset: subset "
+        "simulation; auto: crude MC, then the rare-event methods where its CoV exceeds 10 %.",
+    )
+    sensitivity: bool = Field(False, description="Also the Sobol indices of the largest deviation.")
+    seed: int = Field(1, ge=0, le=2**63 - 1, description="Seed of every draw.")
+    max_seconds: Annotated[float, AllowInfNan(False)] | None = Field(
+        None, gt=0, description="Time limit of this analysis (s); default and most: ATGP_RELIABILITY_MAX_SECONDS."
+    )
+
+
+class CurvePoint(BaseModel):
+    tolerance_mm: float
+    pf: float
+    pf_ci95: list[float] = Field(min_length=2, max_length=2, description="95 % interval [low, high].")
+    cov: float | None = Field(description="Coefficient of variation; null where Pf is 0.")
+    method: Literal["mc", "subset", "is"]
+    evaluations: int = Field(description="Surrogate evaluations of the run that gave this point.")
+
+
+class Sensitivity(BaseModel):
+    output: Literal["max_deviation_mm"]
+    first_order: dict[str, float]
+    total: dict[str, float]
+    first_order_ci95: dict[str, list[float]]
+    total_ci95: dict[str, list[float]]
+
+
+class ModelName(BaseModel):
+    name: str
+    version: str
+
+
+_EXAMPLE: dict[str, Any] = {
+    "model": {"name": "default", "version": "20261215T033550215048Z"},
+    "study": "ur5-paper",
+    "curve": [
+        {"tolerance_mm": 1.35, "pf": 0.01395, "pf_ci95": [0.01372, 0.01418], "cov": 0.0084, "method": "mc",
+         "evaluations": 1000000},
+        {"tolerance_mm": 2.4, "pf": 4.28e-7, "pf_ci95": [4.22e-7, 4.34e-7], "cov": 0.0065, "method": "is",
+         "evaluations": 1000000},
+    ],
+    "sensitivity": {
+        "output": "max_deviation_mm",
+        "first_order": {"a2": 0.504, "a3": 0.330},
+        "total": {"a2": 0.557, "a3": 0.404},
+        "first_order_ci95": {"a2": [0.496, 0.513], "a3": [0.323, 0.337]},
+        "total_ci95": {"a2": [0.551, 0.563], "a3": [0.398, 0.409]},
+    },
+    "details": {"method": "auto", "samples": 1000000, "seed": 1, "evaluations": 3000000, "seconds": 9.9},
+}  # fmt: skip
+
+
+class ReliabilityDocument(BaseModel):
+    """The document of ``reliability.json``; ``sensitivity`` only when asked."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [_EXAMPLE]})
+
+    model: ModelName
+    study: str
+    curve: list[CurvePoint]
+    sensitivity: Sensitivity | None = Field(None, description="Present only when asked for.")
+    details: dict[str, Any] = Field(description="What the run was: seed, samples, time, evaluations, figures' data.")
+
+
+_DOC = """Pf against tolerance (each with its 95 % interval, CoV, method and surrogate
+evaluations), rare events by importance sampling or subset simulation, and optionally Sobol
+indices, for the served model's study: the document `atgp reliability` writes as
+`reliability.json`. Failure: any step deviating from the nominal trajectory by more than the
+tolerance. The body is optional (all defaults)."""
+_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {"model": ReliabilityDocument, "description": "The reliability document."},
+    **problems(400, 404, 413, 415, 422, 429, 503),
+}
+_OPENAPI = request_body(ReliabilityRequest, {"tolerance_mm": [1.35, 2.4], "samples": 100_000})
+_OPENAPI["requestBody"]["required"] = False
+
+# analyses running in this process, against ATGP_RELIABILITY_CONCURRENCY
+_running = 0
+_lock = threading.Lock()
+
+
+def analyse(model: ServedModel, options: ReliabilityRequest, settings: Settings) -> dict[str, Any]:
+    """The reliability document of ``model`` for ``options`` within ``settings``' limits.
+
+    Raises :class:`ApiProblem`: 422 for options beyond the limits or that the model's study
+    cannot serve, 422 ``work-limit-exceeded`` past the time limit. Blocking: run it in a thread.
+    """
+    if options.samples > settings.reliability_max_samples:
+        msg = f"at most {settings.reliability_max_samples:,} samples (ATGP_RELIABILITY_MAX_SAMPLES)"
+        raise invalid_input([{"loc": ["body", "samples"], "msg": msg, "type": "less_than_equal"}])
+    limit = settings.reliability_max_seconds
+    if options.max_seconds is not None and options.max_seconds > limit:
+        msg = f"at most {limit:g} s (ATGP_RELIABILITY_MAX_SECONDS)"
+        raise invalid_input([{"loc": ["body", "max_seconds"], "msg": msg, "type": "less_than_equal"}])
+    seconds = options.max_seconds or limit
+    try:
+        return reliability(
+            model,
+            options.tolerance_mm,
+            options.samples,
+            options.method,
+            options.sensitivity,
+            options.seed,
+            max_seconds=seconds,
+        )
+    except WorkLimitExceeded:
+        raise ApiProblem(
+            422,
+            "work-limit-exceeded",
+            f"the analysis did not finish within {seconds:g} s; ask for fewer samples or tolerances, "
+            "or a larger max_seconds (at most ATGP_RELIABILITY_MAX_SECONDS)",
+            errors=[{"loc": ["body", "max_seconds"], "msg": f"more than {seconds:g} s of work"}],
+            title="Work limit exceeded",
+        ) from None
+    except ValueError as exc:  # what the study cannot serve: no uncertain column
+        field = "sensitivity" if options.sensitivity else "method"
+        raise invalid_input([{"loc": ["body", field], "msg": str(exc), "type": "value_error"}]) from None
+
+
+async def _serve(request: Request, settings: Settings, model: ServedModel) -> Response:
+    global _running
+    body = await read_body(request, settings.max_body_bytes)
+    if body.strip():
+        require_media(request, (JSON,))
+    options = parse_json(ReliabilityRequest, body if body.strip() else b"{}")
+    with _lock:
+        if _running >= settings.reliability_concurrency:
+            raise ApiProblem(
+                429,
+                "too-many-analyses",
+                f"{_running} reliability analyses are running (ATGP_RELIABILITY_CONCURRENCY); retry later",
+                headers={"Retry-After": "5"},
+            )
+        _running += 1
+    try:
+        doc = await run_in_threadpool(analyse, model, options, settings)
+    finally:
+        with _lock:
+            _running -= 1
+    return Response(arrays.json_bytes(doc), media_type=JSON)
+
+
+@router.post(
+    "/reliability",
+    summary="Reliability analysis of the served model's study",
+    description=_DOC,
+    response_class=Response,
+    responses=_RESPONSES,
+    openapi_extra=_OPENAPI,
+)
+async def reliability_default(request: Request, runtime: RuntimeDep, loaded: LoadedDep) -> Response:
+    return await _serve(request, runtime.settings, loaded.model)
+
+
+@router.post(
+    "/models/{name}/reliability",
+    summary="Reliability analysis of a named model's study",
+    description=_DOC + " Today the service serves one model: any other name is 404.",
+    response_class=Response,
+    responses=_RESPONSES,
+    openapi_extra=_OPENAPI,
+)
+async def reliability_named(
+    request: Request,
+    runtime: RuntimeDep,
+    loaded: LoadedDep,
+    name: Annotated[str, Path(description="The model's name.")],
+) -> Response:
+    if name != loaded.ref["name"]:
+        raise ApiProblem(
+            404,
+            "unknown-model",
+            f"no model named {name!r}; this service serves {loaded.ref['name']!r}",
+            errors=[{"loc": ["path", "name"], "msg": "unknown model"}],
+        )
+    return await _serve(request, runtime.settings, loaded.model)

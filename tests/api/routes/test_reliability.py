@@ -1,0 +1,118 @@
+"""/v1/reliability and /v1/models/{name}/reliability: the CLI's document, the limits, errors,
+and the work off the event loop."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from typing import Any
+
+import pytest
+
+from app.analysis.reliability import reliability
+from app.api.routes import reliability as route
+from app.domain.study import SPEC_STUDY, Study
+from app.scoring import ServedModel
+
+from ..conftest import MakeClient
+from ..helpers import TestClient, assert_problem
+
+OPTIONS = {"tolerance_mm": [1.35, 2.4], "samples": 20_000, "method": "auto", "sensitivity": True, "seed": 3}
+
+
+def without_seconds(doc: dict[str, Any]) -> dict[str, Any]:
+    return {**doc, "details": {k: v for k, v in doc["details"].items() if k != "seconds"}}
+
+
+@pytest.mark.parametrize("path", ["/v1/reliability", "/v1/models/ur5-atgp/reliability"])
+def test_the_document_of_atgp_reliability(client: TestClient, served_model: ServedModel, path: str) -> None:
+    response = client.post(path, json=OPTIONS)
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"] == "application/json"
+    doc = response.json()
+    assert list(doc) == ["model", "study", "curve", "sensitivity", "details"]
+    route.ReliabilityDocument.model_validate(doc)  # as documented in the OpenAPI schema
+    assert [p["method"] for p in doc["curve"]] == ["mc", "is"]
+    expected = reliability(served_model, [1.35, 2.4], 20_000, "auto", True, 3)
+    assert without_seconds(doc) == without_seconds(expected)
+
+
+def test_unknown_model_is_404(client: TestClient) -> None:
+    body = assert_problem(client.post("/v1/models/other/reliability", json=OPTIONS), 404, ["path", "name"])
+    assert "ur5-atgp" in body["detail"]
+
+
+@pytest.mark.parametrize(
+    ("body", "loc"),
+    [
+        ({"tolerance_mm": [0]}, ["body", "tolerance_mm", 0]),
+        ({"tolerance_mm": [1.0, -2.0]}, ["body", "tolerance_mm", 1]),
+        ({"tolerance_mm": []}, ["body", "tolerance_mm"]),
+        ({"tolerance_mm": [2e6]}, ["body", "tolerance_mm", 0]),
+        ({"samples": 0}, ["body", "samples"]),
+        ({"samples": 50_001}, ["body", "samples"]),  # over ATGP_RELIABILITY_MAX_SAMPLES
+        ({"samples": 100, "max_seconds": 31}, ["body", "max_seconds"]),  # over ATGP_RELIABILITY_MAX_SECONDS
+        ({"max_seconds": 0}, ["body", "max_seconds"]),
+        ({"method": "quasi"}, ["body", "method"]),
+        ({"seed": -1}, ["body", "seed"]),
+        ({"sensitivity": "yes please"}, ["body", "sensitivity"]),
+        ({"samples": 100, "bogus": 1}, ["body", "bogus"]),
+        ({"seed": False}, ["body", "seed"]),  # JSON's own types only
+        ({"samples": "100"}, ["body", "samples"]),
+    ],
+)
+def test_bad_options_are_422(make_client: MakeClient, body: dict[str, Any], loc: list[Any]) -> None:
+    with make_client(reliability_max_samples=50_000, reliability_max_seconds=30) as client:
+        assert_problem(client.post("/v1/reliability", json=body), 422, loc)
+
+
+def test_non_finite_tolerance_and_bad_bodies(client: TestClient) -> None:
+    for text in ('{"tolerance_mm": [NaN]}', '{"tolerance_mm": [Infinity]}'):
+        response = client.post("/v1/reliability", content=text, headers={"Content-Type": "application/json"})
+        assert response.status_code in (400, 422), response.text
+        assert_problem(response, response.status_code)
+    assert_problem(client.post("/v1/reliability", content=b"{", headers={"Content-Type": "application/json"}), 400)
+    assert_problem(client.post("/v1/reliability", content=b"x", headers={"Content-Type": "text/plain"}), 415)
+
+
+def test_empty_body_means_the_defaults_and_the_time_limit_holds(make_client: MakeClient) -> None:
+    """No body: every default (10^6 samples, auto, 25 tolerances): far more than 0.3 s of work."""
+    with make_client(reliability_max_seconds=0.3) as client:
+        body = assert_problem(client.post("/v1/reliability"), 422, ["body", "max_seconds"])
+        assert body["type"].endswith(":work-limit-exceeded")
+
+
+def test_a_study_without_uncertainty_has_no_sensitivity(make_client: MakeClient, served_model: ServedModel) -> None:
+    fixed = Study.from_dict({**SPEC_STUDY.to_dict(), "name": "fixed", "uncertainty": {}})
+    model = dataclasses.replace(served_model, study=fixed)
+    with make_client(loader=lambda _: model) as client:
+        body = {"tolerance_mm": [1.0], "samples": 100, "sensitivity": True}
+        problem = assert_problem(client.post("/v1/reliability", json=body), 422, ["body", "sensitivity"])
+        assert "no uncertain column" in problem["detail"]
+        assert assert_problem(client.post("/v1/reliability", json={**body, "sensitivity": False, "method": "is"}), 422)
+
+
+def test_runs_off_the_event_loop_and_one_at_a_time(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    """While an analysis runs, the service answers other requests; a second analysis gets 429."""
+    started, release = threading.Event(), threading.Event()
+    real = route.reliability
+
+    def held(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        started.set()
+        assert release.wait(30)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(route, "reliability", held)
+    result: dict[str, Any] = {}
+    worker = threading.Thread(target=lambda: result.update(r=client.post("/v1/reliability", json={**OPTIONS, "samples": 1000})))
+    worker.start()
+    try:
+        assert started.wait(30)
+        assert client.get("/v2/health/live").status_code == 200  # the event loop is free
+        busy = assert_problem(client.post("/v1/reliability", json=OPTIONS), 429)
+        assert "ATGP_RELIABILITY_CONCURRENCY" in busy["detail"]
+    finally:
+        release.set()
+        worker.join(60)
+    assert result["r"].status_code == 200
+    assert client.post("/v1/reliability", json={**OPTIONS, "samples": 1000}).status_code == 200  # free again
