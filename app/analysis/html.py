@@ -307,7 +307,7 @@ def evaluation_page(report: dict[str, Any], model: ServedModel, pngs: Sequence[P
     ]
     if "curve" in report:
         curves = [
-            ("crude MCS, exact FK", report["curve"]["mcs"]),
+            ("exact FK", report["curve"]["mcs"]),
             ("surrogate", report["curve"]["surrogate"]),
         ]
         sections += [
