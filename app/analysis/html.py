@@ -32,8 +32,6 @@ __all__ = [
 ]
 
 _METHOD_NAMES = {"mc": "crude MC", "is": "importance sampling", "subset": "subset simulation"}
-# Paper Table 4 (550,000 trajectories; its tolerance is not stated).
-PAPER_TABLE4 = (("MCS (paper)", 7410, 0.0135), ("ATGP (paper)", 11_175, 0.0204))
 
 _STYLE = """
 body { font-family: sans-serif; max-width: 1100px; margin: 2em auto; color: #222; line-height: 1.4; }
@@ -133,7 +131,11 @@ def _table4(
     ]
     note = f"This run at tolerance {tolerance:g} mm."
     if study == SPEC_STUDY:
-        rows += [(label, f"{k:,}", fmt(pf), "not reported", fmt(1.0 - pf)) for label, k, pf in PAPER_TABLE4]
+        from app.analysis.report import PAPER  # report imports this module
+
+        for label, key in (("MCS (paper)", "mcs"), ("ATGP (paper)", "atgp")):
+            paper = PAPER[key]
+            rows.append((label, f"{paper['failures']:,}", fmt(paper["pf"]), "not reported", fmt(paper["reliability"])))
         note += (
             " Paper: 550,000 trajectories at an unstated tolerance, so its rows are not on the same footing."
         )

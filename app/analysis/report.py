@@ -16,7 +16,8 @@ the same, bit for bit, whatever ``chunk`` is, apart from the timings.
 :func:`write_report` writes ``report.json``, ``reliability.md`` and ``report.html``
 (:mod:`app.analysis.html`) atomically and, when matplotlib is installed, the PNG figures of
 :mod:`app.analysis.figures`, which the page embeds. The report also holds crude-MC Pf
-against tolerance on the same set, exact FK and surrogate (``curve``).
+against tolerance on the same set, exact FK and surrogate (``curve``). (~450 lines: the
+evaluator's accumulators, its report and the report's writers belong together.)
 """
 
 from __future__ import annotations
