@@ -11,7 +11,8 @@ import json
 import os
 import sys
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     study = _study(args)
     config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
+    labels = None
+    if args.label_command is not None:
+        from app.learning.labels import CommandLabels
+
+        labels = CommandLabels(args.label_command, study, args.label_timeout)
     bar = Progress(f"train {config.preset}", config.max_labels, args.quiet, unit="labels")
     bundle = train(
         config,
@@ -77,6 +83,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         study=study,
         # a study's bundle is published under the study's name (STUDY.md)
         name=args.name or (study.name if args.study else None),
+        labels=labels,
     )
     bar.close()  # the loop may stop before its label budget
     t = bundle.manifest["training"]
@@ -85,6 +92,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
             f"{t['target_labels']} target labels, {t['source_samples']} source samples, "
             f"stopped on {t['stopped']}, {t['seconds']:.1f} s"
+            + (f"; measured {t['labels']['measured']} trajectories in {len(t['labels']['calls'])} calls" if labels else "")
         )
     return 0
 
@@ -95,6 +103,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from app.bundle import load_served_model
 
     model = load_served_model(_store(args), args.model, args.version)
+    if args.data:
+        return _evaluate_measured(args, model)
+    if args.samples is None or args.seed is None:
+        raise DataError("give --samples and --seed (a simulated evaluation set), or --data FILE.npz")
     bar = Progress("evaluate", args.samples, args.quiet, unit="trajectories")
     report = evaluate(
         model, args.samples, args.seed, args.tolerance_mm, progress=lambda done, _total: bar.update(done)
@@ -153,6 +165,40 @@ def cmd_reliability(args: argparse.Namespace) -> int:
             print("  Sobol indices of the largest deviation (first order, total):")
             for factor in sens["first_order"]:
                 print(f"    {factor:8s} {sens['first_order'][factor]:7.4f} {sens['total'][factor]:7.4f}")
+        print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def _pct(share: float | None) -> str:
+    return "n/a" if share is None else f"{share:.2%}"
+
+
+def _evaluate_measured(args: argparse.Namespace, model: Any) -> int:
+    from app.analysis.measured import evaluate_measured, write_measured_report
+    from app.datasets import load_labelled
+
+    if args.samples is not None or args.seed is not None:
+        raise DataError("--data evaluates the measured set as given: --samples and --seed do not apply")
+    dh, position_mm = load_labelled(Path(args.data), model.study)
+    bar = Progress("evaluate", len(dh), args.quiet, unit="trajectories")
+    report = evaluate_measured(
+        model, dh, position_mm, args.tolerance_mm, str(args.data), progress=lambda done, _n: bar.update(done)
+    )
+    paths = write_measured_report(report, Path(args.out))
+    if not args.quiet:
+        meas, sur, phys = report["measured"], report["surrogate"], report["dh_model"]
+        for label, est in (("surrogate", sur), ("DH model alone", phys)):
+            lo, hi = est["pf_ci95"]
+            print(
+                f"{label}: Pf {est['pf']:.4%} [{lo:.4%}, {hi:.4%}] (relative error {_pct(est['pf_relative_error'])}), "
+                f"misclassified {est['misclassified']} ({est['misclassified_share']:.3%}), "
+                f"MAE {est['errors_mm']['mae']:.3g} mm, max {est['errors_mm']['max']:.3g} mm"
+            )
+        lo, hi = meas["pf_ci95"]
+        print(
+            f"measured: Pf {meas['pf']:.4%} [{lo:.4%}, {hi:.4%}] of {report['samples']} trajectories; "
+            f"surrogate 95 % interval coverage {sur['interval_coverage_95']:.3f}"
+        )
         print("wrote " + ", ".join(str(p) for p in paths))
     return 0
 
@@ -231,11 +277,150 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+@contextmanager
+def _replaying(config: Any, quiet: bool) -> Iterator[Callable[[Any], None]]:
+    """A progress callback for the loop's replay over a campaign's measurements."""
+    bar = Progress("replay", config.max_labels, quiet, unit="labels")
+    try:
+        yield lambda it: bar.update(it.labels, f"criterion {it.criterion:.3g}")
+    finally:
+        bar.close()  # the replay stops where the measurements end
+
+
+def cmd_campaign_start(args: argparse.Namespace) -> int:
+    from app.campaign import Campaign
+
+    config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
+    campaign = Campaign.start(Path(args.dir), _study(args), config)
+    if not args.quiet:
+        print(
+            f"started campaign {campaign.directory}: study {campaign.study.name}, preset {config.preset}, "
+            f"seed {config.seed}, {config.initial_samples} initial trajectories, at most {config.max_labels}; "
+            f"next: atgp campaign next --dir {campaign.directory}"
+        )
+    return 0
+
+
+def cmd_campaign_next(args: argparse.Namespace) -> int:
+    from app.campaign import Campaign
+
+    campaign = Campaign.open(Path(args.dir))
+    with _replaying(campaign.config, args.quiet) as progress:
+        state = campaign.replay(progress)
+    if state.asked_dh is None:
+        if not args.quiet:
+            print(
+                f"the loop is done after {state.measured} measured trajectories: "
+                f"atgp campaign publish --dir {campaign.directory}"
+            )
+        return 0
+    paths = campaign.write_next(state)
+    if not args.quiet:
+        k, steps = len(state.asked_ids), campaign.study.n_steps
+        print(
+            f"measure {k} {'trajectory' if k == 1 else 'trajectories'} ({state.measured} measured so far): "
+            f"{paths[0]} {state.asked_dh.shape}, {paths[1]} ({k * steps} rows: id, step, "
+            f"{', '.join(campaign.study.columns)}); then atgp campaign tell --dir {campaign.directory} FILE "
+            f"with an NPY ({k}, {steps}, 3) in mm in this order, or {paths[2]} filled in"
+        )
+    return 0
+
+
+def cmd_campaign_tell(args: argparse.Namespace) -> int:
+    from app.campaign import Campaign
+
+    campaign = Campaign.open(Path(args.dir))
+    with _replaying(campaign.config, args.quiet) as progress:
+        before = campaign.tell(Path(args.file), progress)
+    if not args.quiet:
+        print(
+            f"took {len(before.asked_ids)} measured trajectories from {args.file}: "
+            f"{before.measured + len(before.asked_ids)} measured; next: atgp campaign next --dir {campaign.directory}"
+        )
+    return 0
+
+
+def cmd_campaign_status(args: argparse.Namespace) -> int:
+    from app.campaign import Campaign
+
+    campaign = Campaign.open(Path(args.dir))
+    config = campaign.config
+    with _replaying(config, args.quiet) as progress:
+        state = campaign.replay(progress)
+    seed = config.seed + 1 if args.seed is None else args.seed
+    status: dict[str, Any] = {
+        "campaign": str(campaign.directory),
+        "study": campaign.study.name,
+        "preset": config.preset,
+        "measured": state.measured,
+        "initial_samples": config.initial_samples,
+        "max_labels": config.max_labels,
+        "asked": len(state.asked_ids),
+        "done": state.done,
+        "criterion": None,
+        "pf": None,
+    }
+    if state.history:
+        last = state.history[-1]
+        target = config.stop_std_mm if config.selection == "max_std" else config.stop_u
+        status["criterion"] = {"rule": config.selection, "value": last.criterion, "stops_at": target}
+    with _replaying(config, args.quiet) as progress:
+        trained = campaign.current(state, progress)
+    if trained is not None:
+        bar = Progress("status Pf", args.samples, args.quiet, unit="trajectories")
+        status["pf"] = campaign.failure_estimate(trained, args.samples, seed, lambda d, _n: bar.update(d))
+    if args.json:
+        print(json.dumps(status))
+        return 0
+    if args.quiet:
+        return 0
+    print(
+        f"campaign {campaign.directory}: study {campaign.study.name}, preset {config.preset}; "
+        f"{state.measured} trajectories measured ({config.initial_samples} initial, at most {config.max_labels})"
+        + ("; the loop is done: publish" if state.done else f"; asked next: {len(state.asked_ids)}")
+    )
+    if status["criterion"] is not None:
+        c = status["criterion"]
+        goal = "none" if c["stops_at"] is None else f"{'below' if c['rule'] == 'max_std' else 'above'} {c['stops_at']:g}"
+        unit = " mm" if c["rule"] == "max_std" else ""
+        print(f"stopping criterion ({c['rule']}): {c['value']:.3g}{unit}, stops {goal}{unit}")
+    pf = status["pf"]
+    if pf is None:
+        print(f"no model yet: the initial {config.initial_samples} trajectories are not all measured")
+    else:
+        for label, key in (("current model", "model"), ("DH model alone", "dh_model")):
+            lo, hi = pf[key]["pf_ci95"]
+            print(f"Pf, {label}: {pf[key]['pf']:.4%} [{lo:.4%}, {hi:.4%}] on {pf['samples']} fresh trajectories (seed {pf['seed']})")
+    return 0
+
+
+def cmd_campaign_publish(args: argparse.Namespace) -> int:
+    from app.campaign import Campaign
+
+    campaign = Campaign.open(Path(args.dir))
+    with _replaying(campaign.config, args.quiet) as progress:
+        bundle = campaign.publish(_store(args), args.name, progress)
+    t = bundle.manifest["training"]
+    if not args.quiet:
+        print(
+            f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
+            f"{t['labels']['measured']} measured trajectories, stopped on {t['stopped']}"
+        )
+    return 0
+
+
 # -- parser -----------------------------------------------------------------------------
 def _positive_int(text: str) -> int:
     value = int(text)
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not (0 < value < float("inf")):  # NaN fails too
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
 
 
@@ -281,8 +466,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--study", help="study file (STUDY.md): what to train; default: SPEC's UR5 problem")
     p.add_argument("--seed", type=_nonneg_int, help="training seed (default: the preset's)")
     p.add_argument("--name", help="bundle name (default: the study's name with --study, else the preset's)")
-    p.add_argument(
+    source = p.add_mutually_exclusive_group()
+    source.add_argument(
         "--target-data", help="your own labelled pool (.npz with dh, position_mm) instead of simulating"
+    )
+    source.add_argument(
+        "--label-command",
+        metavar="CMD",
+        help="measure the trajectories the loop picks with CMD (split like a shell command, run without "
+        "one) as CMD DH.npy OUT.npy: DH.npy holds k DH matrices (k, T, C) float64; CMD writes the "
+        "measured positions (k, T, 3) float64 mm to OUT.npy and exits 0",
+    )
+    p.add_argument(
+        "--label-timeout",
+        type=_positive_float,
+        default=600.0,
+        metavar="S",
+        help="seconds one label-command call may take before it is killed (default 600)",
     )
     common(p)
     p.set_defaults(func=cmd_train)
@@ -292,9 +492,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--model", help="bundle name (default: the store's latest)")
     p.add_argument("--version", help="bundle version (default: the name's latest)")
-    p.add_argument("--samples", type=_positive_int, required=True)
+    p.add_argument("--samples", type=_positive_int, help="size of the simulated evaluation set")
+    p.add_argument("--seed", type=_nonneg_int, help="evaluation seed (must differ from training)")
     p.add_argument(
-        "--seed", type=_nonneg_int, required=True, help="evaluation seed (must differ from training)"
+        "--data",
+        metavar="FILE.npz",
+        help="a measured hold-out set (dh, position_mm) instead of a simulated one: the surrogate and the "
+        "DH model alone against it; writes measured.json and measured.md",
     )
     p.add_argument("--tolerance-mm", type=_tolerance_mm, help="default: the bundle's")
     p.add_argument("--out", required=True, help="output directory")
@@ -345,6 +549,52 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_score)
 
     p = sub.add_parser(
+        "campaign",
+        help="measurements by hand: the active loop asks, you measure and tell, it publishes",
+        description="A measurement campaign in one directory: start it, then repeat next (what to measure) "
+        "and tell (the measured file) until next says the loop is done, then publish. It resumes from the "
+        "directory in any process, on any day; status says how far it is.",
+    )
+    steps = p.add_subparsers(dest="step", required=True, metavar="STEP")
+    q = steps.add_parser("start", help="create a campaign directory for a study and a training config")
+    q.add_argument("--dir", required=True, help="the campaign directory (absent or empty)")
+    q.add_argument("--study", help="study file (STUDY.md); default: SPEC's UR5 problem")
+    q.add_argument("--preset", default="default", choices=sorted(PRESETS), help="how to train")
+    q.add_argument("--config", help="JSON file overriding any config field")
+    q.add_argument("--seed", type=_nonneg_int, help="training seed (default: the preset's)")
+    common(q, store=False)
+    q.set_defaults(func=cmd_campaign_start)
+    q = steps.add_parser(
+        "next", help="write the trajectories to measure now: next.npy, next.csv, next-measured.csv"
+    )
+    q.add_argument("--dir", required=True, help="the campaign directory")
+    common(q, store=False)
+    q.set_defaults(func=cmd_campaign_next)
+    q = steps.add_parser("tell", help="take back the measured positions of the asked trajectories")
+    q.add_argument(
+        "file",
+        help="measured positions: an NPY (k, T, 3) float64 mm in the asked order, or a CSV with the "
+        "columns id, step, x_mm, y_mm, z_mm (next-measured.csv filled in)",
+    )
+    q.add_argument("--dir", required=True, help="the campaign directory")
+    common(q, store=False)
+    q.set_defaults(func=cmd_campaign_tell)
+    q = steps.add_parser(
+        "status", help="labels so far, the stopping criterion, Pf of the current model on a fresh sample"
+    )
+    q.add_argument("--dir", required=True, help="the campaign directory")
+    q.add_argument("--samples", type=_positive_int, default=100_000, help="fresh trajectories for Pf")
+    q.add_argument("--seed", type=_nonneg_int, help="their seed (default: the training seed + 1)")
+    q.add_argument("--json", action="store_true", help="print the status as one JSON object")
+    common(q, store=False)
+    q.set_defaults(func=cmd_campaign_status)
+    q = steps.add_parser("publish", help="publish the finished loop's model to the store")
+    q.add_argument("--dir", required=True, help="the campaign directory")
+    q.add_argument("--name", help="bundle name (default: the study's name)")
+    common(q)
+    q.set_defaults(func=cmd_campaign_publish)
+
+    p = sub.add_parser(
         "serve", help="serve the HTTP API (trains the default bundle first if the store is empty)"
     )
     p.add_argument("--model", help="bundle name (ATGP_MODEL)")
@@ -363,13 +613,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pydantic import ValidationError
 
     from app.analysis.response import WorkLimitExceeded
+    from app.learning.labels import LabelError
     from app.store import StoreError
 
     args = build_parser().parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)
-    except (ConfigError, DataError, StudyError, StoreError, ValueError, OSError, WorkLimitExceeded) as exc:
+    except (ConfigError, DataError, StudyError, StoreError, LabelError, ValueError, OSError, WorkLimitExceeded) as exc:
         print(f"atgp {args.command}: error: {exc}", file=sys.stderr)
         return 1
     except ValidationError as exc:  # settings from ATGP_* variables

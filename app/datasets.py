@@ -1,4 +1,5 @@
-"""Reading and checking users' data files: NPZ of (dh, position_mm) and NPY/NPZ of dh.
+"""Reading and checking users' data files: NPZ of (dh, position_mm), NPY/NPZ of dh, and
+measured positions of asked trajectories (NPY, or CSV with an id per row).
 
 Files are loaded with ``allow_pickle=False`` so a pickle inside is refused, never run.
 Every problem is a :class:`DataError` whose message is one line naming the file and why.
@@ -8,6 +9,8 @@ as the service's.
 
 from __future__ import annotations
 
+import csv
+import math
 import zipfile
 from pathlib import Path
 
@@ -15,8 +18,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.study import SPEC_STUDY, InputError, Study
+from app.learning.labels import LabelError, load_measured
 
-__all__ = ["DataError", "check_dh", "check_positions", "load_dh", "load_labelled"]
+__all__ = [
+    "MEASURED_COLUMNS",
+    "DataError",
+    "check_dh",
+    "check_positions",
+    "load_dh",
+    "load_labelled",
+    "load_measured_positions",
+]
+
+MEASURED_COLUMNS = ("id", "step", "x_mm", "y_mm", "z_mm")  # a measured CSV, one row per step
 
 
 class DataError(ValueError):
@@ -66,7 +80,9 @@ def check_positions(position: NDArray[np.generic], n: int, what: str, study: Stu
     """Positions (n, T, 3) as float64, real and finite, else DataError naming ``what``."""
     shape = (n, study.n_steps, 3)
     if position.dtype.kind not in "fiu" or position.shape != shape:
-        raise DataError(f"{what} must be a float array of shape {shape}, got {position.dtype} {position.shape}")
+        raise DataError(
+            f"{what} must be a float array of shape {shape}, got {position.dtype} {position.shape}"
+        )
     out: NDArray[np.float64] = np.asarray(position, dtype=np.float64)
     if not np.isfinite(out).all():
         raise DataError(f"{what} contains NaN or infinite values")
@@ -104,3 +120,67 @@ def load_dh(path: Path, study: Study = SPEC_STUDY) -> NDArray[np.generic]:
             f"{path}: expected shape (n, {shape[0]}, {shape[1]}) with n ≥ 1 for study {study.name}, got {arr.shape}"
         )
     return arr
+
+
+def load_measured_positions(path: Path, ids: list[str], study: Study) -> NDArray[np.float64]:
+    """The measured positions (k, T, 3) of the asked trajectories ``ids``, in that order.
+
+    An NPY must hold them in the asked order (it carries no identity: shape, dtype float64
+    and finiteness are checked); a CSV must have the columns :data:`MEASURED_COLUMNS`, one
+    row per trajectory and step, with the asked ids and steps in the asked order.
+    """
+    if path.suffix.lower() == ".npy":
+        try:
+            return load_measured(path, len(ids), study, str(path))
+        except LabelError as exc:
+            raise DataError(str(exc)) from None
+    if path.suffix.lower() == ".csv":
+        return _measured_csv(path, ids, study)
+    raise DataError(f"{path}: expected a measured .npy (k, T, 3) or .csv ({', '.join(MEASURED_COLUMNS)})")
+
+
+def _measured_csv(path: Path, ids: list[str], study: Study) -> NDArray[np.float64]:
+    steps, width = study.n_steps, len(MEASURED_COLUMNS)
+    expected = [(key, str(t + 1)) for key in ids for t in range(steps)]
+    out = np.empty((len(ids) * steps, 3))
+    n = 0
+    try:
+        with open(path, encoding="utf-8-sig", newline="") as f:  # a spreadsheet's BOM is fine
+            reader = csv.reader(f)
+            header = [c.strip() for c in next(reader, [])]
+            if tuple(header) != MEASURED_COLUMNS:
+                raise DataError(
+                    f"{path}: line 1: expected the columns {','.join(MEASURED_COLUMNS)}, got {','.join(header)}"
+                )
+            for row in reader:
+                if not any(c.strip() for c in row):
+                    continue  # a blank line
+                where = f"{path}: line {reader.line_num}"
+                if n == len(expected):
+                    raise DataError(
+                        f"{where}: more rows than asked ({len(ids)} trajectories × {steps} steps)"
+                    )
+                if len(row) != width:
+                    raise DataError(f"{where}: expected {width} values, got {len(row)}")
+                got, (key, step) = (row[0].strip(), row[1].strip()), expected[n]
+                if got != (key, step):
+                    raise DataError(
+                        f"{where}: id {got[0]} step {got[1]}, asked id {key} step {step} here "
+                        "(rows must be the asked trajectories, in the asked order)"
+                    )
+                for a, text in enumerate(row[2:]):
+                    name = MEASURED_COLUMNS[2 + a]
+                    try:
+                        out[n, a] = float(text)
+                    except ValueError:
+                        raise DataError(f"{where}: {name} is not a number: {text.strip()!r}") from None
+                    if not math.isfinite(out[n, a]):
+                        raise DataError(f"{where}: {name} is not finite: {text.strip()}")
+                n += 1
+    except FileNotFoundError:
+        raise DataError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise DataError(f"{path}: cannot be read as CSV ({exc})") from None
+    if n < len(expected):
+        raise DataError(f"{path}: {n} rows, asked {len(expected)} ({len(ids)} trajectories × {steps} steps)")
+    return out.reshape(len(ids), steps, 3)

@@ -1,10 +1,18 @@
-"""Offline training: pool → active loop → published bundle (preprocessing + 3T regressors)."""
+"""Offline training: pool → active loop → published bundle (preprocessing + 3T regressors).
+
+Labels come from one of three places: the study's exact FK (simulated candidates, the
+default), a labelled pool of the user's (``target_data``: the loop picks from it and a
+label reveals a stored position), or a :class:`~app.learning.labels.LabelSource` that
+measures the simulated candidates the loop picks (``labels``: a program, a campaign).
+"""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -13,10 +21,20 @@ from app import store
 from app.datasets import load_labelled
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import sample_dh
-from app.learning.active import Iteration, run_active_loop
+from app.learning.active import Iteration, LoopResult, run_active_loop
 from app.learning.config import TrainConfig
+from app.learning.labels import LabelSource, check_measured
 
-__all__ = ["train"]
+__all__ = ["Trained", "run_training", "train"]
+
+
+@dataclass(frozen=True)
+class Trained:
+    """A trained model before publishing: the loop's result, the manifest and the artifacts."""
+
+    result: LoopResult
+    manifest: dict[str, Any]
+    artifacts: dict[str, Any]
 
 
 def train(
@@ -26,11 +44,36 @@ def train(
     progress: Callable[[Iteration], None] | None = None,
     study: Study = SPEC_STUDY,
     name: str | None = None,
+    labels: LabelSource | None = None,
 ) -> store.Bundle:
     """Run the config's pipeline on ``study`` and publish the bundle as ``name`` (default:
-    the config's); returns it."""
+    the config's); returns it. See :func:`run_training` for ``target_data`` and ``labels``."""
     name = name or config.name
     store.check_name(name)  # refuse a name publish would refuse before training, not after
+    trained = run_training(config, study, target_data, labels, progress)
+    return store.publish(store_dir, name, trained.artifacts, trained.manifest)
+
+
+def run_training(
+    config: TrainConfig,
+    study: Study = SPEC_STUDY,
+    target_data: Path | None = None,
+    labels: LabelSource | None = None,
+    progress: Callable[[Iteration], None] | None = None,
+) -> Trained:
+    """The active loop on ``study`` and the manifest of its model, nothing written.
+
+    ``target_data``: an NPZ of ``dh`` and ``position_mm`` to pick from instead of simulated
+    candidates. ``labels``: measures the simulated candidates the loop picks instead of
+    the study's FK; its failures (:class:`~app.learning.labels.LabelError`) propagate.
+    """
+    if target_data is not None and labels is not None:
+        raise ValueError("give either target data or a label source, not both")
+    if labels is not None and config.selection == "max_error":
+        raise ValueError(
+            "selection max_error needs every candidate's true position, and a label source measures "
+            "only what the loop picks: choose selection max_std or u"
+        )
     start = time.perf_counter()
     if target_data is not None:
         pool_dh, pool_mm = load_labelled(target_data, study)
@@ -43,11 +86,13 @@ def train(
         pool_dh = sample_dh(config.pool_size, config.seed, study)
         pool_mm = None
         source = f"simulated, seed {config.seed}"
-    fk_calls = 0
+    calls: list[int] = []
 
     def label(indices: NDArray[np.intp]) -> NDArray[np.float64]:
-        nonlocal fk_calls
-        fk_calls += len(indices)
+        calls.append(len(indices))
+        if labels is not None:
+            measured = labels.measure(pool_dh[indices])
+            return check_measured(measured, len(indices), study, "label source")
         return pool_mm[indices] if pool_mm is not None else study.forward_kinematics(pool_dh[indices])
 
     truth = None
@@ -59,7 +104,7 @@ def train(
     summary = result.summary() | {
         "preset": config.preset,
         "pool": {"size": len(pool_dh), "source": source},
-        "label_calls": fk_calls,
+        "label_calls": sum(calls),
         "oracle": config.selection == "max_error",
         "pca_components": chain.n_components_,
         "pca_cumulative_variance": chain.cumulative_variance_[:60].round(6).tolist(),
@@ -68,6 +113,8 @@ def train(
     }
     if model.features != "pca":
         summary["structure"] = model.structure_.describe()
+    if labels is not None:
+        summary["labels"] = labels.describe() | {"measured": sum(calls), "calls": calls}
     manifest = {
         "config": config.model_dump(),
         "seed": config.seed,
@@ -80,4 +127,4 @@ def train(
         "training": summary,
     }
     artifacts = {"preprocessing": chain, "regressors": model.regressors_}
-    return store.publish(store_dir, name, artifacts, manifest)
+    return Trained(result, manifest, artifacts)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,7 @@ from app.domain.kinematics import forward_kinematics, nominal_trajectory_mm
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import simulate
 from app.scoring import score
+from app.store import list_bundles
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -73,7 +75,18 @@ def _simulate(tmp_path: Path, n: int, seed: int, name: str = "data.npz") -> Path
 
 # -- help and the console script ----------------------------------------------------------------
 @pytest.mark.parametrize(
-    "command", [[], ["simulate"], ["train"], ["evaluate"], ["reliability"], ["score"], ["serve"]]
+    "command",
+    [
+        [],
+        ["simulate"],
+        ["train"],
+        ["evaluate"],
+        ["reliability"],
+        ["score"],
+        ["serve"],
+        ["campaign"],
+        *(["campaign", step] for step in ("start", "next", "tell", "status", "publish")),
+    ],
 )
 def test_help(capsys: pytest.CaptureFixture[str], command: list[str]) -> None:
     code, out, err = run(capsys, *command, "--help")
@@ -382,6 +395,11 @@ def test_train_refuses_bad_config(
         ["simulate", "--samples", "5", "--seed", "-1", "--out", "x.npz"],
         ["score", "--input", "x.npz", "--out", "y.npz", "--tolerance-mm", "nan"],
         ["score", "--input", "x.npz", "--out", "y.npz", "--chunk", "0"],
+        ["train", "--label-command", "tracker", "--target-data", "pool.npz"],
+        ["train", "--label-command", "tracker", "--label-timeout", "0"],
+        ["train", "--label-command", "tracker", "--label-timeout", "nan"],
+        ["campaign"],
+        ["campaign", "tell", "--dir", "c"],
         ["bogus"],
     ],
 )
@@ -395,3 +413,99 @@ def test_argument_errors_exit_2(
     assert err.strip().splitlines()[-1].startswith("atgp")  # argparse: usage, then one error line
     assert " error: " in err.strip().splitlines()[-1]
     assert list(tmp_path.iterdir()) == []
+
+
+# -- evaluate against measurements --------------------------------------------------------------
+def test_evaluate_against_a_measured_set(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
+    dh, pos = simulate(2000, 41)
+    data = tmp_path / "measured.npz"
+    np.savez(data, dh=dh, position_mm=pos + np.array([0.0, 0.5, 0.0]))
+    out = tmp_path / "eval"
+    code, stdout, err = run(capsys, "evaluate", "--data", str(data), "--out", str(out), "--store", str(cli_store))
+    assert code == 0, err
+    lines = stdout.splitlines()
+    assert lines[0].startswith("surrogate: Pf ") and lines[1].startswith("DH model alone: Pf ")
+    assert lines[2].startswith("measured: Pf ") and "of 2000 trajectories" in lines[2]
+    report = json.loads((out / "measured.json").read_text())
+    assert report["source"] == str(data) and report["dh_model"]["errors_mm"]["mae"] == pytest.approx(0.5 / 3)
+    assert (out / "measured.md").exists()
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--samples", "10"], "--samples and --seed do not apply"),
+        (["--seed", "5"], "--samples and --seed do not apply"),
+    ],
+)
+def test_evaluate_data_argument_errors(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path, extra: list[str], needle: str
+) -> None:
+    data = tmp_path / "m.npz"
+    dh, pos = simulate(20, 41)
+    np.savez(data, dh=dh, position_mm=pos)
+    code, stdout, err = run(capsys, "evaluate", "--data", str(data), "--out", str(tmp_path / "o"), "--store", str(cli_store), *extra)
+    assert code == 1 and stdout == ""
+    assert_one_line_error(err, "evaluate", needle)
+    assert not (tmp_path / "o").exists()
+
+
+def test_evaluate_needs_a_set(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
+    code, _, err = run(capsys, "evaluate", "--samples", "10", "--out", str(tmp_path / "o"), "--store", str(cli_store))
+    assert code == 1
+    assert_one_line_error(err, "evaluate", "give --samples and --seed")
+    bad = tmp_path / "bad.npz"
+    dh, pos = simulate(20, 41)
+    np.savez(bad, dh=dh, position_mm=pos[:, :4])
+    code, _, err = run(capsys, "evaluate", "--data", str(bad), "--out", str(tmp_path / "o"), "--store", str(cli_store))
+    assert code == 1
+    assert_one_line_error(err, "evaluate", "position_mm must be a float array of shape (20, 10, 3)")
+    assert not (tmp_path / "o").exists()
+
+
+# -- labels from a program ----------------------------------------------------------------------
+ARM = [sys.executable, str(Path(__file__).resolve().parents[1] / "bench" / "simulated_arm.py"), "--arm", "1"]
+
+
+def _small_config(tmp_path: Path, **fields: object) -> Path:
+    path = tmp_path / "small.json"
+    path.write_text(json.dumps({"pool_size": 300, "max_labels": 12, **fields}))
+    return path
+
+
+def test_train_with_a_label_command(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    argv = ["train", "--config", str(_small_config(tmp_path)), "--store", str(store)]
+    code, out, err = run(capsys, *argv, "--label-command", shlex.join(ARM), "--label-timeout", "120")
+    assert code == 0, err
+    assert "measured 12 trajectories in 3 calls" in out
+    labels = load_served_model(store).manifest["training"]["labels"]
+    assert labels == {
+        "source": "command",
+        "command": shlex.join(ARM),
+        "timeout_s": 120.0,
+        "measured": 12,
+        "calls": [10, 1, 1],
+    }
+
+
+@pytest.mark.parametrize(
+    ("command", "extra", "needle"),
+    [
+        (shlex.join([sys.executable, "-c", "import sys; sys.exit(4)"]), [], "exit status 4"),
+        (shlex.join([sys.executable, "-c", "import time; time.sleep(30)"]), ["--label-timeout", "1"], "within 1 s"),
+        (shlex.join(ARM), ["--preset", "paper"], "selection max_error"),
+    ],
+    ids=["exit", "timeout", "oracle"],
+)
+def test_train_label_command_failures(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, command: str, extra: list[str], needle: str
+) -> None:
+    store = tmp_path / "store"
+    argv = ["train", "--config", str(_small_config(tmp_path)), "--store", str(store), "--label-command", command]
+    code, out, err = run(capsys, *argv, *extra)
+    assert code == 1 and out == ""
+    assert_one_line_error(err.splitlines()[-1], "train", needle)  # after the progress lines
+    if needle != "selection max_error":
+        assert f"label command {command!r}" in err
+    assert not store.exists() or not list_bundles(store)

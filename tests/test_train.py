@@ -150,3 +150,72 @@ def test_target_data_smaller_than_the_budget_is_refused(tmp_path: Path, small: T
     with pytest.raises(ValueError, match="fewer than max_labels=30"):
         train(small, tmp_path / "store", target_data=path)
     assert not (tmp_path / "store").exists() or not store.list_bundles(tmp_path / "store")
+
+
+class _Offset:
+    """A label source: the study's FK plus a fixed offset, keeping every call's matrices."""
+
+    def __init__(self, offset_mm: float) -> None:
+        self.offset_mm = offset_mm
+        self.asked: list[np.ndarray] = []
+
+    def describe(self) -> dict[str, Any]:
+        return {"source": "offset", "offset_mm": self.offset_mm}
+
+    def measure(self, dh: np.ndarray) -> np.ndarray:
+        self.asked.append(dh.copy())
+        return SPEC_STUDY.forward_kinematics(dh) + self.offset_mm
+
+
+def test_a_label_source_measures_the_simulated_candidates_the_loop_picks(
+    tmp_path: Path, small: TrainConfig
+) -> None:
+    labels = _Offset(0.4)
+    bundle = train(small, tmp_path / "store", labels=labels)
+    t = bundle.manifest["training"]
+    calls = [len(a) for a in labels.asked]
+    assert calls == [small.initial_samples] + [1] * (len(calls) - 1)
+    assert t["labels"] == {"source": "offset", "offset_mm": 0.4, "measured": sum(calls), "calls": calls}
+    assert t["label_calls"] == t["target_labels"] == sum(calls)
+    assert t["pool"] == {"size": small.pool_size, "source": "simulated, seed 0"}
+    # every measured matrix is a candidate of the seed's pool, and the model learned the offset
+    pool = {m.tobytes() for m in sample_dh(small.pool_size, small.seed)}
+    assert all(m.tobytes() in pool for a in labels.asked for m in a)
+    fresh = sample_dh(200, 4242)
+    mean = _model(bundle).predict(fresh)
+    np.testing.assert_allclose(mean, SPEC_STUDY.forward_kinematics(fresh) + 0.4, atol=1e-3)
+
+
+def test_without_a_label_source_the_manifest_is_as_before(default_bundle: store.Bundle) -> None:
+    assert "labels" not in default_bundle.manifest["training"]
+
+
+def test_label_source_conflicts_are_refused_before_any_call(tmp_path: Path, small: TrainConfig) -> None:
+    labels = _Offset(0.0)
+    with pytest.raises(ValueError, match="selection max_error needs every candidate's true position"):
+        train(small.model_copy(update={"selection": "max_error"}), tmp_path / "s", labels=labels)
+    with pytest.raises(ValueError, match="either target data or a label source"):
+        train(small, tmp_path / "s", target_data=tmp_path / "pool.npz", labels=labels)
+    assert labels.asked == [] and not (tmp_path / "s").exists()
+
+
+def test_a_failing_label_source_publishes_nothing(tmp_path: Path, small: TrainConfig) -> None:
+    from app.learning.labels import LabelError
+
+    class Broken(_Offset):
+        def measure(self, dh: np.ndarray) -> np.ndarray:
+            if self.asked:
+                raise LabelError("tracker lost the target")
+            return super().measure(dh)
+
+    with pytest.raises(LabelError, match="tracker lost the target"):
+        train(small, tmp_path / "store", labels=Broken(0.0))
+    assert not store.list_bundles(tmp_path / "store")
+
+    class Wrong(_Offset):
+        def measure(self, dh: np.ndarray) -> np.ndarray:
+            return super().measure(dh)[:, :5]
+
+    with pytest.raises(LabelError, match=r"label source: expected shape \(10, 10, 3\)"):
+        train(small, tmp_path / "store", labels=Wrong(0.0))
+    assert not store.list_bundles(tmp_path / "store")
