@@ -4,8 +4,8 @@ A campaign is one directory::
 
     <dir>/campaign.json       what it is: format, study, training config, created, libraries
     <dir>/measured.npz        every measurement told so far: id (m,), position_mm (m, T, 3)
-    <dir>/next.npy, next.csv  the trajectories asked now (written by ``next``; derived)
-    <dir>/next-measured.csv   a template to fill in with the measured positions
+    <dir>/next.npy, next.csv  the trajectories asked now (written by ``next``, removed once
+    <dir>/next-measured.csv   told; derived) and a template to fill in with their positions
     <dir>/.lock               flock target that serialises ``tell``
 
 Nothing but ``measured.npz`` changes after ``start``: what the loop asks next is not
@@ -19,7 +19,8 @@ measurements, bit for bit.
 A trajectory's identity is a hash of its DH matrix (:func:`trajectory_id`): the asked CSV
 carries it on every row, and a measured CSV must give it back row for row, in the asked
 order. A measured NPY carries no identity; it must hold the asked trajectories in the
-asked order (the same contract as a label command's output).
+asked order (the same contract as a label command's output). Positions equal to the last
+bit to ones already told are refused (the same answer told twice).
 
 Crash safety, as in :mod:`app.store`: ``start`` writes and fsyncs ``campaign.json`` in a
 temporary directory beside the target and renames it into place, so a campaign directory
@@ -359,8 +360,11 @@ class Campaign:
 
     # -- the commands -----------------------------------------------------------------------------
     def write_next(self, state: State) -> list[Path]:
-        """The asked trajectories as ``next.npy``, ``next.csv`` and the template to fill in."""
-        assert state.asked_dh is not None
+        """The asked trajectories as ``next.npy``, ``next.csv`` and the template to fill in;
+        once the loop is done, none (an earlier request's files are removed)."""
+        if state.asked_dh is None:
+            self._clear_next()
+            return []
         dh, ids, steps = state.asked_dh, state.asked_ids, self.study.n_steps
         header = ",".join(["id", "step", *self.study.columns])
         rows = [
@@ -391,9 +395,21 @@ class Campaign:
                 )
             positions = load_measured_positions(path, state.asked_ids, self.study)
             measured = self.measurements()
+            told = {p.tobytes(): key for key, p in measured.items()}
+            for i, p in enumerate(positions):
+                if p.tobytes() in told:  # no two measurements are equal to the last bit
+                    raise CampaignError(
+                        f"{path}: trajectory {i}'s positions are those already told for {told[p.tobytes()]}: "
+                        "an earlier answer told again?"
+                    )
             measured.update(zip(state.asked_ids, positions, strict=True))
             self._write_measurements(measured)
+            self._clear_next()  # answered: the request's files would only mislead
         return state
+
+    def _clear_next(self) -> None:
+        for name in (NEXT_NPY, NEXT_CSV, NEXT_TEMPLATE):
+            (self.directory / name).unlink(missing_ok=True)
 
     def failure_estimate(
         self, trained: Trained, samples: int, seed: int, progress: Callable[[int, int], None] | None = None

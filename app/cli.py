@@ -87,12 +87,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     )
     bar.close()  # the loop may stop before its label budget
     t = bundle.manifest["training"]
+    measured = f"; measured {t['labels']['measured']} trajectories in {len(t['labels']['calls'])} calls" if labels else ""
     if not args.quiet:
         print(
             f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
             f"{t['target_labels']} target labels, {t['source_samples']} source samples, "
             f"stopped on {t['stopped']}, {t['seconds']:.1f} s"
-            + (f"; measured {t['labels']['measured']} trajectories in {len(t['labels']['calls'])} calls" if labels else "")
+            + measured
         )
     return 0
 
@@ -307,6 +308,7 @@ def cmd_campaign_next(args: argparse.Namespace) -> int:
     campaign = Campaign.open(Path(args.dir))
     with _replaying(campaign.config, args.quiet) as progress:
         state = campaign.replay(progress)
+    paths = campaign.write_next(state)
     if state.asked_dh is None:
         if not args.quiet:
             print(
@@ -314,7 +316,6 @@ def cmd_campaign_next(args: argparse.Namespace) -> int:
                 f"atgp campaign publish --dir {campaign.directory}"
             )
         return 0
-    paths = campaign.write_next(state)
     if not args.quiet:
         k, steps = len(state.asked_ids), campaign.study.n_steps
         print(
@@ -381,8 +382,9 @@ def cmd_campaign_status(args: argparse.Namespace) -> int:
     )
     if status["criterion"] is not None:
         c = status["criterion"]
-        goal = "none" if c["stops_at"] is None else f"{'below' if c['rule'] == 'max_std' else 'above'} {c['stops_at']:g}"
         unit = " mm" if c["rule"] == "max_std" else ""
+        side = "below" if c["rule"] == "max_std" else "above"
+        goal = "none" if c["stops_at"] is None else f"{side} {c['stops_at']:g}"
         print(f"stopping criterion ({c['rule']}): {c['value']:.3g}{unit}, stops {goal}{unit}")
     pf = status["pf"]
     if pf is None:
@@ -390,7 +392,10 @@ def cmd_campaign_status(args: argparse.Namespace) -> int:
     else:
         for label, key in (("current model", "model"), ("DH model alone", "dh_model")):
             lo, hi = pf[key]["pf_ci95"]
-            print(f"Pf, {label}: {pf[key]['pf']:.4%} [{lo:.4%}, {hi:.4%}] on {pf['samples']} fresh trajectories (seed {pf['seed']})")
+            print(
+                f"Pf, {label}: {pf[key]['pf']:.4%} [{lo:.4%}, {hi:.4%}] "
+                f"on {pf['samples']} fresh trajectories (seed {pf['seed']})"
+            )
     return 0
 
 

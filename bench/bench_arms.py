@@ -79,6 +79,7 @@ def arm_case(number: int, noise_mm: float, dh: Any, store: Path) -> dict[str, An
         "measured": t["labels"]["measured"],
         "calls": len(t["labels"]["calls"]),
         "stopped": t["stopped"],
+        "criterion_mm": t["history"][-1]["criterion"],
         "prior": bundle.manifest["model"].get("prior"),
         "features": bundle.manifest["model"]["features"],
         "train_s": seconds,
@@ -103,7 +104,7 @@ def met(ok: bool) -> str:
 
 def arm_table(cases: list[dict[str, Any]]) -> list[str]:
     rows = [
-        "| arm | noise (mm) | arm − DH (mm) | measured (calls) | prior, features | MAE (mm) | max (mm) | misclassified | Pf measured | Pf surrogate | rel. error | DH model Pf (rel. error) | 95 % coverage | train |",
+        "| arm | noise (mm) | arm − DH (mm) | measured (calls), last criterion | prior, features | MAE (mm) | max (mm) | misclassified | Pf measured | Pf surrogate | rel. error | DH model Pf (rel. error) | 95 % coverage | train |",
         "|---:|---:|---|---:|---|---:|---:|---:|---:|---:|---:|---|---:|---:|",
     ]
     for c in cases:
@@ -111,7 +112,7 @@ def arm_table(cases: list[dict[str, Any]]) -> list[str]:
         sur, dh, meas = r["surrogate"], r["dh_model"], r["measured"]
         lo, hi = c["arm_error_mm"]
         rows.append(
-            f"| {c['arm']} | {c['noise_mm']:g} | {lo:.2f}–{hi:.2f} | {c['measured']} ({c['calls']}) | "
+            f"| {c['arm']} | {c['noise_mm']:g} | {lo:.2f}–{hi:.2f} | {c['measured']} ({c['calls']}), {c['criterion_mm']:.2g} mm | "
             f"{c['prior']}, {c['features']} | {sur['errors_mm']['mae']:.2e} | {sur['errors_mm']['max']:.3f} | "
             f"{sur['misclassified']:,} ({100 * sur['misclassified_share']:.2f} %) | {100 * meas['pf']:.3f} % | "
             f"{100 * sur['pf']:.3f} % | {100 * sur['pf_relative_error']:.2f} % | "
@@ -151,6 +152,24 @@ def verdicts(cases: list[dict[str, Any]]) -> list[str]:
     dh_rel = [c["report"]["dh_model"]["pf_relative_error"] for c in cases]
     lines.append(
         f"- The DH model alone errs in Pf by {100 * min(dh_rel):.0f}–{100 * max(dh_rel):.0f} % on the same arms."
+    )
+    noises = sorted({c["noise_mm"] for c in cases})
+    if len(noises) > 1:
+        mae = {
+            n: [c["report"]["surrogate"]["errors_mm"]["mae"] for c in cases if c["noise_mm"] == n]
+            for n in noises
+        }
+        ratio = (sum(mae[noises[-1]]) / len(mae[noises[-1]])) / (sum(mae[noises[0]]) / len(mae[noises[0]]))
+        lines.append(
+            f"- What limits the accuracy: the tracker's noise. Going from {noises[0]:g} to {noises[-1]:g} mm of noise "
+            f"multiplies the mean MAE by {ratio:.2f} (the noise ratio is {noises[-1] / noises[0]:.2f}): the learnt "
+            "discrepancy carries the measurements' noise averaged over the labels, not a misfit of the arm's errors."
+        )
+    stopped = {c["stopped"] for c in cases}
+    lines.append(
+        f"- Every run stopped on: {', '.join(sorted(stopped))}. The default stopping target (every candidate's std "
+        "below 1e-4 mm) is far below the std that noisy measurements allow (the last criterion in the table), so "
+        "with a tracker the loop spends its label budget."
     )
     return lines
 

@@ -98,15 +98,24 @@ def finished(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     directory = _start(tmp)
     statuses = []
     asked = []
+    csv_files = []
     while (dh := _next(directory)) is not None:
         asked.append(dh)
+        csv_files.append((directory / "next.csv").read_text())
         statuses.append(Campaign.open(directory).replay())
         _tell_npy(directory, _arm(dh), tmp)
     assert (
         main(["campaign", "publish", "--dir", str(directory), "--store", str(tmp / "store"), "--quiet"]) == 0
     )
     reference = train(_config(), tmp / "reference", labels=CommandLabels(ARM, SPEC_STUDY))
-    return {"dir": directory, "tmp": tmp, "asked": asked, "statuses": statuses, "reference": reference}
+    return {
+        "dir": directory,
+        "tmp": tmp,
+        "asked": asked,
+        "csv": csv_files,
+        "statuses": statuses,
+        "reference": reference,
+    }
 
 
 def test_the_campaign_publishes_the_label_command_model(finished: dict[str, Any]) -> None:
@@ -134,8 +143,13 @@ def test_it_asks_the_initial_design_then_one_trajectory_at_a_time(finished: dict
     for dh, state in zip(finished["asked"], finished["statuses"], strict=True):
         assert state.asked_ids == [trajectory_id(m) for m in dh]
         assert all(np.array_equal(pool[key], m) for key, m in zip(state.asked_ids, dh, strict=True))
-    next_csv = (finished["dir"] / "next.csv").read_text().splitlines()
-    assert next_csv[0] == ",".join(["id", "step", *SPEC_STUDY.columns])
+    for text, dh, state in zip(finished["csv"], finished["asked"], finished["statuses"], strict=True):
+        lines = text.splitlines()
+        assert lines[0] == ",".join(["id", "step", *SPEC_STUDY.columns])
+        values = np.array([[float(v) for v in line.split(",")[2:]] for line in lines[1:]])
+        np.testing.assert_array_equal(values.reshape(dh.shape), dh)  # the same numbers, to the last bit
+        assert [line.split(",")[0] for line in lines[1::10]] == state.asked_ids
+    assert not (finished["dir"] / "next.csv").exists()  # done: no request left
 
 
 def test_status_follows_the_loop(capsys: pytest.CaptureFixture[str], finished: dict[str, Any]) -> None:
@@ -420,3 +434,18 @@ def test_campaign_cli_output(capsys: pytest.CaptureFixture[str], tmp_path: Path)
     assert code == 0
     assert "stopping criterion (max_std)" in out and "Pf, current model" in out and "(seed 9)" in out
     assert shlex.split(out)  # plain text
+
+
+def test_an_earlier_answer_told_again_is_refused(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    directory = _start(tmp_path)
+    _tell_npy(directory, _arm(_next(directory)), tmp_path)  # type: ignore[arg-type]
+    assert not (directory / "next.npy").exists() and not (directory / "next.csv").exists()  # answered
+    assert _next(directory) is not None and (directory / "next-measured.csv").exists()
+    before = _measured_bytes(directory)
+    np.save(tmp_path / "again.npy", np.load(tmp_path / "measured.npy")[3:4])  # the shape of the question
+    code, _, err = run(
+        capsys, "campaign", "tell", "--dir", str(directory), str(tmp_path / "again.npy"), "--quiet"
+    )
+    assert code == 1
+    one_line_error(err, "an earlier answer told again")
+    assert _measured_bytes(directory) == before

@@ -507,5 +507,5 @@ def test_train_label_command_failures(
     assert code == 1 and out == ""
     assert_one_line_error(err.splitlines()[-1], "train", needle)  # after the progress lines
     if needle != "selection max_error":
-        assert f"label command {command!r}" in err
+        assert f'label command "{command}"' in err
     assert not store.exists() or not list_bundles(store)

@@ -129,7 +129,7 @@ class CommandLabels:
         return {"source": "command", "command": self.shown, "timeout_s": self.timeout_s}
 
     def measure(self, dh: NDArray[np.float64]) -> NDArray[np.float64]:
-        where = f"label command {self.shown!r}"
+        where = f'label command "{self.shown}"'
         k = len(dh)
         with tempfile.TemporaryDirectory(prefix="atgp-labels-") as tmp:
             inp, out, log = Path(tmp) / "dh.npy", Path(tmp) / "position_mm.npy", Path(tmp) / "log.txt"

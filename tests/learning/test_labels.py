@@ -60,7 +60,7 @@ def _fails(labels: CommandLabels, dh: np.ndarray, *needles: str) -> str:
         labels.measure(dh)
     message = str(info.value)
     assert "\n" not in message
-    assert message.startswith(f"label command {labels.shown!r}: "), message
+    assert message.startswith(f'label command "{labels.shown}": '), message
     for needle in needles:
         assert needle in message, message
     return message
