@@ -22,19 +22,17 @@ order. A measured NPY carries no identity; it must hold the asked trajectories i
 asked order (the same contract as a label command's output). Positions equal to the last
 bit to ones already told are refused (the same answer told twice).
 
-Crash safety, as in :mod:`app.store`: ``start`` writes and fsyncs ``campaign.json`` in a
-temporary directory beside the target and renames it into place, so a campaign directory
-is complete or absent. ``tell`` writes the new ``measured.npz`` to a temporary file in the
-directory, fsyncs it and ``os.replace``-s it over the old one, then fsyncs the directory
-(:func:`app.atomic.replacing`):
-a crash leaves the old measurements or the new ones, never a mix, and a refused file
-changes nothing. ``tell`` holds ``.lock`` from its replay to its replace, so two tells
-cannot both answer the same question; the debris of a crashed tell
-(``.measured.npz.*.npz``) is removed by the next one, under the lock. Every file is
-written through :mod:`app.atomic`. ``next``'s files
-are derived and each replaced whole.
+Crash safety, as in :mod:`app.store`, every file written through :mod:`app.atomic`:
+``start`` writes and fsyncs ``campaign.json`` in a temporary directory beside the target
+and renames it into place, so a campaign directory is complete or absent. ``tell`` writes
+the new ``measured.npz`` to an fsynced temporary file in the directory, ``os.replace``-s
+it over the old one and fsyncs the directory: a crash leaves the old measurements or the
+new ones, never a mix, and a refused file changes nothing. ``tell`` holds ``.lock`` from
+its replay to its replace, so two tells cannot both answer the same question; the debris
+of a crashed tell (``.measured.npz.*.npz``) is removed by the next one, under the lock.
+``next``'s files are derived and each replaced whole.
 
-One module for the directory's whole life cycle (~440 lines), since the crash-safety
+One module for the directory's whole life cycle (~450 lines), since the crash-safety
 argument above spans all of it.
 """
 
