@@ -1,7 +1,7 @@
 """`atgp`: simulate, train, evaluate, reliability, score, campaign and serve (thin: parse, call, print).
 
 Errors the user can fix print one line to stderr and exit 1 (2 for bad arguments, from
-argparse); nothing half-written is left behind. One module (~570 lines) for every
+argparse); nothing half-written is left behind. One module (~650 lines) for every
 subcommand, since they share the parser's types, the store and study options and the
 error handling; each command is a few lines of parsing around one call.
 """
