@@ -84,9 +84,11 @@ _NOISE_FLOOR = 1e-12
 _UNDETERMINED_NOISE = 1e-8
 # Out of domain: a varying input further than this many IQRs from the training median
 # (≈ 8.1 standard deviations of a Gaussian length, 6 half-widths of a uniform angle), or a
-# parameter that was constant in training moved by more than _FIXED_ATOL (deg or mm).
+# parameter that was constant in training moved by more than _FIXED_ATOL + _FIXED_RTOL
+# of its value (deg or mm): float32 inputs round 89.2 mm to 89.19999695, 3e-6 away.
 _DOMAIN_IQRS = 6.0
 _FIXED_ATOL = 1e-6
+_FIXED_RTOL = 1e-7  # above float32's half-ulp (6e-8)
 _RESIDUAL_FLOOR_MM = 1e-12  # below FK rounding at arm scale (~1e-13 of ~1e3 mm)
 # Residual degrees of freedom before a taylor regressor estimates its residual's scale
 # (until then its std is the conservative float64 floor and it counts as undetermined).
@@ -504,15 +506,16 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         """True per trajectory where any input lies outside the training domain.
 
         A parameter that varied in the candidate pool is out of domain beyond 6 IQRs from
-        its median; one that was constant (fixed joints and twists) beyond 1e-6 of it.
+        its median; one that was constant (fixed joints and twists) beyond 1e-6 + 1e-7 of
+        its value from it (float32 inputs stay in).
         """
         check_is_fitted(self, "regressors_")
         scaler = self.chain_.scaler_
         X = self._flat(dh)
         varying = self.chain_.input_filter_.mad_ > 0
-        # |x − median| > limit per column, limit = 6 IQR (varying) or 1e-6 (fixed): the same
-        # comparisons as np.where(varying, |Δ| > 6 IQR, |Δ| > 1e-6), in cache-sized chunks.
-        limit = np.where(varying, _DOMAIN_IQRS * scaler.scale_, _FIXED_ATOL)
+        # |x − median| > limit per column, limit = 6 IQR (varying) or the fixed tolerance: the
+        # same comparisons as np.where(varying, |Δ| > 6 IQR, |Δ| > tol), in cache-sized chunks.
+        limit = np.where(varying, _DOMAIN_IQRS * scaler.scale_, _FIXED_ATOL + _FIXED_RTOL * np.abs(scaler.center_))
         n = len(X)
         far = np.empty(n, dtype=bool)
         buf = np.empty((min(n, _OOD_CHUNK), *X.shape[1:]))

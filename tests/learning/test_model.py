@@ -296,3 +296,14 @@ def test_fallback_is_the_dh_model_with_the_fitted_std(tiny: dict[str, Any]) -> N
     for bad in ([0.1, 0.2], [0.1, -1.0, 0.3], [np.nan, 1.0, 1.0]):
         with pytest.raises(ValueError, match="fallback_std_mm"):
             ATGPRegressor.from_parts(params, model.chain_, model.regressors_, SPEC_STUDY, bad)
+
+
+def test_float32_inputs_stay_in_domain(tiny: dict[str, Any]) -> None:
+    """A client's float32 matrix rounds the fixed parameters by up to 6e-8 of their value
+    (89.2 mm → 89.19999695): still the training domain; a real move of 1e-3 is not."""
+    model = _fit(tiny, 25, angle_squares="largest")
+    dh = tiny["test"][0][:200]
+    assert not model.out_of_domain(dh.astype(np.float32).astype(np.float64)).any()
+    moved = dh.copy()
+    moved[:, :, COLUMNS.index("theta2")] += 1e-3
+    assert model.out_of_domain(moved).all()

@@ -94,7 +94,7 @@ def _reference_out_of_domain(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray
     far = np.where(
         varying,
         np.abs(X - scaler.center_) > model_module._DOMAIN_IQRS * scaler.scale_,
-        np.abs(X - scaler.center_) > model_module._FIXED_ATOL,
+        np.abs(X - scaler.center_) > model_module._FIXED_ATOL + model_module._FIXED_RTOL * np.abs(scaler.center_),
     )
     return np.asarray(far.any(axis=1))
 
