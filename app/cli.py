@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -271,6 +272,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
         "ATGP_WORKERS": None if args.workers is None else str(args.workers),
         "ATGP_TOLERANCE_MM": None if args.tolerance_mm is None else str(args.tolerance_mm),
         "ATGP_LOG_LEVEL": args.log_level,
+        **{
+            f"ATGP_{name.upper()}": None if getattr(args, name) is None else str(getattr(args, name))
+            for name in _SERVE_LIMITS
+        },
     }
     os.environ.update({k: v for k, v in env.items() if v is not None})
     from app.api.server import serve
@@ -438,6 +443,21 @@ def _nonneg_int(text: str) -> int:
     return value
 
 
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not (0 < value < math.inf):  # NaN fails too
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def _nonneg_float(text: str) -> float:
+    value = float(text)
+    if not (0 <= value < math.inf):
+        raise argparse.ArgumentTypeError(f"must be a non-negative number, got {text}")
+    return value
+
+
+_SERVE_LIMITS = ("memory_budget_mb", "queue_timeout_s", "body_timeout_s", "work_timeout_s", "drain_timeout_s")
 TOLERANCE_MAX_MM = 1e6  # as the service (app.api.schemas); p_fail squares the tolerance
 
 
@@ -611,6 +631,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive_int, help="ATGP_WORKERS (default 1)")
     p.add_argument("--tolerance-mm", type=_tolerance_mm, help="override the bundle's default tolerance")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
+    p.add_argument(
+        "--memory-budget-mb",
+        type=_positive_int,
+        help="ATGP_MEMORY_BUDGET_MB (default 2048): memory that admitted batch work may use at once",
+    )
+    p.add_argument(
+        "--queue-timeout-s",
+        type=_nonneg_float,
+        help="ATGP_QUEUE_TIMEOUT_S (default 10): longest wait for the budget, then 503",
+    )
+    p.add_argument(
+        "--body-timeout-s",
+        type=_positive_float,
+        help="ATGP_BODY_TIMEOUT_S (default 30): longest wait for a request body, then 408",
+    )
+    p.add_argument(
+        "--work-timeout-s",
+        type=_positive_float,
+        help="ATGP_WORK_TIMEOUT_S (default 60): longest a request's work may run, then 504",
+    )
+    p.add_argument(
+        "--drain-timeout-s",
+        type=_nonneg_float,
+        help="ATGP_DRAIN_TIMEOUT_S (default 30): on SIGTERM, longest wait for admitted requests",
+    )
     common(p)
     p.set_defaults(func=cmd_serve)
     return parser

@@ -109,8 +109,11 @@ def worker_pids(supervisor: int) -> list[int]:
 
 
 @contextlib.contextmanager
-def server(store: Path, workers: int, log: Path) -> Iterator[tuple[int, subprocess.Popen[bytes], list[int]]]:
-    """The service on a free loopback port; yields (port, process, pids whose RSS counts)."""
+def server(
+    store: Path, workers: int, log: Path, **settings: str
+) -> Iterator[tuple[int, subprocess.Popen[bytes], list[int]]]:
+    """The service on a free loopback port, ``settings`` as extra ``ATGP_*`` variables
+    (``memory_budget_mb="4096"``); yields (port, process, pids whose RSS counts)."""
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ATGP_")}
     env.update(
@@ -121,6 +124,7 @@ def server(store: Path, workers: int, log: Path) -> Iterator[tuple[int, subproce
         ATGP_PORT=str(port),
         ATGP_WORKERS=str(workers),
     )
+    env.update({f"ATGP_{name.upper()}": value for name, value in settings.items()})
     with log.open("wb") as stderr:
         proc = subprocess.Popen([sys.executable, "-m", "app.api.server"], cwd=ROOT, env=env, stderr=stderr)
     try:

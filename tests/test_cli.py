@@ -509,3 +509,46 @@ def test_train_label_command_failures(
     if needle != "selection max_error":
         assert f'label command "{command}"' in err
     assert not store.exists() or not list_bundles(store)
+
+
+# -- serve --------------------------------------------------------------------------------------
+def test_serve_passes_the_admission_and_limit_flags_on(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import app.api.server
+    from app.api.settings import Settings
+
+    for name in (
+        "STORE",
+        "MODEL",
+        "MEMORY_BUDGET_MB",
+        "QUEUE_TIMEOUT_S",
+        "BODY_TIMEOUT_S",
+        "WORK_TIMEOUT_S",
+        "DRAIN_TIMEOUT_S",
+    ):
+        monkeypatch.setenv(f"ATGP_{name}", "")  # so that monkeypatch removes what serve sets
+        monkeypatch.delenv(f"ATGP_{name}")
+    served: list[Settings] = []
+    monkeypatch.setattr(app.api.server, "serve", served.append)
+    flags = ["--memory-budget-mb", "512", "--queue-timeout-s", "0", "--body-timeout-s", "2.5"]
+    flags += ["--work-timeout-s", "7", "--drain-timeout-s", "3"]
+    assert main(["serve", "--model", "m", "--store", str(tmp_path), *flags]) == 0
+    (settings,) = served
+    assert (settings.memory_budget_mb, settings.queue_timeout_s, settings.body_timeout_s) == (512, 0, 2.5)
+    assert (settings.work_timeout_s, settings.drain_timeout_s) == (7, 3)
+
+
+@pytest.mark.parametrize(
+    "flag",
+    [
+        ["--memory-budget-mb", "0"],
+        ["--body-timeout-s", "0"],
+        ["--queue-timeout-s", "-1"],
+        ["--work-timeout-s", "nan"],
+    ],
+)
+def test_serve_refuses_bad_limits(capsys: pytest.CaptureFixture[str], flag: list[str]) -> None:
+    with pytest.raises(SystemExit) as exited:
+        main(["serve", "--model", "m", *flag])
+    assert exited.value.code == 2 and flag[0] in capsys.readouterr().err

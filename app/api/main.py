@@ -1,4 +1,4 @@
-"""The app factory and its lifespan: load the model once, reload it on SIGHUP.
+"""The app factory and its lifespan: load the model once, reload it on SIGHUP, drain on SIGTERM.
 
 ``uvicorn --factory app.api.main:create_app`` builds the app from ``ATGP_*`` variables;
 tests pass :class:`~app.api.settings.Settings` and a loader directly.
@@ -17,6 +17,7 @@ from fastapi import FastAPI
 from fastapi_offline import FastAPIOffline
 
 from app.api.errors import install_handlers
+from app.api.guard import Guard, GuardMiddleware, on_stop_signals
 from app.api.logs import RequestMiddleware, configure_logging
 from app.api.metrics import Metrics
 from app.api.oip import InferRequest
@@ -63,7 +64,9 @@ def create_app(settings: Settings | None = None, loader: Loader | None = None) -
         telemetry={"tracing": False, "metrics": False, "logs": False, "operation_spans": False},
     )
     app.state.runtime = runtime
+    app.state.guard = Guard(settings, metrics)
     install_handlers(app)
+    app.add_middleware(GuardMiddleware, guard=app.state.guard)  # inside: the request middleware sees its 503s
     app.add_middleware(RequestMiddleware, metrics=metrics)
     app.router.routes.extend(v1.HOT_ROUTES)
     app.include_router(v1.router)
@@ -93,9 +96,11 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     runtime: Runtime = app.state.runtime
     await runtime.reload("startup")  # a failure leaves the app up, live and not ready
     remove_handler = _on_sighup(lambda: runtime.reload("signal"))
+    restore_stop_signals = on_stop_signals(app.state.guard)  # drain on SIGTERM / SIGINT
     try:
         yield
     finally:
+        restore_stop_signals()
         remove_handler()
 
 

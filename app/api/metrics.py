@@ -33,6 +33,29 @@ class Metrics:
         self.reloads = Counter(
             "atgp_model_reloads", "Model load attempts.", ["trigger", "result"], registry=self.registry
         )
+        # Admission and limits (app.api.admission, app.api.guard, app.api.limits).
+        self.budget_bytes = Gauge(
+            "atgp_memory_budget_bytes", "The memory budget for admitted work.", registry=self.registry
+        )
+        self.budget_in_use = Gauge(
+            "atgp_memory_budget_in_use_bytes",
+            "Estimated bytes held by the requests admitted now.",
+            registry=self.registry,
+        )
+        self.queue_length = Gauge(
+            "atgp_admission_queue_length", "Requests waiting for the memory budget.", registry=self.registry
+        )
+        self.refused = Counter(
+            "atgp_requests_refused",
+            "Requests refused or cut by the admission and limits: over_budget (413), queue_full, "
+            "queue_timeout, shutting_down (503), client_gone (left while queued), body_timeout (408), "
+            "work_timeout (504).",
+            ["reason"],
+            registry=self.registry,
+        )
+        self.draining = Gauge(
+            "atgp_draining", "1 from a stop signal until the process exits.", registry=self.registry
+        )
         # labels() costs a lock and a dict lookup; the hot path reuses the children.
         self._children: dict[tuple[str, str, int], tuple[Counter, Histogram]] = {}
 

@@ -27,11 +27,14 @@ _PHRASES = {
     401: "No bearer token.",
     403: "Wrong bearer token.",
     404: "Unknown model or route.",
-    413: "Body or batch over its limit.",
+    408: "The body did not arrive within ATGP_BODY_TIMEOUT_S.",
+    413: "Body or batch over its limit, or its estimated memory over the whole ATGP_MEMORY_BUDGET_MB.",
     415: "Unsupported Content-Type.",
     422: "Invalid input: wrong shape, non-numeric, non-finite or out-of-range value, unknown field.",
     429: "Too many analyses running at once; retry after the Retry-After seconds.",
-    503: "No model loaded (yet, or its load failed); the detail says why.",
+    503: "No model loaded (yet, or its load failed), the memory budget busy past ATGP_QUEUE_TIMEOUT_S, "
+    "or shutting down; the detail says which, Retry-After when to retry.",
+    504: "The work did not finish within ATGP_WORK_TIMEOUT_S.",
 }
 
 

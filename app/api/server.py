@@ -11,10 +11,11 @@ from pydantic import ValidationError
 from app.api.logs import uvicorn_log_config
 from app.api.settings import ENV_PREFIX, Settings
 
-__all__ = ["APP_FACTORY", "WORKER_HEALTHCHECK_S", "serve"]
+__all__ = ["APP_FACTORY", "SHUTDOWN_AFTER_DRAIN_S", "WORKER_HEALTHCHECK_S", "serve"]
 
 APP_FACTORY = "app.api.main:create_app"
 WORKER_HEALTHCHECK_S = 60
+SHUTDOWN_AFTER_DRAIN_S = 2
 
 
 def serve(settings: Settings, factory: str = APP_FACTORY) -> None:
@@ -46,6 +47,9 @@ def serve(settings: Settings, factory: str = APP_FACTORY) -> None:
         # 5 s, is less than a new worker takes to import, load and check a bundle on a busy
         # machine: the restart was then aborted and the old model kept serving.
         timeout_worker_healthcheck=WORKER_HEALTHCHECK_S,
+        # The app drains first (app.api.guard: up to ATGP_DRAIN_TIMEOUT_S for the requests in
+        # flight); uvicorn then waits only this long for what is left before cancelling it.
+        timeout_graceful_shutdown=SHUTDOWN_AFTER_DRAIN_S,
     )
 
 

@@ -48,6 +48,25 @@ class Settings(BaseSettings):
     reliability_concurrency: int = Field(
         default=1, gt=0, description="Reliability analyses at a time per worker process (429 beyond)."
     )
+    # Admission and limits (app.api.admission, app.api.guard, app.api.limits).
+    memory_budget_mb: int = Field(
+        default=2048, gt=0, description="Memory (MiB) that admitted batch work may use at once."
+    )
+    queue_length: int = Field(
+        default=64, ge=0, description="Most requests waiting for the budget; beyond it 503 at once."
+    )
+    queue_timeout_s: float = Field(
+        default=10.0, ge=0, allow_inf_nan=False, description="Longest wait for the budget before a 503."
+    )
+    body_timeout_s: float = Field(
+        default=30.0, gt=0, allow_inf_nan=False, description="Longest wait for a request body before a 408."
+    )
+    work_timeout_s: float = Field(
+        default=60.0, gt=0, allow_inf_nan=False, description="Longest a request's work may run before a 504."
+    )
+    drain_timeout_s: float = Field(
+        default=30.0, ge=0, allow_inf_nan=False, description="On SIGTERM, longest wait for admitted requests."
+    )
     log_level: Literal["debug", "info", "warning", "error", "critical"] = "info"
     workers: int = Field(default=1, gt=0)
     host: str = "127.0.0.1"

@@ -2,11 +2,15 @@
 
 ``load`` serves a new version at each call (fake-1, fake-2, ...) so that reloads show;
 ``create_app`` is the service on it, the app factory of a real server process in tests.
+``create_slow_app`` serves a model that takes ``$ATGP_FAKE_DELAY_S`` to score a batch (work
+that outlasts a limit, requests in flight at a signal).
 """
 
 from __future__ import annotations
 
 import itertools
+import os
+import time
 from typing import Any
 
 import numpy as np
@@ -39,6 +43,20 @@ class FakeSurrogate:
         return mean, np.full(mean.shape, FALLBACK_STD_MM)
 
 
+class SlowSurrogate(FakeSurrogate):
+    """Scores a batch (more than one trajectory) only after ``delay_s``; one at once."""
+
+    def __init__(self, delay_s: float) -> None:
+        self.delay_s = delay_s
+
+    def predict(
+        self, dh: NDArray[np.floating], return_std: bool = False
+    ) -> NDArray[np.float64] | tuple[NDArray[np.float64], NDArray[np.float64]]:
+        if len(dh) > 1:
+            time.sleep(self.delay_s)
+        return super().predict(dh, return_std)
+
+
 def manifest(name: str, version: str) -> dict[str, Any]:
     """Shaped like the trainer's manifest (store.publish adds libraries and artifacts)."""
     return {
@@ -59,11 +77,11 @@ def manifest(name: str, version: str) -> dict[str, Any]:
     }
 
 
-def served_model(version: str = "fake-1", name: str = NAME) -> ServedModel:
+def served_model(version: str = "fake-1", name: str = NAME, delay_s: float | None = None) -> ServedModel:
     return ServedModel(
         name=name,
         version=version,
-        surrogate=FakeSurrogate(),
+        surrogate=FakeSurrogate() if delay_s is None else SlowSurrogate(delay_s),
         nominal_mm=nominal_trajectory_mm(),
         tolerance_mm=1.35,
         manifest=manifest(name, version),
@@ -80,3 +98,12 @@ def load(settings: Settings) -> ServedModel:
 def create_app() -> FastAPI:
     """``app.api.main.create_app`` (settings from ``ATGP_*``) serving :func:`load`."""
     return main.create_app(loader=load)
+
+
+def load_slow(settings: Settings) -> ServedModel:
+    return served_model(version=f"fake-{next(_loads)}", delay_s=float(os.environ["ATGP_FAKE_DELAY_S"]))
+
+
+def create_slow_app() -> FastAPI:
+    """:func:`create_app` with :func:`load_slow`: batches take ``$ATGP_FAKE_DELAY_S`` to score."""
+    return main.create_app(loader=load_slow)

@@ -17,6 +17,8 @@ def test_defaults() -> None:
     assert (s.max_batch_json, s.max_batch_npy) == (10_000, 100_000)
     assert s.max_body_bytes >= 100_000 * 10 * 15 * 8 + 128  # 100,000 float64 trajectories as NPY
     assert (s.host, s.port, s.workers, s.log_level) == ("127.0.0.1", 8000, 1, "info")
+    assert (s.memory_budget_mb, s.queue_length, s.queue_timeout_s) == (2048, 64, 10)
+    assert (s.body_timeout_s, s.work_timeout_s, s.drain_timeout_s) == (30, 60, 30)
 
 
 def test_environment(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -40,6 +42,12 @@ def test_environment(monkeypatch: pytest.MonkeyPatch) -> None:
         ("ATGP_MAX_BODY_BYTES", "-1"),
         ("ATGP_WORKERS", "0"),
         ("ATGP_LOG_LEVEL", "loud"),
+        ("ATGP_MEMORY_BUDGET_MB", "0"),
+        ("ATGP_QUEUE_LENGTH", "-1"),
+        ("ATGP_QUEUE_TIMEOUT_S", "inf"),
+        ("ATGP_BODY_TIMEOUT_S", "0"),
+        ("ATGP_WORK_TIMEOUT_S", "nan"),
+        ("ATGP_DRAIN_TIMEOUT_S", "-1"),
     ],
 )
 def test_invalid_environment(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:

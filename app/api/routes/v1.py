@@ -11,14 +11,14 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request, Response
-from fastapi.concurrency import run_in_threadpool
 from starlette.routing import Match, Route
 from starlette.types import Scope
 
-from app.api import arrays
+from app.api import admission, arrays
 from app.api.body import JSON, NPY, NPZ, read_body, require_media, wants_npz
 from app.api.deps import LoadedDep, RuntimeDep, serving
 from app.api.errors import invalid_input
+from app.api.limits import run_blocking
 from app.api.openapi import problems, ref, request_body
 from app.api.runtime import Loaded, Runtime
 from app.api.schemas import (
@@ -95,7 +95,7 @@ OPENAPI_PATHS: dict[str, Any] = {
                     "description": "Scores per step.",
                     "content": {JSON: {"schema": ref(PredictResponse)}},
                 },
-                **problems(400, 413, 415, 422, 503),
+                **problems(400, 408, 413, 415, 422, 503),
             },
         }
     }
@@ -122,7 +122,7 @@ OPENAPI_PATHS: dict[str, Any] = {
                 NPZ: _BINARY,
             },
         },
-        **problems(400, 413, 415, 422, 503),
+        **problems(400, 408, 413, 415, 422, 503, 504),
     },
     openapi_extra=request_body(BatchRequest, BATCH_EXAMPLE, **{NPY: _BINARY}),
 )
@@ -142,9 +142,10 @@ async def predict_batch(
     ] = None,
 ) -> Response:
     kind = require_media(request, (JSON, NPY))
-    body = await read_body(request, runtime.settings.max_body_bytes)
     npz = wants_npz(request.headers.get("accept")) and not summary_only
-    return await run_in_threadpool(_score_batch, runtime, loaded, kind, body, tolerance_mm, summary_only, npz)
+    admission.declare_output(request, "summary" if summary_only else "npz" if npz else "json")
+    body = await read_body(request, runtime.settings.max_body_bytes)
+    return await run_blocking(request, _score_batch, runtime, loaded, kind, body, tolerance_mm, summary_only, npz)
 
 
 def _score_batch(

@@ -10,13 +10,13 @@ from collections.abc import Callable
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request, Response
-from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
 from app.api import arrays
 from app.api.body import JSON, parse_json, read_body, require_media
 from app.api.deps import RuntimeDep, serving
 from app.api.errors import ApiProblem
+from app.api.limits import run_blocking
 from app.api.oip import (
     INFER_EXAMPLE,
     InferRequest,
@@ -53,17 +53,20 @@ async def live() -> dict[str, bool]:
     response_model=Readiness,
     responses={503: {"model": Readiness, "description": "No model loaded; `reason` says why."}},
 )
-async def ready(runtime: RuntimeDep) -> JSONResponse:
-    """200 with the model once one is loaded, else 503 with the reason. ``last_reload`` is
-    the latest load attempt: a failed reload leaves the previous model serving."""
+async def ready(request: Request, runtime: RuntimeDep) -> JSONResponse:
+    """200 with the model once one is loaded, else 503 with the reason; 503 too from a stop
+    signal on (the server drains). ``last_reload`` is the latest load attempt: a failed
+    reload leaves the previous model serving."""
     loaded = runtime.current
+    draining = request.app.state.guard.draining
+    reason = "shutting down" if draining else None if loaded else runtime.not_ready_message
     body: dict[str, Any] = {
-        "ready": loaded is not None,
+        "ready": reason is None,
         "model": loaded.ref if loaded else None,
-        "reason": None if loaded else runtime.not_ready_message,
+        "reason": reason,
         "last_reload": runtime.last_reload.as_dict() if runtime.last_reload else None,
     }
-    return JSONResponse(body, 200 if loaded else 503)
+    return JSONResponse(body, 200 if reason is None else 503)
 
 
 @router.get("", summary="Server metadata", response_model=ServerMetadata)
@@ -103,7 +106,7 @@ async def infer(request: Request, runtime: RuntimeDep, loaded: ModelDep) -> Resp
     require_media(request, (JSON, _OCTET), missing=JSON)
     body = await read_body(request, runtime.settings.max_body_bytes)
     request_id = request.scope.get("atgp.request_id")
-    return await run_in_threadpool(_infer, runtime, loaded, body, request_id)
+    return await run_blocking(request, _infer, runtime, loaded, body, request_id)
 
 
 def _infer(runtime: Runtime, loaded: Loaded, body: bytes, request_id: str | None) -> Response:
@@ -147,7 +150,7 @@ _model_route(
     response_class=Response,
     responses={
         200: {"model": InferResponse, "description": "The requested outputs."},
-        **oip_errors(400, 404, 413, 415, 503),
+        **oip_errors(400, 404, 408, 413, 415, 503, 504),
     },
     openapi_extra=request_body(InferRequest, INFER_EXAMPLE),
 )

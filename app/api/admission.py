@@ -1,0 +1,368 @@
+"""A memory budget for the work in flight, and a bounded queue in front of it.
+
+Every request with a body larger than :data:`SMALL_BODY` is *admitted* before its body is
+read: its cost in bytes is estimated from what it declares (Content-Length, or the NPY
+header's shape and dtype, and the output it asks for), and it runs once the
+:class:`Budget` (``ATGP_MEMORY_BUDGET_MB``) can hold that cost on top of what the admitted
+requests hold. Until then it waits, first come first served, in a queue of at most
+``ATGP_QUEUE_LENGTH`` requests for at most ``ATGP_QUEUE_TIMEOUT_S``, then gets a 503 with
+``Retry-After``. A request that would not fit in the whole budget gets a 413 at once. A
+queued request holds no body: uvicorn stops reading a connection whose request body the
+app is not reading, so what waits is in the kernel's socket buffers, not in this process.
+
+The admission itself happens in :mod:`app.api.guard`, the first time a route reads the body;
+routes only say what they will answer with (:func:`declare_output`), and a route whose work
+the body does not show (an analysis asked for in a small JSON body) reserves its own cost
+(:func:`reserve`). A reservation is held until the response has been sent, and past it while
+a worker thread abandoned at its deadline still runs (:mod:`app.api.limits`).
+
+**The cost model** (:func:`estimate`) is linear in the body's bytes and the number of
+trajectories, calibrated on the real server with ``bench/load.py --calibrate``: one request
+at a time against a fresh server process, peak resident memory (``VmHWM``, reset through
+``/proc/PID/clear_refs`` before the request) minus the resident memory before it, for NPY
+(float64 and float32) and JSON bodies, JSON / NPZ / summary answers, 1,000 to 100,000
+trajectories. Its terms: the body is held twice while it is read (the chunks and the joined
+bytes); a float32 or big-endian NPY body is converted to float64 (1,200 bytes a trajectory);
+a JSON body is parsed into Python lists (~7 kB a trajectory, 4 to 10 times the body's size
+depending on how the numbers are written); the scores (~650 bytes a trajectory) and the
+answer: NPZ ~650 bytes, JSON ~8.7 kB a trajectory (Python lists, then the text). The
+figures and the estimate's ratio to them are in docs/reliability.md.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from fastapi import Request
+
+from app.api.body import NPY
+from app.api.errors import ApiProblem
+from app.api.metrics import Metrics
+from app.domain.kinematics import N_COLUMNS, N_STEPS
+
+__all__ = [
+    "SMALL_BODY",
+    "BodyCost",
+    "Budget",
+    "Hold",
+    "Output",
+    "body_cost",
+    "declare_output",
+    "estimate",
+    "hold_of",
+    "npy_header",
+    "reserve",
+    "retry_after",
+]
+
+Output = Literal["json", "npz", "summary"]
+
+_MiB = 2**20
+# Bodies up to this size are never queued: one trajectory's JSON is ~2.5 kB, and what so
+# small a body can cost is far below the budget's resolution.
+SMALL_BODY = 64 * 1024
+
+# Calibrated costs (see the module docstring and docs/reliability.md), in bytes.
+_FIXED = 16 * _MiB  # per request: buffers, the model's chunked temporaries, allocator slack
+_VALUES = N_STEPS * N_COLUMNS  # numbers in one trajectory
+_AS_FLOAT64 = _VALUES * 8  # a trajectory as float64: a converted NPY body, a parsed JSON one
+_SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), flags
+_OUTPUT = {"json": 9_000, "npz": 700, "summary": 0}  # per trajectory
+_JSON_PARSE = 5  # Python lists per JSON body byte (numbers written with 3 decimals)
+_JSON_BYTES_PER_TRAJECTORY = 1_150  # the same encoding: 150 numbers of ~7 characters
+
+
+def estimate(
+    body_bytes: int,
+    *,
+    output: Output = "json",
+    npy: tuple[int, bool] | None = None,
+    max_json_trajectories: int | None = None,
+) -> int:
+    """The bytes a request with a body of ``body_bytes`` will hold at its peak.
+
+    ``npy`` is (trajectories, converted) for an NPY body: the count its header declares
+    (exact; 0 for a body the route refuses before decoding it), and whether it must be
+    converted to C-order native float64. Otherwise the body is costed as JSON, the dearer
+    format per byte, its trajectory count estimated from its size; at most
+    ``max_json_trajectories`` of them can be answered.
+
+    The body is held throughout, and twice while it is read (its chunks and the joined
+    bytes); then comes the larger of the decoding (JSON: Python lists, and the array) and
+    the scoring with its answer.
+    """
+    if npy is not None:
+        n, converted = npy
+        work = n * ((_AS_FLOAT64 if converted else 0) + _SCORES + _OUTPUT[output])
+        return _FIXED + body_bytes + max(body_bytes, work)
+    n = math.ceil(body_bytes / _JSON_BYTES_PER_TRAJECTORY)
+    if max_json_trajectories is not None:
+        n = min(n, max_json_trajectories)
+    decoding = _JSON_PARSE * body_bytes + n * _AS_FLOAT64
+    work = n * (_AS_FLOAT64 + _SCORES + _OUTPUT[output])
+    return _FIXED + body_bytes + max(body_bytes, decoding, work)
+
+
+def npy_header(prefix: bytes) -> tuple[int, tuple[int, ...], np.dtype[Any], bool] | None:
+    """(header length, shape, dtype, Fortran order) from the start of an NPY body; None while
+    ``prefix`` is too short to hold the header, or when it is no NPY header (the route will
+    say why)."""
+    stream = io.BytesIO(prefix)
+    try:
+        version = np.lib.format.read_magic(stream)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(stream)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(stream)
+        else:
+            return None
+    except Exception:  # too short so far, or malformed: numpy raises ValueError and others
+        return None
+    return stream.tell(), tuple(int(d) for d in shape), dtype, bool(fortran)
+
+
+def _npy_trajectories(shape: tuple[int, ...], dtype: np.dtype[Any]) -> int:
+    """The trajectories an NPY header declares that the batch routes will decode (0 for an
+    array they refuse on its header: wrong shape or dtype)."""
+    if (
+        len(shape) != 3
+        or shape[1:] != (N_STEPS, N_COLUMNS)
+        or dtype.kind != "f"
+        or dtype.itemsize not in (4, 8)
+    ):
+        return 0
+    return shape[0]
+
+
+@dataclass(frozen=True)
+class BodyCost:
+    """A body's estimated cost; for a chunked body, also what is known of its size."""
+
+    cost: int
+    what: str  # for the 413: what the cost is for
+    body_limit: int | None = None  # chunked NPY: the bytes its header promises, at most
+    recost: Callable[[int], int] | None = None  # chunked JSON: the cost once its size is known
+
+
+def body_cost(
+    media: str | None,
+    declared: int | None,
+    prefix: bytes,
+    *,
+    output: Output,
+    max_body_bytes: int,
+    max_json_trajectories: int,
+) -> BodyCost:
+    """The estimate for a body of ``media`` type and ``declared`` length (None: chunked, of
+    unknown length), whose first bytes are ``prefix`` (what has arrived of it, at least its
+    NPY header when it is NPY). A chunked JSON body is costed as the largest allowed, and
+    ``recost`` gives its real estimate once it is in."""
+    size = declared if declared is not None else max_body_bytes
+    if media == NPY:
+        n, dtype, limit, converted = 0, np.dtype(np.float64), None, False
+        header = npy_header(prefix)
+        if header is not None:
+            length, shape, dtype, fortran = header
+            if declared is None:  # the header says how long the body is
+                size = limit = length + math.prod(shape) * dtype.itemsize
+            data = max(0, size - length) // (_VALUES * dtype.itemsize)
+            n = min(_npy_trajectories(shape, dtype), data)
+            converted = fortran or dtype != np.float64  # np.float64 is the native byte order
+        what = f"{n:,} {dtype.name} trajectories from NPY, answered as {output}"
+        return BodyCost(estimate(size, output=output, npy=(n, converted)), what, body_limit=limit)
+
+    def json_cost(size: int) -> int:
+        return estimate(size, output=output, max_json_trajectories=max_json_trajectories)
+
+    what = f"a JSON body of {size:,} bytes, answered as {output}"
+    return BodyCost(json_cost(size), what, recost=json_cost if declared is None else None)
+
+
+def retry_after(seconds: float) -> dict[str, str]:
+    return {"Retry-After": str(max(1, math.ceil(seconds)))}
+
+
+class Budget:
+    """Bytes of estimated cost that admitted requests may hold at once; the rest wait in FIFO
+    order. Single event loop: every method runs on the loop that serves the requests."""
+
+    def __init__(self, capacity: int, queue_length: int, queue_timeout_s: float, metrics: Metrics) -> None:
+        self.capacity = capacity
+        self.queue_length = queue_length
+        self.queue_timeout_s = queue_timeout_s
+        self.in_use = 0
+        self._metrics = metrics
+        self._waiters: deque[tuple[int, asyncio.Future[None]]] = deque()
+        self._closed: Callable[[], ApiProblem] | None = None
+        metrics.budget_bytes.set(capacity)
+        self._update()
+
+    @property
+    def queued(self) -> int:
+        return len(self._waiters)
+
+    def refuse(self, reason: str) -> None:
+        self._metrics.refused.labels(reason=reason).inc()
+
+    def check(self, cost: int, what: str) -> None:
+        """413 when ``cost`` would not fit even in an empty budget."""
+        if cost > self.capacity:
+            self.refuse("over_budget")
+            raise ApiProblem(
+                413,
+                "over-budget",
+                f"this request needs an estimated {cost / _MiB:,.0f} MiB ({what}), more than the whole memory "
+                f"budget of {self.capacity / _MiB:,.0f} MiB (ATGP_MEMORY_BUDGET_MB): send fewer trajectories "
+                "per request, or ask for NPZ or summary_only",
+                errors=[{"loc": ["body"], "msg": f"estimated {cost} bytes, budget {self.capacity} bytes"}],
+            )
+
+    def try_take(self, cost: int) -> bool:
+        """Take ``cost`` now if it fits and nobody is waiting before it."""
+        if self._waiters or self.in_use + cost > self.capacity:
+            return False
+        self.in_use += cost
+        self._update()
+        return True
+
+    async def wait(self, cost: int) -> None:
+        """Take ``cost`` once it fits, in turn; 503 with Retry-After when the queue is full,
+        after ``queue_timeout_s``, or when the server starts shutting down meanwhile. If the
+        caller is cancelled (its client went away), its place is given up."""
+        if self._closed is not None:
+            raise self._closed()
+        if len(self._waiters) >= self.queue_length:
+            self.refuse("queue_full")
+            raise self._busy(f"{len(self._waiters)} requests are already waiting (ATGP_QUEUE_LENGTH)")
+        future: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        entry = (cost, future)
+        self._waiters.append(entry)
+        self._update()
+        try:
+            async with asyncio.timeout(self.queue_timeout_s):
+                await future
+        except BaseException as exc:
+            if future.done() and not future.cancelled() and future.exception() is None:
+                self.release(cost)  # granted just as the wait ended: give it back
+            elif entry in self._waiters:
+                self._waiters.remove(entry)
+                self._grant()  # the head may have been the one blocking the others
+                self._update()
+            if isinstance(exc, TimeoutError):
+                self.refuse("queue_timeout")
+                raise self._busy(f"waited {self.queue_timeout_s:g} s (ATGP_QUEUE_TIMEOUT_S)") from None
+            raise
+
+    def release(self, cost: int) -> None:
+        self.in_use -= cost
+        self._grant()
+        self._update()
+
+    def close(self, problem: Callable[[], ApiProblem]) -> None:
+        """Refuse every waiting request, and any that would wait from now on, with ``problem()``."""
+        self._closed = problem
+        while self._waiters:
+            _, future = self._waiters.popleft()
+            if not future.done():
+                future.set_exception(problem())
+        self._update()
+
+    def _grant(self) -> None:
+        while self._waiters and self.in_use + self._waiters[0][0] <= self.capacity:
+            cost, future = self._waiters.popleft()
+            if not future.done():
+                self.in_use += cost
+                future.set_result(None)
+
+    def _busy(self, why: str) -> ApiProblem:
+        return ApiProblem(
+            503,
+            "busy",
+            f"the memory budget ({self.capacity / _MiB:,.0f} MiB, ATGP_MEMORY_BUDGET_MB) is held by other "
+            f"requests and {why}; retry later",
+            headers=retry_after(self.queue_timeout_s),
+        )
+
+    def _update(self) -> None:
+        self._metrics.budget_in_use.set(self.in_use)
+        self._metrics.queue_length.set(len(self._waiters))
+
+
+class Hold:
+    """What one request holds of the budget. Released when the request ends, or, while a
+    worker thread still runs for it (``pin``), when the last such thread ends."""
+
+    __slots__ = ("budget", "cost", "ended", "output", "pins", "reserved")
+
+    def __init__(self, budget: Budget) -> None:
+        self.budget = budget
+        self.cost = 0
+        self.pins = 0
+        self.ended = False
+        self.reserved = False  # a route reserved its cost: the body needs no estimate
+        self.output: Output = "json"
+
+    def add(self, cost: int) -> None:
+        self.cost += cost
+
+    def shrink(self, cost: int) -> None:
+        """Give back what is held beyond ``cost`` (a reservation made before the size was known)."""
+        if cost < self.cost:
+            extra, self.cost = self.cost - cost, cost
+            self.budget.release(extra)
+
+    def pin(self) -> None:
+        self.pins += 1
+
+    def unpin(self) -> None:
+        self.pins -= 1
+        self._release_if_done()
+
+    def end(self) -> None:
+        self.ended = True
+        self._release_if_done()
+
+    def _release_if_done(self) -> None:
+        if self.ended and self.pins == 0 and self.cost:
+            cost, self.cost = self.cost, 0
+            self.budget.release(cost)
+
+
+def hold_of(request: Request) -> Hold | None:
+    """The request's hold (None outside :class:`app.api.guard.GuardMiddleware`, e.g. a bare app)."""
+    hold = request.scope.get("atgp.hold")
+    return hold if isinstance(hold, Hold) else None
+
+
+def declare_output(request: Request, output: Output) -> None:
+    """Tell the admission what the route will answer with, before it reads the body; the
+    default is JSON, the dearest. (``/v1/predict/batch``: NPZ, or summary_only.)"""
+    hold = hold_of(request)
+    if hold is not None:
+        hold.output = output
+
+
+async def reserve(request: Request, cost: int, what: str) -> None:
+    """Hold ``cost`` more bytes of the budget for this request, waiting in the queue if need
+    be (413 if it could never fit, 503 after the queue timeout), until the request ends.
+
+    For work the body does not show (e.g. an analysis of a million samples asked for in a
+    small JSON body). Call it before the work starts; ``what`` names the cost in the 413.
+    The body's own estimate is then skipped: include the body in ``cost``.
+    """
+    hold = hold_of(request)
+    if hold is None:
+        return
+    budget = hold.budget
+    budget.check(hold.cost + cost, what)
+    hold.reserved = True
+    if not budget.try_take(cost):
+        await budget.wait(cost)
+    hold.add(cost)

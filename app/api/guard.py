@@ -1,0 +1,307 @@
+"""The guard in front of every request: admission, the body timeout, and the drain.
+
+:class:`GuardMiddleware` (pure ASGI, so the hot path pays ~2 µs) wraps each request's
+``receive``. The first time a route reads a body larger than
+:data:`~app.api.admission.SMALL_BODY`, the request is admitted against the memory budget
+(:mod:`app.api.admission`): its cost estimated from Content-Length, or from the NPY header
+and the bytes that carry it, read first; a chunked body of another type is read up to
+``SMALL_BODY`` and then costed as the largest JSON body allowed, which is given back down to
+its real estimate once the whole body is in. While a request waits in the queue, its
+connection is watched: a client that hangs up gives up its place at once.
+
+The body must arrive within ``ATGP_BODY_TIMEOUT_S``, counting only the time spent waiting
+for the client (not the queue): past it the request is answered 408 with
+``Connection: close`` (uvicorn then closes the connection, and the partial body is freed).
+
+On SIGTERM or SIGINT (:func:`on_stop_signals`) the service drains: readiness turns 503,
+queued requests and every new request but health and metrics get 503 with
+``Connection: close``, the admitted ones run to completion for up to
+``ATGP_DRAIN_TIMEOUT_S``, and then uvicorn's own shutdown proceeds (a second signal skips
+the wait). uvicorn's graceful-shutdown timeout is set to the same value (app.api.server).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+from starlette.requests import Request
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app.api.admission import SMALL_BODY, Budget, Hold, body_cost, npy_header, retry_after
+from app.api.body import NPY, media_type
+from app.api.errors import ApiProblem, render
+from app.api.metrics import Metrics
+from app.api.settings import Settings
+
+__all__ = ["Guard", "GuardMiddleware", "on_stop_signals"]
+
+_log = logging.getLogger("atgp.guard")
+_MiB = 2**20
+# Served while draining: a load balancer must see readiness turn false, and metrics show it.
+_SERVED_WHILE_DRAINING = frozenset({"/v2/health/ready", "/v2/health/live", "/metrics"})
+_NEW, _READING, _DONE = 0, 1, 2  # a request's body: not read yet, being read, complete
+
+
+class Guard:
+    """One process's admission state: the budget, the requests in flight, the drain."""
+
+    def __init__(self, settings: Settings, metrics: Metrics) -> None:
+        self.settings = settings
+        self.metrics = metrics
+        self.budget = Budget(
+            settings.memory_budget_mb * _MiB, settings.queue_length, settings.queue_timeout_s, metrics
+        )
+        self.in_flight = 0
+        self.draining = False
+
+    def start_draining(self) -> None:
+        if self.draining:
+            return
+        self.draining = True
+        self.metrics.draining.set(1)
+        self.budget.close(_shutting_down)
+        _log.info("draining", extra={"in_flight": self.in_flight, "timeout_s": self.settings.drain_timeout_s})
+
+    async def drained(self, timeout_s: float) -> bool:
+        """Wait until no request is in flight (True) or ``timeout_s`` has passed (False)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while self.in_flight > 0:
+            if loop.time() >= deadline:
+                return False
+            await asyncio.sleep(0.05)
+        return True
+
+
+def _shutting_down() -> ApiProblem:
+    return ApiProblem(
+        503,
+        "shutting-down",
+        "the server is shutting down; send the request again (another instance will take it)",
+        headers={**retry_after(1), "Connection": "close"},
+    )
+
+
+class GuardMiddleware:
+    def __init__(self, app: ASGIApp, guard: Guard) -> None:
+        self.app = app
+        self.guard = guard
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        guard = self.guard
+        if guard.draining and scope["path"] not in _SERVED_WHILE_DRAINING:
+            guard.budget.refuse("shutting_down")
+            await render(Request(scope), _shutting_down())(scope, receive, send)
+            return
+        gate = _Gate(guard, scope, receive)
+        scope["atgp.hold"] = gate.hold
+        guard.in_flight += 1
+        try:
+            await self.app(scope, gate.receive, send)
+        finally:
+            guard.in_flight -= 1
+            gate.hold.end()
+
+
+class _Gate:
+    """One request's ``receive``: admission before the body is read, then the body timeout."""
+
+    __slots__ = ("_allowed", "_guard", "_left", "_receive", "_received", "_scope", "_shrink", "_stash", "_state", "hold")  # fmt: skip
+
+    def __init__(self, guard: Guard, scope: Scope, receive: Receive) -> None:
+        self.hold = Hold(guard.budget)
+        self._guard = guard
+        self._scope = scope
+        self._receive = receive
+        self._left = guard.settings.body_timeout_s  # seconds of waiting for the client left
+        self._state = _NEW
+        self._stash: deque[Message] = deque()  # messages read ahead (NPY header, watching)
+        self._received = 0
+        self._allowed: int | None = None  # most body bytes the estimate allows (chunked NPY)
+        self._shrink: Callable[[int], int] | None = None  # re-estimate once the size is known
+
+    async def receive(self) -> Message:
+        if self._state == _DONE:
+            return await self._receive()
+        if self._state == _NEW:
+            self._state = _READING
+            await self._admit()
+        message = self._stash.popleft() if self._stash else self._count(await self._timed())
+        if message["type"] != "http.request" or not message.get("more_body", False):
+            self._state = _DONE
+            if self._shrink is not None:
+                self.hold.shrink(self._shrink(self._received))
+        if self._allowed is not None and self._received > self._allowed:
+            msg = f"the body holds more than the {self._allowed} bytes its NPY header promises"
+            raise ApiProblem(400, "malformed-npy", msg, errors=[{"loc": ["body"], "msg": msg}])
+        return message
+
+    def _count(self, message: Message) -> Message:
+        self._received += len(message.get("body", b""))
+        return message
+
+    async def _timed(self) -> Message:
+        """The next message, within the time left for the body; 408 beyond it."""
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        try:
+            async with asyncio.timeout(self._left):
+                return await self._receive()
+        except TimeoutError:
+            self._guard.budget.refuse("body_timeout")
+            timeout = self._guard.settings.body_timeout_s
+            raise ApiProblem(
+                408,
+                "body-timeout",
+                f"the request body did not arrive within {timeout:g} s (ATGP_BODY_TIMEOUT_S); "
+                f"{self._received} bytes were received",
+                errors=[{"loc": ["body"], "msg": "incomplete body"}],
+                headers={"Connection": "close"},
+            ) from None
+        finally:
+            self._left -= loop.time() - start
+
+    async def _read_ahead(self, enough: Callable[[bytes], bool]) -> bytes:
+        """Read messages into the stash until the body ends or ``enough(prefix)`` (the
+        prefix kept is at most SMALL_BODY bytes), and return the prefix."""
+        prefix = b""
+        while True:
+            message = self._count(await self._timed())
+            self._stash.append(message)
+            if message["type"] != "http.request":
+                return prefix
+            if len(prefix) < SMALL_BODY:
+                prefix += message.get("body", b"")[: SMALL_BODY - len(prefix)]
+            if not message.get("more_body", False) or enough(prefix):
+                return prefix
+
+    def _stashed_end(self) -> str | None:
+        """How the stash ends the body: "body" (its last part), "gone" (a disconnect), or None."""
+        last = self._stash[-1] if self._stash else None
+        if last is None or (last["type"] == "http.request" and last.get("more_body", False)):
+            return None
+        return "body" if last["type"] == "http.request" else "gone"
+
+    async def _admit(self) -> None:
+        hold, settings = self.hold, self._guard.settings
+        if hold.reserved:
+            return
+        declared, media = _headers(self._scope)
+        if declared is not None and declared <= SMALL_BODY:
+            return
+        prefix = b""
+        if media == NPY:
+            prefix = await self._read_ahead(lambda p: npy_header(p) is not None or len(p) >= SMALL_BODY)
+        elif declared is None:
+            prefix = await self._read_ahead(lambda p: len(p) >= SMALL_BODY)
+        end = self._stashed_end()
+        if end == "gone" or (end == "body" and declared is None and self._received <= SMALL_BODY):
+            return  # nothing to admit: the route reads the disconnect, or a small body
+        estimate = body_cost(
+            media,
+            declared,
+            prefix,
+            output=hold.output,
+            max_body_bytes=settings.max_body_bytes,
+            max_json_trajectories=settings.max_batch_json,
+        )
+        self._allowed, self._shrink = estimate.body_limit, estimate.recost
+        cost = estimate.cost if estimate.recost is None else min(estimate.cost, hold.budget.capacity)
+        budget = hold.budget
+        budget.check(cost, estimate.what)
+        if budget.try_take(cost) or await self._wait(cost):
+            hold.add(cost)
+
+    async def _wait(self, cost: int) -> bool:
+        """Wait for the budget (True once admitted), watching the connection: one more
+        message is read and stashed meanwhile, so a client that hangs up while queued gives
+        up its place at once (False; the route then reads the disconnect)."""
+        budget = self.hold.budget
+        waiting = asyncio.ensure_future(budget.wait(cost))
+        watching = asyncio.ensure_future(self._receive())
+        try:
+            await asyncio.wait((waiting, watching), return_when=asyncio.FIRST_COMPLETED)
+            if watching.done():
+                message = self._count(watching.result())
+                self._stash.append(message)
+                if message["type"] == "http.disconnect":
+                    waiting.cancel()
+                    await asyncio.gather(waiting, return_exceptions=True)  # its place is given up
+                    budget.refuse("client_gone")
+                    return False
+            await waiting
+            return True
+        finally:
+            for task in (waiting, watching):
+                if not task.done():
+                    task.cancel()
+
+
+def _headers(scope: Scope) -> tuple[int | None, str | None]:
+    """(Content-Length, media type) of a request; None for a length that is absent or not a number."""
+    length: int | None = None
+    kind: str | None = None
+    for name, value in scope["headers"]:
+        if name == b"content-length":
+            text = value.decode("latin-1")
+            length = int(text) if text.isdigit() else None
+        elif name == b"content-type":
+            kind = media_type(value.decode("latin-1"))
+    return length, kind
+
+
+def on_stop_signals(guard: Guard) -> Callable[[], None]:
+    """Drain on SIGTERM and SIGINT, then pass the signal on to the handler that was there
+    (uvicorn's, which shuts the server down); a second signal passes on at once. Returns the
+    function that puts the previous handlers back. A no-op off the main thread (tests)."""
+    loop = asyncio.get_running_loop()
+    signals = (signal.SIGTERM, signal.SIGINT)
+    previous: dict[int, Any] = {}
+    tasks: set[asyncio.Task[None]] = set()
+
+    def forward(sig: int) -> None:
+        handler = previous[sig]
+        if callable(handler):
+            handler(sig, None)
+        else:  # no Python handler before ours: the default action
+            signal.signal(sig, handler)
+            signal.raise_signal(sig)
+
+    async def drain_then_forward(sig: int) -> None:
+        timeout = guard.settings.drain_timeout_s
+        if not await guard.drained(timeout):
+            _log.warning("drain timeout", extra={"in_flight": guard.in_flight, "timeout_s": timeout})
+        forward(sig)
+
+    def handle(sig: int) -> None:
+        if guard.draining:
+            forward(sig)
+            return
+        guard.start_draining()
+        task = loop.create_task(drain_then_forward(sig))
+        tasks.add(task)
+        task.add_done_callback(tasks.discard)
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            loop.remove_signal_handler(sig)
+            signal.signal(sig, handler)
+
+    try:
+        for sig in signals:
+            handler = signal.getsignal(sig)
+            loop.add_signal_handler(sig, handle, sig)
+            previous[sig] = handler
+    except (NotImplementedError, RuntimeError, ValueError) as exc:  # e.g. not the main thread
+        _log.debug("no drain on stop signals", extra={"reason": str(exc)})
+        restore()
+        return lambda: None
+    return restore

@@ -1,0 +1,239 @@
+"""The memory budget: cost estimates, the FIFO queue with its bounds and timeout, holds, reserve()."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi import Request
+from fastapi.responses import JSONResponse
+
+from app.api.admission import SMALL_BODY, Budget, Hold, body_cost, estimate, npy_header, reserve
+from app.api.body import JSON, NPY, read_body
+from app.api.errors import ApiProblem
+from app.api.main import create_app
+from app.api.metrics import Metrics
+from app.api.settings import Settings
+
+from . import fake
+from .helpers import TestClient, assert_problem
+
+MiB = 2**20
+
+
+def npy(n: int, dtype: str = "<f8", fortran: bool = False) -> bytes:
+    buffer = io.BytesIO()
+    array = np.ones((n, 10, 15), dtype=dtype)
+    np.save(buffer, np.asfortranarray(array) if fortran else array)
+    return buffer.getvalue()
+
+
+def run(test: Callable[[], Awaitable[None]]) -> None:
+    asyncio.run(test())  # type: ignore[arg-type]
+
+
+def gauges(metrics: Metrics) -> tuple[float, float]:
+    return metrics.budget_in_use._value.get(), metrics.queue_length._value.get()
+
+
+def refused(metrics: Metrics, reason: str) -> float:
+    return metrics.refused.labels(reason=reason)._value.get()
+
+
+# -- estimates ----------------------------------------------------------------------------------------
+def test_an_npy_estimate_grows_with_the_trajectories_and_the_answer() -> None:
+    def cost(body: bytes, answer: Any = "npz") -> int:
+        return body_cost(
+            NPY, len(body), body, output=answer, max_body_bytes=2**27, max_json_trajectories=10
+        ).cost
+
+    body = npy(1000)
+    by_answer = {answer: cost(body, answer) for answer in ("summary", "npz", "json")}
+    assert len(body) < by_answer["summary"] < by_answer["npz"] < by_answer["json"]
+    assert by_answer["json"] - by_answer["npz"] > 1000 * 8000  # a JSON answer costs ~9 kB a trajectory
+    assert cost(npy(2000)) > cost(body)
+    # A body that must be converted to C-order native float64 costs more, though float32 is half the size.
+    for converted in (npy(1000, "<f4"), npy(1000, ">f8"), npy(1000, fortran=True)):
+        assert cost(converted) > cost(body)
+
+
+def test_an_npy_header_is_read_from_the_start_of_the_body() -> None:
+    body = npy(3, ">f4", fortran=True)
+    header = npy_header(body[:200])
+    assert header is not None
+    length, shape, dtype, fortran = header
+    assert (shape, dtype.str, fortran) == ((3, 10, 15), ">f4", True) and body[length:] == np.ones(
+        (3, 10, 15), ">f4"
+    ).tobytes(order="F")
+    assert npy_header(body[:20]) is None and npy_header(b"not an npy file" * 10) is None
+
+
+def test_the_count_is_bounded_by_the_bytes_and_refused_arrays_cost_their_body_only() -> None:
+    liar = npy(10)[:128]  # a header promising 10 trajectories, with no data
+    assert body_cost(
+        NPY, len(liar), liar, output="json", max_body_bytes=2**27, max_json_trajectories=10
+    ).what.startswith("0 ")
+    wrong = io.BytesIO()
+    np.save(wrong, np.ones((1000, 10, 14)))
+    body = wrong.getvalue()
+    cost = body_cost(NPY, len(body), body, output="json", max_body_bytes=2**27, max_json_trajectories=10)
+    assert cost.cost == estimate(len(body), npy=(0, False))
+
+
+def test_a_chunked_npy_body_is_bounded_by_its_header_and_a_chunked_json_one_recosted() -> None:
+    body = npy(100)
+    chunked = body_cost(
+        NPY, None, body[:SMALL_BODY], output="npz", max_body_bytes=2**27, max_json_trajectories=10
+    )
+    assert chunked.body_limit == len(body) and chunked.recost is None
+    assert (
+        chunked.cost
+        == body_cost(NPY, len(body), body, output="npz", max_body_bytes=2**27, max_json_trajectories=10).cost
+    )
+    json_cost = body_cost(JSON, None, b"{", output="json", max_body_bytes=2**27, max_json_trajectories=10_000)
+    assert json_cost.recost is not None and json_cost.body_limit is None
+    assert json_cost.cost == estimate(2**27, max_json_trajectories=10_000) > json_cost.recost(10 * MiB)
+
+
+def test_json_answers_are_costed_for_at_most_the_json_batch_limit() -> None:
+    assert estimate(50 * MiB, max_json_trajectories=10) < estimate(50 * MiB, max_json_trajectories=10_000)
+
+
+# -- the budget ---------------------------------------------------------------------------------------
+def test_a_request_larger_than_the_whole_budget_is_a_413() -> None:
+    metrics = Metrics()
+    budget = Budget(100, 4, 1.0, metrics)
+    with pytest.raises(ApiProblem) as raised:
+        budget.check(101, "a test")
+    assert raised.value.status == 413 and "a test" in raised.value.detail
+    assert refused(metrics, "over_budget") == 1
+    budget.check(100, "fits")
+
+
+def test_waiters_are_admitted_in_order_as_the_budget_frees() -> None:
+    async def test() -> None:
+        metrics = Metrics()
+        budget = Budget(100, 4, 5.0, metrics)
+        assert budget.try_take(60) and not budget.try_take(50)
+        order: list[str] = []
+
+        async def wait(name: str, cost: int) -> None:
+            await budget.wait(cost)
+            order.append(name)
+
+        big = asyncio.create_task(wait("big", 95))
+        await asyncio.sleep(0)
+        small = asyncio.create_task(wait("small", 10))
+        await asyncio.sleep(0.01)
+        assert gauges(metrics) == (60, 2) and not budget.try_take(10)  # nobody jumps the queue
+        budget.release(60)
+        await asyncio.wait_for(big, 1)
+        assert order == ["big"] and budget.queued == 1 and budget.in_use == 95
+        budget.release(95)
+        await asyncio.wait_for(small, 1)
+        assert order == ["big", "small"] and gauges(metrics) == (10, 0)
+
+    run(test)
+
+
+def test_a_full_queue_and_a_long_wait_are_503_with_retry_after() -> None:
+    async def test() -> None:
+        metrics = Metrics()
+        budget = Budget(100, 1, 0.2, metrics)
+        assert budget.try_take(100)
+        first = asyncio.create_task(budget.wait(10))
+        await asyncio.sleep(0.01)
+        with pytest.raises(ApiProblem) as full:
+            await budget.wait(10)
+        with pytest.raises(ApiProblem) as late:
+            await first
+        for problem in (full.value, late.value):
+            assert problem.status == 503 and problem.headers["Retry-After"] == "1"
+        assert "ATGP_QUEUE_LENGTH" in full.value.detail and "ATGP_QUEUE_TIMEOUT_S" in late.value.detail
+        assert refused(metrics, "queue_full") == 1 and refused(metrics, "queue_timeout") == 1
+        assert gauges(metrics) == (100, 0)
+
+    run(test)
+
+
+def test_a_cancelled_waiter_gives_up_its_place_and_unblocks_the_rest() -> None:
+    async def test() -> None:
+        budget = Budget(100, 4, 5.0, Metrics())
+        assert budget.try_take(50)
+        head = asyncio.create_task(budget.wait(80))  # blocks the one behind it
+        await asyncio.sleep(0)
+        behind = asyncio.create_task(budget.wait(40))
+        await asyncio.sleep(0.01)
+        head.cancel()
+        await asyncio.wait_for(behind, 1)
+        assert budget.in_use == 90 and budget.queued == 0
+
+    run(test)
+
+
+def test_a_grant_that_arrives_as_the_waiter_gives_up_is_given_back() -> None:
+    async def test() -> None:
+        budget = Budget(100, 4, 5.0, Metrics())
+        assert budget.try_take(100)
+        waiter = asyncio.create_task(budget.wait(30))
+        await asyncio.sleep(0.01)
+        budget.release(100)  # grants the waiter ...
+        waiter.cancel()  # ... which is cancelled before it runs again
+        with pytest.raises(asyncio.CancelledError):
+            await waiter
+        assert budget.in_use == 0 and budget.queued == 0
+
+    run(test)
+
+
+def test_closing_refuses_the_waiting_and_later_waiters() -> None:
+    async def test() -> None:
+        budget = Budget(100, 4, 5.0, Metrics())
+        assert budget.try_take(100)
+        waiter = asyncio.create_task(budget.wait(10))
+        await asyncio.sleep(0.01)
+        budget.close(lambda: ApiProblem(503, "shutting-down", "bye"))
+        for pending in (waiter, budget.wait(10)):
+            with pytest.raises(ApiProblem, match="bye"):
+                await pending
+        assert budget.queued == 0 and budget.in_use == 100
+
+    run(test)
+
+
+def test_a_hold_is_released_when_the_request_and_its_threads_have_ended() -> None:
+    budget = Budget(100, 4, 1.0, Metrics())
+    hold = Hold(budget)
+    assert budget.try_take(70)
+    hold.add(70)
+    hold.shrink(30)
+    assert budget.in_use == 30 and hold.cost == 30
+    hold.pin()
+    hold.end()
+    assert budget.in_use == 30  # a worker thread still runs for it
+    hold.unpin()
+    assert budget.in_use == 0 and hold.cost == 0
+    hold.end()
+    assert budget.in_use == 0
+
+
+# -- reserve() ----------------------------------------------------------------------------------------
+def test_a_route_can_reserve_what_its_body_does_not_show(tmp_path: Any) -> None:
+    app = create_app(Settings(store=tmp_path, memory_budget_mb=10), loader=lambda _: fake.served_model())
+
+    async def analysis(request: Request) -> JSONResponse:
+        await reserve(request, int(request.query_params["mib"]) * MiB, "a test analysis")
+        body = await read_body(request, 2**30)  # not costed again
+        guard = request.app.state.guard
+        return JSONResponse({"in_use": guard.budget.in_use, "bytes": len(body)})
+
+    app.router.add_route("/analysis", analysis, methods=["POST"])
+    with TestClient(app) as client:
+        got = client.post("/analysis?mib=4", content=b"x" * (SMALL_BODY + 1)).json()
+        assert got == {"in_use": 4 * MiB, "bytes": SMALL_BODY + 1}
+        assert_problem(client.post("/analysis?mib=11", content=b"{}"), 413)
+        assert app.state.guard.budget.in_use == 0
