@@ -20,22 +20,27 @@ traffic, every client bounded in time, the server stopped at the end whatever ha
   (100,000) float64 NPY batch (``Accept: application/x-npz``, or ``--answer``), default
   settings (2,048 MiB budget, 10 s queue timeout); the server's peak RSS (VmHWM, and VmRSS
   every 0.1 s) against the budget + 512 MiB, every answer a 200 with the full NPZ or a 503
-  with Retry-After, no reset; ready afterwards.
+  with Retry-After, no reset; ready afterwards. ``--client expect`` (default) sends
+  ``Expect: 100-continue`` as curl does, so a refused request never uploads its body;
+  ``--client httpx`` sends the body first and reads the answer after.
 - **stalled**: ``--clients`` (200) raw connections, each declaring a 50 MB NPY body, sending
-  2 MB of it and nothing more; meanwhile another client POSTs /v1/predict 50 times a second
-  on a keep-alive connection. Each stalled connection must be cut (closed by the server)
-  within ATGP_BODY_TIMEOUT_S + 5 s, the RSS come back within 100 MiB of its start, and the
-  predictions' p99 stay under 10 ms.
+  2 MB of it and nothing more (all at once, or over ``--ramp-s``); meanwhile a client in
+  another process POSTs /v1/predict ``--rate`` (50) times a second on a keep-alive
+  connection, and did so for ~10 s before, alone: the baseline. Each stalled connection must be cut (closed by the
+  server) within ATGP_BODY_TIMEOUT_S + 5 s, the RSS come back within 100 MiB of its start,
+  and the predictions' p99 stay under 10 ms.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import contextlib
 import io
 import json
 import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -225,27 +230,50 @@ def batches(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]
         before = soak.machine()
         barrier = threading.Barrier(args.clients)
 
-        def one(i: int) -> None:
+        def one(i: int) -> None:  # --client httpx: one thread each
             barrier.wait()
             t0 = time.perf_counter()
             outcome: dict[str, Any] = {"client": i}
             try:
                 with httpx.Client() as client:
-                    response = batch_request(client, base, body, "application/x-npy", args.answer)
-                outcome |= _judge(response, args.trajectories, args.answer)
+                    r = batch_request(client, base, body, "application/x-npy", args.answer)
+                outcome |= _judge(r.status_code, dict(r.headers), r.content, args.trajectories, args.answer)
             except httpx.HTTPError as exc:
                 outcome |= {"status": None, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
             outcome["seconds"] = round(time.perf_counter() - t0, 2)
             with lock:
                 outcomes.append(outcome)
 
+        async def expecting(i: int) -> None:  # --client expect: one event loop for all
+            t0 = time.perf_counter()
+            outcome: dict[str, Any] = {"client": i}
+            headers = {"Content-Type": "application/x-npy"}
+            if args.answer == "npz":
+                headers["Accept"] = "application/x-npz"
+            target = "/v1/predict/batch" + ("?summary_only=true" if args.answer == "summary" else "")
+            try:
+                status, head, content, sent = await asyncio.wait_for(
+                    post_expecting(port, target, body, headers), 600
+                )
+                outcome |= _judge(status, head, content, args.trajectories, args.answer) | {"body_sent": sent}
+            except (OSError, asyncio.IncompleteReadError, TimeoutError, ValueError) as exc:
+                outcome |= {"status": None, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
+            outcome["seconds"] = round(time.perf_counter() - t0, 2)
+            outcomes.append(outcome)
+
+        async def all_expecting() -> None:
+            await asyncio.gather(*(expecting(i) for i in range(args.clients)))
+
         threads = [threading.Thread(target=one, args=(i,)) for i in range(args.clients)]
         with sampling(pid) as samples:
             t0 = time.perf_counter()
-            for thread in threads:
-                thread.start()
-            for thread in threads:
-                thread.join(600)
+            if args.client == "httpx":
+                for thread in threads:
+                    thread.start()
+                for thread in threads:
+                    thread.join(600)
+            else:
+                asyncio.run(all_expecting())
             wall = time.perf_counter() - t0
         peak = status_kib(pid, "VmHWM")
         ready = httpx.get(base + "/v2/health/ready", timeout=10).status_code
@@ -256,8 +284,10 @@ def batches(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]
     budget_mib = DEFAULTS.memory_budget_mb
     return {
         "clients": args.clients,
+        "client": args.client,
         "trajectories": args.trajectories,
         "answer": args.answer,
+        "bodies_sent": sum(1 for o in outcomes if o.get("body_sent", True)),
         "body_bytes": len(body),
         "wall_seconds": round(wall, 1),
         "statuses": dict(statuses),
@@ -280,15 +310,13 @@ def batches(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]
     }
 
 
-def _judge(response: httpx.Response, n: int, answer: str) -> dict[str, Any]:
+def _judge(status: int, headers: dict[str, str], content: bytes, n: int, answer: str) -> dict[str, Any]:
     """A 200 must carry the whole answer; a 503 must say when to retry; nothing else is designed."""
-    status = response.status_code
     if status == 503:
-        ok = "retry-after" in response.headers and response.json()["status"] == 503
-        return {"status": status, "ok": ok, "retry_after": response.headers.get("retry-after")}
+        ok = "retry-after" in headers and json.loads(content)["status"] == 503
+        return {"status": status, "ok": ok, "retry_after": headers.get("retry-after")}
     if status != 200:
-        return {"status": status, "ok": False, "error": response.text[:300]}
-    content = response.content
+        return {"status": status, "ok": False, "error": content[:300].decode(errors="replace")}
     if answer == "npz":
         with np.load(io.BytesIO(content), allow_pickle=False) as npz:
             ok = (
@@ -300,10 +328,84 @@ def _judge(response: httpx.Response, n: int, answer: str) -> dict[str, Any]:
     return {"status": status, "ok": bool(ok), "answer_bytes": len(content)}
 
 
+async def post_expecting(
+    port: int, target: str, body: bytes, headers: dict[str, str]
+) -> tuple[int, dict[str, str], bytes, bool]:
+    """POST with ``Expect: 100-continue`` (as curl does for bodies over 1 MiB): the body is sent
+    only after the server's "100 Continue"; a final answer before it means it is not sent at
+    all. Returns (status, headers, body, whether the request body was sent)."""
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        lines = [
+            f"POST {target} HTTP/1.1",
+            "Host: 127.0.0.1",
+            f"Content-Length: {len(body)}",
+            "Expect: 100-continue",
+        ]
+        lines += [f"{k}: {v}" for k, v in headers.items()]
+        writer.write(("\r\n".join(lines) + "\r\n\r\n").encode())
+        status, head = await _read_head(reader)
+        sent = status == 100
+        if sent:
+            writer.write(body)
+            await writer.drain()
+            status, head = await _read_head(reader)
+        content = await reader.readexactly(int(head.get("content-length", "0")))
+        return status, head, content, sent
+    finally:
+        writer.close()
+
+
+async def _read_head(reader: asyncio.StreamReader) -> tuple[int, dict[str, str]]:
+    raw = await reader.readuntil(b"\r\n\r\n")
+    status_line, *fields = raw.decode("latin-1").split("\r\n")
+    head = {k.strip().lower(): v.strip() for k, _, v in (f.partition(":") for f in fields if f)}
+    return int(status_line.split(" ", 2)[1]), head
+
+
 def _spread(values: list[float]) -> dict[str, float] | None:
     if not values:
         return None
     return {"min": min(values), "median": round(statistics.median(values), 2), "max": max(values)}
+
+
+# -- a paced /v1/predict client in its own process (no GIL shared with the load) -------------------------
+def predictor(port: int, rate: float, seconds: float, out: Path) -> None:
+    """POST /v1/predict ``rate`` times a second on one keep-alive connection for ``seconds``;
+    write [(send time, latency)] in seconds (the send time by the wall clock) to ``out``."""
+    request = (
+        b"POST /v1/predict HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+        b"Content-Length: %d\r\n\r\n" % len(PREDICT)
+    ) + PREDICT
+    rows: list[tuple[float, float]] = []
+    with socket.create_connection(("127.0.0.1", port), timeout=30) as sock, sock.makefile("rb") as stream:
+        start = time.perf_counter()
+        for k in range(int(rate * seconds)):
+            delay = start + k / rate - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            sent = time.perf_counter()
+            sock.sendall(request)
+            length = 0
+            while (line := stream.readline()) not in (b"\r\n", b""):
+                if line.lower().startswith(b"content-length:"):
+                    length = int(line.split(b":", 1)[1])
+            stream.read(length)
+            rows.append((time.time() - (time.perf_counter() - sent), time.perf_counter() - sent))
+    out.write_text(json.dumps(rows))
+
+
+def _percentiles(latencies: list[float]) -> dict[str, float]:
+    ordered = sorted(latencies)
+    if not ordered:
+        return {}
+    pick = lambda q: round(ordered[min(len(ordered) - 1, int(q * len(ordered)))] * 1e3, 2)  # noqa: E731
+    return {
+        "n": len(ordered),
+        "p50_ms": pick(0.5),
+        "p99_ms": pick(0.99),
+        "max_ms": round(ordered[-1] * 1e3, 2),
+    }
 
 
 # -- stalled -----------------------------------------------------------------------------------------------
@@ -326,73 +428,58 @@ def stalled(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]
                 client.post(
                     base + "/v1/predict", content=PREDICT, headers={"content-type": "application/json"}
                 )
+        before = soak.machine()
         time.sleep(0.5)
         rss_before = status_kib(pid, "VmRSS")
         reset_peak(pid)
-        before = soak.machine()
-        stop = threading.Event()
-        latencies: list[float] = []
-        predict_errors: list[str] = []
-
-        def predict() -> None:
-            with httpx.Client(base_url=base, timeout=10) as client:
-                due = time.perf_counter()
-                while not stop.is_set():
-                    due += 1 / args.rate
-                    time.sleep(max(0.0, due - time.perf_counter()))
-                    t0 = time.perf_counter()
-                    try:
-                        r = client.post(
-                            "/v1/predict", content=PREDICT, headers={"content-type": "application/json"}
-                        )
-                        if r.status_code != 200:
-                            predict_errors.append(str(r.status_code))
-                    except httpx.HTTPError as exc:
-                        predict_errors.append(type(exc).__name__)
-                    latencies.append(time.perf_counter() - t0)
 
         def stall(i: int) -> None:
+            time.sleep(args.ramp_s * i / args.clients)
             t0 = time.perf_counter()
-            status, cut = None, None
+            reply, cut = b"", None
             try:
                 with socket.create_connection(("127.0.0.1", port), timeout=timeout + 60) as sock:
                     sock.sendall(request)
-                    reply = b""
-                    while chunk := sock.recv(65536):
-                        reply += chunk
+                    with contextlib.suppress(ConnectionResetError):  # closed with our bytes unread
+                        while chunk := sock.recv(65536):
+                            reply += chunk
                     cut = time.perf_counter() - t0
-                    status = int(reply.split(b" ", 2)[1]) if reply.startswith(b"HTTP/1.1 ") else None
-            except ConnectionResetError:
-                cut = time.perf_counter() - t0
             except OSError as exc:
-                status = f"{type(exc).__name__}"
+                reply = f"{type(exc).__name__}".encode()
+            status = int(reply.split(b" ", 2)[1]) if reply.startswith(b"HTTP/1.1 ") else None
             with lock:
                 cuts.append(
                     {"client": i, "status": status, "cut_seconds": None if cut is None else round(cut, 2)}
                 )
 
-        predictor = threading.Thread(target=predict)
+        # /v1/predict from another process: 10 s alone (the baseline), then with the stalled uploads.
+        alone_s, with_s = 10.0, timeout + 15
+        times = work / "predict.json"
+        command = [sys.executable, __file__, "_predict", "--port", str(port), "--rate", str(args.rate)]
+        timer = subprocess.Popen([*command, "--seconds", str(alone_s + with_s), "--out", str(times)])
         stallers = [threading.Thread(target=stall, args=(i,)) for i in range(args.clients)]
         with sampling(pid, 0.25) as samples:
-            predictor.start()
-            time.sleep(1)
-            t0 = time.perf_counter()
+            time.sleep(alone_s + 1)  # the predictor's start-up, then its baseline
+            t0, wall0 = time.perf_counter(), time.time()
             for thread in stallers:
                 thread.start()
             for thread in stallers:
                 thread.join(timeout + 120)
             all_cut = time.perf_counter() - t0
-            mark = len(latencies)
             time.sleep(3)
             rss_after = status_kib(pid, "VmRSS")
-            stop.set()
-            predictor.join()
+            timer.wait(with_s + 60)
         peak = status_kib(pid, "VmHWM")
         reasons = refused(base)
         alive = proc.poll() is None
         after = soak.machine()
-    during = sorted(latencies[:mark])
     cut_times = [c["cut_seconds"] for c in cuts if c["cut_seconds"] is not None]
+    rows = json.loads(times.read_text())
+    offset = wall0
+    alone = [lat for t, lat in rows if t < offset - 0.5]
+    meanwhile = [lat for t, lat in rows if offset <= t <= offset + all_cut]
+    burst = [lat for t, lat in rows if offset <= t <= offset + args.ramp_s + 1]
+
     return {
         "clients": args.clients,
         "declared_bytes": declared,
@@ -407,14 +494,20 @@ def stalled(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]
         "peak_rss_mib": round(peak / 1024, 1),
         "rss_after_mib": round(rss_after / 1024, 1),
         "rss_back_within_100_mib": rss_after - rss_before <= 100 * 1024,
-        "predict_requests": len(during),
-        "predict_errors": predict_errors[:10],
-        "predict_ms": {
-            "p50": round(during[len(during) // 2] * 1e3, 2),
-            "p99": round(during[min(len(during) - 1, int(0.99 * len(during)))] * 1e3, 2),
-            "max": round(during[-1] * 1e3, 2),
-        },
-        "predict_p99_within_10ms": during[min(len(during) - 1, int(0.99 * len(during)))] <= 0.010,
+        "ramp_s": args.ramp_s,
+        "predict_rate": args.rate,
+        "predict_alone": _percentiles(alone),
+        "predict_meanwhile": _percentiles(meanwhile),
+        "predict_in_the_arrival_burst": _percentiles(burst),
+        "predict_slowest_meanwhile": sorted(
+            (
+                (round(t - offset, 2), round(lat * 1e3, 1))
+                for t, lat in rows
+                if offset <= t <= offset + all_cut
+            ),
+            key=lambda row: -row[1],
+        )[:25],
+        "predict_p99_within_10ms": _percentiles(meanwhile)["p99_ms"] <= 10,
         "refused": reasons,
         "alive_after": alive,
         "rss_kib": samples[::4],
@@ -429,20 +522,39 @@ COMMANDS: dict[str, Callable[[Path, Path, argparse.Namespace], dict[str, Any]]] 
     "batches": batches,
     "stalled": stalled,
 }
+HIDDEN = ("_predict",)  # bench/load.py _predict: the stalled run's predictor process
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("command", choices=sorted(COMMANDS))
+    parser.add_argument("command", choices=[*sorted(COMMANDS), *HIDDEN])
     parser.add_argument("--store", type=Path, help="model store to serve (default: train a tiny bundle)")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
     parser.add_argument("--clients", type=int, help="batches: 60; stalled: 200")
     parser.add_argument("--trajectories", type=int, default=100_000, help="batches: per request (100,000)")
     parser.add_argument("--answer", choices=["npz", "summary", "json"], default="npz", help="batches: npz")
+    parser.add_argument(
+        "--client",
+        choices=["expect", "httpx"],
+        default="expect",
+        help="batches: raw HTTP with Expect: 100-continue, as curl sends large bodies (default), "
+        "or httpx, which sends the whole body before it reads the answer",
+    )
     parser.add_argument("--declared-mb", type=int, default=50, help="stalled: Content-Length, MB (50)")
     parser.add_argument("--sent-mb", type=int, default=2, help="stalled: bytes sent before stalling, MB (2)")
     parser.add_argument("--rate", type=float, default=50.0, help="stalled: /v1/predict per second (50)")
+    parser.add_argument(
+        "--ramp-s",
+        type=float,
+        default=0.0,
+        help="stalled: start the clients over this many seconds (0: at once)",
+    )
+    parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--seconds", type=float, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.command == "_predict":
+        predictor(args.port, args.rate, args.seconds, args.out)
+        return 0
     args.clients = args.clients or {"batches": 60, "stalled": 200}.get(args.command, 0)
     with tempfile.TemporaryDirectory(prefix="atgp-load-") as tmp:
         work = Path(tmp)

@@ -77,6 +77,7 @@ _SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), f
 _OUTPUT = {"json": 9_000, "npz": 700, "summary": 0}  # per trajectory
 _JSON_PARSE = 5  # Python lists per JSON body byte (numbers written with 3 decimals)
 _JSON_BYTES_PER_TRAJECTORY = 1_150  # the same encoding: 150 numbers of ~7 characters
+_NPY_HEADER = 128  # what numpy.save writes before the data of an (N, 10, 15) array
 
 
 def estimate(
@@ -154,7 +155,7 @@ class BodyCost:
 def body_cost(
     media: str | None,
     declared: int | None,
-    prefix: bytes,
+    prefix: bytes | None,
     *,
     output: Output,
     max_body_bytes: int,
@@ -163,12 +164,16 @@ def body_cost(
     """The estimate for a body of ``media`` type and ``declared`` length (None: chunked, of
     unknown length), whose first bytes are ``prefix`` (what has arrived of it, at least its
     NPY header when it is NPY). A chunked JSON body is costed as the largest allowed, and
-    ``recost`` gives its real estimate once it is in."""
+    ``recost`` gives its real estimate once it is in. ``prefix`` None: nothing has been read
+    yet (the client waits for "100 Continue"), and an NPY body is taken to be what
+    ``numpy.save`` writes, C-order native float64, until its header says otherwise."""
     size = declared if declared is not None else max_body_bytes
     if media == NPY:
         n, dtype, limit, converted = 0, np.dtype(np.float64), None, False
-        header = npy_header(prefix)
-        if header is not None:
+        header = npy_header(prefix) if prefix is not None else None
+        if prefix is None:
+            n = max(0, size - _NPY_HEADER) // _AS_FLOAT64
+        elif header is not None:
             length, shape, dtype, fortran = header
             if declared is None:  # the header says how long the body is
                 size = limit = length + math.prod(shape) * dtype.itemsize

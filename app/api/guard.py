@@ -32,7 +32,7 @@ from typing import Any
 from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.api.admission import SMALL_BODY, Budget, Hold, body_cost, npy_header, retry_after
+from app.api.admission import SMALL_BODY, BodyCost, Budget, Hold, body_cost, npy_header, retry_after
 from app.api.body import NPY, media_type
 from app.api.errors import ApiProblem, render
 from app.api.metrics import Metrics
@@ -194,8 +194,32 @@ class _Gate:
         hold, settings = self.hold, self._guard.settings
         if hold.reserved:
             return
-        declared, media = _headers(self._scope)
+        declared, media, expects = _headers(self._scope)
         if declared is not None and declared <= SMALL_BODY:
+            return
+
+        def cost(prefix: bytes | None) -> BodyCost:
+            return body_cost(
+                media,
+                declared,
+                prefix,
+                output=hold.output,
+                max_body_bytes=settings.max_body_bytes,
+                max_json_trajectories=settings.max_batch_json,
+            )
+
+        if expects and declared is not None:
+            # "Expect: 100-continue": the client sends its body only after uvicorn's "100
+            # Continue", which the first read sends. So nothing is read (or watched) until
+            # the request is admitted: a refused one never uploads its body.
+            if not await self._take(cost(None), watch=False) or media != NPY:
+                return
+            prefix = await self._read_ahead(lambda p: npy_header(p) is not None or len(p) >= SMALL_BODY)
+            final = cost(prefix)
+            if final.cost < hold.cost:
+                hold.shrink(final.cost)
+            elif final.cost > hold.cost:  # not float64 as first assumed: the difference too
+                await self._take(final, watch=False, extra=final.cost - hold.cost)
             return
         prefix = b""
         if media == NPY:
@@ -205,26 +229,40 @@ class _Gate:
         end = self._stashed_end()
         if end == "gone" or (end == "body" and declared is None and self._received <= SMALL_BODY):
             return  # nothing to admit: the route reads the disconnect, or a small body
-        estimate = body_cost(
-            media,
-            declared,
-            prefix,
-            output=hold.output,
-            max_body_bytes=settings.max_body_bytes,
-            max_json_trajectories=settings.max_batch_json,
-        )
+        estimate = cost(prefix)
         self._allowed, self._shrink = estimate.body_limit, estimate.recost
-        cost = estimate.cost if estimate.recost is None else min(estimate.cost, hold.budget.capacity)
-        budget = hold.budget
-        budget.check(cost, estimate.what)
-        if budget.try_take(cost) or await self._wait(cost):
-            hold.add(cost)
+        await self._take(estimate, watch=True)
 
-    async def _wait(self, cost: int) -> bool:
-        """Wait for the budget (True once admitted), watching the connection: one more
-        message is read and stashed meanwhile, so a client that hangs up while queued gives
-        up its place at once (False; the route then reads the disconnect)."""
+    async def _take(self, estimate: BodyCost, *, watch: bool, extra: int | None = None) -> bool:
+        """Hold ``estimate`` (or ``extra`` more, to reach it) once the budget can, waiting in the
+        queue if need be: 413 if it never could, 503 from the queue; False if the client left."""
+        hold = self.hold
+        budget = hold.budget
+        cost = extra if extra is not None else estimate.cost
+        if estimate.recost is not None:  # costed as the largest body allowed: at most the whole budget
+            cost = min(cost, budget.capacity)
+        try:
+            budget.check(estimate.cost, estimate.what)
+            if budget.try_take(cost) or await self._wait(cost, watch):
+                hold.add(cost)
+                return True
+            return False
+        except ApiProblem as problem:
+            # Refused with the body still to come: close the connection after the answer, or
+            # uvicorn would read the rest of it to throw it away, taking the bandwidth and CPU
+            # of the admitted uploads (the answer still arrives: clients read it after the
+            # failed write, as httpx and curl do; see docs/reliability.md).
+            problem.headers["Connection"] = "close"
+            raise
+
+    async def _wait(self, cost: int, watch: bool) -> bool:
+        """Wait for the budget (True once admitted); with ``watch``, watching the connection:
+        one more message is read and stashed meanwhile, so a client that hangs up while
+        queued gives up its place at once (False; the route then reads the disconnect)."""
         budget = self.hold.budget
+        if not watch:
+            await budget.wait(cost)
+            return True
         waiting = asyncio.ensure_future(budget.wait(cost))
         watching = asyncio.ensure_future(self._receive())
         try:
@@ -245,17 +283,21 @@ class _Gate:
                     task.cancel()
 
 
-def _headers(scope: Scope) -> tuple[int | None, str | None]:
-    """(Content-Length, media type) of a request; None for a length that is absent or not a number."""
+def _headers(scope: Scope) -> tuple[int | None, str | None, bool]:
+    """(Content-Length, media type, Expect: 100-continue) of a request; None for a length
+    that is absent or not a number."""
     length: int | None = None
     kind: str | None = None
+    expects = False
     for name, value in scope["headers"]:
         if name == b"content-length":
             text = value.decode("latin-1")
             length = int(text) if text.isdigit() else None
         elif name == b"content-type":
             kind = media_type(value.decode("latin-1"))
-    return length, kind
+        elif name == b"expect":
+            expects = value.lower() == b"100-continue"
+    return length, kind, expects
 
 
 def on_stop_signals(guard: Guard) -> Callable[[], None]:

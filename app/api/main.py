@@ -7,8 +7,10 @@ tests pass :class:`~app.api.settings.Settings` and a loader directly.
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import signal
+import threading
 from collections.abc import AsyncIterator, Callable, Coroutine
 from contextlib import asynccontextmanager
 from typing import Any
@@ -95,6 +97,12 @@ def create_app(settings: Settings | None = None, loader: Loader | None = None) -
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     runtime: Runtime = app.state.runtime
     await runtime.reload("startup")  # a failure leaves the app up, live and not ready
+    if threading.current_thread() is threading.main_thread():  # a server process, not a test client
+        # What startup made (modules, the model, schemas) lives as long as the process: out of
+        # the cyclic collector's sight, a full collection under load no longer stops the loop
+        # for ~80 ms (200 concurrent uploads, docs/reliability.md).
+        gc.collect()
+        gc.freeze()
     remove_handler = _on_sighup(lambda: runtime.reload("signal"))
     restore_stop_signals = on_stop_signals(app.state.guard)  # drain on SIGTERM / SIGINT
     try:

@@ -46,11 +46,11 @@ def probe_app(tmp_path: Any, **settings: Any) -> FastAPI:
 
 
 async def exchange(
-    app: FastAPI, headers: Sequence[tuple[str, str]], script: Sequence[Event], path: str = "/probe"
+    app: FastAPI, headers: Sequence[tuple[str, str]], script: list[Event], path: str = "/probe"
 ) -> tuple[int, dict[str, str], bytes]:
-    """One POST through the ASGI interface: ``receive`` plays ``script``, then (as uvicorn)
-    waits until the response has been sent and reports a disconnect."""
-    events = list(script)
+    """One POST through the ASGI interface: ``receive`` plays ``script`` (consuming it), then
+    (as uvicorn) waits until the response has been sent and reports a disconnect."""
+    events = script
     sent: list[dict[str, Any]] = []
     done = asyncio.Event()
 
@@ -142,17 +142,19 @@ def test_an_npy_body_is_costed_from_its_header(tmp_path: Any) -> None:
     )
 
     async def test() -> None:
-        parts = [("body", body[:100], True), ("body", body[100:], False)]
-        status, _, got = await exchange(app, sized(NPY, body), parts)
+        def parts(tail: bytes = b"") -> list[Event]:
+            return [("body", body[:100], True), ("body", body[100:] + tail, False)]
+
+        status, _, got = await exchange(app, sized(NPY, body), parts())
         assert (status, json.loads(got)) == (
             200,
             {"bytes": len(body), "held": expected.cost, "in_use": expected.cost},
         )
         # Chunked (no Content-Length): the header says how long it is, and it may not be longer.
         chunked = [("content-type", NPY)]
-        status, _, got = await exchange(app, chunked, parts)
+        status, _, got = await exchange(app, chunked, parts())
         assert (status, json.loads(got)["held"]) == (200, expected.cost)
-        status, _, got = await exchange(app, chunked, [*parts[:1], ("body", body[100:] + b"x", False)])
+        status, _, got = await exchange(app, chunked, parts(b"x"))
         assert status == 400 and "promises" in json.loads(got)["detail"]
 
     asyncio.run(test())
@@ -196,6 +198,34 @@ def test_a_request_over_the_whole_budget_is_413_before_its_body_is_read(tmp_path
         assert status == 413 and headers["content-type"] == "application/problem+json"
         assert "ATGP_MEMORY_BUDGET_MB" in json.loads(got)["detail"]
         assert refused(app, "over_budget") == 1
+
+    asyncio.run(test())
+
+
+def test_with_expect_100_continue_nothing_is_read_until_admitted(tmp_path: Any) -> None:
+    app = probe_app(tmp_path, queue_timeout_s=0.2)
+    budget = app.state.guard.budget
+    body = npy(1000)
+    float32 = io.BytesIO()
+    np.save(float32, np.ones((1000, 10, 15), dtype="<f4"))
+
+    def final(data: bytes) -> int:
+        return body_cost(
+            NPY, len(data), data, output="json", max_body_bytes=128 * MiB, max_json_trajectories=10
+        ).cost
+
+    async def test() -> None:
+        expect = [*sized(NPY, body), ("expect", "100-continue")]
+        assert budget.try_take(budget.capacity)
+        script: list[Event] = [("body", body, False)]
+        status, _, _ = await exchange(app, expect, script)
+        assert status == 503 and len(script) == 1  # refused without reading: the body was never sent
+        budget.release(budget.capacity)
+        for data in (body, float32.getvalue()):  # costed as float64 first, then from the header
+            head = [*sized(NPY, data), ("expect", "100-continue")]
+            status, _, got = await exchange(app, head, [("body", data, False)])
+            assert (status, json.loads(got)["held"]) == (200, final(data))
+        assert budget.in_use == 0
 
     asyncio.run(test())
 
