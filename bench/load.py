@@ -10,7 +10,7 @@ tiny default-preset bundle trained into a temporary store unless ``--store``; on
 traffic, every client bounded in time, the server stopped at the end whatever happens.
 
 - **calibrate**: for each case (NPY float64/float32 and JSON bodies, written with full
-  precision or 3 decimals; JSON, NPZ or summary answers; 1,000 to 100,000 trajectories) a
+  precision, 3 decimals, or every number "1.0"; JSON, NPZ or summary answers; 1,000 to 100,000 trajectories) a
   fresh server with an unlimited budget, a warm-up request of the same kind, then one
   request: its cost is the server's peak resident memory during it (``VmHWM``, reset through
   ``/proc/PID/clear_refs``) minus the resident memory before it, beside the estimate that
@@ -153,13 +153,31 @@ CASES: list[tuple[str, int, str]] = [
     ("json", 1_000, "json"),
     ("json-3dp", 10_000, "json"),
     ("json-3dp", 10_000, "summary"),
+    ("json-1.0", 10_000, "summary"),  # every number written "1.0": the dearest per byte
 ]
 
 
 def case_body(kind: str, n: int) -> tuple[bytes, str]:
     if kind.startswith("npy"):
         return npy_body(n, "<f4" if kind == "npy-f4" else "<f8"), "application/x-npy"
+    if kind == "json-1.0":
+        return json.dumps({"dh": np.ones((n, 10, 15)).tolist()}).encode(), "application/json"
     return json_body(n, 3 if kind == "json-3dp" else None), "application/json"
+
+
+def estimated(body: bytes, media: str, answer: Any) -> tuple[int, int]:
+    """The admission's estimate for ``body`` once it is in (a JSON body's numbers counted, as
+    app.api.guard does), and while it arrives (for JSON an upper bound, at 4 bytes a number)."""
+    cost = body_cost(
+        media,
+        len(body),
+        body[:SMALL_BODY],
+        output=answer,
+        max_body_bytes=DEFAULTS.max_body_bytes,
+        max_json_trajectories=DEFAULTS.max_batch_json,
+    )
+    counted = cost.cost if cost.recost is None else cost.recost(len(body), body.count(b",") + 1)
+    return counted, cost.cost
 
 
 def calibrate(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]:
@@ -180,14 +198,7 @@ def calibrate(store: Path, work: Path, args: argparse.Namespace) -> dict[str, An
                 seconds = time.perf_counter() - t0
                 response.raise_for_status()
                 peak = status_kib(pid, "VmHWM")
-        estimate = body_cost(
-            media,
-            len(body),
-            body[:SMALL_BODY],
-            output=answer,  # type: ignore[arg-type]
-            max_body_bytes=DEFAULTS.max_body_bytes,
-            max_json_trajectories=DEFAULTS.max_batch_json,
-        ).cost
+        estimate, arriving = estimated(body, media, answer)
         measured = (peak - before) * 1024
         row = {
             "body": kind,
@@ -201,6 +212,7 @@ def calibrate(store: Path, work: Path, args: argparse.Namespace) -> dict[str, An
             "bytes_per_trajectory": round(measured / n),
             "estimate_bytes": estimate,
             "estimate_over_measured": round(estimate / measured, 2),
+            "estimate_while_arriving_bytes": arriving,
             "load_average": soak.machine()["load_average"],
         }
         rows.append(row)

@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/soak.py [--minutes 5] [--workers 1 2] [--store DIR] [--out FILE.json]
     .venv/bin/python bench/soak.py --smoke        # ~15 s: 3 s of wrk, 6 s of soak, 1 worker
+    .venv/bin/python bench/soak.py --workers 1 --fraction 0.5 --batch-clients 2   # with batch work
 
 For each worker count: start ``python -m app.api.server`` on a free 127.0.0.1 port (a tiny
 default-preset bundle trained into a temporary store unless ``--store``), then
@@ -25,6 +26,11 @@ default-preset bundle trained into a temporary store unless ``--store``), then
 3. **memory**: VmRSS from /proc/PID/status every ``--sample-seconds`` (5 s) of the server
    process (1 worker) or the sum over uvicorn's worker processes (2 workers); growth is
    the mean over the soak's last minute against the mean over its first minute.
+
+With ``--batch-clients K``, K closed-loop clients POST batches meanwhile (:class:`BatchLoad`:
+NPY 10,000 -> NPZ, JSON 1,000 -> JSON, NPY 100,000 -> summary, in turn): every answer must be
+a 200 with the whole answer, or a 503 with Retry-After (the admission refusing, by design;
+the client then waits as told).
 
 Only loopback traffic; every phase is bounded in time; the server is stopped at the end
 whatever happens. Prints a Markdown summary and writes everything to ``--out``.
@@ -427,12 +433,22 @@ def _rss_growth(samples: list[tuple[float, int]], elapsed: float, seconds: float
     first = [kib for t, kib in samples if t <= minute]
     last = [kib for t, kib in samples if t >= elapsed - minute]
     growth = (statistics.fmean(last) / statistics.fmean(first) - 1) * 100 if first and last else math.nan
+    # With batches alongside, RSS swings by hundreds of MiB with what is in flight at each
+    # sample: the floor of each window (the process between batches) shows growth better.
+    floor = (min(last) / min(first) - 1) * 100 if first and last else math.nan
+    windows = []
+    for start in range(0, max(1, math.ceil(elapsed / minute))):
+        kib = [k for t, k in samples if start * minute <= t < (start + 1) * minute]
+        if kib:
+            windows.append({k: round(f(kib) / 1024, 1) for k, f in (("min", min), ("median", statistics.median), ("max", max))})
     return {
         "rss_kib": samples,
         "rss_window_s": minute,
         "rss_first_window_mib": round(statistics.fmean(first) / 1024, 1) if first else None,
         "rss_last_window_mib": round(statistics.fmean(last) / 1024, 1) if last else None,
         "rss_growth_pct": round(growth, 2),
+        "rss_floor_growth_pct": round(floor, 2),
+        "rss_windows_mib": windows,
     }
 
 
@@ -477,6 +493,115 @@ def _paced_result(
     }
 
 
+# -- batches alongside: the share of batch work ------------------------------------------------------
+class BatchLoad:
+    """``clients`` closed-loop clients, each POSTing /v1/predict/batch in turn with the bodies of
+    :data:`BATCHES` while the soak runs. A 200 must hold the whole answer; a 503 with
+    Retry-After is the admission control refusing by design; anything else is an error."""
+
+    BATCHES = (  # (label, trajectories, media type, answer)
+        ("NPY 10,000 -> NPZ", 10_000, "application/x-npy", "npz"),
+        ("JSON 1,000 -> JSON", 1_000, "application/json", "json"),
+        ("NPY 100,000 -> summary", 100_000, "application/x-npy", "summary"),
+    )
+
+    def __init__(self, port: int, clients: int) -> None:
+        import io
+        import threading
+
+        import numpy as np
+
+        from app.domain.uncertainty import sample_dh
+
+        self.port, self.clients = port, clients
+        self.bodies = []
+        for label, n, media, answer in self.BATCHES:
+            dh = sample_dh(n, 7)
+            if media == "application/json":
+                body = json.dumps({"dh": dh.tolist()}).encode()
+            else:
+                buffer = io.BytesIO()
+                np.save(buffer, dh)
+                body = buffer.getvalue()
+            self.bodies.append((label, n, media, answer, body))
+        self.outcomes: list[tuple[str, str, float]] = []  # (label, "ok" | "503" | error, seconds)
+        self.trajectories = 0
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._run, args=(i,)) for i in range(clients)]
+
+    def __enter__(self) -> BatchLoad:
+        for thread in self._threads:
+            thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(180)
+
+    def _run(self, offset: int) -> None:
+        import httpx
+
+        with httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=120) as client:
+            k = offset
+            while not self._stop.is_set():
+                label, n, media, answer, body = self.bodies[k % len(self.bodies)]
+                k += 1
+                headers = {"content-type": media}
+                if answer == "npz":
+                    headers["accept"] = "application/x-npz"
+                params = {"summary_only": "true"} if answer == "summary" else {}
+                t0 = time.perf_counter()
+                try:
+                    r = client.post("/v1/predict/batch", content=body, headers=headers, params=params)
+                    outcome = self._judge(r, n, answer)
+                except httpx.HTTPError as exc:
+                    outcome = f"{type(exc).__name__}: {exc}"
+                self.outcomes.append((label, outcome, time.perf_counter() - t0))
+                if outcome == "ok":
+                    self.trajectories += n
+                elif outcome == "503":
+                    time.sleep(float(r.headers["retry-after"]))
+
+    @staticmethod
+    def _judge(r: Any, n: int, answer: str) -> str:
+        if r.status_code == 503 and r.headers.get("retry-after"):
+            return "503"
+        if r.status_code != 200:
+            return f"HTTP {r.status_code}: {r.text[:200]}"
+        if answer == "npz":
+            import io
+
+            import numpy as np
+
+            with np.load(io.BytesIO(r.content), allow_pickle=False) as npz:
+                ok = npz["mean_mm"].shape == (n, 10, 3)
+        else:
+            ok = r.json()["summary"]["n"] == n
+        return "ok" if ok else f"wrong answer: {r.content[:200]!r}"
+
+    def result(self, predict_requests: int) -> dict[str, Any]:
+        by_label: dict[str, dict[str, Any]] = {}
+        for label, outcome, seconds in self.outcomes:
+            entry = by_label.setdefault(label, {"ok": 0, "503": 0, "errors": 0, "seconds": []})
+            entry["ok" if outcome == "ok" else "503" if outcome == "503" else "errors"] += 1
+            entry["seconds"].append(seconds)
+        for entry in by_label.values():
+            entry["median_s"] = round(statistics.median(entry.pop("seconds")), 2)
+        errors = [o for _, o, _ in self.outcomes if o not in ("ok", "503")]
+        return {
+            "clients": self.clients,
+            "requests": len(self.outcomes),
+            "ok": sum(1 for _, o, _ in self.outcomes if o == "ok"),
+            "designed_503": sum(1 for _, o, _ in self.outcomes if o == "503"),
+            "errors": len(errors),
+            "error_samples": errors[:10],
+            "by_batch": by_label,
+            "trajectories_scored": self.trajectories,
+            "share_of_requests": round(len(self.outcomes) / max(1, len(self.outcomes) + predict_requests), 4),
+        }
+
+
 # -- driver ------------------------------------------------------------------------------------------
 def run_one(store: Path, workers: int, args: argparse.Namespace, work: Path) -> dict[str, Any]:
     log = work / f"server-{workers}w.log"
@@ -499,12 +624,16 @@ def run_one(store: Path, workers: int, args: argparse.Namespace, work: Path) -> 
             file=sys.stderr,
             flush=True,
         )
-        try:
-            import uvloop
+        batches = BatchLoad(port, args.batch_clients) if args.batch_clients else None
+        with batches or contextlib.nullcontext():
+            try:
+                import uvloop
 
-            result = uvloop.run(soak(port, pids, rate, seconds, args.sample_seconds, args.client, work))
-        except ImportError:
-            result = asyncio.run(soak(port, pids, rate, seconds, args.sample_seconds, args.client, work))
+                result = uvloop.run(soak(port, pids, rate, seconds, args.sample_seconds, args.client, work))
+            except ImportError:
+                result = asyncio.run(soak(port, pids, rate, seconds, args.sample_seconds, args.client, work))
+        if batches is not None:
+            result["batches"] = batches.result(result["ok"])
         alive = proc.poll() is None and (workers == 1 or worker_pids(proc.pid) == pids)
     server_errors = sum(
         1 for line in log.read_text(errors="replace").splitlines() if '"level": "error"' in line
@@ -566,6 +695,13 @@ def main(argv: list[str] | None = None) -> int:
         help="the soak's rate-limited client: wrk paced in Lua (default; far cheaper in CPU, which "
         "matters with 2 workers on 2 cores) or this script's asyncio client",
     )
+    parser.add_argument(
+        "--batch-clients",
+        type=int,
+        default=0,
+        help="closed-loop batch clients alongside the soak (NPY and JSON batches of 1,000 to "
+        "100,000 trajectories in turn; default 0: none)",
+    )
     parser.add_argument("--smoke", action="store_true", help="~15 s: 1 worker, 3 s of wrk, 6 s of soak")
     args = parser.parse_args(argv)
     if args.smoke:
@@ -598,7 +734,20 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['machine_before']['load_average']} -> {r['machine_after']['load_average']}, "
             f"alive={r['server_alive_same_processes']}, error log lines={r['server_error_log_lines']}"
         )
-    ok = all(r["soak"]["errors"] == 0 and r["server_alive_same_processes"] for r in results)
+    for r in results:
+        if "batches" in r["soak"]:
+            b = r["soak"]["batches"]
+            print(
+                f"workers={r['workers']}: batches {b['requests']} ({b['share_of_requests']:.2%} of requests): "
+                f"{b['ok']} ok, {b['designed_503']} designed 503s, {b['errors']} errors, "
+                f"{b['trajectories_scored']:,} trajectories; {json.dumps(b['by_batch'])}"
+            )
+    ok = all(
+        r["soak"]["errors"] == 0
+        and r["soak"].get("batches", {}).get("errors", 0) == 0
+        and r["server_alive_same_processes"]
+        for r in results
+    )
     return 0 if ok else 1
 
 

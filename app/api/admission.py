@@ -75,8 +75,8 @@ _VALUES = N_STEPS * N_COLUMNS  # numbers in one trajectory
 _AS_FLOAT64 = _VALUES * 8  # a trajectory as float64: a converted NPY body, a parsed JSON one
 _SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), flags
 _OUTPUT = {"json": 9_000, "npz": 700, "summary": 0}  # per trajectory
-_JSON_PARSE = 5  # Python lists per JSON body byte (numbers written with 3 decimals)
-_JSON_BYTES_PER_TRAJECTORY = 1_150  # the same encoding: 150 numbers of ~7 characters
+_PER_NUMBER = 56  # a JSON number parsed: a Python float in a list, and its float64 copy
+_MIN_BYTES_PER_NUMBER = 4  # "1.0," the shortest a client writes numbers (json.dumps: "1.0, ")
 _NPY_HEADER = 128  # what numpy.save writes before the data of an (N, 10, 15) array
 
 
@@ -85,30 +85,32 @@ def estimate(
     *,
     output: Output = "json",
     npy: tuple[int, bool] | None = None,
+    numbers: int | None = None,
     max_json_trajectories: int | None = None,
 ) -> int:
     """The bytes a request with a body of ``body_bytes`` will hold at its peak.
 
     ``npy`` is (trajectories, converted) for an NPY body: the count its header declares
     (exact; 0 for a body the route refuses before decoding it), and whether it must be
-    converted to C-order native float64. Otherwise the body is costed as JSON, the dearer
-    format per byte, its trajectory count estimated from its size; at most
-    ``max_json_trajectories`` of them can be answered.
+    converted to C-order native float64. Otherwise the body is costed as JSON, by its
+    ``numbers`` (counted in the body once it is in; before that, as many as the bytes allow
+    at 4 a number), of which at most ``max_json_trajectories`` trajectories can be answered.
 
     The body is held throughout, and twice while it is read (its chunks and the joined
-    bytes); then comes the larger of the decoding (JSON: Python lists, and the array) and
-    the scoring with its answer.
+    bytes); then comes the larger of the decoding (JSON: Python floats in lists, and the
+    array) and the scoring with its answer.
     """
     if npy is not None:
         n, converted = npy
         work = n * ((_AS_FLOAT64 if converted else 0) + _SCORES + _OUTPUT[output])
         return _FIXED + body_bytes + max(body_bytes, work)
-    n = math.ceil(body_bytes / _JSON_BYTES_PER_TRAJECTORY)
+    if numbers is None:
+        numbers = math.ceil(body_bytes / _MIN_BYTES_PER_NUMBER)
+    n = math.ceil(numbers / _VALUES)
     if max_json_trajectories is not None:
         n = min(n, max_json_trajectories)
-    decoding = _JSON_PARSE * body_bytes + n * _AS_FLOAT64
     work = n * (_AS_FLOAT64 + _SCORES + _OUTPUT[output])
-    return _FIXED + body_bytes + max(body_bytes, decoding, work)
+    return _FIXED + body_bytes + max(body_bytes, numbers * _PER_NUMBER, work)
 
 
 def npy_header(prefix: bytes) -> tuple[int, tuple[int, ...], np.dtype[Any], bool] | None:
@@ -149,7 +151,7 @@ class BodyCost:
     cost: int
     what: str  # for the 413: what the cost is for
     body_limit: int | None = None  # chunked NPY: the bytes its header promises, at most
-    recost: Callable[[int], int] | None = None  # chunked JSON: the cost once its size is known
+    recost: Callable[[int, int], int] | None = None  # JSON: the cost from (its bytes, its numbers)
 
 
 def body_cost(
@@ -163,8 +165,9 @@ def body_cost(
 ) -> BodyCost:
     """The estimate for a body of ``media`` type and ``declared`` length (None: chunked, of
     unknown length), whose first bytes are ``prefix`` (what has arrived of it, at least its
-    NPY header when it is NPY). A chunked JSON body is costed as the largest allowed, and
-    ``recost`` gives its real estimate once it is in. ``prefix`` None: nothing has been read
+    NPY header when it is NPY). A JSON body is costed for as many numbers as its size allows
+    (a chunked one as the largest allowed), and ``recost`` gives its estimate once it is in
+    and its numbers have been counted. ``prefix`` None: nothing has been read
     yet (the client waits for "100 Continue"), and an NPY body is taken to be what
     ``numpy.save`` writes, C-order native float64, until its header says otherwise."""
     size = declared if declared is not None else max_body_bytes
@@ -183,11 +186,11 @@ def body_cost(
         what = f"{n:,} {dtype.name} trajectories from NPY, answered as {output}"
         return BodyCost(estimate(size, output=output, npy=(n, converted)), what, body_limit=limit)
 
-    def json_cost(size: int) -> int:
-        return estimate(size, output=output, max_json_trajectories=max_json_trajectories)
+    def json_cost(size: int, numbers: int | None = None) -> int:
+        return estimate(size, output=output, numbers=numbers, max_json_trajectories=max_json_trajectories)
 
     what = f"a JSON body of {size:,} bytes, answered as {output}"
-    return BodyCost(json_cost(size), what, recost=json_cost if declared is None else None)
+    return BodyCost(json_cost(size), what, recost=json_cost)
 
 
 def retry_after(seconds: float) -> dict[str, str]:

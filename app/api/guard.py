@@ -114,7 +114,7 @@ class GuardMiddleware:
 class _Gate:
     """One request's ``receive``: admission before the body is read, then the body timeout."""
 
-    __slots__ = ("_allowed", "_guard", "_left", "_receive", "_received", "_scope", "_shrink", "_stash", "_state", "hold")  # fmt: skip
+    __slots__ = ("_allowed", "_commas", "_guard", "_left", "_receive", "_received", "_recost", "_scope", "_stash", "_state", "hold")  # fmt: skip
 
     def __init__(self, guard: Guard, scope: Scope, receive: Receive) -> None:
         self.hold = Hold(guard.budget)
@@ -126,7 +126,8 @@ class _Gate:
         self._stash: deque[Message] = deque()  # messages read ahead (NPY header, watching)
         self._received = 0
         self._allowed: int | None = None  # most body bytes the estimate allows (chunked NPY)
-        self._shrink: Callable[[int], int] | None = None  # re-estimate once the size is known
+        self._recost: BodyCost | None = None  # a JSON body: costed again once it is in
+        self._commas = 0  # in a JSON body being costed: its numbers, less one
 
     async def receive(self) -> Message:
         if self._state == _DONE:
@@ -137,16 +138,32 @@ class _Gate:
         message = self._stash.popleft() if self._stash else self._count(await self._timed())
         if message["type"] != "http.request" or not message.get("more_body", False):
             self._state = _DONE
-            if self._shrink is not None:
-                self.hold.shrink(self._shrink(self._received))
+            if self._recost is not None and message["type"] == "http.request":
+                await self._settle(self._recost)
         if self._allowed is not None and self._received > self._allowed:
             msg = f"the body holds more than the {self._allowed} bytes its NPY header promises"
             raise ApiProblem(400, "malformed-npy", msg, errors=[{"loc": ["body"], "msg": msg}])
         return message
 
     def _count(self, message: Message) -> Message:
-        self._received += len(message.get("body", b""))
+        body = message.get("body", b"")
+        self._received += len(body)
+        if self._recost is not None:
+            self._commas += body.count(b",")  # at memory speed
         return message
+
+    async def _settle(self, estimate: BodyCost) -> None:
+        """The JSON body is in: hold what its numbers cost. Usually less than was held; more
+        for numbers shorter than 4 bytes ("0,0,0"), which must then fit as well."""
+        assert estimate.recost is not None
+        cost = estimate.recost(self._received, self._commas + 1)
+        if cost <= self.hold.cost:
+            self.hold.shrink(cost)
+        else:
+            more = BodyCost(
+                cost, f"a JSON body of {self._received:,} bytes holding {self._commas + 1:,} numbers"
+            )
+            await self._take(more, watch=False, extra=cost - self.hold.cost)
 
     async def _timed(self) -> Message:
         """The next message, within the time left for the body; 408 beyond it."""
@@ -212,7 +229,11 @@ class _Gate:
             # "Expect: 100-continue": the client sends its body only after uvicorn's "100
             # Continue", which the first read sends. So nothing is read (or watched) until
             # the request is admitted: a refused one never uploads its body.
-            if not await self._take(cost(None), watch=False) or media != NPY:
+            first = cost(None)
+            if not await self._take(first, watch=False):
+                return
+            if media != NPY:
+                self._recost = first  # count its numbers as it comes
                 return
             prefix = await self._read_ahead(lambda p: npy_header(p) is not None or len(p) >= SMALL_BODY)
             final = cost(prefix)
@@ -230,19 +251,26 @@ class _Gate:
         if end == "gone" or (end == "body" and declared is None and self._received <= SMALL_BODY):
             return  # nothing to admit: the route reads the disconnect, or a small body
         estimate = cost(prefix)
-        self._allowed, self._shrink = estimate.body_limit, estimate.recost
+        self._allowed = estimate.body_limit
+        if estimate.recost is not None:  # count the numbers, in what has arrived and what will
+            self._recost = estimate
+            self._commas = sum(m.get("body", b"").count(b",") for m in self._stash)
         await self._take(estimate, watch=True)
 
     async def _take(self, estimate: BodyCost, *, watch: bool, extra: int | None = None) -> bool:
         """Hold ``estimate`` (or ``extra`` more, to reach it) once the budget can, waiting in the
-        queue if need be: 413 if it never could, 503 from the queue; False if the client left."""
+        queue if need be: 413 if it never could, 503 from the queue; False if the client left.
+        A JSON body's estimate before it is in is an upper bound: it holds at most the whole
+        budget, and is judged (and given back down) once its numbers are counted."""
         hold = self.hold
         budget = hold.budget
         cost = extra if extra is not None else estimate.cost
-        if estimate.recost is not None:  # costed as the largest body allowed: at most the whole budget
+        bound = estimate.recost is not None
+        if bound:
             cost = min(cost, budget.capacity)
         try:
-            budget.check(estimate.cost, estimate.what)
+            if not bound:
+                budget.check(estimate.cost, estimate.what)
             if budget.try_take(cost) or await self._wait(cost, watch):
                 hold.add(cost)
                 return True

@@ -96,11 +96,20 @@ def test_a_chunked_npy_body_is_bounded_by_its_header_and_a_chunked_json_one_reco
     )
     json_cost = body_cost(JSON, None, b"{", output="json", max_body_bytes=2**27, max_json_trajectories=10_000)
     assert json_cost.recost is not None and json_cost.body_limit is None
-    assert json_cost.cost == estimate(2**27, max_json_trajectories=10_000) > json_cost.recost(10 * MiB)
+    assert json_cost.cost == estimate(2**27, max_json_trajectories=10_000) > json_cost.recost(10 * MiB, 10**6)
 
 
-def test_json_answers_are_costed_for_at_most_the_json_batch_limit() -> None:
-    assert estimate(50 * MiB, max_json_trajectories=10) < estimate(50 * MiB, max_json_trajectories=10_000)
+def test_a_json_estimate_is_an_upper_bound_until_its_numbers_are_counted() -> None:
+    numbers = 10_000 * 150
+    full, short = 20 * MiB, 6 * MiB  # the same numbers written with full precision, or as "1.0, "
+    upper = estimate(full, max_json_trajectories=10_000)
+    assert upper > estimate(full, numbers=numbers) > estimate(short, numbers=numbers)
+    assert estimate(short) >= estimate(short, numbers=numbers)  # 4 bytes a number at least
+    # Answers are costed for at most the JSON batch limit; more numbers are refused after parsing.
+    limited = estimate(10 * MiB, numbers=numbers, max_json_trajectories=10)
+    assert limited < estimate(10 * MiB, numbers=numbers, max_json_trajectories=10_000)
+    got = body_cost(JSON, full, b"{", output="json", max_body_bytes=2**27, max_json_trajectories=10_000)
+    assert got.cost == upper and got.recost is not None and got.recost(full, numbers) < upper
 
 
 # -- the budget ---------------------------------------------------------------------------------------

@@ -102,15 +102,24 @@ def sized(media: str, body: bytes) -> list[tuple[str, str]]:
     return [("content-type", media), ("content-length", str(len(body)))]
 
 
-def json_cost(body: bytes, declared: int | None) -> int:
-    return body_cost(
+def json_costs(body: bytes, declared: int | None, capacity: int = 2048 * MiB) -> tuple[int, int]:
+    """What a JSON body holds while it arrives (an upper bound, at most the budget), and once
+    it is in and its numbers are counted."""
+    cost = body_cost(
         JSON,
         declared,
         body[:SMALL_BODY],
         output="json",
         max_body_bytes=128 * MiB,
         max_json_trajectories=10_000,
-    ).cost
+    )
+    assert cost.recost is not None
+    return min(cost.cost, capacity), cost.recost(len(body), body.count(b",") + 1)
+
+
+def numbers(n: int) -> bytes:
+    """A JSON body of ``n`` trajectories of 1.0s."""
+    return json.dumps({"dh": [[[1.0] * 15] * 10] * n}).encode()
 
 
 def refused(app: FastAPI, reason: str) -> float:
@@ -122,13 +131,25 @@ def refused(app: FastAPI, reason: str) -> float:
 def test_a_large_body_is_admitted_at_its_estimate_and_released_after(tmp_path: Any) -> None:
     app = probe_app(tmp_path)
     small = b" " * SMALL_BODY
-    large = b" " * (SMALL_BODY + 1)
+    large = numbers(100)  # 75 kB
+    arriving, counted = json_costs(large, len(large))
+    seen: list[int] = []
 
     async def test() -> None:
         status, _, body = await exchange(app, sized(JSON, small), [("body", small, False)])
         assert (status, json.loads(body)["held"]) == (200, 0)  # small bodies are never queued
-        status, _, body = await exchange(app, sized(JSON, large), [("body", large, False)])
-        assert (status, json.loads(body)["held"]) == (200, json_cost(large, len(large)))
+
+        async def watch() -> None:
+            while True:
+                seen.append(app.state.guard.budget.in_use)
+                await asyncio.sleep(0.005)
+
+        watcher = asyncio.create_task(watch())
+        parts: list[Event] = [("body", large[:1000], True), ("sleep", 0.05), ("body", large[1000:], False)]
+        status, _, body = await exchange(app, sized(JSON, large), parts)
+        watcher.cancel()
+        assert (status, json.loads(body)["held"]) == (200, counted)
+        assert max(seen) == arriving > counted  # an upper bound while it arrives
         assert app.state.guard.budget.in_use == 0
 
     asyncio.run(test())
@@ -162,7 +183,8 @@ def test_an_npy_body_is_costed_from_its_header(tmp_path: Any) -> None:
 
 def test_a_chunked_json_body_is_costed_as_the_largest_until_it_is_in(tmp_path: Any) -> None:
     app = probe_app(tmp_path)
-    body = b" " * (3 * SMALL_BODY)
+    body = numbers(300)
+    arriving, counted = json_costs(body, None)
     seen: list[int] = []
 
     async def test() -> None:
@@ -176,56 +198,33 @@ def test_a_chunked_json_body_is_costed_as_the_largest_until_it_is_in(tmp_path: A
                 await asyncio.sleep(0.005)
 
         watcher = asyncio.create_task(watch())
-        parts = [
+        parts: list[Event] = [
             ("body", body[: 2 * SMALL_BODY], True),
             ("sleep", 0.05),
             ("body", body[2 * SMALL_BODY :], False),
         ]
         status, _, got = await exchange(app, chunked, parts)
         watcher.cancel()
-        assert (status, json.loads(got)["held"]) == (200, json_cost(body, len(body)))
-        assert max(seen) == json_cost(body, None) > json_cost(body, len(body))
+        assert (status, json.loads(got)["held"]) == (200, counted)
+        assert max(seen) == arriving > counted
 
     asyncio.run(test())
 
 
-def test_a_request_over_the_whole_budget_is_413_before_its_body_is_read(tmp_path: Any) -> None:
+def test_a_request_over_the_whole_budget_is_413(tmp_path: Any) -> None:
     app = probe_app(tmp_path, memory_budget_mb=16)
-    body = b" " * (2 * MiB)
+    body = npy(2000)  # ~35 MiB estimated: known from the header, before the data is read
+    dense = numbers(1500)  # ~1.1 MB of JSON, ~31 MiB once its 225,000 numbers are counted
 
     async def test() -> None:
-        status, headers, got = await exchange(app, sized(JSON, body), [])  # no body needed for the answer
+        script: list[Event] = [("body", body[:200], True), ("body", body[200:], False)]
+        status, headers, got = await exchange(app, sized(NPY, body), script)
         assert status == 413 and headers["content-type"] == "application/problem+json"
+        assert len(script) == 1 and headers["connection"] == "close"  # the data never read
         assert "ATGP_MEMORY_BUDGET_MB" in json.loads(got)["detail"]
-        assert refused(app, "over_budget") == 1
-
-    asyncio.run(test())
-
-
-def test_with_expect_100_continue_nothing_is_read_until_admitted(tmp_path: Any) -> None:
-    app = probe_app(tmp_path, queue_timeout_s=0.2)
-    budget = app.state.guard.budget
-    body = npy(1000)
-    float32 = io.BytesIO()
-    np.save(float32, np.ones((1000, 10, 15), dtype="<f4"))
-
-    def final(data: bytes) -> int:
-        return body_cost(
-            NPY, len(data), data, output="json", max_body_bytes=128 * MiB, max_json_trajectories=10
-        ).cost
-
-    async def test() -> None:
-        expect = [*sized(NPY, body), ("expect", "100-continue")]
-        assert budget.try_take(budget.capacity)
-        script: list[Event] = [("body", body, False)]
-        status, _, _ = await exchange(app, expect, script)
-        assert status == 503 and len(script) == 1  # refused without reading: the body was never sent
-        budget.release(budget.capacity)
-        for data in (body, float32.getvalue()):  # costed as float64 first, then from the header
-            head = [*sized(NPY, data), ("expect", "100-continue")]
-            status, _, got = await exchange(app, head, [("body", data, False)])
-            assert (status, json.loads(got)["held"]) == (200, final(data))
-        assert budget.in_use == 0
+        status, _, got = await exchange(app, sized(JSON, dense), [("body", dense, False)])
+        assert status == 413 and "numbers" in json.loads(got)["detail"]
+        assert refused(app, "over_budget") == 2 and app.state.guard.budget.in_use == 0
 
     asyncio.run(test())
 
