@@ -16,17 +16,24 @@ the body does not show (an analysis asked for in a small JSON body) reserves its
 (:func:`reserve`). A reservation is held until the response has been sent, and past it while
 a worker thread abandoned at its deadline still runs (:mod:`app.api.limits`).
 
-**The cost model** (:func:`estimate`) is linear in the body's bytes and the number of
-trajectories, calibrated on the real server with ``bench/load.py --calibrate``: one request
-at a time against a fresh server process, peak resident memory (``VmHWM``, reset through
-``/proc/PID/clear_refs`` before the request) minus the resident memory before it, for NPY
-(float64 and float32) and JSON bodies, JSON / NPZ / summary answers, 1,000 to 100,000
-trajectories. Its terms: the body is held twice while it is read (the chunks and the joined
-bytes); a float32 or big-endian NPY body is converted to float64 (1,200 bytes a trajectory);
-a JSON body is parsed into Python lists (~7 kB a trajectory, 4 to 10 times the body's size
-depending on how the numbers are written); the scores (~650 bytes a trajectory) and the
-answer: NPZ ~650 bytes, JSON ~8.7 kB a trajectory (Python lists, then the text). The
-figures and the estimate's ratio to them are in docs/reliability.md.
+**The cost model** (:func:`estimate`) is linear in the body's bytes and its trajectories (or,
+for JSON, its numbers), calibrated on the real server with ``bench/load.py calibrate``: one
+request at a time against a fresh server process, its cost the peak resident memory
+(``VmHWM``, reset through ``/proc/PID/clear_refs`` before the request) minus the resident
+memory before it, for NPY (float64, float32) and JSON bodies (full precision, 3 decimals,
+"1.0"), JSON / NPZ / summary answers, 1,000 to 100,000 trajectories. Its terms: the body is
+held twice while it is read (the chunks and the joined bytes); a float32, big-endian or
+Fortran-order NPY body is converted to float64 (1,200 bytes a trajectory); a JSON body is
+parsed into Python floats in lists (~56 bytes a number with its float64 copy, which is 4 to
+10 times the body's size depending on how the numbers are written); then the scores
+(~800 bytes a trajectory) and the answer (NPZ ~700 bytes, JSON ~9 kB a trajectory: Python
+lists, then the text). The estimate came to 1.06 to 1.18 times the measured peak for every
+batch of 10,000 trajectories or more; the table is in docs/reliability.md.
+
+A JSON body's numbers are not known before it has arrived: while it does, it holds an upper
+bound (as many numbers as its bytes allow at 4 bytes a number, at most the whole budget);
+once it is in, :mod:`app.api.guard` counts its commas (at memory speed) and the hold is set
+to what that many numbers cost, which is judged against the budget like any estimate.
 """
 
 from __future__ import annotations

@@ -1,23 +1,27 @@
 """The guard in front of every request: admission, the body timeout, and the drain.
 
-:class:`GuardMiddleware` (pure ASGI, so the hot path pays ~2 µs) wraps each request's
+:class:`GuardMiddleware` (pure ASGI, so the hot path pays a few µs) wraps each request's
 ``receive``. The first time a route reads a body larger than
 :data:`~app.api.admission.SMALL_BODY`, the request is admitted against the memory budget
 (:mod:`app.api.admission`): its cost estimated from Content-Length, or from the NPY header
-and the bytes that carry it, read first; a chunked body of another type is read up to
-``SMALL_BODY`` and then costed as the largest JSON body allowed, which is given back down to
-its real estimate once the whole body is in. While a request waits in the queue, its
-connection is watched: a client that hangs up gives up its place at once.
+and the bytes that carry it, read first. A JSON body holds an upper bound while it arrives,
+then what its numbers (its commas, counted as it passes) cost; a chunked one is read up to
+``SMALL_BODY`` first (a small body is never queued) and costed as the largest allowed until
+it is in. While a request waits in the queue, its connection is watched: a client that hangs
+up gives up its place at once. A client that sends ``Expect: 100-continue`` is not read at
+all until admitted (uvicorn says "100 Continue" at the first read), so a refused one never
+uploads its body; a refusal with the body still to come closes the connection.
 
-The body must arrive within ``ATGP_BODY_TIMEOUT_S``, counting only the time spent waiting
-for the client (not the queue): past it the request is answered 408 with
-``Connection: close`` (uvicorn then closes the connection, and the partial body is freed).
+The body must arrive within ``ATGP_BODY_TIMEOUT_S`` plus a second for every MiB received,
+counting only the time spent waiting for the client (not the queue): past it the request is
+answered 408 with ``Connection: close`` (uvicorn then closes the connection, and the partial
+body is freed).
 
 On SIGTERM or SIGINT (:func:`on_stop_signals`) the service drains: readiness turns 503,
 queued requests and every new request but health and metrics get 503 with
 ``Connection: close``, the admitted ones run to completion for up to
 ``ATGP_DRAIN_TIMEOUT_S``, and then uvicorn's own shutdown proceeds (a second signal skips
-the wait). uvicorn's graceful-shutdown timeout is set to the same value (app.api.server).
+the wait; uvicorn then gives stragglers app.api.server.SHUTDOWN_AFTER_DRAIN_S).
 """
 
 from __future__ import annotations
@@ -45,6 +49,10 @@ _MiB = 2**20
 # Served while draining: a load balancer must see readiness turn false, and metrics show it.
 _SERVED_WHILE_DRAINING = frozenset({"/v2/health/ready", "/v2/health/live", "/metrics"})
 _NEW, _READING, _DONE = 0, 1, 2  # a request's body: not read yet, being read, complete
+# The body timeout grows by a second for every MiB that arrives (as Apache's mod_reqtimeout
+# MinRate): a client that keeps sending is not cut because a busy server reads it slowly, and
+# one that stalls or trickles is cut about ATGP_BODY_TIMEOUT_S after it stopped sending.
+_SECONDS_PER_BYTE = 1 / 2**20
 
 
 class Guard:
@@ -148,6 +156,7 @@ class _Gate:
     def _count(self, message: Message) -> Message:
         body = message.get("body", b"")
         self._received += len(body)
+        self._left += len(body) * _SECONDS_PER_BYTE
         if self._recost is not None:
             self._commas += body.count(b",")  # at memory speed
         return message
@@ -178,8 +187,8 @@ class _Gate:
             raise ApiProblem(
                 408,
                 "body-timeout",
-                f"the request body did not arrive within {timeout:g} s (ATGP_BODY_TIMEOUT_S); "
-                f"{self._received} bytes were received",
+                f"the request body did not arrive within {timeout:g} s (ATGP_BODY_TIMEOUT_S) and a "
+                f"second per MiB received; {self._received} bytes were received",
                 errors=[{"loc": ["body"], "msg": "incomplete body"}],
                 headers={"Connection": "close"},
             ) from None

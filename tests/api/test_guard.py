@@ -229,6 +229,34 @@ def test_a_request_over_the_whole_budget_is_413(tmp_path: Any) -> None:
     asyncio.run(test())
 
 
+def test_with_expect_100_continue_nothing_is_read_until_admitted(tmp_path: Any) -> None:
+    app = probe_app(tmp_path, queue_timeout_s=0.2)
+    budget = app.state.guard.budget
+    body = npy(1000)
+    float32 = io.BytesIO()
+    np.save(float32, np.ones((1000, 10, 15), dtype="<f4"))
+
+    def final(data: bytes) -> int:
+        return body_cost(
+            NPY, len(data), data, output="json", max_body_bytes=128 * MiB, max_json_trajectories=10
+        ).cost
+
+    async def test() -> None:
+        expect = [*sized(NPY, body), ("expect", "100-continue")]
+        assert budget.try_take(budget.capacity)
+        script: list[Event] = [("body", body, False)]
+        status, headers, _ = await exchange(app, expect, script)
+        assert (status, len(script), headers["connection"]) == (503, 1, "close")  # never read: never sent
+        budget.release(budget.capacity)
+        for data in (body, float32.getvalue()):  # costed as float64 first, then from the header
+            head = [*sized(NPY, data), ("expect", "100-continue")]
+            status, _, got = await exchange(app, head, [("body", data, False)])
+            assert (status, json.loads(got)["held"]) == (200, final(data))
+        assert budget.in_use == 0
+
+    asyncio.run(test())
+
+
 # -- the queue and the body timeout --------------------------------------------------------------------
 def test_time_in_the_queue_does_not_count_against_the_body_timeout(tmp_path: Any) -> None:
     app = probe_app(tmp_path, body_timeout_s=0.2, queue_timeout_s=5)
@@ -259,6 +287,23 @@ def test_a_body_that_stalls_is_a_408_and_the_connection_closed(tmp_path: Any) ->
             )
             assert "ATGP_BODY_TIMEOUT_S" in json.loads(got)["detail"]
         assert refused(app, "body_timeout") == 2 and app.state.guard.budget.in_use == 0
+
+    asyncio.run(test())
+
+
+def test_a_body_that_keeps_coming_is_not_cut_at_the_base_timeout(tmp_path: Any) -> None:
+    app = probe_app(tmp_path, body_timeout_s=0.2)
+    part = b" " * (256 * 1024)  # each part that arrives allows a quarter of a second more
+
+    async def test() -> None:
+        script: list[Event] = []
+        for _ in range(5):
+            script += [("body", part, True), ("sleep", 0.1)]
+        script.append(("body", b"", False))
+        status, _, got = await exchange(
+            app, [("content-type", JSON), ("content-length", str(5 * len(part)))], script
+        )
+        assert status == 200 and json.loads(got)["bytes"] == 5 * len(part)
 
     asyncio.run(test())
 

@@ -51,7 +51,7 @@ async def live() -> dict[str, bool]:
     "/health/ready",
     summary="Readiness",
     response_model=Readiness,
-    responses={503: {"model": Readiness, "description": "No model loaded; `reason` says why."}},
+    responses={503: {"model": Readiness, "description": "No model loaded, or shutting down; `reason` says why."}},
 )
 async def ready(request: Request, runtime: RuntimeDep) -> JSONResponse:
     """200 with the model once one is loaded, else 503 with the reason; 503 too from a stop
