@@ -10,7 +10,8 @@ tiny default-preset bundle trained into a temporary store unless ``--store``; on
 traffic, every client bounded in time, the server stopped at the end whatever happens.
 
 - **calibrate**: for each case (NPY float64/float32 and JSON bodies, written with full
-  precision, 3 decimals, or every number "1.0"; JSON, NPZ or summary answers; 1,000 to 100,000 trajectories) a
+  precision, 3 decimals, or every number "1.0"; float64 NPY with every trajectory out of the
+  model's domain; JSON, NPZ or summary answers; 1,000 to 100,000 trajectories) a
   fresh server with an unlimited budget, a warm-up request of the same kind, then one
   request: its cost is the server's peak resident memory during it (``VmHWM``, reset through
   ``/proc/PID/clear_refs``) minus the resident memory before it, beside the estimate that
@@ -154,12 +155,20 @@ CASES: list[tuple[str, int, str]] = [
     ("json-3dp", 10_000, "json"),
     ("json-3dp", 10_000, "summary"),
     ("json-1.0", 10_000, "summary"),  # every number written "1.0": the dearest per byte
+    ("npy-f8-far", 100_000, "npz"),  # every trajectory out of domain: scoring's fallback
+    ("npy-f8-far", 100_000, "summary"),
 ]
 
 
 def case_body(kind: str, n: int) -> tuple[bytes, str]:
     if kind.startswith("npy"):
         return npy_body(n, "<f4" if kind == "npy-f4" else "<f8"), "application/x-npy"
+    if kind == "npy-f8-far":  # alpha1, fixed in training, 1e-3 deg off
+        dh = sample_dh(n, 1)
+        dh[:, :, 12] += 1e-3
+        buffer = io.BytesIO()
+        np.save(buffer, dh)
+        return buffer.getvalue(), "application/x-npy"
     if kind == "json-1.0":
         return json.dumps({"dh": np.ones((n, 10, 15)).tolist()}).encode(), "application/json"
     return json_body(n, 3 if kind == "json-3dp" else None), "application/json"

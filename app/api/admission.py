@@ -26,9 +26,12 @@ held twice while it is read (the chunks and the joined bytes); a float32, big-en
 Fortran-order NPY body is converted to float64 (1,200 bytes a trajectory); a JSON body is
 parsed into Python floats in lists (~56 bytes a number with its float64 copy, which is 4 to
 10 times the body's size depending on how the numbers are written); then the scores
-(~800 bytes a trajectory) and the answer (NPZ ~700 bytes, JSON ~9 kB a trajectory: Python
-lists, then the text). The estimate came to 1.06 to 1.18 times the measured peak for every
-batch of 10,000 trajectories or more; the table is in docs/reliability.md.
+(~800 bytes a trajectory) with the out-of-domain fallback (~1,450 bytes a trajectory when
+every one is out of domain, as every float32 one is), then the answer (NPZ ~700 bytes, JSON
+~9 kB a trajectory: Python lists, then the text). The estimate came to 1.04 to 1.5 times the
+measured peak for every batch of 10,000 trajectories or more, the most for in-domain batches
+answered as NPZ or summary (which do not need the fallback); the table is in
+docs/reliability.md.
 
 A JSON body's numbers are not known before it has arrived: while it does, it holds an upper
 bound (as many numbers as its bytes allow at 4 bytes a number, at most the whole budget);
@@ -81,6 +84,10 @@ _FIXED = 16 * _MiB  # per request: buffers, the model's chunked temporaries, all
 _VALUES = N_STEPS * N_COLUMNS  # numbers in one trajectory
 _AS_FLOAT64 = _VALUES * 8  # a trajectory as float64: a converted NPY body, a parsed JSON one
 _SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), flags
+# Scoring's out-of-domain fallback (app.scoring.score): a copy of each such trajectory and its
+# physics positions. Costed as if every trajectory were out of domain (a float32 body is: its
+# rounding moves the fixed parameters off their trained values by more than the 1e-6 allowed).
+_FALLBACK = 1_450
 _OUTPUT = {"json": 9_000, "npz": 700, "summary": 0}  # per trajectory
 _PER_NUMBER = 56  # a JSON number parsed: a Python float in a list, and its float64 copy
 _MIN_BYTES_PER_NUMBER = 4  # "1.0," the shortest a client writes numbers (json.dumps: "1.0, ")
@@ -104,20 +111,23 @@ def estimate(
     at 4 a number), of which at most ``max_json_trajectories`` trajectories can be answered.
 
     The body is held throughout, and twice while it is read (its chunks and the joined
-    bytes); then comes the larger of the decoding (JSON: Python floats in lists, and the
-    array) and the scoring with its answer.
+    bytes); then comes the largest of the decoding (JSON: Python floats in lists), the
+    scoring (the array, the scores, the out-of-domain fallback) and the answer.
     """
     if npy is not None:
         n, converted = npy
-        work = n * ((_AS_FLOAT64 if converted else 0) + _SCORES + _OUTPUT[output])
-        return _FIXED + body_bytes + max(body_bytes, work)
-    if numbers is None:
-        numbers = math.ceil(body_bytes / _MIN_BYTES_PER_NUMBER)
-    n = math.ceil(numbers / _VALUES)
-    if max_json_trajectories is not None:
-        n = min(n, max_json_trajectories)
-    work = n * (_AS_FLOAT64 + _SCORES + _OUTPUT[output])
-    return _FIXED + body_bytes + max(body_bytes, numbers * _PER_NUMBER, work)
+        array = _AS_FLOAT64 if converted else 0
+        decoding = 0
+    else:
+        if numbers is None:
+            numbers = math.ceil(body_bytes / _MIN_BYTES_PER_NUMBER)
+        n = math.ceil(numbers / _VALUES)
+        if max_json_trajectories is not None:
+            n = min(n, max_json_trajectories)
+        array, decoding = _AS_FLOAT64, numbers * _PER_NUMBER
+    scoring = n * (array + _SCORES + _FALLBACK)
+    answering = n * (array + _SCORES + _OUTPUT[output])
+    return _FIXED + body_bytes + max(body_bytes, decoding, scoring, answering)
 
 
 def npy_header(prefix: bytes) -> tuple[int, tuple[int, ...], np.dtype[Any], bool] | None:

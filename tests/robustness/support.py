@@ -74,9 +74,13 @@ def atgp(*args: str) -> list[str]:
 
 
 class Server:
-    """``python -m app.api.server`` on a free loopback port, stopped on exit."""
+    """``python -m app.api.server`` on a free loopback port, stopped on exit; with ``factory``
+    ("module:function"), ``app.api.server.serve`` of the app that it builds instead."""
 
-    def __init__(self, tmp: Path, store_dir: Path, *, workers: int = 1, **env: str | None) -> None:
+    def __init__(
+        self, tmp: Path, store_dir: Path, *, workers: int = 1, factory: str | None = None, **env: str | None
+    ) -> None:
+        self.factory = factory
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         self.log = tmp / f"server-{self.port}.log"
@@ -90,10 +94,12 @@ class Server:
         self.proc: subprocess.Popen[bytes] | None = None
 
     def __enter__(self) -> Server:
+        command = ["-m", "app.api.server"]
+        if self.factory is not None:
+            serve = f"from app.api import server, settings; server.serve(settings.Settings(), {self.factory!r})"
+            command = ["-c", serve]
         with self.log.open("wb") as stderr:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "app.api.server"], cwd=ROOT, env=self.env, stderr=stderr
-            )
+            self.proc = subprocess.Popen([sys.executable, *command], cwd=ROOT, env=self.env, stderr=stderr)
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -2,7 +2,7 @@
 predictions among them, stalled uploads, lying Content-Lengths, chunked bodies beyond the
 limit, a client that hangs up while queued, and SIGTERM with batches in flight. Loopback
 only; every client bounded in count and time. The served model is the fake one, made slow
-(``tests.api.fake:load_slow``) where the test needs work that lasts; the memory targets are
+(``tests.api.fake:create_slow_app``) where the test needs work that lasts; the memory targets are
 bench/load.py's (docs/reliability.md), not asserted here."""
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def npy(n: int) -> bytes:
 def serving(tmp_path: Path, delay_s: float = 0.0, **settings: str) -> Iterator[Server]:
     env = {f"ATGP_{k.upper()}": v for k, v in settings.items()}
     with Server(
-        tmp_path, tmp_path, ATGP_LOADER="tests.api.fake:load_slow", ATGP_FAKE_DELAY_S=str(delay_s), **env
+        tmp_path, tmp_path, factory="tests.api.fake:create_slow_app", ATGP_FAKE_DELAY_S=str(delay_s), **env
     ) as srv:
         srv.wait_ready()
         yield srv
@@ -138,7 +138,7 @@ def test_concurrent_large_batches_are_admitted_or_refused_while_single_predictio
     are scored (1.5 s each), the rest wait 0.5 s or find the queue full, and get 503 with
     Retry-After; every request is answered, and /v1/predict keeps answering 200 meanwhile."""
     body = npy(20_000)
-    settings = {"memory_budget_mb": "150", "queue_timeout_s": "0.5", "queue_length": "3"}
+    settings = {"memory_budget_mb": "170", "queue_timeout_s": "0.5", "queue_length": "3"}
     with serving(tmp_path, delay_s=1.5, **settings) as srv:
         outcomes: list[tuple[int | None, bool]] = []
         singles: list[int] = []
@@ -191,9 +191,8 @@ def test_concurrent_large_batches_are_admitted_or_refused_while_single_predictio
 @pytest.mark.slow
 def test_stalled_uploads_are_cut(tmp_path: Path) -> None:
     """20 clients declare a 5 MB NPY body, send 200 kB of it and stop. Those admitted get 408
-    when the body timeout passes and are closed at once; those queued get 503 at the queue
-    timeout or at once (queue full), and uvicorn closes them when its keep-alive timer (5 s)
-    finds nothing more coming. None stays connected."""
+    when the body timeout passes; those queued get 503 at the queue timeout, or at once when
+    the queue is full; each is closed after its answer. None stays connected."""
     body = npy(4_000)
     request = (
         _post("/v1/predict/batch", len(body)) + b"Content-Type: application/x-npy\r\n\r\n" + body[:200_000]
@@ -221,7 +220,7 @@ def test_stalled_uploads_are_cut(tmp_path: Path) -> None:
         record("stalled uploads (real server)", dict(statuses))
         assert predict.status_code == 200
         assert len(results) == 20 and set(statuses) <= {408, 503} and statuses[408] >= 1, statuses
-        assert all(closed is not None and closed < 1.5 + 5 + 3 for _, closed in results), results
+        assert all(closed is not None and closed < 1.5 + 0.2 + 3 for _, closed in results), results
         assert _gauge(srv, "atgp_requests_refused_total", reason="body_timeout") == statuses[408]
         assert _gauge(srv, "atgp_memory_budget_in_use_bytes") == 0
 
@@ -267,7 +266,7 @@ def test_lying_lengths_and_chunked_bodies_beyond_the_limit_get_4xx(tmp_path: Pat
 
 @pytest.mark.slow
 def test_a_client_that_hangs_up_while_queued_frees_its_place(tmp_path: Path) -> None:
-    body = npy(20_000)  # ~68 MiB estimated as NPZ: the budget holds one
+    body = npy(20_000)  # ~82 MiB estimated as NPZ: the budget holds one
     with serving(tmp_path, delay_s=2, memory_budget_mb="100", queue_timeout_s="20") as srv:
         first: list[int] = []
         holder = threading.Thread(
