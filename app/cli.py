@@ -443,13 +443,6 @@ def _nonneg_int(text: str) -> int:
     return value
 
 
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not (0 < value < math.inf):  # NaN fails too
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
 def _nonneg_float(text: str) -> float:
     value = float(text)
     if not (0 <= value < math.inf):
