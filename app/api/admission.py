@@ -27,7 +27,7 @@ Fortran-order NPY body is converted to float64 (1,200 bytes a trajectory); a JSO
 parsed into Python floats in lists (~56 bytes a number with its float64 copy, which is 4 to
 10 times the body's size depending on how the numbers are written); then the scores
 (~800 bytes a trajectory) with the out-of-domain fallback (~1,450 bytes a trajectory when
-every one is out of domain, as every float32 one is), then the answer (NPZ ~700 bytes, JSON
+every one is out of domain), then the answer (NPZ ~700 bytes, JSON
 ~9 kB a trajectory: Python lists, then the text). The estimate came to 1.04 to 1.5 times the
 measured peak for every batch of 10,000 trajectories or more, the most for in-domain batches
 answered as NPZ or summary (which do not need the fallback); the table is in
@@ -85,8 +85,7 @@ _VALUES = N_STEPS * N_COLUMNS  # numbers in one trajectory
 _AS_FLOAT64 = _VALUES * 8  # a trajectory as float64: a converted NPY body, a parsed JSON one
 _SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), flags
 # Scoring's out-of-domain fallback (app.scoring.score): a copy of each such trajectory and its
-# physics positions. Costed as if every trajectory were out of domain (a float32 body is: its
-# rounding moves the fixed parameters off their trained values by more than the 1e-6 allowed).
+# physics positions. Costed as if every trajectory were out of domain: a body cannot say.
 _FALLBACK = 1_450
 _OUTPUT = {"json": 9_000, "npz": 700, "summary": 0}  # per trajectory
 _PER_NUMBER = 56  # a JSON number parsed: a Python float in a list, and its float64 copy
