@@ -21,14 +21,14 @@ _Z95 = 1.959963984540054
 
 
 def deviation_mm(position_mm: NDArray[np.floating], nominal_mm: NDArray[np.floating]) -> NDArray[np.float64]:
-    """Euclidean distance of each step from the nominal one: (..., 10, 3) → (..., 10)."""
+    """Euclidean distance of each step from the nominal one: (..., T, 3) → (..., T)."""
     return np.asarray(np.linalg.norm(np.asarray(position_mm) - nominal_mm, axis=-1), dtype=np.float64)
 
 
 def step_pass(
     position_mm: NDArray[np.floating], nominal_mm: NDArray[np.floating], tolerance_mm: float
 ) -> NDArray[np.bool_]:
-    """True where a step's deviation is within the tolerance: (..., 10, 3) → (..., 10)."""
+    """True where a step's deviation is within the tolerance: (..., T, 3) → (..., T)."""
     return deviation_mm(position_mm, nominal_mm) <= tolerance_mm
 
 
@@ -320,11 +320,9 @@ def p_fail(
     strongly anisotropic, some zero, mean near and far from the boundary and at the
     nominal; tolerance 1.35) against order-32/40 quadrature or a 262,144-direction
     integral: worst absolute error 5.3e-5 on the Gauss–Hermite path, 9.6e-5 on the
-    order-16 path, 3.7e-4 on the directional path; ≤ 1e-9 from saturation. ``tests/test_reliability.py``
-    checks it against sampling and closed forms. The Pearson three-moment approximation
-    used before was off by up to 0.068 on the same kind of steps (0.646 instead of 0.70995
-    for mean − nominal = (1.34, 0.1, 0), std = (0.01, 0.01, 0.3), tolerance 1.35; now
-    0.70994).
+    order-16 path, 3.7e-4 on the directional path; ≤ 1e-9 from saturation.
+    ``tests/domain/test_failure.py`` checks it against sampling and closed forms. (A
+    three-moment approximation is off by up to 0.068 on such steps: why the integral.)
 
     Cost: a few vector operations per saturated step, 4–256 quadrature nodes (one normal
     CDF each) per unsaturated one, 2,048 lines per directional one: the time depends on
@@ -332,8 +330,8 @@ def p_fail(
 
     Parameters
     ----------
-    mean_mm, std_mm : ndarray of shape (..., 10, 3)
-    nominal_mm : ndarray of shape (10, 3)
+    mean_mm, std_mm : ndarray of shape (..., T, 3)
+    nominal_mm : ndarray of shape (T, 3)
     tolerance_mm : float
 
     Returns

@@ -12,9 +12,8 @@ child of ``SeedSequence(seed)``. So the first ``n`` trajectories of a seed are t
 whatever the total size or the chunking a caller streams with, bit for bit. Within a
 block the draws come in groups, in this order: per-trajectory normal, per-trajectory
 uniform, per-step normal, per-step uniform; within a group the columns go a, d, alpha,
-theta, each by joint (:meth:`app.domain.study.Study.draw_groups`). With SPEC's study these
-are the draws and calls of the first version of this sampler, so its data are unchanged
-(pinned by ``tests/domain/test_uncertainty.py``).
+theta, each by joint (:meth:`app.domain.study.Study.draw_groups`). For SPEC's study that
+order makes its data of every seed the pinned ones (``tests/domain/test_uncertainty.py``).
 
 :class:`FactorSpace` gives the same random inputs as independent standard normal
 variates, for the methods that need to choose their inputs (subset simulation,

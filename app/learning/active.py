@@ -9,7 +9,7 @@ target is met. Rules:
     it needs the true FK of every candidate at every iteration, so it suits simulated data
     only, and "labels used" then counts training samples, not FK calls.
 ``max_std``
-    the candidate with the largest predictive std over its 30 outputs; stop when that is
+    the candidate with the largest predictive std over its 3T outputs; stop when that is
     below ``stop_std_mm``. Only the chosen point is labelled.
 ``u``
     AK-MCS's learning function on the failure margin: ``U = |tolerance − deviation| / σ``
