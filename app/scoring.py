@@ -1,15 +1,17 @@
 """Scoring trajectories with a surrogate: the one path shared by the CLI, evaluator and service.
 
-A :class:`ServedModel` is what every consumer holds: a fitted surrogate (anything with
-``predict(dh, return_std=True)`` and ``out_of_domain(dh)``), the bundle's identity and
-manifest, its study, the nominal trajectory and the default tolerance. :func:`score` turns a batch of
-DH matrices into every per-step and per-trajectory figure the API promises.
+A :class:`ServedModel` is what every consumer holds: a fitted surrogate (a
+:class:`Surrogate`), the bundle's identity and manifest, its study, the nominal trajectory
+and the default tolerance. :func:`score` turns a batch of DH matrices into every per-step and per-trajectory figure the
+product promises; :data:`OUTPUTS` is the one table of those figures (name, dtype, shape,
+meaning), from which the JSON and NPZ encoders, the Open Inference Protocol tensors, the
+OpenAPI response schemas and ``atgp score``'s file are all derived.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,11 +19,16 @@ from numpy.typing import NDArray
 from app.domain.failure import FailureEstimate, deviation_mm, failure_probability, p_fail
 from app.domain.study import SPEC_STUDY, Study
 
-__all__ = ["Scores", "ServedModel", "Surrogate", "score"]
+__all__ = ["OUTPUTS", "Output", "Scores", "ServedModel", "Surrogate", "score"]
 
 
 class Surrogate(Protocol):
-    """What a fitted surrogate offers; :class:`app.learning.model.ATGPRegressor` is one."""
+    """What a fitted surrogate offers; :class:`app.learning.model.ATGPRegressor` is one.
+
+    A surrogate may also offer ``predict_one(dh)``: ``predict(dh, return_std=True)`` for a
+    single trajectory (dh of shape (1, T, C)), the same numbers at less cost; :func:`score`
+    uses it when n = 1.
+    """
 
     def predict(
         self, dh: NDArray[np.floating], return_std: bool = ...
@@ -32,6 +39,54 @@ class Surrogate(Protocol):
     def fallback(
         self, dh: NDArray[np.floating]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]: ...  # physics mean and std where out of domain
+
+
+@dataclass(frozen=True)
+class Output:
+    """One per-trajectory output of :func:`score`.
+
+    ``name`` is the same everywhere: the :class:`Scores` attribute, the JSON field, the NPZ
+    member, the OIP tensor and the key in ``atgp score``'s file. ``dims`` is the shape in
+    terms of ``"n"`` (trajectories) and ``"T"`` (the study's steps).
+    """
+
+    name: str
+    dtype: Literal["float64", "bool"]
+    dims: tuple[Literal["n", "T", 3], ...]
+    meaning: str
+    minimum: float | None = None
+    maximum: float | None = None
+
+    def shape(self, n: int, n_steps: int) -> tuple[int, ...]:
+        """The shape for n trajectories of T steps."""
+        return tuple(n if d == "n" else n_steps if d == "T" else int(d) for d in self.dims)
+
+    @property
+    def numpy_dtype(self) -> type[np.float64] | type[np.bool_]:
+        return np.float64 if self.dtype == "float64" else np.bool_
+
+
+OUTPUTS: tuple[Output, ...] = (
+    Output("mean_mm", "float64", ("n", "T", 3), "Predicted end-effector position (x, y, z) per step, mm."),
+    Output("std_mm", "float64", ("n", "T", 3), "Predictive standard deviation per step and axis, mm.", 0.0),
+    Output("deviation_mm", "float64", ("n", "T"), "‖mean − nominal‖ per step, mm.", 0.0),
+    Output(
+        "p_fail",
+        "float64",
+        ("n", "T"),
+        "P(true deviation > tolerance) per step under the predictive distribution.",
+        0.0,
+        1.0,
+    ),
+    Output("step_pass", "bool", ("n", "T"), "deviation_mm ≤ tolerance_mm at this step."),
+    Output("trajectory_pass", "bool", ("n",), "Every step passes."),
+    Output(
+        "out_of_domain",
+        "bool",
+        ("n",),
+        "An input lies outside the model's training domain: its figures cannot be trusted.",
+    ),
+)
 
 
 @dataclass(frozen=True)
@@ -49,7 +104,8 @@ class ServedModel:
 
 @dataclass(frozen=True)
 class Scores:
-    """Per-step and per-trajectory results for n trajectories."""
+    """Per-step and per-trajectory results for n trajectories: one attribute per :data:`OUTPUTS`
+    entry, plus the tolerance they were judged against."""
 
     tolerance_mm: float
     mean_mm: NDArray[np.float64]  # (n, T, 3)
@@ -69,7 +125,9 @@ def score(model: ServedModel, dh: NDArray[np.floating], tolerance_mm: float | No
     """Predict and classify DH matrices of shape (n, T, C) of the model's study.
 
     ``tolerance_mm`` defaults to the model's; it must be > 0. Values are not checked here
-    (:meth:`app.domain.study.Study.check_dh` does, at every edge).
+    (:meth:`app.domain.study.Study.check_dh` does, at every edge). One trajectory (n = 1)
+    takes the surrogate's ``predict_one`` where it has one (the same numbers as ``predict``
+    at a fraction of the cost): the service's single-trajectory route lives on it.
     """
     dh = np.asarray(dh, dtype=np.float64)
     shape = (model.study.n_steps, model.study.n_columns)
@@ -78,7 +136,11 @@ def score(model: ServedModel, dh: NDArray[np.floating], tolerance_mm: float | No
     tol = model.tolerance_mm if tolerance_mm is None else float(tolerance_mm)
     if not tol > 0:
         raise ValueError("tolerance_mm must be > 0")
-    mean, std = model.surrogate.predict(dh, return_std=True)
+    predict_one = getattr(model.surrogate, "predict_one", None) if len(dh) == 1 else None
+    if predict_one is not None:
+        mean, std = predict_one(dh)
+    else:
+        mean, std = model.surrogate.predict(dh, return_std=True)
     far = model.surrogate.out_of_domain(dh)
     if far.any():  # nothing learnt applies there: the DH model, with a wide std (app.learning.model)
         mean[far], std[far] = model.surrogate.fallback(dh[far])

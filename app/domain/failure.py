@@ -8,6 +8,7 @@ evaluated as a 3-D Gaussian integral, not approximated by moments; see :func:`p_
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cache
 
@@ -85,6 +86,7 @@ _DISC_HARD = 4.0  # otherwise, kink-free for |η| ≤ this (mass outside: e^{-8}
 _HARD_ORDER = 16
 _N_DIRECTIONS = 4096  # as 2,048 lines through the mean
 _CHUNK = 65536  # steps per block of the saturation pass
+_QUICK_STEPS = 64  # up to this many steps, p_fail first tries the cheapest bounds alone (_decided)
 _BLOCK_NODES = 1 << 16  # steps × nodes per block of a quadrature
 
 
@@ -297,6 +299,30 @@ def _saturation(
     return out, todo, x[:, todo], s[:, todo], t[todo]
 
 
+def _decided(x: NDArray[np.float64], s: NDArray[np.float64], r2: float) -> NDArray[np.float64] | None:
+    """p_fail of steps x = mean − nominal, s = |std| of shape (3, m) when the two cheapest
+    bounds of :func:`_saturation` decide every one of them, else None.
+
+    Each quantity is computed exactly as :func:`_saturation` computes it, so a step decided
+    here gets the value it would get there. A single trajectory then costs about fifteen
+    vector operations instead of the whole pass with its bookkeeping.
+    """
+    if not (s > 0.0).all():  # a zero std folds its axis into the radius (and NaN fails too)
+        return None
+    d2 = _dot(x, x)
+    v = s * x
+    g = np.sqrt(_dot(v, v))
+    s_max = np.maximum(np.maximum(s[0], s[1]), s[2])
+    if not np.isfinite(d2 + g + s_max + r2).all():
+        return None
+    d, rho = np.sqrt(d2), math.sqrt(r2)
+    surely_out = (d > rho) & ((d - rho) * d >= _X_NORMAL * g)
+    surely_in = (d <= rho) & ((rho - d) >= _X_CHI3 * s_max)
+    if not (surely_out | surely_in).all():
+        return None
+    return surely_out.astype(np.float64)
+
+
 def p_fail(
     mean_mm: NDArray[np.floating],
     std_mm: NDArray[np.floating],
@@ -324,7 +350,8 @@ def p_fail(
     ``tests/domain/test_failure.py`` checks it against sampling and closed forms. (A
     three-moment approximation is off by up to 0.068 on such steps: why the integral.)
 
-    Cost: a few vector operations per saturated step, 4–256 quadrature nodes (one normal
+    Cost: a few vector operations per saturated step (up to 64 steps that the cheapest
+    bounds all decide, one trajectory's worth, skip the rest of the pass), 4–256 quadrature nodes (one normal
     CDF each) per unsaturated one, 2,048 lines per directional one: the time depends on
     how many steps the std leaves undecided, i.e. on the std relative to the tolerance.
 
@@ -341,6 +368,13 @@ def p_fail(
     mean = np.asarray(mean_mm, dtype=np.float64)
     std = np.asarray(std_mm, dtype=np.float64)
     nominal = np.asarray(nominal_mm, dtype=np.float64)
+    r2 = float(tolerance_mm) ** 2
+    few = mean.size <= 3 * _QUICK_STEPS and mean.shape[-1:] == (3,)
+    if few and std.shape == mean.shape and nominal.shape in (mean.shape, mean.shape[-2:]):
+        with np.errstate(invalid="ignore", over="ignore"):
+            decided = _decided((mean - nominal).reshape(-1, 3).T, np.abs(std).reshape(-1, 3).T, r2)
+        if decided is not None:
+            return decided.reshape(mean.shape[:-1])
     shape = np.broadcast_shapes(mean.shape, std.shape, nominal.shape)
     if shape[-1:] != (3,):
         raise ValueError(f"positions must have a last axis of 3, got shape {shape}")
@@ -350,7 +384,6 @@ def p_fail(
     rows_per_chunk = max(1, _CHUNK // max(per_row, 1))
     out = np.empty(full[:-1])
     flat_out = out.reshape(-1)
-    r2 = float(tolerance_mm) ** 2
     todo, xs, ss, ts = [], [], [], []
     for start in range(0, full[0], rows_per_chunk):
         part = slice(start, start + rows_per_chunk)

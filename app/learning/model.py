@@ -406,6 +406,36 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         mean = self.study.forward_kinematics(dh)
         return mean, np.broadcast_to(self.fallback_std_mm_, mean.shape).copy()
 
+    def predict_one(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``predict(dh, return_std=True)`` for one trajectory, dh of shape (1, T, C): the same
+        numbers bit for bit, at a fraction of the cost.
+
+        :meth:`predict_design` loops over the T steps with one small product each, which for
+        a single trajectory costs more in Python and numpy calls than in arithmetic; here
+        every step's product is one stacked ``matmul`` (numpy runs the same per-step BLAS
+        call inside it) and the elementwise steps act on all steps at once.
+        """
+        plan = self.plan_
+        dh = np.asarray(dh, dtype=np.float64)
+        if plan is None or self.features == "pca" or dh.shape[0] != 1:
+            mean_std: tuple[NDArray[np.float64], NDArray[np.float64]] = self.predict(dh, return_std=True)
+            return mean_std
+        steps = self.study.n_steps
+        with single_threaded_blas():
+            psi = self.design(dh)  # (T, p, 1)
+            v = np.matmul(plan.w, psi)  # (T, 3, 1)
+            proj = np.matmul(plan.r, psi).reshape(steps, 3, plan.p, 1)
+        np.multiply(v, plan.y_std, out=v)
+        np.add(v, plan.y_mean, out=v)
+        var = np.einsum("tajk,tajk->tak", proj, proj)  # ‖Rᵀψ‖² per step and axis
+        np.add(var, plan.noise, out=var)
+        np.sqrt(var, out=var)
+        np.multiply(var, plan.y_std, out=var)
+        mean = v.reshape(1, steps, 3)
+        if self.prior == "dh":
+            mean += self.study.forward_kinematics(dh)
+        return mean, var.reshape(1, steps, 3)
+
     def _predict_inputs(
         self, inputs: NDArray[np.float64], mean: NDArray[np.float64], std: NDArray[np.float64] | None
     ) -> None:
