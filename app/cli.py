@@ -23,7 +23,7 @@ import numpy as np
 
 from app.atomic import replacing
 from app.datasets import DataError
-from app.domain.study import SPEC_STUDY, Study, StudyError, load_study
+from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study, StudyError, load_study
 from app.learning.config import PRESETS, ConfigError, load_config
 from app.progress import Progress
 
@@ -106,7 +106,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from app.analysis.report import evaluate, write_report
     from app.bundle import load_served_model
 
-    model = load_served_model(_store(args), args.model, args.version)
+    model = load_served_model(_store(args), args.model, args.model_version)
     if args.data:
         return _evaluate_measured(args, model)
     if args.samples is None or args.seed is None:
@@ -135,7 +135,7 @@ def cmd_reliability(args: argparse.Namespace) -> int:
     from app.bundle import load_served_model
 
     check_options(args.tolerance_mm, args.samples, args.method, None)  # before loading anything
-    model = load_served_model(_store(args), args.model, args.version)
+    model = load_served_model(_store(args), args.model, args.model_version)
     # at most: crude MC, importance sampling, subset simulation (auto), the Sobol design
     stages = {"auto": 3, "mc": 1, "subset": 1, "is": 1}[args.method] + (1 if args.sensitivity else 0)
     total = args.samples * stages
@@ -211,44 +211,39 @@ def cmd_score(args: argparse.Namespace) -> int:
     from app.bundle import load_served_model
     from app.datasets import check_dh, load_dh
     from app.domain.failure import failure_probability
-    from app.scoring import score
+    from app.scoring import OUTPUTS, score
 
-    model = load_served_model(_store(args), args.model, args.version)
+    model = load_served_model(_store(args), args.model, args.model_version)
     study = model.study
     dh = load_dh(Path(args.input), study)
     out = Path(args.out)
     if out.suffix != ".npz":
         raise DataError(f"{out}: --out must end in .npz")
-    n, steps = len(dh), study.n_steps
-    names = {"mean_mm": (n, steps, 3), "std_mm": (n, steps, 3), "deviation_mm": (n, steps), "p_fail": (n, steps)}
+    n = len(dh)
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
         arrays: dict[str, Any] = {
-            k: np.lib.format.open_memmap(Path(tmpdir) / f"{k}.npy", "w+", np.float64, s)
-            for k, s in names.items()
+            o.name: np.lib.format.open_memmap(
+                Path(tmpdir) / f"{o.name}.npy", "w+", o.numpy_dtype, o.shape(n, study.n_steps)
+            )
+            for o in OUTPUTS
         }
-        arrays["pass"] = np.lib.format.open_memmap(Path(tmpdir) / "pass.npy", "w+", np.bool_, (n, steps))
-        arrays["out_of_domain"] = np.lib.format.open_memmap(Path(tmpdir) / "ood.npy", "w+", np.bool_, (n,))
         bar = Progress("score", n, args.quiet, unit="trajectories")
         tolerance = args.tolerance_mm
         for start in range(0, n, args.chunk):
             stop = min(start + args.chunk, n)
             part = check_dh(np.asarray(dh[start:stop]), args.input, study, first=start)
             s = score(model, part, tolerance)
-            arrays["mean_mm"][start:stop], arrays["std_mm"][start:stop] = s.mean_mm, s.std_mm
-            arrays["deviation_mm"][start:stop], arrays["p_fail"][start:stop] = s.deviation_mm, s.p_fail
-            arrays["pass"][start:stop], arrays["out_of_domain"][start:stop] = s.step_pass, s.out_of_domain
+            for name, array in arrays.items():
+                array[start:stop] = getattr(s, name)
             tolerance = s.tolerance_mm
             bar.update(stop)
-        trajectory_pass = np.asarray(np.asarray(arrays["pass"]).all(axis=1))
-        summary = failure_probability(trajectory_pass).as_dict() | {
+        summary = failure_probability(np.asarray(arrays["trajectory_pass"])).as_dict() | {
             "model": {"name": model.name, "version": model.version},
             "tolerance_mm": tolerance if tolerance is not None else model.tolerance_mm,
             "out_of_domain": int(np.count_nonzero(arrays["out_of_domain"])),
         }
         with replacing(out) as tmp:
-            np.savez(
-                tmp, **arrays, trajectory_pass=trajectory_pass, summary_json=np.array(json.dumps(summary))
-            )
+            np.savez(tmp, **arrays, summary_json=np.array(json.dumps(summary)))
     if not args.quiet:
         print(json.dumps(summary))
     return 0
@@ -259,12 +254,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from app.train import train
 
     store_dir = _store(args)
-    if not args.model and not store.list_bundles(store_dir):
+    if not args.model and not args.models and not store.list_bundles(store_dir):
         if not args.quiet:
             print(f"no bundle in {store_dir}: training the default preset first", file=sys.stderr)
         train(load_config("default"), store_dir)
     env = {
         "ATGP_STORE": str(store_dir),
+        "ATGP_MODELS": args.models,
         "ATGP_MODEL": args.model,
         "ATGP_MODEL_VERSION": args.model_version,
         "ATGP_HOST": args.host,
@@ -451,8 +447,6 @@ def _nonneg_float(text: str) -> float:
 
 
 _SERVE_LIMITS = ("memory_budget_mb", "queue_timeout_s", "body_timeout_s", "work_timeout_s", "drain_timeout_s")
-TOLERANCE_MAX_MM = 1e6  # as the service (app.api.schemas); p_fail squares the tolerance
-
 
 def _tolerance_mm(text: str) -> float:
     value = float(text)
@@ -511,7 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
         "evaluate", help="crude Monte Carlo vs the surrogate: report.json, figures, reliability.md"
     )
     p.add_argument("--model", help="bundle name (default: the store's latest)")
-    p.add_argument("--version", help="bundle version (default: the name's latest)")
+    p.add_argument("--model-version", help="bundle version (default: the name's latest)")
     p.add_argument("--samples", type=_positive_int, help="size of the simulated evaluation set")
     p.add_argument("--seed", type=_nonneg_int, help="evaluation seed (must differ from training)")
     p.add_argument(
@@ -536,7 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
         "MC's coefficient of variation exceeds 10 %).",
     )
     p.add_argument("--model", help="bundle name (default: the store's latest)")
-    p.add_argument("--version", help="bundle version (default: the name's latest)")
+    p.add_argument("--model-version", help="bundle version (default: the name's latest)")
     p.add_argument(
         "--tolerance-mm",
         type=_tolerance_mm,
@@ -558,12 +552,17 @@ def build_parser() -> argparse.ArgumentParser:
     common(p)
     p.set_defaults(func=cmd_reliability)
 
-    p = sub.add_parser("score", help="score a file of DH matrices (.npy or .npz key dh), streaming")
-    p.add_argument("--input", required=True)
-    p.add_argument("--out", required=True, help="output .npz")
-    p.add_argument("--tolerance-mm", type=_tolerance_mm)
-    p.add_argument("--model")
-    p.add_argument("--version")
+    p = sub.add_parser(
+        "score",
+        help="score a file of DH matrices (.npy or .npz key dh) with a bundle, checked by its study, streaming",
+    )
+    p.add_argument("--input", required=True, help="(n, T, C) DH matrices of the bundle's study")
+    p.add_argument(
+        "--out", required=True, help="output .npz: one array per output (mean_mm … out_of_domain), summary_json"
+    )
+    p.add_argument("--tolerance-mm", type=_tolerance_mm, help="default: the bundle's")
+    p.add_argument("--model", help="bundle name (default: the store's latest)")
+    p.add_argument("--model-version", help="bundle version (default: the name's latest)")
     p.add_argument("--chunk", type=_positive_int, default=65536, help="trajectories per chunk")
     common(p)
     p.set_defaults(func=cmd_score)
@@ -615,10 +614,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=cmd_campaign_publish)
 
     p = sub.add_parser(
-        "serve", help="serve the HTTP API (trains the default bundle first if the store is empty)"
+        "serve", help="serve the HTTP API, every bundle in the store (trains the default one first if the store is empty)"
     )
-    p.add_argument("--model", help="bundle name (ATGP_MODEL)")
-    p.add_argument("--model-version", help="bundle version (ATGP_MODEL_VERSION)")
+    p.add_argument(
+        "--models", help="bundle names to serve, comma-separated (ATGP_MODELS; default: every name in the store)"
+    )
+    p.add_argument("--model", help="the default model, served at /v1/predict etc. (ATGP_MODEL; default: the store's latest)")
+    p.add_argument("--model-version", help="the default model's version (ATGP_MODEL_VERSION; default: its latest)")
     p.add_argument("--host", help="ATGP_HOST (default 127.0.0.1)")
     p.add_argument("--port", type=_positive_int, help="ATGP_PORT (default 8000)")
     p.add_argument("--workers", type=_positive_int, help="ATGP_WORKERS (default 1)")

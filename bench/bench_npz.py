@@ -1,4 +1,4 @@
-"""Benchmark of the service's NPZ writer (``app.api.arrays.npz``) against numpy's own ``savez``.
+"""Benchmark of the service's NPZ writer (``app.api.npz.npz``) against numpy's own ``savez``.
 
     python bench/bench_npz.py                       # 1,000 / 10,000 / 100,000 trajectories, 9 repeats
     python bench/bench_npz.py --sizes 100000 --repeats 5 --no-write
@@ -28,7 +28,9 @@ import numpy as np
 from common import DOC, fmt_s, load_average, machine_note, publish, timed
 from numpy.typing import NDArray
 
-from app.api.arrays import OUTPUTS, json_bytes, npz
+from app.api.encode import json_bytes
+from app.api.npz import npz
+from app.scoring import OUTPUTS
 
 SECTION = "## NPZ writer"
 Writer = Callable[[dict[str, NDArray[Any]]], Any]
@@ -41,11 +43,11 @@ def response_arrays(n: int, seed: int = 0) -> dict[str, NDArray[Any]]:
         "std_mm": ((n, 10, 3), np.float64),
         "deviation_mm": ((n, 10), np.float64),
         "p_fail": ((n, 10), np.float64),
-        "pass": ((n, 10), np.bool_),
+        "step_pass": ((n, 10), np.bool_),
         "trajectory_pass": ((n,), np.bool_),
         "out_of_domain": ((n,), np.bool_),
     }
-    assert set(shapes) == set(OUTPUTS)
+    assert list(shapes) == [output.name for output in OUTPUTS]
     arrays = {
         k: (rng.random(s) < 0.9 if dtype is np.bool_ else rng.random(s) * 1e3) for k, (s, dtype) in shapes.items()
     }
@@ -68,7 +70,7 @@ def savez_getbuffer(arrays: dict[str, NDArray[Any]]) -> memoryview:
 
 
 WRITERS: dict[str, Writer] = {
-    "ours: `arrays.npz`": npz,
+    "ours: `app.api.npz`": npz,
     "`np.savez` + `getvalue()`": savez_getvalue,
     "`np.savez` + `getbuffer()`": savez_getbuffer,
 }
@@ -107,7 +109,7 @@ def run(args: argparse.Namespace) -> str:
             for label, writer in WRITERS.items():
                 times[label].append(timed(lambda writer=writer, arrays=arrays: writer(arrays))[0])
         medians = {label: float(np.median(t)) for label, t in times.items()}
-        ours = medians["ours: `arrays.npz`"]
+        ours = medians["ours: `app.api.npz`"]
         for label in WRITERS:
             rows.append(
                 f"| {n:,} | {label} | {sizes[label] / 1e6:.1f} MB | {fmt_s(medians[label])} | "

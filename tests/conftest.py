@@ -1,5 +1,6 @@
-"""Shared fixtures: one BLAS thread, one small default-preset bundle for the whole session,
-and a headless browser (tests/browser.py)."""
+"""Shared fixtures: one BLAS thread, one small default-preset bundle for the whole session, a
+store holding two bundles of different studies (SPEC's and a UR10e one), and a headless
+browser (tests/browser.py)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,9 @@ from app.learning.config import TrainConfig, load_config
 from app.store import Bundle
 
 from browser import REQUIRE_ENV, Browser, find_chromium
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+OTHER_STUDY_FILE = FIXTURES / "ur10e-pick.study.json"  # 8 steps, encoder noise on all six joints
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -53,3 +57,17 @@ def browser(tmp_path_factory: pytest.TempPathFactory) -> Browser:
             pytest.fail(f"{message}, and ${REQUIRE_ENV} requires it")
         pytest.skip(message)
     return Browser(executable, tmp_path_factory.mktemp("chromium"))
+
+
+@pytest.fixture(scope="session")
+def two_study_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``ur10e-pick`` (the UR10e study of tests/fixtures, 8 × 15) and ``default`` (SPEC's,
+    10 × 15), small pools, published in that order: the store's latest is ``default``."""
+    from app.domain.study import load_study
+    from app.train import train
+
+    store_dir = tmp_path_factory.mktemp("two-studies")
+    study = load_study(OTHER_STUDY_FILE)
+    train(load_config("default", pool_size=300), store_dir, study=study, name=study.name)
+    train(load_config("default", pool_size=300), store_dir)
+    return store_dir

@@ -9,6 +9,7 @@ import shlex
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from app.cli import main
 from app.domain.kinematics import forward_kinematics, nominal_trajectory_mm
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import simulate
-from app.scoring import score
+from app.scoring import OUTPUTS, score
 from app.store import list_bundles
 
 
@@ -242,14 +243,10 @@ def test_score_round_trip(capsys: pytest.CaptureFixture[str], tmp_path: Path, cl
         dh = f["dh"]
     expected = score(served, dh)
     with np.load(out) as f:
-        assert {"mean_mm", "std_mm", "p_fail", "pass", "summary_json"} <= set(f.files)
-        np.testing.assert_array_equal(f["mean_mm"], expected.mean_mm)
-        np.testing.assert_array_equal(f["std_mm"], expected.std_mm)
-        np.testing.assert_array_equal(f["p_fail"], expected.p_fail)
-        np.testing.assert_array_equal(f["pass"], expected.step_pass)
-        np.testing.assert_array_equal(f["deviation_mm"], expected.deviation_mm)
-        np.testing.assert_array_equal(f["trajectory_pass"], expected.trajectory_pass)
-        np.testing.assert_array_equal(f["out_of_domain"], expected.out_of_domain)
+        assert set(f.files) == {o.name for o in OUTPUTS} | {"summary_json"}
+        for output in OUTPUTS:  # one array per output of the table, as score() has it
+            assert f[output.name].dtype == output.numpy_dtype
+            np.testing.assert_array_equal(f[output.name], getattr(expected, output.name))
         summary = json.loads(str(f["summary_json"]))
     assert summary == json.loads(stdout)
     assert summary["n"] == 2500 and summary["failures"] == expected.summary.failures
@@ -272,7 +269,7 @@ def test_score_round_trip(capsys: pytest.CaptureFixture[str], tmp_path: Path, cl
     )
     assert code == 0
     with np.load(loose) as f:
-        np.testing.assert_array_equal(f["pass"], score(served, dh, 0.5).step_pass)
+        np.testing.assert_array_equal(f["step_pass"], score(served, dh, 0.5).step_pass)
         assert json.loads(str(f["summary_json"]))["tolerance_mm"] == 0.5
 
 
@@ -552,3 +549,51 @@ def test_serve_refuses_bad_limits(capsys: pytest.CaptureFixture[str], flag: list
     with pytest.raises(SystemExit) as exited:
         main(["serve", "--model", "m", *flag])
     assert exited.value.code == 2 and flag[0] in capsys.readouterr().err
+
+
+def test_score_a_named_model_of_another_study(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, two_study_store: Path
+) -> None:
+    """``--model NAME --model-version V`` scores with that bundle, checked by its study."""
+    from app import store
+    from app.domain.uncertainty import sample_dh
+
+    served = load_served_model(two_study_store, "ur10e-pick")
+    version = store.resolve(two_study_store, "ur10e-pick")[1]
+    dh = sample_dh(40, 9, served.study)
+    data = tmp_path / "ur10e.npy"
+    np.save(data, dh)
+    out = tmp_path / "scores.npz"
+    args = ["--input", str(data), "--out", str(out), "--store", str(two_study_store), "--model", "ur10e-pick"]
+    code, stdout, err = run(capsys, "score", *args, "--model-version", version)
+    assert code == 0, err
+    assert json.loads(stdout)["model"] == {"name": "ur10e-pick", "version": version}
+    with np.load(out) as f:
+        np.testing.assert_array_equal(f["mean_mm"], score(served, dh).mean_mm)
+    # The default model (SPEC's 10 × 15) refuses the UR10e's 8 × 15 file, naming the study.
+    code, _, err = run(capsys, "score", *args[:6], "--out", str(tmp_path / "no.npz"))
+    assert code == 1 and not (tmp_path / "no.npz").exists()
+    assert_one_line_error(err, "score", "study ur5-paper")
+    # A length of the wrong sign for the UR10e (a2 < 0): one line naming the column.
+    bad = dh.copy()
+    bad[3, 2, served.study.columns.index("a2")] = 612.7
+    np.save(data, bad)
+    code, _, err = run(capsys, "score", *args)
+    assert code == 1
+    assert_one_line_error(err, "score", "a2 = 612.7 mm is outside [-10000, 0) mm")
+
+
+def test_serve_passes_its_models_to_the_service(
+    monkeypatch: pytest.MonkeyPatch, two_study_store: Path
+) -> None:
+    seen: list[Any] = []
+    monkeypatch.setattr("app.api.server.serve", lambda settings: seen.append(settings))
+    monkeypatch.setattr(os, "environ", dict(os.environ))  # cmd_serve exports ATGP_* variables
+    code = main(
+        ["serve", "--store", str(two_study_store), "--models", "ur10e-pick,default", "--model", "default",
+         "--model-version", "v1", "--quiet"]
+    )  # fmt: skip
+    assert code == 0
+    (settings,) = seen
+    assert settings.models == ("ur10e-pick", "default")
+    assert (settings.model, settings.model_version) == ("default", "v1")

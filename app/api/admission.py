@@ -81,8 +81,10 @@ SMALL_BODY = 64 * 1024
 
 # Calibrated costs (see the module docstring and docs/reliability.md), in bytes.
 _FIXED = 16 * _MiB  # per request: buffers, the model's chunked temporaries, allocator slack
-_VALUES = N_STEPS * N_COLUMNS  # numbers in one trajectory
-_AS_FLOAT64 = _VALUES * 8  # a trajectory as float64: a converted NPY body, a parsed JSON one
+# Calibrated on SPEC's study, T × C = 10 × 15. A model of another study declares its shape
+# (declare_output): a trajectory's array is then T·C float64s, and the per-step terms (the
+# scores, the fallback, the answer) are T/10 of these.
+SPEC_SHAPE = (N_STEPS, N_COLUMNS)
 _SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), flags
 # Scoring's out-of-domain fallback (app.scoring.score): a copy of each such trajectory and its
 # physics positions. Costed as if every trajectory were out of domain: a body cannot say.
@@ -100,6 +102,7 @@ def estimate(
     npy: tuple[int, bool] | None = None,
     numbers: int | None = None,
     max_json_trajectories: int | None = None,
+    shape: tuple[int, int] = SPEC_SHAPE,
 ) -> int:
     """The bytes a request with a body of ``body_bytes`` will hold at its peak.
 
@@ -111,21 +114,24 @@ def estimate(
 
     The body is held throughout, and twice while it is read (its chunks and the joined
     bytes); then comes the largest of the decoding (JSON: Python floats in lists), the
-    scoring (the array, the scores, the out-of-domain fallback) and the answer.
+    scoring (the array, the scores, the out-of-domain fallback) and the answer. ``shape`` is
+    the (T, C) of the route's model.
     """
+    values, per_step = shape[0] * shape[1], shape[0] / N_STEPS
+    scores = math.ceil(per_step * _SCORES)
     if npy is not None:
         n, converted = npy
-        array = _AS_FLOAT64 if converted else 0
+        array = values * 8 if converted else 0
         decoding = 0
     else:
         if numbers is None:
             numbers = math.ceil(body_bytes / _MIN_BYTES_PER_NUMBER)
-        n = math.ceil(numbers / _VALUES)
+        n = math.ceil(numbers / values)
         if max_json_trajectories is not None:
             n = min(n, max_json_trajectories)
-        array, decoding = _AS_FLOAT64, numbers * _PER_NUMBER
-    scoring = n * (array + _SCORES + _FALLBACK)
-    answering = n * (array + _SCORES + _OUTPUT[output])
+        array, decoding = values * 8, numbers * _PER_NUMBER
+    scoring = n * (array + scores + math.ceil(per_step * _FALLBACK))
+    answering = n * (array + scores + math.ceil(per_step * _OUTPUT[output]))
     return _FIXED + body_bytes + max(body_bytes, decoding, scoring, answering)
 
 
@@ -147,12 +153,12 @@ def npy_header(prefix: bytes) -> tuple[int, tuple[int, ...], np.dtype[Any], bool
     return stream.tell(), tuple(int(d) for d in shape), dtype, bool(fortran)
 
 
-def _npy_trajectories(shape: tuple[int, ...], dtype: np.dtype[Any]) -> int:
+def _npy_trajectories(shape: tuple[int, ...], dtype: np.dtype[Any], expected: tuple[int, int]) -> int:
     """The trajectories an NPY header declares that the batch routes will decode (0 for an
-    array they refuse on its header: wrong shape or dtype)."""
+    array they refuse on its header: not of the ``expected`` (T, C), or of another dtype)."""
     if (
         len(shape) != 3
-        or shape[1:] != (N_STEPS, N_COLUMNS)
+        or shape[1:] != expected
         or dtype.kind != "f"
         or dtype.itemsize not in (4, 8)
     ):
@@ -178,6 +184,7 @@ def body_cost(
     output: Output,
     max_body_bytes: int,
     max_json_trajectories: int,
+    shape: tuple[int, int] = SPEC_SHAPE,
 ) -> BodyCost:
     """The estimate for a body of ``media`` type and ``declared`` length (None: chunked, of
     unknown length), whose first bytes are ``prefix`` (what has arrived of it, at least its
@@ -185,25 +192,29 @@ def body_cost(
     (a chunked one as the largest allowed), and ``recost`` gives its estimate once it is in
     and its numbers have been counted. ``prefix`` None: nothing has been read
     yet (the client waits for "100 Continue"), and an NPY body is taken to be what
-    ``numpy.save`` writes, C-order native float64, until its header says otherwise."""
+    ``numpy.save`` writes, C-order native float64, until its header says otherwise.
+    ``shape`` is the (T, C) of the model the route serves."""
     size = declared if declared is not None else max_body_bytes
+    values = shape[0] * shape[1]
     if media == NPY:
         n, dtype, limit, converted = 0, np.dtype(np.float64), None, False
         header = npy_header(prefix) if prefix is not None else None
         if prefix is None:
-            n = max(0, size - _NPY_HEADER) // _AS_FLOAT64
+            n = max(0, size - _NPY_HEADER) // (values * 8)
         elif header is not None:
-            length, shape, dtype, fortran = header
+            length, array_shape, dtype, fortran = header
             if declared is None:  # the header says how long the body is
-                size = limit = length + math.prod(shape) * dtype.itemsize
-            data = max(0, size - length) // (_VALUES * dtype.itemsize)
-            n = min(_npy_trajectories(shape, dtype), data)
+                size = limit = length + math.prod(array_shape) * dtype.itemsize
+            data = max(0, size - length) // (values * dtype.itemsize)
+            n = min(_npy_trajectories(array_shape, dtype, shape), data)
             converted = fortran or dtype != np.float64  # np.float64 is the native byte order
         what = f"{n:,} {dtype.name} trajectories from NPY, answered as {output}"
-        return BodyCost(estimate(size, output=output, npy=(n, converted)), what, body_limit=limit)
+        return BodyCost(estimate(size, output=output, npy=(n, converted), shape=shape), what, body_limit=limit)
 
     def json_cost(size: int, numbers: int | None = None) -> int:
-        return estimate(size, output=output, numbers=numbers, max_json_trajectories=max_json_trajectories)
+        return estimate(
+            size, output=output, numbers=numbers, max_json_trajectories=max_json_trajectories, shape=shape
+        )
 
     what = f"a JSON body of {size:,} bytes, answered as {output}"
     return BodyCost(json_cost(size), what, recost=json_cost)
@@ -323,7 +334,7 @@ class Hold:
     """What one request holds of the budget. Released when the request ends, or, while a
     worker thread still runs for it (``pin``), when the last such thread ends."""
 
-    __slots__ = ("budget", "cost", "ended", "output", "pins", "reserved")
+    __slots__ = ("budget", "cost", "ended", "output", "pins", "reserved", "shape")
 
     def __init__(self, budget: Budget) -> None:
         self.budget = budget
@@ -332,6 +343,7 @@ class Hold:
         self.ended = False
         self.reserved = False  # a route reserved its cost: the body needs no estimate
         self.output: Output = "json"
+        self.shape: tuple[int, int] = SPEC_SHAPE  # the (T, C) of the route's model
 
     def add(self, cost: int) -> None:
         self.cost += cost
@@ -365,12 +377,15 @@ def hold_of(request: Request) -> Hold | None:
     return hold if isinstance(hold, Hold) else None
 
 
-def declare_output(request: Request, output: Output) -> None:
+def declare_output(request: Request, output: Output, shape: tuple[int, int] | None = None) -> None:
     """Tell the admission what the route will answer with, before it reads the body; the
-    default is JSON, the dearest. (``/v1/predict/batch``: NPZ, or summary_only.)"""
+    default is JSON, the dearest. (``/v1/predict/batch``: NPZ, or summary_only.) ``shape``
+    is the (T, C) of the model the route serves (default: SPEC's)."""
     hold = hold_of(request)
     if hold is not None:
         hold.output = output
+        if shape is not None:
+            hold.shape = shape
 
 
 async def reserve(request: Request, cost: int, what: str) -> None:

@@ -232,6 +232,7 @@ class _Gate:
                 output=hold.output,
                 max_body_bytes=settings.max_body_bytes,
                 max_json_trajectories=settings.max_batch_json,
+                shape=hold.shape,
             )
 
         if expects and declared is not None:

@@ -1,7 +1,7 @@
-"""The app factory and its lifespan: load the model once, reload it on SIGHUP, drain on SIGTERM.
+"""The app factory and its lifespan: load the models once, reload them on SIGHUP, drain on SIGTERM.
 
 ``uvicorn --factory app.api.main:create_app`` builds the app from ``ATGP_*`` variables;
-tests pass :class:`~app.api.settings.Settings` and a loader directly.
+tests pass :class:`~app.api.settings.Settings` and a :class:`~app.api.runtime.Source` directly.
 """
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ from app.api.errors import install_handlers
 from app.api.guard import Guard, GuardMiddleware, on_stop_signals
 from app.api.logs import RequestMiddleware, configure_logging
 from app.api.metrics import Metrics
-from app.api.oip import InferRequest
+from app.api.oip import InferResponse
 from app.api.openapi import install as install_openapi
-from app.api.routes import ops, reliability, v1, v2
-from app.api.runtime import Loader, Runtime, default_loader
-from app.api.schemas import BatchRequest, BatchResponse, PredictRequest, PredictResponse, SummaryOnlyResponse
+from app.api.routes import models, ops, reliability, v1, v2
+from app.api.runtime import Runtime, Source, StoreSource
+from app.api.schemas import ModelRef, RepositoryIndexRequest, Summary
 from app.api.settings import Settings
 
 __all__ = ["create_app"]
@@ -34,30 +34,36 @@ __all__ = ["create_app"]
 VERSION = "0.1.0"
 _log = logging.getLogger("atgp.app")
 
-_DESCRIPTION = """Gaussian-process surrogate of UR5 forward kinematics under DH-parameter uncertainty.
+_DESCRIPTION = """Gaussian-process surrogates of robot-arm forward kinematics under DH-parameter uncertainty.
 
-A trajectory is a 10 × 15 matrix: 10 time steps, the 15 DH parameters in the order
-theta1 theta2 theta3 theta4 theta5 theta6 d1 d4 d5 d6 a2 a3 alpha1 alpha4 alpha5
-(degrees, millimetres). The service predicts the end-effector positions (10 × 3, mm) with
-their uncertainty, and whether each step stays within the tolerance of the nominal one.
+Each served model was trained on a study (an arm, a path of T steps, an uncertainty model):
+a trajectory is its T × C DH matrix, the study's C columns (theta1 … thetan, then the
+lengths and twists that are non-zero or uncertain; degrees, millimetres). The service
+predicts the end-effector positions (T × 3, mm) with their uncertainty, and whether each
+step stays within the tolerance of the nominal one.
+
+`/v1/models/{name}/…` serves each model by name; `/v1/…` the default one. This document is
+written for the models served when it was fetched: every model's paths appear with its name
+(and version) written in, each with its study's shapes and per-column bounds
+(`GET /v1/models` lists them).
 
 Errors are RFC 9457 `application/problem+json`, except under `/v2`, where the Open
 Inference Protocol's `{"error": "..."}` applies.
 """
 
 
-def create_app(settings: Settings | None = None, loader: Loader | None = None) -> FastAPI:
-    """Build the service. ``loader`` turns settings into a ServedModel (default: the bundle
-    loader); it runs at startup and on every reload."""
+def create_app(settings: Settings | None = None, source: Source | None = None) -> FastAPI:
+    """Build the service. ``source`` lists and loads the models (default: the store); it runs
+    at startup and on every reload."""
     settings = settings or Settings()
     configure_logging(settings.log_level)
     metrics = Metrics()
-    runtime = Runtime(settings, loader or default_loader, metrics)
+    runtime = Runtime(settings, source or StoreSource(), metrics)
 
     # /docs and /redoc load Swagger UI's and ReDoc's assets from this installed package
     # (fastapi-offline), not from a CDN: robot cells often have no route to the internet.
     app = FastAPIOffline(
-        title="UR5 ATGP surrogate",
+        title="ATGP surrogate",
         version=VERSION,
         description=_DESCRIPTION,
         lifespan=_lifespan,
@@ -70,8 +76,9 @@ def create_app(settings: Settings | None = None, loader: Loader | None = None) -
     install_handlers(app)
     app.add_middleware(GuardMiddleware, guard=app.state.guard)  # inside: the request middleware sees its 503s
     app.add_middleware(RequestMiddleware, metrics=metrics)
-    app.router.routes.extend(v1.HOT_ROUTES)
+    app.router.routes.extend([*v1.HOT_ROUTES, *models.HOT_ROUTES])
     app.include_router(v1.router)
+    app.include_router(models.router)
     app.include_router(reliability.router)
     app.include_router(v2.router)
     app.include_router(ops.router)
@@ -79,16 +86,8 @@ def create_app(settings: Settings | None = None, loader: Loader | None = None) -
         app.include_router(ops.admin_router)
     install_openapi(
         app,
-        (
-            PredictRequest,
-            PredictResponse,
-            BatchRequest,
-            BatchResponse,
-            SummaryOnlyResponse,
-            InferRequest,
-            reliability.ReliabilityRequest,
-        ),
-        v1.OPENAPI_PATHS,
+        (ModelRef, Summary, RepositoryIndexRequest, InferResponse, reliability.ReliabilityRequest),
+        {**v1.OPENAPI_PATHS, **models.OPENAPI_PATHS},
     )
     return app
 

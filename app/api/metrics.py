@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
+from collections.abc import Iterable
+from typing import TYPE_CHECKING
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+if TYPE_CHECKING:
+    from app.api.runtime import Loaded
 
 __all__ = ["Metrics"]
 
@@ -26,9 +32,11 @@ class Metrics:
         self.trajectories = Counter(
             "atgp_trajectories_scored", "Trajectories scored.", registry=self.registry
         )
-        self.model = Info("atgp_model", "The model being served.", registry=self.registry)
+        self.model = Gauge(
+            "atgp_model_info", "1 for each model being served.", ["name", "version"], registry=self.registry
+        )
         self.ready = Gauge(
-            "atgp_model_ready", "1 when a model is loaded and serving.", registry=self.registry
+            "atgp_model_ready", "1 when the default model is loaded and serving.", registry=self.registry
         )
         self.reloads = Counter(
             "atgp_model_reloads", "Model load attempts.", ["trigger", "result"], registry=self.registry
@@ -69,9 +77,12 @@ class Metrics:
         children[0].inc()
         children[1].observe(seconds)
 
-    def model_loaded(self, name: str, version: str) -> None:
-        self.model.info({"name": name, "version": version})
-        self.ready.set(1)
+    def models_loaded(self, models: Iterable[Loaded], default_ready: bool) -> None:
+        """The served models after a reload: ``atgp_model_info`` lists exactly these."""
+        self.model.clear()
+        for loaded in models:
+            self.model.labels(**loaded.ref).set(1)
+        self.ready.set(1 if default_ready else 0)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

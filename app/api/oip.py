@@ -1,16 +1,17 @@
 """Open Inference Protocol (KServe V2) tensors: the request and response models and the
 conversion between OIP tensors and the service's arrays.
 
-The one input is ``dh``, datatype FP32 or FP64, shape [N, 10, 15], ``data`` either flat
-(row-major) or nested to the declared shape. Outputs are listed in :data:`OUTPUT_TENSORS`;
-a request may ask for a subset in ``outputs``. ``parameters.tolerance_mm`` overrides the
-model's default tolerance.
+The one input is ``dh``, datatype FP32 or FP64, shape [N, T, C] of the model's study,
+``data`` either flat (row-major) or nested to the declared shape. The outputs are
+:data:`app.scoring.OUTPUTS` (FP64 or BOOL, shape [N, ...]); a request may ask for a subset
+in ``outputs``. ``parameters.tolerance_mm`` overrides the model's default tolerance.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cache
 from typing import Annotated, Any
 
 import numpy as np
@@ -18,16 +19,14 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, ValidationError
 from pydantic.types import FailFast
 
-from app.api.arrays import OUTPUTS, check_batch_size, check_dh
+from app.api.decode import check_batch_size, check_dh, wrong_shape
 from app.api.errors import ApiProblem, from_validation_error, invalid_input
-from app.api.runtime import Loaded
-from app.api.schemas import BOUNDS_TEXT, Number, Tolerance, Trajectory
-from app.domain.kinematics import N_COLUMNS, N_STEPS, nominal_dh
-from app.scoring import Scores
+from app.api.runtime import Catalog, Loaded
+from app.api.schemas import Number, Tolerance, trajectory_type
+from app.scoring import OUTPUTS, Scores
 
 __all__ = [
-    "INFER_EXAMPLE",
-    "OUTPUT_TENSORS",
+    "DATATYPES",
     "InferRequest",
     "InferResponse",
     "Inference",
@@ -41,34 +40,18 @@ __all__ = [
 
 INPUT_NAME = "dh"
 INPUT_DATATYPES = {"FP32": np.float32, "FP64": np.float64}
-# name → (datatype, shape after N)
-OUTPUT_TENSORS: dict[str, tuple[str, tuple[int, ...]]] = {
-    "mean_mm": ("FP64", (N_STEPS, 3)),
-    "std_mm": ("FP64", (N_STEPS, 3)),
-    "deviation_mm": ("FP64", (N_STEPS,)),
-    "p_fail": ("FP64", (N_STEPS,)),
-    "pass": ("BOOL", (N_STEPS,)),
-    "trajectory_pass": ("BOOL", ()),
-    "out_of_domain": ("BOOL", ()),
-}
+DATATYPES = {"float64": "FP64", "bool": "BOOL"}  # an output's dtype (app.scoring.Output) → OIP datatype
+_OUTPUT_NAMES = [output.name for output in OUTPUTS]
 _FLAT = TypeAdapter(Annotated[list[Number], FailFast()])
-_NESTED = TypeAdapter(Annotated[list[Trajectory], FailFast()])
 _TOLERANCE = TypeAdapter(Tolerance)
 _DATA_LOC = ("body", "inputs", 0, "data")
 
-INFER_EXAMPLE: dict[str, Any] = {
-    "id": "42",
-    "parameters": {"tolerance_mm": 1.35},
-    "inputs": [
-        {
-            "name": "dh",
-            "shape": [1, N_STEPS, N_COLUMNS],
-            "datatype": "FP64",
-            "data": nominal_dh().ravel().tolist(),
-        }
-    ],
-    "outputs": [{"name": "mean_mm"}, {"name": "p_fail"}, {"name": "pass"}],
-}
+
+@cache
+def _nested(n_steps: int, n_columns: int) -> TypeAdapter[Any]:
+    """Nested data: a list of (T, C) trajectories, validated as the /v1 request models do."""
+    trajectory = trajectory_type(n_steps, n_columns)
+    return TypeAdapter(Annotated[list[trajectory], FailFast()])  # type: ignore[arg-type,valid-type]
 
 
 class _Strict(BaseModel):
@@ -77,30 +60,26 @@ class _Strict(BaseModel):
 
 class InferInput(_Strict):
     name: str = Field(description=f"Must be {INPUT_NAME!r}.")
-    shape: list[Annotated[int, Strict(), Field(ge=0)]] = Field(description=f"[N, {N_STEPS}, {N_COLUMNS}].")
+    shape: list[Annotated[int, Strict(), Field(ge=0)]] = Field(description="[N, T, C] of the model's study.")
     datatype: str = Field(description="FP32 or FP64.")
     parameters: dict[str, Any] | None = None
-    data: list[Any] = Field(description=f"Row-major, flat or nested to the shape. {BOUNDS_TEXT}")
+    data: list[Any] = Field(description="Row-major, flat or nested to the shape; bounds: the model's study.")
 
 
 class RequestedOutput(_Strict):
-    name: str = Field(description=f"One of {', '.join(OUTPUT_TENSORS)}.")
+    name: str = Field(description=f"One of {', '.join(_OUTPUT_NAMES)}.")
     parameters: dict[str, Any] | None = None
 
 
 class InferRequest(_Strict):
     """An OIP inference request, as KServe's and Triton's REST clients send it."""
 
-    model_config = ConfigDict(json_schema_extra={"examples": [INFER_EXAMPLE]})
-
     id: str | None = None
     parameters: dict[str, Any] | None = Field(
         None, description="tolerance_mm (0 < tolerance_mm ≤ 1e6) is honoured; others are ignored."
     )
     inputs: list[InferInput] = Field(min_length=1)
-    outputs: list[RequestedOutput] | None = Field(
-        None, description="The outputs to return; all when omitted."
-    )
+    outputs: list[RequestedOutput] | None = Field(None, description="The outputs to return; all when omitted.")
 
 
 class InferOutput(BaseModel):
@@ -116,13 +95,11 @@ class InferResponse(BaseModel):
         json_schema_extra={
             "examples": [
                 {
-                    "model_name": "ur5-atgp",
-                    "model_version": "20260101T000000Z",
+                    "model_name": "default",
+                    "model_version": "20260101T000000000000Z",
                     "id": "42",
                     "parameters": {"tolerance_mm": 1.35},
-                    "outputs": [
-                        {"name": "pass", "shape": [1, N_STEPS], "datatype": "BOOL", "data": [True] * N_STEPS}
-                    ],
+                    "outputs": [{"name": "trajectory_pass", "shape": [1], "datatype": "BOOL", "data": [True]}],
                 }
             ]
         },
@@ -141,21 +118,21 @@ class TensorMetadata(BaseModel):
     shape: list[int]
 
 
-def _metadata(name: str, version: str) -> dict[str, Any]:
+def _metadata(name: str, version: str, n_steps: int, n_columns: int) -> dict[str, Any]:
     return {
         "name": name,
         "versions": [version],
         "platform": "ur5-atgp",
-        "inputs": [{"name": INPUT_NAME, "datatype": "FP64", "shape": [-1, N_STEPS, N_COLUMNS]}],
+        "inputs": [{"name": INPUT_NAME, "datatype": "FP64", "shape": [-1, n_steps, n_columns]}],
         "outputs": [
-            {"name": output, "datatype": datatype, "shape": [-1, *shape]}
-            for output, (datatype, shape) in OUTPUT_TENSORS.items()
+            {"name": output.name, "datatype": DATATYPES[output.dtype], "shape": [-1, *output.shape(1, n_steps)[1:]]}
+            for output in OUTPUTS
         ],
     }
 
 
 class ModelMetadata(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [_metadata("ur5-atgp", "20260101T000000Z")]})
+    model_config = ConfigDict(json_schema_extra={"examples": [_metadata("default", "20260101T000000000000Z", 10, 15)]})
 
     name: str
     versions: list[str]
@@ -175,14 +152,15 @@ class ServerMetadata(BaseModel):
 
 
 class ModelReady(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{"name": "ur5-atgp", "ready": True}]})
+    model_config = ConfigDict(json_schema_extra={"examples": [{"name": "default", "ready": True}]})
 
     name: str
     ready: bool
 
 
 def model_metadata(loaded: Loaded) -> dict[str, Any]:
-    return _metadata(loaded.ref["name"], loaded.ref["version"])
+    study = loaded.model.study
+    return _metadata(loaded.ref["name"], loaded.ref["version"], study.n_steps, study.n_columns)
 
 
 def _bad(msg: str, *loc: str | int) -> ApiProblem:
@@ -193,38 +171,43 @@ def _bad(msg: str, *loc: str | int) -> ApiProblem:
 class Inference:
     """What an OIP request asks for, checked before any scoring."""
 
-    dh: NDArray[np.float64]  # (n, 10, 15)
+    dh: NDArray[np.float64]  # (n, T, C)
     tolerance_mm: float | None  # None: the model's
     outputs: list[str]
 
 
-def parse_infer(request: InferRequest, limit: int) -> Inference:
+def parse_infer(request: InferRequest, loaded: Loaded, catalog: Catalog, limit: int) -> Inference:
     names = [tensor.name for tensor in request.inputs]
     if names != [INPUT_NAME]:
         raise _bad(f"expected exactly one input, {INPUT_NAME!r}; got {names}", "inputs")
-    return Inference(_dh(request.inputs[0], limit), _tolerance(request.parameters), _outputs(request.outputs))
+    dh = _dh(request.inputs[0], loaded, catalog, limit)
+    return Inference(dh, _tolerance(request.parameters), _outputs(request.outputs))
 
 
-def _dh(tensor: InferInput, limit: int) -> NDArray[np.float64]:
+def _dh(tensor: InferInput, loaded: Loaded, catalog: Catalog, limit: int) -> NDArray[np.float64]:
+    study = loaded.model.study
     dtype = INPUT_DATATYPES.get(tensor.datatype)
     if dtype is None:
         raise _bad(f"datatype must be FP32 or FP64, got {tensor.datatype!r}", "inputs", 0, "datatype")
     shape = tuple(tensor.shape)
-    if len(shape) != 3 or shape[1:] != (N_STEPS, N_COLUMNS):
-        raise _bad(f"shape must be [N, {N_STEPS}, {N_COLUMNS}], got {list(shape)}", "inputs", 0, "shape")
+    if len(shape) != 3:
+        msg = f"shape must be [N, {study.n_steps}, {study.n_columns}] for study {study.name}, got {list(shape)}"
+        raise _bad(msg, "inputs", 0, "shape")
+    if shape[1:] != (study.n_steps, study.n_columns):
+        raise wrong_shape(loaded, catalog, shape[1:], ["body", "inputs", 0, "shape"], "the tensor")
     check_batch_size(shape[0], limit, ["body", "inputs", 0, "shape", 0], "ATGP_MAX_BATCH_JSON")
     nested = bool(tensor.data) and isinstance(tensor.data[0], list)
     try:
-        values = (_NESTED if nested else _FLAT).validate_python(tensor.data)
+        values = (_nested(study.n_steps, study.n_columns) if nested else _FLAT).validate_python(tensor.data)
     except ValidationError as exc:
         raise from_validation_error(exc, _DATA_LOC) from None
-    with np.errstate(over="ignore"):  # FP32 overflow becomes inf, which check_dh refuses
+    with np.errstate(over="ignore"):  # FP32 overflow becomes inf, which the study refuses
         dh = np.asarray(values, dtype=dtype)
     if dh.size != math.prod(shape) or (nested and dh.shape != shape):
         got = list(dh.shape) if nested else f"{dh.size} values"
         raise _bad(f"data ({got}) does not match shape {list(shape)}", *_DATA_LOC[1:])
     dh = dh.reshape(shape).astype(np.float64)
-    check_dh(dh, _DATA_LOC, layout="batch" if nested else "flat")
+    check_dh(loaded, dh, _DATA_LOC, layout="batch" if nested else "flat")
     return dh
 
 
@@ -240,25 +223,29 @@ def _tolerance(parameters: dict[str, Any] | None) -> float | None:
 
 def _outputs(requested: list[RequestedOutput] | None) -> list[str]:
     if not requested:
-        return list(OUTPUT_TENSORS)
+        return list(_OUTPUT_NAMES)
     wanted = list(dict.fromkeys(output.name for output in requested))
-    unknown = [name for name in wanted if name not in OUTPUT_TENSORS]
+    unknown = [name for name in wanted if name not in _OUTPUT_NAMES]
     if unknown:
-        raise _bad(f"unknown outputs {unknown}; this model has {list(OUTPUT_TENSORS)}", "outputs")
+        raise _bad(f"unknown outputs {unknown}; this model has {_OUTPUT_NAMES}", "outputs")
     return wanted
 
 
-def infer_response(
-    inference: Inference, request_id: str | None, loaded: Loaded, scores: Scores
-) -> dict[str, Any]:
+def infer_response(inference: Inference, request_id: str | None, loaded: Loaded, scores: Scores) -> dict[str, Any]:
     """The OIP response: the requested outputs, flat, row-major."""
     n = len(inference.dh)
+    by_name = {output.name: output for output in OUTPUTS}
     outputs = []
     for name in inference.outputs:
-        datatype, shape = OUTPUT_TENSORS[name]
-        array = np.asarray(getattr(scores, OUTPUTS[name]), dtype=np.float64 if datatype == "FP64" else bool)
+        output = by_name[name]
+        array = np.asarray(getattr(scores, name), dtype=output.numpy_dtype)
         outputs.append(
-            {"name": name, "shape": [n, *shape], "datatype": datatype, "data": array.ravel().tolist()}
+            {
+                "name": name,
+                "shape": list(output.shape(n, scores.mean_mm.shape[1])),
+                "datatype": DATATYPES[output.dtype],
+                "data": array.ravel().tolist(),
+            }
         )
     return {
         "model_name": loaded.ref["name"],

@@ -1,15 +1,26 @@
-"""OpenAPI for routes that read their bodies themselves.
+"""The OpenAPI document: one concrete set of paths per served model, each with its study's schemas.
 
-The prediction routes parse raw bytes (to enforce size limits while reading and to skip
-FastAPI's re-validation), so FastAPI cannot see their body models. :func:`request_body`
-documents them through ``openapi_extra`` by reference, and :func:`install` adds the
-referenced models to ``components.schemas``.
+What a prediction accepts depends on the model's study (T × C, the columns' bounds), and a
+client generator wants one exact type per operation, not a union it cannot tie to a path.
+So the document is built from the catalog the service holds when it is asked, and rebuilt
+after every reload: each route with ``{name}`` in its path (and ``{version}``) appears once
+per served model with the name (and the served version) written in, and the default
+model's routes (``/v1/predict`` …) with the default's schemas.
+
+Routes refer to study-dependent schemas by *kind* (:func:`kind`, the names in
+:data:`app.api.contract.KINDS`); here each reference becomes that model's component
+(``PredictRequest_<model>``, built by :func:`app.api.contract.components`). The prediction
+routes parse raw bytes (to enforce size limits while reading and to skip FastAPI's
+re-validation), so their bodies are declared through ``openapi_extra`` (:func:`request_body`)
+and the hot routes' operations are written by hand (``OPENAPI_PATHS`` of the route modules).
 """
 
 from __future__ import annotations
 
+import copy
+import re
 from collections.abc import Iterable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
@@ -18,7 +29,10 @@ from pydantic import BaseModel
 from app.api.errors import PROBLEM_MEDIA_TYPE
 from app.api.schemas import Problem
 
-__all__ = ["install", "oip_errors", "problems", "ref", "request_body"]
+if TYPE_CHECKING:
+    from app.api.runtime import Catalog, Runtime
+
+__all__ = ["install", "kind", "oip_errors", "problems", "ref", "request_body"]
 
 _REF = "#/components/schemas/{model}"
 
@@ -32,8 +46,8 @@ _PHRASES = {
     415: "Unsupported Content-Type.",
     422: "Invalid input: wrong shape, non-numeric, non-finite or out-of-range value, unknown field.",
     429: "Too many analyses running at once; retry after the Retry-After seconds.",
-    503: "No model loaded (yet, or its load failed), the memory budget busy past ATGP_QUEUE_TIMEOUT_S, "
-    "or shutting down; the detail says which, Retry-After when to retry.",
+    503: "The model does not serve (not loaded yet, or its load failed), the memory budget busy past "
+    "ATGP_QUEUE_TIMEOUT_S, or shutting down; the detail says which, Retry-After when to retry.",
     504: "The work did not finish within ATGP_WORK_TIMEOUT_S.",
 }
 
@@ -42,9 +56,18 @@ def ref(model: type[BaseModel]) -> dict[str, str]:
     return {"$ref": _REF.format(model=model.__name__)}
 
 
-def request_body(model: type[BaseModel], example: Any, **extra_content: Any) -> dict[str, Any]:
-    """``openapi_extra`` for a JSON body validated by ``model`` (plus other media types)."""
-    content = {"application/json": {"schema": ref(model), "example": example}, **extra_content}
+def kind(name: str) -> dict[str, str]:
+    """A reference to a study-dependent schema (a kind of :data:`app.api.contract.KINDS`),
+    resolved to the model's own component in the document."""
+    from app.api.contract import KINDS
+
+    assert name in KINDS, name
+    return {"$ref": _REF.format(model=name)}
+
+
+def request_body(schema: dict[str, Any], **extra_content: Any) -> dict[str, Any]:
+    """``openapi_extra`` for a JSON body of ``schema`` (plus other media types)."""
+    content = {"application/json": {"schema": schema}, **extra_content}
     return {"requestBody": {"required": True, "content": content}}
 
 
@@ -73,12 +96,14 @@ def oip_errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
 
 
 def install(app: FastAPI, models: Iterable[type[BaseModel]], paths: dict[str, Any]) -> None:
-    """Generate the schema once, with ``models`` (and what they use) in its components and
-    ``paths``, the hand-written path items of routes FastAPI does not document, first."""
+    """Serve the document for the current catalog: FastAPI's (with ``models`` and what they
+    use in its components, and ``paths``, the hand-written operations, first) generated
+    once, then expanded per served model each time the catalog changes."""
     documented: tuple[type[BaseModel], ...] = (*models, Problem)
+    cached: dict[str, Any] = {}
 
-    def openapi() -> dict[str, Any]:
-        if app.openapi_schema is None:
+    def base() -> dict[str, Any]:
+        if "base" not in cached:
             schema = get_openapi(
                 title=app.title,
                 version=app.version,
@@ -96,10 +121,79 @@ def install(app: FastAPI, models: Iterable[type[BaseModel]], paths: dict[str, An
                 model_schema = model.model_json_schema(ref_template=_REF)
                 components.update(model_schema.pop("$defs", {}))
                 components.setdefault(model.__name__, model_schema)
-            app.openapi_schema = schema
-        return app.openapi_schema
+            cached["base"] = schema
+        document: dict[str, Any] = cached["base"]
+        return document
+
+    def openapi() -> dict[str, Any]:
+        runtime: Runtime = app.state.runtime
+        catalog = runtime.catalog
+        if cached.get("catalog") is not catalog:
+            cached["document"] = expand(base(), catalog, runtime.settings.max_batch_json)
+            cached["catalog"] = catalog
+        document: dict[str, Any] = cached["document"]
+        return document
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+def expand(base: dict[str, Any], catalog: Catalog, max_batch: int) -> dict[str, Any]:
+    """``base`` with its ``{name}`` paths written out for every served model and every kind
+    reference resolved to the model's component."""
+    from app.api.contract import components, generic_components
+
+    document = copy.deepcopy(base)
+    schemas = document["components"]["schemas"]
+    default = catalog.default if catalog.current is not None else None
+    paths: dict[str, Any] = {}
+    named: dict[str, Any] = {}
+    for path, operations in base["paths"].items():
+        if "{name}" not in path:
+            paths[path] = {method: _for_model(op, default, False) for method, op in operations.items()}
+            continue
+        for name in sorted(catalog.models):
+            concrete = path.replace("{name}", name).replace("{version}", catalog.models[name].ref["version"])
+            named[concrete] = {method: _for_model(op, name, True) for method, op in operations.items()}
+    document["paths"] = {**paths, **named}
+    for loaded in catalog.models.values():
+        schemas.update(components(loaded, max_batch))
+    if default is None:
+        schemas.update(generic_components())
+    return document
+
+
+def _for_model(operation: dict[str, Any], name: str | None, named: bool) -> dict[str, Any]:
+    """One operation for the model ``name``: its path parameters written in (``named``), its
+    kind references resolved (to the generic stand-ins when ``name`` is None)."""
+    from app.api.contract import KINDS
+
+    op = copy.deepcopy(operation)
+    if named:
+        assert name is not None
+        params = [p for p in op.get("parameters", []) if not (p["in"] == "path" and p["name"] in ("name", "version"))]
+        if params:
+            op["parameters"] = params
+        else:
+            op.pop("parameters", None)
+        op["operationId"] = f"{op['operationId']}_{re.sub(r'[^A-Za-z0-9]+', '_', name)}"
+        if op.get("tags") == ["v1, by model"]:
+            op["tags"] = [f"v1, model {name}"]
+    if name is not None:
+        kinds = {_REF.format(model=k): _REF.format(model=f"{k}_{name}") for k in KINDS}
+        _rewrite_refs(op, kinds)
+    return op
+
+
+def _rewrite_refs(node: Any, refs: dict[str, str]) -> None:
+    if isinstance(node, dict):
+        target = node.get("$ref")
+        if isinstance(target, str) and target in refs:
+            node["$ref"] = refs[target]
+        for value in node.values():
+            _rewrite_refs(value, refs)
+    elif isinstance(node, list):
+        for value in node:
+            _rewrite_refs(value, refs)
 
 
 def _replace_default_422(paths: dict[str, Any]) -> None:

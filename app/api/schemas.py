@@ -2,73 +2,46 @@
 
 The request models validate bodies (parsed with ``model_validate_json`` straight from the
 bytes: strict numbers, no NaN or ±Infinity, no unknown fields, exact shapes; the first bad
-element stops validation so a huge bad batch costs one error, not millions). The response
-models only document the schema: responses are serialised once from arrays, not
-re-validated. Column-dependent bounds (angles vs lengths) cannot be expressed per list
-item, so :mod:`app.api.arrays` checks them; they are stated here and in ``GET /v1/schema``.
+element stops validation so a huge bad batch costs one error, not millions). Their shape is
+the study's, so they are built per (T, C) by :func:`request_models`; bounds are the study's
+own check (:meth:`app.domain.study.Study.check_dh`), applied after parsing. The response
+models here only document routes whose shape does not depend on a study; what does
+(predictions, OIP tensors) is written from the study and :data:`app.scoring.OUTPUTS` by
+:mod:`app.api.contract`.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from functools import cache
+from typing import Annotated, Any, Literal, cast
 
-import numpy as np
-from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, Strict
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, Strict, create_model
 from pydantic.types import FailFast
 
-from app.domain.kinematics import (
-    ANGLE_COLUMNS,
-    COLUMNS,
-    N_COLUMNS,
-    N_STEPS,
-    nominal_dh,
-    nominal_trajectory_mm,
-)
+from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study
+from app.scoring import OUTPUTS
 
 __all__ = [
-    "ANGLE_LIMIT_DEG",
-    "LENGTH_MAX_MM",
-    "TOLERANCE_MAX_MM",
     "ApiSchema",
-    "BatchRequest",
-    "BatchResponse",
     "Liveness",
+    "ModelList",
     "ModelManifest",
     "ModelRef",
-    "PredictRequest",
-    "PredictResponse",
+    "Number",
+    "Options",
     "Problem",
     "Readiness",
     "ReloadResult",
+    "RepositoryIndexEntry",
+    "RepositoryIndexRequest",
     "Summary",
-    "SummaryOnlyResponse",
     "Tolerance",
-    "Trajectory",
+    "model_schema",
+    "request_models",
+    "trajectory_type",
 ]
-
-ANGLE_LIMIT_DEG = 360.0  # |angle| ≤ 360 deg
-LENGTH_MAX_MM = 10_000.0  # 0 < length ≤ 10,000 mm
-BOUNDS_TEXT = (
-    f"Angles (theta*, alpha*) in degrees with |angle| ≤ {ANGLE_LIMIT_DEG:g}; lengths (d*, a*) in "
-    f"millimetres with 0 < length ≤ {LENGTH_MAX_MM:g}. Numbers only: no strings, booleans, null, NaN or "
-    "±Infinity."
-)
 
 Number = Annotated[float, Strict(), AllowInfNan(False)]
-Row = Annotated[list[Number], Field(min_length=N_COLUMNS, max_length=N_COLUMNS), FailFast()]
-Trajectory = Annotated[
-    list[Row],
-    Field(
-        min_length=N_STEPS,
-        max_length=N_STEPS,
-        description=f"{N_STEPS} time steps × {N_COLUMNS} DH parameters, columns in the order "
-        f"{' '.join(COLUMNS)}. {BOUNDS_TEXT}",
-    ),
-    FailFast(),
-]
-# A kilometre: far beyond any deviation a UR5 can show, and small enough to square (p_fail
-# works with tolerance², which overflows float64 above ~1.3e154 mm).
-TOLERANCE_MAX_MM = 1e6
 Tolerance = Annotated[
     float,
     Strict(),
@@ -80,9 +53,37 @@ Tolerance = Annotated[
     ),
 ]
 
-_NOMINAL_DH = nominal_dh().tolist()
-_NOMINAL_MM = np.round(nominal_trajectory_mm(), 3).tolist()
-_MODEL_EXAMPLE: dict[str, Any] = {"name": "ur5-atgp", "version": "20260101T000000Z"}
+
+class Options(BaseModel):
+    """The fields of a ``/v1`` prediction body other than ``dh``, with their rules. The request
+    models extend it, so that these fields can be judged alone by the same rules."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    tolerance_mm: Tolerance | None = None
+
+
+@cache
+def trajectory_type(n_steps: int, n_columns: int) -> Any:
+    """The type of one (T, C) DH matrix as nested lists: T rows of C strict numbers."""
+    row = Annotated[list[Number], Field(min_length=n_columns, max_length=n_columns), FailFast()]
+    return Annotated[list[row], Field(min_length=n_steps, max_length=n_steps), FailFast()]
+
+
+@cache
+def request_models(n_steps: int, n_columns: int) -> tuple[type[Options], type[Options]]:
+    """The single and batch request models of (T, C) = (n_steps, n_columns) DH matrices."""
+    trajectory = trajectory_type(n_steps, n_columns)
+    single = create_model(f"PredictRequest{n_steps}x{n_columns}", __base__=Options, dh=(trajectory, ...))
+    batch = create_model(
+        f"BatchRequest{n_steps}x{n_columns}",
+        __base__=Options,
+        dh=(Annotated[list[trajectory], Field(min_length=1), FailFast()], ...),  # type: ignore[valid-type]
+    )
+    return cast(type[Options], single), cast(type[Options], batch)
+
+
+_MODEL_EXAMPLE: dict[str, Any] = {"name": "default", "version": "20260101T000000000000Z"}
 _SUMMARY_EXAMPLE: dict[str, Any] = {
     "n": 1,
     "failures": 0,
@@ -90,50 +91,11 @@ _SUMMARY_EXAMPLE: dict[str, Any] = {
     "reliability": 1.0,
     "pf_ci95": [0.0, 0.7935],
 }
-_RESULT_EXAMPLE: dict[str, Any] = {
-    "model": _MODEL_EXAMPLE,
-    "tolerance_mm": 1.35,
-    "mean_mm": _NOMINAL_MM,
-    "std_mm": [[0.001] * 3] * N_STEPS,
-    "nominal_mm": _NOMINAL_MM,
-    "deviation_mm": [0.0] * N_STEPS,
-    "p_fail": [0.0] * N_STEPS,
-    "pass": [True] * N_STEPS,
-    "trajectory_pass": True,
-    "out_of_domain": False,
-}
-PREDICT_EXAMPLE: dict[str, Any] = {"dh": _NOMINAL_DH, "tolerance_mm": 1.35}
-BATCH_EXAMPLE: dict[str, Any] = {"dh": [_NOMINAL_DH], "tolerance_mm": 1.35}
-
-
-def _batched(example: dict[str, Any]) -> dict[str, Any]:
-    out = {k: [v] if k not in ("model", "tolerance_mm", "nominal_mm") else v for k, v in example.items()}
-    return {**out, "summary": _SUMMARY_EXAMPLE}
-
-
-class _Request(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class PredictRequest(_Request):
-    """One trajectory to score."""
-
-    model_config = ConfigDict(json_schema_extra={"examples": [PREDICT_EXAMPLE]})
-
-    dh: Trajectory
-    tolerance_mm: Tolerance | None = None
-
-
-class BatchRequest(_Request):
-    """N trajectories to score (N ≥ 1, at most ``ATGP_MAX_BATCH_JSON``)."""
-
-    model_config = ConfigDict(json_schema_extra={"examples": [BATCH_EXAMPLE]})
-
-    dh: Annotated[list[Trajectory], Field(min_length=1, description="N × 10 × 15."), FailFast()]
-    tolerance_mm: Tolerance | None = None
 
 
 class ModelRef(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [_MODEL_EXAMPLE]})
+
     name: str
     version: str
 
@@ -148,64 +110,6 @@ class Summary(BaseModel):
     pf: float
     reliability: float
     pf_ci95: tuple[float, float] = Field(description="95 % Wilson interval for pf.")
-
-
-_ARRAY_DOCS = {
-    "mean_mm": "Predicted end-effector (x, y, z) per step, mm.",
-    "std_mm": "Predictive standard deviation per step and axis, mm.",
-    "nominal_mm": "Nominal trajectory (10 × 3, mm); the same for every trajectory.",
-    "deviation_mm": "‖mean − nominal‖ per step, mm.",
-    "p_fail": "P(true deviation > tolerance) per step under the predictive distribution.",
-    "pass": "deviation_mm ≤ tolerance_mm per step.",
-    "trajectory_pass": "Every step passes.",
-    "out_of_domain": "The surrogate flags the input as outside its training domain.",
-}
-
-
-def _doc(name: str) -> Any:
-    return Field(description=_ARRAY_DOCS[name])
-
-
-class PredictResponse(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [_RESULT_EXAMPLE]})
-
-    model: ModelRef
-    tolerance_mm: float
-    mean_mm: list[list[float]] = _doc("mean_mm")
-    std_mm: list[list[float]] = _doc("std_mm")
-    nominal_mm: list[list[float]] = _doc("nominal_mm")
-    deviation_mm: list[float] = _doc("deviation_mm")
-    p_fail: list[float] = _doc("p_fail")
-    pass_: list[bool] = Field(alias="pass", description=_ARRAY_DOCS["pass"])
-    trajectory_pass: bool = _doc("trajectory_pass")
-    out_of_domain: bool = _doc("out_of_domain")
-
-
-class BatchResponse(BaseModel):
-    """The fields of :class:`PredictResponse` with a leading N axis, plus the summary."""
-
-    model_config = ConfigDict(json_schema_extra={"examples": [_batched(_RESULT_EXAMPLE)]})
-
-    model: ModelRef
-    tolerance_mm: float
-    mean_mm: list[list[list[float]]] = _doc("mean_mm")
-    std_mm: list[list[list[float]]] = _doc("std_mm")
-    nominal_mm: list[list[float]] = _doc("nominal_mm")
-    deviation_mm: list[list[float]] = _doc("deviation_mm")
-    p_fail: list[list[float]] = _doc("p_fail")
-    pass_: list[list[bool]] = Field(alias="pass", description=_ARRAY_DOCS["pass"])
-    trajectory_pass: list[bool] = _doc("trajectory_pass")
-    out_of_domain: list[bool] = _doc("out_of_domain")
-    summary: Summary
-
-
-class SummaryOnlyResponse(BaseModel):
-    model_config = ConfigDict(
-        json_schema_extra={"examples": [{"model": _MODEL_EXAMPLE, "summary": _SUMMARY_EXAMPLE}]}
-    )
-
-    model: ModelRef
-    summary: Summary
 
 
 class ProblemField(BaseModel):
@@ -224,12 +128,12 @@ class Problem(BaseModel):
                     "type": "urn:ur5-atgp:problem:invalid-input",
                     "title": "Invalid input",
                     "status": 422,
-                    "detail": "body.dh[3][0]: theta1 = 400 deg is out of range (|angle| ≤ 360)",
+                    "detail": "body.dh[3][0]: theta1 = 400 deg is outside [-360, 360] deg",
                     "instance": "/v1/predict",
                     "errors": [
                         {
                             "loc": ["body", "dh", 3, 0],
-                            "msg": "theta1 = 400 deg is out of range (|angle| ≤ 360)",
+                            "msg": "theta1 = 400 deg is outside [-360, 360] deg",
                             "type": "out_of_range",
                         }
                     ],
@@ -246,90 +150,171 @@ class Problem(BaseModel):
     errors: list[ProblemField]
 
 
-class ModelManifest(BaseModel):
-    """The bundle's manifest as written by the trainer (extra keys are passed through)."""
+# What app.train writes (store.publish adds name, version, created, libraries, artifacts);
+# tests/api/test_schemas.py holds it to a trained bundle's manifest.
+_MANIFEST_EXAMPLE: dict[str, Any] = {
+    **_MODEL_EXAMPLE,
+    "created": "2026-01-01T00:00:00.000000Z",
+    "libraries": {"numpy": "2.4.6", "scikit-learn": "1.9.1", "python": "3.11.7"},
+    "artifacts": {
+        "preprocessing": {"file": "preprocessing.joblib", "sha256": "5e98…", "bytes": 33667},
+        "regressors": {"file": "regressors.joblib", "sha256": "d65a…", "bytes": 4710177},
+    },
+    "config": {"preset": "default", "seed": 0, "pool_size": 20000, "max_labels": 30},
+    "seed": 0,
+    "study": SPEC_STUDY.to_dict(),
+    "model": {"features": "kinematic", "kernel": "linear", "angle_squares": "largest"},
+    "schema": SPEC_STUDY.io_schema(),
+    "nominal_mm": [[109.4, 601.997, 350.181], ["…"]],
+    "tolerance_mm": 1.35,
+    "training": {
+        "target_labels": 26,
+        "label_calls": 26,
+        "source_samples": 100,
+        "stopped": "target",
+        "seconds": 2.75,
+        "structure": {"kind": "kinematic", "inputs": ["a2", "a3", "d1", "…"], "features": ["a2", "…"]},
+    },
+}
 
-    model_config = ConfigDict(
-        extra="allow",
-        json_schema_extra={
-            "examples": [
-                {
-                    **_MODEL_EXAMPLE,
-                    "created": "2026-01-01T00:00:00Z",
-                    "config": {"preset": "paper"},
-                    "schema": {"input": {"shape": [N_STEPS, N_COLUMNS], "columns": list(COLUMNS)}},
-                    "nominal_mm": _NOMINAL_MM,
-                    "tolerance_mm": 1.35,
-                    "training": {"n_target": 27, "seconds": 3.1},
-                    "evaluation": {"rmse_mm": [0.01, 0.01, 0.01]},
-                }
-            ]
-        },
-    )
+
+class ModelManifest(BaseModel):
+    """The bundle's manifest as the trainer wrote it (keys not listed here pass through)."""
+
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [_MANIFEST_EXAMPLE]})
 
     name: str
     version: str
     created: str | None = None
-    config: dict[str, Any] = Field(default_factory=dict)
+    study: dict[str, Any] = Field(description="The study file the bundle was trained on (STUDY.md).")
+    config: dict[str, Any] = Field(default_factory=dict, description="The full training config.")
     schema_: dict[str, Any] = Field(default_factory=dict, alias="schema")
     nominal_mm: list[list[float]]
     tolerance_mm: float = Field(
         description="The served default tolerance (ATGP_TOLERANCE_MM overrides the bundle's)."
     )
-    training: dict[str, Any] = Field(default_factory=dict)
-    evaluation: dict[str, Any] | None = None
+    training: dict[str, Any] = Field(
+        default_factory=dict, description="Labels used, FK calls, the loop's history, the model's structure."
+    )
 
 
 class ColumnSpec(BaseModel):
     name: str
-    unit: str
+    unit: Literal["deg", "mm"]
     min: float
     max: float
     min_exclusive: bool
+    max_exclusive: bool
 
 
-class TensorSpec(BaseModel):
-    shape: list[int | str]
+class InputSpec(BaseModel):
+    name: str
+    shape: list[int]
     batch_shape: list[int | str]
-    columns: list[ColumnSpec] | list[str]
-    units: str
+    columns: list[ColumnSpec]
+    convention: str
 
 
-def _column(name: str) -> dict[str, Any]:
-    if name in ANGLE_COLUMNS:
-        return {
-            "name": name,
-            "unit": "deg",
-            "min": -ANGLE_LIMIT_DEG,
-            "max": ANGLE_LIMIT_DEG,
-            "min_exclusive": False,
-        }
-    return {"name": name, "unit": "mm", "min": 0.0, "max": LENGTH_MAX_MM, "min_exclusive": True}
+class OutputSpec(BaseModel):
+    name: str
+    dtype: Literal["float64", "bool"]
+    shape: list[int | str] = Field(description='"N" is the number of trajectories.')
+    meaning: str
 
 
-SCHEMA: dict[str, Any] = {
-    "input": {
-        "name": "dh",
-        "shape": [N_STEPS, N_COLUMNS],
-        "batch_shape": ["N", N_STEPS, N_COLUMNS],
-        "columns": [_column(c) for c in COLUMNS],
-        "units": "deg for angles, mm for lengths",
-    },
-    "output": {
-        "name": "position_mm",
-        "shape": [N_STEPS, 3],
-        "batch_shape": ["N", N_STEPS, 3],
-        "columns": ["x", "y", "z"],
-        "units": "mm",
-    },
-}
+def model_schema(ref: dict[str, str], study: Study) -> dict[str, Any]:
+    """A model's input (its study's columns, units and bounds) and its outputs, as ``…/schema`` says."""
+    low, high, low_x, high_x = study.bounds
+    steps, columns = study.n_steps, study.n_columns
+    return {
+        "model": ref,
+        "study": study.name,
+        "input": {
+            "name": "dh",
+            "shape": [steps, columns],
+            "batch_shape": ["N", steps, columns],
+            "columns": [
+                {
+                    "name": name,
+                    "unit": study.units[j],
+                    "min": float(low[j]),
+                    "max": float(high[j]),
+                    "min_exclusive": bool(low_x[j]),
+                    "max_exclusive": bool(high_x[j]),
+                }
+                for j, name in enumerate(study.columns)
+            ],
+            "convention": study.io_schema()["input"]["convention"],
+        },
+        "outputs": [
+            {
+                "name": output.name,
+                "dtype": output.dtype,
+                "shape": ["N" if d == "n" else steps if d == "T" else d for d in output.dims],
+                "meaning": output.meaning,
+            }
+            for output in OUTPUTS
+        ],
+    }
 
 
 class ApiSchema(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [SCHEMA]})
+    """A model's input (its study's DH columns, units and bounds) and outputs."""
 
-    input: TensorSpec
-    output: TensorSpec
+    model_config = ConfigDict(json_schema_extra={"examples": [model_schema(_MODEL_EXAMPLE, SPEC_STUDY)]})
+
+    model: ModelRef
+    study: str
+    input: InputSpec
+    outputs: list[OutputSpec]
+
+
+class ModelListEntry(BaseModel):
+    name: str
+    version: str | None
+    state: Literal["READY", "UNAVAILABLE"]
+    reason: str
+    default: bool
+    study: str | None = Field(description="The study's name; null while the model does not serve.")
+    shape: list[int] | None = Field(description="[T, C] of one trajectory's DH matrix.")
+
+
+class ModelList(BaseModel):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "default": "default",
+                    "models": [
+                        {
+                            **_MODEL_EXAMPLE,
+                            "state": "READY",
+                            "reason": "",
+                            "default": True,
+                            "study": "ur5-paper",
+                            "shape": [10, 15],
+                        }
+                    ],
+                }
+            ]
+        }
+    )
+
+    default: str | None
+    models: list[ModelListEntry]
+
+
+class RepositoryIndexRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"ready": True}]})
+
+    ready: Annotated[bool, Strict()] = Field(False, description="Only the models ready for inference.")
+
+
+class RepositoryIndexEntry(BaseModel):
+    name: str
+    version: str | None = None
+    state: Literal["READY", "UNAVAILABLE"]
+    reason: str
 
 
 class ReloadStatus(BaseModel):
@@ -353,19 +338,19 @@ class Readiness(BaseModel):
                 {
                     "ready": False,
                     "model": None,
-                    "reason": "BundleNotFound: no bundle in model_store",
+                    "reason": "model not ready: BundleNotFound: no bundle in store model_store",
                     "last_reload": {
                         "ok": False,
                         "at": "2026-01-01T00:00:00Z",
                         "trigger": "startup",
-                        "error": "BundleNotFound: no bundle in model_store",
+                        "error": "BundleNotFound: no bundle in store model_store",
                     },
                 },
             ]
         }
     )
 
-    ready: bool
+    ready: bool = Field(description="The default model serves.")
     model: ModelRef | None
     reason: str | None
     last_reload: ReloadStatus | None
@@ -373,9 +358,19 @@ class Readiness(BaseModel):
 
 class ReloadResult(BaseModel):
     model_config = ConfigDict(
-        json_schema_extra={"examples": [{"ok": True, "model": _MODEL_EXAMPLE, "previous": _MODEL_EXAMPLE}]}
+        json_schema_extra={
+            "examples": [
+                {
+                    "ok": True,
+                    "model": _MODEL_EXAMPLE,
+                    "previous": _MODEL_EXAMPLE,
+                    "models": [{**_MODEL_EXAMPLE, "state": "READY", "reason": ""}],
+                }
+            ]
+        }
     )
 
     ok: bool
-    model: ModelRef
+    model: ModelRef | None = Field(description="The default model after the reload.")
     previous: ModelRef | None
+    models: list[RepositoryIndexEntry]

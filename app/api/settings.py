@@ -10,10 +10,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import AllowInfNan, Field, SecretStr
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import AllowInfNan, Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from app.api.schemas import TOLERANCE_MAX_MM
+from app.domain.study import TOLERANCE_MAX_MM
+from app.store import StoreError, check_name
 
 __all__ = ["ENV_PREFIX", "Settings"]
 
@@ -28,10 +29,19 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore", protected_namespaces=())
 
     store: Path = Field(default=Path("model_store"), description="Directory holding the model bundles.")
-    model: str | None = Field(
-        default=None, description="Bundle name to serve; the store's default when unset."
+    models: Annotated[tuple[str, ...], NoDecode] | None = Field(
+        default=None,
+        description="Bundle names to serve, comma-separated (each at its latest version); every name in "
+        "the store when unset.",
     )
-    model_version: str | None = Field(default=None, description="Bundle version; the latest when unset.")
+    model: str | None = Field(
+        default=None,
+        description="The default model (served by /v1/predict and the other unnamed routes); the store's "
+        "latest bundle when unset.",
+    )
+    model_version: str | None = Field(
+        default=None, description="The default model's version; its latest when unset."
+    )
     tolerance_mm: Annotated[float, AllowInfNan(False), Field(gt=0, le=TOLERANCE_MAX_MM)] | None = Field(
         default=None, description="Overrides the bundle's default tolerance (mm)."
     )
@@ -75,6 +85,27 @@ class Settings(BaseSettings):
         default=None, description="Enables POST /admin/reload, guarded by 'Authorization: Bearer <token>'."
     )
 
+    @field_validator("models", mode="before")
+    @classmethod
+    def _split_models(cls, value: object) -> object:
+        if isinstance(value, str):
+            value = tuple(name.strip() for name in value.split(",") if name.strip())
+        return value
+
+    @field_validator("models")
+    @classmethod
+    def _check_models(cls, value: tuple[str, ...] | None) -> tuple[str, ...] | None:
+        if value is None:
+            return None
+        if not value:
+            raise ValueError("name at least one bundle, or leave it unset to serve every bundle")
+        for name in value:
+            try:
+                check_name(name)
+            except StoreError as exc:
+                raise ValueError(str(exc)) from None
+        return tuple(dict.fromkeys(value))
+
     def to_env(self) -> dict[str, str]:
         """The ``ATGP_*`` variables that rebuild these settings in another process."""
         env: dict[str, str] = {}
@@ -84,5 +115,7 @@ class Settings(BaseSettings):
                 continue
             if isinstance(value, SecretStr):
                 value = value.get_secret_value()
+            elif isinstance(value, tuple):
+                value = ",".join(value)
             env[ENV_PREFIX + name.upper()] = str(value)
         return env

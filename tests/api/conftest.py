@@ -1,7 +1,8 @@
 """Fixtures for the service tests.
 
-Everything is built on ``served_model``: swap it for a loaded bundle
-(``app.bundle.load_served_model``) to run the whole suite against a trained model.
+Everything is built on ``served_model`` (and ``other_model``, of another study): swap it
+for a loaded bundle (``app.bundle.load_served_model``) to run the whole suite against a
+trained model.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import pytest
 from pydantic import SecretStr
 
 from app.api.main import create_app
-from app.api.runtime import Loader
+from app.api.runtime import Source
 from app.api.settings import ENV_PREFIX, Settings
 from app.scoring import ServedModel
 
@@ -34,8 +35,14 @@ def _no_atgp_env(monkeypatch: pytest.MonkeyPatch) -> None:
 
 @pytest.fixture(scope="session")
 def served_model() -> ServedModel:
-    """The model every test serves (immutable, so shared)."""
+    """The default model every test serves (immutable, so shared)."""
     return fake.served_model()
+
+
+@pytest.fixture(scope="session")
+def other_model() -> ServedModel:
+    """A second served model, of another study (UR10e, 8 × 15)."""
+    return fake.other_model()
 
 
 @pytest.fixture
@@ -44,11 +51,12 @@ def settings(tmp_path: Any) -> Settings:
 
 
 @pytest.fixture
-def make_client(settings: Settings, served_model: ServedModel) -> MakeClient:
-    """``make_client(loader=None, **settings)`` → a TestClient, to enter with ``with``."""
+def make_client(settings: Settings, served_model: ServedModel, other_model: ServedModel) -> MakeClient:
+    """``make_client(source=None, **settings)`` → a TestClient, to enter with ``with``; the
+    default source serves ``served_model`` (the default) and ``other_model``."""
 
-    def make(loader: Loader | None = None, **overrides: Any) -> TestClient:
-        app = create_app(settings.model_copy(update=overrides), loader or (lambda _: served_model))
+    def make(source: Source | None = None, **overrides: Any) -> TestClient:
+        app = create_app(settings.model_copy(update=overrides), source or fake.serving(served_model, other_model))
         return TestClient(app)
 
     return make

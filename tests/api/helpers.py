@@ -8,11 +8,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.api.runtime import Loader
+from app.api.metrics import Metrics
+from app.api.runtime import Catalog, Runtime
 from app.api.settings import Settings
 from app.domain.kinematics import nominal_dh
 from app.domain.uncertainty import sample_dh
 from app.scoring import ServedModel
+
+from . import fake
 
 with warnings.catch_warnings():
     # Starlette 1.x deprecates its TestClient on httpx in favour of httpx2, which the
@@ -20,7 +23,7 @@ with warnings.catch_warnings():
     warnings.filterwarnings("ignore", r"Using `httpx` with `starlette.testclient` is deprecated")
     from fastapi.testclient import TestClient
 
-__all__ = ["ADMIN_TOKEN", "TestClient", "assert_problem", "failing_loader", "nominal", "perturbed"]
+__all__ = ["ADMIN_TOKEN", "TestClient", "assert_problem", "catalog", "nominal", "perturbed"]
 
 ADMIN_TOKEN = "test-admin-token"
 
@@ -35,13 +38,6 @@ def perturbed(n: int, seed: int = 0) -> NDArray[np.float64]:
     return sample_dh(n, seed)
 
 
-def failing_loader(message: str = "no bundle in the store") -> Loader:
-    def load(_: Settings) -> ServedModel:
-        raise RuntimeError(message)
-
-    return load
-
-
 def assert_problem(response: Any, status: int, loc: list[Any] | None = None) -> dict[str, Any]:
     """The response is problem+json with ``status`` (and an error at ``loc``, when given)."""
     assert response.status_code == status, response.text
@@ -54,3 +50,10 @@ def assert_problem(response: Any, status: int, loc: list[Any] | None = None) -> 
         locs = [e["loc"] for e in body["errors"]]
         assert loc in locs, locs
     return body
+
+
+def catalog(*models: ServedModel) -> Catalog:
+    """What a runtime serving ``models`` (the first the default) holds after loading them."""
+    runtime = Runtime(Settings(), fake.serving(*models), Metrics())
+    runtime.reload_sync("startup")
+    return runtime.catalog

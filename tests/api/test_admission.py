@@ -234,7 +234,7 @@ def test_a_hold_is_released_when_the_request_and_its_threads_have_ended() -> Non
 
 # -- reserve() ----------------------------------------------------------------------------------------
 def test_a_route_can_reserve_what_its_body_does_not_show(tmp_path: Any) -> None:
-    app = create_app(Settings(store=tmp_path, memory_budget_mb=10), loader=lambda _: fake.served_model())
+    app = create_app(Settings(store=tmp_path, memory_budget_mb=10), source=fake.serving(fake.served_model()))
 
     async def analysis(request: Request) -> JSONResponse:
         await reserve(request, int(request.query_params["mib"]) * MiB, "a test analysis")

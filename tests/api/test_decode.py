@@ -1,11 +1,10 @@
-"""The service's fast paths give what the plain ones gave: JSON bodies, JSON and NPZ out, NPY in."""
+"""Request bodies to DH arrays: the study's check with the client's locations, the JSON fast
+path against the request models, NPY decoding, and a body sent to a model of another study."""
 
 from __future__ import annotations
 
-import gc
 import io
 import json
-import zipfile
 from typing import Any
 
 import numpy as np
@@ -13,33 +12,94 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.api import arrays
+from app.api import decode
 from app.api.body import parse_json
 from app.api.errors import ApiProblem
-from app.api.schemas import BatchRequest, PredictRequest
-from app.domain.kinematics import nominal_dh
+from app.api.runtime import Catalog, Loaded
+from app.api.schemas import Options, request_models
+from app.domain.kinematics import COLUMNS, nominal_dh
 
-from .helpers import perturbed
+from . import fake
+from .helpers import catalog, perturbed
 
-# Above the size where dh_from_json tries its fast path.
-N_FAST = 16
+CATALOG = catalog(fake.served_model(), fake.other_model())
+SPEC = CATALOG.models[fake.NAME]
+OTHER = CATALOG.models[fake.OTHER]
+SINGLE, BATCH = request_models(10, 15)
 
 
-def _model_path(model: type[PredictRequest] | type[BatchRequest], body: bytes) -> Any:
-    """What the model's own validation makes of a body: (array, tolerance) or the problem."""
+def _errors(loaded: Loaded, dh: Any, layout: decode.Layout = "batch") -> list[dict[str, Any]]:
+    with pytest.raises(ApiProblem) as info:
+        decode.check_dh(loaded, np.asarray(dh, dtype=np.float64), ["body"], layout)
+    assert info.value.status == 422
+    return info.value.errors
+
+
+# -- the study's check, addressed as the client wrote it ----------------------------------
+def test_valid_arrays_pass() -> None:
+    decode.check_dh(SPEC, np.stack([nominal_dh()] * 3), ["body"])
+    decode.check_dh(OTHER, OTHER.model.study.nominal_dh()[None], ["body"])
+
+
+def test_locations_follow_the_layout() -> None:
+    dh = np.stack([nominal_dh()] * 2)
+    dh[1, 2, 3] = np.inf
+    assert [e["loc"] for e in _errors(SPEC, dh)] == [["body", 1, 2, 3]]
+    assert [e["loc"] for e in _errors(SPEC, dh, "flat")] == [["body", 150 + 2 * 15 + 3]]
+    assert [e["loc"] for e in _errors(SPEC, dh[1:], "single")] == [["body", 2, 3]]
+
+
+def test_reports_are_capped() -> None:
+    errors = _errors(SPEC, np.full((10, 10, 15), np.nan))
+    assert len(errors) == 20 and all("finite" in str(e["msg"]) for e in errors)
+
+
+def test_bounds_are_the_study_s_per_column() -> None:
+    dh = nominal_dh()[None].copy()
+    dh[0, 0, COLUMNS.index("theta6")] = -360.0  # allowed
+    dh[0, 1, COLUMNS.index("alpha4")] = -360.0001
+    dh[0, 2, COLUMNS.index("a3")] = 0.0
+    dh[0, 3, COLUMNS.index("d6")] = 10_000.0  # allowed
+    errors = _errors(SPEC, dh)
+    assert [e["loc"][1:] for e in errors] == [[0, 1, COLUMNS.index("alpha4")], [0, 2, COLUMNS.index("a3")]]
+    assert errors[0]["msg"] == "alpha4 = -360 deg is outside [-360, 360] deg"
+    assert errors[1]["msg"] == "a3 = 0 mm is outside (0, 10000] mm"
+
+
+def test_the_sign_rule_of_a_negative_length() -> None:
+    """The UR10e publishes a2 and a3 negative: they accept only negative values."""
+    study = OTHER.model.study
+    dh = study.nominal_dh()[None].copy()
+    j = study.columns.index("a2")
+    dh[0, 4, j] = 612.7
+    (error,) = _errors(OTHER, dh)
+    assert error["loc"] == ["body", 0, 4, j] and error["msg"] == "a2 = 612.7 mm is outside [-10000, 0) mm"
+
+
+def test_bounds_in_blocks_flag_the_same_entries() -> None:
+    dh = np.repeat(nominal_dh()[None], 2000, axis=0)  # 20,000 rows: several blocks
+    decode.check_dh(SPEC, dh, ["body"])
+    dh[1999, 9, 14] = 400.0
+    dh[1500, 0, 6] = np.nan
+    assert [e["loc"] for e in _errors(SPEC, dh)] == [["body", 1500, 0, 6], ["body", 1999, 9, 14]]
+
+
+# -- JSON: the fast path and the request models agree ---------------------------------------
+def _model_path(body: bytes, single: bool) -> Any:
+    """What the study's request model makes of a body: (array, tolerance) or the problem."""
     try:
-        request = parse_json(model, body)
+        request = parse_json(SINGLE if single else BATCH, body)
     except ApiProblem as exc:
-        return ("problem", exc.status, exc.errors)
-    dh = np.asarray(request.dh, dtype=np.float64)
-    return (dh[None] if model is PredictRequest else dh), request.tolerance_mm
+        return ("problem", exc.status, [e["loc"] for e in exc.errors])
+    dh = np.asarray(request.dh, dtype=np.float64)  # type: ignore[attr-defined]
+    return (dh[None] if single else dh), request.tolerance_mm
 
 
-def _served(model: type[PredictRequest] | type[BatchRequest], body: bytes) -> Any:
+def _served(body: bytes, single: bool, loaded: Loaded = SPEC, served: Catalog = CATALOG) -> Any:
     try:
-        return arrays.dh_from_json(model, body)
+        return decode.dh_from_json(loaded, served, body, single=single)
     except ApiProblem as exc:
-        return ("problem", exc.status, exc.errors)
+        return ("problem", exc.status, [e["loc"] for e in exc.errors])
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -48,37 +108,46 @@ def _same(a: Any, b: Any) -> bool:
     return bool(np.array_equal(a[0], b[0]) and a[0].dtype == b[0].dtype and a[1] == b[1])
 
 
-def test_a_valid_batch_takes_the_fast_path_with_the_same_values() -> None:
-    body = json.dumps({"dh": perturbed(N_FAST).tolist(), "tolerance_mm": 1.25}).encode()
-    assert len(body) > arrays._FAST_JSON_BYTES
-    fast = arrays._fast_dh_json(body, single=False)
-    assert fast is not None
-    assert _same(fast, _model_path(BatchRequest, body))
+def test_the_byte_test_finds_every_boolean_and_nothing_a_valid_body_holds() -> None:
+    """The fast path's one assumption: a body without the bytes "true" and "false" holds no
+    boolean, and a valid body's keys and numbers never spell them."""
+    assert decode.may_hold_booleans(b'{"dh": [[1.0, true]]}')
+    assert decode.may_hold_booleans(b'{"dh": [[false, 1.0]]}')
+    assert decode.may_hold_booleans(b'{"dh": [[1.0]], "true": 1}')  # conservative: a key
+    assert not decode.may_hold_booleans(b'{"dh": [[1.0, null]]}')  # null: numpy makes objects
+    fields = {*SINGLE.model_fields, *BATCH.model_fields, *Options.model_fields}
+    assert not any("true" in f or "false" in f for f in fields)
+    valid = json.dumps({"dh": perturbed(20).tolist(), "tolerance_mm": 1.25e-3}).encode()
+    assert not decode.may_hold_booleans(valid)
+    assert np.array([[1.0, True]]).dtype == np.float64  # why it matters: numpy takes True for 1.0
 
 
 @settings(max_examples=40, deadline=None)
 @given(
     n=st.integers(1, 24),
-    seed=st.integers(0, 2**32 - 1),
+    seed=st.integers(0, 999),
     ints=st.booleans(),
     tolerance=st.one_of(st.none(), st.floats(1e-3, 1e3), st.integers(1, 100)),
     indent=st.sampled_from([None, 1]),
 )
-def test_fast_and_model_paths_agree_on_valid_bodies(
+def test_the_fast_and_model_paths_agree_on_valid_bodies(
     n: int, seed: int, ints: bool, tolerance: float | None, indent: int | None
 ) -> None:
-    dh: list[Any] = perturbed(n, seed=seed % 1000).tolist()
+    dh: list[Any] = perturbed(n, seed=seed).tolist()
     if ints:  # JSON integers are numbers too
         dh[0][0] = [round(v) for v in dh[0][0]]
     payload: dict[str, Any] = {"dh": dh}
     if tolerance is not None:
         payload["tolerance_mm"] = tolerance
     body = json.dumps(payload, indent=indent).encode()
-    assert _same(_served(BatchRequest, body), _model_path(BatchRequest, body))
+    assert decode._fast_json(body, single=False) is not None
+    assert _same(_served(body, False), _model_path(body, False))
+    one = json.dumps({**payload, "dh": dh[0]}, indent=indent).encode()
+    assert _same(_served(one, True), _model_path(one, True))
 
 
 def _big(**changes: Any) -> dict[str, Any]:
-    return {"dh": perturbed(N_FAST).tolist(), **changes}
+    return {"dh": perturbed(16).tolist(), **changes}
 
 
 def _with(path: tuple[int, int, int], value: Any) -> dict[str, Any]:
@@ -100,7 +169,7 @@ BAD_BODIES: dict[str, bytes] = {
     "huge integer": json.dumps(_with((0, 1, 2), 10**400)).encode(),
     "short row": json.dumps({"dh": [*_big()["dh"][:-1], [row[:-1] for row in _big()["dh"][0]]]}).encode(),
     "ragged": json.dumps({"dh": [*_big()["dh"], [[1.0] * 15] * 9]}).encode(),
-    "flat": json.dumps({"dh": [1.5] * 15 * 10 * N_FAST * 2}).encode(),
+    "flat": json.dumps({"dh": [1.5] * 15 * 10 * 16 * 2}).encode(),
     "empty": json.dumps({"dh": [], "pad": "x" * 20_000}).encode(),
     "unknown key": json.dumps(_big(extra=1)).encode(),
     "zero tolerance": json.dumps(_big(tolerance_mm=0)).encode(),
@@ -116,72 +185,46 @@ BAD_BODIES: dict[str, bytes] = {
 
 
 @pytest.mark.parametrize("name", list(BAD_BODIES))
-def test_anything_doubtful_is_left_to_the_model(name: str) -> None:
+def test_anything_doubtful_gets_what_the_model_says(name: str) -> None:
     body = BAD_BODIES[name]
-    assert len(body) > arrays._FAST_JSON_BYTES
-    assert arrays._fast_dh_json(body, single=False) is None  # "null tolerance" is valid, but has a "u"
-    assert _same(_served(BatchRequest, body), _model_path(BatchRequest, body))
+    assert _same(_served(body, False), _model_path(body, False))
 
 
 def test_single_trajectories_agree_with_the_model() -> None:
     for payload in ({"dh": nominal_dh().tolist()}, {"dh": nominal_dh().tolist(), "tolerance_mm": 2}):
         body = json.dumps(payload).encode()
-        assert _same(_served(PredictRequest, body), _model_path(PredictRequest, body))
-    padded = json.dumps({"dh": nominal_dh().tolist()}, indent=200).encode()  # past the size cut
-    assert len(padded) > arrays._FAST_JSON_BYTES
-    assert arrays._fast_dh_json(padded, single=True) is not None
-    assert _same(_served(PredictRequest, padded), _model_path(PredictRequest, padded))
+        assert _same(_served(body, True), _model_path(body, True))
     batch = json.dumps({"dh": [nominal_dh().tolist()]}, indent=200).encode()
-    assert _same(_served(PredictRequest, batch), _model_path(PredictRequest, batch))
+    assert _same(_served(batch, True), _model_path(batch, True))
 
 
-def test_json_bytes_is_json_and_refuses_non_finite_numbers() -> None:
-    obj = {"a": [0.1, 1e-05, 1e22, -0.0, 5e-324, 123456789.123], "b": True, "c": None, "µ": "≤ 1"}
-    assert json.loads(arrays.json_bytes(obj)) == obj
-    for bad in (float("nan"), float("inf"), -float("inf")):
-        with pytest.raises(ValueError):
-            arrays.json_bytes({"x": [1.0, bad]})
-    # Names that only look like non-finite numbers go through json.dumps, which accepts them.
-    named = {"model": {"name": "NaN-Infinity", "version": "I"}, "x": 1.5}
-    assert json.loads(arrays.json_bytes(named)) == named
-    with pytest.raises(TypeError):  # what json.dumps says to types it cannot write
-        arrays.json_bytes({"x": np.int64(1)})
+# -- a body of another study's shape ---------------------------------------------------------
+def test_a_body_of_another_served_model_s_shape_says_which() -> None:
+    body = json.dumps({"dh": [OTHER.model.study.nominal_dh().tolist()]}).encode()
+    problem = _served(body, False)
+    assert problem == ("problem", 422, [["body", "dh"]])
+    with pytest.raises(ApiProblem) as info:
+        decode.dh_from_json(SPEC, CATALOG, body, single=False)
+    (error,) = info.value.errors
+    assert error["type"] == "shape"
+    assert "8 × 15 matrices" in error["msg"] and "model ur5-atgp expects 10 steps × 15 columns" in error["msg"]
+    assert "study ur5-paper" in error["msg"] and "that is the shape of model ur10e-pick" in error["msg"]
+    with pytest.raises(ApiProblem) as info:  # the reverse, on the other model
+        decode.dh_from_json(OTHER, CATALOG, json.dumps({"dh": nominal_dh().tolist()}).encode(), single=True)
+    assert "that is the shape of model ur5-atgp" in info.value.errors[0]["msg"]
 
 
-def _savez(values: dict[str, np.ndarray]) -> bytes:
+def test_a_shape_no_model_serves_names_only_the_expected_one() -> None:
+    with pytest.raises(ApiProblem) as info:
+        decode.dh_from_json(SPEC, CATALOG, json.dumps({"dh": [[1.0] * 15] * 9}).encode(), single=True)
+    assert "expects 10 steps" in info.value.detail and "that is the shape" not in info.value.detail
+
+
+# -- NPY --------------------------------------------------------------------------------------
+def _npy(array: np.ndarray[Any, Any]) -> bytes:
     buffer = io.BytesIO()
-    np.savez(buffer, allow_pickle=False, **values)
+    np.save(buffer, array)
     return buffer.getvalue()
-
-
-def _assert_same_npz(a: bytes, b: bytes) -> None:
-    with np.load(io.BytesIO(a), allow_pickle=False) as x, np.load(io.BytesIO(b), allow_pickle=False) as y:
-        assert sorted(x.files) == sorted(y.files)
-        for name in x.files:
-            assert x[name].dtype == y[name].dtype and x[name].shape == y[name].shape
-            np.testing.assert_array_equal(x[name], y[name])
-
-
-def test_npz_reads_back_as_savez_writes() -> None:
-    rng = np.random.default_rng(0)
-    values = {
-        "mean_mm": rng.normal(size=(7, 10, 3)),
-        "pass": rng.random((7, 10)) > 0.5,
-        "empty": np.zeros((0, 10)),
-        "fortran": np.asfortranarray(rng.normal(size=(4, 5))),
-        "header": np.frombuffer(b'{"a": 1}', dtype=np.uint8),
-    }
-    written = bytes(arrays.npz(values))
-    with zipfile.ZipFile(io.BytesIO(written)) as archive:
-        assert archive.testzip() is None  # every CRC-32 checks
-        assert [i.filename for i in archive.infolist()] == [f"{k}.npy" for k in values]
-    _assert_same_npz(written, _savez(values))
-
-
-def test_npz_leaves_zip64_sizes_to_savez(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(arrays, "_ZIP32", 1000)
-    values = {"x": np.arange(1000.0)}
-    _assert_same_npz(bytes(arrays.npz(values)), _savez(values))
 
 
 @pytest.mark.parametrize("dtype", ["<f8", ">f8", "<f4", ">f4"])
@@ -190,36 +233,14 @@ def test_npy_bodies_decode_as_np_load(dtype: str, fortran: bool) -> None:
     dh = perturbed(5).astype(dtype)
     if fortran:
         dh = np.asfortranarray(dh)
-    buffer = io.BytesIO()
-    np.save(buffer, dh)
-    decoded = arrays.dh_from_npy(buffer.getvalue(), 10)
+    body = _npy(dh)
+    decoded = decode.dh_from_npy(SPEC, CATALOG, body, 10)
     assert decoded.dtype == np.float64 and decoded.flags.c_contiguous
-    np.testing.assert_array_equal(decoded, np.load(io.BytesIO(buffer.getvalue())).astype(np.float64))
+    np.testing.assert_array_equal(decoded, np.load(io.BytesIO(body)).astype(np.float64))
 
 
-def test_bounds_in_blocks_flag_the_same_entries() -> None:
-    dh = np.repeat(nominal_dh()[None], 2000, axis=0)  # 20,000 rows: several blocks
-    arrays.check_dh(dh, ["body"])
-    dh[1999, 9, 14] = 400.0
-    dh[1500, 0, 6] = np.nan
+def test_an_npy_file_of_another_study_s_shape_says_so() -> None:
     with pytest.raises(ApiProblem) as info:
-        arrays.check_dh(dh, ["body"])
-    assert [e["loc"] for e in info.value.errors] == [["body", 1500, 0, 6], ["body", 1999, 9, 14]]
-
-
-def test_gc_pauses_nest_and_restore_the_collector() -> None:
-    assert gc.isenabled()
-    with arrays.gc_paused():
-        with arrays.gc_paused():
-            assert not gc.isenabled()
-        assert not gc.isenabled()
-    assert gc.isenabled()
-    with arrays.gc_paused(False):
-        assert gc.isenabled()
-    gc.disable()
-    try:
-        with arrays.gc_paused():
-            pass
-        assert not gc.isenabled()  # it was off before: it stays off
-    finally:
-        gc.enable()
+        decode.dh_from_npy(OTHER, CATALOG, _npy(perturbed(2)), 10)
+    (error,) = info.value.errors
+    assert error["loc"] == ["body", "shape"] and "that is the shape of model ur5-atgp" in error["msg"]

@@ -19,6 +19,7 @@ from app.api.main import create_app
 from app.api.settings import Settings
 from app.scoring import ServedModel
 
+from . import fake
 from .fake import NAME
 from .helpers import TestClient, nominal
 
@@ -42,7 +43,7 @@ fuzz = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCh
 
 @pytest.fixture(scope="module")
 def client(served_model: ServedModel, tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
-    app = create_app(Settings(store=tmp_path_factory.mktemp("store")), lambda _: served_model)
+    app = create_app(Settings(store=tmp_path_factory.mktemp("store")), fake.serving(served_model))
     with TestClient(app, raise_server_exceptions=False) as test_client:
         yield test_client
 
@@ -118,7 +119,7 @@ def test_near_valid_requests_are_never_a_500(client: TestClient, data: st.DataOb
         if data.draw(st.booleans()):
             payload["parameters"] = {"tolerance_mm": data.draw(json_values)}
         if data.draw(st.booleans()):
-            payload["outputs"] = [{"name": data.draw(st.sampled_from(["pass", "p_fail", "x", ""]))}]
+            payload["outputs"] = [{"name": data.draw(st.sampled_from(["step_pass", "p_fail", "x", ""]))}]
     else:
         payload = {"dh": [dh] if route.endswith("batch") else dh}
         if data.draw(st.booleans()):

@@ -33,7 +33,7 @@ Event = tuple[Any, ...]  # ("body", bytes, more_body) | ("sleep", seconds) | ("g
 
 def probe_app(tmp_path: Any, **settings: Any) -> FastAPI:
     """The service with one more route, /probe, that reads its body and says what it held."""
-    app = create_app(Settings(store=tmp_path, **settings), loader=lambda _: fake.served_model())
+    app = create_app(Settings(store=tmp_path, **settings), source=fake.serving(fake.served_model()))
 
     async def probe(request: Request) -> JSONResponse:
         body = await read_body(request, 2**30)
@@ -341,7 +341,7 @@ def test_a_queued_request_gets_503_with_retry_after(tmp_path: Any) -> None:
 
 # -- the drain ------------------------------------------------------------------------------------------
 def test_draining_refuses_new_work_and_turns_readiness_false(tmp_path: Any) -> None:
-    app = create_app(Settings(store=tmp_path), loader=lambda _: fake.served_model())
+    app = create_app(Settings(store=tmp_path), source=fake.serving(fake.served_model()))
     with TestClient(app) as client:
         assert client.get("/v2/health/ready").status_code == 200
         app.state.guard.start_draining()

@@ -29,7 +29,7 @@ def _until(condition: Any, seconds: float = 5) -> bool:
 
 def test_a_batch_over_the_work_limit_is_504_and_the_service_carries_on(tmp_path: Any) -> None:
     model = fake.served_model(delay_s=1.0)
-    app = create_app(Settings(store=tmp_path, work_timeout_s=0.2), loader=lambda _: model)
+    app = create_app(Settings(store=tmp_path, work_timeout_s=0.2), source=fake.serving(model))
     budget = app.state.guard.budget
     body = {"dh": perturbed(100).tolist()}  # > 64 KiB: admitted against the budget
     with TestClient(app) as client:
@@ -52,14 +52,14 @@ def _infer(dh: Any) -> dict[str, Any]:
 
 def test_work_within_its_limit_is_answered(tmp_path: Any) -> None:
     model = fake.served_model(delay_s=0.05)
-    app = create_app(Settings(store=tmp_path, work_timeout_s=5), loader=lambda _: model)
+    app = create_app(Settings(store=tmp_path, work_timeout_s=5), source=fake.serving(model))
     with TestClient(app) as client:
         response = client.post("/v1/predict/batch", json={"dh": perturbed(3).tolist()})
         assert response.status_code == 200 and response.json()["summary"]["n"] == 3
 
 
 def test_a_job_that_checks_in_stops_soon_after_its_deadline(tmp_path: Any) -> None:
-    app = create_app(Settings(store=tmp_path), loader=lambda _: fake.served_model())
+    app = create_app(Settings(store=tmp_path), source=fake.serving(fake.served_model()))
     steps: list[int] = []
     stopped = threading.Event()
 

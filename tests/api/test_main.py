@@ -25,12 +25,12 @@ from .helpers import TestClient, assert_problem, nominal
 def test_create_app_reads_the_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Any) -> None:
     monkeypatch.setenv("ATGP_STORE", str(tmp_path))
     monkeypatch.setenv("ATGP_TOLERANCE_MM", "2.5")
-    with TestClient(create_app(loader=fake.load)) as client:
+    with TestClient(create_app(source=fake.load())) as client:
         manifest = client.get("/v1/model").json()
         assert manifest["version"].startswith("fake-") and manifest["tolerance_mm"] == 2.5
 
 
-def test_the_default_loader_on_an_empty_store_leaves_the_app_live_not_ready(tmp_path: Any) -> None:
+def test_the_store_source_on_an_empty_store_leaves_the_app_live_not_ready(tmp_path: Any) -> None:
     with TestClient(create_app(Settings(store=tmp_path))) as client:
         assert client.get("/v2/health/live").status_code == 200
         ready = client.get("/v2/health/ready")
@@ -39,10 +39,10 @@ def test_the_default_loader_on_an_empty_store_leaves_the_app_live_not_ready(tmp_
 
 
 def test_a_store_error_at_startup_is_the_reason(make_client: MakeClient) -> None:
-    def load(_: Settings) -> ServedModel:
+    def load(name: str, version: str | None) -> ServedModel:
         raise BundleNotFound("no bundle named 'ur5' in model_store")
 
-    with make_client(loader=load) as client:
+    with make_client(source=fake.Source(load)) as client:
         reason = client.get("/v2/health/ready").json()["reason"]
         assert reason == "model not ready: BundleNotFound: no bundle named 'ur5' in model_store"
 
@@ -59,7 +59,7 @@ def test_a_store_error_at_startup_is_the_reason(make_client: MakeClient) -> None
 def test_a_model_that_cannot_serve_is_not_ready(
     make_client: MakeClient, served_model: ServedModel, broken: Any
 ) -> None:
-    with make_client(loader=lambda _: dataclasses.replace(served_model, **broken)) as client:
+    with make_client(source=fake.serving(dataclasses.replace(served_model, **broken))) as client:
         assert client.get("/v2/health/ready").status_code == 503
 
 
@@ -102,7 +102,7 @@ def test_a_bug_is_a_logged_500_problem_and_the_server_goes_on(
     settings: Settings, served_model: ServedModel, caplog: pytest.LogCaptureFixture
 ) -> None:
     model = dataclasses.replace(served_model, surrogate=_Exploding(served_model.surrogate))
-    app = create_app(settings, lambda _: model)
+    app = create_app(settings, fake.serving(model))
     with TestClient(app, raise_server_exceptions=False) as client:
         with caplog.at_level(logging.ERROR, logger="atgp.error"):
             response = client.post("/v1/predict/batch", json={"dh": [nominal(), nominal()]})

@@ -1,5 +1,5 @@
-"""The service on a real trained bundle, through the default loader (``app.bundle``):
-every route serves exactly what :func:`app.scoring.score` computes for the same inputs."""
+"""The service on trained bundles of two studies, through the store: every route of every
+model serves exactly what :func:`app.scoring.score` computes for the same inputs."""
 
 from __future__ import annotations
 
@@ -7,61 +7,55 @@ import io
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from app.api.main import create_app
 from app.api.settings import Settings
 from app.bundle import load_served_model
-from app.scoring import score
+from app.domain.uncertainty import sample_dh
+from app.scoring import OUTPUTS, score
 
-from .helpers import TestClient, perturbed
+from .helpers import TestClient
 
 
-def test_served_values_equal_score_on_a_trained_bundle(default_store: Path) -> None:
-    model = load_served_model(default_store)
-    dh = perturbed(64, seed=11)
+@pytest.mark.parametrize(("name", "prefix"), [("default", "/v1"), ("default", "/v1/models/default"), ("ur10e-pick", "/v1/models/ur10e-pick")])
+def test_served_values_equal_score_on_trained_bundles(two_study_store: Path, name: str, prefix: str) -> None:
+    model = load_served_model(two_study_store, name)
+    dh = sample_dh(64, 11, model.study)
     expected = score(model, dh, 1.0)
-    with TestClient(create_app(Settings(store=default_store))) as client:
-        manifest = client.get("/v1/model").json()
+    with TestClient(create_app(Settings(store=two_study_store))) as client:
+        manifest = client.get(f"{prefix}/model" if prefix == "/v1" else prefix).json()
         assert (manifest["name"], manifest["version"]) == (model.name, model.version)
+        assert manifest["study"] == model.study.to_dict()
 
-        single = client.post("/v1/predict", json={"dh": dh[5].tolist(), "tolerance_mm": 1.0}).json()
-        np.testing.assert_allclose(single["mean_mm"], expected.mean_mm[5], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(single["std_mm"], expected.std_mm[5], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(single["p_fail"], expected.p_fail[5], rtol=0, atol=1e-9)
-        assert single["pass"] == expected.step_pass[5].tolist()
+        for i in (0, 5):  # the single path, bit for bit
+            single = client.post(f"{prefix}/predict", json={"dh": dh[i].tolist(), "tolerance_mm": 1.0}).json()
+            one = score(model, dh[i : i + 1], 1.0)
+            for output in OUTPUTS:
+                np.testing.assert_array_equal(np.asarray(single[output.name]), getattr(one, output.name)[0])
 
-        batch = client.post("/v1/predict/batch", json={"dh": dh.tolist(), "tolerance_mm": 1.0}).json()
-        for field, want in [
-            ("mean_mm", expected.mean_mm),
-            ("std_mm", expected.std_mm),
-            ("p_fail", expected.p_fail),
-        ]:
-            np.testing.assert_allclose(batch[field], want, rtol=0, atol=1e-9)
-        assert batch["pass"] == expected.step_pass.tolist()
-        assert batch["out_of_domain"] == expected.out_of_domain.tolist()
+        batch = client.post(f"{prefix}/predict/batch", json={"dh": dh.tolist(), "tolerance_mm": 1.0}).json()
+        for output in OUTPUTS:
+            np.testing.assert_array_equal(np.asarray(batch[output.name]), getattr(expected, output.name))
         assert batch["summary"] == expected.summary.as_dict()
 
         buffer = io.BytesIO()
         np.save(buffer, dh.astype(">f8"))
         npz = client.post(
-            "/v1/predict/batch?tolerance_mm=1.0",
+            f"{prefix}/predict/batch?tolerance_mm=1.0",
             content=buffer.getvalue(),
             headers={"Content-Type": "application/x-npy", "Accept": "application/x-npz"},
         )
         with np.load(io.BytesIO(npz.content)) as arrays:
-            np.testing.assert_allclose(arrays["mean_mm"], expected.mean_mm, rtol=0, atol=1e-9)
-            np.testing.assert_array_equal(arrays["pass"], expected.step_pass)
+            for output in OUTPUTS:
+                np.testing.assert_array_equal(arrays[output.name], getattr(expected, output.name))
 
         infer = client.post(
             f"/v2/models/{model.name}/infer",
             json={
-                "inputs": [
-                    {"name": "dh", "shape": list(dh.shape), "datatype": "FP64", "data": dh.ravel().tolist()}
-                ],
+                "inputs": [{"name": "dh", "shape": list(dh.shape), "datatype": "FP64", "data": dh.ravel().tolist()}],
                 "parameters": {"tolerance_mm": 1.0},
                 "outputs": [{"name": "p_fail"}],
             },
         ).json()
-        np.testing.assert_allclose(
-            np.reshape(infer["outputs"][0]["data"], (64, 10)), expected.p_fail, atol=1e-9
-        )
+        np.testing.assert_array_equal(np.reshape(infer["outputs"][0]["data"], dh.shape[:2]), expected.p_fail)

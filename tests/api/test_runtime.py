@@ -1,4 +1,5 @@
-"""The served-model holder: loads, failed loads, the swap, overrides, the manifest as JSON."""
+"""The served models: loads, failed loads per name, the swap, overrides, the manifest as JSON,
+and which names a store gives (every name, ATGP_MODELS, the default)."""
 
 from __future__ import annotations
 
@@ -12,53 +13,107 @@ from typing import Any
 import numpy as np
 import pytest
 
+from app import store
 from app.api.metrics import Metrics
-from app.api.runtime import Runtime
+from app.api.runtime import Plan, Runtime, Source, StoreSource
 from app.api.settings import Settings
 from app.scoring import ServedModel
 
 from . import fake
 
 
-def runtime(loader: Any, **settings: Any) -> Runtime:
-    return Runtime(Settings(**settings), loader, Metrics())
+def runtime(source: Source, **settings: Any) -> Runtime:
+    return Runtime(Settings(**settings), source, Metrics())
 
 
-def test_a_load_swaps_in_a_new_snapshot_and_leaves_the_old_one_intact(served_model: ServedModel) -> None:
+def test_a_load_swaps_in_a_new_catalog_and_leaves_the_old_one_intact(served_model: ServedModel) -> None:
     models = iter([served_model, dataclasses.replace(served_model, version="next")])
-    rt = runtime(lambda _: next(models))
-    assert rt.current is None and rt.not_ready_message == "model not ready: it has not been loaded yet"
+    rt = runtime(fake.Source(lambda name, _: next(models)))
+    assert rt.current is None and rt.not_ready_message() == "model not ready: it has not been loaded yet"
     assert rt.reload_sync("startup").ok
-    first = rt.current
-    assert first is not None and first.ref == {"name": served_model.name, "version": served_model.version}
+    first = rt.catalog
+    assert first.current is not None
+    assert first.current.ref == {"name": served_model.name, "version": served_model.version}
     assert rt.reload_sync("http").ok
     assert rt.current is not None and rt.current.ref["version"] == "next"
-    assert first.ref["version"] == served_model.version and first.model is served_model  # untouched
+    assert first.current.ref["version"] == served_model.version and first.current.model is served_model
 
 
 def test_a_failed_load_keeps_the_current_model(served_model: ServedModel) -> None:
     outcomes: list[Any] = [served_model, OSError("disk gone")]
 
-    def load(_: Settings) -> ServedModel:
+    def load(name: str, version: str | None) -> ServedModel:
         outcome = outcomes.pop(0)
         if isinstance(outcome, Exception):
             raise outcome
         return outcome  # type: ignore[no-any-return]
 
-    rt = runtime(load)
+    rt = runtime(fake.Source(load))
     rt.reload_sync("startup")
     current = rt.current
     outcome = rt.reload_sync("signal")
-    assert not outcome.ok and outcome.error == "OSError: disk gone" and outcome.trigger == "signal"
+    assert not outcome.ok and outcome.error == "ur5-atgp: OSError: disk gone" and outcome.trigger == "signal"
     assert rt.current is current and rt.last_reload == outcome
+    (entry,) = rt.catalog.index
+    assert entry.state == "READY" and entry.version == served_model.version
+    assert entry.reason == "reload failed, still serving: OSError: disk gone"
+
+
+def test_one_model_failing_does_not_stop_the_others(served_model: ServedModel, other_model: ServedModel) -> None:
+    def load(name: str, version: str | None) -> ServedModel:
+        if name == other_model.name:
+            raise ValueError("manifest's study is not valid")
+        return served_model
+
+    rt = runtime(fake.Source(load, [served_model.name, other_model.name]))
+    outcome = rt.reload_sync("startup")
+    assert not outcome.ok and outcome.error == f"{other_model.name}: ValueError: manifest's study is not valid"
+    assert list(rt.catalog.models) == [served_model.name]
+    assert [(e.name, e.state) for e in rt.catalog.index] == [
+        (served_model.name, "READY"),
+        (other_model.name, "UNAVAILABLE"),
+    ]
+    assert rt.not_ready_message(other_model.name) == "model not ready: ValueError: manifest's study is not valid"
+
+
+def test_nothing_to_list_keeps_everything(served_model: ServedModel) -> None:
+    calls = [0]
+
+    class Flaky(fake.Source):
+        def plan(self, settings: Settings) -> Plan:
+            calls[0] += 1
+            if calls[0] > 1:
+                raise store.BundleNotFound("store model_store does not exist")
+            return super().plan(settings)
+
+    rt = runtime(Flaky(lambda name, _: served_model))
+    rt.reload_sync("startup")
+    before = rt.catalog
+    outcome = rt.reload_sync("signal")
+    assert not outcome.ok and outcome.error == "BundleNotFound: store model_store does not exist"
+    assert rt.catalog is before
 
 
 def test_the_tolerance_override_applies_to_every_load(served_model: ServedModel) -> None:
-    rt = runtime(lambda _: served_model, tolerance_mm=0.25)
+    rt = runtime(fake.serving(served_model), tolerance_mm=0.25)
     rt.reload_sync("startup")
     assert rt.current is not None and rt.current.model.tolerance_mm == 0.25
     assert json.loads(rt.current.manifest_json)["tolerance_mm"] == 0.25
     assert served_model.tolerance_mm == 1.35
+
+
+def test_the_default_s_version_is_pinned_and_the_others_are_latest(
+    served_model: ServedModel, other_model: ServedModel
+) -> None:
+    asked: dict[str, str | None] = {}
+
+    def load(name: str, version: str | None) -> ServedModel:
+        asked[name] = version
+        return served_model if name == served_model.name else other_model
+
+    rt = runtime(fake.Source(load, [served_model.name, other_model.name]), model_version="v7")
+    rt.reload_sync("startup")
+    assert asked == {served_model.name: "v7", other_model.name: None}
 
 
 def test_the_manifest_becomes_plain_json(served_model: ServedModel) -> None:
@@ -69,7 +124,7 @@ def test_the_manifest_becomes_plain_json(served_model: ServedModel) -> None:
         "scalar": np.float32(0.5),
         "odd": {1: object()},
     }
-    rt = runtime(lambda _: dataclasses.replace(served_model, manifest=manifest))
+    rt = runtime(fake.serving(dataclasses.replace(served_model, manifest=manifest)))
     rt.reload_sync("startup")
     assert rt.current is not None
     doc = json.loads(rt.current.manifest_json)
@@ -82,26 +137,73 @@ def test_the_manifest_becomes_plain_json(served_model: ServedModel) -> None:
 def test_a_manifest_that_is_not_strict_json_fails_the_load(served_model: ServedModel, bad: float) -> None:
     """The store refuses such a manifest at publish; from any other loader it is not served."""
     manifest = {**served_model.manifest, "evaluation": {"pf_mcs": bad}}
-    rt = runtime(lambda _: dataclasses.replace(served_model, manifest=manifest))
+    rt = runtime(fake.serving(dataclasses.replace(served_model, manifest=manifest)))
     outcome = rt.reload_sync("startup")
     assert not outcome.ok and rt.current is None
-    assert outcome.error is not None and outcome.error.startswith("ValueError: the manifest is not strict JSON")
+    assert outcome.error is not None
+    assert outcome.error.startswith(f"{served_model.name}: ValueError: the manifest is not strict JSON")
 
 
 def test_loads_are_serialised() -> None:
     active, overlaps = [0], [0]
 
-    def slow(_: Settings) -> ServedModel:
+    def slow(name: str, version: str | None) -> ServedModel:
         active[0] += 1
         overlaps[0] = max(overlaps[0], active[0])
         time.sleep(0.05)
         active[0] -= 1
         return fake.served_model()
 
-    rt = runtime(slow)
+    rt = runtime(fake.Source(slow))
     threads = [threading.Thread(target=rt.reload_sync, args=("http",)) for _ in range(4)]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
     assert overlaps[0] == 1
+
+
+# -- what a store gives ------------------------------------------------------------------------
+def _versions(store_dir: Path) -> dict[str, str]:
+    return {name: store.resolve(store_dir, name)[1] for name, _ in store.list_bundles(store_dir)}
+
+
+def test_the_store_serves_every_name_and_its_latest_is_the_default(two_study_store: Path) -> None:
+    plan, default = StoreSource().plan(Settings(store=two_study_store))
+    latest = store.resolve(two_study_store)[1]
+    assert plan == [("default", latest), ("ur10e-pick", None)] and default == "default"
+
+
+@pytest.mark.parametrize(
+    ("settings", "names", "default"),
+    [
+        ({"models": ("ur10e-pick",)}, ["ur10e-pick"], "ur10e-pick"),  # the store's latest is not served
+        ({"models": ("ur10e-pick", "default")}, ["ur10e-pick", "default"], "default"),
+        ({"model": "ur10e-pick"}, ["default", "ur10e-pick"], "ur10e-pick"),
+        ({"models": ("default",), "model": "ur10e-pick"}, ["default", "ur10e-pick"], "ur10e-pick"),
+    ],
+)
+def test_models_restricts_and_model_picks_the_default(
+    two_study_store: Path, settings: dict[str, Any], names: list[str], default: str
+) -> None:
+    plan, chosen = StoreSource().plan(Settings(store=two_study_store, **settings))
+    assert [name for name, _ in plan] == names and chosen == default
+
+
+def test_the_pinned_version_is_the_default_s(two_study_store: Path) -> None:
+    versions = _versions(two_study_store)
+    pinned = Settings(store=two_study_store, model="ur10e-pick", model_version=versions["ur10e-pick"])
+    assert StoreSource().plan(pinned)[0] == [("default", None), ("ur10e-pick", versions["ur10e-pick"])]
+
+
+def test_an_empty_store_lists_nothing(tmp_path: Path) -> None:
+    with pytest.raises(store.BundleNotFound, match="no bundle in store"):
+        StoreSource().plan(Settings(store=tmp_path))
+
+
+def test_a_name_the_store_lacks_is_unavailable_and_the_rest_serve(two_study_store: Path) -> None:
+    rt = runtime(StoreSource(), store=two_study_store, models=("default", "nope"))
+    outcome = rt.reload_sync("startup")
+    assert not outcome.ok and "nope: BundleNotFound" in str(outcome.error)
+    assert list(rt.catalog.models) == ["default"]
+    assert {e.name: e.state for e in rt.catalog.index} == {"default": "READY", "nope": "UNAVAILABLE"}

@@ -1,10 +1,13 @@
 """What the service should answer, computed independently of it from the request alone.
 
-Given a route and the request (body text parsed the way Python's ``json`` parses it: last
-duplicate key wins, ``NaN``/``Infinity`` literals become non-finite floats), each function
-returns ``None`` when the request is invalid, else the :class:`Expected` scoring call. The
-bounds and strictness rules are those of ``app/api/README.md``, restated here rather than
-imported, so that a change in the service shows up as a disagreement.
+Given a route, the shape of the model it names and the request (body text parsed the way
+Python's ``json`` parses it: last duplicate key wins, ``NaN``/``Infinity`` literals become
+non-finite floats), each function returns ``None`` when the request is invalid, else the
+:class:`Expected` scoring call. The bounds and strictness rules are those of
+``app/api/README.md`` and STUDY.md (angles within ±360 deg; a length keeps its nominal's
+sign, within 10,000 mm), restated here rather than imported, so that a change in the
+service shows up as a disagreement. What the oracle takes from a study is only its facts:
+the number of steps, the columns' names and the nominal row.
 """
 
 from __future__ import annotations
@@ -17,11 +20,31 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.kinematics import COLUMNS
+from app.domain.study import Study
 
-ANGLES = np.array([c.startswith(("theta", "alpha")) for c in COLUMNS])
-OUTPUTS = ("mean_mm", "std_mm", "deviation_mm", "p_fail", "pass", "trajectory_pass", "out_of_domain")
-TOLERANCE_MAX_MM = 1e6  # the service's upper bound on tolerance_mm (app.api.schemas.TOLERANCE_MAX_MM)
+OUTPUTS = ("mean_mm", "std_mm", "deviation_mm", "p_fail", "step_pass", "trajectory_pass", "out_of_domain")
+TOLERANCE_MAX_MM = 1e6  # the service's upper bound on tolerance_mm (app.domain.study.TOLERANCE_MAX_MM)
+
+
+@dataclass(frozen=True)
+class Shape:
+    """What the oracle knows of a model's study: its facts, not its rules."""
+
+    steps: int
+    columns: tuple[str, ...]
+    nominal: NDArray[np.float64]  # (C,): the first row of the nominal matrix
+
+    @classmethod
+    def of(cls, study: Study) -> Shape:
+        return cls(study.n_steps, study.columns, study.nominal_dh()[0])
+
+    @property
+    def width(self) -> int:
+        return len(self.columns)
+
+    @property
+    def angles(self) -> NDArray[np.bool_]:
+        return np.array([c.startswith(("theta", "alpha")) for c in self.columns])
 
 
 @dataclass(frozen=True)
@@ -53,18 +76,22 @@ def number(value: Any) -> float | None:
     return f if math.isfinite(f) else None
 
 
-def in_bounds(dh: NDArray[np.float64]) -> bool:
-    angles_ok = (np.abs(dh) <= 360.0) | ~ANGLES
-    lengths_ok = ((dh > 0.0) & (dh <= 10_000.0)) | ANGLES
-    return bool(np.all(angles_ok & lengths_ok & np.isfinite(dh)))
+def in_bounds(dh: NDArray[np.float64], shape: Shape) -> bool:
+    angles = shape.angles
+    angles_ok = (np.abs(dh) <= 360.0) | ~angles
+    positive, negative = shape.nominal > 0, shape.nominal < 0
+    lengths_ok = np.where(
+        positive, (dh > 0.0) & (dh <= 10_000.0), np.where(negative, (dh < 0.0) & (dh >= -10_000.0), np.abs(dh) <= 10_000.0)
+    )
+    return bool(np.all(angles_ok & (lengths_ok | angles) & np.isfinite(dh)))
 
 
-def trajectory(value: Any) -> list[list[float]] | None:
-    if not (isinstance(value, list) and len(value) == 10):
+def trajectory(value: Any, shape: Shape) -> list[list[float]] | None:
+    if not (isinstance(value, list) and len(value) == shape.steps):
         return None
     rows = []
     for row in value:
-        if not (isinstance(row, list) and len(row) == 15):
+        if not (isinstance(row, list) and len(row) == shape.width):
             return None
         numbers = [number(v) for v in row]
         if any(v is None for v in numbers):
@@ -94,32 +121,31 @@ def query_tolerance(text: str | None) -> float | object | None:
     return t if math.isfinite(t) and 0.0 < t <= TOLERANCE_MAX_MM else _INVALID
 
 
-def predict(doc: Any) -> Expected | None:
+def predict(doc: Any, shape: Shape) -> Expected | None:
     if doc is _UNPARSEABLE or not isinstance(doc, dict) or not set(doc) <= {"dh", "tolerance_mm"}:
         return None
-    rows = trajectory(doc.get("dh"))
+    rows = trajectory(doc.get("dh"), shape)
     tol = tolerance(doc)
     if rows is None or tol is _INVALID:
         return None
     dh = np.asarray([rows], dtype=np.float64)
-    return Expected(dh, tol) if in_bounds(dh) else None  # type: ignore[arg-type]
+    return Expected(dh, tol) if in_bounds(dh, shape) else None  # type: ignore[arg-type]
 
 
-def batch(doc: Any, limit: int, query_tol: str | None = None) -> Expected | None:
+def batch(doc: Any, limit: int, shape: Shape, query_tol: str | None = None) -> Expected | None:
+    """A batch; a valid query tolerance, when given, is the one applied, whatever the body says."""
     if doc is _UNPARSEABLE or not isinstance(doc, dict) or not set(doc) <= {"dh", "tolerance_mm"}:
         return None
     items = doc.get("dh")
     if not (isinstance(items, list) and 1 <= len(items) <= limit):
         return None
-    rows = [trajectory(item) for item in items]
+    rows = [trajectory(item, shape) for item in items]
     body_tol, q_tol = tolerance(doc), query_tolerance(query_tol)
     if any(r is None for r in rows) or _INVALID in (body_tol, q_tol):
         return None
-    if body_tol is not None and q_tol is not None:
-        return None
     dh = np.asarray(rows, dtype=np.float64)
-    tol = body_tol if body_tol is not None else q_tol
-    return Expected(dh, tol) if in_bounds(dh) else None  # type: ignore[arg-type]
+    tol = q_tol if q_tol is not None else body_tol
+    return Expected(dh, tol) if in_bounds(dh, shape) else None  # type: ignore[arg-type]
 
 
 def _strict_int(value: Any) -> bool:
@@ -130,7 +156,7 @@ def _optional_dict(value: Any) -> bool:
     return value is None or isinstance(value, dict)
 
 
-def infer(doc: Any, limit: int) -> Expected | None:
+def infer(doc: Any, limit: int, shape: Shape) -> Expected | None:
     """An Open Inference Protocol request (the models of app/api/oip.py, extra fields forbidden)."""
     if doc is _UNPARSEABLE or not isinstance(doc, dict):
         return None
@@ -148,12 +174,13 @@ def infer(doc: Any, limit: int) -> Expected | None:
         tensor.get("parameters")
     ):
         return None
-    name, shape, datatype, data = tensor["name"], tensor["shape"], tensor["datatype"], tensor["data"]
+    model = shape
+    name, declared, datatype, data = tensor["name"], tensor["shape"], tensor["datatype"], tensor["data"]
     if name != "dh" or datatype not in ("FP32", "FP64") or not isinstance(data, list):
         return None
-    if not (isinstance(shape, list) and all(_strict_int(s) and s >= 0 for s in shape)):
+    if not (isinstance(declared, list) and all(_strict_int(s) and s >= 0 for s in declared)):
         return None
-    if len(shape) != 3 or shape[1:] != [10, 15] or not 1 <= shape[0] <= limit:
+    if len(declared) != 3 or declared[1:] != [model.steps, model.width] or not 1 <= declared[0] <= limit:
         return None
     if outputs is not None:
         if not isinstance(outputs, list):
@@ -168,18 +195,18 @@ def infer(doc: Any, limit: int) -> Expected | None:
         return None
     nested = bool(data) and isinstance(data[0], list)
     if nested:
-        rows = [trajectory(item) for item in data]
-        if any(r is None for r in rows) or len(rows) != shape[0]:
+        rows = [trajectory(item, model) for item in data]
+        if any(r is None for r in rows) or len(rows) != declared[0]:
             return None
         values: list[Any] = rows
     else:
         values = [number(v) for v in data]
-        if any(v is None for v in values) or len(values) != math.prod(shape):
+        if any(v is None for v in values) or len(values) != math.prod(declared):
             return None
     dtype = np.float32 if datatype == "FP32" else np.float64
     with np.errstate(over="ignore"):  # FP32 overflow is inf, and inf is out of bounds
-        dh = np.asarray(values, dtype=dtype).reshape(shape).astype(np.float64)
+        dh = np.asarray(values, dtype=dtype).reshape(declared).astype(np.float64)
     tol = tolerance(doc.get("parameters") or {})
-    if tol is _INVALID or not in_bounds(dh):
+    if tol is _INVALID or not in_bounds(dh, model):
         return None
     return Expected(dh, tol, wanted)  # type: ignore[arg-type]

@@ -35,7 +35,7 @@ from hypothesis.extra import numpy as hnp
 from app.api.main import create_app
 from app.api.settings import Settings
 from app.bundle import load_served_model
-from app.domain.kinematics import nominal_dh
+from app.domain.study import SPEC_STUDY, Study, load_study
 from app.domain.uncertainty import sample_dh
 from app.scoring import ServedModel, score
 
@@ -54,23 +54,59 @@ fuzz = settings(
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
     database=None,
 )
-GOOD_ROWS: list[list[list[float]]] = sample_dh(MAX_BATCH + 2, 5).tolist()
+
+# The service serves two bundles of different studies (tests/conftest.py: two_study_store):
+# "default" (SPEC's, 10 × 15, the default model) and "ur10e-pick" (8 × 15, a2 and a3 < 0).
+OTHER_STUDY_FILE = Path(__file__).resolve().parents[1] / "fixtures" / "ur10e-pick.study.json"
+STUDIES: dict[str, Study] = {"default": SPEC_STUDY, "ur10e-pick": load_study(OTHER_STUDY_FILE)}
+SHAPES_OF = {name: oracle.Shape.of(study) for name, study in STUDIES.items()}
+GOOD_ROWS: dict[str, list[list[list[float]]]] = {
+    name: sample_dh(MAX_BATCH + 2, 5, study).tolist() for name, study in STUDIES.items()
+}
+# Route keys: the unnamed routes of the default model, the same model by name, the other model.
+PATHS = {
+    "predict": "/v1/predict",
+    "batch": "/v1/predict/batch",
+    "infer": "/v2/models/default/infer",
+    "infer_v": "/v2/models/default/versions/{version}/infer",
+    "named_predict": "/v1/models/default/predict",
+    "named_batch": "/v1/models/default/predict/batch",
+    "other_predict": "/v1/models/ur10e-pick/predict",
+    "other_batch": "/v1/models/ur10e-pick/predict/batch",
+    "other_infer": "/v2/models/ur10e-pick/infer",
+    "other_infer_v": "/v2/models/ur10e-pick/versions/{version}/infer",
+}
+BATCH_ROUTES = st.sampled_from(["batch", "named_batch", "other_batch"])
+
+
+def kind(route: str) -> str:
+    """predict, batch or infer."""
+    return route.removeprefix("named_").removeprefix("other_").removesuffix("_v")
+
+
+def model_of(route: str) -> str:
+    return "ur10e-pick" if route.startswith("other_") else "default"
+
+
+def shape_of(route: str) -> oracle.Shape:
+    return SHAPES_OF[model_of(route)]
 
 
 class Service:
-    """A TestClient on the trained bundle plus everything needed to judge its answers."""
+    """A TestClient on the trained bundles plus everything needed to judge its answers."""
 
-    def __init__(self, client: TestClient, model: ServedModel) -> None:
+    def __init__(self, client: TestClient, models: dict[str, ServedModel]) -> None:
         self.client = client
-        self.model = model
+        self.models = models
         self.routes = {
-            "predict": "/v1/predict",
-            "batch": "/v1/predict/batch",
-            "infer": f"/v2/models/{model.name}/infer",
-            "infer_v": f"/v2/models/{model.name}/versions/{model.version}/infer",
+            key: path.format(version=models[model_of(key)].version) for key, path in PATHS.items()
         }
-        self.good = json.dumps({"dh": nominal_dh().tolist()}).encode()
+        self.good = json.dumps({"dh": SPEC_STUDY.nominal_dh().tolist()}).encode()
         self.reference = self.post("predict", self.good).content
+
+    @property
+    def model(self) -> ServedModel:
+        return self.models["default"]
 
     def post(
         self, route: str, body: bytes | str, content_type: str | None = "application/json", **kw: Any
@@ -85,12 +121,12 @@ class Service:
         return self.client.post(path, content=body, headers=headers, **kw)
 
     def expect(self, route: str, body: bytes | str, query_tol: str | None = None) -> oracle.Expected | None:
-        doc = oracle.parse(body)
-        if route == "predict":
-            return oracle.predict(doc)
-        if route == "batch":
-            return oracle.batch(doc, MAX_BATCH, query_tol)
-        return oracle.infer(doc, MAX_BATCH)
+        doc, shape = oracle.parse(body), shape_of(route)
+        if kind(route) == "predict":
+            return oracle.predict(doc, shape)
+        if kind(route) == "batch":
+            return oracle.batch(doc, MAX_BATCH, shape, query_tol)
+        return oracle.infer(doc, MAX_BATCH, shape)
 
     def judge(self, input_class: str, route: str, response: Any, expected: oracle.Expected | None) -> None:
         """The case's verdict, then a good request answered exactly as before."""
@@ -104,23 +140,21 @@ class Service:
         assert after.status_code == 200 and after.content == self.reference
 
     def assert_scored(self, route: str, response: Any, expected: oracle.Expected) -> None:
-        want = score(self.model, expected.dh, expected.tolerance_mm)
+        want = score(self.models[model_of(route)], expected.dh, expected.tolerance_mm)
         body = response.json()
-        if route.startswith("infer"):
+        if kind(route) == "infer":
             n = len(expected.dh)
             assert [o["name"] for o in body["outputs"]] == list(expected.outputs)
             for out in body["outputs"]:
-                attr = "step_pass" if out["name"] == "pass" else out["name"]
-                np.testing.assert_array_equal(np.reshape(out["data"], out["shape"]), getattr(want, attr))
+                np.testing.assert_array_equal(np.reshape(out["data"], out["shape"]), getattr(want, out["name"]))
                 assert out["shape"][0] == n
             assert body["parameters"]["tolerance_mm"] == want.tolerance_mm
             return
-        index = 0 if route == "predict" else slice(None)
+        index = 0 if kind(route) == "predict" else slice(None)
         assert body["tolerance_mm"] == want.tolerance_mm
-        for field in ("mean_mm", "std_mm", "deviation_mm", "p_fail"):
+        for field in oracle.OUTPUTS:
             np.testing.assert_array_equal(np.asarray(body[field]), getattr(want, field)[index])
-        np.testing.assert_array_equal(np.asarray(body["pass"]), want.step_pass[index])
-        if route == "batch":
+        if kind(route) == "batch":
             assert body["summary"] == want.summary.as_dict()
 
 
@@ -128,7 +162,7 @@ def assert_refused(response: Any, route: str) -> None:
     """A 4xx with the right machine-readable body."""
     assert 400 <= response.status_code < 500, (response.status_code, response.text[:600])
     body = response.json()
-    if route.startswith("infer"):
+    if kind(route) == "infer":
         assert response.headers["content-type"] == "application/json"
         assert set(body) == {"error"} and isinstance(body["error"], str) and body["error"]
     else:
@@ -138,24 +172,24 @@ def assert_refused(response: Any, route: str) -> None:
 
 
 def _service(store: Path, **limits: Any) -> Iterator[Service]:
-    model = load_served_model(store)
+    models = {name: load_served_model(store, name) for name in STUDIES}
     app = create_app(Settings(store=store, max_batch_json=MAX_BATCH, max_batch_npy=MAX_NPY, **limits))
     with TestClient(app, raise_server_exceptions=False) as client:
-        yield Service(client, model)
+        yield Service(client, models)
 
 
 @pytest.fixture(scope="module")
-def service(default_store: Path) -> Iterator[Service]:
-    yield from _service(default_store)
+def service(two_study_store: Path) -> Iterator[Service]:
+    yield from _service(two_study_store)
 
 
 @pytest.fixture(scope="module")
-def small_service(default_store: Path) -> Iterator[Service]:
-    yield from _service(default_store, max_body_bytes=SMALL_BODY)
+def small_service(two_study_store: Path) -> Iterator[Service]:
+    yield from _service(two_study_store, max_body_bytes=SMALL_BODY)
 
 
 # -- building requests -----------------------------------------------------------------------------
-ROUTES = st.sampled_from(["predict", "batch", "infer", "infer_v"])
+ROUTES = st.sampled_from(list(PATHS))
 _RAW = "\x00RAW{}\x00"
 
 
@@ -169,20 +203,21 @@ def render(doc: Any, raws: list[str]) -> str:
 
 @st.composite
 def valid_doc(draw: st.DrawFn, route: str) -> Any:
-    """A valid request for ``route`` (perturbed SPEC trajectories, optional fields drawn)."""
-    n = draw(st.integers(1, MAX_BATCH if route != "predict" else 1))
-    first = draw(st.integers(0, len(GOOD_ROWS) - n))
-    rows = copy.deepcopy(GOOD_ROWS[first : first + n])  # tests edit their documents in place
+    """A valid request for ``route`` (trajectories of its model's study, optional fields drawn)."""
+    good, shape = GOOD_ROWS[model_of(route)], shape_of(route)
+    n = draw(st.integers(1, MAX_BATCH if kind(route) != "predict" else 1))
+    first = draw(st.integers(0, len(good) - n))
+    rows = copy.deepcopy(good[first : first + n])  # tests edit their documents in place
     tol = draw(st.none() | st.sampled_from([0.5, 1.0, 1.35, 2.0]))
-    if route == "predict":
+    if kind(route) == "predict":
         doc: dict[str, Any] = {"dh": rows[0]}
-    elif route == "batch":
+    elif kind(route) == "batch":
         doc = {"dh": rows}
     else:
         flat = draw(st.booleans())
         tensor = {
             "name": "dh",
-            "shape": [n, 10, 15],
+            "shape": [n, shape.steps, shape.width],
             "datatype": draw(st.sampled_from(["FP64", "FP32"])),
             "data": np.ravel(rows).tolist() if flat else rows,
         }
@@ -204,18 +239,22 @@ def valid_doc(draw: st.DrawFn, route: str) -> Any:
 def number_slots(route: str, doc: Any) -> list[tuple[Any, ...]]:
     """Paths to every number of a valid request: DH entries, tolerances, OIP shape entries."""
     slots: list[tuple[Any, ...]] = []
-    if route in ("predict", "batch"):
-        dh = doc["dh"] if route == "batch" else [doc["dh"]]
+    steps, width = shape_of(route).steps, shape_of(route).width
+    if kind(route) in ("predict", "batch"):
+        dh = doc["dh"] if kind(route) == "batch" else [doc["dh"]]
         for i in range(len(dh)):
-            for t in range(10):
-                slots += [(("dh", i, t, j) if route == "batch" else ("dh", t, j)) for j in range(15)]
+            for t in range(steps):
+                slots += [(("dh", i, t, j) if kind(route) == "batch" else ("dh", t, j)) for j in range(width)]
         slots.append(("tolerance_mm",))
     else:
         tensor = doc["inputs"][0]
         data = tensor["data"]
         if isinstance(data[0], list):
             slots += [
-                ("inputs", 0, "data", i, t, j) for i in range(len(data)) for t in range(10) for j in range(15)
+                ("inputs", 0, "data", i, t, j)
+                for i in range(len(data))
+                for t in range(steps)
+                for j in range(width)
             ]
         else:
             slots += [("inputs", 0, "data", k) for k in range(len(data))]
@@ -235,8 +274,8 @@ def set_path(doc: Any, path: tuple[Any, ...], value: Any) -> None:
 
 def structure_slots(route: str) -> list[tuple[Any, ...]]:
     """Paths of the structural fields (whose type can be wrong as a whole)."""
-    if route in ("predict", "batch"):
-        first = ("dh", 0) if route == "batch" else ("dh",)
+    if kind(route) in ("predict", "batch"):
+        first = ("dh", 0) if kind(route) == "batch" else ("dh",)
         return [(), ("dh",), first, (*first, 0), (*first, 0, 0), ("tolerance_mm",)]
     return [
         (),
@@ -373,9 +412,9 @@ def test_wrong_types(service: Service, data: st.DataObject, route: str) -> None:
 
 
 # -- 5. wrong shapes, nested wrong --------------------------------------------------------------------
-def _tile(shape: list[int]) -> Any:
-    """Nested lists of the given shape, filled with nominal DH values where they fit."""
-    flat = nominal_dh().ravel()
+def _tile(shape: list[int], study: Study = SPEC_STUDY) -> Any:
+    """Nested lists of the given shape, filled with a study's nominal DH values where they fit."""
+    flat = study.nominal_dh().ravel()
     size = math.prod(shape)
     values = [float(flat[k % flat.size]) for k in range(size)]
     out: Any = values
@@ -384,7 +423,7 @@ def _tile(shape: list[int]) -> Any:
     return out if shape else 90.0
 
 
-shapes = st.lists(st.sampled_from([0, 1, 2, 9, 10, 11, 14, 15, 16, 150]), min_size=0, max_size=4).filter(
+shapes = st.lists(st.sampled_from([0, 1, 2, 8, 9, 10, 11, 14, 15, 16, 150]), min_size=0, max_size=4).filter(
     lambda s: math.prod(s) <= 3000
 )
 
@@ -416,8 +455,9 @@ def ragged(draw: st.DrawFn, value: Any) -> Any:
 def test_wrong_shapes(service: Service, data: st.DataObject, route: str) -> None:
     doc = data.draw(valid_doc(route))
     shape = data.draw(shapes)
-    if route in ("predict", "batch"):
-        value = data.draw(st.sampled_from([_tile(shape), doc["dh"]]))
+    study = STUDIES[data.draw(st.sampled_from(list(STUDIES)))]  # often the other model's values
+    if kind(route) in ("predict", "batch"):
+        value = data.draw(st.sampled_from([_tile(shape, study), doc["dh"]]))
         doc["dh"] = data.draw(ragged(value)) if data.draw(st.booleans()) else value
     else:
         tensor = doc["inputs"][0]
@@ -426,7 +466,7 @@ def test_wrong_shapes(service: Service, data: st.DataObject, route: str) -> None
         sent = data.draw(
             st.sampled_from([shape, tensor["shape"], [math.prod(shape)], [len(np.ravel(tensor["data"])) + 1]])
         )
-        tensor["data"] = _tile(sent)
+        tensor["data"] = _tile(sent, study)
         if data.draw(st.booleans()):
             tensor["data"] = data.draw(ragged(tensor["data"]))
     body = json.dumps(doc)
@@ -459,7 +499,7 @@ def test_duplicated_keys(service: Service, data: st.DataObject, route: str) -> N
         key = data.draw(st.sampled_from(extra_keys))
         value = data.draw(st.sampled_from([other.get(key), doc.get(key), "x", -1.0, None, 1.25]))
         pairs.insert(data.draw(st.integers(0, len(pairs))), (key, value))
-    if route.startswith("infer") and data.draw(st.booleans()):
+    if kind(route) == "infer" and data.draw(st.booleans()):
         # A duplicate inside the tensor object too.
         tensor = doc["inputs"][0]
         inner = [
@@ -488,13 +528,13 @@ header_text = st.text(st.characters(min_codepoint=0x20, max_codepoint=0x7E), max
 
 def _accepted(route: str, content_type: str | None) -> set[str]:
     """Media types each route accepts, as the service normalises them (lower case, +json is JSON)."""
-    kind = None
+    media = None
     if content_type and content_type.split(";", 1)[0].strip():
-        kind = content_type.split(";", 1)[0].strip().lower()
-        kind = "application/json" if kind.endswith("+json") else kind
-    if route.startswith("infer"):
-        return {kind or "application/json"} & {"application/json", "application/octet-stream"}
-    return {kind} & ({"application/json", "application/x-npy"} if route == "batch" else {"application/json"})
+        media = content_type.split(";", 1)[0].strip().lower()
+        media = "application/json" if media.endswith("+json") else media
+    if kind(route) == "infer":
+        return {media or "application/json"} & {"application/json", "application/octet-stream"}
+    return {media} & ({"application/json", "application/x-npy"} if kind(route) == "batch" else {"application/json"})
 
 
 @fuzz
@@ -514,9 +554,9 @@ def test_content_types(service: Service, data: st.DataObject, route: str, conten
 @given(data=st.data(), route=ROUTES, npy=st.booleans())
 def test_truncated_bodies(service: Service, data: st.DataObject, route: str, npy: bool) -> None:
     if npy:
-        route = "batch"
+        route = data.draw(BATCH_ROUTES)
         buffer = io.BytesIO()
-        np.save(buffer, np.asarray(GOOD_ROWS[: data.draw(st.integers(1, MAX_NPY))]))
+        np.save(buffer, np.asarray(GOOD_ROWS[model_of(route)][: data.draw(st.integers(1, MAX_NPY))]))
         full = buffer.getvalue()
     else:
         full = json.dumps(data.draw(valid_doc(route))).encode()
@@ -544,15 +584,16 @@ def test_oversized_bodies_and_batches(
     small_service: Service, data: st.DataObject, route: str, padding: int, streamed: bool, n: int
 ) -> None:
     doc = data.draw(valid_doc(route))
-    if route == "batch":
-        doc["dh"] = GOOD_ROWS[:n]
-    elif route.startswith("infer"):
-        doc["inputs"][0].update(shape=[n, 10, 15], data=np.ravel(GOOD_ROWS[:n]).tolist())
+    good, shape = GOOD_ROWS[model_of(route)], shape_of(route)
+    if kind(route) == "batch":
+        doc["dh"] = good[:n]
+    elif kind(route) == "infer":
+        doc["inputs"][0].update(shape=[n, shape.steps, shape.width], data=np.ravel(good[:n]).tolist())
     body = (json.dumps(doc) + " " * padding).encode()  # trailing whitespace is still valid JSON
     content: Any = _chunks(body, 4096) if streamed else body
     response = small_service.post(route, content)
     expected = small_service.expect(route, body)
-    if len(body) > SMALL_BODY or (route != "predict" and n > MAX_BATCH):
+    if len(body) > SMALL_BODY or (kind(route) != "predict" and n > MAX_BATCH):
         assert response.status_code == 413, response.text[:300]
         expected = None
     small_service.judge("oversized bodies / batches", route, response, expected)
@@ -590,14 +631,16 @@ npy_dtypes = (
 )
 npy_shapes = st.sampled_from(
     [(1, 10, 15), (2, 10, 15), (MAX_NPY, 10, 15), (MAX_NPY + 1, 10, 15), (0, 10, 15), (10, 15), (1, 15, 10),
-     (1, 10, 14), (1, 10, 15, 1), (150,), (), (1, 1, 10, 15)]
+     (1, 10, 14), (1, 10, 15, 1), (150,), (), (1, 1, 10, 15), (1, 8, 15), (3, 8, 15), (0, 8, 15)]
 )  # fmt: skip
+_MODEL_OF_SHAPE = {(s.steps, s.width): name for name, s in SHAPES_OF.items()}
 
 
 @st.composite
 def npy_values(draw: st.DrawFn, dtype: np.dtype[Any], shape: tuple[int, ...]) -> np.ndarray[Any, Any]:
-    if dtype.kind == "f" and len(shape) == 3 and shape[1:] == (10, 15) and draw(st.booleans()):
-        base = np.resize(np.asarray(GOOD_ROWS), shape).astype(dtype)  # valid values
+    model = _MODEL_OF_SHAPE.get(tuple(shape[1:])) if len(shape) == 3 else None
+    if dtype.kind == "f" and model is not None and draw(st.booleans()):
+        base = np.resize(np.asarray(GOOD_ROWS[model]), shape).astype(dtype)  # valid values of that study
         if base.size and draw(st.booleans()):  # a few entries anything at all
             for _ in range(draw(st.integers(1, 3))):
                 base[tuple(draw(st.integers(0, s - 1)) for s in shape)] = draw(
@@ -625,25 +668,27 @@ def test_npy_dtype_shape_byte_order_version(
     fortran: bool,
     version: tuple[int, int],
 ) -> None:
+    route = data.draw(BATCH_ROUTES)
+    model = shape_of(route)
     if data.draw(st.booleans()):  # half the files have an acceptable dtype and shape
         dtype = data.draw(hnp.floating_dtypes(endianness="?", sizes=(32, 64)))
-        shape = (data.draw(st.integers(1, MAX_NPY)), 10, 15)
+        shape = (data.draw(st.integers(1, MAX_NPY)), model.steps, model.width)
     array = data.draw(npy_values(dtype, shape))
     if fortran:
         array = np.asfortranarray(array)
     buffer = io.BytesIO()
     np.lib.format.write_array(buffer, array, version=version, allow_pickle=False)
-    response = service.post("batch", buffer.getvalue(), content_type="application/x-npy")
+    response = service.post(route, buffer.getvalue(), content_type="application/x-npy")
     expected = None
     with np.errstate(all="ignore"):
         valid = (
             dtype.kind == "f" and dtype.itemsize in (4, 8) and dtype.fields is None and version != (3, 0)
-            and len(shape) == 3 and shape[1:] == (10, 15) and 1 <= shape[0] <= MAX_NPY
-            and oracle.in_bounds(array.astype(np.float64))
+            and len(shape) == 3 and shape[1:] == (model.steps, model.width) and 1 <= shape[0] <= MAX_NPY
+            and oracle.in_bounds(array.astype(np.float64), model)
         )  # fmt: skip
     if valid:
         expected = oracle.Expected(np.ascontiguousarray(array, dtype=np.float64), None)
-    service.judge("NPY: dtype / shape / byte order / version", "batch", response, expected)
+    service.judge("NPY: dtype / shape / byte order / version", route, response, expected)
 
 
 DESCRS = [
@@ -707,7 +752,7 @@ def npy_header_files(draw: st.DrawFn) -> tuple[bytes, bool]:
     data_valid = draw(st.booleans())
     if valid and data_valid:
         descr_text = text.split("'descr': ", 1)[1].split(",", 1)[0]
-        values = np.resize(np.asarray(GOOD_ROWS, dtype=np.float64), (n, 10, 15))
+        values = np.resize(np.asarray(GOOD_ROWS["default"], dtype=np.float64), (n, 10, 15))
         if "True" in text.split("'fortran_order': ", 1)[1][:5]:
             values = np.asfortranarray(values)
         file += values.astype(payload_dtype[descr_text]).tobytes(order="A")
@@ -788,31 +833,31 @@ PLAIN_DECIMAL = re.compile(r"[0-9]+(\.[0-9]+)?([eE][+-]?[0-9]+)?")
     tol=query_values,
     summary=st.sampled_from([None, "true", "false", "1", "0", "yes", "perhaps", ""]),
     repeat=st.booleans(),
+    route=BATCH_ROUTES,
 )
 def test_query_parameters(
-    service: Service, data: st.DataObject, tol: str, summary: str | None, repeat: bool
+    service: Service, data: st.DataObject, tol: str, summary: str | None, repeat: bool, route: str
 ) -> None:
-    doc = data.draw(valid_doc("batch"))
-    doc.pop("tolerance_mm", None)
+    doc = data.draw(valid_doc(route))  # with or without a body tolerance: the query's wins
     params: list[tuple[str, str]] = [("tolerance_mm", tol)]
     if repeat:  # a repeated parameter: the last one counts
         params.append(("tolerance_mm", "1.0"))
     if summary is not None:
         params.append(("summary_only", summary))
     effective = params[1][1] if repeat else tol
-    response = service.post("batch", json.dumps(doc), params=params)
+    response = service.post(route, json.dumps(doc), params=params)
     record("query parameters", response.status_code)
     t = oracle.query_tolerance(effective)
     if response.status_code == 200:
         assert t is not oracle._INVALID and t is not None, (effective, response.text[:200])
         got = response.json()
-        want = score(service.model, np.asarray(doc["dh"], dtype=np.float64), t)  # type: ignore[arg-type]
+        model = service.models[model_of(route)]
+        want = score(model, np.asarray(doc["dh"], dtype=np.float64), t)  # type: ignore[arg-type]
         assert ("mean_mm" in got) is (summary in (None, "false", "0"))
         assert got["summary"] == want.summary.as_dict()
-        if "tolerance_mm" in got:
-            assert got["tolerance_mm"] == want.tolerance_mm
+        assert got["tolerance_mm"] == want.tolerance_mm == t
     else:
-        assert_refused(response, "batch")
+        assert_refused(response, route)
         # A plain decimal in range with a plain boolean must have been accepted.
         assert not (
             PLAIN_DECIMAL.fullmatch(effective)
@@ -843,11 +888,42 @@ def test_odd_headers(service: Service, data: st.DataObject, route: str, accept: 
     expected = service.expect(route, body)
     assert expected is not None
     if response.headers["content-type"] == "application/x-npz":
-        assert route == "batch"
-        want = score(service.model, expected.dh, expected.tolerance_mm)
+        assert kind(route) == "batch"
+        want = score(service.models[model_of(route)], expected.dh, expected.tolerance_mm)
         with np.load(io.BytesIO(response.content), allow_pickle=False) as npz:
             np.testing.assert_array_equal(npz["mean_mm"], want.mean_mm)
             np.testing.assert_array_equal(npz["p_fail"], want.p_fail)
     else:
         service.assert_scored(route, response, expected)
     assert service.post("predict", service.good).content == service.reference
+
+
+# -- 13. a request that fits another served model but not the one named ------------------------------
+OTHER_ROUTE = {
+    "predict": "other_predict",
+    "named_predict": "other_predict",
+    "batch": "other_batch",
+    "named_batch": "other_batch",
+    "infer": "other_infer",
+    "infer_v": "other_infer_v",
+}
+OTHER_ROUTE |= {other: mine for mine, other in list(OTHER_ROUTE.items())}
+
+
+@fuzz
+@given(data=st.data(), route=ROUTES)
+def test_a_request_for_another_model(service: Service, data: st.DataObject, route: str) -> None:
+    """A request valid for one served model, sent to the other: a 4xx naming the expected shape,
+    the study, and the model it would fit."""
+    doc = data.draw(valid_doc(route))
+    target = OTHER_ROUTE[route]
+    body = json.dumps(doc)
+    expected = service.expect(target, body)
+    assert expected is None  # the oracle agrees: 10 × 15 is not 8 × 15
+    response = service.post(target, body)
+    service.judge("a request for another model's shape", target, response, expected)
+    assert response.status_code in (400, 422), response.text[:300]
+    text = response.text
+    study = STUDIES[model_of(target)]
+    assert f"expects {study.n_steps} steps × {study.n_columns} columns" in text, text[:400]
+    assert f"study {study.name}" in text and f"that is the shape of model {model_of(route)}" in text

@@ -131,8 +131,9 @@ def _latest_dir(store_dir: Path) -> Path:
     return store_dir / name / version
 
 
-def _assert_not_serving(client: TestClient, kind: str, needles: list[str]) -> str:
-    """Live, not ready with the reason, and every model route 503 with the same reason."""
+def _assert_not_serving(client: TestClient, kind: str, needles: list[str], name: str | None = "default") -> str:
+    """Live, not ready with the reason, and the default model's routes 503 with the same
+    reason (its OIP routes too, when it has a name that can be in a path)."""
     assert client.get("/v2/health/live").status_code == 200
     ready = client.get("/v2/health/ready")
     assert ready.status_code == 503
@@ -143,8 +144,9 @@ def _assert_not_serving(client: TestClient, kind: str, needles: list[str]) -> st
     assert predict.status_code == 503 and predict.json()["detail"] == reason
     assert predict.headers["retry-after"]
     assert client.get("/v1/model").status_code == 503
-    infer = client.post("/v2/models/default/infer", json={"inputs": []})
-    assert infer.status_code == 503 and infer.json() == {"error": reason}
+    if name is not None:
+        infer = client.post(f"/v2/models/{name}/infer", json={"inputs": []})
+        assert infer.status_code == 503 and infer.json() == {"error": reason}
     metrics = client.get("/metrics").text
     assert metric(metrics, "atgp_model_ready") == 0
     assert metric(metrics, "atgp_model_reloads_total", trigger="startup", result="failure") == 1
@@ -179,7 +181,7 @@ def test_service_on_a_damaged_store_is_not_ready_and_says_why(
 )
 def test_names_that_leave_the_store_are_refused(default_store: Path, setting: str, value: str) -> None:
     with TestClient(create_app(Settings(store=default_store, **{setting: value}))) as client:
-        _assert_not_serving(client, "InvalidName", ["not a plain safe token"])
+        _assert_not_serving(client, "InvalidName", ["not a plain safe token"], None)
     record("names leaving the store (ATGP_MODEL / _VERSION)", "not ready")
 
 
@@ -222,13 +224,15 @@ def test_a_reload_onto_a_damaged_bundle_keeps_the_old_one(
         response = client.post("/admin/reload", headers=AUTH)
         assert response.status_code == 503
         detail = response.json()["detail"]
-        assert detail.startswith(f"reload failed: {kind}: ") and all(n in detail for n in needles), detail
-        assert f"still serving {{'name': 'default', 'version': '{old}'}}" in detail
+        assert detail.startswith(f"reload failed: default: {kind}: ") and all(n in detail for n in needles), detail
+        assert detail.endswith(f"; serving default {old}")
         after = client.post("/v1/predict", json=GOOD)
         assert after.status_code == 200 and after.content == before.content
         ready = client.get("/v2/health/ready").json()
         assert ready["ready"] is True and ready["model"]["version"] == old
-        assert ready["last_reload"]["ok"] is False and ready["last_reload"]["error"].startswith(kind)
+        assert ready["last_reload"]["ok"] is False and ready["last_reload"]["error"].startswith(f"default: {kind}")
+        (entry,) = client.post("/v2/repository/index").json()
+        assert entry["state"] == "READY" and entry["version"] == old and kind in entry["reason"]
         metrics = client.get("/metrics").text
         assert metric(metrics, "atgp_model_reloads_total", trigger="http", result="failure") == 1
         assert metric(metrics, "atgp_model_info", name="default", version=old) == 1

@@ -43,20 +43,28 @@ async def require_admin(
 
 @admin_router.post(
     "/reload",
-    summary="Reload the model without downtime",
+    summary="Reload the models without downtime",
     response_model=ReloadResult,
     dependencies=[Depends(require_admin)],
     responses=problems(401, 403, 503),
 )
 async def reload(runtime: RuntimeDep) -> dict[str, Any]:
-    """Load the bundle named by the settings again (the latest version unless one is pinned) and
-    swap it in. On failure the previous model keeps serving and the answer is 503."""
+    """Load every served model again (each name's latest version, the default's pinned one
+    if ``ATGP_MODEL_VERSION`` is set) and swap them in. A model whose load fails keeps
+    serving its previous version (or is not served, if it had none) and the answer is 503;
+    the others are swapped in all the same."""
     previous = runtime.current
     outcome = await runtime.reload("http")
-    current = runtime.current
-    if not outcome.ok or current is None:
-        serving = f"; still serving {previous.ref}" if previous else ""
+    catalog = runtime.catalog
+    current = catalog.current
+    if not outcome.ok:
+        serving = ", ".join(f"{e.name} {e.version}" for e in catalog.index if e.state == "READY") or "nothing"
         raise ApiProblem(
-            503, "reload-failed", f"reload failed: {outcome.error}{serving}", title="Reload failed"
+            503, "reload-failed", f"reload failed: {outcome.error}; serving {serving}", title="Reload failed"
         )
-    return {"ok": True, "model": current.ref, "previous": previous.ref if previous else None}
+    return {
+        "ok": True,
+        "model": current.ref if current else None,
+        "previous": previous.ref if previous else None,
+        "models": [e.as_dict() for e in catalog.index],
+    }

@@ -10,8 +10,9 @@ the deadline is checked between chunks of work), and at most
 the limits get 422 before any work; an analysis that runs past its time gets 422
 ``work-limit-exceeded``.
 
-Until the service serves several models, ``/v1/models/{name}/reliability`` answers for the
-one it serves (404 for any other name); :func:`analyse` is where a per-model route plugs in.
+``/v1/reliability`` analyses the default model; ``/v1/models/{name}/reliability`` the model
+named (404 for a name not served), documented for every served model by
+:mod:`app.api.openapi` as every ``{name}`` route is.
 """
 
 from __future__ import annotations
@@ -19,19 +20,19 @@ from __future__ import annotations
 import threading
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Path, Request, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import AllowInfNan, BaseModel, ConfigDict, Field
 
 from app.analysis.reliability import DEFAULT_SAMPLES, MAX_SAMPLES, MAX_TOLERANCES, reliability
 from app.analysis.response import WorkLimitExceeded
-from app.api import arrays
 from app.api.body import JSON, parse_json, read_body, require_media
-from app.api.deps import LoadedDep, RuntimeDep
+from app.api.deps import DefaultDep, ModelDep
+from app.api.encode import json_bytes
 from app.api.errors import ApiProblem, invalid_input
-from app.api.openapi import problems, request_body
-from app.api.schemas import TOLERANCE_MAX_MM
+from app.api.openapi import problems, ref, request_body
 from app.api.settings import Settings
+from app.domain.study import TOLERANCE_MAX_MM
 from app.scoring import ServedModel
 
 __all__ = ["ReliabilityDocument", "ReliabilityRequest", "analyse", "router"]
@@ -138,7 +139,7 @@ _RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {"model": ReliabilityDocument, "description": "The reliability document."},
     **problems(400, 404, 413, 415, 422, 429, 503),
 }
-_OPENAPI = request_body(ReliabilityRequest, {"tolerance_mm": [1.35, 2.4], "samples": 100_000})
+_OPENAPI = request_body(ref(ReliabilityRequest))
 _OPENAPI["requestBody"]["required"] = False
 
 # analyses running in this process, against ATGP_RELIABILITY_CONCURRENCY
@@ -204,40 +205,30 @@ async def _serve(request: Request, settings: Settings, model: ServedModel) -> Re
     finally:
         with _lock:
             _running -= 1
-    return Response(arrays.json_bytes(doc), media_type=JSON)
+    return Response(json_bytes(doc), media_type=JSON)
 
 
 @router.post(
     "/reliability",
-    summary="Reliability analysis of the served model's study",
+    summary="Reliability analysis of the default model's study",
     description=_DOC,
+    operation_id="reliability",
     response_class=Response,
     responses=_RESPONSES,
     openapi_extra=_OPENAPI,
 )
-async def reliability_default(request: Request, runtime: RuntimeDep, loaded: LoadedDep) -> Response:
-    return await _serve(request, runtime.settings, loaded.model)
+async def reliability_default(request: Request, serving: DefaultDep) -> Response:
+    return await _serve(request, serving.runtime.settings, serving.loaded.model)
 
 
 @router.post(
     "/models/{name}/reliability",
     summary="Reliability analysis of a named model's study",
-    description=_DOC + " Today the service serves one model: any other name is 404.",
+    description=_DOC,
+    operation_id="model_reliability",
     response_class=Response,
     responses=_RESPONSES,
     openapi_extra=_OPENAPI,
 )
-async def reliability_named(
-    request: Request,
-    runtime: RuntimeDep,
-    loaded: LoadedDep,
-    name: Annotated[str, Path(description="The model's name.")],
-) -> Response:
-    if name != loaded.ref["name"]:
-        raise ApiProblem(
-            404,
-            "unknown-model",
-            f"no model named {name!r}; this service serves {loaded.ref['name']!r}",
-            errors=[{"loc": ["path", "name"], "msg": "unknown model"}],
-        )
-    return await _serve(request, runtime.settings, loaded.model)
+async def reliability_named(request: Request, serving: ModelDep) -> Response:
+    return await _serve(request, serving.runtime.settings, serving.loaded.model)

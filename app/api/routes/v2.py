@@ -1,24 +1,26 @@
-"""The Open Inference Protocol (KServe V2) over REST: health, metadata and inference.
+"""The Open Inference Protocol (KServe V2) over REST: health, metadata, inference, and the
+model-repository extension's index.
 
 Errors under ``/v2`` have the protocol's ``{"error": "..."}`` body (see
-:mod:`app.api.errors`). Every model route also exists under ``/versions/{version}``.
+:mod:`app.api.errors`). Every served model has its metadata, readiness and inference
+routes, each also under ``/versions/{version}`` for the version served.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Depends, Request, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
-from app.api import arrays
+from app.api import admission
 from app.api.body import JSON, parse_json, read_body, require_media
-from app.api.deps import RuntimeDep, serving
+from app.api.deps import ModelDep, RuntimeDep, Serving
+from app.api.encode import json_bytes
 from app.api.errors import ApiProblem
 from app.api.limits import run_blocking
 from app.api.oip import (
-    INFER_EXAMPLE,
     InferRequest,
     InferResponse,
     ModelMetadata,
@@ -28,9 +30,8 @@ from app.api.oip import (
     model_metadata,
     parse_infer,
 )
-from app.api.openapi import oip_errors, request_body
-from app.api.runtime import Loaded, Runtime
-from app.api.schemas import Liveness, Readiness
+from app.api.openapi import kind, oip_errors, request_body
+from app.api.schemas import Liveness, Readiness, RepositoryIndexEntry, RepositoryIndexRequest
 
 router = APIRouter(prefix="/v2", tags=["Open Inference Protocol (v2)"])
 
@@ -51,15 +52,18 @@ async def live() -> dict[str, bool]:
     "/health/ready",
     summary="Readiness",
     response_model=Readiness,
-    responses={503: {"model": Readiness, "description": "No model loaded, or shutting down; `reason` says why."}},
+    responses={
+        503: {"model": Readiness, "description": "The default model does not serve, or shutting down; `reason` says why."}
+    },
 )
 async def ready(request: Request, runtime: RuntimeDep) -> JSONResponse:
-    """200 with the model once one is loaded, else 503 with the reason; 503 too from a stop
-    signal on (the server drains). ``last_reload`` is the latest load attempt: a failed
-    reload leaves the previous model serving."""
+    """200 with the default model once it serves, else 503 with the reason; 503 too from a
+    stop signal on (the server drains). ``last_reload`` is the latest load attempt: a failed
+    reload leaves the previous models serving. Each model's own readiness:
+    ``/v2/models/{name}/ready``, and ``POST /v2/repository/index``."""
     loaded = runtime.current
     draining = request.app.state.guard.draining
-    reason = "shutting down" if draining else None if loaded else runtime.not_ready_message
+    reason = "shutting down" if draining else None if loaded else runtime.not_ready_message()
     body: dict[str, Any] = {
         "ready": reason is None,
         "model": loaded.ref if loaded else None,
@@ -74,47 +78,80 @@ async def server_metadata(request: Request) -> dict[str, Any]:
     return {"name": SERVER_NAME, "version": request.app.version, "extensions": []}
 
 
-async def served_model(request: Request, name: str) -> Loaded:
-    """The loaded model if ``name`` (and ``version``, on versioned routes) names it; 404 otherwise."""
-    _, loaded = serving(request)
-    version = request.path_params.get("version")
-    if name != loaded.ref["name"] or version not in (None, loaded.ref["version"]):
-        wanted = name if version is None else f"{name} version {version}"
-        served = f"{loaded.ref['name']} version {loaded.ref['version']}"
-        raise ApiProblem(404, "unknown-model", f"unknown model {wanted!r}; this server serves {served}")
-    return loaded
+@router.post(
+    "/repository/index",
+    summary="Model repository index",
+    operation_id="repository_index",
+    response_model=list[RepositoryIndexEntry],
+    responses={
+        200: {
+            "description": "One entry per bundle name.",
+            "content": {
+                JSON: {
+                    "example": [
+                        {"name": "default", "version": "20260101T000000000000Z", "state": "READY", "reason": ""},
+                        {"name": "ur10e-pick", "version": None, "state": "UNAVAILABLE", "reason": "BundleInvalid: …"},
+                    ]
+                }
+            },
+        },
+        **oip_errors(400, 408, 415),
+    },
+    openapi_extra={
+        "requestBody": {
+            "required": False,
+            "content": {JSON: {"schema": {"$ref": "#/components/schemas/RepositoryIndexRequest"}, "example": {"ready": False}}},
+        }
+    },
+)
+async def repository_index(request: Request, runtime: RuntimeDep) -> list[dict[str, Any]]:
+    """Every bundle name the service was asked to serve, with its version, state (READY or
+    UNAVAILABLE) and the reason (a failed load, or a failed reload while the previous
+    version keeps serving). ``{"ready": true}`` lists only the ready ones. (Of the
+    model-repository extension only the index is offered: models are loaded by
+    ``ATGP_MODELS`` and reloaded by SIGHUP or ``POST /admin/reload``, not by load/unload.)"""
+    body = await read_body(request, runtime.settings.max_body_bytes)
+    only_ready = False
+    if body.strip():
+        require_media(request, (JSON,), missing=JSON)
+        only_ready = parse_json(RepositoryIndexRequest, body).ready
+    return [e.as_dict() for e in runtime.catalog.index if not only_ready or e.state == "READY"]
 
 
-ModelDep = Annotated[Loaded, Depends(served_model)]
+async def metadata(serving: ModelDep) -> dict[str, Any]:
+    """Name, versions, and the input and output tensors of the model's study."""
+    return model_metadata(serving.loaded)
 
 
-async def metadata(loaded: ModelDep) -> dict[str, Any]:
-    """Name, versions, and the input and output tensors."""
-    return model_metadata(loaded)
+async def model_ready(serving: ModelDep) -> dict[str, Any]:
+    """200 when the named model serves, 404 for a name (or version) not served, 503 for a
+    name whose bundle failed to load."""
+    return {"name": serving.loaded.ref["name"], "ready": True}
 
 
-async def model_ready(loaded: ModelDep) -> dict[str, Any]:
-    """200 when the named model is loaded, 404 for another name, 503 while none is."""
-    return {"name": loaded.ref["name"], "ready": True}
-
-
-async def infer(request: Request, runtime: RuntimeDep, loaded: ModelDep) -> Response:
-    """Score the ``dh`` tensor ([N, 10, 15], FP32 or FP64, flat or nested data)."""
+async def infer(request: Request, serving: ModelDep) -> Response:
+    """Score the ``dh`` tensor ([N, T, C] of the model's study, FP32 or FP64, flat or nested
+    data). The document shows one trajectory (shape [1, T, C]): JSON Schema cannot tie the
+    length of ``data`` to ``shape[0]``; N trajectories (shape [N, T, C], N ≤
+    ``ATGP_MAX_BATCH_JSON``, data N·T·C flat or N nested) are accepted all the same."""
     if "inference-header-content-length" in request.headers:
         raise ApiProblem(400, "unsupported-extension", "the binary tensor data extension is not supported")
     # KServe and Triton clients do not always label their JSON.
     require_media(request, (JSON, _OCTET), missing=JSON)
-    body = await read_body(request, runtime.settings.max_body_bytes)
+    study = serving.loaded.model.study
+    admission.declare_output(request, "json", (study.n_steps, study.n_columns))
+    body = await read_body(request, serving.runtime.settings.max_body_bytes)
     request_id = request.scope.get("atgp.request_id")
-    return await run_blocking(request, _infer, runtime, loaded, body, request_id)
+    return await run_blocking(request, _infer, serving, body, request_id)
 
 
-def _infer(runtime: Runtime, loaded: Loaded, body: bytes, request_id: str | None) -> Response:
+def _infer(serving: Serving, body: bytes, request_id: str | None) -> Response:
+    runtime, loaded = serving.runtime, serving.loaded
     request = parse_json(InferRequest, body)
-    inference = parse_infer(request, runtime.settings.max_batch_json)
+    inference = parse_infer(request, loaded, serving.catalog, runtime.settings.max_batch_json)
     scores = runtime.score(loaded, inference.dh, inference.tolerance_mm)
     response = infer_response(inference, request.id or request_id, loaded, scores)
-    return Response(arrays.json_bytes(response), media_type=JSON)
+    return Response(json_bytes(response), media_type=JSON)
 
 
 def _model_route(path: str, endpoint: Callable[..., Any], method: str, **kwargs: Any) -> None:
@@ -152,5 +189,5 @@ _model_route(
         200: {"model": InferResponse, "description": "The requested outputs."},
         **oip_errors(400, 404, 408, 413, 415, 503, 504),
     },
-    openapi_extra=request_body(InferRequest, INFER_EXAMPLE),
+    openapi_extra=request_body(kind("InferRequest")),
 )

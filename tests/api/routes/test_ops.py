@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from app.api.settings import Settings
 from app.scoring import ServedModel
 
+from .. import fake
 from ..conftest import MakeClient
 from ..helpers import ADMIN_TOKEN, TestClient, assert_problem, nominal, perturbed
 
@@ -34,19 +33,18 @@ def value(metrics: dict[tuple[str, frozenset[tuple[str, str]]], float], metric: 
     return metrics.get((metric, frozenset(labels.items())), 0.0)
 
 
-def versions(*outcomes: str | Exception) -> Callable[[Settings], ServedModel]:
-    """A loader serving the given versions in turn (an exception: that load fails)."""
-    queue = list(outcomes)
+def versions(*outcomes: str | Exception, other: list[str | Exception] | None = None) -> fake.Source:
+    """A source serving the given versions of the default model in turn (an exception: that
+    load fails), and of the other model (another study) those of ``other``, if given."""
+    queues: dict[str, list[str | Exception]] = {fake.NAME: list(outcomes), fake.OTHER: list(other or [])}
 
-    def load(_: Settings) -> ServedModel:
-        from ..fake import served_model
-
-        outcome = queue.pop(0)
+    def load(name: str, version: str | None) -> ServedModel:
+        outcome = queues[name].pop(0)
         if isinstance(outcome, Exception):
             raise outcome
-        return served_model(version=outcome)
+        return fake.served_model(outcome) if name == fake.NAME else fake.other_model(outcome)
 
-    return load
+    return fake.Source(load, [fake.NAME] if other is None else [fake.NAME, fake.OTHER])
 
 
 def test_metrics_count_requests_trajectories_and_the_model(
@@ -82,7 +80,7 @@ def test_each_app_has_its_own_registry(make_client: MakeClient) -> None:
 
 
 def test_reload_swaps_the_version(make_client: MakeClient) -> None:
-    with make_client(loader=versions("v1", "v2")) as client:
+    with make_client(source=versions("v1", "v2")) as client:
         assert client.get("/v1/model").json()["version"] == "v1"
         response = client.post("/admin/reload", headers=AUTH)
         assert response.status_code == 200
@@ -90,6 +88,7 @@ def test_reload_swaps_the_version(make_client: MakeClient) -> None:
             "ok": True,
             "model": {"name": "ur5-atgp", "version": "v2"},
             "previous": {"name": "ur5-atgp", "version": "v1"},
+            "models": [{"name": "ur5-atgp", "version": "v2", "state": "READY", "reason": ""}],
         }
         assert client.post("/v1/predict", json={"dh": nominal()}).json()["model"]["version"] == "v2"
         assert client.get("/v2/health/ready").json()["last_reload"]["trigger"] == "http"
@@ -99,7 +98,7 @@ def test_reload_swaps_the_version(make_client: MakeClient) -> None:
 
 
 def test_a_failed_reload_keeps_the_old_model(make_client: MakeClient) -> None:
-    with make_client(loader=versions("v1", RuntimeError("bundle is corrupt"))) as client:
+    with make_client(source=versions("v1", RuntimeError("bundle is corrupt"))) as client:
         response = client.post("/admin/reload", headers=AUTH)
         body = assert_problem(response, 503)
         assert "bundle is corrupt" in body["detail"] and "v1" in body["detail"]
@@ -108,12 +107,12 @@ def test_a_failed_reload_keeps_the_old_model(make_client: MakeClient) -> None:
         assert ready.status_code == 200
         assert ready.json()["ready"] is True and ready.json()["model"]["version"] == "v1"
         assert ready.json()["last_reload"]["ok"] is False
-        assert ready.json()["last_reload"]["error"] == "RuntimeError: bundle is corrupt"
+        assert ready.json()["last_reload"]["error"] == "ur5-atgp: RuntimeError: bundle is corrupt"
         assert value(samples(client), "atgp_model_reloads_total", trigger="http", result="failure") == 1
 
 
 def test_reload_after_a_failed_start_makes_the_app_ready(make_client: MakeClient) -> None:
-    with make_client(loader=versions(RuntimeError("empty store"), "v1")) as client:
+    with make_client(source=versions(RuntimeError("empty store"), "v1")) as client:
         assert client.get("/v2/health/ready").status_code == 503
         assert client.post("/admin/reload", headers=AUTH).json()["previous"] is None
         assert client.get("/v2/health/ready").status_code == 200
@@ -168,7 +167,7 @@ def test_in_flight_requests_finish_with_the_model_they_started_with(
 ) -> None:
     gate = _Gate(served_model.surrogate)
     loads = iter([dataclasses.replace(served_model, version="old", surrogate=gate), served_model])
-    with make_client(loader=lambda _: next(loads)) as client:
+    with make_client(source=fake.Source(lambda name, _: next(loads))) as client:
         result: dict[str, Any] = {}
         batch = threading.Thread(
             target=lambda: result.update(
@@ -186,3 +185,35 @@ def test_in_flight_requests_finish_with_the_model_they_started_with(
         batch.join(10)
         assert result["model"]["version"] == "old"
         assert np.shape(result["mean_mm"]) == (3, 10, 3)
+
+
+def test_a_reload_that_fails_for_one_model_leaves_the_others_swapped_in(make_client: MakeClient) -> None:
+    source = versions("v1", "v2", other=["o1", RuntimeError("sha256 mismatch in regressors.joblib")])
+    with make_client(source=source) as client:
+        response = client.post("/admin/reload", headers=AUTH)
+        body = assert_problem(response, 503)
+        assert "ur10e-pick: RuntimeError: sha256 mismatch" in body["detail"]
+        assert "ur5-atgp v2" in body["detail"] and "ur10e-pick o1" in body["detail"]  # what serves
+        assert client.get("/v1/model").json()["version"] == "v2"  # the other model swapped in
+        assert client.get(f"/v1/models/{fake.OTHER}").json()["version"] == "o1"  # the old one kept
+        index = {e["name"]: e for e in client.post("/v2/repository/index").json()}
+        assert index[fake.NAME] == {"name": fake.NAME, "version": "v2", "state": "READY", "reason": ""}
+        assert index[fake.OTHER]["state"] == "READY" and index[fake.OTHER]["version"] == "o1"
+        assert "reload failed, still serving" in index[fake.OTHER]["reason"]
+        metrics = samples(client)
+        assert value(metrics, "atgp_model_info", name=fake.NAME, version="v2") == 1
+        assert value(metrics, "atgp_model_info", name=fake.NAME, version="v1") == 0
+        assert value(metrics, "atgp_model_info", name=fake.OTHER, version="o1") == 1
+
+
+def test_a_model_that_never_loaded_is_unavailable_and_the_rest_serve(make_client: MakeClient) -> None:
+    with make_client(source=versions("v1", other=[RuntimeError("no latest pointer")])) as client:
+        assert client.get("/v2/health/ready").status_code == 200  # the default serves
+        assert client.post("/v1/predict", json={"dh": nominal()}).status_code == 200
+        problem = assert_problem(client.get(f"/v1/models/{fake.OTHER}/schema"), 503)
+        assert "no latest pointer" in problem["detail"]
+        (entry,) = [e for e in client.post("/v2/repository/index").json() if e["name"] == fake.OTHER]
+        assert entry["state"] == "UNAVAILABLE" and "no latest pointer" in entry["reason"]
+        assert [e["name"] for e in client.post("/v2/repository/index", json={"ready": True}).json()] == [
+            fake.NAME
+        ]

@@ -9,34 +9,15 @@ from typing import Any, Literal
 import numpy as np
 import pytest
 
-from app.api.schemas import SCHEMA
 from app.domain.kinematics import ANGLE_COLUMNS, COLUMNS, LENGTH_COLUMNS, nominal_dh
-from app.scoring import ServedModel, score
+from app.scoring import OUTPUTS, ServedModel, score
 
+from .. import fake
 from ..conftest import MakeClient
-from ..helpers import TestClient, assert_problem, failing_loader, nominal, perturbed
+from ..helpers import TestClient, assert_problem, nominal, perturbed
 
-RESULT_FIELDS = {
-    "model",
-    "tolerance_mm",
-    "mean_mm",
-    "std_mm",
-    "nominal_mm",
-    "deviation_mm",
-    "p_fail",
-    "pass",
-    "trajectory_pass",
-    "out_of_domain",
-}
-ARRAYS = {  # response field → Scores attribute
-    "mean_mm": "mean_mm",
-    "std_mm": "std_mm",
-    "deviation_mm": "deviation_mm",
-    "p_fail": "p_fail",
-    "pass": "step_pass",
-    "trajectory_pass": "trajectory_pass",
-    "out_of_domain": "out_of_domain",
-}
+ARRAYS = [output.name for output in OUTPUTS]  # response field = Scores attribute = NPZ member
+RESULT_FIELDS = {"model", "tolerance_mm", "nominal_mm", *ARRAYS}
 
 
 def npy(array: np.ndarray[Any, Any]) -> bytes:
@@ -54,9 +35,9 @@ def assert_matches_score(
     body: dict[str, Any], model: ServedModel, dh: np.ndarray[Any, Any], tol: float | None
 ) -> None:
     expected = score(model, dh, tol)
-    for field, attr in ARRAYS.items():
+    for field in ARRAYS:
         np.testing.assert_allclose(
-            np.asarray(body[field], dtype=float), getattr(expected, attr), rtol=0, atol=1e-9
+            np.asarray(body[field], dtype=float), getattr(expected, field), rtol=0, atol=1e-9
         )
     assert body["tolerance_mm"] == expected.tolerance_mm
     assert body["summary"] == expected.summary.as_dict()
@@ -76,36 +57,34 @@ def test_predict_returns_every_field_for_the_nominal_trajectory(
     assert body["model"] == {"name": served_model.name, "version": served_model.version}
     assert body["tolerance_mm"] == served_model.tolerance_mm
     assert np.shape(body["mean_mm"]) == np.shape(body["std_mm"]) == np.shape(body["nominal_mm"]) == (10, 3)
-    assert len(body["deviation_mm"]) == len(body["p_fail"]) == len(body["pass"]) == 10
+    assert len(body["deviation_mm"]) == len(body["p_fail"]) == len(body["step_pass"]) == 10
     assert body["trajectory_pass"] is True and body["out_of_domain"] is False
     np.testing.assert_allclose(body["nominal_mm"], served_model.nominal_mm, rtol=0, atol=1e-12)
 
 
-def test_predict_equals_score_to_1e_9(client: TestClient, served_model: ServedModel) -> None:
+def test_predict_equals_score(client: TestClient, served_model: ServedModel) -> None:
     dh = perturbed(40, seed=3)
     for tol in (None, 0.5):
         for one in dh:
             body = client.post("/v1/predict", json={"dh": one.tolist(), "tolerance_mm": tol}).json()
             expected = score(served_model, one[None], tol)
-            for field, attr in ARRAYS.items():
-                np.testing.assert_allclose(
-                    np.asarray(body[field], dtype=float), getattr(expected, attr)[0], rtol=0, atol=1e-9
-                )
+            for field in ARRAYS:
+                np.testing.assert_array_equal(np.asarray(body[field]), getattr(expected, field)[0])
 
 
 def test_predict_pass_and_p_fail_follow_the_tolerance(client: TestClient) -> None:
     dh = nominal_dh()
     dh[:, COLUMNS.index("a2")] += 2.0  # every step ~2 mm off
     body = client.post("/v1/predict", json={"dh": dh.tolist(), "tolerance_mm": 1.0}).json()
-    assert not any(body["pass"]) and body["trajectory_pass"] is False
+    assert not any(body["step_pass"]) and body["trajectory_pass"] is False
     assert all(p > 0.99 for p in body["p_fail"])
     assert all(d > 1.0 for d in body["deviation_mm"])
     loose = client.post("/v1/predict", json={"dh": dh.tolist(), "tolerance_mm": 10.0}).json()
-    assert all(loose["pass"]) and loose["trajectory_pass"] is True
+    assert all(loose["step_pass"]) and loose["trajectory_pass"] is True
     assert all(p < 0.01 for p in loose["p_fail"])
     # a step passes exactly when its deviation is within the tolerance
     for result, tol in ((body, 1.0), (loose, 10.0)):
-        assert result["pass"] == [d <= tol for d in result["deviation_mm"]]
+        assert result["step_pass"] == [d <= tol for d in result["deviation_mm"]]
 
 
 def test_predict_passes_out_of_domain_through(client: TestClient, served_model: ServedModel) -> None:
@@ -166,7 +145,7 @@ def test_predict_rejects_out_of_range_values(client: TestClient, column: str, va
     body = assert_problem(
         client.post("/v1/predict", json={"dh": _with(nominal(), 5, j, value)}), 422, ["body", "dh", 5, j]
     )
-    assert column in body["errors"][0]["msg"] and "out of range" in body["errors"][0]["msg"]
+    assert column in body["errors"][0]["msg"] and "is outside" in body["errors"][0]["msg"]
 
 
 @pytest.mark.parametrize(
@@ -182,7 +161,7 @@ def test_predict_accepts_the_bounds_themselves(client: TestClient, column: str, 
     [
         (nominal()[:9], ["body", "dh"]),
         ([*nominal(), nominal()[0]], ["body", "dh"]),
-        ([row[:14] for row in nominal()], ["body", "dh", 0]),
+        ([row[:14] for row in nominal()], ["body", "dh"]),
         ([*nominal()[:9], [*nominal()[9], 1.0]], ["body", "dh", 9]),
         ([nominal()], ["body", "dh", 0, 0]),
         ("dh", ["body", "dh"]),
@@ -191,6 +170,13 @@ def test_predict_accepts_the_bounds_themselves(client: TestClient, column: str, 
 )
 def test_predict_rejects_wrong_shapes(client: TestClient, dh: Any, loc: list[Any]) -> None:
     assert_problem(client.post("/v1/predict", json={"dh": dh}), 422, loc)
+
+
+@pytest.mark.parametrize("dh", [nominal()[:9], [row[:14] for row in nominal()], [*nominal(), nominal()[0]]])
+def test_a_wrong_shape_names_the_expected_one_and_the_study(client: TestClient, dh: Any) -> None:
+    for body in ({"dh": dh}, {"dh": dh, "tolerance_mm": None}):  # the fast path and the model's
+        problem = assert_problem(client.post("/v1/predict", json=body), 422, ["body", "dh"])
+        assert "10 steps × 15 columns" in problem["detail"] and "study ur5-paper" in problem["detail"]
 
 
 @pytest.mark.parametrize(
@@ -267,14 +253,14 @@ def test_predict_refuses_streamed_bodies_over_the_limit(make_client: MakeClient)
 
 
 def test_predict_is_503_until_a_model_loads(make_client: MakeClient) -> None:
-    with make_client(loader=failing_loader("store is empty")) as client:
+    with make_client(source=fake.failing("store is empty")) as client:
         response = client.post("/v1/predict", json={"dh": nominal()})
         body = assert_problem(response, 503)
         assert body["detail"] == "model not ready: RuntimeError: store is empty"
         assert response.headers["retry-after"]
         assert_problem(client.post("/v1/predict/batch", json={"dh": [nominal()]}), 503)
         assert_problem(client.get("/v1/model"), 503)
-        assert client.get("/v1/schema").status_code == 200
+        assert_problem(client.get("/v1/schema"), 503)  # the schema is the model's study
 
 
 # --- POST /v1/predict/batch -------------------------------------------------------------
@@ -288,7 +274,7 @@ def test_batch_json_equals_score(client: TestClient, served_model: ServedModel) 
         body = response.json()
         assert set(body) == RESULT_FIELDS | {"summary"}
         assert np.shape(body["mean_mm"]) == (300, 10, 3)
-        assert np.shape(body["pass"]) == (300, 10)
+        assert np.shape(body["step_pass"]) == (300, 10)
         assert np.shape(body["out_of_domain"]) == np.shape(body["trajectory_pass"]) == (300,)
         assert np.shape(body["nominal_mm"]) == (10, 3)
         assert_matches_score(body, served_model, dh, tol)
@@ -306,7 +292,7 @@ def test_batch_summary_is_consistent(client: TestClient) -> None:
     )
     low, high = summary["pf_ci95"]
     assert low <= summary["pf"] <= high
-    assert body["trajectory_pass"] == [all(steps) for steps in body["pass"]]
+    assert body["trajectory_pass"] == [all(steps) for steps in body["step_pass"]]
 
 
 def test_batch_summary_only(client: TestClient, served_model: ServedModel) -> None:
@@ -318,6 +304,7 @@ def test_batch_summary_only(client: TestClient, served_model: ServedModel) -> No
         assert response.headers["content-type"] == "application/json"
         assert response.json() == {
             "model": {"name": served_model.name, "version": served_model.version},
+            "tolerance_mm": served_model.tolerance_mm,
             "summary": score(served_model, dh).summary.as_dict(),
         }
 
@@ -348,10 +335,10 @@ def test_batch_npz_round_trip(client: TestClient, served_model: ServedModel, dty
             "summary": expected.summary.as_dict(),
         }
         assert set(npz.files) == set(ARRAYS) | {"nominal_mm", "header"}
-        for field, attr in ARRAYS.items():
-            assert npz[field].shape == getattr(expected, attr).shape
-            np.testing.assert_allclose(npz[field], getattr(expected, attr), rtol=0, atol=1e-9)
-        assert npz["pass"].dtype == bool and npz["out_of_domain"].dtype == bool
+        for output in OUTPUTS:
+            assert npz[output.name].shape == getattr(expected, output.name).shape
+            assert npz[output.name].dtype == output.numpy_dtype
+            np.testing.assert_allclose(npz[output.name], getattr(expected, output.name), rtol=0, atol=1e-9)
         np.testing.assert_array_equal(npz["nominal_mm"], served_model.nominal_mm)
 
 
@@ -374,8 +361,8 @@ def test_batch_rejects_bad_npy(client: TestClient) -> None:
         (npy(good.astype(np.int64)), 422, ["body", "dtype"], "float32 or float64"),
         (npy(good.astype(np.float16)), 422, ["body", "dtype"], "float32 or float64"),
         (npy(good.astype(np.complex128)), 422, ["body", "dtype"], "float32 or float64"),
-        (npy(good[:, :, :14]), 422, ["body", "shape"], "(N, 10, 15)"),
-        (npy(good[0]), 422, ["body", "shape"], "(N, 10, 15)"),
+        (npy(good[:, :, :14]), 422, ["body", "shape"], "10 steps × 15 columns"),
+        (npy(good[0]), 422, ["body", "shape"], "(N, 10, 15) for study ur5-paper"),
         (npy(np.zeros((0, 10, 15))), 422, ["body", "shape", 0], "empty"),
     ]
     for body, status, loc, message in cases:
@@ -399,7 +386,7 @@ def test_batch_npy_rejects_non_finite_and_out_of_range(client: TestClient) -> No
     problem = assert_problem(post_npy(client, npy(dh)), 422)
     locs = [e["loc"] for e in problem["errors"]]
     assert locs == [["body", 2, 3, COLUMNS.index("theta5")], ["body", 3, 0, COLUMNS.index("d4")]]
-    assert "finite" in problem["errors"][0]["msg"] and "out of range" in problem["errors"][1]["msg"]
+    assert "finite" in problem["errors"][0]["msg"] and "is outside" in problem["errors"][1]["msg"]
 
 
 def test_batch_json_errors_name_the_trajectory(client: TestClient) -> None:
@@ -412,9 +399,17 @@ def test_batch_json_errors_name_the_trajectory(client: TestClient) -> None:
     assert_problem(client.post("/v1/predict/batch", json={"dh": nominal()}), 422, ["body", "dh", 0, 0])
 
 
-def test_batch_rejects_a_tolerance_given_twice(client: TestClient) -> None:
-    response = client.post("/v1/predict/batch?tolerance_mm=1", json={"dh": [nominal()], "tolerance_mm": 2.0})
-    assert_problem(response, 422, ["query", "tolerance_mm"])
+def test_the_query_tolerance_overrides_the_body_s(client: TestClient, served_model: ServedModel) -> None:
+    dh = perturbed(20, seed=2)
+    for summary_only in ("false", "true"):
+        response = client.post(
+            f"/v1/predict/batch?tolerance_mm=0.8&summary_only={summary_only}",
+            json={"dh": dh.tolist(), "tolerance_mm": 2.0},
+        )
+        assert response.status_code == 200, response.text
+        body = response.json()
+        assert body["tolerance_mm"] == 0.8  # the response says which one was applied
+        assert body["summary"] == score(served_model, dh, 0.8).summary.as_dict()
 
 
 @pytest.mark.parametrize(
@@ -473,23 +468,14 @@ def test_model_returns_the_manifest(client: TestClient, served_model: ServedMode
     response = client.get("/v1/model")
     assert response.status_code == 200
     body = response.json()
-    for key in (
-        "name",
-        "version",
-        "created",
-        "config",
-        "schema",
-        "nominal_mm",
-        "tolerance_mm",
-        "training",
-        "evaluation",
-    ):
+    for key in ("name", "version", "created", "study", "config", "schema", "nominal_mm", "tolerance_mm", "training"):
         assert key in body
     assert (body["name"], body["version"]) == (served_model.name, served_model.version)
+    assert body["study"] == served_model.study.to_dict()
     np.testing.assert_allclose(
         body["nominal_mm"], served_model.nominal_mm
     )  # an array in the manifest, JSON here
-    assert body["evaluation"] == {"rmse_mm": [0.0, 0.0, 0.0], "pf_mcs": 0.0135}
+    assert body["training"]["pf_mcs"] == 0.0135
 
 
 def test_model_reports_the_tolerance_override(make_client: MakeClient) -> None:
@@ -498,14 +484,24 @@ def test_model_reports_the_tolerance_override(make_client: MakeClient) -> None:
         assert client.post("/v1/predict", json={"dh": nominal()}).json()["tolerance_mm"] == 2.5
 
 
-def test_schema(client: TestClient) -> None:
+def test_schema(client: TestClient, served_model: ServedModel) -> None:
     body = client.get("/v1/schema").json()
-    assert body == json.loads(json.dumps(SCHEMA))
-    assert [c["name"] for c in body["input"]["columns"]] == list(COLUMNS)
-    units = {c["name"]: c["unit"] for c in body["input"]["columns"]}
+    assert body["model"] == {"name": served_model.name, "version": served_model.version}
+    assert body["study"] == "ur5-paper"
+    columns = body["input"]["columns"]
+    assert [c["name"] for c in columns] == list(COLUMNS)
+    units = {c["name"]: c["unit"] for c in columns}
     assert all(units[c] == "deg" for c in ANGLE_COLUMNS) and all(units[c] == "mm" for c in LENGTH_COLUMNS)
-    assert body["input"]["shape"] == [10, 15] and body["output"]["shape"] == [10, 3]
-    assert body["output"]["columns"] == ["x", "y", "z"]
+    a2 = columns[COLUMNS.index("a2")]
+    assert (a2["min"], a2["max"], a2["min_exclusive"], a2["max_exclusive"]) == (0.0, 10_000.0, True, False)
+    assert body["input"]["shape"] == [10, 15] and body["input"]["batch_shape"] == ["N", 10, 15]
+    assert [o["name"] for o in body["outputs"]] == ARRAYS
+    assert body["outputs"][0] == {
+        "name": "mean_mm",
+        "dtype": "float64",
+        "shape": ["N", 10, 3],
+        "meaning": OUTPUTS[0].meaning,
+    }
 
 
 @pytest.mark.slow

@@ -7,11 +7,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.scoring import ServedModel, score
+from app.scoring import OUTPUTS, ServedModel, score
 
+from .. import fake
 from ..conftest import MakeClient
 from ..fake import NAME
-from ..helpers import TestClient, failing_loader, nominal, perturbed
+from ..helpers import TestClient, nominal, perturbed
 
 INFER = f"/v2/models/{NAME}/infer"
 
@@ -43,7 +44,7 @@ def test_health(client: TestClient, served_model: ServedModel) -> None:
 
 
 def test_not_ready_is_live_but_503(make_client: MakeClient) -> None:
-    with make_client(loader=failing_loader("BundleNotFound: nothing in model_store")) as client:
+    with make_client(source=fake.failing("BundleNotFound: nothing in model_store")) as client:
         assert client.get("/v2/health/live").status_code == 200
         ready = client.get("/v2/health/ready")
         assert ready.status_code == 503
@@ -65,7 +66,9 @@ def test_model_metadata_and_readiness(client: TestClient, served_model: ServedMo
     assert metadata["inputs"] == [{"name": "dh", "datatype": "FP64", "shape": [-1, 10, 15]}]
     outputs = {o["name"]: o for o in metadata["outputs"]}
     assert outputs["mean_mm"] == {"name": "mean_mm", "datatype": "FP64", "shape": [-1, 10, 3]}
-    assert outputs["pass"] == {"name": "pass", "datatype": "BOOL", "shape": [-1, 10]}
+    assert outputs["step_pass"] == {"name": "step_pass", "datatype": "BOOL", "shape": [-1, 10]}
+    assert outputs["trajectory_pass"] == {"name": "trajectory_pass", "datatype": "BOOL", "shape": [-1]}
+    assert [o["name"] for o in metadata["outputs"]] == [o.name for o in OUTPUTS]
     assert client.get(f"/v2/models/{NAME}/ready").json() == {"name": NAME, "ready": True}
     versioned = f"/v2/models/{NAME}/versions/{served_model.version}"
     assert client.get(versioned).json() == metadata
@@ -76,7 +79,7 @@ def test_model_metadata_and_readiness(client: TestClient, served_model: ServedMo
     "path", ["/v2/models/other", "/v2/models/other/ready", f"/v2/models/{NAME}/versions/v0/ready"]
 )
 def test_unknown_models_are_404(client: TestClient, path: str) -> None:
-    assert_oip_error(client.get(path), 404, "unknown model")
+    assert_oip_error(client.get(path), 404, "unknown", "this server serves")
 
 
 def test_infer_as_a_triton_client_sends_it(client: TestClient, served_model: ServedModel) -> None:
@@ -107,23 +110,14 @@ def test_infer_returns_every_output_equal_to_score(client: TestClient, served_mo
     expected = score(served_model, dh, 0.8)
     assert body["parameters"] == {"tolerance_mm": 0.8}
     outputs = {o["name"]: o for o in body["outputs"]}
-    assert set(outputs) == {
-        "mean_mm",
-        "std_mm",
-        "deviation_mm",
-        "p_fail",
-        "pass",
-        "trajectory_pass",
-        "out_of_domain",
-    }
-    attrs = {"pass": "step_pass"}
+    assert list(outputs) == [o.name for o in OUTPUTS]
     for name, output in outputs.items():
-        want = np.asarray(getattr(expected, attrs.get(name, name)))
+        want = np.asarray(getattr(expected, name))
         assert output["shape"] == list(want.shape)
         assert output["datatype"] == ("BOOL" if want.dtype == bool else "FP64")
         np.testing.assert_allclose(np.reshape(output["data"], output["shape"]), want, rtol=0, atol=1e-9)
     # pass and p_fail agree with the tolerance as score() has them
-    assert np.array_equal(np.reshape(outputs["pass"]["data"], (25, 10)), expected.deviation_mm <= 0.8)
+    assert np.array_equal(np.reshape(outputs["step_pass"]["data"], (25, 10)), expected.deviation_mm <= 0.8)
     assert body["id"]  # a request without id gets the request id
 
 
@@ -149,10 +143,10 @@ def test_infer_echoes_the_id_and_outputs_in_the_requested_order(client: TestClie
     request = {
         "id": "abc",
         "inputs": [tensor(perturbed(1))],
-        "outputs": [{"name": "pass"}, {"name": "p_fail"}, {"name": "pass"}],
+        "outputs": [{"name": "step_pass"}, {"name": "p_fail"}, {"name": "step_pass"}],
     }
     body = client.post(INFER, json=request).json()
-    assert body["id"] == "abc" and [o["name"] for o in body["outputs"]] == ["pass", "p_fail"]
+    assert body["id"] == "abc" and [o["name"] for o in body["outputs"]] == ["step_pass", "p_fail"]
 
 
 @pytest.mark.parametrize(
@@ -162,7 +156,8 @@ def test_infer_echoes_the_id_and_outputs_in_the_requested_order(client: TestClie
         ({"inputs": [{**tensor(perturbed(1)), "name": "x"}]}, ["exactly one input", "'dh'"]),
         ({"inputs": [tensor(perturbed(1)), tensor(perturbed(1))]}, ["exactly one input"]),
         ({"inputs": [{**tensor(perturbed(1)), "datatype": "INT64"}]}, ["datatype", "FP32 or FP64"]),
-        ({"inputs": [{**tensor(perturbed(1)), "shape": [1, 150]}]}, ["shape must be [N, 10, 15]"]),
+        ({"inputs": [{**tensor(perturbed(1)), "shape": [1, 150]}]}, ["shape must be [N, 10, 15]", "ur5-paper"]),
+        ({"inputs": [{**tensor(perturbed(1)), "shape": [1, 8, 15]}]}, ["10 steps × 15 columns", "model ur10e-pick"]),
         ({"inputs": [{**tensor(perturbed(1)), "shape": [2, 10, 15]}]}, ["does not match shape"]),
         ({"inputs": [{**tensor(perturbed(1)), "shape": [0, 10, 15], "data": []}]}, ["empty"]),
         ({"inputs": [{**tensor(perturbed(1)), "data": ["1"] * 150}]}, ["inputs[0].data[0]", "valid number"]),
@@ -174,7 +169,7 @@ def test_infer_echoes_the_id_and_outputs_in_the_requested_order(client: TestClie
         ),
         (
             {"inputs": [{**tensor(perturbed(1)), "data": [400.0] + [1.0] * 149}]},
-            ["inputs[0].data[0]", "theta1", "out of range"],
+            ["inputs[0].data[0]", "theta1", "is outside"],
         ),
         ({"parameters": {"tolerance_mm": -1}}, ["parameters.tolerance_mm", "greater than 0"]),
         ({"parameters": {"tolerance_mm": "1"}}, ["parameters.tolerance_mm"]),
