@@ -66,7 +66,7 @@ BASELINE = ROOT / "bench" / "baseline_app.py"
 INSTRUMENTED = ROOT / "bench" / "instrumented_server.py"
 SECTION = "## Service"
 HOST = "127.0.0.1"
-TARGETS = {"rps": 1000.0, "p50_ms": 2.0, "p99_ms": 10.0, "json_s": 1.5, "npy_s": 1.0}
+TARGETS = {"rps": 1000.0, "ratio": 0.5, "p50_ms": 2.0, "p99_ms": 5.0, "json_s": 1.5, "npy_s": 1.0}
 
 
 # ---------------------------------------------------------------------------------------
@@ -260,10 +260,10 @@ def batch(
 # where one /v1/predict's CPU time goes
 
 PIECES = {
-    "parse": "JSON body → validated (1, 10, 15) array (`dh_from_json`: `model_validate_json`)",
-    "bounds": "bounds check (`check_dh`)",
-    "score": "**`app.scoring.score()`**",
-    "fields": "scores → response lists (`result_fields`)",
+    "parse": "JSON body → (1, 10, 15) array (`dh_from_json`: parsed by pydantic-core, numpy builds the array)",
+    "bounds": "the study's bounds (`check_dh`: `Study.check_dh`)",
+    "score": "**`app.scoring.score()`** (one trajectory: `predict_one`, p_fail's quick exit)",
+    "fields": "scores → response lists (`result_body`)",
     "encode": "lists → JSON bytes (`json_bytes`)",
 }
 
@@ -367,9 +367,11 @@ def report(
         "|---|---|---|---|---|---|",
         f"| requests/s (median) | {med([r.rps for r in base]):,.0f} | {rps:,.0f} | {ratio_rps:.2f} | ≥ 1,000 | "
         f"{verdict(rps >= TARGETS['rps'], off(rps, TARGETS['rps']))} |",
+        f"| service / baseline requests/s | | | {ratio_rps:.2f} | ≥ {TARGETS['ratio']:g} | "
+        f"{verdict(ratio_rps >= TARGETS['ratio'], off(ratio_rps, TARGETS['ratio']))} |",
         f"| p50 latency (median) | {med([r.p50_ms for r in base]):.2f} ms | {p50:.2f} ms | {ratio_p50:.2f} | ≤ 2 ms | "
         f"{verdict(p50 <= TARGETS['p50_ms'], off(p50, TARGETS['p50_ms']))} |",
-        f"| p99 latency (median) | {med([r.p99_ms for r in base]):.2f} ms | {p99:.2f} ms | {ratio_p99:.2f} | ≤ 10 ms | "
+        f"| p99 latency (median) | {med([r.p99_ms for r in base]):.2f} ms | {p99:.2f} ms | {ratio_p99:.2f} | ≤ {TARGETS['p99_ms']:g} ms | "
         f"{verdict(p99 <= TARGETS['p99_ms'], off(p99, TARGETS['p99_ms']))} |",
         f"| errors (socket + non-2xx), all runs | {sum(r.socket_errors + r.non_2xx for r in base)} | {errors} | | 0 | "
         f"{verdict(errors == 0, str(errors) + ' errors')} |",
@@ -457,7 +459,7 @@ def report(
         ("decode: JSON `dh_from_json` / NPY `dh_from_npy` (NPY: with bounds)", ["parse", "npy"]),
         ("bounds (`check_dh`, JSON)", ["bounds_json"]),
         ("`score()`", ["score"]),
-        ("encode: JSON `result_fields` + `json_bytes` / `npz_body`", ["fields", "encode", "npz"]),
+        ("encode: JSON `batch_body` + `json_bytes` / `npz_body`", ["fields", "encode", "npz"]),
     ]
     cells: list[list[float]] = []
     for b, piece in pieces:

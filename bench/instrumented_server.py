@@ -2,10 +2,11 @@
 
     BENCH_COUNTERS=/tmp/counters.json python bench/instrumented_server.py
 
-For ``bench/bench_service.py`` only. Before the server starts it wraps, by monkeypatching:
-``read_body`` (the body read, in the event loop), ``dh_from_json`` (JSON parsing and
-validation into the array), ``dh_from_npy`` (NPY decoding and bounds), ``check_dh``
-(bounds), ``Runtime.score`` (``app.scoring.score()``, counted), ``result_fields`` and
+For ``bench/bench_service.py`` only. Before the server starts it wraps, by monkeypatching
+the names the ``/v1`` handlers (:mod:`app.api.routes.v1`) call: ``read_body`` (the body
+read, in the event loop), ``dh_from_json`` (JSON parsing and validation into the array),
+``dh_from_npy`` (NPY decoding and bounds), ``check_dh`` (the study's bounds),
+``Runtime.score`` (``app.scoring.score()``, counted), ``result_body``, ``batch_body`` and
 ``json_bytes`` (JSON response), ``npz_body`` (NPZ response), and the whole ASGI app for
 ``/v1/predict`` (middleware, routing, the route). Each counter adds up the CPU time of the
 thread that runs the piece (``time.thread_time_ns()``: other processes do not count), the
@@ -32,7 +33,7 @@ from typing import Any, TypeVar
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 import app.api.main as api_main
-from app.api import arrays, runtime, server
+from app.api import runtime, server
 from app.api.routes import v1
 from app.atomic import write_atomic
 
@@ -96,16 +97,17 @@ def snapshot(seq: list[int]) -> None:
 
 
 def main() -> None:
-    v1.read_body = timed_async("read", v1.read_body)  # type: ignore[attr-defined,assignment]
+    v1.read_body = timed_async("read", v1.read_body)  # type: ignore[assignment]
     for name, attr in [
         ("parse", "dh_from_json"),
         ("npy", "dh_from_npy"),
         ("bounds", "check_dh"),
-        ("fields", "result_fields"),
+        ("fields", "result_body"),
+        ("fields", "batch_body"),
         ("encode", "json_bytes"),
         ("npz", "npz_body"),
     ]:
-        setattr(arrays, attr, timed(name, getattr(arrays, attr)))
+        setattr(v1, attr, timed(name, getattr(v1, attr)))
     runtime.Runtime.score = timed("score", runtime.Runtime.score)  # type: ignore[method-assign]
     create_app = api_main.create_app
     api_main.create_app = lambda *a, **k: TimedApp(create_app(*a, **k))  # type: ignore[assignment]

@@ -1,15 +1,18 @@
 #!/usr/bin/env bash
-# Schemathesis against the service's own /openapi.json, on a real server: a tiny bundle is
-# trained into a temporary store, uvicorn serves it on a free loopback port, schemathesis
-# runs bounded in examples and time, and the server is stopped whatever happens.
+# Schemathesis against the service's own /openapi.json, on a real server: two tiny bundles of
+# different studies (SPEC's UR5, 10 x 15, and tests/fixtures' UR10e, 8 x 15 with negative a2
+# and a3) are trained into a temporary store, uvicorn serves both on a free loopback port,
+# schemathesis runs every check over every phase, bounded in examples and time, and the
+# server is stopped whatever happens. NPY bodies are NPY files of the named model's shape
+# (scripts/schemathesis_hooks.py: JSON Schema cannot describe an NPY file's content).
 #
 #   scripts/schemathesis.sh            (from the repository root or anywhere)
 #
+# The batch limits are 8 trajectories (the document says so, as maxItems): the coverage phase
+# sends bodies at every documented limit, and 10,000 trajectories a case would not fit the time.
+#
 # Environment: PYTHON (default .venv/bin/python), ST_MAX_EXAMPLES (default 25),
-# ST_MAX_TIME (seconds, default 45), ST_SEED (default 1), ST_CHECKS (default: every check but
-# positive_data_acceptance, which cannot hold: the per-column DH bounds (angles |x| <= 360,
-# lengths 0 < x <= 10,000) are documented in the schema's text and /v1/schema, not as JSON
-# Schema keywords, so schema-valid bodies such as all-zero matrices are rightly refused).
+# ST_MAX_TIME (seconds, default 45), ST_SEED (default 1), ST_CHECKS (default: all).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -20,9 +23,6 @@ MAX_EXAMPLES="${ST_MAX_EXAMPLES:-25}"
 MAX_TIME="${ST_MAX_TIME:-45}"
 SEED="${ST_SEED:-1}"
 TOKEN="schemathesis-admin-token"
-CHECKS="not_a_server_error,status_code_conformance,content_type_conformance,response_headers_conformance"
-CHECKS="$CHECKS,response_schema_conformance,negative_data_rejection,missing_required_header,unsupported_method"
-CHECKS="$CHECKS,allow_header_conformance,ignored_auth"
 
 work="$(mktemp -d)"
 server_pid=""
@@ -37,20 +37,26 @@ cleanup() {
 }
 trap cleanup EXIT
 
-echo "schemathesis: training a tiny bundle into $work/store"
+echo "schemathesis: training two tiny bundles of different studies into $work/store"
 OPENBLAS_NUM_THREADS=1 "$PYTHON" -c '
 import sys
+from app.domain.study import load_study
 from app.learning.config import load_config
 from app.train import train
-bundle = train(load_config("default", pool_size=2000), sys.argv[1])
-print(f"published {bundle.name}/{bundle.version}")
-' "$work/store"
+study = load_study("tests/fixtures/ur10e-pick.study.json")
+for bundle in (
+    train(load_config("default", pool_size=300), sys.argv[1], study=study, name=study.name),
+    train(load_config("default", pool_size=2000), sys.argv[1]),  # the store latest: the default model
+):
+    print(f"published {bundle.name}/{bundle.version}")
+' "$work/store" | tee "$work/published"
 
 port="$("$PYTHON" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
 base="http://127.0.0.1:$port"
 env -u ATGP_MODEL -u ATGP_MODEL_VERSION -u ATGP_SIGNING_KEY \
     ATGP_STORE="$work/store" ATGP_PORT="$port" ATGP_HOST=127.0.0.1 ATGP_WORKERS=1 \
     ATGP_ADMIN_TOKEN="$TOKEN" ATGP_LOG_LEVEL=warning OPENBLAS_NUM_THREADS=1 \
+    ATGP_MAX_BATCH_JSON=8 ATGP_MAX_BATCH_NPY=8 \
     "$PYTHON" -m app.api.server 2>"$work/server.log" &
 server_pid=$!
 
@@ -65,12 +71,24 @@ for _ in $(seq 300); do
     sleep 0.1
 done
 
+# The port was free when chosen; on a shared machine another process may have taken it first.
+served="$("$PYTHON" -c '
+import sys, httpx
+models = httpx.get(sys.argv[1], timeout=5).json()["models"]
+print("\n".join(sorted("published %s/%s" % (m["name"], m["version"]) for m in models)))
+' "$base/v1/models" || true)"
+if ! kill -0 "$server_pid" 2>/dev/null || [[ "$served" != "$(sort "$work/published")" ]]; then
+    echo "schemathesis: $base is not our server (port taken?):" >&2; cat "$work/server.log" >&2; exit 1
+fi
+
 echo "schemathesis: server ready on $base; running (max $MAX_EXAMPLES examples per operation, ${MAX_TIME}s)"
 status=0
+hooks="$PWD/scripts"
 cd "$work"  # schemathesis writes its files (.schemathesis/) in the current directory
+PYTHONPATH="$hooks${PYTHONPATH:+:$PYTHONPATH}" SCHEMATHESIS_HOOKS=schemathesis_hooks ST_BASE_URL="$base" \
 timeout --signal=INT --kill-after=15 "$((MAX_TIME + 60))" \
-    "$SCHEMATHESIS" run "$base/openapi.json" \
-    --checks "${ST_CHECKS:-$CHECKS}" \
+    "$SCHEMATHESIS" --config-file "$hooks/schemathesis.toml" run "$base/openapi.json" \
+    --checks "${ST_CHECKS:-all}" \
     --max-examples "$MAX_EXAMPLES" --max-time "$MAX_TIME" --seed "$SEED" \
     --request-timeout 30 --workers 1 --generation-database none \
     --header "Authorization: Bearer $TOKEN" \

@@ -1,16 +1,19 @@
-"""score(): the one scoring path; out of the training domain it gives the DH model's verdict."""
+"""score(): the one scoring path; out of the training domain it gives the DH model's verdict;
+one trajectory costs little and gives the same numbers; the outputs table is the Scores."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 
 from app.domain.kinematics import COLUMNS
 from app.domain.study import SPEC_STUDY
-from app.domain.uncertainty import simulate
+from app.domain.uncertainty import sample_dh, simulate
 from app.learning.model import ATGPRegressor
 from app.learning.preprocessing import PreprocessingChain
-from app.scoring import ServedModel, score
+from app.scoring import OUTPUTS, Scores, ServedModel, score
 
 
 @pytest.fixture(scope="module")
@@ -40,3 +43,32 @@ def test_shape_is_the_studys(served: ServedModel) -> None:
         score(served, np.zeros((1, 10, 14)))
     with pytest.raises(ValueError, match="tolerance_mm"):
         score(served, SPEC_STUDY.nominal_dh()[None], tolerance_mm=0.0)
+
+
+def test_the_outputs_table_is_the_scores(served: ServedModel) -> None:
+    """Every output of the table is a Scores attribute of its dtype and shape, and the other way round."""
+    fields = {f.name for f in dataclasses.fields(Scores)} - {"tolerance_mm"}
+    assert [o.name for o in OUTPUTS] == [f.name for f in dataclasses.fields(Scores) if f.name in fields]
+    s = score(served, sample_dh(4, 1))
+    for output in OUTPUTS:
+        value = getattr(s, output.name)
+        assert value.dtype == output.numpy_dtype and value.shape == output.shape(4, SPEC_STUDY.n_steps)
+
+
+def test_one_trajectory_is_scored_as_the_general_path_scores_it(
+    served: ServedModel, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """score() on one trajectory takes the cheap path (predict_one, p_fail's quick exit): the
+    same numbers, bit for bit, as with both switched off."""
+    from app.domain import failure
+
+    dh = sample_dh(200, 7)
+    dh[3, :, COLUMNS.index("theta2")] += 5.0  # one out of domain: the fallback
+    cheap = [score(served, dh[i : i + 1], tol) for i in range(len(dh)) for tol in (None, 0.4)]
+    with monkeypatch.context() as patch:
+        patch.setattr(type(served.surrogate), "predict_one", None)
+        patch.setattr(failure, "_QUICK_STEPS", 0)
+        general = [score(served, dh[i : i + 1], tol) for i in range(len(dh)) for tol in (None, 0.4)]
+    for a, b in zip(cheap, general, strict=True):
+        for output in OUTPUTS:
+            np.testing.assert_array_equal(getattr(a, output.name), getattr(b, output.name))

@@ -178,8 +178,8 @@ def _infer_request(study: Study, nominal: list[Any]) -> dict[str, Any]:
             "parameters": _nullable(
                 {
                     "type": "object",
-                    "properties": {"tolerance_mm": TOLERANCE},
-                    "description": "tolerance_mm is honoured; other parameters are ignored.",
+                    "properties": {"tolerance_mm": _nullable(TOLERANCE)},
+                    "description": "tolerance_mm is honoured (null: the model's); other parameters are ignored.",
                 }
             ),
             "inputs": {

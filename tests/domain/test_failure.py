@@ -228,3 +228,34 @@ def test_failure_estimate_of_nothing() -> None:
     est = failure_probability(np.array([], dtype=bool))
     assert (est.n, est.failures, est.pf, est.reliability) == (0, 0, 0.0, 1.0)
     assert est.pf_ci95 == (0.0, 1.0)
+
+
+def test_the_quick_exit_gives_what_the_whole_pass_gives(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Up to 64 steps p_fail first tries the two cheapest bounds alone (one trajectory costs a
+    dozen vector operations then); every value must be what the whole pass computes, bit for
+    bit, whether the exit decides the steps or not (zero, tiny, huge, NaN and infinite stds,
+    means near and on the boundary)."""
+    from app.domain import failure
+
+    rng = np.random.default_rng(0)
+    decided = 0
+    for _ in range(3000):
+        n = int(rng.integers(1, 13))
+        nominal = rng.normal(0, 300, (n, 3))
+        mean = nominal + rng.normal(0, rng.choice([0.3, 1.0, 1.34, 1.4, 3.0]), (n, 3))
+        std = np.abs(rng.normal(0, 10 ** rng.uniform(-7, 0.5), (n, 3)))
+        if rng.random() < 0.05:
+            std[rng.integers(n), rng.integers(3)] = 0.0
+        if rng.random() < 0.03:
+            mean[0, 0] = rng.choice([np.nan, np.inf])
+        if rng.random() < 0.03:
+            std[0, 1] = rng.choice([np.nan, np.inf])
+        tol = float(rng.choice([0.5, 1.0, TOL, 2.0]))
+        quick = p_fail(mean, std, nominal, tol)
+        with np.errstate(invalid="ignore", over="ignore"):
+            decided += failure._decided((mean - nominal).T, np.abs(std).T, tol * tol) is not None
+        with monkeypatch.context() as patch:
+            patch.setattr(failure, "_QUICK_STEPS", 0)
+            whole = p_fail(mean, std, nominal, tol)
+        np.testing.assert_array_equal(quick, whole)
+    assert 1000 < decided < 3000  # both ways were taken

@@ -224,6 +224,27 @@ def test_empty_and_single_inputs(small: dict[str, Any]) -> None:
         model.predict(one[:, :, :14])
 
 
+@pytest.mark.parametrize(
+    ("features", "squares", "prior"),
+    [
+        ("kinematic", "largest", "none"),
+        ("kinematic", "all", "none"),
+        ("taylor", "none", "none"),
+        ("linear", "none", "dh"),
+        ("pca", "none", "none"),
+    ],
+)
+def test_predict_one_is_predict_bit_for_bit(small: dict[str, Any], features: str, squares: str, prior: str) -> None:
+    """The single-trajectory path (all steps in one stacked product) gives predict's numbers."""
+    model = _fit(small, 25, features=features, angle_squares=squares, prior=prior)
+    dh = sample_dh(300, 8)
+    for i in range(len(dh)):
+        mean, std = model.predict(dh[i : i + 1], return_std=True)
+        one_mean, one_std = model.predict_one(dh[i : i + 1])
+        np.testing.assert_array_equal(one_mean, mean)
+        np.testing.assert_array_equal(one_std, std)
+
+
 def test_non_linear_kernel_is_unchanged(small: dict[str, Any]) -> None:
     model = _fit(small, 12, features="pca", kernel="rbf")
     dh = sample_dh(300, 6)
