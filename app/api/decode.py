@@ -193,6 +193,8 @@ def dh_from_json(
         dh, rest = fast
         if dh.shape[-2:] != expected:
             raise wrong_shape(loaded, catalog, dh.shape[-2:], ["body", "dh"])
+        if not rest:  # nothing else to judge
+            return (dh[None] if single else dh), None
         try:
             options = Options.model_validate_json(pydantic_core.to_json(rest))
         except (ValidationError, pydantic_core.PydanticSerializationError, ValueError):

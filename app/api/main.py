@@ -28,6 +28,7 @@ from app.api.routes import models, ops, reliability, v1, v2
 from app.api.runtime import Runtime, Source, StoreSource
 from app.api.schemas import ModelRef, RepositoryIndexRequest, Summary
 from app.api.settings import Settings
+from app.learning.blas import single_threaded_blas
 
 __all__ = ["create_app"]
 
@@ -95,20 +96,24 @@ def create_app(settings: Settings | None = None, source: Source | None = None) -
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     runtime: Runtime = app.state.runtime
-    await runtime.reload("startup")  # a failure leaves the app up, live and not ready
-    if threading.current_thread() is threading.main_thread():  # a server process, not a test client
-        # What startup made (modules, the model, schemas) lives as long as the process: out of
-        # the cyclic collector's sight, a full collection under load no longer stops the loop
-        # for ~80 ms (200 concurrent uploads, docs/reliability.md).
-        gc.collect()
-        gc.freeze()
-    remove_handler = _on_sighup(lambda: runtime.reload("signal"))
-    restore_stop_signals = on_stop_signals(app.state.guard)  # drain on SIGTERM / SIGINT
-    try:
-        yield
-    finally:
-        restore_stop_signals()
-        remove_handler()
+    # Every product the service computes is small: BLAS on one thread for the app's whole
+    # life. The model limits it around each predict too; inside this block that costs a
+    # counter, where changing OpenBLAS's thread count there and back cost ~45 µs a request.
+    with single_threaded_blas():
+        await runtime.reload("startup")  # a failure leaves the app up, live and not ready
+        if threading.current_thread() is threading.main_thread():  # a server process, not a test client
+            # What startup made (modules, the models, schemas) lives as long as the process:
+            # out of the cyclic collector's sight, a full collection under load no longer
+            # stops the loop for ~80 ms (200 concurrent uploads, docs/reliability.md).
+            gc.collect()
+            gc.freeze()
+        remove_handler = _on_sighup(lambda: runtime.reload("signal"))
+        restore_stop_signals = on_stop_signals(app.state.guard)  # drain on SIGTERM / SIGINT
+        try:
+            yield
+        finally:
+            restore_stop_signals()
+            remove_handler()
 
 
 def _on_sighup(reload: Callable[[], Coroutine[Any, Any, object]]) -> Callable[[], None]:

@@ -321,10 +321,18 @@ class Study:
         where = "trajectory {}, step {}".format(*head["loc"][:2])
         raise InputError(f"{where}: {head['msg']}{more}", errors)
 
+    @cached_property
+    def _open_bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The bounds as an open interval per column: ``low < x < high`` exactly when ``x``
+        is in :attr:`bounds` (an inclusive bound moved to the next float outward)."""
+        low, high, low_x, high_x = self.bounds
+        return np.where(low_x, low, np.nextafter(low, -np.inf)), np.where(high_x, high, np.nextafter(high, np.inf))
+
     def _out_of_bounds(self, arr: NDArray[np.float64]) -> NDArray[np.bool_] | None:
         """Mask of bad entries, or None when every entry is finite and in bounds (the common
         case: checked in row blocks without building the mask)."""
         low, high, low_x, high_x = self.bounds
+        open_low, open_high = self._open_bounds
         rows = arr.reshape(-1, self.n_columns)
 
         def bad_of(part: NDArray[np.float64]) -> NDArray[np.bool_]:
@@ -334,7 +342,8 @@ class Study:
 
         block = 16384
         for start in range(0, len(rows), block):
-            if bad_of(rows[start : start + block]).any():
+            part = rows[start : start + block]
+            if not ((part > open_low) & (part < open_high)).all():  # NaN compares False: not all
                 return bad_of(rows).reshape(arr.shape)
         return None
 

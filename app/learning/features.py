@@ -30,6 +30,7 @@ angles, whose IQRs are hundredths of a degree).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, Literal
 
 import numpy as np
@@ -96,9 +97,10 @@ class Structure:
             return m
         return m + lengths * angles + len(self.pairs)
 
-    @property
+    @cached_property
     def flat_index(self) -> NDArray[np.intp]:
-        """(T, m) indices of step t's inputs in a flattened (T·C) DH matrix."""
+        """(T, m) indices of step t's inputs in a flattened (T·C) DH matrix (built once: a
+        single trajectory's design costs a few µs, and this was one of its larger parts)."""
         width = len(self.columns)
         return np.asarray(np.arange(self.n_steps)[:, None] * width + self.index[None, :], dtype=np.intp)
 

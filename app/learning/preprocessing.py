@@ -9,6 +9,7 @@ A sample's T·C inputs are its (T, C) DH matrix flattened row-major, as in the p
 
 from __future__ import annotations
 
+import math
 from typing import Any, Self
 
 import numpy as np
@@ -25,7 +26,7 @@ _MAD_TO_Z = 0.6745  # the paper's constant: MAD of a standard normal ≈ 0.6745
 def flatten(x: NDArray[np.floating]) -> NDArray[np.float64]:
     """(n, T, C) or (n, T, 3) → (n, T·C) or (n, 3T), row-major (the paper's features)."""
     arr: NDArray[np.float64] = np.asarray(x, dtype=np.float64)
-    flat: NDArray[np.float64] = arr.reshape(len(arr), int(np.prod(arr.shape[1:])))  # also for n = 0
+    flat: NDArray[np.float64] = arr.reshape(len(arr), math.prod(arr.shape[1:]))  # also for n = 0
     return flat
 
 

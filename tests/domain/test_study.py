@@ -168,3 +168,22 @@ def test_check_dh_sign_rule_for_negative_nominals() -> None:
     dh[0, 0, study.columns.index("a2")] = 1.0  # UR's a2 is negative: a positive value is refused
     with pytest.raises(InputError, match=r"a2 = 1 mm is outside \[-10000, 0\) mm"):
         study.check_dh(dh)
+
+
+def test_the_open_bounds_accept_exactly_the_closed_ones() -> None:
+    """check_dh's fast test (low < x < high, inclusive bounds moved one float outward) says
+    "all in bounds" exactly when every entry is, at and around every bound."""
+    for study in (SPEC_STUDY, load_study(FIXTURES / "ur10e-pick.study.json")):
+        low, high, _, _ = study.bounds
+        values = [np.nextafter(b, d) for b in (*low, *high) for d in (-np.inf, np.inf)] + [*low, *high]
+        values += [0.0, -0.0, np.nan, np.inf, -np.inf, 5e-324, -5e-324]
+        for j in range(study.n_columns):
+            for value in values:
+                dh = study.nominal_dh()[None].copy()
+                dh[0, 0, j] = value
+                bad = study._out_of_bounds(dh)
+                lo_ok = value > low[j] if study.bounds[2][j] else value >= low[j]
+                hi_ok = value < high[j] if study.bounds[3][j] else value <= high[j]
+                assert (bad is None) is bool(lo_ok and hi_ok), (study.columns[j], value)
+                if bad is not None:
+                    assert bad[0, 0, j] and bad.sum() == 1
