@@ -33,7 +33,7 @@ def _work(body: bytes) -> bytes:
         "mean_mm": s.mean_mm[0].tolist(),
         "std_mm": s.std_mm[0].tolist(),
         "p_fail": s.p_fail[0].tolist(),
-        "pass": s.step_pass[0].tolist(),
+        "step_pass": s.step_pass[0].tolist(),
     }
     return json.dumps(out).encode()
 

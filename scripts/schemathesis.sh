@@ -9,10 +9,13 @@
 #   scripts/schemathesis.sh            (from the repository root or anywhere)
 #
 # The batch limits are 8 trajectories (the document says so, as maxItems): the coverage phase
-# sends bodies at every documented limit, and 10,000 trajectories a case would not fit the time.
+# sends bodies at every documented limit, and 10,000 trajectories a case would not fit the time;
+# a reliability analysis is at most 2,000 samples and 10 s (scripts/schemathesis.toml says why
+# positive data acceptance is off on those routes).
 #
 # Environment: PYTHON (default .venv/bin/python), ST_MAX_EXAMPLES (default 25),
-# ST_MAX_TIME (seconds, default 45), ST_SEED (default 1), ST_CHECKS (default: all).
+# ST_MAX_TIME (seconds, default 45), ST_SEED (default 1), ST_CHECKS (default: every check, as
+# scripts/schemathesis.toml enables them).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -56,7 +59,7 @@ base="http://127.0.0.1:$port"
 env -u ATGP_MODEL -u ATGP_MODEL_VERSION -u ATGP_SIGNING_KEY \
     ATGP_STORE="$work/store" ATGP_PORT="$port" ATGP_HOST=127.0.0.1 ATGP_WORKERS=1 \
     ATGP_ADMIN_TOKEN="$TOKEN" ATGP_LOG_LEVEL=warning OPENBLAS_NUM_THREADS=1 \
-    ATGP_MAX_BATCH_JSON=8 ATGP_MAX_BATCH_NPY=8 \
+    ATGP_MAX_BATCH_JSON=8 ATGP_MAX_BATCH_NPY=8 ATGP_RELIABILITY_MAX_SAMPLES=2000 ATGP_RELIABILITY_MAX_SECONDS=10 \
     "$PYTHON" -m app.api.server 2>"$work/server.log" &
 server_pid=$!
 
@@ -88,7 +91,7 @@ cd "$work"  # schemathesis writes its files (.schemathesis/) in the current dire
 PYTHONPATH="$hooks${PYTHONPATH:+:$PYTHONPATH}" SCHEMATHESIS_HOOKS=schemathesis_hooks ST_BASE_URL="$base" \
 timeout --signal=INT --kill-after=15 "$((MAX_TIME + 60))" \
     "$SCHEMATHESIS" --config-file "$hooks/schemathesis.toml" run "$base/openapi.json" \
-    --checks "${ST_CHECKS:-all}" \
+    ${ST_CHECKS:+--checks "$ST_CHECKS"} \
     --max-examples "$MAX_EXAMPLES" --max-time "$MAX_TIME" --seed "$SEED" \
     --request-timeout 30 --workers 1 --generation-database none \
     --header "Authorization: Bearer $TOKEN" \

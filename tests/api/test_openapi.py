@@ -64,9 +64,11 @@ def test_every_route_of_every_model_is_documented(spec: dict[str, Any]) -> None:
         ("/v2", "get"),
         ("/v2/repository/index", "post"),
         ("/admin/reload", "post"),
+        ("/v1/reliability", "post"),
     ]
     for name in (fake.NAME, fake.OTHER):
         wanted += [
+            (f"/v1/models/{name}/reliability", "post"),  # added by its own module, documented per model
             (f"/v1/models/{name}", "get"),
             (f"/v1/models/{name}/schema", "get"),
             (f"/v1/models/{name}/predict", "post"),

@@ -14,6 +14,7 @@ from app.api.routes import reliability as route
 from app.domain.study import SPEC_STUDY, Study
 from app.scoring import ServedModel
 
+from .. import fake
 from ..conftest import MakeClient
 from ..helpers import TestClient, assert_problem
 
@@ -85,7 +86,7 @@ def test_empty_body_means_the_defaults_and_the_time_limit_holds(make_client: Mak
 def test_a_study_without_uncertainty_has_no_sensitivity(make_client: MakeClient, served_model: ServedModel) -> None:
     fixed = Study.from_dict({**SPEC_STUDY.to_dict(), "name": "fixed", "uncertainty": {}})
     model = dataclasses.replace(served_model, study=fixed)
-    with make_client(loader=lambda _: model) as client:
+    with make_client(source=fake.serving(model)) as client:
         body = {"tolerance_mm": [1.0], "samples": 100, "sensitivity": True}
         problem = assert_problem(client.post("/v1/reliability", json=body), 422, ["body", "sensitivity"])
         assert "no uncertain column" in problem["detail"]
@@ -116,3 +117,11 @@ def test_runs_off_the_event_loop_and_one_at_a_time(client: TestClient, monkeypat
         worker.join(60)
     assert result["r"].status_code == 200
     assert client.post("/v1/reliability", json={**OPTIONS, "samples": 1000}).status_code == 200  # free again
+
+
+def test_a_named_model_of_another_study(client: TestClient, other_model: ServedModel) -> None:
+    response = client.post(f"/v1/models/{other_model.name}/reliability", json={"tolerance_mm": [2.0], "samples": 500})
+    assert response.status_code == 200, response.text
+    doc = response.json()
+    assert doc["model"] == {"name": other_model.name, "version": other_model.version}
+    assert doc["study"] == "ur10e-pick" and len(doc["details"]["nominal_mm"]) == 8
