@@ -46,7 +46,7 @@ import sys
 from app.domain.study import load_study
 from app.learning.config import load_config
 from app.train import train
-study = load_study("tests/fixtures/ur10e-pick.study.json")
+study = load_study("tests/fixtures/ur10e-place.study.json")
 for bundle in (
     train(load_config("default", pool_size=300), sys.argv[1], study=study, name=study.name),
     train(load_config("default", pool_size=2000), sys.argv[1]),  # the store latest: the default model

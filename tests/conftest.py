@@ -17,7 +17,7 @@ from app.store import Bundle
 from browser import REQUIRE_ENV, Browser, find_chromium
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
-OTHER_STUDY_FILE = FIXTURES / "ur10e-pick.study.json"  # 8 steps, encoder noise on all six joints
+OTHER_STUDY_FILE = FIXTURES / "ur10e-place.study.json"  # 8 steps, encoder noise on all six joints
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -61,7 +61,7 @@ def browser(tmp_path_factory: pytest.TempPathFactory) -> Browser:
 
 @pytest.fixture(scope="session")
 def two_study_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``ur10e-pick`` (the UR10e study of tests/fixtures, 8 × 15) and ``default`` (SPEC's,
+    """``ur10e-place`` (the UR10e study of tests/fixtures, 8 × 15) and ``default`` (SPEC's,
     10 × 15), small pools, published in that order: the store's latest is ``default``."""
     from app.domain.study import load_study
     from app.train import train

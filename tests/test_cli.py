@@ -558,16 +558,16 @@ def test_score_a_named_model_of_another_study(
     from app import store
     from app.domain.uncertainty import sample_dh
 
-    served = load_served_model(two_study_store, "ur10e-pick")
-    version = store.resolve(two_study_store, "ur10e-pick")[1]
+    served = load_served_model(two_study_store, "ur10e-place")
+    version = store.resolve(two_study_store, "ur10e-place")[1]
     dh = sample_dh(40, 9, served.study)
     data = tmp_path / "ur10e.npy"
     np.save(data, dh)
     out = tmp_path / "scores.npz"
-    args = ["--input", str(data), "--out", str(out), "--store", str(two_study_store), "--model", "ur10e-pick"]
+    args = ["--input", str(data), "--out", str(out), "--store", str(two_study_store), "--model", "ur10e-place"]
     code, stdout, err = run(capsys, "score", *args, "--model-version", version)
     assert code == 0, err
-    assert json.loads(stdout)["model"] == {"name": "ur10e-pick", "version": version}
+    assert json.loads(stdout)["model"] == {"name": "ur10e-place", "version": version}
     with np.load(out) as f:
         np.testing.assert_array_equal(f["mean_mm"], score(served, dh).mean_mm)
     # The default model (SPEC's 10 × 15) refuses the UR10e's 8 × 15 file, naming the study.
@@ -590,10 +590,10 @@ def test_serve_passes_its_models_to_the_service(
     monkeypatch.setattr("app.api.server.serve", lambda settings: seen.append(settings))
     monkeypatch.setattr(os, "environ", dict(os.environ))  # cmd_serve exports ATGP_* variables
     code = main(
-        ["serve", "--store", str(two_study_store), "--models", "ur10e-pick,default", "--model", "default",
+        ["serve", "--store", str(two_study_store), "--models", "ur10e-place,default", "--model", "default",
          "--model-version", "v1", "--quiet"]
     )  # fmt: skip
     assert code == 0
     (settings,) = seen
-    assert settings.models == ("ur10e-pick", "default")
+    assert settings.models == ("ur10e-place", "default")
     assert (settings.model, settings.model_version) == ("default", "v1")

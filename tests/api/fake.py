@@ -27,11 +27,11 @@ from app.domain.study import SPEC_STUDY, Study, load_study
 from app.scoring import ServedModel
 
 NAME = "ur5-atgp"
-OTHER = "ur10e-pick"  # a model of another study: 8 steps, negative a2 and a3
+OTHER = "ur10e-place"  # a model of another study: 8 steps, negative a2 and a3
 STD_MM = 1e-3
 DOMAIN_HALF_WIDTH = 1.0  # deg or mm from nominal
 FALLBACK_STD_MM = 0.5  # out of domain
-OTHER_STUDY = load_study(Path(__file__).resolve().parents[1] / "fixtures" / "ur10e-pick.study.json")
+OTHER_STUDY = load_study(Path(__file__).resolve().parents[1] / "fixtures" / "ur10e-place.study.json")
 
 
 class FakeSurrogate:

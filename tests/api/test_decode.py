@@ -208,7 +208,7 @@ def test_a_body_of_another_served_model_s_shape_says_which() -> None:
     (error,) = info.value.errors
     assert error["type"] == "shape"
     assert "8 × 15 matrices" in error["msg"] and "model ur5-atgp expects 10 steps × 15 columns" in error["msg"]
-    assert "study ur5-paper" in error["msg"] and "that is the shape of model ur10e-pick" in error["msg"]
+    assert "study ur5-paper" in error["msg"] and "that is the shape of model ur10e-place" in error["msg"]
     with pytest.raises(ApiProblem) as info:  # the reverse, on the other model
         decode.dh_from_json(OTHER, CATALOG, json.dumps({"dh": nominal_dh().tolist()}).encode(), single=True)
     assert "that is the shape of model ur5-atgp" in info.value.errors[0]["msg"]

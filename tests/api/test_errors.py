@@ -52,7 +52,8 @@ def check(response: Any) -> None:
     """A 4xx with a machine-readable body: problem+json, or OIP's {"error"} under /v2."""
     assert 400 <= response.status_code < 500, (response.status_code, response.text[:500])
     body = response.json()
-    if response.request.url.path.startswith("/v2"):
+    path = response.request.url.path
+    if path == "/v2" or path.startswith("/v2/"):  # under /v2 (not /v2x: that is no OIP route)
         assert set(body) == {"error"} and body["error"]
     else:
         assert response.headers["content-type"] == "application/problem+json"

@@ -18,7 +18,7 @@ from app.scoring import OUTPUTS, score
 from .helpers import TestClient
 
 
-@pytest.mark.parametrize(("name", "prefix"), [("default", "/v1"), ("default", "/v1/models/default"), ("ur10e-pick", "/v1/models/ur10e-pick")])
+@pytest.mark.parametrize(("name", "prefix"), [("default", "/v1"), ("default", "/v1/models/default"), ("ur10e-place", "/v1/models/ur10e-place")])
 def test_served_values_equal_score_on_trained_bundles(two_study_store: Path, name: str, prefix: str) -> None:
     model = load_served_model(two_study_store, name)
     dh = sample_dh(64, 11, model.study)

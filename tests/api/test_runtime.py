@@ -171,16 +171,16 @@ def _versions(store_dir: Path) -> dict[str, str]:
 def test_the_store_serves_every_name_and_its_latest_is_the_default(two_study_store: Path) -> None:
     plan, default = StoreSource().plan(Settings(store=two_study_store))
     latest = store.resolve(two_study_store)[1]
-    assert plan == [("default", latest), ("ur10e-pick", None)] and default == "default"
+    assert plan == [("default", latest), ("ur10e-place", None)] and default == "default"
 
 
 @pytest.mark.parametrize(
     ("settings", "names", "default"),
     [
-        ({"models": ("ur10e-pick",)}, ["ur10e-pick"], "ur10e-pick"),  # the store's latest is not served
-        ({"models": ("ur10e-pick", "default")}, ["ur10e-pick", "default"], "default"),
-        ({"model": "ur10e-pick"}, ["default", "ur10e-pick"], "ur10e-pick"),
-        ({"models": ("default",), "model": "ur10e-pick"}, ["default", "ur10e-pick"], "ur10e-pick"),
+        ({"models": ("ur10e-place",)}, ["ur10e-place"], "ur10e-place"),  # the store's latest is not served
+        ({"models": ("ur10e-place", "default")}, ["ur10e-place", "default"], "default"),
+        ({"model": "ur10e-place"}, ["default", "ur10e-place"], "ur10e-place"),
+        ({"models": ("default",), "model": "ur10e-place"}, ["default", "ur10e-place"], "ur10e-place"),
     ],
 )
 def test_models_restricts_and_model_picks_the_default(
@@ -192,8 +192,8 @@ def test_models_restricts_and_model_picks_the_default(
 
 def test_the_pinned_version_is_the_default_s(two_study_store: Path) -> None:
     versions = _versions(two_study_store)
-    pinned = Settings(store=two_study_store, model="ur10e-pick", model_version=versions["ur10e-pick"])
-    assert StoreSource().plan(pinned)[0] == [("default", None), ("ur10e-pick", versions["ur10e-pick"])]
+    pinned = Settings(store=two_study_store, model="ur10e-place", model_version=versions["ur10e-place"])
+    assert StoreSource().plan(pinned)[0] == [("default", None), ("ur10e-place", versions["ur10e-place"])]
 
 
 def test_an_empty_store_lists_nothing(tmp_path: Path) -> None:

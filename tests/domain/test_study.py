@@ -173,7 +173,7 @@ def test_check_dh_sign_rule_for_negative_nominals() -> None:
 def test_the_open_bounds_accept_exactly_the_closed_ones() -> None:
     """check_dh's fast test (low < x < high, inclusive bounds moved one float outward) says
     "all in bounds" exactly when every entry is, at and around every bound."""
-    for study in (SPEC_STUDY, load_study(FIXTURES / "ur10e-pick.study.json")):
+    for study in (SPEC_STUDY, load_study(FIXTURES / "ur10e-place.study.json")):
         low, high, _, _ = study.bounds
         values = [np.nextafter(b, d) for b in (*low, *high) for d in (-np.inf, np.inf)] + [*low, *high]
         values += [0.0, -0.0, np.nan, np.inf, -np.inf, 5e-324, -5e-324]

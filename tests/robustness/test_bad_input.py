@@ -56,9 +56,9 @@ fuzz = settings(
 )
 
 # The service serves two bundles of different studies (tests/conftest.py: two_study_store):
-# "default" (SPEC's, 10 × 15, the default model) and "ur10e-pick" (8 × 15, a2 and a3 < 0).
-OTHER_STUDY_FILE = Path(__file__).resolve().parents[1] / "fixtures" / "ur10e-pick.study.json"
-STUDIES: dict[str, Study] = {"default": SPEC_STUDY, "ur10e-pick": load_study(OTHER_STUDY_FILE)}
+# "default" (SPEC's, 10 × 15, the default model) and "ur10e-place" (8 × 15, a2 and a3 < 0).
+OTHER_STUDY_FILE = Path(__file__).resolve().parents[1] / "fixtures" / "ur10e-place.study.json"
+STUDIES: dict[str, Study] = {"default": SPEC_STUDY, "ur10e-place": load_study(OTHER_STUDY_FILE)}
 SHAPES_OF = {name: oracle.Shape.of(study) for name, study in STUDIES.items()}
 GOOD_ROWS: dict[str, list[list[list[float]]]] = {
     name: sample_dh(MAX_BATCH + 2, 5, study).tolist() for name, study in STUDIES.items()
@@ -71,10 +71,10 @@ PATHS = {
     "infer_v": "/v2/models/default/versions/{version}/infer",
     "named_predict": "/v1/models/default/predict",
     "named_batch": "/v1/models/default/predict/batch",
-    "other_predict": "/v1/models/ur10e-pick/predict",
-    "other_batch": "/v1/models/ur10e-pick/predict/batch",
-    "other_infer": "/v2/models/ur10e-pick/infer",
-    "other_infer_v": "/v2/models/ur10e-pick/versions/{version}/infer",
+    "other_predict": "/v1/models/ur10e-place/predict",
+    "other_batch": "/v1/models/ur10e-place/predict/batch",
+    "other_infer": "/v2/models/ur10e-place/infer",
+    "other_infer_v": "/v2/models/ur10e-place/versions/{version}/infer",
 }
 BATCH_ROUTES = st.sampled_from(["batch", "named_batch", "other_batch"])
 
@@ -85,7 +85,7 @@ def kind(route: str) -> str:
 
 
 def model_of(route: str) -> str:
-    return "ur10e-pick" if route.startswith("other_") else "default"
+    return "ur10e-place" if route.startswith("other_") else "default"
 
 
 def shape_of(route: str) -> oracle.Shape:

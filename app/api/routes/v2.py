@@ -90,7 +90,7 @@ async def server_metadata(request: Request) -> dict[str, Any]:
                 JSON: {
                     "example": [
                         {"name": "default", "version": "20260101T000000000000Z", "state": "READY", "reason": ""},
-                        {"name": "ur10e-pick", "version": None, "state": "UNAVAILABLE", "reason": "BundleInvalid: …"},
+                        {"name": "ur10e-place", "version": None, "state": "UNAVAILABLE", "reason": "BundleInvalid: …"},
                     ]
                 }
             },

@@ -192,8 +192,8 @@ def test_a_reload_that_fails_for_one_model_leaves_the_others_swapped_in(make_cli
     with make_client(source=source) as client:
         response = client.post("/admin/reload", headers=AUTH)
         body = assert_problem(response, 503)
-        assert "ur10e-pick: RuntimeError: sha256 mismatch" in body["detail"]
-        assert "ur5-atgp v2" in body["detail"] and "ur10e-pick o1" in body["detail"]  # what serves
+        assert "ur10e-place: RuntimeError: sha256 mismatch" in body["detail"]
+        assert "ur5-atgp v2" in body["detail"] and "ur10e-place o1" in body["detail"]  # what serves
         assert client.get("/v1/model").json()["version"] == "v2"  # the other model swapped in
         assert client.get(f"/v1/models/{fake.OTHER}").json()["version"] == "o1"  # the old one kept
         index = {e["name"]: e for e in client.post("/v2/repository/index").json()}

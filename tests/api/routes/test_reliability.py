@@ -124,4 +124,4 @@ def test_a_named_model_of_another_study(client: TestClient, other_model: ServedM
     assert response.status_code == 200, response.text
     doc = response.json()
     assert doc["model"] == {"name": other_model.name, "version": other_model.version}
-    assert doc["study"] == "ur10e-pick" and len(doc["details"]["nominal_mm"]) == 8
+    assert doc["study"] == "ur10e-place" and len(doc["details"]["nominal_mm"]) == 8

@@ -157,7 +157,7 @@ def test_infer_echoes_the_id_and_outputs_in_the_requested_order(client: TestClie
         ({"inputs": [tensor(perturbed(1)), tensor(perturbed(1))]}, ["exactly one input"]),
         ({"inputs": [{**tensor(perturbed(1)), "datatype": "INT64"}]}, ["datatype", "FP32 or FP64"]),
         ({"inputs": [{**tensor(perturbed(1)), "shape": [1, 150]}]}, ["shape must be [N, 10, 15]", "ur5-paper"]),
-        ({"inputs": [{**tensor(perturbed(1)), "shape": [1, 8, 15]}]}, ["10 steps × 15 columns", "model ur10e-pick"]),
+        ({"inputs": [{**tensor(perturbed(1)), "shape": [1, 8, 15]}]}, ["10 steps × 15 columns", "model ur10e-place"]),
         ({"inputs": [{**tensor(perturbed(1)), "shape": [2, 10, 15]}]}, ["does not match shape"]),
         ({"inputs": [{**tensor(perturbed(1)), "shape": [0, 10, 15], "data": []}]}, ["empty"]),
         ({"inputs": [{**tensor(perturbed(1)), "data": ["1"] * 150}]}, ["inputs[0].data[0]", "valid number"]),
