@@ -58,13 +58,14 @@ def check_dh(loaded: Loaded, dh: NDArray[np.float64], loc: Sequence[str | int], 
 
 
 def wrong_shape(
-    loaded: Loaded, catalog: Catalog, got: Sequence[int], loc: Sequence[str | int], what: str = "dh"
+    loaded: Loaded, catalog: Catalog, got: Sequence[int], loc: Sequence[str | int], holder: str = ""
 ) -> ApiProblem:
-    """422 for DH matrices of shape ``got`` (T', C') sent to a model of another study."""
+    """422 for DH matrices of shape ``got`` (T', C') sent to a model of another study;
+    ``holder`` names what holds them when ``loc`` does not ("the NPY file")."""
     study = loaded.model.study
     msg = (
-        f"{what} holds {got[0]} × {got[1]} matrices, but model {loaded.name} expects {study.n_steps} steps × "
-        f"{study.n_columns} columns ({' '.join(study.columns)}; study {study.name})"
+        f"{holder + ' holds ' if holder else ''}{got[0]} × {got[1]} matrices, but model {loaded.name} expects "
+        f"{study.n_steps} steps × {study.n_columns} columns ({' '.join(study.columns)}; study {study.name})"
     )
     fits = [
         other.name
