@@ -248,3 +248,20 @@ def test_a_route_can_reserve_what_its_body_does_not_show(tmp_path: Any) -> None:
         assert got == {"in_use": 4 * MiB, "bytes": SMALL_BODY + 1}
         assert_problem(client.post("/analysis?mib=11", content=b"{}"), 413)
         assert app.state.guard.budget.in_use == 0
+
+
+def test_another_study_s_shape_scales_the_estimate() -> None:
+    """Calibrated on SPEC's 10 × 15: an (n, 8, 15) body is n trajectories to a route serving
+    that shape and refused (costed as its bytes) by one serving 10 × 15; its array costs 8·15
+    float64s a trajectory and the per-step terms 8/10 of SPEC's."""
+    buffer = io.BytesIO()
+    np.save(buffer, np.ones((1000, 8, 15)))
+    body = buffer.getvalue()
+    kwargs: dict[str, Any] = {"output": "json", "max_body_bytes": 2**27, "max_json_trajectories": 10}
+    named = body_cost(NPY, len(body), body, shape=(8, 15), **kwargs)
+    assert named.what.startswith("1,000 ") and named.cost == estimate(len(body), npy=(1000, False), shape=(8, 15))
+    assert body_cost(NPY, len(body), body, **kwargs).what.startswith("0 ")
+    n, spec = 10_000, estimate(10 * MiB, npy=(10_000, True))
+    assert estimate(10 * MiB, npy=(n, True), shape=(8, 15)) < spec < estimate(10 * MiB, npy=(n, True), shape=(20, 15))
+    # JSON: n trajectories of 8 × 15 are fewer numbers than n of 10 × 15, and cost less.
+    assert estimate(MiB, numbers=n * 120, shape=(8, 15)) < estimate(MiB, numbers=n * 150)
