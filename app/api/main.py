@@ -77,7 +77,9 @@ def create_app(settings: Settings | None = None, source: Source | None = None) -
     install_handlers(app)
     app.add_middleware(GuardMiddleware, guard=app.state.guard)  # inside: the request middleware sees its 503s
     app.add_middleware(RequestMiddleware, metrics=metrics)
-    app.router.routes.extend([*v1.HOT_ROUTES, *models.HOT_ROUTES])
+    # First: the router tries its routes in order, and these are the hot path (no path of the
+    # docs' routes before them can match theirs).
+    app.router.routes[:0] = [*v1.HOT_ROUTES, *models.HOT_ROUTES]
     app.include_router(v1.router)
     app.include_router(models.router)
     app.include_router(reliability.router)

@@ -547,6 +547,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         # same comparisons as np.where(varying, |Δ| > 6 IQR, |Δ| > tol), in cache-sized chunks.
         limit = np.where(varying, _DOMAIN_IQRS * scaler.scale_, _FIXED_ATOL + _FIXED_RTOL * np.abs(scaler.center_))
         n = len(X)
+        if n == 1:  # one trajectory (the service's single request): the same test, no buffers
+            return np.array([bool((np.abs(X[0] - scaler.center_) > limit).any())])
         far = np.empty(n, dtype=bool)
         buf = np.empty((min(n, _OOD_CHUNK), *X.shape[1:]))
         flags = np.empty(buf.shape, dtype=bool)

@@ -283,6 +283,11 @@ def test_out_of_domain_equals_the_replaced_test(small: dict[str, Any]) -> None:
     ref = _reference_out_of_domain(model, dh)
     np.testing.assert_array_equal(far, ref)
     assert 0 < far.sum() < len(far)
+    # One trajectory at a time (the single request's path): the same flags.
+    picked = np.concatenate([np.flatnonzero(ref)[:20], np.flatnonzero(~ref)[:20]])
+    one = [model.out_of_domain(dh[i : i + 1]) for i in picked]
+    assert all(f.shape == (1,) and f.dtype == np.bool_ for f in one)
+    np.testing.assert_array_equal(np.concatenate(one), ref[picked])
 
 
 # -- the active loop -------------------------------------------------------------------------
