@@ -7,8 +7,11 @@ the settings: at most ``ATGP_RELIABILITY_MAX_SAMPLES`` samples a stage and
 ``ATGP_RELIABILITY_MAX_SECONDS`` seconds (a request may ask for less with ``max_seconds``;
 the deadline is checked between chunks of work), and at most
 ``ATGP_RELIABILITY_CONCURRENCY`` analyses at a time per process (429 beyond). Options past
-the limits get 422 before any work; an analysis that runs past its time gets 422
-``work-limit-exceeded``.
+the limits get 422 before any work; an analysis that runs past its time gets 504
+``work-timeout``, as any work past its limit does (:mod:`app.api.limits`). What an analysis
+holds in memory does not grow with its samples (it evaluates chunks of
+:data:`app.analysis.response.CHUNK`): it reserves :data:`ANALYSIS_BYTES` of the memory budget
+(:func:`app.api.admission.reserve`), so that analyses and batches share one budget.
 
 ``/v1/reliability`` analyses the default model; ``/v1/models/{name}/reliability`` the model
 named (404 for a name not served), documented for every served model by
@@ -21,15 +24,16 @@ import threading
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Request, Response
-from fastapi.concurrency import run_in_threadpool
 from pydantic import AllowInfNan, BaseModel, ConfigDict, Field
 
 from app.analysis.reliability import DEFAULT_SAMPLES, MAX_SAMPLES, MAX_TOLERANCES, reliability
 from app.analysis.response import WorkLimitExceeded
+from app.api.admission import reserve
 from app.api.body import JSON, parse_json, read_body, require_media
 from app.api.deps import DefaultDep, ModelDep
 from app.api.encode import json_bytes
 from app.api.errors import ApiProblem, invalid_input
+from app.api.limits import run_blocking_for
 from app.api.openapi import problems, ref, request_body
 from app.api.settings import Settings
 from app.domain.study import TOLERANCE_MAX_MM
@@ -38,6 +42,14 @@ from app.scoring import ServedModel
 __all__ = ["ReliabilityDocument", "ReliabilityRequest", "analyse", "router"]
 
 router = APIRouter(prefix="/v1", tags=["reliability"])
+
+# Measured (tracemalloc, default model): 77 MiB peak for 10^5 and 10^6 samples of crude MC,
+# 79 MiB with --sensitivity, 108 MiB for method auto (importance sampling and subset
+# simulation); the margin covers the interpreter's own allocations.
+ANALYSIS_BYTES = 128 * 2**20
+# The analysis checks its own deadline between chunks; the thread's limit is a backstop for
+# a chunk that never returns, a little later so that the analysis's own check answers first.
+_BACKSTOP_S = 5.0
 
 Tolerance = Annotated[float, AllowInfNan(False), Field(gt=0, le=TOLERANCE_MAX_MM)]
 
@@ -137,7 +149,7 @@ indices, for the served model's study: the document `atgp reliability` writes as
 tolerance. The body is optional (all defaults)."""
 _RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {"model": ReliabilityDocument, "description": "The reliability document."},
-    **problems(400, 404, 413, 415, 422, 429, 503),
+    **problems(400, 404, 413, 415, 422, 429, 503, 504),
 }
 _OPENAPI = request_body(ref(ReliabilityRequest))
 _OPENAPI["requestBody"]["required"] = False
@@ -151,7 +163,7 @@ def analyse(model: ServedModel, options: ReliabilityRequest, settings: Settings)
     """The reliability document of ``model`` for ``options`` within ``settings``' limits.
 
     Raises :class:`ApiProblem`: 422 for options beyond the limits or that the model's study
-    cannot serve, 422 ``work-limit-exceeded`` past the time limit. Blocking: run it in a thread.
+    cannot serve, 504 ``work-timeout`` past the time limit. Blocking: run it in a thread.
     """
     if options.samples > settings.reliability_max_samples:
         msg = f"at most {settings.reliability_max_samples:,} samples (ATGP_RELIABILITY_MAX_SAMPLES)"
@@ -173,12 +185,10 @@ def analyse(model: ServedModel, options: ReliabilityRequest, settings: Settings)
         )
     except WorkLimitExceeded:
         raise ApiProblem(
-            422,
-            "work-limit-exceeded",
+            504,
+            "work-timeout",
             f"the analysis did not finish within {seconds:g} s; ask for fewer samples or tolerances, "
             "or a larger max_seconds (at most ATGP_RELIABILITY_MAX_SECONDS)",
-            errors=[{"loc": ["body", "max_seconds"], "msg": f"more than {seconds:g} s of work"}],
-            title="Work limit exceeded",
         ) from None
     except ValueError as exc:  # what the study cannot serve: no uncertain column
         field = "sensitivity" if options.sensitivity else "method"
@@ -191,6 +201,7 @@ async def _serve(request: Request, settings: Settings, model: ServedModel) -> Re
     if body.strip():
         require_media(request, (JSON,))
     options = parse_json(ReliabilityRequest, body if body.strip() else b"{}")
+    await reserve(request, ANALYSIS_BYTES, "a reliability analysis")  # 503 if the budget stays full
     with _lock:
         if _running >= settings.reliability_concurrency:
             raise ApiProblem(
@@ -201,7 +212,8 @@ async def _serve(request: Request, settings: Settings, model: ServedModel) -> Re
             )
         _running += 1
     try:
-        doc = await run_in_threadpool(analyse, model, options, settings)
+        seconds = (options.max_seconds or settings.reliability_max_seconds) + _BACKSTOP_S
+        doc = await run_blocking_for(request, seconds, analyse, model, options, settings)
     finally:
         with _lock:
             _running -= 1

@@ -79,8 +79,9 @@ def test_non_finite_tolerance_and_bad_bodies(client: TestClient) -> None:
 def test_empty_body_means_the_defaults_and_the_time_limit_holds(make_client: MakeClient) -> None:
     """No body: every default (10^6 samples, auto, 25 tolerances): far more than 0.3 s of work."""
     with make_client(reliability_max_seconds=0.3) as client:
-        body = assert_problem(client.post("/v1/reliability"), 422, ["body", "max_seconds"])
-        assert body["type"].endswith(":work-limit-exceeded")
+        body = assert_problem(client.post("/v1/reliability"), 504)
+        assert body["type"].endswith(":work-timeout") and "within 0.3 s" in body["detail"]
+        assert client.get("/v2/health/ready").status_code == 200  # and the worker stays healthy
 
 
 def test_a_study_without_uncertainty_has_no_sensitivity(make_client: MakeClient, served_model: ServedModel) -> None:
@@ -93,8 +94,8 @@ def test_a_study_without_uncertainty_has_no_sensitivity(make_client: MakeClient,
         assert assert_problem(client.post("/v1/reliability", json={**body, "sensitivity": False, "method": "is"}), 422)
 
 
-def test_runs_off_the_event_loop_and_one_at_a_time(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
-    """While an analysis runs, the service answers other requests; a second analysis gets 429."""
+def hold_one_analysis(monkeypatch: pytest.MonkeyPatch) -> tuple[threading.Event, threading.Event]:
+    """Make the next analyses wait for ``release`` after setting ``started``."""
     started, release = threading.Event(), threading.Event()
     real = route.reliability
 
@@ -104,6 +105,12 @@ def test_runs_off_the_event_loop_and_one_at_a_time(client: TestClient, monkeypat
         return real(*args, **kwargs)
 
     monkeypatch.setattr(route, "reliability", held)
+    return started, release
+
+
+def test_runs_off_the_event_loop_and_one_at_a_time(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    """While an analysis runs, the service answers other requests; a second analysis gets 429."""
+    started, release = hold_one_analysis(monkeypatch)
     result: dict[str, Any] = {}
     worker = threading.Thread(target=lambda: result.update(r=client.post("/v1/reliability", json={**OPTIONS, "samples": 1000})))
     worker.start()
@@ -117,6 +124,30 @@ def test_runs_off_the_event_loop_and_one_at_a_time(client: TestClient, monkeypat
         worker.join(60)
     assert result["r"].status_code == 200
     assert client.post("/v1/reliability", json={**OPTIONS, "samples": 1000}).status_code == 200  # free again
+
+
+def test_an_analysis_holds_its_share_of_the_memory_budget(make_client: MakeClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An analysis reserves ANALYSIS_BYTES: over the whole budget it is a 413 at once, and while
+    one runs in a budget too small for two, the next waits in the queue and gets 503."""
+    with make_client(memory_budget_mb=64) as client:
+        problem = assert_problem(client.post("/v1/reliability", json=OPTIONS), 413)
+        assert "a reliability analysis" in problem["detail"]
+    started, release = hold_one_analysis(monkeypatch)
+    with make_client(memory_budget_mb=200, queue_timeout_s=0.5, reliability_concurrency=2) as client:
+        result: dict[str, Any] = {}
+        small = {**OPTIONS, "samples": 1000}
+        worker = threading.Thread(target=lambda: result.update(r=client.post("/v1/reliability", json=small)))
+        worker.start()
+        try:
+            assert started.wait(30)
+            busy = client.post("/v1/reliability", json=small)
+            assert_problem(busy, 503)
+            assert "Retry-After" in busy.headers
+        finally:
+            release.set()
+            worker.join(60)
+        assert result["r"].status_code == 200
+        assert client.post("/v1/reliability", json=small).status_code == 200  # its share was given back
 
 
 def test_a_named_model_of_another_study(client: TestClient, other_model: ServedModel) -> None:
