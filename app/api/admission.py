@@ -42,6 +42,8 @@ to what that many numbers cost, which is judged against the budget like any esti
 from __future__ import annotations
 
 import asyncio
+import ctypes
+import ctypes.util
 import io
 import math
 from collections import deque
@@ -75,6 +77,24 @@ __all__ = [
 Output = Literal["json", "npz", "summary"]
 
 _MiB = 2**20
+# A request that held this much hands its freed memory back to the system when it ends
+# (glibc's malloc_trim): freed NumPy buffers otherwise stay in the heap, so that the
+# process's RSS ratchets up to the high-water mark of whatever batches overlapped
+# (docs/reliability.md, the soak with batches).
+TRIM_AFTER_BYTES = 64 * _MiB
+
+
+def _malloc_trim() -> Callable[[], None] | None:
+    name = ctypes.util.find_library("c")
+    libc = ctypes.CDLL(name) if name else None
+    trim = getattr(libc, "malloc_trim", None)  # glibc only: musl and macOS have none
+    if trim is None:
+        return None
+    trim.argtypes = [ctypes.c_size_t]
+    return lambda: trim(0)
+
+
+_TRIM = _malloc_trim()
 # Bodies up to this size are never queued: one trajectory's JSON is ~2.5 kB, and what so
 # small a body can cost is far below the budget's resolution.
 SMALL_BODY = 64 * 1024
@@ -236,6 +256,7 @@ class Budget:
         self._metrics = metrics
         self._waiters: deque[tuple[int, asyncio.Future[None]]] = deque()
         self._closed: Callable[[], ApiProblem] | None = None
+        self._trimming = False
         metrics.budget_bytes.set(capacity)
         self._update()
 
@@ -299,6 +320,12 @@ class Budget:
         self.in_use -= cost
         self._grant()
         self._update()
+        if cost >= TRIM_AFTER_BYTES and _TRIM is not None and not self._trimming:
+            self._trimming = True  # one trim at a time, in a thread: it walks the whole heap
+            asyncio.get_running_loop().run_in_executor(None, _TRIM).add_done_callback(self._trimmed)
+
+    def _trimmed(self, _: object) -> None:
+        self._trimming = False
 
     def close(self, problem: Callable[[], ApiProblem]) -> None:
         """Refuse every waiting request, and any that would wait from now on, with ``problem()``."""

@@ -12,7 +12,17 @@ import pytest
 from fastapi import Request
 from fastapi.responses import JSONResponse
 
-from app.api.admission import SMALL_BODY, Budget, Hold, body_cost, estimate, npy_header, reserve
+from app.api import admission
+from app.api.admission import (
+    SMALL_BODY,
+    TRIM_AFTER_BYTES,
+    Budget,
+    Hold,
+    body_cost,
+    estimate,
+    npy_header,
+    reserve,
+)
 from app.api.body import JSON, NPY, read_body
 from app.api.errors import ApiProblem
 from app.api.main import create_app
@@ -230,6 +240,23 @@ def test_a_hold_is_released_when_the_request_and_its_threads_have_ended() -> Non
     assert budget.in_use == 0 and hold.cost == 0
     hold.end()
     assert budget.in_use == 0
+
+
+def test_a_large_release_hands_the_freed_memory_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert admission._TRIM is not None  # glibc's malloc_trim (Debian, the Docker image)
+    admission._TRIM()
+    trims: list[int] = []
+    monkeypatch.setattr(admission, "_TRIM", lambda: trims.append(1))
+
+    async def test() -> None:
+        budget = Budget(1024 * MiB, 4, 1.0, Metrics())
+        for cost in (TRIM_AFTER_BYTES, TRIM_AFTER_BYTES - 1):
+            assert budget.try_take(cost)
+            budget.release(cost)
+            await asyncio.sleep(0.05)  # the trim runs in a thread
+
+    run(test)
+    assert trims == [1]  # the large release only
 
 
 # -- reserve() ----------------------------------------------------------------------------------------
