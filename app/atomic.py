@@ -5,20 +5,24 @@ file (beside the target, or in a staging directory on the same filesystem), whic
 fsynced, given mode 0644, renamed onto the target with ``os.replace`` and the target's
 directory fsynced; if the block fails, the temporary is removed and the target is
 untouched. :func:`new_file` creates a file that must not exist yet (a name collision is
-a bug, never an overwrite) and fsyncs it on close. This module imports nothing of the
-project, so every layer may use it.
+a bug, never an overwrite) and fsyncs it on close. :func:`creating_dir` is the same for a
+directory written by many hands (a Zarr store whose chunks cluster workers write): it is
+filled under a hidden temporary name beside the target, every file and directory in it
+fsynced, then renamed to the target, which must not exist; on failure it is removed. This
+module imports nothing of the project, so every layer may use it.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["fsync_dir", "new_file", "replacing", "write_atomic", "write_new"]
+__all__ = ["creating_dir", "fsync_dir", "fsync_tree", "new_file", "replacing", "write_atomic", "write_new"]
 
 FILE_MODE = 0o644
 
@@ -82,3 +86,33 @@ def write_new(path: Path, data: bytes) -> None:
     """Create ``path`` holding ``data``, fsynced (see :func:`new_file`)."""
     with new_file(path) as f:
         f.write(data)
+
+
+def fsync_tree(root: Path) -> None:
+    """Make every file and directory under ``root`` (itself included) durable."""
+    for parent, _dirs, files in os.walk(root, topdown=False):
+        for name in files:
+            _fsync_file(Path(parent) / name)
+        fsync_dir(Path(parent))
+
+
+@contextmanager
+def creating_dir(target: Path) -> Iterator[Path]:
+    """A new empty temporary directory beside ``target`` (whose parents are created); it
+    becomes ``target`` when the block succeeds. FileExistsError, before anything is
+    created, if ``target`` exists."""
+    target = Path(target)
+    if target.exists() or target.is_symlink():
+        raise FileExistsError(f"{target}: exists; remove it or choose another output")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
+    try:
+        yield tmp
+        fsync_tree(tmp)
+        os.chmod(tmp, 0o755)
+        if target.exists() or target.is_symlink():  # appeared meanwhile: never replace it
+            raise FileExistsError(f"{target}: exists; remove it or choose another output")
+        os.rename(tmp, target)
+        fsync_dir(target.parent)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -17,7 +17,7 @@ import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +26,9 @@ from app.datasets import DataError
 from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study, StudyError, load_study
 from app.learning.config import PRESETS, ConfigError, load_config
 from app.progress import Progress
+
+if TYPE_CHECKING:
+    from app.cluster import Runner
 
 __all__ = ["main"]
 
@@ -105,16 +108,25 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from app.analysis import figures
     from app.analysis.report import evaluate, write_report
     from app.bundle import load_served_model
+    from app.cluster import open_runner
 
     model = load_served_model(_store(args), args.model, args.model_version)
     if args.data:
+        if args.cluster:
+            raise DataError("--cluster runs simulated evaluation sets: a measured set (--data) is evaluated here")
         return _evaluate_measured(args, model)
     if args.samples is None or args.seed is None:
         raise DataError("give --samples and --seed (a simulated evaluation set), or --data FILE.npz")
-    bar = Progress("evaluate", args.samples, args.quiet, unit="trajectories")
-    report = evaluate(
-        model, args.samples, args.seed, args.tolerance_mm, progress=lambda done, _total: bar.update(done)
-    )
+    with open_runner(args.cluster, model, _store(args)) as runner:
+        bar = _progress("evaluate", args.samples, args.quiet, runner)
+        report = evaluate(
+            model,
+            args.samples,
+            args.seed,
+            args.tolerance_mm,
+            progress=lambda done, _total: bar.update(done),
+            runner=runner,
+        )
     paths = write_report(report, Path(args.out), model, figures=not args.no_figures)
     if not args.quiet:
         mcs, sur = report["mcs"], report["surrogate"]
@@ -133,22 +145,25 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_reliability(args: argparse.Namespace) -> int:
     from app.analysis.reliability import check_options, reliability, write_reliability
     from app.bundle import load_served_model
+    from app.cluster import open_runner
 
     check_options(args.tolerance_mm, args.samples, args.method, None)  # before loading anything
     model = load_served_model(_store(args), args.model, args.model_version)
     # at most: crude MC, importance sampling, subset simulation (auto), the Sobol design
     stages = {"auto": 3, "mc": 1, "subset": 1, "is": 1}[args.method] + (1 if args.sensitivity else 0)
     total = args.samples * stages
-    bar = Progress("reliability", total, args.quiet, unit="evaluations")
-    doc = reliability(
-        model,
-        args.tolerance_mm,
-        args.samples,
-        args.method,
-        args.sensitivity,
-        args.seed,
-        progress=lambda done, stage: bar.update(done, stage),
-    )
+    with open_runner(args.cluster, model, _store(args)) as runner:
+        bar = _progress("reliability", total, args.quiet, runner, unit="evaluations")
+        doc = reliability(
+            model,
+            args.tolerance_mm,
+            args.samples,
+            args.method,
+            args.sensitivity,
+            args.seed,
+            progress=lambda done, stage: bar.update(done, stage),
+            runner=runner,
+        )
     bar.close()  # auto may skip its rare-event stages: the bar ends where the work did
     paths = write_reliability(doc, Path(args.out), model)
     if not args.quiet:
@@ -207,44 +222,44 @@ def _evaluate_measured(args: argparse.Namespace, model: Any) -> int:
     return 0
 
 
+def _progress(label: str, total: int, quiet: bool, runner: Runner, unit: str = "trajectories") -> Progress:
+    """The progress of a run, after saying where it runs when that is not here."""
+    from app.cluster import InProcess
+
+    if not quiet and not isinstance(runner, InProcess):
+        print(f"{label}: on {runner.where}", file=sys.stderr)
+    return Progress(label, total, quiet, unit=unit)
+
+
 def cmd_score(args: argparse.Namespace) -> int:
     from app.bundle import load_served_model
-    from app.datasets import check_dh, load_dh
-    from app.domain.failure import failure_probability
-    from app.scoring import OUTPUTS, score
+    from app.cluster import open_runner
+    from app.datasets import open_dh
+    from app.scorefile import score_file
 
     model = load_served_model(_store(args), args.model, args.model_version)
-    study = model.study
-    dh = load_dh(Path(args.input), study)
-    out = Path(args.out)
-    if out.suffix != ".npz":
-        raise DataError(f"{out}: --out must end in .npz")
-    n = len(dh)
-    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
-        arrays: dict[str, Any] = {
-            o.name: np.lib.format.open_memmap(
-                Path(tmpdir) / f"{o.name}.npy", "w+", o.numpy_dtype, o.shape(n, study.n_steps)
-            )
-            for o in OUTPUTS
-        }
-        bar = Progress("score", n, args.quiet, unit="trajectories")
-        tolerance = args.tolerance_mm
-        for start in range(0, n, args.chunk):
-            stop = min(start + args.chunk, n)
-            part = check_dh(np.asarray(dh[start:stop]), args.input, study, first=start)
-            s = score(model, part, tolerance)
-            for name, array in arrays.items():
-                array[start:stop] = getattr(s, name)
-            tolerance = s.tolerance_mm
-            bar.update(stop)
-        summary = failure_probability(np.asarray(arrays["trajectory_pass"])).as_dict() | {
-            "model": {"name": model.name, "version": model.version},
-            "tolerance_mm": tolerance if tolerance is not None else model.tolerance_mm,
-            "out_of_domain": int(np.count_nonzero(arrays["out_of_domain"])),
-        }
-        with replacing(out) as tmp:
-            np.savez(tmp, **arrays, summary_json=np.array(json.dumps(summary)))
-    if not args.quiet:
+    source = open_dh(Path(args.input), model.study)
+    out = None if args.summary_only else Path(args.out)
+    if out is not None:  # before any cluster starts, so a bad output costs nothing
+        if out.suffix not in (".npz", ".zarr"):
+            raise DataError(f"{out}: --out must end in .npz or .zarr")
+        if out.suffix == ".zarr" and (out.exists() or out.is_symlink()):
+            raise DataError(f"{out}: exists; remove it or choose another output")
+        if args.cluster and out.suffix == ".npz":
+            raise DataError(f"{out}: with --cluster the workers write the output: use a .zarr directory")
+    with open_runner(args.cluster, model, _store(args)) as runner:
+        bar = _progress("score", source.n, args.quiet, runner)
+        summary = score_file(
+            model,
+            source,
+            out,
+            what=args.input,
+            tolerance_mm=args.tolerance_mm,
+            chunk=args.chunk,
+            runner=runner,
+            progress=bar.update,
+        )
+    if not args.quiet or args.summary_only:  # the summary is --summary-only's one output
         print(json.dumps(summary))
     return 0
 
@@ -455,6 +470,26 @@ def _tolerance_mm(text: str) -> float:
     return value
 
 
+def _cluster(text: str) -> str:
+    from app.cluster import check_cluster
+
+    try:
+        return check_cluster(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def cluster_option(p: argparse.ArgumentParser, what: str = "the chunks") -> None:
+    p.add_argument(
+        "--cluster",
+        type=_cluster,
+        metavar="WHERE",
+        help=f"run {what} on Dask: local[:N] starts N worker processes for the run (default N: the "
+        "CPUs), tcp://HOST:PORT uses a running scheduler; same results as without (pip install "
+        "'ur5-atgp[cluster]')",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="atgp", description="UR5 ATGP surrogate: simulate data, train, evaluate, score files, serve."
@@ -517,6 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tolerance-mm", type=_tolerance_mm, help="default: the bundle's")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    cluster_option(p)
     common(p)
     p.set_defaults(func=cmd_evaluate)
 
@@ -549,21 +585,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensitivity", action="store_true", help="also Sobol first-order and total indices")
     p.add_argument("--seed", type=_nonneg_int, default=1, help="seed of every draw (default 1)")
     p.add_argument("--out", required=True, help="output directory")
+    cluster_option(p, "its crude Monte Carlo pass")
     common(p)
     p.set_defaults(func=cmd_reliability)
 
     p = sub.add_parser(
         "score",
-        help="score a file of DH matrices (.npy or .npz key dh) with a bundle, checked by its study, streaming",
+        help="score a file of DH matrices (NPY, NPZ key dh, Zarr, a directory of NPY chunks), streaming",
+        description="Score DH matrices (n, T, C) of the bundle's study chunk by chunk: every output per "
+        "trajectory to an NPZ file or a Zarr directory, or only the Pf summary. With --cluster the chunks "
+        "are scored (and a Zarr output written) by Dask workers, with the same numbers.",
     )
-    p.add_argument("--input", required=True, help="(n, T, C) DH matrices of the bundle's study")
     p.add_argument(
-        "--out", required=True, help="output .npz: one array per output (mean_mm … out_of_domain), summary_json"
+        "--input",
+        required=True,
+        help="a .npy file, a .npz with key dh, a Zarr array or group with array dh, or a directory of .npy "
+        "chunks (concatenated in file-name order)",
+    )
+    out = p.add_mutually_exclusive_group(required=True)
+    out.add_argument(
+        "--out", help="output .npz (replaced atomically) or .zarr (must not exist): one array per output"
+    )
+    out.add_argument(
+        "--summary-only",
+        action="store_true",
+        help="write no outputs: print the Pf summary, reduced from per-chunk counts",
     )
     p.add_argument("--tolerance-mm", type=_tolerance_mm, help="default: the bundle's")
     p.add_argument("--model", help="bundle name (default: the store's latest)")
     p.add_argument("--model-version", help="bundle version (default: the name's latest)")
-    p.add_argument("--chunk", type=_positive_int, default=65536, help="trajectories per chunk")
+    p.add_argument(
+        "--chunk", type=_positive_int, default=65536, help="trajectories per chunk (and per Zarr chunk)"
+    )
+    cluster_option(p)
     common(p)
     p.set_defaults(func=cmd_score)
 
@@ -660,6 +714,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pydantic import ValidationError
 
     from app.analysis.response import WorkLimitExceeded
+    from app.cluster import ClusterError
     from app.learning.labels import LabelError
     from app.store import StoreError
 
@@ -667,7 +722,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)
-    except (ConfigError, DataError, StudyError, StoreError, LabelError, ValueError, OSError, WorkLimitExceeded) as exc:
+    except (
+        ConfigError, DataError, StudyError, StoreError, ClusterError, LabelError, ValueError, OSError, WorkLimitExceeded
+    ) as exc:
         print(f"atgp {args.command}: error: {exc}", file=sys.stderr)
         return 1
     except ValidationError as exc:  # settings from ATGP_* variables

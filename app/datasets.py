@@ -1,18 +1,28 @@
-"""Reading and checking users' data files: NPZ of (dh, position_mm), NPY/NPZ of dh, and
+"""Reading and checking users' data files: NPZ of (dh, position_mm), DH inputs to score, and
 measured positions of asked trajectories (NPY, or CSV with an id per row).
 
 Files are loaded with ``allow_pickle=False`` so a pickle inside is refused, never run.
 Every problem is a :class:`DataError` whose message is one line naming the file and why.
 Values are checked by the study (:meth:`app.domain.study.Study.check_dh`), the same check
 as the service's.
+
+DH inputs (:func:`open_dh`) are read by row ranges, in this process or in a cluster's
+workers (a :class:`DhSource` is a small picklable description, reopened where it is read):
+an NPY file (memory-mapped), an NPZ's ``dh`` (memory-mapped where the member is stored
+uncompressed, as ``atgp simulate`` and ``numpy.savez`` write it), a Zarr array or a Zarr
+group's ``dh`` array, or a directory of NPY chunks, concatenated in file-name order.
 """
 
 from __future__ import annotations
 
+import bisect
 import csv
 import math
 import zipfile
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,11 +33,14 @@ from app.learning.labels import LabelError, load_measured
 __all__ = [
     "MEASURED_COLUMNS",
     "DataError",
+    "DhSource",
     "check_dh",
     "check_positions",
     "load_dh",
     "load_labelled",
     "load_measured_positions",
+    "open_dh",
+    "zarr_module",
 ]
 
 MEASURED_COLUMNS = ("id", "step", "x_mm", "y_mm", "z_mm")  # a measured CSV, one row per step
@@ -112,13 +125,7 @@ def load_dh(path: Path, study: Study = SPEC_STUDY) -> NDArray[np.generic]:
             arr = _member(loaded, "dh", path)
     else:
         arr = np.asarray(loaded) if not isinstance(loaded, np.memmap) else loaded
-    if arr.dtype.kind not in "fiu":
-        raise DataError(f"{path}: expected a float array, got dtype {arr.dtype}")
-    shape = (study.n_steps, study.n_columns)
-    if arr.ndim != 3 or arr.shape[1:] != shape or len(arr) == 0:
-        raise DataError(
-            f"{path}: expected shape (n, {shape[0]}, {shape[1]}) with n ≥ 1 for study {study.name}, got {arr.shape}"
-        )
+    _check_layout(path, arr.dtype, arr.shape, study)
     return arr
 
 
@@ -184,3 +191,152 @@ def _measured_csv(path: Path, ids: list[str], study: Study) -> NDArray[np.float6
     if n < len(expected):
         raise DataError(f"{path}: {n} rows, asked {len(expected)} ({len(ids)} trajectories × {steps} steps)")
     return out.reshape(len(ids), steps, 3)
+def _check_layout(what: object, dtype: np.dtype[Any], shape: tuple[int, ...], study: Study, n_min: int = 1) -> None:
+    if dtype.kind not in "fiu":
+        raise DataError(f"{what}: expected a float array, got dtype {dtype}")
+    tail = (study.n_steps, study.n_columns)
+    if len(shape) != 3 or shape[1:] != tail or shape[0] < n_min:
+        raise DataError(
+            f"{what}: expected shape (n, {tail[0]}, {tail[1]}) with n ≥ {n_min} for study {study.name}, got {shape}"
+        )
+
+
+# -- DH inputs read by row ranges -------------------------------------------------------
+Kind = Literal["npy", "npz", "zarr", "npy-dir"]
+
+
+@dataclass(frozen=True)
+class DhSource:
+    """A (n, T, C) DH input, read by row ranges with :meth:`read` (values unchecked)."""
+
+    path: str
+    kind: Kind
+    n: int
+    parts: tuple[tuple[str, int], ...] = ()  # npy-dir: (file, rows) in order
+    member: tuple[int, str, bool, tuple[int, ...]] | None = None  # stored npz member: offset, dtype, order, shape
+
+    @property
+    def shippable(self) -> bool:
+        """Whether another process can read it by ranges (not a compressed NPZ member)."""
+        return self.kind != "npz" or self.member is not None
+
+    @cached_property
+    def _starts(self) -> list[int]:
+        out = [0]
+        for _, rows in self.parts:
+            out.append(out[-1] + rows)
+        return out
+
+    def read(self, start: int, stop: int) -> NDArray[np.generic]:
+        """Rows ``start`` to ``stop`` (excluded), read from disk now."""
+        if self.kind == "npy":
+            return np.asarray(np.load(self.path, mmap_mode="r", allow_pickle=False)[start:stop])
+        if self.kind == "zarr":
+            return np.asarray(_zarr_dh(self.path)[start:stop])
+        if self.kind == "npz":
+            return np.asarray(self._npz()[start:stop])
+        pieces, i = [], bisect.bisect_right(self._starts, start) - 1
+        while start < stop:
+            file, rows = self.parts[i]
+            take = min(stop, self._starts[i] + rows) - start
+            offset = start - self._starts[i]
+            pieces.append(np.load(Path(self.path) / file, mmap_mode="r", allow_pickle=False)[offset : offset + take])
+            start, i = start + take, i + 1
+        return np.concatenate(pieces) if len(pieces) != 1 else np.asarray(pieces[0])
+
+    def _npz(self) -> NDArray[np.generic]:
+        if self.member is None:  # compressed: in memory, in this process only
+            if self.path not in _NPZ_LOADED:
+                _NPZ_LOADED.clear()
+                with np.load(self.path, allow_pickle=False) as npz:
+                    _NPZ_LOADED[self.path] = np.asarray(npz["dh"])
+            return _NPZ_LOADED[self.path]
+        offset, dtype, fortran, shape = self.member
+        return np.memmap(self.path, np.dtype(dtype), "r", offset, shape, "F" if fortran else "C")
+
+
+_NPZ_LOADED: dict[str, NDArray[np.generic]] = {}
+
+
+def zarr_module() -> Any:
+    try:
+        import zarr
+    except ImportError:
+        raise DataError("reading or writing Zarr needs zarr: pip install 'ur5-atgp[cluster]'") from None
+    return zarr
+
+
+def _zarr_dh(path: str) -> Any:
+    """The DH array of a Zarr store: the array itself, or its group's ``dh``."""
+    zarr = zarr_module()
+    try:
+        node = zarr.open(path, mode="r")
+        if isinstance(node, zarr.Group):
+            if "dh" not in node:
+                raise DataError(f"{path}: Zarr group holds no array 'dh' (found {', '.join(sorted(node)) or 'none'})")
+            node = node["dh"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"{path}: cannot be read as Zarr ({type(exc).__name__}: {exc})") from None
+    return node
+
+
+def _npz_dh(path: Path, study: Study) -> DhSource:
+    """An NPZ's ``dh`` from its member's NPY header (nothing loaded), memory-mapped later
+    where the member is stored uncompressed."""
+    npz = _open(path, mmap=True)
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        raise DataError(f"{path}: not an NPZ file")
+    with npz:
+        if "dh" not in npz.files:
+            raise DataError(f"{path}: missing key 'dh' (found {', '.join(npz.files) or 'none'})")
+        assert npz.zip is not None
+        info = npz.zip.getinfo("dh.npy")
+        try:
+            with npz.zip.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, fortran, dtype = read_header(f)
+                header_len = f.tell()
+        except ValueError as exc:
+            raise DataError(f"{path}: key 'dh' is not a plain numeric array ({exc})") from None
+    _check_layout(path, dtype, tuple(shape), study)
+    if info.compress_type != zipfile.ZIP_STORED:
+        return DhSource(str(path), "npz", int(shape[0]))
+    with open(path, "rb") as f:  # the local header's name and extra field precede the data
+        f.seek(info.header_offset + 26)
+        name_len, extra_len = (int(v) for v in np.frombuffer(f.read(4), dtype="<u2"))
+    offset = info.header_offset + 30 + name_len + extra_len + header_len
+    return DhSource(str(path), "npz", int(shape[0]), member=(offset, dtype.str, bool(fortran), tuple(shape)))
+
+
+def open_dh(path: Path, study: Study = SPEC_STUDY) -> DhSource:
+    """The DH input at ``path`` (see the module docs), its dtype and shape checked for
+    ``study``; DataError (one line) for anything else."""
+    if path.is_dir():
+        if (path / "zarr.json").exists() or (path / ".zarray").exists() or (path / ".zgroup").exists():
+            node = _zarr_dh(str(path))
+            _check_layout(path, node.dtype, tuple(node.shape), study)
+            return DhSource(str(path), "zarr", int(node.shape[0]))
+        files = sorted(p for p in path.iterdir() if p.suffix == ".npy" and p.is_file())
+        if not files:
+            raise DataError(f"{path}: neither a Zarr store nor a directory of .npy files")
+        parts = []
+        for file in files:
+            arr = _open(file, mmap=True)
+            if not isinstance(arr, np.ndarray):
+                raise DataError(f"{file}: not an NPY file")
+            _check_layout(file, arr.dtype, arr.shape, study, n_min=0)
+            parts.append((file.name, len(arr)))
+        n = sum(rows for _, rows in parts)
+        if n == 0:
+            raise DataError(f"{path}: its .npy files hold no trajectories")
+        return DhSource(str(path), "npy-dir", n, tuple(parts))
+    if path.suffix == ".zarr":
+        raise DataError(f"{path}: no such Zarr store")
+    loaded = _open(path, mmap=True)
+    if isinstance(loaded, np.lib.npyio.NpzFile):
+        loaded.close()
+        return _npz_dh(path, study)
+    assert isinstance(loaded, np.ndarray)
+    _check_layout(path, loaded.dtype, loaded.shape, study)
+    return DhSource(str(path), "npy", len(loaded))

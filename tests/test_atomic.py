@@ -57,3 +57,22 @@ def test_new_files_are_never_overwrites(tmp_path: Path) -> None:
     with pytest.raises(FileExistsError), new_file(path):
         pass
     assert path.read_bytes() == b"{}"
+
+
+def test_creating_dir_appears_whole_or_not_at_all(tmp_path: Path) -> None:
+    from app.atomic import creating_dir
+
+    target = tmp_path / "sub" / "out.zarr"
+    with creating_dir(target) as tmp:
+        assert tmp.parent == target.parent and tmp.name.startswith(".out.zarr.") and not target.exists()
+        (tmp / "a").mkdir()
+        (tmp / "a" / "0").write_bytes(b"x")
+    assert (target / "a" / "0").read_bytes() == b"x"
+    assert sorted(p.name for p in target.parent.iterdir()) == ["out.zarr"]
+    with pytest.raises(FileExistsError, match="exists"), creating_dir(target):
+        pytest.fail("an existing target is never filled")
+    other = tmp_path / "other.zarr"
+    with pytest.raises(RuntimeError), creating_dir(other) as tmp:
+        (tmp / "half").write_bytes(b"written")
+        raise RuntimeError("stopped")
+    assert not other.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["sub"]

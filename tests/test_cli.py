@@ -597,3 +597,148 @@ def test_serve_passes_its_models_to_the_service(
     (settings,) = seen
     assert settings.models == ("ur10e-place", "default")
     assert (settings.model, settings.model_version) == ("default", "v1")
+# -- Zarr, --summary-only and --cluster ---------------------------------------------------------
+def test_score_to_zarr_and_summary_only(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
+    import zarr
+
+    data = _simulate(tmp_path, 2500, 17)
+    common = ["--input", str(data), "--store", str(cli_store), "--chunk", "1000"]
+    code, npz_line, err = run(capsys, "score", *common, "--out", str(tmp_path / "s.npz"), "--quiet")
+    assert code == 0 and npz_line == "", err
+    code, zarr_line, err = run(capsys, "score", *common, "--out", str(tmp_path / "s.zarr"))
+    assert code == 0, err
+    code, summary_line, err = run(capsys, "score", *common, "--summary-only", "--quiet")  # the summary is its output
+    assert code == 0 and err == ""
+    group = zarr.open_group(str(tmp_path / "s.zarr"), mode="r")
+    with np.load(tmp_path / "s.npz") as f:
+        for key in f.files[:-1]:
+            np.testing.assert_array_equal(group[key][:], f[key], strict=True)
+        assert json.loads(zarr_line) == json.loads(summary_line) == group.attrs["summary"] == json.loads(str(f["summary_json"]))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data.npz", "s.npz", "s.zarr"]
+
+
+@pytest.mark.parametrize(
+    ("case", "needle"),
+    [
+        ("zarr of the wrong shape", r"expected shape (n, 10, 15) with n ≥ 1 for study ur5-paper, got (5, 10, 9)"),
+        ("zarr of the wrong dtype", "expected a float array, got dtype bool"),
+        ("zarr output exists", "out.zarr: exists"),
+        ("npz output on a cluster", "with --cluster the workers write the output: use a .zarr directory"),
+        ("unreachable scheduler", "cannot reach the Dask scheduler at tcp://127.0.0.1:9"),
+    ],
+)
+def test_score_refuses_bad_cluster_input(
+    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    cli_store: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    case: str,
+    needle: str,
+) -> None:
+    import zarr
+
+    monkeypatch.setattr("app.cluster.CONNECT_TIMEOUT_S", 0.5)
+    data, out, extra = tmp_path / "in.zarr", tmp_path / "out.zarr", []
+    dh, _ = simulate(5, 1)
+    if case == "zarr of the wrong shape":
+        zarr.create_array(str(data), data=dh[..., :9])
+    elif case == "zarr of the wrong dtype":
+        zarr.create_array(str(data), data=dh > 0)
+    else:
+        zarr.create_array(str(data), data=dh)
+    if case == "zarr output exists":
+        out.mkdir()
+    if case == "npz output on a cluster":
+        out, extra = tmp_path / "out.npz", ["--cluster", "local:1"]
+    if case == "unreachable scheduler":
+        extra = ["--cluster", "tcp://127.0.0.1:9"]
+    before = sorted(tmp_path.rglob("*"))
+    code, stdout, err = run(capsys, "score", "--input", str(data), "--out", str(out), "--store", str(cli_store), *extra)
+    assert code == 1 and stdout == ""
+    err = "\n".join(line for line in err.splitlines() if not line.startswith("score: "))
+    assert_one_line_error(err, "score", needle)
+    assert sorted(tmp_path.rglob("*")) == before  # nothing written
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--cluster", "local:0"],
+        ["--cluster", "somewhere"],
+        ["--summary-only", "--out", "x.npz"],
+        [],  # neither --out nor --summary-only
+    ],
+)
+def test_score_refuses_bad_arguments(capsys: pytest.CaptureFixture[str], argv: list[str]) -> None:
+    code, _, err = run(capsys, "score", "--input", "x.npy", *(argv if argv[:1] != ["--cluster"] else [*argv, "--out", "o.zarr"]))
+    assert code == 2 and "usage: atgp score" in err
+
+
+@pytest.mark.slow
+def test_score_and_evaluate_on_a_local_cluster(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
+    import zarr
+
+    data = _simulate(tmp_path, 3000, 23)
+    common = ["--input", str(data), "--store", str(cli_store), "--chunk", "500"]
+    assert run(capsys, "score", *common, "--out", str(tmp_path / "one.npz"), "--quiet")[0] == 0
+    code, stdout, err = run(capsys, "score", *common, "--out", str(tmp_path / "two.zarr"), "--cluster", "local:2")
+    assert code == 0, err
+    group = zarr.open_group(str(tmp_path / "two.zarr"), mode="r")
+    with np.load(tmp_path / "one.npz") as f:
+        for key in f.files[:-1]:
+            np.testing.assert_array_equal(group[key][:], f[key], strict=True)
+        assert json.loads(stdout) == json.loads(str(f["summary_json"]))
+    reports = []
+    for name, extra in (("one", []), ("two", ["--cluster", "local:2"])):
+        argv = ["evaluate", "--samples", "9000", "--seed", "99", "--no-figures", "--store", str(cli_store), "--quiet"]
+        code, _, err = run(capsys, *argv, "--out", str(tmp_path / name), *extra)
+        assert code == 0, err
+        report = json.loads((tmp_path / name / "report.json").read_text())
+        for part in (report, report["mcs"], report["surrogate"]):
+            part.pop("seconds")
+        reports.append(report)
+    assert reports[0] == reports[1]
+    docs = []
+    for name, extra in (("r1", []), ("r2", ["--cluster", "local:2"])):
+        argv = ["reliability", "--samples", "6000", "--method", "mc", "--store", str(cli_store), "--quiet"]
+        code, _, err = run(capsys, *argv, "--out", str(tmp_path / name), *extra)
+        assert code == 0, err
+        doc = json.loads((tmp_path / name / "reliability.json").read_text())
+        doc["details"].pop("seconds")
+        docs.append(doc)
+    assert docs[0] == docs[1]
+
+
+@pytest.mark.slow
+def test_score_on_a_running_scheduler(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
+    """`dask scheduler` and `dask worker` processes on loopback, as on a real cluster."""
+    import socket
+
+    from distributed import Client
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    dask = Path(sys.executable).with_name("dask")
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    scheduler = subprocess.Popen(
+        [str(dask), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"], **quiet
+    )
+    worker = subprocess.Popen(
+        [str(dask), "worker", address, "--nworkers", "2", "--nthreads", "1", "--no-dashboard"], **quiet
+    )
+    try:
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=120)
+        data = _simulate(tmp_path, 2000, 31)
+        common = ["--input", str(data), "--store", str(cli_store), "--chunk", "300", "--quiet"]
+        assert run(capsys, "score", *common, "--out", str(tmp_path / "one.npz"))[0] == 0
+        code, stdout, err = run(capsys, "score", *common, "--summary-only", "--cluster", address)
+        assert code == 0, err
+        with np.load(tmp_path / "one.npz") as f:
+            assert json.loads(stdout) == json.loads(str(f["summary_json"]))
+    finally:
+        for proc in (worker, scheduler):
+            proc.terminate()
+            proc.wait(timeout=60)

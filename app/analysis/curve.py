@@ -1,10 +1,12 @@
 """Pf against tolerance by crude Monte Carlo: every tolerance from one pass of samples.
 
-One streamed pass over the study's sampler (:func:`app.domain.uncertainty.iter_dh`, the
-population ``atgp evaluate`` uses for the same seed) computes each trajectory's largest
-deviation ``Y`` (:class:`app.analysis.response.MaxDeviation`) and adds, per chunk, how
-many exceed each tolerance (one sort and a ``searchsorted`` per chunk). Nothing of size
-``samples`` is kept, so 10^8 samples take the memory of one chunk.
+One pass over the study's sampler (the population ``atgp evaluate`` uses for the same
+seed) computes each trajectory's largest deviation ``Y``
+(:class:`app.analysis.response.MaxDeviation`) and counts, per chunk, how many exceed each
+tolerance (one sort and a ``searchsorted`` per chunk: :func:`mc_chunk`, which draws its own
+chunk, so an :class:`app.cluster.Runner` can run it on a cluster's workers); the counts are
+added in chunk order. Nothing of size ``samples`` is kept, so 10^8 samples take the memory
+of one chunk.
 
 Each tolerance gets :class:`CurvePoint`: Pf = failures / n, the Wilson 95 % interval
 (:class:`app.domain.failure.FailureEstimate`) and the coefficient of variation
@@ -18,10 +20,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from app.analysis.response import MaxDeviation
+from app.cluster import Chunk, InProcess, Runner, chunks
 from app.domain.failure import FailureEstimate
-from app.domain.uncertainty import iter_dh
+from app.domain.uncertainty import sample_dh_range
+from app.scoring import ServedModel
 
 __all__ = ["CurvePoint", "default_tolerances", "lognormal_interval", "mc_curve", "mc_point"]
 
@@ -75,16 +80,61 @@ def mc_point(tolerance_mm: float, n: int, failures: int, evaluations: int | None
     )
 
 
-def mc_curve(response: MaxDeviation, tolerances: list[float], samples: int, seed: int) -> list[CurvePoint]:
-    """Crude Monte Carlo Pf at every tolerance from ``samples`` trajectories of ``seed``."""
+@dataclass(frozen=True)
+class _Exceedances:
+    """What crude Monte Carlo keeps of one chunk: trajectories beyond each tolerance, and the
+    chunk's largest deviation with its DH matrix."""
+
+    n: int
+    counts: NDArray[np.int64]
+    worst_mm: float
+    worst_dh: NDArray[np.float64] | None
+
+
+def mc_chunk(
+    model: ServedModel, chunk: Chunk, seed: int, tolerances: NDArray[np.float64], exact: bool, size: int
+) -> _Exceedances:
+    """The per-chunk job of :func:`mc_curve`: trajectories ``chunk`` of ``seed``, their largest
+    deviations and how many exceed each of the sorted ``tolerances``."""
+    response = MaxDeviation(model, exact=exact, chunk=size)
+    y = np.sort(response.of_dh(sample_dh_range(chunk.start, chunk.stop, seed, model.study)))
+    counts = len(y) - np.searchsorted(y, tolerances, side="right")
+    return _Exceedances(len(y), counts, response.worst_mm, response.worst_dh)
+
+
+def mc_curve(
+    response: MaxDeviation, tolerances: list[float], samples: int, seed: int, runner: Runner | None = None
+) -> list[CurvePoint]:
+    """Crude Monte Carlo Pf at every tolerance from ``samples`` trajectories of ``seed``, in
+    chunks of ``response.chunk`` run by ``runner`` (default: this process) and added in order,
+    so the counts and the largest deviation are the same on any runner."""
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
     tol = np.asarray(tolerances, dtype=np.float64)
     order = np.argsort(tol)
-    failures = np.zeros(len(tol), dtype=np.int64)
     start = response.evaluations
-    for dh in iter_dh(samples, seed, response.chunk, response.study):
-        y = np.sort(response.of_dh(dh))
-        failures[order] += len(y) - np.searchsorted(y, tol[order], side="right")
+
+    def add(failures: NDArray[np.int64], r: _Exceedances) -> NDArray[np.int64]:
+        response.check_deadline()
+        response.evaluations += r.n
+        if r.worst_mm > response.worst_mm:
+            response.worst_mm, response.worst_dh = r.worst_mm, r.worst_dh
+        if response.progress is not None:
+            response.progress(response.evaluations)
+        return failures + r.counts
+
+    runner = runner or InProcess(response.model)
+    sorted_failures = runner.map_reduce(
+        mc_chunk,
+        chunks(samples, response.chunk),
+        add,
+        np.zeros(len(tol), dtype=np.int64),
+        seed,
+        tol[order],
+        response.exact,
+        response.chunk,
+    )
+    failures = np.empty_like(sorted_failures)
+    failures[order] = sorted_failures
     used = response.evaluations - start
     return [mc_point(float(t), samples, int(k), used) for t, k in zip(tol, failures, strict=True)]

@@ -40,6 +40,7 @@ from app.analysis.report import REPORT_HTML
 from app.analysis.response import MaxDeviation
 from app.analysis.sensitivity import MAX_BASE, sobol_indices
 from app.atomic import write_atomic
+from app.cluster import Runner
 from app.domain.study import TOLERANCE_MAX_MM
 from app.domain.uncertainty import sample_dh
 from app.scoring import ServedModel
@@ -105,6 +106,7 @@ def _curve(
     samples: int,
     seed: int,
     stage: Callable[[str], None],
+    runner: Runner | None = None,
 ) -> list[CurvePoint]:
     dim = response.space.dim
 
@@ -120,7 +122,7 @@ def _curve(
         got = rare(method, tolerances)
         return [got[t] for t in tolerances]
     stage("crude Monte Carlo")
-    points = dict(zip(tolerances, mc_curve(response, tolerances, samples, seed), strict=True))
+    points = dict(zip(tolerances, mc_curve(response, tolerances, samples, seed, runner), strict=True))
     if method == "mc" or dim == 0:
         return [points[t] for t in tolerances]
     for kind in ("is", "subset"):
@@ -153,6 +155,7 @@ def reliability(
     seed: int = 1,
     max_seconds: float | None = None,
     progress: Progress | None = None,
+    runner: Runner | None = None,
 ) -> dict[str, Any]:
     """The reliability document of ``model``'s study (see the module docs).
 
@@ -173,6 +176,9 @@ def reliability(
         Past this, :class:`app.analysis.response.WorkLimitExceeded` (checked between chunks).
     progress : callable, optional
         ``progress(evaluations, stage)`` after every chunk.
+    runner : app.cluster.Runner, optional
+        Where the crude Monte Carlo pass runs (default: this process; its numbers are the same
+        on any runner); the rare-event and Sobol stages run here.
 
     Raises ValueError (one line) for options no analysis can run with.
     """
@@ -201,7 +207,7 @@ def reliability(
         model, deadline=None if max_seconds is None else started + max_seconds, progress=report
     )
     response.watch_mm = tolerances[-1]
-    curve = _curve(method, response, tolerances, samples, seed, stage)
+    curve = _curve(method, response, tolerances, samples, seed, stage, runner)
     doc: dict[str, Any] = {
         "model": {"name": model.name, "version": model.version},
         "study": study.name,

@@ -13,11 +13,19 @@ Chan's pairwise update of mean and M2, not from ``Σe²`` − ``(Σe)²``). The 
 output for a trajectory does not depend on the chunk it was scored in, so the report is
 the same, bit for bit, whatever ``chunk`` is, apart from the timings.
 
+The work of a chunk is :func:`evaluate_chunk`, which draws its own trajectories
+(:func:`app.domain.uncertainty.sample_dh_range`) and returns counts, the statistics of the
+blocks that lie wholly in it and the errors of the pieces of blocks it shares with its
+neighbours; an :class:`app.cluster.Runner` maps it, in this process or on a cluster's
+workers, and the results are reduced in chunk order, block by block, a shared block's
+pieces joined first. So a cluster gives the report of one process with the same ``chunk``,
+bit for bit, apart from the timings, which are then the sums of the workers' seconds.
+
 :func:`write_report` writes ``report.json``, ``reliability.md`` and ``report.html``
 (:mod:`app.analysis.html`) atomically and, when matplotlib is installed, the PNG figures of
 :mod:`app.analysis.figures`, which the page embeds. The report also holds crude-MC Pf
-against tolerance on the same set, exact FK and surrogate (``curve``). (~450 lines: the
-evaluator's accumulators, its report and the report's writers belong together.)
+against tolerance on the same set, exact FK and surrogate (``curve``). (~530 lines: the
+evaluator's chunk job and its reduction, its report and the report's writers belong together.)
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +44,10 @@ from app.analysis import figures as fig
 from app.analysis import html
 from app.analysis.curve import default_tolerances, mc_point
 from app.atomic import write_atomic
+from app.cluster import Chunk, InProcess, Runner, chunks
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
-from app.domain.uncertainty import iter_dh
+from app.domain.uncertainty import sample_dh_range
 from app.scoring import ServedModel, score
 
 __all__ = [
@@ -47,7 +57,9 @@ __all__ = [
     "REPORT_HTML",
     "REPORT_JSON",
     "Z95",
+    "ChunkResult",
     "evaluate",
+    "evaluate_chunk",
     "write_report",
 ]
 
@@ -66,6 +78,16 @@ PAPER: dict[str, Any] = {
 }
 
 
+BlockStats = tuple[int, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
+
+
+def _block_stats(e: NDArray[np.float64]) -> BlockStats:
+    """One block's count, Σ|e|, Σe², mean and M2, per (step, axis) cell."""
+    m = len(e)
+    block_mean = e.sum(axis=0) / m
+    return m, np.abs(e).sum(axis=0), np.square(e).sum(axis=0), block_mean, np.square(e - block_mean).sum(axis=0)
+
+
 class _Moments:
     """Per (step, axis) cell: count, Σ|e|, Σe², and mean and M2 of e (Chan's update)."""
 
@@ -76,47 +98,16 @@ class _Moments:
         self.mean = np.zeros((steps, 3))
         self.m2 = np.zeros((steps, 3))
 
-    def add_block(self, e: NDArray[np.float64]) -> None:
-        m = len(e)
-        if m == 0:
-            return
-        self.abs_sum += np.abs(e).sum(axis=0)
-        self.sq_sum += np.square(e).sum(axis=0)
-        block_mean = e.sum(axis=0) / m
-        block_m2 = np.square(e - block_mean).sum(axis=0)
+    def merge(self, stats: BlockStats) -> None:
+        """Add the next block's statistics (blocks are merged in the set's order)."""
+        m, abs_sum, sq_sum, block_mean, block_m2 = stats
+        self.abs_sum += abs_sum
+        self.sq_sum += sq_sum
         n = self.n + m
         delta = block_mean - self.mean
         self.mean = self.mean + delta * (m / n)
         self.m2 = self.m2 + block_m2 + np.square(delta) * (self.n * m / n)
         self.n = n
-
-
-class _Blocks:
-    """Cuts a stream of per-trajectory errors into blocks of BLOCK aligned to the set's start."""
-
-    def __init__(self, moments: _Moments) -> None:
-        self.moments = moments
-        self.empty: NDArray[np.float64] = np.empty((0, *moments.mean.shape))
-        self.pending = self.empty
-
-    def feed(self, e: NDArray[np.float64]) -> None:
-        if len(self.pending):
-            take = min(BLOCK - len(self.pending), len(e))
-            self.pending = np.concatenate([self.pending, e[:take]])
-            e = e[take:]
-            if len(self.pending) < BLOCK:
-                return
-            self.moments.add_block(self.pending)
-            self.pending = self.empty
-        full = len(e) - len(e) % BLOCK
-        for start in range(0, full, BLOCK):
-            self.moments.add_block(np.ascontiguousarray(e[start : start + BLOCK]))
-        if full < len(e):
-            self.pending = np.array(e[full:])
-
-    def finish(self) -> None:
-        self.moments.add_block(self.pending)
-        self.pending = self.empty
 
 
 def _pooled(n: int, mean: NDArray[np.float64], m2: NDArray[np.float64]) -> float:
@@ -189,6 +180,140 @@ def _trajectory(
     }
 
 
+@dataclass
+class ChunkResult:
+    """What :func:`evaluate` keeps of one chunk."""
+
+    n: int
+    mcs_failures: int
+    surrogate_failures: int
+    false_pass: int
+    false_fail: int
+    out_of_domain: int
+    covered: NDArray[np.int64]  # (3,)
+    blocks: list[BlockStats | NDArray[np.float64]]  # a whole block's statistics, or a piece's errors
+    max_abs: float
+    worst: dict[str, Any]
+    first: list[dict[str, Any]]
+    seconds: dict[str, float]
+    exceed: dict[str, NDArray[np.int64]]  # per tolerance of the grid: trajectories beyond it
+
+
+def evaluate_chunk(
+    model: ServedModel, chunk: Chunk, seed: int, tol: float, grid: NDArray[np.float64]
+) -> ChunkResult:
+    """Crude MC and the surrogate on trajectories ``chunk.start`` to ``chunk.stop`` of ``seed``."""
+    study = model.study
+    t0 = time.perf_counter()
+    dh = sample_dh_range(chunk.start, chunk.stop, seed, study)
+    t1 = time.perf_counter()
+    truth = study.forward_kinematics(dh)
+    truth_pass: NDArray[np.bool_] = np.asarray(step_pass(truth, model.nominal_mm, tol).all(axis=1))
+    t2 = time.perf_counter()
+    scores = score(model, dh, tol)
+    t3 = time.perf_counter()
+    surrogate_pass = scores.trajectory_pass
+    e = scores.mean_mm - truth
+    abs_e = np.abs(e)
+    per_traj = abs_e.reshape(len(e), -1).max(axis=1)
+
+    def shown(i: int, label: str) -> dict[str, Any]:
+        return _trajectory(
+            chunk.start + i,
+            label,
+            truth[i],
+            scores.mean_mm[i],
+            scores.std_mm[i],
+            bool(truth_pass[i]),
+            bool(surrogate_pass[i]),
+        )
+
+    i = int(np.argmax(per_traj))
+    return ChunkResult(
+        n=len(dh),
+        mcs_failures=int(np.count_nonzero(~truth_pass)),
+        surrogate_failures=int(np.count_nonzero(~surrogate_pass)),
+        false_pass=int(np.count_nonzero(surrogate_pass & ~truth_pass)),
+        false_fail=int(np.count_nonzero(~surrogate_pass & truth_pass)),
+        out_of_domain=int(np.count_nonzero(scores.out_of_domain)),
+        covered=np.count_nonzero(abs_e <= Z95 * scores.std_mm, axis=(0, 1)).astype(np.int64),
+        blocks=_blocks(e, chunk.start),
+        max_abs=float(per_traj[i]),
+        worst=shown(i, "largest error"),
+        first=[shown(k, "sample") for k in range(max(0, min(FIGURE_SAMPLES - chunk.start, len(e))))],
+        seconds={"sampling": t1 - t0, "mcs": t2 - t1, "surrogate": t3 - t2},
+        exceed={
+            key: len(dev) - np.searchsorted(np.sort(dev.max(axis=1)), grid, side="right")
+            for key, dev in (
+                ("mcs", np.linalg.norm(truth - model.nominal_mm, axis=-1)),
+                ("surrogate", scores.deviation_mm),
+            )
+        },
+    )
+
+
+def _blocks(e: NDArray[np.float64], start: int) -> list[BlockStats | NDArray[np.float64]]:
+    """The errors of trajectories ``start``… cut at the set's block boundaries: the statistics
+    of each whole block, the errors themselves of a piece of a block the next or previous
+    chunk also holds."""
+    out: list[BlockStats | NDArray[np.float64]] = []
+    pos, stop = start, start + len(e)
+    while pos < stop:
+        end = min((pos // BLOCK + 1) * BLOCK, stop)
+        part = e[pos - start : end - start]
+        out.append(_block_stats(part) if end - pos == BLOCK else np.array(part))
+        pos = end
+    return out
+
+
+class _Totals:
+    """The chunks' results reduced in chunk order."""
+
+    def __init__(self, steps: int, grid_points: int) -> None:
+        self.moments = _Moments(steps)
+        self.exceed = {key: np.zeros(grid_points, np.int64) for key in ("mcs", "surrogate")}
+        self.counts = dict.fromkeys(("mcs_failures", "surrogate_failures", "false_pass", "false_fail", "out_of_domain"), 0)
+        self.covered = np.zeros(3, dtype=np.int64)
+        self.seconds = {"sampling": 0.0, "mcs": 0.0, "surrogate": 0.0}
+        self.max_abs = -1.0
+        self.worst: dict[str, Any] | None = None
+        self.first: list[dict[str, Any]] = []
+        self.pending: list[NDArray[np.float64]] = []  # pieces of the block being joined
+        self.pending_rows = 0
+
+    def add(self, r: ChunkResult) -> _Totals:
+        for key in self.counts:
+            self.counts[key] += getattr(r, key)
+        self.covered += r.covered
+        for key, counts in r.exceed.items():
+            self.exceed[key] += counts
+        for piece in r.blocks:
+            if isinstance(piece, tuple):
+                self.moments.merge(piece)
+                continue
+            self.pending.append(piece)
+            self.pending_rows += len(piece)
+            if self.pending_rows == BLOCK:
+                self.finish()
+        for key, value in r.seconds.items():
+            self.seconds[key] += value
+        if r.max_abs > self.max_abs:
+            self.max_abs, self.worst = r.max_abs, r.worst
+        self.first += r.first[: FIGURE_SAMPLES - len(self.first)]
+        return self
+
+
+    def finish(self) -> None:
+        """Merge the block being joined (the set's last may be short)."""
+        if self.pending:
+            self.moments.merge(_block_stats(np.concatenate(self.pending)))
+            self.pending, self.pending_rows = [], 0
+
+
+def _reduce(totals: _Totals, result: ChunkResult) -> _Totals:
+    return totals.add(result)
+
+
 def evaluate(
     model: ServedModel,
     samples: int,
@@ -196,6 +321,7 @@ def evaluate(
     tolerance_mm: float | None = None,
     chunk: int = 65536,
     progress: Callable[[int, int], None] | None = None,
+    runner: Runner | None = None,
 ) -> dict[str, Any]:
     """Crude Monte Carlo and the surrogate on ``samples`` trajectories of ``seed``.
 
@@ -212,6 +338,8 @@ def evaluate(
         Trajectories per chunk; changes memory and timings only.
     progress : callable, optional
         Called with ``(done, total)`` after every chunk.
+    runner : app.cluster.Runner, optional
+        Where the chunks run (default: this process); the report is the same on any.
 
     Returns
     -------
@@ -233,82 +361,24 @@ def evaluate(
         raise ValueError(f"tolerance_mm must be > 0, got {tolerance_mm}")
 
     study = model.study
-    moments = _Moments(study.n_steps)
-    blocks = _Blocks(moments)
-    seconds = {"sampling": 0.0, "mcs": 0.0, "surrogate": 0.0}
-    mcs_failures = surrogate_failures = false_pass = false_fail = out_of_domain = 0
-    covered = np.zeros(3, dtype=np.int64)
-    max_abs = -1.0
-    first: list[dict[str, Any]] = []
-    worst: dict[str, Any] | None = None
-    done = 0
+    runner = runner or InProcess(model)
     grid = np.array(default_tolerances(tol))
-    exceed = {"mcs": np.zeros(len(grid), np.int64), "surrogate": np.zeros(len(grid), np.int64)}
     start_all = time.perf_counter()
-    iterator = iter_dh(samples, seed, chunk, study)
-    while True:
-        t0 = time.perf_counter()
-        dh = next(iterator, None)
-        t1 = time.perf_counter()
-        seconds["sampling"] += t1 - t0
-        if dh is None:
-            break
-        truth = study.forward_kinematics(dh)
-        truth_pass: NDArray[np.bool_] = np.asarray(step_pass(truth, model.nominal_mm, tol).all(axis=1))
-        t2 = time.perf_counter()
-        scores = score(model, dh, tol)
-        t3 = time.perf_counter()
-        seconds["mcs"] += t2 - t1
-        seconds["surrogate"] += t3 - t2
-
-        surrogate_pass = scores.trajectory_pass
-        mcs_failures += int(np.count_nonzero(~truth_pass))
-        surrogate_failures += int(np.count_nonzero(~surrogate_pass))
-        false_pass += int(np.count_nonzero(surrogate_pass & ~truth_pass))
-        false_fail += int(np.count_nonzero(~surrogate_pass & truth_pass))
-        out_of_domain += int(np.count_nonzero(scores.out_of_domain))
-
-        for key, dev in (
-            ("mcs", np.linalg.norm(truth - model.nominal_mm, axis=-1)),
-            ("surrogate", scores.deviation_mm),
-        ):
-            exceed[key] += len(dev) - np.searchsorted(np.sort(dev.max(axis=1)), grid, side="right")
-        e = scores.mean_mm - truth
-        abs_e = np.abs(e)
-        covered += np.count_nonzero(abs_e <= Z95 * scores.std_mm, axis=(0, 1))
-        blocks.feed(e)
-        per_traj = abs_e.reshape(len(e), -1).max(axis=1)
-        i = int(np.argmax(per_traj))
-        if float(per_traj[i]) > max_abs:
-            max_abs = float(per_traj[i])
-            worst = _trajectory(
-                done + i,
-                "largest error",
-                truth[i],
-                scores.mean_mm[i],
-                scores.std_mm[i],
-                bool(truth_pass[i]),
-                bool(surrogate_pass[i]),
-            )
-        for i in range(min(FIGURE_SAMPLES - len(first), len(e))):
-            first.append(
-                _trajectory(
-                    done + i,
-                    "sample",
-                    truth[i],
-                    scores.mean_mm[i],
-                    scores.std_mm[i],
-                    bool(truth_pass[i]),
-                    bool(surrogate_pass[i]),
-                )
-            )
-        done += len(dh)
-        if progress is not None:
-            progress(done, samples)
-    blocks.finish()
-
-    mcs = FailureEstimate(samples, mcs_failures)
-    surrogate = FailureEstimate(samples, surrogate_failures)
+    totals = runner.map_reduce(
+        evaluate_chunk,
+        chunks(samples, chunk),
+        _reduce,
+        _Totals(study.n_steps, len(grid)),
+        int(seed),
+        tol,
+        grid,
+        progress=None if progress is None else lambda done: progress(done, samples),
+    )
+    totals.finish()
+    counts, seconds, covered, first, worst = totals.counts, totals.seconds, totals.covered, totals.first, totals.worst
+    exceed = totals.exceed
+    mcs = FailureEstimate(samples, counts["mcs_failures"])
+    surrogate = FailureEstimate(samples, counts["surrogate_failures"])
     training = model.manifest.get("training", {})
     outputs = 3 * study.n_steps * samples
     trajectories = first + ([worst] if worst is not None and worst["index"] >= len(first) else [])
@@ -319,15 +389,15 @@ def evaluate(
         "model": {"name": model.name, "version": model.version},
         "mcs": _estimate(mcs, seconds["mcs"]),
         "surrogate": _estimate(surrogate, seconds["surrogate"]),
-        "misclassified": false_pass + false_fail,
-        "misclassified_breakdown": {"false_pass": false_pass, "false_fail": false_fail},
+        "misclassified": counts["false_pass"] + counts["false_fail"],
+        "misclassified_breakdown": {"false_pass": counts["false_pass"], "false_fail": counts["false_fail"]},
         "pf_relative_error": abs(surrogate.pf - mcs.pf) / mcs.pf if mcs.failures else None,
-        "errors_mm": _error_summary(moments, max_abs),
+        "errors_mm": _error_summary(totals.moments, totals.max_abs),
         "interval_coverage_95": float(covered.sum() / outputs),
         "interval_coverage_95_per_axis": {
             axis: float(covered[k] / (outputs // 3)) for k, axis in enumerate(OUTPUT_COLUMNS)
         },
-        "out_of_domain": out_of_domain,
+        "out_of_domain": counts["out_of_domain"],
         "training": {
             key: training.get(key)
             for key in (

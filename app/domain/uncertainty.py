@@ -42,6 +42,7 @@ __all__ = [
     "FactorSpace",
     "iter_dh",
     "sample_dh",
+    "sample_dh_range",
     "simulate",
 ]
 
@@ -205,6 +206,16 @@ def sample_dh(n_samples: int, seed: int, study: Study = SPEC_STUDY) -> NDArray[n
         raise ValueError("n_samples must be >= 0")
     out = np.empty((n_samples, study.n_steps, study.n_columns))
     _Filler(seed, study).fill(0, out)
+    return out
+
+
+def sample_dh_range(start: int, stop: int, seed: int, study: Study = SPEC_STUDY) -> NDArray[np.float64]:
+    """Trajectories ``start`` to ``stop`` (excluded) of ``seed``: rows of ``sample_dh(stop, seed)``,
+    drawn alone (a chunk of a population, for a worker that holds no other)."""
+    if not 0 <= start <= stop:
+        raise ValueError(f"need 0 <= start <= stop, got {start}, {stop}")
+    out = np.empty((stop - start, study.n_steps, study.n_columns))
+    _Filler(seed, study).fill(start, out)
     return out
 
 

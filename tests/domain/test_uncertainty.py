@@ -20,6 +20,7 @@ from app.domain.uncertainty import (
     FactorSpace,
     iter_dh,
     sample_dh,
+    sample_dh_range,
     simulate,
 )
 
@@ -156,6 +157,15 @@ def test_prefix_property_and_chunking() -> None:
         sample_dh(-1, 9)
     with pytest.raises(ValueError):
         next(iter_dh(10, 9, chunk=0))
+
+
+def test_a_range_is_the_same_rows_drawn_alone() -> None:
+    n = 2 * BLOCK + 321
+    full = sample_dh(n, 9)
+    for start, stop in ((0, n), (0, 1), (5, BLOCK + 3), (BLOCK, 2 * BLOCK), (BLOCK - 1, n), (n, n)):
+        assert np.array_equal(sample_dh_range(start, stop, 9), full[start:stop]), (start, stop)
+    with pytest.raises(ValueError):
+        sample_dh_range(3, 2, 9)
 
 
 def test_simulate_returns_exact_positions() -> None:

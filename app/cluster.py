@@ -1,0 +1,303 @@
+"""One per-chunk job mapped over chunks, in this process or on a Dask cluster, results in order.
+
+A run is cut into :class:`Chunk` ranges of trajectories. A job is a module-level function
+``job(model, chunk, *args) -> result`` that does all the work of one chunk (read or draw
+its trajectories, score them, write its outputs) and returns something small (counts,
+partial sums). :meth:`Runner.map` yields the results in chunk order whatever order they
+finished in, so a caller that reduces them in that order gets the same numbers in one
+process and on any cluster; :meth:`Runner.map_reduce` is that loop with progress.
+
+:func:`open_runner` gives the runner of ``--cluster``: none, :class:`InProcess`; ``local`` or
+``local:N``, a ``distributed.LocalCluster`` of N single-threaded worker processes started
+for the run; ``tcp://HOST:PORT`` (or ``tls://``), a running scheduler. On a cluster the
+bundle's files are sent once to every worker (:class:`Shipment`, broadcast) and loaded
+there once per worker process, before the first chunk, by :func:`app.bundle.load_served_model`,
+which verifies signature, library versions, sizes and hashes; a worker that cannot fails
+the run with the store's one-line error before anything is written. A worker that dies is replaced (the nanny restarts it) and its
+chunks are run again elsewhere; since a chunk's result depends on the chunk alone, the run's
+result is the same. At most :data:`IN_FLIGHT_PER_WORKER` chunks per worker are submitted at
+once, so the scheduler holds a bounded graph however many chunks there are. When a chunk
+fails, the chunks still running are waited for before the error is raised, so a caller that
+then removes its half-written output races no worker.
+
+Dask is an optional dependency (``pip install 'ur5-atgp[cluster]'``), imported only here
+and only with ``--cluster``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import logging
+import os
+import re
+import tempfile
+import threading
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:  # imported where used: `atgp --help` and argument checks stay light
+    from app.scoring import ServedModel
+
+__all__ = [
+    "CONNECT_TIMEOUT_S",
+    "IN_FLIGHT_PER_WORKER",
+    "Chunk",
+    "ClusterError",
+    "InProcess",
+    "OnCluster",
+    "Runner",
+    "Shipment",
+    "check_cluster",
+    "chunks",
+    "open_runner",
+]
+
+CONNECT_TIMEOUT_S = 10.0
+IN_FLIGHT_PER_WORKER = 4
+_ADDRESS = re.compile(r"(tcp|tls)://[^\s/:]+:\d{1,5}")
+_LOCAL = re.compile(r"local(?::([1-9]\d{0,3}))?")
+
+R = TypeVar("R")
+A = TypeVar("A")
+
+
+class ClusterError(Exception):
+    """The cluster cannot be started or reached, or lost a chunk; one line."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(message.split()))
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Trajectories ``start`` to ``stop`` (excluded) of a run: its ``index``-th chunk."""
+
+    index: int
+    start: int
+    stop: int
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+
+def chunks(n: int, size: int) -> list[Chunk]:
+    """``n`` trajectories in chunks of ``size`` (the last one shorter)."""
+    if n < 0 or size < 1:
+        raise ValueError(f"need n >= 0 and size >= 1, got {n}, {size}")
+    return [Chunk(i, start, min(start + size, n)) for i, start in enumerate(range(0, n, size))]
+
+
+def check_cluster(text: str) -> str:
+    """``text`` if it names a cluster (``local``, ``local:N``, ``tcp://HOST:PORT``,
+    ``tls://HOST:PORT``), else ValueError saying what is expected."""
+    if _LOCAL.fullmatch(text) or _ADDRESS.fullmatch(text):
+        return text
+    raise ValueError(f"expected local, local:N (N workers, 1-9999) or tcp://HOST:PORT, got {text!r}")
+
+
+# -- the model on the workers -----------------------------------------------------------
+@dataclass(frozen=True)
+class Shipment:
+    """A bundle's files, as bytes: what every worker receives once and loads from."""
+
+    name: str
+    version: str
+    files: dict[str, bytes]
+    manifest_sha256: str
+
+    @classmethod
+    def from_store(cls, store_dir: Path, name: str, version: str) -> Shipment:
+        from app import store
+
+        directory = Path(store_dir) / name / version
+        try:
+            files = {p.name: p.read_bytes() for p in sorted(directory.iterdir()) if p.is_file()}
+        except OSError as exc:
+            raise store.BundleInvalid(f"bundle {name}/{version}: cannot be read ({exc})") from None
+        manifest = files.get(store.MANIFEST, b"")
+        return cls(name, version, files, hashlib.sha256(manifest).hexdigest())
+
+
+_MODELS: dict[str, ServedModel] = {}  # in a worker process: manifest sha256 -> loaded model
+_MODELS_LOCK = threading.Lock()
+
+
+def _worker_model(shipment: Shipment) -> ServedModel:
+    """The shipped model, loaded and verified once per process (from a private copy of its
+    files, by the same code as every other load)."""
+    from app.bundle import load_served_model
+
+    with _MODELS_LOCK:
+        model = _MODELS.get(shipment.manifest_sha256)
+        if model is None:
+            with tempfile.TemporaryDirectory(prefix="atgp-bundle-") as tmp:
+                directory = Path(tmp) / shipment.name / shipment.version
+                directory.mkdir(parents=True)
+                for file, data in shipment.files.items():
+                    (directory / file).write_bytes(data)
+                model = load_served_model(tmp, shipment.name, shipment.version)
+            _MODELS[shipment.manifest_sha256] = model
+        return model
+
+
+def _load_on_worker(shipment: Shipment) -> str:
+    return _worker_model(shipment).version
+
+
+def _on_worker(job: Callable[..., R], shipment: Shipment, chunk: Chunk, *args: Any) -> R:
+    return job(_worker_model(shipment), chunk, *args)
+
+
+# -- runners ----------------------------------------------------------------------------
+class Runner:
+    """Maps a job over chunks; results come back in chunk order."""
+
+    workers = 1
+    where = "this process"
+
+    def map(self, job: Callable[..., R], chunks: Sequence[Chunk], *args: Any) -> Iterator[R]:
+        raise NotImplementedError
+
+    def map_reduce(
+        self,
+        job: Callable[..., R],
+        chunks: Sequence[Chunk],
+        reduce: Callable[[A, R], A],
+        initial: A,
+        *args: Any,
+        progress: Callable[[int], None] | None = None,
+    ) -> A:
+        """``reduce`` folded over the chunks' results in chunk order, from ``initial``;
+        ``progress(trajectories done)`` after each chunk."""
+        acc, done = initial, 0
+        for chunk, result in zip(chunks, self.map(job, chunks, *args), strict=True):
+            acc = reduce(acc, result)
+            done += len(chunk)
+            if progress is not None:
+                progress(done)
+        return acc
+
+
+class InProcess(Runner):
+    """Every chunk in this process, one after the other."""
+
+    def __init__(self, model: ServedModel) -> None:
+        self.model = model
+
+    def map(self, job: Callable[..., R], chunks: Sequence[Chunk], *args: Any) -> Iterator[R]:
+        for chunk in chunks:
+            yield job(self.model, chunk, *args)
+
+
+class OnCluster(Runner):
+    """Chunks as tasks of a ``distributed.Client``, the model shipped once to every worker."""
+
+    def __init__(self, client: Any, shipment: Shipment, where: str) -> None:
+        self.client, self.where = client, where
+        addresses = list(client.scheduler_info().get("workers", {}))
+        self.workers = max(1, len(addresses))
+        self._model = client.scatter(shipment, broadcast=True, hash=False)
+        self._runs = 0
+        self._load_on(addresses)
+
+    def _load_on(self, addresses: list[str]) -> None:
+        """Every worker there now loads and verifies the model before the first chunk (one
+        that joins later does so on its first chunk), so a bundle a worker refuses fails
+        the run before anything is written."""
+        submit = self.client.submit
+        loads = [
+            submit(_load_on_worker, self._model, workers=[a], allow_other_workers=False, pure=False)
+            for a in addresses
+        ]
+        self.client.gather(loads)
+
+    def map(self, job: Callable[..., R], chunks: Sequence[Chunk], *args: Any) -> Iterator[R]:
+        distributed = _distributed()
+        self._runs += 1
+        run = f"{job.__name__}-{os.getpid()}-{id(self)}-{self._runs}"
+        todo = iter(chunks)
+        pending: deque[Any] = deque()
+
+        def submit() -> None:
+            chunk = next(todo, None)
+            if chunk is not None:
+                key = f"{run}-{chunk.index}"
+                pending.append(self.client.submit(_on_worker, job, self._model, chunk, *args, key=key))
+
+        for _ in range(IN_FLIGHT_PER_WORKER * self.workers):
+            submit()
+        try:
+            while pending:
+                result = pending[0].result()
+                pending.popleft()
+                submit()
+                yield result
+        except distributed.KilledWorker as exc:
+            self.client.cancel(list(pending))
+            raise ClusterError(f"a chunk was lost with every worker that ran it ({exc})") from None
+        except Exception:
+            distributed.wait(list(pending))  # no worker is still writing when the caller cleans up
+            raise
+        except BaseException:  # interrupted, or the consumer stopped early
+            self.client.cancel(list(pending))
+            raise
+
+
+def _distributed() -> Any:
+    """The ``distributed`` module (untyped, hence Any), or ClusterError if it is not installed."""
+    try:
+        return importlib.import_module("distributed")
+    except ImportError:
+        raise ClusterError(
+            "--cluster needs Dask: pip install 'ur5-atgp[cluster]' (dask[distributed] and zarr)"
+        ) from None
+
+
+# Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 so that idle workers hand memory back;
+# it also turns off glibc's adaptive mmap threshold, so every chunk's large temporaries
+# are fresh pages: a chunk then took ~1.3-1.6x the time it takes in one process. A chunk's
+# memory is bounded and reused, so the local workers keep glibc's default.
+_WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+
+
+def _local_cluster(workers: int | None) -> Any:
+    import dask
+
+    with dask.config.set(_WORKER_CONFIG):
+        return _distributed().LocalCluster(
+            n_workers=workers or os.cpu_count() or 1,
+            threads_per_worker=1,  # a chunk's NumPy work is one core's; the nanny sets BLAS threads to 1
+            processes=True,
+            dashboard_address=None,
+            # a restarted worker, or a heartbeat racing the shutdown, is the scheduler's business:
+            # the run's own errors reach the user as the chunk's exception
+            silence_logs=logging.CRITICAL,
+        )
+
+
+@contextmanager
+def open_runner(cluster: str | None, model: ServedModel, store_dir: Path) -> Iterator[Runner]:
+    """The runner of ``--cluster`` (see the module docs), closed (a local cluster stopped)
+    on exit. ClusterError when Dask is not installed or the scheduler cannot be reached."""
+    if cluster is None:
+        yield InProcess(model)
+        return
+    check_cluster(cluster)
+    client_class = _distributed().Client
+    shipment = Shipment.from_store(store_dir, model.name, model.version)
+    local = _LOCAL.fullmatch(cluster)
+    if local:
+        with _local_cluster(int(local.group(1)) if local.group(1) else None) as lc, client_class(lc) as client:
+            yield OnCluster(client, shipment, f"{len(lc.workers)} local worker processes")
+        return
+    try:
+        client = client_class(cluster, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
+    except (OSError, TimeoutError) as exc:
+        raise ClusterError(f"cannot reach the Dask scheduler at {cluster}: {exc}") from None
+    with client:
+        yield OnCluster(client, shipment, f"the cluster at {cluster}")

@@ -1,0 +1,150 @@
+"""An NPZ file written as it is computed: rows of each member appended in order, no second copy.
+
+``numpy.savez`` needs every array whole, so a streamed result was first written to
+temporary NPY files and then copied into the ZIP. :class:`NpzWriter` knows the members'
+dtypes and shapes up front, so it lays the ZIP out once (each member's local header, NPY
+header and data at a fixed offset), writes each block of rows at its place with
+``os.pwrite`` while keeping the member's CRC-32 running, and at :meth:`NpzWriter.finish`
+adds the small members known only at the end, the CRCs and the central directory. The
+container is what ``savez`` writes (stored members, ZIP64 sizes) with a fixed date, so the
+file depends on the data only; ``numpy.load`` and ``zipfile`` read it as they read savez's.
+This module imports nothing of the project.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+import zlib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["NpzWriter"]
+
+# ZIP records (PKWARE APPNOTE 4.3.7, 4.3.12, 4.3.14-16, 4.5.3), little-endian, stored members.
+_LOCAL = struct.Struct("<IHHHHHIIIHH")
+_LOCAL_ZIP64 = struct.Struct("<HHQQ")  # extra field 0x0001: uncompressed, compressed size
+_CENTRAL = struct.Struct("<IHHHHHHIIIHHHHHII")
+_CENTRAL_ZIP64 = struct.Struct("<HHQQQ")  # the same, then the local header's offset
+_END64 = struct.Struct("<IQHHIIQQQQ")
+_LOCATOR64 = struct.Struct("<IIQI")
+_END = struct.Struct("<IHHHHIIH")
+_NEEDED = 45  # 4.5: ZIP64
+_MADE_BY = (3 << 8) | _NEEDED  # Unix
+_DOS_DATE = (0 << 9) | (1 << 5) | 1  # 1980-01-01, 00:00:00
+_FILE_MODE = 0o600 << 16
+_FULL = 0xFFFFFFFF
+_CRC_OFFSET = 14  # of the CRC-32 field in a local header
+
+
+def _npy_header(dtype: np.dtype[Any], shape: tuple[int, ...]) -> bytes:
+    out = io.BytesIO()
+    header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": shape}
+    np.lib.format.write_array_header_1_0(out, header)
+    return out.getvalue()
+
+
+def _bytes(array: NDArray[Any]) -> memoryview:
+    """The raw bytes of ``array`` in C order, copied only if it is not contiguous."""
+    return np.asarray(array, order="C").reshape(-1).view(np.uint8).data
+
+
+class _Member:
+    def __init__(self, key: str, head: bytes, size: int, offset: int) -> None:
+        self.name = f"{key}.npy".encode()
+        self.head, self.size, self.offset = head, size, offset  # size: NPY header + data
+        self.crc = zlib.crc32(head)
+        self.data = offset + _LOCAL.size + len(self.name) + _LOCAL_ZIP64.size + len(head)
+        self.written = 0  # data bytes so far
+
+    def local_header(self) -> bytes:
+        fields = (0x04034B50, _NEEDED, 0, 0, 0, _DOS_DATE, self.crc, _FULL, _FULL, len(self.name))
+        extra = _LOCAL_ZIP64.pack(1, 16, self.size, self.size)
+        return _LOCAL.pack(*fields, len(extra)) + self.name + extra
+
+    @property
+    def end(self) -> int:
+        return self.data + self.size - len(self.head)
+
+
+class NpzWriter:
+    """Writes ``path`` (created or truncated) as an NPZ of ``members`` ``(key, dtype, shape)``,
+    whose rows :meth:`append` adds in order; :meth:`finish` completes it."""
+
+    def __init__(self, path: Path, members: Sequence[tuple[str, np.dtype[Any], tuple[int, ...]]]) -> None:
+        self._members: dict[str, _Member] = {}
+        self._row_bytes: dict[str, int] = {}
+        offset = 0
+        for key, dtype, shape in members:
+            dtype = np.dtype(dtype)
+            head = _npy_header(dtype, shape)
+            row = dtype.itemsize * int(np.prod(shape[1:], dtype=np.int64))
+            member = _Member(key, head, len(head) + row * shape[0], offset)
+            self._members[key], self._row_bytes[key] = member, row
+            offset = member.end
+        self._end = offset
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        self.closed = False
+        for member in self._members.values():
+            os.pwrite(self._fd, member.local_header() + member.head, member.offset)
+
+    def append(self, key: str, rows: NDArray[Any]) -> None:
+        """The next rows of member ``key``, of its dtype and row shape."""
+        member = self._members[key]
+        data = _bytes(rows)
+        if len(data) % max(self._row_bytes[key], 1) or member.written + len(data) > member.size - len(member.head):
+            raise ValueError(f"{key}: {len(data)} bytes do not fit the member's rows")
+        os.pwrite(self._fd, data, member.data + member.written)
+        member.crc = zlib.crc32(data, member.crc)
+        member.written += len(data)
+
+    def finish(self, extra: Mapping[str, NDArray[Any]]) -> None:
+        """Add the whole arrays ``extra`` as the last members, then the CRCs and the central
+        directory; closes the file (not fsynced: :func:`app.atomic.replacing` does)."""
+        try:
+            for key, member in self._members.items():
+                if member.written != member.size - len(member.head):
+                    raise ValueError(f"{key}: {member.written} of {member.size - len(member.head)} bytes written")
+            offset = self._end
+            for key, value in extra.items():
+                array = np.asarray(value, order="C")
+                head = _npy_header(array.dtype, array.shape)
+                data = _bytes(array)
+                member = _Member(key, head, len(head) + len(data), offset)
+                member.crc = zlib.crc32(data, member.crc)
+                os.pwrite(self._fd, member.local_header() + head + bytes(data), offset)
+                self._members[key] = member
+                offset = member.end
+            for member in self._members.values():
+                os.pwrite(self._fd, struct.pack("<I", member.crc), member.offset + _CRC_OFFSET)
+            directory = b"".join(self._central(m) for m in self._members.values())
+            count = len(self._members)
+            end64 = _END64.pack(0x06064B50, _END64.size - 12, _MADE_BY, _NEEDED, 0, 0, count, count, len(directory), offset)
+            locator = _LOCATOR64.pack(0x07064B50, 0, offset + len(directory), 1)
+            end = _END.pack(0x06054B50, 0, 0, count, count, _FULL, _FULL, 0)
+            os.pwrite(self._fd, directory + end64 + locator + end, offset)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Close the file (complete only after :meth:`finish`); closing twice does nothing."""
+        if not self.closed:
+            self.closed = True
+            os.close(self._fd)
+
+    def __enter__(self) -> NpzWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @staticmethod
+    def _central(m: _Member) -> bytes:
+        extra = _CENTRAL_ZIP64.pack(1, 24, m.size, m.size, m.offset)
+        fields = (0x02014B50, _MADE_BY, _NEEDED, 0, 0, 0, _DOS_DATE, m.crc, _FULL, _FULL, len(m.name))
+        return _CENTRAL.pack(*fields, len(extra), 0, 0, 0, _FILE_MODE, _FULL) + m.name + extra

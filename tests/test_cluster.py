@@ -1,0 +1,247 @@
+"""The cluster layer on a real LocalCluster of worker processes: order, same numbers, the model
+shipped and verified on every worker, a killed worker, a worker that cannot verify."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import cloudpickle
+import numpy as np
+import pytest
+from distributed import Client, LocalCluster
+
+from app import store
+from app.analysis.report import evaluate
+from app.bundle import load_served_model
+from app.cluster import (
+    Chunk,
+    ClusterError,
+    InProcess,
+    OnCluster,
+    Shipment,
+    check_cluster,
+    chunks,
+    open_runner,
+)
+from app.datasets import DataError, open_dh
+from app.domain.uncertainty import sample_dh
+from app.scorefile import score_file
+from app.scoring import OUTPUTS, ServedModel
+
+cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the jobs below, on the workers
+
+
+def test_chunks_cover_the_run_in_order() -> None:
+    assert chunks(10, 4) == [Chunk(0, 0, 4), Chunk(1, 4, 8), Chunk(2, 8, 10)]
+    assert chunks(0, 4) == []
+    assert [len(c) for c in chunks(8, 8)] == [8]
+    with pytest.raises(ValueError):
+        chunks(5, 0)
+
+
+@pytest.mark.parametrize("text", ["local", "local:1", "local:16", "tcp://127.0.0.1:8786", "tls://sched.example:1"])
+def test_cluster_names(text: str) -> None:
+    assert check_cluster(text) == text
+
+
+@pytest.mark.parametrize("text", ["", "local:0", "local:x", "local:2:3", "127.0.0.1:8786", "tcp://host", "http://h:1"])
+def test_bad_cluster_names(text: str) -> None:
+    with pytest.raises(ValueError, match="expected local, local:N"):
+        check_cluster(text)
+
+
+def test_without_a_cluster_the_runner_is_this_process(default_store: Path) -> None:
+    model = load_served_model(default_store)
+    with open_runner(None, model, default_store) as runner:
+        assert isinstance(runner, InProcess)
+        assert list(runner.map(_identity, chunks(5, 2))) == [(0, model.version), (1, model.version), (2, model.version)]
+
+
+def test_an_unreachable_scheduler_is_one_line(default_store: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("app.cluster.CONNECT_TIMEOUT_S", 0.5)
+    model = load_served_model(default_store)
+    started = time.monotonic()
+    with (
+        pytest.raises(ClusterError, match=r"cannot reach the Dask scheduler at tcp://127\.0\.0\.1:9") as info,
+        open_runner("tcp://127.0.0.1:9", model, default_store),
+    ):
+        pytest.fail("connected to nothing")
+    assert "\n" not in str(info.value)
+    assert time.monotonic() - started < 30
+
+
+# -- jobs run by the workers ------------------------------------------------------------
+def _identity(model: ServedModel, chunk: Chunk) -> tuple[int, str]:
+    return chunk.index, model.version
+
+
+def _slow_first(model: ServedModel, chunk: Chunk) -> tuple[int, int, str]:
+    if chunk.index == 0:
+        time.sleep(1.0)  # finishes last: results must still come back in chunk order
+    return chunk.index, os.getpid(), model.version
+
+
+def _model_identity(model: ServedModel, chunk: Chunk) -> tuple[int, int]:
+    return os.getpid(), id(model)
+
+
+# -- on a LocalCluster ------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def client() -> Iterator[Any]:
+    with (
+        LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        Client(cluster) as c,
+    ):
+        c.wait_for_workers(2, timeout=120)
+        yield c
+
+
+@pytest.fixture(scope="module")
+def on_cluster(client: Any, default_store: Path) -> OnCluster:
+    model = load_served_model(default_store)
+    return OnCluster(client, Shipment.from_store(default_store, model.name, model.version), "test cluster")
+
+
+@pytest.fixture(scope="module")
+def dh_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("cluster") / "dh.npy"
+    np.save(path, sample_dh(5000, 21))
+    return path
+
+
+@pytest.mark.slow
+def test_results_come_in_chunk_order_from_both_workers(on_cluster: OnCluster, default_store: Path) -> None:
+    got = list(on_cluster.map(_slow_first, chunks(40, 4)))
+    assert [index for index, _, _ in got] == list(range(10))
+    assert len({pid for _, pid, _ in got}) == 2  # both workers took part
+    assert {version for _, _, version in got} == {load_served_model(default_store).version}
+
+
+@pytest.mark.slow
+def test_the_model_is_loaded_once_per_worker(on_cluster: OnCluster) -> None:
+    seen = set(on_cluster.map(_model_identity, chunks(64, 2)))
+    pids = {pid for pid, _ in seen}
+    assert len(seen) == len(pids)  # one model object per worker process, reused by every chunk
+
+
+@pytest.mark.slow
+def test_zarr_and_summary_on_the_cluster_equal_one_process(
+    on_cluster: OnCluster, default_store: Path, dh_file: Path, tmp_path: Path
+) -> None:
+    import zarr
+
+    model = load_served_model(default_store)
+    source = open_dh(dh_file, model.study)
+    reference = tmp_path / "one.npz"
+    one = score_file(model, source, reference, chunk=1024)
+    many = score_file(model, source, tmp_path / "many.zarr", chunk=1024, runner=on_cluster)
+    zarr.create_array(str(tmp_path / "in.zarr"), data=np.load(dh_file), chunks=(1024, 10, 15))
+    from_zarr = open_dh(tmp_path / "in.zarr", model.study)
+    summary_only = score_file(model, from_zarr, None, chunk=1024, runner=on_cluster)  # read by the workers
+    assert one == many == summary_only
+    group = zarr.open_group(str(tmp_path / "many.zarr"), mode="r")
+    assert group.attrs["summary"] == one
+    with np.load(reference) as ref:
+        for o in OUTPUTS:
+            assert group[o.name].chunks[0] == 1024
+            np.testing.assert_array_equal(group[o.name][:], ref[o.name], strict=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.zarr", "many.zarr", "one.npz"]
+
+
+@pytest.mark.slow
+def test_evaluate_on_the_cluster_equals_one_process(on_cluster: OnCluster, default_store: Path) -> None:
+    model = load_served_model(default_store)
+    one = evaluate(model, 20_000, 41, chunk=7000)  # blocks of 8192 straddle the chunks
+    many = evaluate(model, 20_000, 41, chunk=7000, runner=on_cluster)
+    for report in (one, many):
+        report.pop("seconds")
+        report["mcs"].pop("seconds")
+        report["surrogate"].pop("seconds")
+    assert one == many
+
+
+@pytest.mark.slow
+def test_a_bad_value_in_a_later_chunk_names_its_trajectory(
+    on_cluster: OnCluster, default_store: Path, tmp_path: Path
+) -> None:
+    dh = sample_dh(3000, 5)
+    dh[2345, 4, 1] = np.nan
+    np.save(tmp_path / "bad.npy", dh)
+    model = load_served_model(default_store)
+    source = open_dh(tmp_path / "bad.npy", model.study)
+    with pytest.raises(DataError, match=r"trajectory 2345, step 4: .* must be a finite number") as info:
+        score_file(model, source, tmp_path / "out.zarr", chunk=500, runner=on_cluster)
+    assert "\n" not in str(info.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.npy"]  # no output, no temporary
+
+
+@pytest.mark.slow
+def test_a_worker_that_cannot_verify_fails_the_run(
+    on_cluster: OnCluster, default_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model = load_served_model(default_store)
+    shipment = Shipment.from_store(default_store, model.name, model.version)
+    files = dict(shipment.files)
+    files["regressors.joblib"] = files["regressors.joblib"][:-1] + bytes([files["regressors.joblib"][-1] ^ 1])
+    with pytest.raises(store.BundleInvalid, match=r"regressors\.joblib") as info:
+        OnCluster(on_cluster.client, replace(shipment, files=files, manifest_sha256="tampered"), "test")
+    assert "\n" not in str(info.value) and "sha256 mismatch" in str(info.value)
+    np.save(tmp_path / "dh.npy", sample_dh(600, 3))
+    source = open_dh(tmp_path / "dh.npy", model.study)
+    monkeypatch.setattr(OnCluster, "_load_on", lambda self, addresses: None)  # as workers that join later
+    late = OnCluster(on_cluster.client, replace(shipment, files=files, manifest_sha256="tampered-late"), "test")
+    with pytest.raises(store.BundleInvalid, match=r"regressors\.joblib"):
+        score_file(model, source, tmp_path / "out.zarr", chunk=100, runner=late)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dh.npy"]
+
+
+@pytest.mark.slow
+def test_a_killed_worker_is_replaced_and_the_result_is_the_same(
+    client: Any, on_cluster: OnCluster, default_store: Path, dh_file: Path, tmp_path: Path
+) -> None:
+    import zarr
+
+    model = load_served_model(default_store)
+    source = open_dh(dh_file, model.study)
+    undisturbed = score_file(model, source, tmp_path / "calm.zarr", chunk=250, runner=on_cluster)
+    before = set(client.run(os.getpid).values())
+    killed: list[int] = []
+
+    def kill_one(done: int) -> None:
+        if not killed and done >= 500:  # mid-run: 18 of 20 chunks still to come
+            pid = next(iter(before))
+            os.kill(pid, signal.SIGKILL)
+            killed.append(done)
+
+    disturbed = score_file(model, source, tmp_path / "killed.zarr", chunk=250, runner=on_cluster, progress=kill_one)
+    assert killed and killed[0] < source.n
+    assert disturbed == undisturbed
+    calm, hit = (zarr.open_group(str(tmp_path / n), mode="r") for n in ("calm.zarr", "killed.zarr"))
+    for o in OUTPUTS:
+        np.testing.assert_array_equal(hit[o.name][:], calm[o.name][:], strict=True)
+    client.wait_for_workers(2, timeout=120)  # the nanny restarted the killed one
+    after = set(client.run(os.getpid).values())
+    assert len(after) == 2 and after != before
+
+
+@pytest.mark.slow
+def test_reliability_crude_mc_on_the_cluster_equals_one_process(on_cluster: OnCluster, default_store: Path) -> None:
+    from app.analysis.reliability import reliability
+
+    model = load_served_model(default_store)
+    tolerances = [1.0, 1.35, 1.6]
+    calls: list[int] = []
+    one = reliability(model, tolerances, 30_000, "mc", seed=4)
+    many = reliability(model, tolerances, 30_000, "mc", seed=4, runner=on_cluster, progress=lambda n, _s: calls.append(n))
+    assert calls[-1] == 30_000 and calls == sorted(calls)
+    for doc in (one, many):
+        doc["details"].pop("seconds")
+    assert one == many  # Pf at every tolerance, evaluations, the largest deviation's trajectory
+    assert many["curve"][1]["pf"] > 0

@@ -1,0 +1,55 @@
+"""The NPZ written in place: what numpy and zipfile read back, and refusals."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.npzfile import NpzWriter
+
+
+def test_rows_appended_in_chunks_read_back_as_savez(tmp_path: Path) -> None:
+    rng = np.random.default_rng(4)
+    arrays = {
+        "mean_mm": rng.random((1001, 10, 3)),
+        "pass": rng.random((1001, 10)) < 0.5,
+        "empty": np.zeros((0, 4)),
+        "ints": np.arange(1001, dtype=">i4"),  # a byte order of its own
+    }
+    path = tmp_path / "out.npz"
+    with NpzWriter(path, [(k, v.dtype, v.shape) for k, v in arrays.items()]) as writer:
+        for start in range(0, 1001, 333):
+            for key, value in arrays.items():
+                writer.append(key, value[start : start + 333])
+        writer.finish({"summary_json": np.array(json.dumps({"n": 1001}))})
+    with zipfile.ZipFile(path) as zf:
+        assert zf.testzip() is None  # every CRC right
+        assert [i.compress_type for i in zf.infolist()] == [zipfile.ZIP_STORED] * 5
+    with np.load(path) as f:
+        assert f.files == [*arrays, "summary_json"]
+        for key, value in arrays.items():
+            np.testing.assert_array_equal(f[key], value, strict=True)
+            assert f[key].dtype == value.dtype
+        assert json.loads(str(f["summary_json"])) == {"n": 1001}
+    reference = io.BytesIO()
+    np.savez(reference, **arrays)
+    reference.seek(0)
+    with np.load(reference) as ref, np.load(path) as ours:
+        for key in arrays:  # the same NPY members as numpy's own writer
+            assert ours.zip.read(f"{key}.npy") == ref.zip.read(f"{key}.npy")
+
+
+def test_rows_that_do_not_fit_and_unfinished_members_are_refused(tmp_path: Path) -> None:
+    path = tmp_path / "out.npz"
+    with NpzWriter(path, [("a", np.dtype(np.float64), (4, 2))]) as writer:
+        with pytest.raises(ValueError, match="do not fit"):
+            writer.append("a", np.zeros((5, 2)))
+        writer.append("a", np.zeros((3, 2)))
+        with pytest.raises(ValueError, match="a: 48 of 64 bytes written"):
+            writer.finish({})
+    assert writer.closed
