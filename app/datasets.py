@@ -73,7 +73,7 @@ def _open(path: Path, mmap: bool) -> object:
         return np.load(path, allow_pickle=False, mmap_mode="r" if mmap else None)
     except FileNotFoundError:
         raise DataError(f"{path}: no such file") from None
-    except ValueError as exc:  # object arrays (pickles) and malformed headers
+    except (ValueError, TypeError) as exc:  # object arrays (pickles), malformed headers, a shape of (True, …)
         raise DataError(f"{path}: not a plain numeric NPY/NPZ file ({exc})") from None
     except (OSError, zipfile.BadZipFile, EOFError) as exc:
         raise DataError(f"{path}: cannot be read as NPY/NPZ ({exc})") from None
@@ -85,7 +85,7 @@ def _member(npz: object, key: str, path: Path) -> NDArray[np.generic]:
         raise DataError(f"{path}: missing key {key!r} (found {', '.join(npz.files) or 'none'})")
     try:
         return np.asarray(npz[key])
-    except ValueError as exc:
+    except (ValueError, TypeError) as exc:
         raise DataError(f"{path}: key {key!r} is not a plain numeric array ({exc})") from None
 
 

@@ -115,6 +115,9 @@ def dh_from_npy(loaded: Loaded, catalog: Catalog, body: bytes, limit: int) -> ND
             f"the body is not a valid NPY file: {exc}",
             errors=[{"loc": ["body"], "msg": str(exc)}],
         ) from None
+    if not all(type(size) is int for size in shape):  # numpy's parser lets (True, 10, 15) through
+        msg = f"the header's shape must hold integers, got {shape!r}"
+        raise ApiProblem(400, "malformed-npy", msg, errors=[{"loc": ["body", "shape"], "msg": msg}])
     if dtype.kind != "f" or dtype.itemsize not in (4, 8) or dtype.fields is not None:
         msg = f"dtype must be float32 or float64 (either byte order), got {dtype.str!r}"
         raise invalid_input([{"loc": ["body", "dtype"], "msg": msg, "type": "dtype"}])

@@ -17,7 +17,8 @@ from app.api.body import parse_json
 from app.api.errors import ApiProblem
 from app.api.runtime import Catalog, Loaded
 from app.api.schemas import Options, request_models
-from app.domain.kinematics import COLUMNS, nominal_dh
+from app.domain.kinematics import COLUMNS
+from app.domain.study import SPEC_STUDY
 
 from . import fake
 from .helpers import catalog, perturbed
@@ -37,12 +38,12 @@ def _errors(loaded: Loaded, dh: Any, layout: decode.Layout = "batch") -> list[di
 
 # -- the study's check, addressed as the client wrote it ----------------------------------
 def test_valid_arrays_pass() -> None:
-    decode.check_dh(SPEC, np.stack([nominal_dh()] * 3), ["body"])
+    decode.check_dh(SPEC, np.stack([SPEC_STUDY.nominal_dh()] * 3), ["body"])
     decode.check_dh(OTHER, OTHER.model.study.nominal_dh()[None], ["body"])
 
 
 def test_locations_follow_the_layout() -> None:
-    dh = np.stack([nominal_dh()] * 2)
+    dh = np.stack([SPEC_STUDY.nominal_dh()] * 2)
     dh[1, 2, 3] = np.inf
     assert [e["loc"] for e in _errors(SPEC, dh)] == [["body", 1, 2, 3]]
     assert [e["loc"] for e in _errors(SPEC, dh, "flat")] == [["body", 150 + 2 * 15 + 3]]
@@ -55,7 +56,7 @@ def test_reports_are_capped() -> None:
 
 
 def test_bounds_are_the_study_s_per_column() -> None:
-    dh = nominal_dh()[None].copy()
+    dh = SPEC_STUDY.nominal_dh()[None].copy()
     dh[0, 0, COLUMNS.index("theta6")] = -360.0  # allowed
     dh[0, 1, COLUMNS.index("alpha4")] = -360.0001
     dh[0, 2, COLUMNS.index("a3")] = 0.0
@@ -77,7 +78,7 @@ def test_the_sign_rule_of_a_negative_length() -> None:
 
 
 def test_bounds_in_blocks_flag_the_same_entries() -> None:
-    dh = np.repeat(nominal_dh()[None], 2000, axis=0)  # 20,000 rows: several blocks
+    dh = np.repeat(SPEC_STUDY.nominal_dh()[None], 2000, axis=0)  # 20,000 rows: several blocks
     decode.check_dh(SPEC, dh, ["body"])
     dh[1999, 9, 14] = 400.0
     dh[1500, 0, 6] = np.nan
@@ -191,10 +192,10 @@ def test_anything_doubtful_gets_what_the_model_says(name: str) -> None:
 
 
 def test_single_trajectories_agree_with_the_model() -> None:
-    for payload in ({"dh": nominal_dh().tolist()}, {"dh": nominal_dh().tolist(), "tolerance_mm": 2}):
+    for payload in ({"dh": SPEC_STUDY.nominal_dh().tolist()}, {"dh": SPEC_STUDY.nominal_dh().tolist(), "tolerance_mm": 2}):
         body = json.dumps(payload).encode()
         assert _same(_served(body, True), _model_path(body, True))
-    batch = json.dumps({"dh": [nominal_dh().tolist()]}, indent=200).encode()
+    batch = json.dumps({"dh": [SPEC_STUDY.nominal_dh().tolist()]}, indent=200).encode()
     assert _same(_served(batch, True), _model_path(batch, True))
 
 
@@ -210,7 +211,7 @@ def test_a_body_of_another_served_model_s_shape_says_which() -> None:
     assert "8 × 15 matrices" in error["msg"] and "model ur5-atgp expects 10 steps × 15 columns" in error["msg"]
     assert "study ur5-paper" in error["msg"] and "that is the shape of model ur10e-place" in error["msg"]
     with pytest.raises(ApiProblem) as info:  # the reverse, on the other model
-        decode.dh_from_json(OTHER, CATALOG, json.dumps({"dh": nominal_dh().tolist()}).encode(), single=True)
+        decode.dh_from_json(OTHER, CATALOG, json.dumps({"dh": SPEC_STUDY.nominal_dh().tolist()}).encode(), single=True)
     assert "that is the shape of model ur5-atgp" in info.value.errors[0]["msg"]
 
 
@@ -244,3 +245,16 @@ def test_an_npy_file_of_another_study_s_shape_says_so() -> None:
         decode.dh_from_npy(OTHER, CATALOG, _npy(perturbed(2)), 10)
     (error,) = info.value.errors
     assert error["loc"] == ["body", "shape"] and "that is the shape of model ur5-atgp" in error["msg"]
+
+
+def _bool_shape_npy() -> bytes:
+    """An NPY file whose header's shape is (True, 10, 15): numpy's header parser accepts it."""
+    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (True, 10, 15), }"
+    header += b" " * (117 - len(header)) + b"\n"
+    return b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + bytes(1200)
+
+
+def test_an_npy_shape_of_booleans_is_malformed() -> None:
+    with pytest.raises(ApiProblem) as info:
+        decode.dh_from_npy(SPEC, CATALOG, _bool_shape_npy(), 10)
+    assert info.value.status == 400 and "must hold integers" in info.value.detail
