@@ -39,7 +39,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 from common import fmt_s, median_time, publish  # noqa: E402
 from common import machine_note as common_machine_note  # noqa: E402
 
-from app.domain.kinematics import COLUMNS, N_COLUMNS, N_STEPS, forward_kinematics  # noqa: E402
+from app.domain.kinematics import COLUMNS, forward_kinematics  # noqa: E402
+from app.domain.study import SPEC_STUDY  # noqa: E402
 from app.domain.uncertainty import sample_dh  # noqa: E402
 
 SECTION = "## Exact forward kinematics"
@@ -192,7 +193,7 @@ def run(args: argparse.Namespace) -> str:
     print(f"sampling {n_traj} trajectories ...", flush=True)
     t_sample, _ = median_time(lambda: sample_dh(n_traj, args.seed), max(1, min(repeats, 3)))
     dh = sample_dh(n_traj, args.seed)
-    n_poses = n_traj * N_STEPS
+    n_poses = n_traj * SPEC_STUDY.n_steps
 
     print("timing ours ...", flush=True)
     ours = forward_kinematics(dh)
@@ -220,9 +221,9 @@ def run(args: argparse.Namespace) -> str:
         )
         baseline_note = f" Ours and the first implementation agree to {diff:.1e} mm."
 
-    sub_traj = max(1, -(-subset // N_STEPS))
+    sub_traj = max(1, -(-subset // SPEC_STUDY.n_steps))
     sub_dh = dh[:sub_traj]
-    sub_rows = sub_dh.reshape(-1, N_COLUMNS)
+    sub_rows = sub_dh.reshape(-1, SPEC_STUDY.n_columns)
     n_sub = len(sub_rows)
     sub_ours = forward_kinematics(sub_dh).reshape(-1, 3)
     t_sub_ours, _ = median_time(lambda: forward_kinematics(sub_dh), max(repeats, 20))

@@ -61,12 +61,12 @@ if str(ROOT) not in sys.path:
 
 from app.api.admission import SMALL_BODY, body_cost  # noqa: E402
 from app.api.settings import Settings  # noqa: E402
-from app.domain.kinematics import nominal_dh  # noqa: E402
+from app.domain.study import SPEC_STUDY  # noqa: E402
 from app.domain.uncertainty import sample_dh  # noqa: E402
 
 _MiB = 2**20
 DEFAULTS = Settings()
-PREDICT = json.dumps({"dh": nominal_dh().tolist()}).encode()
+PREDICT = json.dumps({"dh": SPEC_STUDY.nominal_dh().tolist()}).encode()
 
 
 # -- bodies and the server's memory ---------------------------------------------------------------------

@@ -66,9 +66,9 @@ if str(ROOT) not in sys.path:
 
 from common import cpu_model, cpu_seconds, free_port  # noqa: E402
 
-from app.domain.kinematics import nominal_dh  # noqa: E402
+from app.domain.study import SPEC_STUDY  # noqa: E402
 
-BODY = json.dumps({"dh": nominal_dh().tolist()}).encode()
+BODY = json.dumps({"dh": SPEC_STUDY.nominal_dh().tolist()}).encode()
 REQUEST = (
     b"POST /v1/predict HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
     b"Content-Length: %d\r\n\r\n" % len(BODY) + BODY

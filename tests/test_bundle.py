@@ -11,7 +11,7 @@ import pytest
 from app import store
 from app.bundle import load_served_model
 from app.domain.failure import p_fail
-from app.domain.kinematics import nominal_trajectory_mm
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh, simulate
 from app.learning.model import ATGPRegressor
 from app.scoring import score
@@ -29,7 +29,7 @@ def test_loaded_model_predicts_what_the_trained_one_does(
     served = load_served_model(default_store)
     assert (served.name, served.version) == (default_bundle.name, default_bundle.version)
     assert served.tolerance_mm == 1.35
-    np.testing.assert_array_equal(served.nominal_mm, nominal_trajectory_mm())
+    np.testing.assert_array_equal(served.nominal_mm, SPEC_STUDY.nominal_trajectory_mm())
     assert served.manifest == default_bundle.manifest
     dh = sample_dh(3000, 99)
     mean, std = served.surrogate.predict(dh, return_std=True)
@@ -47,13 +47,13 @@ def test_score_agrees_with_its_definitions(default_store: Path) -> None:
     mean, std = served.surrogate.predict(dh, return_std=True)
     np.testing.assert_array_equal(s.mean_mm, mean)
     np.testing.assert_array_equal(s.std_mm, std)
-    dev = np.linalg.norm(mean - nominal_trajectory_mm(), axis=-1)
+    dev = np.linalg.norm(mean - SPEC_STUDY.nominal_trajectory_mm(), axis=-1)
     np.testing.assert_allclose(s.deviation_mm, dev, rtol=1e-15)
     np.testing.assert_array_equal(s.step_pass, s.deviation_mm <= 1.35)
     np.testing.assert_array_equal(s.trajectory_pass, s.step_pass.all(axis=1))
-    np.testing.assert_array_equal(s.p_fail, p_fail(mean, std, nominal_trajectory_mm(), 1.35))
+    np.testing.assert_array_equal(s.p_fail, p_fail(mean, std, SPEC_STUDY.nominal_trajectory_mm(), 1.35))
     assert not s.out_of_domain.any()
-    true_pass = (np.linalg.norm(truth - nominal_trajectory_mm(), axis=-1) <= 1.35).all(axis=1)
+    true_pass = (np.linalg.norm(truth - SPEC_STUDY.nominal_trajectory_mm(), axis=-1) <= 1.35).all(axis=1)
     assert s.summary.failures == int((~s.trajectory_pass).sum()) == int((~true_pass).sum())
     assert s.summary.n == 4000
     # A request's tolerance overrides the bundle's.

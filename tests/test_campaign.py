@@ -178,7 +178,7 @@ def test_status_mid_campaign_uses_the_current_model(tmp_path: Path, finished: di
     _tell_npy(directory, _arm(_next(directory)), tmp_path)  # type: ignore[arg-type]
     _tell_npy(directory, _arm(_next(directory)), tmp_path)  # type: ignore[arg-type]
     current = Campaign.open(directory).current(Campaign.open(directory).replay())
-    assert current is not None and current.result.model.n_target_ == 11
+    assert current is not None and current.result.model.n_target_labels_ == 11
     final = load_served_model(finished["tmp"] / "reference").surrogate
     for mid, last in zip(current.result.model.regressors_, final.regressors_, strict=True):  # type: ignore[attr-defined]
         np.testing.assert_array_equal(mid.X_train_[:11], last.X_train_[:11])  # the same first 11 trajectories

@@ -17,7 +17,7 @@ from analysis.helpers import exact_model  # tests/ is on sys.path (the rootdir c
 
 from app.bundle import load_served_model
 from app.cli import main
-from app.domain.kinematics import forward_kinematics, nominal_trajectory_mm
+from app.domain.kinematics import forward_kinematics
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import simulate
 from app.scoring import OUTPUTS, score
@@ -159,7 +159,7 @@ def test_evaluate(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store:
     assert code == 0, err
     report = json.loads((out / "report.json").read_text())
     _, truth = simulate(3000, 99)
-    failures = int((~(np.linalg.norm(truth - nominal_trajectory_mm(), axis=-1) <= 1.35).all(axis=1)).sum())
+    failures = int((~(np.linalg.norm(truth - SPEC_STUDY.nominal_trajectory_mm(), axis=-1) <= 1.35).all(axis=1)).sum())
     assert report["samples"] == 3000 and report["tolerance_mm"] == 1.35
     assert report["mcs"]["failures"] == failures > 10
     assert report["misclassified"] == 0

@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 import pytest
 
-from app.domain.kinematics import nominal_dh
+from app.domain.study import SPEC_STUDY
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -82,7 +82,7 @@ def test_start_command_trains_the_default_bundle_then_serves(tmp_path: Path) -> 
                 pass
             assert time.monotonic() < deadline, "server not ready in time"
             time.sleep(0.5)
-        reply = httpx.post(f"{url}/v1/predict", json={"dh": nominal_dh().tolist()}, timeout=10)
+        reply = httpx.post(f"{url}/v1/predict", json={"dh": SPEC_STUDY.nominal_dh().tolist()}, timeout=10)
         assert reply.status_code == 200
         body = reply.json()
         assert body["model"]["name"] == "default"

@@ -13,7 +13,7 @@ import pytest
 
 from app import store
 from app.cli import main
-from app.domain.kinematics import forward_kinematics, nominal_dh
+from app.domain.kinematics import forward_kinematics
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.config import TrainConfig, load_config
@@ -75,13 +75,12 @@ def test_manifest(default_bundle: store.Bundle, default_config: TrainConfig, def
     # Nominal trajectory: FK of the nominal matrix; SPEC quotes its ends.
     nominal = np.array(m["nominal_mm"])
     assert nominal.shape == (10, 3)
-    np.testing.assert_array_equal(nominal, forward_kinematics(nominal_dh()))
+    np.testing.assert_array_equal(nominal, forward_kinematics(SPEC_STUDY.nominal_dh()))
     np.testing.assert_allclose(nominal[0], [109.4, 602.0, 350.2], atol=0.1)
     np.testing.assert_allclose(nominal[-1], [109.4, 684.7, 207.4], atol=0.1)
     assert m["tolerance_mm"] == 1.35
     t = m["training"]
     assert 10 <= t["target_labels"] <= default_config.max_labels
-    assert t["label_calls"] == t["target_labels"]  # max_std labels only what it trains on
     assert t["source_samples"] == 100 and t["oracle"] is False
     assert [h["labels"] for h in t["history"]] == list(range(10, t["target_labels"] + 1))
     assert t["stopped"] in ("target", "budget") and t["seconds"] > 0
@@ -127,7 +126,6 @@ def test_training_from_target_data_picks_only_from_that_pool(tmp_path: Path, sma
     bundle = train(small, tmp_path / "store", target_data=path)
     t = bundle.manifest["training"]
     assert t["pool"] == {"size": 250, "source": str(path)}
-    assert t["label_calls"] == t["target_labels"]
     model = _model(bundle)
     # Inputs the regressors were trained on: every target row is a row of the file's pool.
     features = model.regressor_inputs(pool_dh)
@@ -176,7 +174,7 @@ def test_a_label_source_measures_the_simulated_candidates_the_loop_picks(
     calls = [len(a) for a in labels.asked]
     assert calls == [small.initial_samples] + [1] * (len(calls) - 1)
     assert t["labels"] == {"source": "offset", "offset_mm": 0.4, "measured": sum(calls), "calls": calls}
-    assert t["label_calls"] == t["target_labels"] == sum(calls)
+    assert t["target_labels"] == sum(calls)  # every measured trajectory is trained on
     assert t["pool"] == {"size": small.pool_size, "source": "simulated, seed 0"}
     # every measured matrix is a candidate of the seed's pool, and the model learned the offset
     pool = {m.tobytes() for m in sample_dh(small.pool_size, small.seed)}

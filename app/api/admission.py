@@ -37,6 +37,9 @@ A JSON body's numbers are not known before it has arrived: while it does, it hol
 bound (as many numbers as its bytes allow at 4 bytes a number, at most the whole budget);
 once it is in, :mod:`app.api.guard` counts its commas (at memory speed) and the hold is set
 to what that many numbers cost, which is judged against the budget like any estimate.
+
+One module (~430 lines) because the cost model, the budget and the per-request hold are
+one accounting: splitting them would put the same bytes in three places.
 """
 
 from __future__ import annotations
@@ -57,7 +60,7 @@ from fastapi import Request
 from app.api.body import NPY
 from app.api.errors import ApiProblem
 from app.api.metrics import Metrics
-from app.domain.kinematics import N_COLUMNS, N_STEPS
+from app.domain.study import SPEC_STUDY
 
 __all__ = [
     "SMALL_BODY",
@@ -104,7 +107,7 @@ _FIXED = 16 * _MiB  # per request: buffers, the model's chunked temporaries, all
 # Calibrated on SPEC's study, T × C = 10 × 15. A model of another study declares its shape
 # (declare_output): a trajectory's array is then T·C float64s, and the per-step terms (the
 # scores, the fallback, the answer) are T/10 of these.
-SPEC_SHAPE = (N_STEPS, N_COLUMNS)
+SPEC_SHAPE = (SPEC_STUDY.n_steps, SPEC_STUDY.n_columns)
 _SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), flags
 # Scoring's out-of-domain fallback (app.scoring.score): a copy of each such trajectory and its
 # physics positions. Costed as if every trajectory were out of domain: a body cannot say.
@@ -137,7 +140,7 @@ def estimate(
     scoring (the array, the scores, the out-of-domain fallback) and the answer. ``shape`` is
     the (T, C) of the route's model.
     """
-    values, per_step = shape[0] * shape[1], shape[0] / N_STEPS
+    values, per_step = shape[0] * shape[1], shape[0] / SPEC_STUDY.n_steps
     scores = math.ceil(per_step * _SCORES)
     if npy is not None:
         n, converted = npy

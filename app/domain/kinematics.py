@@ -4,7 +4,8 @@ A sample is a (T, C) matrix: one row per time step, C DH parameters whose names 
 they go (``theta3``, ``d4``, ``a2``, ``alpha1``: degrees for angles, millimetres for
 lengths); a :class:`DHLayout` reads the names once. A parameter that is not a column is
 zero. The forward kinematics returns the end-effector position in millimetres, base at
-the origin, no tool. SPEC's UR5 (:data:`COLUMNS`, :data:`UR5_LAYOUT`) is the default.
+the origin, no tool. SPEC's UR5 columns (:data:`COLUMNS`, :data:`UR5_LAYOUT`) are the
+default; SPEC's nominal path and spreads are a study (:data:`app.domain.study.SPEC_STUDY`).
 
 Only the position is needed, so instead of multiplying 4×4 matrices the origin of the
 tool frame is carried back through ``T_6 … T_1``: each ``T_i = Rz(θ) Tz(d) Tx(a) Rx(α)``
@@ -34,17 +35,11 @@ __all__ = [
     "ANGLE_COLUMNS",
     "CHUNK_POSES",
     "COLUMNS",
-    "COMMANDED_THETA5_DEG",
     "LENGTH_COLUMNS",
-    "NOMINAL_DH",
-    "N_COLUMNS",
-    "N_STEPS",
     "OUTPUT_COLUMNS",
     "UR5_LAYOUT",
     "DHLayout",
     "forward_kinematics",
-    "nominal_dh",
-    "nominal_trajectory_mm",
 ]
 
 COLUMNS: tuple[str, ...] = (
@@ -54,28 +49,6 @@ COLUMNS: tuple[str, ...] = (
 ANGLE_COLUMNS = tuple(c for c in COLUMNS if c.startswith(("theta", "alpha")))
 LENGTH_COLUMNS = tuple(c for c in COLUMNS if c.startswith(("a", "d")) and c not in ANGLE_COLUMNS)
 OUTPUT_COLUMNS: tuple[str, ...] = ("x", "y", "z")
-N_STEPS = 10
-N_COLUMNS = len(COLUMNS)
-
-_INDEX = {name: i for i, name in enumerate(COLUMNS)}
-
-# Nominal UR5 (paper Table 1 as SPEC reads it); theta1 and theta5 are the commanded ones.
-NOMINAL_DH: dict[str, float] = {
-    "theta1": 90.0, "theta2": -28.4, "theta3": 89.82, "theta4": 58.67, "theta5": 0.0,
-    "theta6": -179.99, "d1": 89.2, "d4": 109.4, "d5": 94.75, "d6": 82.5,
-    "a2": 425.0, "a3": 392.0, "alpha1": 90.0, "alpha4": 90.0, "alpha5": -90.0,
-}  # fmt: skip
-# Commanded motion (paper Table 2): theta5 sweeps from -90 to 90 deg in 10 steps.
-COMMANDED_THETA5_DEG: NDArray[np.float64] = np.linspace(-90.0, 90.0, N_STEPS)
-
-
-def nominal_dh() -> NDArray[np.float64]:
-    """The nominal (10, 15) DH matrix of the commanded trajectory."""
-    row = np.array([NOMINAL_DH[c] for c in COLUMNS])
-    dh = np.tile(row, (N_STEPS, 1))
-    dh[:, _INDEX["theta5"]] = COMMANDED_THETA5_DEG
-    return dh
-
 
 _COLUMN_NAME = re.compile(r"(theta|d|a|alpha)([1-9][0-9]*)")
 _Joint = tuple[int, int | None, int | None, int | None]  # column of theta, d, a, alpha (None: zero)
@@ -226,8 +199,3 @@ def forward_kinematics(dh: NDArray[np.floating], layout: DHLayout = UR5_LAYOUT) 
             stop = min(start + CHUNK_POSES, n)
             _fk_chunk(rows[start:stop], out[start:stop], ws, layout)
     return out.reshape(*shape, 3)
-
-
-def nominal_trajectory_mm() -> NDArray[np.float64]:
-    """FK of the nominal DH matrix, shape (10, 3): the reference for deviations."""
-    return forward_kinematics(nominal_dh())

@@ -128,7 +128,6 @@ def test_report_keys_and_types(report: dict[str, Any], model: ServedModel) -> No
         "target_labels",
         "source_samples",
         "seconds",
-        "label_calls",
         "pca_components",
     }
     t = model.manifest["training"]

@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from app.api.metrics import Metrics
 from app.api.runtime import Catalog, Runtime
 from app.api.settings import Settings
-from app.domain.kinematics import nominal_dh
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.scoring import ServedModel
 
@@ -29,7 +29,7 @@ ADMIN_TOKEN = "test-admin-token"
 
 
 def nominal() -> list[list[float]]:
-    result: list[list[float]] = nominal_dh().tolist()
+    result: list[list[float]] = SPEC_STUDY.nominal_dh().tolist()
     return result
 
 

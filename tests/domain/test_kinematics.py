@@ -12,18 +12,9 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from app.domain.kinematics import (
-    CHUNK_POSES,
-    COLUMNS,
-    N_COLUMNS,
-    N_STEPS,
-    DHLayout,
-    forward_kinematics,
-    nominal_dh,
-    nominal_trajectory_mm,
-)
+from app.domain.kinematics import CHUNK_POSES, COLUMNS, DHLayout, forward_kinematics
 from app.domain.robots import ROBOTS
-from app.domain.study import Study
+from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import sample_dh as _sample
 
 FIXTURE_NAME = "ur5_fk_reference.json"
@@ -99,8 +90,8 @@ def reference_fk(dh: NDArray[np.float64]) -> NDArray[np.float64]:
 def _rounding_bound(dh: NDArray[np.float64], h: float = 1e-4) -> NDArray[np.float64]:
     """Σ_i |∂p/∂x_i| · 5e-11 per pose and axis, the Jacobian by central differences."""
     bound = np.zeros((*dh.shape[:-1], 3))
-    for i in range(N_COLUMNS):
-        step = np.zeros(N_COLUMNS)
+    for i in range(SPEC_STUDY.n_columns):
+        step = np.zeros(SPEC_STUDY.n_columns)
         step[i] = h
         jac = (forward_kinematics(dh + step) - forward_kinematics(dh - step)) / (2 * h)
         bound += np.abs(jac) * INPUT_ROUNDING
@@ -113,7 +104,7 @@ def _rounding_bound(dh: NDArray[np.float64], h: float = 1e-4) -> NDArray[np.floa
 def test_nominal_case_matches_fixture(fixture: dict[str, Any]) -> None:
     (name, dh, expected), *_ = _cases(fixture)
     assert name == "nominal"
-    assert np.array_equal(dh, nominal_dh())  # exact inputs: no rounding to explain
+    assert np.array_equal(dh, SPEC_STUDY.nominal_dh())  # exact inputs: no rounding to explain
     assert np.abs(forward_kinematics(dh) - expected).max() <= FK_TOL_MM
 
 
@@ -137,7 +128,7 @@ def test_independent_matrix_product_agrees_on_fixture_inputs(fixture: dict[str, 
 
 def test_independent_matrix_product_agrees_far_from_nominal() -> None:
     rng = np.random.default_rng(20240611)
-    dh = np.empty((500, N_STEPS, N_COLUMNS))
+    dh = np.empty((500, SPEC_STUDY.n_steps, SPEC_STUDY.n_columns))
     for k, name in enumerate(COLUMNS):
         if name.startswith(("theta", "alpha")):
             dh[..., k] = rng.uniform(-720.0, 720.0, dh.shape[:-1])
@@ -168,25 +159,25 @@ def test_pinned_values_of_the_first_implementation() -> None:
 
 
 @pytest.mark.parametrize(
-    "shape", [(N_COLUMNS,), (N_STEPS, N_COLUMNS), (4, N_STEPS, N_COLUMNS), (2, 3, 5, N_COLUMNS)]
+    "shape", [(SPEC_STUDY.n_columns,), (SPEC_STUDY.n_steps, SPEC_STUDY.n_columns), (4, SPEC_STUDY.n_steps, SPEC_STUDY.n_columns), (2, 3, 5, SPEC_STUDY.n_columns)]
 )
 def test_shapes(shape: tuple[int, ...]) -> None:
     rng = np.random.default_rng(1)
-    dh = nominal_dh()[0] + rng.normal(0.0, 1.0, shape)
+    dh = SPEC_STUDY.nominal_dh()[0] + rng.normal(0.0, 1.0, shape)
     p = forward_kinematics(dh)
     assert p.shape == (*shape[:-1], 3)
     assert p.dtype == np.float64
     assert np.abs(p - reference_fk(dh)).max() <= FK_TOL_MM
-    assert np.array_equal(p.reshape(-1, 3), forward_kinematics(dh.reshape(-1, N_COLUMNS)))
+    assert np.array_equal(p.reshape(-1, 3), forward_kinematics(dh.reshape(-1, SPEC_STUDY.n_columns)))
 
 
 def test_empty_and_lists() -> None:
-    assert forward_kinematics(np.empty((0, N_STEPS, N_COLUMNS))).shape == (0, N_STEPS, 3)
-    as_list = forward_kinematics(nominal_dh().tolist())  # type: ignore[arg-type]
-    assert np.array_equal(as_list, nominal_trajectory_mm())
+    assert forward_kinematics(np.empty((0, SPEC_STUDY.n_steps, SPEC_STUDY.n_columns))).shape == (0, SPEC_STUDY.n_steps, 3)
+    as_list = forward_kinematics(SPEC_STUDY.nominal_dh().tolist())  # type: ignore[arg-type]
+    assert np.array_equal(as_list, SPEC_STUDY.nominal_trajectory_mm())
 
 
-@pytest.mark.parametrize("shape", [(14,), (N_STEPS, 16), (N_COLUMNS, N_STEPS), (3, 0), ()])
+@pytest.mark.parametrize("shape", [(14,), (SPEC_STUDY.n_steps, 16), (SPEC_STUDY.n_columns, SPEC_STUDY.n_steps), (3, 0), ()])
 def test_bad_last_axis_raises(shape: tuple[int, ...]) -> None:
     with pytest.raises(ValueError, match="15 DH columns"):
         forward_kinematics(np.ones(shape))
@@ -195,9 +186,9 @@ def test_bad_last_axis_raises(shape: tuple[int, ...]) -> None:
 def test_chunking_does_not_change_results() -> None:
     """Across chunk boundaries, with columns constant in some chunks and not in others."""
     n = 2 * CHUNK_POSES + 123
-    dh = np.tile(nominal_dh()[0], (n, 1))
+    dh = np.tile(SPEC_STUDY.nominal_dh()[0], (n, 1))
     rng = np.random.default_rng(2)
-    dh[CHUNK_POSES + 7 :] += rng.normal(0.0, 5.0, (n - CHUNK_POSES - 7, N_COLUMNS))
+    dh[CHUNK_POSES + 7 :] += rng.normal(0.0, 5.0, (n - CHUNK_POSES - 7, SPEC_STUDY.n_columns))
     whole = forward_kinematics(dh)
     pieces = np.concatenate([forward_kinematics(dh[i : i + 1000]) for i in range(0, n, 1000)])
     assert np.abs(whole - pieces).max() <= 1e-12
@@ -205,13 +196,13 @@ def test_chunking_does_not_change_results() -> None:
     assert np.all(whole[: CHUNK_POSES + 7] == whole[0])
 
 
-@pytest.mark.parametrize("column", range(N_COLUMNS))
+@pytest.mark.parametrize("column", range(SPEC_STUDY.n_columns))
 def test_nan_propagates_to_its_pose_only(column: int) -> None:
-    dh = np.tile(nominal_dh(), (3, 1, 1))
+    dh = np.tile(SPEC_STUDY.nominal_dh(), (3, 1, 1))
     dh[1, 4, column] = np.nan
     p = forward_kinematics(dh)
     assert np.isnan(p[1, 4]).any()
-    finite = np.ones((3, N_STEPS), dtype=bool)
+    finite = np.ones((3, SPEC_STUDY.n_steps), dtype=bool)
     finite[1, 4] = False
     assert np.isfinite(p[finite]).all()
 
@@ -220,15 +211,15 @@ def test_nan_propagates_to_its_pose_only(column: int) -> None:
 
 
 def test_nominal_trajectory_matches_spec() -> None:
-    p = nominal_trajectory_mm()
-    assert p.shape == (N_STEPS, 3)
+    p = SPEC_STUDY.nominal_trajectory_mm()
+    assert p.shape == (SPEC_STUDY.n_steps, 3)
     assert np.abs(p[0] - [109.4, 602.0, 350.2]).max() <= 0.05
     assert np.abs(p[-1] - [109.4, 684.7, 207.4]).max() <= 0.05
     # SPEC's shape: x rises then falls, y rises, z falls
-    assert np.argmax(p[:, 0]) not in (0, N_STEPS - 1)
+    assert np.argmax(p[:, 0]) not in (0, SPEC_STUDY.n_steps - 1)
     assert np.all(np.diff(p[:, 1]) > 0)
     assert np.all(np.diff(p[:, 2]) < 0)
-    assert np.array_equal(nominal_dh()[:, COLUMNS.index("theta5")], np.linspace(-90, 90, N_STEPS))
+    assert np.array_equal(SPEC_STUDY.nominal_dh()[:, COLUMNS.index("theta5")], np.linspace(-90, 90, SPEC_STUDY.n_steps))
 
 
 # --- any n-joint standard-DH arm, against roboticstoolbox-python ---------------------------------

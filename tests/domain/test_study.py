@@ -28,8 +28,16 @@ def test_spec_study_is_studys_own_text_and_specs_problem() -> None:
     from_file = load_study(FIXTURES / "ur5-paper.study.json")  # copied from STUDY.md
     assert from_file == SPEC_STUDY
     assert SPEC_STUDY.columns == UR_COLUMNS
-    assert np.array_equal(SPEC_STUDY.nominal_dh(), kinematics.nominal_dh())
-    assert np.array_equal(SPEC_STUDY.nominal_trajectory_mm(), kinematics.nominal_trajectory_mm())
+    # SPEC's Tables 1 and 2: the nominal UR5, theta5 commanded from -90 to 90 deg in 10 steps
+    table1 = {
+        "theta1": 90.0, "theta2": -28.4, "theta3": 89.82, "theta4": 58.67, "theta5": 0.0,
+        "theta6": -179.99, "d1": 89.2, "d4": 109.4, "d5": 94.75, "d6": 82.5,
+        "a2": 425.0, "a3": 392.0, "alpha1": 90.0, "alpha4": 90.0, "alpha5": -90.0,
+    }  # fmt: skip
+    expected = np.tile([table1[c] for c in UR_COLUMNS], (10, 1))
+    expected[:, UR_COLUMNS.index("theta5")] = np.linspace(-90.0, 90.0, 10)
+    assert np.array_equal(SPEC_STUDY.nominal_dh(), expected)
+    assert np.array_equal(SPEC_STUDY.nominal_trajectory_mm(), kinematics.forward_kinematics(expected))
     assert SPEC_STUDY.tolerance_mm == 1.35
     spreads = {s.column: s for s in SPEC_STUDY.spreads}
     assert spreads["a2"].std == pytest.approx(0.425) and spreads["a2"].per == "trajectory"

@@ -9,7 +9,7 @@ import pytest
 from scipy import stats
 
 from app.domain.failure import failure_probability, step_pass
-from app.domain.kinematics import COLUMNS, N_STEPS, nominal_dh, nominal_trajectory_mm
+from app.domain.kinematics import COLUMNS
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import (
     ANGLE_STD_DEG,
@@ -54,7 +54,7 @@ def test_seed0_values_are_pinned() -> None:
         assert dh[i, t, c] == value, (i, t, c)
     assert _sha256(dh) == PINNED_SEED0_SHA256
     assert sample_dh(5, 1)[0, 0, 0] == 89.97845853022058
-    assert np.array_equal(dh[:, :, 1], np.broadcast_to(nominal_dh()[:, 1], (5000, 10)))
+    assert np.array_equal(dh[:, :, 1], np.broadcast_to(SPEC_STUDY.nominal_dh()[:, 1], (5000, 10)))
 
 
 # --- statistics against SPEC (paper Table 3) -----------------------------------------------
@@ -68,7 +68,7 @@ def sample() -> np.ndarray:
 
 
 def test_lengths_normal_per_trajectory(sample: np.ndarray) -> None:
-    nominal = nominal_dh()[0]
+    nominal = SPEC_STUDY.nominal_dh()[0]
     for name in UNCERTAIN_LENGTHS:
         k = COLUMNS.index(name)
         col = sample[:, :, k]
@@ -92,7 +92,7 @@ def test_lengths_independent(sample: np.ndarray) -> None:
 
 
 def test_angles_uniform_per_step(sample: np.ndarray) -> None:
-    nominal = nominal_dh()
+    nominal = SPEC_STUDY.nominal_dh()
     half = ANGLE_STD_DEG * np.sqrt(3.0)
     assert half == pytest.approx(0.0317, abs=1e-4)
     for name in UNCERTAIN_ANGLES:
@@ -109,14 +109,14 @@ def test_angles_uniform_per_step(sample: np.ndarray) -> None:
         assert stats.kurtosis(flat) == pytest.approx(-1.2, abs=0.02)  # uniform's excess kurtosis
         # independent across steps (and of the other angle)
         corr = np.corrcoef(offset, rowvar=False)
-        assert np.abs(corr - np.eye(N_STEPS)).max() <= 4 / np.sqrt(N_STATS)
+        assert np.abs(corr - np.eye(SPEC_STUDY.n_steps)).max() <= 4 / np.sqrt(N_STATS)
     t1 = sample[:, :, COLUMNS.index("theta1")].ravel()
     t5 = sample[:, :, COLUMNS.index("theta5")].ravel()
-    assert abs(np.corrcoef(t1, t5 - np.tile(nominal_dh()[:, 4], N_STATS))[0, 1]) <= 4 / np.sqrt(t1.size)
+    assert abs(np.corrcoef(t1, t5 - np.tile(SPEC_STUDY.nominal_dh()[:, 4], N_STATS))[0, 1]) <= 4 / np.sqrt(t1.size)
 
 
 def test_everything_else_exactly_nominal(sample: np.ndarray) -> None:
-    nominal = nominal_dh()
+    nominal = SPEC_STUDY.nominal_dh()
     fixed = [k for k, c in enumerate(COLUMNS) if c not in UNCERTAIN_LENGTHS + UNCERTAIN_ANGLES]
     assert [COLUMNS[k] for k in fixed] == [
         "theta2",
@@ -128,7 +128,7 @@ def test_everything_else_exactly_nominal(sample: np.ndarray) -> None:
         "alpha5",
     ]
     assert np.array_equal(
-        sample[:, :, fixed], np.broadcast_to(nominal[:, fixed], (N_STATS, N_STEPS, len(fixed)))
+        sample[:, :, fixed], np.broadcast_to(nominal[:, fixed], (N_STATS, SPEC_STUDY.n_steps, len(fixed)))
     )
 
 
@@ -151,7 +151,7 @@ def test_prefix_property_and_chunking() -> None:
         parts = list(iter_dh(n, 9, chunk=chunk))
         assert all(len(p) == chunk for p in parts[:-1]) and 0 < len(parts[-1]) <= chunk
         assert np.array_equal(np.concatenate(parts), full), chunk
-    assert sample_dh(0, 9).shape == (0, N_STEPS, len(COLUMNS))
+    assert sample_dh(0, 9).shape == (0, SPEC_STUDY.n_steps, len(COLUMNS))
     assert list(iter_dh(0, 9)) == []
     with pytest.raises(ValueError):
         sample_dh(-1, 9)
@@ -171,8 +171,8 @@ def test_a_range_is_the_same_rows_drawn_alone() -> None:
 def test_simulate_returns_exact_positions() -> None:
     dh, pos = simulate(50, 4)
     assert np.array_equal(dh, sample_dh(50, 4))
-    assert pos.shape == (50, N_STEPS, 3)
-    assert np.abs(pos - nominal_trajectory_mm()).max() < 5.0  # perturbations of ~0.1 %, a few mm at most
+    assert pos.shape == (50, SPEC_STUDY.n_steps, 3)
+    assert np.abs(pos - SPEC_STUDY.nominal_trajectory_mm()).max() < 5.0  # perturbations of ~0.1 %, a few mm at most
 
 
 # --- SPEC's crude Monte Carlo figure -------------------------------------------------------
@@ -182,7 +182,7 @@ def test_crude_monte_carlo_pf_near_spec() -> None:
     """SPEC: tolerance 1.35 mm gives Pf near 1.4 % (paper MCS: 1.35 %)."""
     n = 200_000
     _, pos = simulate(n, 0)
-    est = failure_probability(step_pass(pos, nominal_trajectory_mm(), 1.35).all(axis=1))
+    est = failure_probability(step_pass(pos, SPEC_STUDY.nominal_trajectory_mm(), 1.35).all(axis=1))
     se = np.sqrt(0.014 * 0.986 / n)
     assert abs(est.pf - 0.014) <= 4 * se + 0.0005, est.pf
     lo, hi = est.pf_ci95

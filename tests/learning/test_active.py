@@ -7,7 +7,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.domain.kinematics import nominal_trajectory_mm
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import simulate
 from app.learning.active import Iteration, LoopResult, resolve_prior, run_active_loop, selection_scores
@@ -90,7 +89,7 @@ def _independent_choice(
         k = int(np.argmax(worst))
         return int(remaining[k]), float(worst[k])
     # U = |tolerance − deviation| / σ_deviation with σ² = Σ_k (∂dev/∂p_k)² std_k², min over steps.
-    offset = mean - nominal_trajectory_mm()
+    offset = mean - SPEC_STUDY.nominal_trajectory_mm()
     dev = np.sqrt((offset**2).sum(axis=-1))
     sigma = np.sqrt((((offset / dev[..., None]) * std) ** 2).sum(axis=-1))
     u = (np.abs(SPEC_STUDY.tolerance_mm - dev) / sigma).min(axis=1)
@@ -123,7 +122,7 @@ def test_each_rule_picks_its_candidate_and_stops_at_the_budget(
         assert it.criterion == pytest.approx(criterion, rel=1e-9)
         labelled.append(expected)
     # The returned model is the last fit: trained on exactly the labelled samples + source.
-    assert result.model.n_target_ == config.max_labels and result.model.n_source_ == config.source_samples
+    assert result.model.n_target_labels_ == config.max_labels and result.model.n_source_ == config.source_samples
 
 
 def test_an_undetermined_model_never_meets_the_target(pool: tuple[np.ndarray, np.ndarray]) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.domain.failure import deviation_mm
-from app.domain.kinematics import COLUMNS, nominal_dh, nominal_trajectory_mm
+from app.domain.kinematics import COLUMNS
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import LENGTH_REL_STD, UNCERTAIN_LENGTHS, sample_dh, simulate
 from app.learning.features import derive_structure
@@ -65,7 +65,7 @@ def _mean_rounding_bound_mm(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray:
         Psi = np.abs(np.column_stack([np.full(len(gpr.X_train_), s0), gpr.X_train_]))
         n_terms = Psi.shape[0] + Psi.shape[1] + 2
         out[:, j // 3, j % 3] = 2 * n_terms * EPS * c * psi @ (Psi.T @ np.abs(gpr.alpha_)) * gpr._y_train_std
-    return out + 4 * EPS * np.abs(nominal_trajectory_mm()).max()
+    return out + 4 * EPS * np.abs(SPEC_STUDY.nominal_trajectory_mm()).max()
 
 
 # -- fused predict ----------------------------------------------------------------------------
@@ -205,7 +205,7 @@ def test_out_of_domain(default_bundle: Bundle, fresh: tuple[np.ndarray, np.ndarr
     assert not model.out_of_domain(dh).any()
 
     def moved(column: str, delta: float, rows: slice | int = slice(None)) -> np.ndarray:
-        out = np.repeat(nominal_dh()[None], 3, axis=0)
+        out = np.repeat(SPEC_STUDY.nominal_dh()[None], 3, axis=0)
         out[1, rows, COLUMNS.index(column)] += delta
         return model.out_of_domain(out)
 
@@ -219,7 +219,7 @@ def test_out_of_domain(default_bundle: Bundle, fresh: tuple[np.ndarray, np.ndarr
     assert moved("a2", 7 * sigma_a2).tolist() == [False, False, False]
     assert moved("a2", -9.5 * sigma_a2).tolist() == [False, True, False]
     for sign in (1.0, -1.0):
-        at3 = np.repeat(nominal_dh()[None], 1, axis=0)
+        at3 = np.repeat(SPEC_STUDY.nominal_dh()[None], 1, axis=0)
         for name in UNCERTAIN_LENGTHS:
             i = COLUMNS.index(name)
             at3[..., i] += sign * 3 * LENGTH_REL_STD * at3[..., i]
@@ -235,7 +235,7 @@ def test_default_preset_quality_on_fresh_samples(
     model = _served(default_bundle)
     dh, truth = fresh
     mean, std = model.predict(dh, return_std=True)
-    nominal = nominal_trajectory_mm()
+    nominal = SPEC_STUDY.nominal_trajectory_mm()
     true_pass = (deviation_mm(truth, nominal) <= TOLERANCE_MM).all(axis=1)
     predicted_pass = (deviation_mm(mean, nominal) <= TOLERANCE_MM).all(axis=1)
     assert (~true_pass).sum() > 150  # SPEC: Pf ≈ 1.4 %, so the comparison is not vacuous
@@ -284,7 +284,7 @@ def test_prior_dh_learns_the_discrepancy_and_its_std_is_the_true_positions(tiny:
 def test_fallback_is_the_dh_model_with_the_fitted_std(tiny: dict[str, Any]) -> None:
     model = _fit(tiny, 25, angle_squares="largest")
     np.testing.assert_array_equal(model.fallback_std_mm_, [1e-6] * 3)  # exact labels: the floor
-    far = nominal_dh()[None].copy()
+    far = SPEC_STUDY.nominal_dh()[None].copy()
     far[0, :, COLUMNS.index("theta2")] += 5.0
     assert model.out_of_domain(far).all()
     mean, std = model.fallback(far)

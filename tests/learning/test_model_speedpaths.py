@@ -18,7 +18,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 import app.learning.model as model_module
 from app.domain.failure import deviation_mm
-from app.domain.kinematics import COLUMNS, N_STEPS, forward_kinematics, nominal_trajectory_mm
+from app.domain.kinematics import COLUMNS, forward_kinematics
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh, simulate
 from app.learning.active import run_active_loop, selection_scores
@@ -40,7 +40,7 @@ _ANGLES = [COLUMNS.index(c) for c in ("theta1", "theta5")]
 def _kinematic_features(scaled: np.ndarray, angle_squares: str) -> np.ndarray:
     """SPEC's kinematic features as first written, by hand for its 6 lengths and 2 angles:
     (n, 150) robust-scaled → (n, 10, p); "largest" was "theta1" then."""
-    x = scaled.reshape(len(scaled), N_STEPS, 15)
+    x = scaled.reshape(len(scaled), SPEC_STUDY.n_steps, 15)
     lengths, angles = x[..., _LENGTHS], x[..., _ANGLES]
     parts = [lengths, angles, (lengths[..., :, None] * angles[..., None, :]).reshape(*lengths.shape[:-1], -1)]
     a, b = angles[..., 0], angles[..., 1]
@@ -62,7 +62,7 @@ def _reference_linear(model: ATGPRegressor, inputs: np.ndarray, mean: np.ndarray
     assert plan is not None
     p = plan.p
     psi = np.concatenate([np.full((*inputs.shape[:2], 1), plan.sigma0), inputs], axis=-1)
-    for t in range(N_STEPS):
+    for t in range(SPEC_STUDY.n_steps):
         step = psi[:, min(t, psi.shape[1] - 1)]
         mean[:, t] = step @ plan.w[t].T * plan.y_std[t, :, 0] + plan.y_mean[t, :, 0]
         r = plan.r[t].reshape(3, p, p).transpose(0, 2, 1)  # axis a's R, (p, p)
@@ -74,7 +74,7 @@ def _reference_linear(model: ATGPRegressor, inputs: np.ndarray, mean: np.ndarray
 def _reference_predict(model: ATGPRegressor, dh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     dh = np.asarray(dh, dtype=np.float64)
     n = len(dh)
-    mean, std = np.empty((n, N_STEPS, 3)), np.empty((n, N_STEPS, 3))
+    mean, std = np.empty((n, SPEC_STUDY.n_steps, 3)), np.empty((n, SPEC_STUDY.n_steps, 3))
     for start in range(0, n, 16384):
         part = slice(start, min(start + 16384, n))
         inputs = _reference_inputs(model, dh[part])
@@ -108,8 +108,8 @@ def _reference_scores(
         return np.asarray(np.linalg.norm((mean - truth).reshape(len(dh), -1), axis=1))
     if rule == "max_std":
         return np.asarray(std.reshape(len(dh), -1).max(axis=1))
-    offset = mean - nominal_trajectory_mm()
-    dev = deviation_mm(mean, nominal_trajectory_mm())
+    offset = mean - SPEC_STUDY.nominal_trajectory_mm()
+    dev = deviation_mm(mean, SPEC_STUDY.nominal_trajectory_mm())
     sigma = np.sqrt(np.sum(np.square(offset * std), axis=-1)) / np.maximum(dev, 1e-12)
     u = np.abs(tolerance_mm - dev) / np.maximum(sigma, 1e-300)
     return np.asarray(-u.min(axis=1))
@@ -214,7 +214,7 @@ def test_fast_inputs_are_bit_identical(small: dict[str, Any]) -> None:
 def test_empty_and_single_inputs(small: dict[str, Any]) -> None:
     model = _fit(small, 25, angle_squares="largest")
     mean, std = model.predict(sample_dh(0, 1), return_std=True)
-    assert mean.shape == std.shape == (0, N_STEPS, 3)
+    assert mean.shape == std.shape == (0, SPEC_STUDY.n_steps, 3)
     one = sample_dh(1, 2)
     ref_mean, ref_std = _reference_predict(model, one)
     mean, std = model.predict(one, return_std=True)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.domain.kinematics import COLUMNS, forward_kinematics, nominal_dh, nominal_trajectory_mm
+from app.domain.kinematics import COLUMNS, forward_kinematics
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import UNCERTAIN_ANGLES, UNCERTAIN_LENGTHS, simulate
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.source_domain import simplified_forward_kinematics, synthetic_source
@@ -19,19 +20,19 @@ def chain() -> PreprocessingChain:
 
 def test_simplified_fk_uses_only_theta1() -> None:
     rng = np.random.default_rng(0)
-    dh = np.broadcast_to(nominal_dh(), (4, 10, 15)).copy()
+    dh = np.broadcast_to(SPEC_STUDY.nominal_dh(), (4, 10, 15)).copy()
     dh += rng.normal(0.0, 0.5, dh.shape)  # every parameter off nominal
-    expected = np.broadcast_to(nominal_dh(), dh.shape).copy()
+    expected = np.broadcast_to(SPEC_STUDY.nominal_dh(), dh.shape).copy()
     expected[..., 0] = dh[..., 0]
     np.testing.assert_array_equal(simplified_forward_kinematics(dh), forward_kinematics(expected))
     np.testing.assert_array_equal(
-        simplified_forward_kinematics(nominal_dh()[None]), nominal_trajectory_mm()[None]
+        simplified_forward_kinematics(SPEC_STUDY.nominal_dh()[None]), SPEC_STUDY.nominal_trajectory_mm()[None]
     )
     # theta1 matters: a base rotation of 1 deg moves the tool by ~2 π r / 360 at r ≈ 610 mm.
-    turned = nominal_dh()[None].copy()
+    turned = SPEC_STUDY.nominal_dh()[None].copy()
     turned[..., COLUMNS.index("theta1")] += 1.0
-    shift = np.linalg.norm(simplified_forward_kinematics(turned) - nominal_trajectory_mm(), axis=-1)
-    radius = np.linalg.norm(nominal_trajectory_mm()[:, :2], axis=-1)
+    shift = np.linalg.norm(simplified_forward_kinematics(turned) - SPEC_STUDY.nominal_trajectory_mm(), axis=-1)
+    radius = np.linalg.norm(SPEC_STUDY.nominal_trajectory_mm()[:, :2], axis=-1)
     np.testing.assert_allclose(shift[0], 2 * radius * np.sin(np.deg2rad(0.5)), rtol=1e-12)
 
 
@@ -57,7 +58,7 @@ def test_source_keeps_the_fixed_parameters_nominal(chain: PreprocessingChain) ->
     fixed = [i for i, c in enumerate(COLUMNS) if c not in UNCERTAIN_ANGLES + UNCERTAIN_LENGTHS]
     assert len(fixed) == 7  # theta2 theta3 theta4 theta6 alpha1 alpha4 alpha5
     np.testing.assert_allclose(
-        dh[..., fixed], np.broadcast_to(nominal_dh()[..., fixed], dh[..., fixed].shape), atol=1e-9
+        dh[..., fixed], np.broadcast_to(SPEC_STUDY.nominal_dh()[..., fixed], dh[..., fixed].shape), atol=1e-9
     )
 
 

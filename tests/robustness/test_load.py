@@ -24,18 +24,18 @@ import httpx
 import numpy as np
 import pytest
 
-from app.domain.kinematics import nominal_dh
+from app.domain.study import SPEC_STUDY
 
 from .support import Server, metric, record
 
-PREDICT = json.dumps({"dh": nominal_dh().tolist()}).encode()
+PREDICT = json.dumps({"dh": SPEC_STUDY.nominal_dh().tolist()}).encode()
 JSON = {"content-type": "application/json"}
 NPY = {"content-type": "application/x-npy"}
 
 
 def npy(n: int) -> bytes:
     buffer = io.BytesIO()
-    np.save(buffer, np.broadcast_to(nominal_dh(), (n, 10, 15)))
+    np.save(buffer, np.broadcast_to(SPEC_STUDY.nominal_dh(), (n, 10, 15)))
     return buffer.getvalue()
 
 

@@ -18,13 +18,13 @@ import pytest
 from app import store
 from app.api.server import WORKER_HEALTHCHECK_S, serve
 from app.api.settings import Settings
-from app.domain.kinematics import nominal_dh
+from app.domain.study import SPEC_STUDY
 
 from .support import EXTENDED_ENV, Server, copy_store, flip_byte, metric, record, republish, worker_pids
 
 TOKEN = "reload-admin-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-GOOD = {"dh": nominal_dh().tolist()}
+GOOD = {"dh": SPEC_STUDY.nominal_dh().tolist()}
 
 
 @dataclass

@@ -33,7 +33,7 @@ from app.api.main import create_app
 from app.api.settings import Settings
 from app.bundle import load_served_model
 from app.cli import main as cli
-from app.domain.kinematics import nominal_dh
+from app.domain.study import SPEC_STUDY
 
 from .support import (
     ROOT,
@@ -51,7 +51,7 @@ from .support import (
 
 TOKEN = "robustness-admin-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-GOOD = {"dh": nominal_dh().tolist()}
+GOOD = {"dh": SPEC_STUDY.nominal_dh().tolist()}
 SMALL_CONFIG = {"pool_size": 2000}
 
 
@@ -165,7 +165,7 @@ def test_service_on_a_damaged_store_is_not_ready_and_says_why(
     record("store faults at startup (service)", "not ready")
     # The command line says the same in one line, and exits 1.
     data = tmp_path / "dh.npy"
-    np.save(data, nominal_dh()[None])
+    np.save(data, SPEC_STUDY.nominal_dh()[None])
     capsys.readouterr()  # the service's log lines
     code = cli(["score", "--input", str(data), "--out", str(tmp_path / "out.npz"), "--store", str(store_dir)])
     err = capsys.readouterr().err.strip()

@@ -16,11 +16,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.domain.kinematics import nominal_dh
+from app.domain.study import SPEC_STUDY
 
 from .support import Server, record
 
-BODY = json.dumps({"dh": nominal_dh().tolist()}).encode()
+BODY = json.dumps({"dh": SPEC_STUDY.nominal_dh().tolist()}).encode()
 HEAD = b"POST /v1/predict HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
 
 

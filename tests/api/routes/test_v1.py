@@ -9,7 +9,8 @@ from typing import Any, Literal
 import numpy as np
 import pytest
 
-from app.domain.kinematics import ANGLE_COLUMNS, COLUMNS, LENGTH_COLUMNS, nominal_dh
+from app.domain.kinematics import ANGLE_COLUMNS, COLUMNS, LENGTH_COLUMNS
+from app.domain.study import SPEC_STUDY
 from app.scoring import OUTPUTS, ServedModel, score
 
 from .. import fake
@@ -73,7 +74,7 @@ def test_predict_equals_score(client: TestClient, served_model: ServedModel) -> 
 
 
 def test_predict_pass_and_p_fail_follow_the_tolerance(client: TestClient) -> None:
-    dh = nominal_dh()
+    dh = SPEC_STUDY.nominal_dh()
     dh[:, COLUMNS.index("a2")] += 2.0  # every step ~2 mm off
     body = client.post("/v1/predict", json={"dh": dh.tolist(), "tolerance_mm": 1.0}).json()
     assert not any(body["step_pass"]) and body["trajectory_pass"] is False
@@ -88,14 +89,14 @@ def test_predict_pass_and_p_fail_follow_the_tolerance(client: TestClient) -> Non
 
 
 def test_predict_passes_out_of_domain_through(client: TestClient, served_model: ServedModel) -> None:
-    far = nominal_dh()
+    far = SPEC_STUDY.nominal_dh()
     far[:, COLUMNS.index("theta2")] += 30.0
     body = client.post("/v1/predict", json={"dh": far.tolist()}).json()
     assert body["out_of_domain"] is bool(served_model.surrogate.out_of_domain(far[None])[0]) is True
 
 
 def test_predict_accepts_integers_and_a_charset(client: TestClient) -> None:
-    dh = np.round(nominal_dh()).astype(int).tolist()
+    dh = np.round(SPEC_STUDY.nominal_dh()).astype(int).tolist()
     response = client.post(
         "/v1/predict",
         content=json.dumps({"dh": dh}),
