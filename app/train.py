@@ -104,7 +104,6 @@ def run_training(
     summary = result.summary() | {
         "preset": config.preset,
         "pool": {"size": len(pool_dh), "source": source},
-        "label_calls": sum(calls),
         "oracle": config.selection == "max_error",
         "pca_components": chain.n_components_,
         "pca_cumulative_variance": chain.cumulative_variance_[:60].round(6).tolist(),

@@ -141,7 +141,6 @@ def evaluate_measured(
         "model": {"name": model.name, "version": model.version},
         "training": {
             "target_labels": training.get("target_labels"),
-            "label_calls": training.get("label_calls"),
             "labels": training.get("labels"),
         },
         "measured": measured.as_dict(),

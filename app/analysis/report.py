@@ -405,7 +405,6 @@ def evaluate(
                 "target_labels",
                 "source_samples",
                 "seconds",
-                "label_calls",
                 "pca_components",
             )
         },

@@ -169,7 +169,6 @@ _MANIFEST_EXAMPLE: dict[str, Any] = {
     "tolerance_mm": 1.35,
     "training": {
         "target_labels": 26,
-        "label_calls": 26,
         "source_samples": 100,
         "stopped": "target",
         "seconds": 2.75,

@@ -224,7 +224,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         if self.prior == "dh":  # learn what the DH model misses
             y_all = y_all - flatten(self.study.forward_kinematics(all_dh))
         inputs = self.regressor_inputs(all_dh)
-        self.n_target_, self.n_source_ = n_target, len(all_dh) - n_target
+        self.n_target_labels_, self.n_source_ = n_target, len(all_dh) - n_target
         self.regressors_: list[GaussianProcessRegressor] = []
         self.fit_warnings_ = 0
         estimated: list[bool] = []  # per regressor: do the targets determine it?
