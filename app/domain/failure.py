@@ -4,6 +4,10 @@
 when the true position is distributed as the surrogate's predictive distribution,
 ``p ~ N(mean, diag(std²))``: the tail of a generalised non-central chi-square. It is
 evaluated as a 3-D Gaussian integral, not approximated by moments; see :func:`p_fail`.
+
+One module (~450 lines) because the pass rule, ``p_fail``'s bounds and quadrature and the
+Pf estimate are one definition of failure; most of the length is ``p_fail``'s quadrature
+and its exits where bounds already decide a step.
 """
 
 from __future__ import annotations
