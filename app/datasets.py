@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from app.domain.study import SPEC_STUDY, InputError, Study
 from app.learning.labels import LabelError, load_measured
+from app.npzfile import read_npy_header
 
 __all__ = [
     "MEASURED_COLUMNS",
@@ -293,11 +294,9 @@ def _npz_dh(path: Path, study: Study) -> DhSource:
         info = npz.zip.getinfo("dh.npy")
         try:
             with npz.zip.open(info) as f:
-                version = np.lib.format.read_magic(f)
-                read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-                shape, fortran, dtype = read_header(f)
+                shape, fortran, dtype = read_npy_header(f)
                 header_len = f.tell()
-        except ValueError as exc:
+        except (ValueError, TypeError) as exc:
             raise DataError(f"{path}: key 'dh' is not a plain numeric array ({exc})") from None
     _check_layout(path, dtype, tuple(shape), study)
     if info.compress_type != zipfile.ZIP_STORED:

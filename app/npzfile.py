@@ -1,4 +1,4 @@
-"""An NPZ file written as it is computed: rows of each member appended in order, no second copy.
+"""NPY headers read strictly, and an NPZ file written as it is computed: rows of each member appended in order, no second copy.
 
 ``numpy.savez`` needs every array whole, so a streamed result was first written to
 temporary NPY files and then copied into the ZIP. :class:`NpzWriter` knows the members'
@@ -8,7 +8,8 @@ header and data at a fixed offset), writes each block of rows at its place with
 adds the small members known only at the end, the CRCs and the central directory. The
 container is what ``savez`` writes (stored members, ZIP64 sizes) with a fixed date, so the
 file depends on the data only; ``numpy.load`` and ``zipfile`` read it as they read savez's.
-This module imports nothing of the project.
+:func:`read_npy_header` is the one reader of an NPY header for the service's bodies and
+the command line's files. This module imports nothing of the project.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["NpzWriter"]
+__all__ = ["NpzWriter", "read_npy_header"]
 
 # ZIP records (PKWARE APPNOTE 4.3.7, 4.3.12, 4.3.14-16, 4.5.3), little-endian, stored members.
 _LOCAL = struct.Struct("<IHHHHHIIIHH")
@@ -40,6 +41,22 @@ _DOS_DATE = (0 << 9) | (1 << 5) | 1  # 1980-01-01, 00:00:00
 _FILE_MODE = 0o600 << 16
 _FULL = 0xFFFFFFFF
 _CRC_OFFSET = 14  # of the CRC-32 field in a local header
+
+
+def read_npy_header(stream: Any) -> tuple[tuple[int, ...], bool, np.dtype[Any]]:
+    """(shape, Fortran order, dtype) of the NPY data that starts at ``stream``'s position,
+    leaving the stream at the data. ValueError for what is not a version 1.0 or 2.0 header of
+    integer sizes; numpy's own parser may raise others (too short, not a literal)."""
+    version = np.lib.format.read_magic(stream)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(stream)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(stream)
+    else:
+        raise ValueError(f"unsupported NPY format version {version[0]}.{version[1]}")
+    if not all(type(size) is int for size in shape):  # numpy's parser lets (True, 10, 15) through
+        raise ValueError(f"the header's shape must hold integers, got {shape!r}")
+    return tuple(shape), bool(fortran), dtype
 
 
 def _npy_header(dtype: np.dtype[Any], shape: tuple[int, ...]) -> bytes:

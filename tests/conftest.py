@@ -29,6 +29,15 @@ def _one_blas_thread() -> Iterator[None]:
 
 
 @pytest.fixture(scope="session")
+def bool_shape_npy() -> bytes:
+    """An NPY file of one trajectory whose header's shape is (True, 10, 15), which numpy's
+    header parser accepts and numpy's reshape then refuses with a TypeError."""
+    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (True, 10, 15), }"
+    header += b" " * (117 - len(header)) + b"\n"
+    return b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + bytes(1200)
+
+
+@pytest.fixture(scope="session")
 def default_config() -> TrainConfig:
     return load_config("default", pool_size=3000)
 

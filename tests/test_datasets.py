@@ -150,11 +150,9 @@ def test_pickles_are_refused_never_run(tmp_path: Path) -> None:
     assert not marker.exists()
 
 
-def test_unreadable_files(tmp_path: Path, data: tuple[np.ndarray, np.ndarray]) -> None:
-    booleans = tmp_path / "bool-shape.npy"  # numpy's parser accepts a shape of (True, 10, 15)
-    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (True, 10, 15), }"
-    header += b" " * (117 - len(header)) + b"\n"
-    booleans.write_bytes(b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + bytes(1200))
+def test_unreadable_files(tmp_path: Path, data: tuple[np.ndarray, np.ndarray], bool_shape_npy: bytes) -> None:
+    booleans = tmp_path / "bool-shape.npy"
+    booleans.write_bytes(bool_shape_npy)
     _refused(load_dh, booleans, match="not a plain numeric NPY/NPZ file")
     _refused(load_labelled, tmp_path / "absent.npz", match="no such file")
     _refused(load_dh, tmp_path / "absent.npy", match="no such file")

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.npzfile import NpzWriter
+from app.npzfile import NpzWriter, read_npy_header
 
 
 def test_rows_appended_in_chunks_read_back_as_savez(tmp_path: Path) -> None:
@@ -53,3 +53,23 @@ def test_rows_that_do_not_fit_and_unfinished_members_are_refused(tmp_path: Path)
         with pytest.raises(ValueError, match="a: 48 of 64 bytes written"):
             writer.finish({})
     assert writer.closed
+
+
+@pytest.mark.parametrize("version", [(1, 0), (2, 0)])
+@pytest.mark.parametrize("fortran", [False, True])
+def test_npy_headers_read_as_numpy_writes_them(version: tuple[int, int], fortran: bool) -> None:
+    array = np.zeros((4, 10, 15), dtype=">f4", order="F" if fortran else "C")
+    out = io.BytesIO()
+    np.lib.format.write_array(out, array, version=version)
+    out.seek(0)
+    assert read_npy_header(out) == ((4, 10, 15), fortran, np.dtype(">f4"))
+    assert len(out.getvalue()) - out.tell() == array.nbytes  # left at the data
+
+
+def test_npy_headers_of_other_versions_or_non_integer_sizes_are_refused(bool_shape_npy: bytes) -> None:
+    out = io.BytesIO()
+    np.lib.format.write_array(out, np.zeros((2, 3)), version=(3, 0))
+    with pytest.raises(ValueError, match=r"version 3\.0"):
+        read_npy_header(io.BytesIO(out.getvalue()))
+    with pytest.raises(ValueError, match="must hold integers"):
+        read_npy_header(io.BytesIO(bool_shape_npy))

@@ -61,6 +61,7 @@ from app.api.body import NPY
 from app.api.errors import ApiProblem
 from app.api.metrics import Metrics
 from app.domain.study import SPEC_STUDY
+from app.npzfile import read_npy_header
 
 __all__ = [
     "SMALL_BODY",
@@ -164,16 +165,10 @@ def npy_header(prefix: bytes) -> tuple[int, tuple[int, ...], np.dtype[Any], bool
     say why)."""
     stream = io.BytesIO(prefix)
     try:
-        version = np.lib.format.read_magic(stream)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(stream)
-        elif version == (2, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(stream)
-        else:
-            return None
+        shape, fortran, dtype = read_npy_header(stream)
     except Exception:  # too short so far, or malformed: numpy raises ValueError and others
         return None
-    return stream.tell(), tuple(int(d) for d in shape), dtype, bool(fortran)
+    return stream.tell(), shape, dtype, fortran
 
 
 def _npy_trajectories(shape: tuple[int, ...], dtype: np.dtype[Any], expected: tuple[int, int]) -> int:

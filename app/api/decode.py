@@ -25,6 +25,7 @@ from app.api.gcpause import gc_paused
 from app.api.runtime import Catalog, Loaded
 from app.api.schemas import Options, request_models
 from app.domain.study import InputError
+from app.npzfile import read_npy_header
 
 __all__ = ["Layout", "check_batch_size", "check_dh", "dh_from_json", "dh_from_npy", "may_hold_booleans", "wrong_shape"]
 
@@ -101,13 +102,7 @@ def dh_from_npy(loaded: Loaded, catalog: Catalog, body: bytes, limit: int) -> ND
     study = loaded.model.study
     stream = io.BytesIO(body)
     try:
-        version = np.lib.format.read_magic(stream)
-        if version == (1, 0):
-            shape, fortran_order, dtype = np.lib.format.read_array_header_1_0(stream)
-        elif version == (2, 0):
-            shape, fortran_order, dtype = np.lib.format.read_array_header_2_0(stream)
-        else:
-            raise ValueError(f"unsupported NPY format version {version[0]}.{version[1]}")
+        shape, fortran_order, dtype = read_npy_header(stream)
     except Exception as exc:  # numpy's header parser: ValueError, IndexError, tokenize.TokenError...
         raise ApiProblem(
             400,
@@ -115,9 +110,6 @@ def dh_from_npy(loaded: Loaded, catalog: Catalog, body: bytes, limit: int) -> ND
             f"the body is not a valid NPY file: {exc}",
             errors=[{"loc": ["body"], "msg": str(exc)}],
         ) from None
-    if not all(type(size) is int for size in shape):  # numpy's parser lets (True, 10, 15) through
-        msg = f"the header's shape must hold integers, got {shape!r}"
-        raise ApiProblem(400, "malformed-npy", msg, errors=[{"loc": ["body", "shape"], "msg": msg}])
     if dtype.kind != "f" or dtype.itemsize not in (4, 8) or dtype.fields is not None:
         msg = f"dtype must be float32 or float64 (either byte order), got {dtype.str!r}"
         raise invalid_input([{"loc": ["body", "dtype"], "msg": msg, "type": "dtype"}])

@@ -247,14 +247,7 @@ def test_an_npy_file_of_another_study_s_shape_says_so() -> None:
     assert error["loc"] == ["body", "shape"] and "that is the shape of model ur5-atgp" in error["msg"]
 
 
-def _bool_shape_npy() -> bytes:
-    """An NPY file whose header's shape is (True, 10, 15): numpy's header parser accepts it."""
-    header = b"{'descr': '<f8', 'fortran_order': False, 'shape': (True, 10, 15), }"
-    header += b" " * (117 - len(header)) + b"\n"
-    return b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + bytes(1200)
-
-
-def test_an_npy_shape_of_booleans_is_malformed() -> None:
+def test_an_npy_shape_of_booleans_is_malformed(bool_shape_npy: bytes) -> None:
     with pytest.raises(ApiProblem) as info:
-        decode.dh_from_npy(SPEC, CATALOG, _bool_shape_npy(), 10)
+        decode.dh_from_npy(SPEC, CATALOG, bool_shape_npy, 10)
     assert info.value.status == 400 and "must hold integers" in info.value.detail
