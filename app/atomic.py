@@ -8,21 +8,34 @@ untouched. :func:`new_file` creates a file that must not exist yet (a name colli
 a bug, never an overwrite) and fsyncs it on close. :func:`creating_dir` is the same for a
 directory written by many hands (a Zarr store whose chunks cluster workers write): it is
 filled under a hidden temporary name beside the target, every file and directory in it
-fsynced, then renamed to the target, which must not exist; on failure it is removed. This
-module imports nothing of the project, so every layer may use it.
+fsynced, then renamed to the target, which must not exist; on failure it is removed.
+:func:`locked` serialises the writers of one directory (a store's publishes, a campaign's
+tells) with an advisory lock. This module imports nothing of the project, so every layer
+may use it.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["creating_dir", "fsync_dir", "fsync_tree", "new_file", "replacing", "write_atomic", "write_new"]
+__all__ = [
+    "creating_dir",
+    "fsync_dir",
+    "fsync_tree",
+    "locked",
+    "new_file",
+    "replacing",
+    "write_atomic",
+    "write_new",
+]
 
 FILE_MODE = 0o644
 
@@ -116,3 +129,24 @@ def creating_dir(target: Path) -> Iterator[Path]:
         fsync_dir(target.parent)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextmanager
+def locked(lock_path: Path, timeout_s: float, busy: Callable[[], Exception]) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``lock_path`` (created if need be) for the block; if
+    another process holds it for more than ``timeout_s``, raise ``busy()``. The lock goes
+    with the process, so a crash never leaves it held."""
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise busy() from None
+                time.sleep(0.02)
+        yield
+    finally:
+        os.close(fd)  # releases the flock

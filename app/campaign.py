@@ -39,13 +39,11 @@ argument above spans all of it.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import json
 import os
 import tempfile
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -56,7 +54,7 @@ from numpy.typing import NDArray
 from pydantic import ValidationError
 
 from app import store
-from app.atomic import fsync_dir, replacing, write_atomic
+from app.atomic import fsync_dir, locked, replacing, write_atomic
 from app.datasets import MEASURED_COLUMNS, load_measured_positions
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.study import Study, StudyError
@@ -156,26 +154,6 @@ class State:
 
 def _number(x: float) -> str:
     return repr(float(x))  # shortest text that reads back as the same float64
-
-
-@contextlib.contextmanager
-def _locked(directory: Path) -> Iterator[None]:
-    fd = os.open(directory / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        deadline = time.monotonic() + LOCK_TIMEOUT_S
-        while True:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() >= deadline:
-                    raise CampaignError(
-                        f"campaign {directory}: busy, another tell holds {directory / LOCK}"
-                    ) from None
-                time.sleep(0.05)
-        yield
-    finally:
-        os.close(fd)  # releases the flock
 
 
 # -- the campaign -----------------------------------------------------------------------------
@@ -383,7 +361,8 @@ class Campaign:
         returns the state before. Refused (nothing changed) unless it answers exactly what
         is asked."""
         path = Path(path)
-        with _locked(self.directory):
+        lock = self.directory / LOCK
+        with locked(lock, LOCK_TIMEOUT_S, lambda: CampaignError(f"campaign {self.directory}: busy, another tell holds {lock}")):
             for debris in self.directory.glob(f".{MEASURED}.*.npz"):  # a crashed tell's temporary
                 debris.unlink(missing_ok=True)
             state = self.replay(progress)

@@ -40,8 +40,7 @@ import re
 import shutil
 import sys
 import tempfile
-import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from functools import cache
@@ -50,7 +49,7 @@ from typing import Any
 
 import joblib
 
-from app.atomic import fsync_dir, new_file, write_atomic, write_new
+from app.atomic import fsync_dir, locked, new_file, write_atomic, write_new
 
 __all__ = [
     "SIGNING_KEY_ENV",
@@ -240,29 +239,10 @@ def _major_minor(version: str) -> tuple[int, int] | None:
 # --- locking and staging ---------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def _store_lock(root: Path, timeout: float) -> Iterator[None]:
+def _store_lock(root: Path, timeout: float) -> contextlib.AbstractContextManager[None]:
     lock_path = root / LOCK_FILE
-    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() >= deadline:
-                    raise StoreBusy(
-                        f"store {root}: could not lock {lock_path} within {timeout:g} s; "
-                        "another publish holds it"
-                    ) from None
-                time.sleep(0.02)
-        try:
-            yield
-        finally:
-            fcntl.flock(fd, fcntl.LOCK_UN)
-    finally:
-        os.close(fd)
+    message = f"store {root}: could not lock {lock_path} within {timeout:g} s; another publish holds it"
+    return locked(lock_path, timeout, lambda: StoreBusy(message))
 
 
 def _remove_stale_staging(staging: Path) -> None:

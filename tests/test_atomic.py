@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.atomic import new_file, replacing, write_atomic, write_new
+from app.atomic import locked, new_file, replacing, write_atomic, write_new
 
 
 def test_write_atomic_replaces_the_file_whole(tmp_path: Path) -> None:
@@ -76,3 +76,16 @@ def test_creating_dir_appears_whole_or_not_at_all(tmp_path: Path) -> None:
         (tmp / "half").write_bytes(b"written")
         raise RuntimeError("stopped")
     assert not other.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["sub"]
+
+
+def test_locked_excludes_a_second_holder_until_released(tmp_path: Path) -> None:
+    lock = tmp_path / ".lock"
+
+    class Busy(Exception):
+        pass
+
+    with locked(lock, 1.0, Busy), pytest.raises(Busy), locked(lock, 0.1, Busy):
+        pass  # pragma: no cover - never entered
+    with locked(lock, 0.1, Busy):  # released on exit
+        pass
+
