@@ -54,6 +54,17 @@ def test_deviation_and_step_pass_on_known_inputs() -> None:
     assert step_pass(position, nominal, 1.0).tolist() == [[False, False], [True, True]]
 
 
+def test_deviation_is_numpy_s_norm_bit_for_bit() -> None:
+    rng = np.random.default_rng(4)
+    position = rng.normal(0.0, 300.0, (2000, 10, 3))
+    position[0, :4] = [[np.inf, 0, 0], [np.nan, 1, 1], [1e200, 1e200, 0], [1e-200, 0, 0]]
+    nominal = rng.normal(0.0, 300.0, (10, 3))
+    with np.errstate(over="ignore", invalid="ignore"):
+        expected = np.linalg.norm(position - nominal, axis=-1)
+        got = deviation_mm(position, nominal)
+    np.testing.assert_array_equal(got, expected, strict=True)
+
+
 # --- p_fail against sampling -------------------------------------------------------------------
 
 REGIMES = {
