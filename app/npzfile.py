@@ -1,15 +1,17 @@
-"""NPY headers read strictly, and an NPZ file written as it is computed: rows of each member appended in order, no second copy.
+"""NPY headers read strictly, and NPZ files written as they are computed, to disk or memory.
 
-``numpy.savez`` needs every array whole, so a streamed result was first written to
-temporary NPY files and then copied into the ZIP. :class:`NpzWriter` knows the members'
-dtypes and shapes up front, so it lays the ZIP out once (each member's local header, NPY
-header and data at a fixed offset), writes each block of rows at its place with
-``os.pwrite`` while keeping the member's CRC-32 running, and at :meth:`NpzWriter.finish`
-adds the small members known only at the end, the CRCs and the central directory. The
-container is what ``savez`` writes (stored members, ZIP64 sizes) with a fixed date, so the
-file depends on the data only; ``numpy.load`` and ``zipfile`` read it as they read savez's.
-:func:`read_npy_header` is the one reader of an NPY header for the service's bodies and
-the command line's files. This module imports nothing of the project.
+``numpy.savez`` needs every array whole, and writes into a file or a growing BytesIO. Here
+the members' dtypes and shapes are known up front, so :class:`NpzWriter` lays the ZIP out
+once (each member's local header, NPY header and data at a fixed offset), writes each block
+of rows at its place (``os.pwrite`` into a file, or a copy into a buffer allocated once at
+its final size) while keeping the member's CRC-32 running, and at :meth:`NpzWriter.finish`
+adds the members known only at the end, the CRCs and the central directory.
+:func:`npz_bytes` is the in-memory case: the service's NPZ answers. The container is what
+``savez`` writes (stored members, ZIP64 sizes) with a fixed date, so a file depends on the
+data only; ``numpy.load`` and ``zipfile`` read it as they read savez's. Kept because it
+beats ``savez`` in time and memory (``bench/bench_npz.py``, docs/benchmarks.md "NPZ
+writer"). :func:`read_npy_header` is the one reader of an NPY header for the service's
+bodies and the command line's files. This module imports nothing of the project.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["NpzWriter", "read_npy_header"]
+__all__ = ["NpzWriter", "npz_bytes", "read_npy_header"]
 
 # ZIP records (PKWARE APPNOTE 4.3.7, 4.3.12, 4.3.14-16, 4.5.3), little-endian, stored members.
 _LOCAL = struct.Struct("<IHHHHHIIIHH")
@@ -90,25 +92,49 @@ class _Member:
 
 
 class NpzWriter:
-    """Writes ``path`` (created or truncated) as an NPZ of ``members`` ``(key, dtype, shape)``,
-    whose rows :meth:`append` adds in order; :meth:`finish` completes it."""
+    """Writes an NPZ of ``members`` ``(key, dtype, shape)``, whose rows :meth:`append` adds in
+    order; :meth:`finish` completes it. ``path``: the file (created or truncated); None:
+    :attr:`buffer`, allocated at the archive's size (``finish`` then adds nothing)."""
 
-    def __init__(self, path: Path, members: Sequence[tuple[str, np.dtype[Any], tuple[int, ...]]]) -> None:
-        self._members: dict[str, _Member] = {}
-        self._row_bytes: dict[str, int] = {}
-        offset = 0
+    def __init__(self, path: Path | None, members: Sequence[tuple[str, np.dtype[Any], tuple[int, ...]]]) -> None:
+        self._members, self._row_bytes, self._end = self._layout(members)
+        self.buffer: NDArray[np.uint8] | None = None
+        self._fd: int | None = None
+        if path is None:
+            directory = sum(_CENTRAL.size + len(m.name) + _CENTRAL_ZIP64.size for m in self._members.values())
+            self.buffer = np.empty(self._end + directory + _END64.size + _LOCATOR64.size + _END.size, np.uint8)
+        else:
+            self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        self.closed = False
+        for member in self._members.values():
+            self._put(member.local_header() + member.head, member.offset)
+
+    @staticmethod
+    def _layout(
+        members: Sequence[tuple[str, np.dtype[Any], tuple[int, ...]]], offset: int = 0
+    ) -> tuple[dict[str, _Member], dict[str, int], int]:
+        placed: dict[str, _Member] = {}
+        row_bytes: dict[str, int] = {}
         for key, dtype, shape in members:
             dtype = np.dtype(dtype)
             head = _npy_header(dtype, shape)
             row = dtype.itemsize * int(np.prod(shape[1:], dtype=np.int64))
-            member = _Member(key, head, len(head) + row * shape[0], offset)
-            self._members[key], self._row_bytes[key] = member, row
+            rows = shape[0] if shape else 1
+            member = _Member(key, head, len(head) + row * rows, offset)
+            placed[key], row_bytes[key] = member, row
             offset = member.end
-        self._end = offset
-        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        self.closed = False
-        for member in self._members.values():
-            os.pwrite(self._fd, member.local_header() + member.head, member.offset)
+        return placed, row_bytes, offset
+
+    def _put(self, data: Any, offset: int) -> None:
+        if self.buffer is not None:
+            chunk = np.frombuffer(data, dtype=np.uint8)
+            self.buffer[offset : offset + chunk.size] = chunk
+            return
+        view = memoryview(data).cast("B")
+        assert self._fd is not None
+        while view:  # pwrite may write less than asked (at most ~2 GiB a call on Linux)
+            done = os.pwrite(self._fd, view, offset)
+            view, offset = view[done:], offset + done
 
     def append(self, key: str, rows: NDArray[Any]) -> None:
         """The next rows of member ``key``, of its dtype and row shape."""
@@ -116,7 +142,7 @@ class NpzWriter:
         data = _bytes(rows)
         if len(data) % max(self._row_bytes[key], 1) or member.written + len(data) > member.size - len(member.head):
             raise ValueError(f"{key}: {len(data)} bytes do not fit the member's rows")
-        os.pwrite(self._fd, data, member.data + member.written)
+        self._put(data, member.data + member.written)
         member.crc = zlib.crc32(data, member.crc)
         member.written += len(data)
 
@@ -134,17 +160,19 @@ class NpzWriter:
                 data = _bytes(array)
                 member = _Member(key, head, len(head) + len(data), offset)
                 member.crc = zlib.crc32(data, member.crc)
-                os.pwrite(self._fd, member.local_header() + head + bytes(data), offset)
+                local = member.local_header() + head
+                self._put(local, offset)
+                self._put(data, offset + len(local))
                 self._members[key] = member
                 offset = member.end
             for member in self._members.values():
-                os.pwrite(self._fd, struct.pack("<I", member.crc), member.offset + _CRC_OFFSET)
+                self._put(struct.pack("<I", member.crc), member.offset + _CRC_OFFSET)
             directory = b"".join(self._central(m) for m in self._members.values())
             count = len(self._members)
             end64 = _END64.pack(0x06064B50, _END64.size - 12, _MADE_BY, _NEEDED, 0, 0, count, count, len(directory), offset)
             locator = _LOCATOR64.pack(0x07064B50, 0, offset + len(directory), 1)
             end = _END.pack(0x06054B50, 0, 0, count, count, _FULL, _FULL, 0)
-            os.pwrite(self._fd, directory + end64 + locator + end, offset)
+            self._put(directory + end64 + locator + end, offset)
         finally:
             self.close()
 
@@ -152,7 +180,8 @@ class NpzWriter:
         """Close the file (complete only after :meth:`finish`); closing twice does nothing."""
         if not self.closed:
             self.closed = True
-            os.close(self._fd)
+            if self._fd is not None:
+                os.close(self._fd)
 
     def __enter__(self) -> NpzWriter:
         return self
@@ -165,3 +194,15 @@ class NpzWriter:
         extra = _CENTRAL_ZIP64.pack(1, 24, m.size, m.size, m.offset)
         fields = (0x02014B50, _MADE_BY, _NEEDED, 0, 0, 0, _DOS_DATE, m.crc, _FULL, _FULL, len(m.name))
         return _CENTRAL.pack(*fields, len(extra), 0, 0, 0, _FILE_MODE, _FULL) + m.name + extra
+
+
+def npz_bytes(arrays: Mapping[str, NDArray[Any]]) -> memoryview:
+    """``numpy.savez`` of ``arrays`` (stored, no pickles) into one buffer allocated once at its
+    final size: one CRC-32 pass and one copy of each array."""
+    values = {key: np.asarray(value) for key, value in arrays.items()}
+    with NpzWriter(None, [(key, value.dtype, value.shape) for key, value in values.items()]) as writer:
+        for key, value in values.items():
+            writer.append(key, value)
+        writer.finish({})
+    assert writer.buffer is not None
+    return writer.buffer.data

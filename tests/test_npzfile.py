@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.npzfile import NpzWriter, read_npy_header
+from app.npzfile import NpzWriter, npz_bytes, read_npy_header
 
 
 def test_rows_appended_in_chunks_read_back_as_savez(tmp_path: Path) -> None:
@@ -73,3 +73,28 @@ def test_npy_headers_of_other_versions_or_non_integer_sizes_are_refused(bool_sha
         read_npy_header(io.BytesIO(out.getvalue()))
     with pytest.raises(ValueError, match="must hold integers"):
         read_npy_header(io.BytesIO(bool_shape_npy))
+
+
+def test_npz_bytes_reads_back_as_savez_writes() -> None:
+    """The service's NPZ answers: every CRC checks, members in order, values, dtypes and shapes
+    as numpy's savez of the same arrays (a Fortran-order array, an empty one, a scalar)."""
+    rng = np.random.default_rng(0)
+    values = {
+        "mean_mm": rng.normal(size=(7, 10, 3)),
+        "step_pass": rng.random((7, 10)) > 0.5,
+        "empty": np.zeros((0, 10)),
+        "fortran": np.asfortranarray(rng.normal(size=(4, 5))),
+        "header": np.frombuffer(b'{"a": 1}', dtype=np.uint8),
+        "scalar": np.float64(3.5),
+    }
+    written = bytes(npz_bytes(values))
+    with zipfile.ZipFile(io.BytesIO(written)) as archive:
+        assert archive.testzip() is None
+        assert [i.filename for i in archive.infolist()] == [f"{k}.npy" for k in values]
+    saved = io.BytesIO()
+    np.savez(saved, allow_pickle=False, **values)
+    saved.seek(0)
+    with np.load(io.BytesIO(written)) as ours, np.load(saved) as theirs:
+        assert ours.files == theirs.files
+        for key in values:
+            np.testing.assert_array_equal(ours[key], theirs[key], strict=True)

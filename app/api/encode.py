@@ -9,8 +9,8 @@ import numpy as np
 import pydantic_core
 
 from app.api.gcpause import gc_paused
-from app.api.npz import npz
 from app.api.runtime import Loaded
+from app.npzfile import npz_bytes
 from app.scoring import OUTPUTS, Scores
 
 __all__ = ["batch_body", "json_bytes", "npz_body", "result_body", "summary_body"]
@@ -49,7 +49,7 @@ def npz_body(loaded: Loaded, scores: Scores) -> memoryview:
     arrays = {output.name: np.asarray(getattr(scores, output.name)) for output in OUTPUTS}
     arrays["nominal_mm"] = np.asarray(loaded.model.nominal_mm, dtype=np.float64)
     arrays["header"] = np.frombuffer(json_bytes(header), dtype=np.uint8)
-    return npz(arrays)
+    return npz_bytes(arrays)
 
 
 def json_bytes(obj: Any) -> bytes:

@@ -33,7 +33,7 @@ def deviation_mm(position_mm: NDArray[np.floating], nominal_mm: NDArray[np.float
     """
     delta = np.asarray(position_mm, dtype=np.float64) - nominal_mm
     x, y, z = delta[..., 0], delta[..., 1], delta[..., 2]
-    return np.sqrt(x * x + y * y + z * z)
+    return np.asarray(np.sqrt(x * x + y * y + z * z), dtype=np.float64)
 
 
 def step_pass(
