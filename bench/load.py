@@ -579,12 +579,7 @@ def main(argv: list[str] | None = None) -> int:
     args.clients = args.clients or {"batches": 60, "stalled": 200}.get(args.command, 0)
     with tempfile.TemporaryDirectory(prefix="atgp-load-") as tmp:
         work = Path(tmp)
-        store = args.store
-        if store is None:
-            store = work / "store"
-            print("training a tiny default-preset bundle (pool 2,000) ...", file=sys.stderr, flush=True)
-            soak.train_tiny(store)
-        result = COMMANDS[args.command](store, work, args)
+        result = COMMANDS[args.command](soak.store_or_tiny(args.store, work), work, args)
     report = {"command": args.command, "argv": sys.argv[1:], "machine": soak.machine(), "result": result}
     if args.out:
         args.out.write_text(json.dumps(report, indent=2) + "\n")

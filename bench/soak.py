@@ -649,14 +649,19 @@ def run_one(store: Path, workers: int, args: argparse.Namespace, work: Path) -> 
     }
 
 
-def train_tiny(store: Path) -> None:
+def store_or_tiny(store: Path | None, work: Path) -> Path:
+    """``store``, or a tiny default-preset bundle trained into ``work/store`` when None."""
+    if store is not None:
+        return store
     from threadpoolctl import threadpool_limits
 
     from app.learning.config import load_config
     from app.train import train
 
+    print("training a tiny default-preset bundle (pool 2,000) ...", file=sys.stderr, flush=True)
     with threadpool_limits(limits=1):
-        train(load_config("default", pool_size=2000), store)
+        train(load_config("default", pool_size=2000), work / "store")
+    return work / "store"
 
 
 def summary(results: list[dict[str, Any]]) -> str:
@@ -715,11 +720,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("need 0 < --fraction <= 1, --minutes > 0, --max-seconds >= 1, --workers >= 1")
     with tempfile.TemporaryDirectory(prefix="atgp-soak-") as tmp:
         work = Path(tmp)
-        store = args.store
-        if store is None:
-            store = work / "store"
-            print("training a tiny default-preset bundle (pool 2,000) ...", file=sys.stderr, flush=True)
-            train_tiny(store)
+        store = store_or_tiny(args.store, work)
         results = [run_one(store, workers, args, work) for workers in args.workers]
     report = {"argv": sys.argv[1:], "machine": machine(), "results": results}
     if args.out:

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from cli_helpers import assert_one_line_error, run
 
 from app import campaign as campaign_module
 from app.bundle import load_served_model
@@ -27,23 +28,6 @@ from app.train import train
 ROOT = Path(__file__).resolve().parents[1]
 ARM = [sys.executable, str(ROOT / "bench" / "simulated_arm.py"), "--arm", "2"]
 FIELDS = {"pool_size": 300, "max_labels": 13}
-
-
-def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:  # argparse
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def one_line_error(err: str, needle: str) -> None:
-    lines = err.strip().splitlines()
-    assert "Traceback" not in err
-    assert len(lines) == 1, err
-    assert lines[0].startswith("atgp campaign: error: "), err
-    assert needle in lines[0], err
 
 
 def _config() -> TrainConfig:
@@ -307,7 +291,7 @@ def test_a_file_that_does_not_answer_the_question_changes_nothing(
     bad = make(tmp_path, directory, SPEC_STUDY.forward_kinematics(dh))
     code, out, err = run(capsys, "campaign", "tell", "--dir", str(directory), str(bad), "--quiet")
     assert code == 1 and out == ""
-    one_line_error(err, needle)
+    assert_one_line_error(err, "campaign", needle)
     assert _measured_bytes(directory) == before
     np.testing.assert_array_equal(_next(directory), dh)  # still asks the same
 
@@ -327,14 +311,14 @@ def test_directories_that_are_not_campaigns(capsys: pytest.CaptureFixture[str], 
         for step in ("next", "status", "publish"):
             code, out, err = run(capsys, "campaign", step, "--dir", str(tmp_path / name))
             assert code == 1 and out == ""
-            one_line_error(err, needle)
+            assert_one_line_error(err, "campaign", needle)
     directory = _start(tmp_path)
     code, _, err = run(capsys, "campaign", "start", "--dir", str(directory))
     assert code == 1
-    one_line_error(err, "exists and is not an empty directory")
+    assert_one_line_error(err, "campaign", "exists and is not an empty directory")
     code, _, err = run(capsys, "campaign", "start", "--dir", str(tmp_path / "oracle"), "--preset", "paper")
     assert code == 1 and not (tmp_path / "oracle").exists()
-    one_line_error(err, "selection max_error")
+    assert_one_line_error(err, "campaign", "selection max_error")
 
 
 def test_start_accepts_an_empty_directory_and_leaves_it_complete(tmp_path: Path) -> None:
@@ -354,7 +338,7 @@ def test_the_loop_order_is_enforced_at_both_ends(
         capsys, "campaign", "tell", "--dir", str(finished["dir"]), str(tmp_path / "x.npy"), "--quiet"
     )
     assert code == 1
-    one_line_error(err, "the loop is done")
+    assert_one_line_error(err, "campaign", "the loop is done")
     code, out, _ = run(capsys, "campaign", "next", "--dir", str(finished["dir"]))
     assert code == 0 and "the loop is done after 13 measured trajectories" in out
     directory = _start(tmp_path)
@@ -362,7 +346,7 @@ def test_the_loop_order_is_enforced_at_both_ends(
         capsys, "campaign", "publish", "--dir", str(directory), "--store", str(tmp_path / "s"), "--quiet"
     )
     assert code == 1 and not list_bundles(tmp_path / "s")
-    one_line_error(err, "the loop still asks for 10 trajectories (0 measured)")
+    assert_one_line_error(err, "campaign", "the loop still asks for 10 trajectories (0 measured)")
 
 
 def test_a_crash_while_telling_leaves_the_old_state_or_the_new(
@@ -413,7 +397,7 @@ def test_measurements_off_the_loops_path_are_detected(
     (directory / "campaign.json").write_text(json.dumps(doc))
     code, _, err = run(capsys, "campaign", "next", "--dir", str(directory), "--quiet")
     assert code == 1
-    one_line_error(err, "10 stored measurements are not on the loop's path")
+    assert_one_line_error(err, "campaign", "10 stored measurements are not on the loop's path")
 
 
 def test_campaign_cli_output(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
@@ -447,5 +431,5 @@ def test_an_earlier_answer_told_again_is_refused(capsys: pytest.CaptureFixture[s
         capsys, "campaign", "tell", "--dir", str(directory), str(tmp_path / "again.npy"), "--quiet"
     )
     assert code == 1
-    one_line_error(err, "an earlier answer told again")
+    assert_one_line_error(err, "campaign", "an earlier answer told again")
     assert _measured_bytes(directory) == before

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 from analysis.helpers import exact_model  # tests/ is on sys.path (the rootdir conftest)
+from cli_helpers import assert_one_line_error, run
 
 from app.bundle import load_served_model
 from app.cli import main
@@ -22,23 +23,6 @@ from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import simulate
 from app.scoring import OUTPUTS, score
 from app.store import list_bundles
-
-
-def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    try:
-        code = main(list(argv))
-    except SystemExit as exc:  # argparse
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def assert_one_line_error(err: str, command: str, needle: str = "") -> None:
-    lines = err.strip().splitlines()
-    assert "Traceback" not in err
-    assert len(lines) == 1, err
-    assert lines[0].startswith(f"atgp {command}: error: "), err
-    assert needle in lines[0], err
 
 
 @pytest.fixture(scope="module")

@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import asyncio
 import ctypes
-import ctypes.util
 import io
 import math
 from collections import deque
@@ -89,9 +88,8 @@ TRIM_AFTER_BYTES = 64 * _MiB
 
 
 def _malloc_trim() -> Callable[[], None] | None:
-    name = ctypes.util.find_library("c")
-    libc = ctypes.CDLL(name) if name else None
-    trim = getattr(libc, "malloc_trim", None)  # glibc only: musl and macOS have none
+    # the process's own symbols (libc among them): find_library("c") would run ldconfig at import
+    trim = getattr(ctypes.CDLL(None), "malloc_trim", None)  # glibc only: musl and macOS have none
     if trim is None:
         return None
     trim.argtypes = [ctypes.c_size_t]
