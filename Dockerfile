@@ -1,27 +1,42 @@
-# The ATGP prediction service. The steps are the README's, in the same words
-# (tests/test_deploy.py checks that they stay so).
-FROM python:3.11-slim
+# The ATGP prediction service: the README's install, train and serve steps, in two stages.
+# The build stage installs from the lock (every package pinned, with hashes) and trains the
+# default bundle; the runtime stage holds the virtual environment and the store, owned by
+# root and read-only to the serving user (bundles are published by the trainer, never by
+# the service).
+#
+# The base image is pinned by digest: python:3.11-slim's multi-architecture index. To move
+# it, pull the new tag and take its digest (`docker buildx imagetools inspect
+# python:3.11-slim`), then pass --build-arg PYTHON_IMAGE=python:3.11-slim@sha256:<digest>.
+ARG PYTHON_IMAGE=python:3.11-slim@sha256:a630a63cdb314e2d138a2fca3e375e319e8568346ffafac5b980f888630ac4f1
 
+FROM ${PYTHON_IMAGE} AS build
+ENV PYTHONDONTWRITEBYTECODE=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
+COPY requirements/service.lock.txt requirements/
+# install: the README's install step, into a virtual environment the runtime stage copies
+RUN python -m venv /opt/atgp \
+    && /opt/atgp/bin/pip install --no-cache-dir --require-hashes --no-deps -r requirements/service.lock.txt
+COPY pyproject.toml README.md ./
+COPY app ./app
+RUN /opt/atgp/bin/pip install --no-cache-dir --no-deps --no-build-isolation . \
+    && /opt/atgp/bin/pip check
+# train: the default bundle, at build time, so that the image serves at once
+RUN ATGP_STORE=/srv/model_store /opt/atgp/bin/atgp train --preset default
+
+FROM ${PYTHON_IMAGE}
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
+    PATH=/opt/atgp/bin:$PATH \
     ATGP_STORE=/srv/model_store \
     ATGP_HOST=0.0.0.0 \
     ATGP_PORT=8000 \
     ATGP_WORKERS=1
-
+COPY --from=build /opt/atgp /opt/atgp
+COPY --from=build /srv/model_store /srv/model_store
 RUN useradd --create-home --uid 10001 atgp \
-    && mkdir -p /srv/app /srv/model_store \
-    && chown atgp:atgp /srv/model_store
-WORKDIR /srv/app
-COPY pyproject.toml README.md ./
-COPY app ./app
-
-# install: the README's install step
-RUN python -m pip install --no-cache-dir .
-
+    && chmod -R a+rX,go-w /srv/model_store
 USER atgp
-# train: the default bundle, at build time, so that the image serves at once
-RUN atgp train --preset default
+WORKDIR /home/atgp
 
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=3s --start-period=30s --retries=3 \

@@ -39,20 +39,33 @@ def _dockerfile() -> str:
 def test_dockerfile_installs_trains_and_serves_as_the_readme_does() -> None:
     run = _readme_block("Run the service")
     docker = _dockerfile()
-    assert re.search(r"^RUN python -m pip install --no-cache-dir \.$", docker, re.M)
-    assert "pip install ." in run
-    assert re.search(r"^RUN atgp train --preset default$", docker, re.M)
+    lock = "--require-hashes --no-deps -r requirements/service.lock.txt"
+    assert lock in run and lock in docker
+    assert "pip install --no-deps --no-build-isolation ." in run
+    assert re.search(r"pip install --no-cache-dir --no-deps --no-build-isolation \.", docker)
+    assert re.search(r"^RUN ATGP_STORE=\S+ /opt/atgp/bin/atgp train --preset default$", docker, re.M)
     assert "atgp train --preset default" in (ROOT / "README.md").read_text(encoding="utf-8")
     assert re.search(r'^CMD \["atgp", "serve"\]$', docker, re.M)
     assert re.search(r"atgp serve\s*$", run.strip(), re.M)
 
 
-def test_dockerfile_runs_as_non_root_with_a_readiness_healthcheck() -> None:
+def test_dockerfile_runs_as_non_root_from_a_pinned_base_with_a_readiness_healthcheck() -> None:
     docker = _dockerfile()
-    assert re.search(r"^FROM python:3\.\d+-slim$", docker, re.M)
+    assert re.search(r"^ARG PYTHON_IMAGE=python:3\.11-slim@sha256:[0-9a-f]{64}$", docker, re.M)
+    assert docker.count("FROM ${PYTHON_IMAGE}") == 2  # build stage and runtime stage
     assert re.search(r"^USER atgp$", docker, re.M)
     assert "HEALTHCHECK" in docker and "/v2/health/ready" in docker
     assert "ATGP_WORKERS=" in docker
+
+
+def test_the_lock_pins_every_package_with_hashes() -> None:
+    for name in ("dev", "service"):
+        text = (ROOT / "requirements" / f"{name}.lock.txt").read_text(encoding="utf-8")
+        entries = re.findall(r"^([A-Za-z0-9_.\-\[\]]+)(==|@| @ |>=|~=)?", text, re.M)
+        pins = [e for e in entries if e[0] and not e[0].startswith("#")]
+        assert pins and all(op == "==" for _, op in pins), pins
+        for block in re.split(r"\n(?=[A-Za-z0-9])", text.strip()):
+            assert "--hash=sha256:" in block, block.splitlines()[0]
 
 
 def _free_port() -> int:

@@ -210,7 +210,7 @@ def _derivatives(
 
 def _candidate_inputs(chain: PreprocessingChain, study: Study) -> list[int]:
     """Columns that vary in the pool, lengths first then angles, each in a, d, alpha, theta order."""
-    varying = (chain.input_filter_.mad_ > 0).reshape(study.n_steps, study.n_columns).any(axis=0)
+    varying = np.asarray((chain.input_filter_.mad_ > 0).reshape(study.n_steps, study.n_columns).any(axis=0), dtype=bool)
     names = [c for c, v in zip(study.columns, varying, strict=True) if v]
     key = {c: (_DRAW_ORDER.index(_kind_and_joint(c)[0]) >= 2, _DRAW_ORDER.index(_kind_and_joint(c)[0]),
                _kind_and_joint(c)[1]) for c in names}  # fmt: skip

@@ -327,9 +327,16 @@ def test_active_loop_makes_the_same_picks_and_model(overrides: dict[str, Any]) -
 def test_selection_scores_equal_the_replaced_scores(small: dict[str, Any]) -> None:
     model = _fit(small, 25, angle_squares="largest")
     dh, truth = simulate(600, 13)
-    for rule in ("max_error", "max_std", "u"):
+    for rule in ("max_std", "u"):
         scores = selection_scores(model, dh, rule, 1.35, truth)
         _assert_close(scores, _reference_scores(model, dh, rule, 1.35, truth), rel=1e-10)
+    # max_error is ‖mean − truth‖ of two ~10^3 mm numbers that agree to ~10^-4 mm: the two
+    # paths' means agree to REL of the positions (the predict tests above), so the score's
+    # bound is that, over the 3T coordinates, not a share of the small difference itself
+    # (whose relative size depends on the BLAS's summation order: 1.6e-10 with numpy 2.4).
+    scores = selection_scores(model, dh, "max_error", 1.35, truth)
+    bound = REL * float(np.abs(truth).max()) * np.sqrt(truth[0].size)
+    np.testing.assert_allclose(scores, _reference_scores(model, dh, "max_error", 1.35, truth), rtol=0, atol=bound)
 
 
 # -- BLAS threads ----------------------------------------------------------------------------
