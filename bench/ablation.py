@@ -19,11 +19,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app import store
 from app.analysis.report import evaluate
-from app.bundle import load_served_model
+from app.bundles import store
+from app.bundles.load import load_served_model
 from app.learning.config import load_config
-from app.train import train
+from app.runs.train import train
 
 ROWS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "paper": ("paper preset (PCA + RBF, source unweighted, oracle max-error rule)", "paper", {}),

@@ -5,7 +5,7 @@
 
 For every simulated arm (``bench/simulated_arm.py``: joint compliance, gear error, axes 2
 and 3 not parallel, TCP offset, 0.1-1 mm in all) and tracker noise: the default preset on
-SPEC's study trained through ``app.train.train`` with the arm as the label command (a
+SPEC's study trained through ``app.runs.train.train`` with the arm as the label command (a
 subprocess per call, as ``atgp train --label-command`` runs it), then judged on
 ``--samples`` fresh trajectories (seed 2026; training uses seed 0) against the arm's
 *noiseless* positions by ``app.analysis.measured.evaluate_measured`` (the evaluator of
@@ -32,12 +32,12 @@ from simulated_arm import Arm, true_positions
 
 from app.analysis.measured import evaluate_measured
 from app.analysis.report import evaluate
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.config import load_config
-from app.learning.labels import CommandLabels
-from app.train import train
+from app.runs.labels import CommandLabels
+from app.runs.train import train
 
 SECTION = "## Real arms"
 EVAL_SEED = 2026

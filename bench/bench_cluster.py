@@ -55,10 +55,10 @@ def _cpu_seconds() -> float:
 
 def run_once(store: Path, source_path: Path, out: Path | None, cluster: str | None, chunk: int) -> dict[str, Any]:
     """One scoring run in this (fresh) process: what the parent prints as JSON."""
-    from app.bundle import load_served_model
-    from app.cluster import OnCluster, open_runner
-    from app.datasets import open_dh
-    from app.scorefile import score_file
+    from app.bundles.load import load_served_model
+    from app.files.datasets import open_dh
+    from app.runs.cluster import OnCluster, open_runner
+    from app.runs.scorefile import score_file
 
     cpu0 = _cpu_seconds()
     model = load_served_model(store)
@@ -82,7 +82,7 @@ def run_once(store: Path, source_path: Path, out: Path | None, cluster: str | No
 
 ALONE = """
 import sys, time, numpy as np
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
 from app.scoring import score
 model = load_served_model(sys.argv[1])
 dh = np.asarray(np.load(sys.argv[2], mmap_mode="r")[: int(sys.argv[3])])
@@ -125,7 +125,7 @@ def child(args: list[str]) -> dict[str, Any]:
 def prepare(work: Path, n: int) -> tuple[Path, Path]:
     from app.domain.uncertainty import iter_dh
     from app.learning.config import load_config
-    from app.train import train
+    from app.runs.train import train
 
     store = work / "store"
     if not store.exists():
@@ -147,7 +147,7 @@ def prepare(work: Path, n: int) -> tuple[Path, Path]:
 def same_outputs(a: Path, b: Path) -> bool:
     import zarr
 
-    from app.scorefile import OUTPUTS
+    from app.runs.scorefile import OUTPUTS
 
     ga, gb = zarr.open_group(str(a), mode="r"), zarr.open_group(str(b), mode="r")
     for o in OUTPUTS:

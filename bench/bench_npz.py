@@ -1,4 +1,4 @@
-"""Benchmark of the NPZ writer (``app.npzfile.npz_bytes``, the service's answers) against numpy's own ``savez``.
+"""Benchmark of the NPZ writer (``app.files.npzfile.npz_bytes``, the service's answers) against numpy's own ``savez``.
 
     python bench/bench_npz.py                       # 1,000 / 10,000 / 100,000 trajectories, 9 repeats
     python bench/bench_npz.py --sizes 100000 --repeats 5 --no-write
@@ -29,7 +29,7 @@ from common import DOC, fmt_s, load_average, machine_note, publish, timed
 from numpy.typing import NDArray
 
 from app.api.encode import json_bytes
-from app.npzfile import npz_bytes
+from app.files.npzfile import npz_bytes
 from app.scoring import OUTPUTS
 
 SECTION = "## NPZ writer"
@@ -70,7 +70,7 @@ def savez_getbuffer(arrays: dict[str, NDArray[Any]]) -> memoryview:
 
 
 WRITERS: dict[str, Writer] = {
-    "ours: `app.npzfile.npz_bytes`": npz_bytes,
+    "ours: `app.files.npzfile.npz_bytes`": npz_bytes,
     "`np.savez` + `getvalue()`": savez_getvalue,
     "`np.savez` + `getbuffer()`": savez_getbuffer,
 }
@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> str:
             for label, writer in WRITERS.items():
                 times[label].append(timed(lambda writer=writer, arrays=arrays: writer(arrays))[0])
         medians = {label: float(np.median(t)) for label, t in times.items()}
-        ours = medians["ours: `app.npzfile.npz_bytes`"]
+        ours = medians["ours: `app.files.npzfile.npz_bytes`"]
         for label in WRITERS:
             rows.append(
                 f"| {n:,} | {label} | {sizes[label] / 1e6:.1f} MB | {fmt_s(medians[label])} | "
@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> str:
             SECTION,
             "",
             f"`python bench/bench_npz.py --sizes {' '.join(map(str, args.sizes))} --repeats {args.repeats}`: "
-            "the arrays of a batch NPZ response, written by the project's NPZ writer (`app/npzfile.py`, also `atgp score`'s) and by "
+            "the arrays of a batch NPZ response, written by the project's NPZ writer (`app/files/npzfile.py`, also `atgp score`'s) and by "
             "numpy's `savez`, interleaved, median of the repeats; time ratio to ours in the same run "
             "(> 1: slower than ours); peak = traced allocation peak of one call (tracemalloc). Every "
             f"output was read back with `np.load` and equals its input. {machine_note()}; load "

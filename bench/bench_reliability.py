@@ -46,11 +46,11 @@ from app.analysis.curve import CurvePoint, mc_curve  # noqa: E402
 from app.analysis.rare import importance_sampling, subset_simulation  # noqa: E402
 from app.analysis.response import MaxDeviation  # noqa: E402
 from app.analysis.sensitivity import SobolIndices, sobol_indices  # noqa: E402
-from app.bundle import load_served_model  # noqa: E402
+from app.bundles.load import load_served_model  # noqa: E402
 from app.domain.uncertainty import iter_dh  # noqa: E402
 from app.learning.config import load_config  # noqa: E402
+from app.runs.train import train  # noqa: E402
 from app.scoring import ServedModel, score  # noqa: E402
-from app.train import train  # noqa: E402
 
 SECTION = "## Reliability analysis"
 TAU_1E6 = 2.33  # mm: Pf ≈ 1e-6 for SPEC's study

@@ -32,7 +32,7 @@ from common import DOC, ROOT, baseline_tree, fmt_runs, fmt_s, load_average, mach
 SECTION = "## `atgp score` end to end"
 SCORE_ONLY = """
 import sys, time, numpy as np
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
 from app.scoring import score
 model = load_served_model(sys.argv[1])
 dh = np.load(sys.argv[2], mmap_mode="r")
@@ -70,7 +70,7 @@ def main() -> None:
 
     from app.domain.uncertainty import sample_dh
     from app.learning.config import load_config
-    from app.train import train
+    from app.runs.train import train
 
     work = args.workdir
     work.mkdir(parents=True, exist_ok=True)
@@ -141,8 +141,8 @@ def main() -> None:
             *notes,
             "",
             "What changed: the command wrote every output to temporary NPY files and then copied them into the NPZ "
-            "(`np.savez`); it now lays the NPZ out once and writes each chunk's rows in place (`app/npzfile.py`) "
-            "while two threads read, check and score the next chunks (`app/scorefile.py`).",
+            "(`np.savez`); it now lays the NPZ out once and writes each chunk's rows in place (`app/files/npzfile.py`) "
+            "while two threads read, check and score the next chunks (`app/runs/scorefile.py`).",
             "",
         ]
     )

@@ -55,15 +55,15 @@ from common import (
     timed,
 )
 
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
 from app.domain.failure import deviation_mm, p_fail
 from app.domain.uncertainty import sample_dh
 from app.learning.blas import single_threaded_blas
 from app.learning.config import load_config
 from app.learning.model import ATGPRegressor
 from app.learning.reference import predict_one_by_one
+from app.runs.train import train
 from app.scoring import ServedModel, score
-from app.train import train
 
 SECTION = "## Surrogate scoring"
 TARGET_S, TARGET_GIB, TARGET_RATIO, TARGET_MM = 3.0, 2.0, 10.0, 1e-9

@@ -7,7 +7,7 @@
 One run, everything measured in it:
 
 1. Without ``--store``, trains the default preset into a temporary store
-   (``app.train.train(load_config("default"), ...)``, ~10 s).
+   (``app.runs.train.train(load_config("default"), ...)``, ~10 s).
 2. Starts the real server (``python -m app.api.server``: ``ATGP_STORE``, ``ATGP_PORT`` = a free
    loopback port, ``ATGP_WORKERS=1``, ``ATGP_LOG_LEVEL=warning``) and the baseline
    (``bench/baseline_app.py``: a bare FastAPI app, one ``async def`` endpoint, trivial numpy
@@ -493,7 +493,7 @@ def run(args: argparse.Namespace, workdir: Path) -> str:
     store = args.store
     if store is None:
         from app.learning.config import load_config
-        from app.train import train
+        from app.runs.train import train
 
         store = workdir / "store"
         print("training the default preset into a temporary store ...", flush=True)

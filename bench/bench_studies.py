@@ -27,13 +27,13 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 from common import DOC, load_average, machine_note, publish  # noqa: E402
 
-from app.bundle import load_served_model  # noqa: E402
+from app.bundles.load import load_served_model  # noqa: E402
 from app.domain.failure import deviation_mm  # noqa: E402
 from app.domain.study import SPEC_STUDY, Study, load_study  # noqa: E402
 from app.domain.uncertainty import iter_dh, simulate  # noqa: E402
 from app.learning.config import load_config  # noqa: E402
+from app.runs.train import train  # noqa: E402
 from app.scoring import score  # noqa: E402
-from app.train import train  # noqa: E402
 
 EVAL_SEED = 2026  # training uses seed 0 (the preset's)
 

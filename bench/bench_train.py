@@ -1,4 +1,4 @@
-"""Benchmark of training end to end: ``app.train.train`` on the default preset (and the paper's).
+"""Benchmark of training end to end: ``app.runs.train.train`` on the default preset (and the paper's).
 
     python bench/bench_train.py                  # 3 repeats, baseline, the paper preset once
     python bench/bench_train.py --repeats 5 --skip-paper --no-write
@@ -47,7 +47,7 @@ CHILD = r"""
 import json, sys, tempfile, time, resource
 from collections import defaultdict
 from pathlib import Path
-import app, app.learning.active as A, app.learning.model as M, app.learning.preprocessing as P, app.store as S, app.train as T
+import app, app.learning.active as A, app.learning.model as M, app.learning.preprocessing as P, app.bundles.store as S, app.runs.train as T
 from app.learning.config import load_config
 
 preset = sys.argv[1]

@@ -20,7 +20,7 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
 from app.scoring import score
 
 MODEL = load_served_model(os.environ.get("ATGP_STORE", "model_store"))

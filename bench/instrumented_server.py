@@ -35,7 +35,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 import app.api.main as api_main
 from app.api import runtime, server
 from app.api.routes import v1
-from app.atomic import write_atomic
+from app.files.atomic import write_atomic
 
 F = TypeVar("F", bound=Callable[..., Any])
 COUNTERS: dict[str, list[int]] = {}

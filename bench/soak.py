@@ -656,7 +656,7 @@ def store_or_tiny(store: Path | None, work: Path) -> Path:
     from threadpoolctl import threadpool_limits
 
     from app.learning.config import load_config
-    from app.train import train
+    from app.runs.train import train
 
     print("training a tiny default-preset bundle (pool 2,000) ...", file=sys.stderr, flush=True)
     with threadpool_limits(limits=1):

@@ -45,7 +45,7 @@ OPENBLAS_NUM_THREADS=1 "$PYTHON" -c '
 import sys
 from app.domain.study import load_study
 from app.learning.config import load_config
-from app.train import train
+from app.runs.train import train
 study = load_study("tests/fixtures/ur10e-place.study.json")
 for bundle in (
     train(load_config("default", pool_size=300), sys.argv[1], study=study, name=study.name),

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 from threadpoolctl import threadpool_limits
 
+from app.bundles.store import Bundle
 from app.learning.config import TrainConfig, load_config
-from app.store import Bundle
 
 from browser import REQUIRE_ENV, Browser, find_chromium
 
@@ -45,7 +45,7 @@ def default_config() -> TrainConfig:
 @pytest.fixture(scope="session")
 def default_bundle(tmp_path_factory: pytest.TempPathFactory, default_config: TrainConfig) -> Bundle:
     """The default preset on a 3,000-trajectory pool (seed 0), published to a session store."""
-    from app.train import train
+    from app.runs.train import train
 
     return train(default_config, tmp_path_factory.mktemp("store"))
 
@@ -73,7 +73,7 @@ def two_study_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``ur10e-place`` (the UR10e study of tests/fixtures, 8 × 15) and ``default`` (SPEC's,
     10 × 15), small pools, published in that order: the store's latest is ``default``."""
     from app.domain.study import load_study
-    from app.train import train
+    from app.runs.train import train
 
     store_dir = tmp_path_factory.mktemp("two-studies")
     study = load_study(OTHER_STUDY_FILE)

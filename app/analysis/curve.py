@@ -4,7 +4,7 @@ One pass over the study's sampler (the population ``atgp evaluate`` uses for the
 seed) computes each trajectory's largest deviation ``Y``
 (:class:`app.analysis.response.MaxDeviation`) and counts, per chunk, how many exceed each
 tolerance (one sort and a ``searchsorted`` per chunk: :func:`mc_chunk`, which draws its own
-chunk, so an :class:`app.cluster.Runner` can run it on a cluster's workers); the counts are
+chunk, so an :class:`app.runs.cluster.Runner` can run it on a cluster's workers); the counts are
 added in chunk order. Nothing of size ``samples`` is kept, so 10^8 samples take the memory
 of one chunk.
 
@@ -23,9 +23,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.analysis.response import MaxDeviation
-from app.cluster import Chunk, InProcess, Runner, chunks
 from app.domain.failure import FailureEstimate
 from app.domain.uncertainty import sample_dh_range
+from app.runs.cluster import Chunk, InProcess, Runner, chunks
 from app.scoring import ServedModel
 
 __all__ = ["CurvePoint", "default_tolerances", "lognormal_interval", "mc_curve", "mc_point"]

@@ -19,8 +19,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.atomic import write_atomic
 from app.domain.kinematics import OUTPUT_COLUMNS
+from app.files.atomic import write_atomic
 from app.scoring import ServedModel
 
 if TYPE_CHECKING:

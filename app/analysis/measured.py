@@ -26,9 +26,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.analysis.report import Z95
-from app.atomic import write_atomic
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
+from app.files.atomic import write_atomic
 from app.scoring import ServedModel, score
 
 __all__ = ["MEASURED_JSON", "MEASURED_MD", "evaluate_measured", "measured_markdown", "write_measured_report"]
@@ -96,7 +96,7 @@ def evaluate_measured(
     ----------
     model : ServedModel
     dh : ndarray of shape (n, T, C)
-        Checked DH matrices of the model's study (:func:`app.datasets.load_labelled`).
+        Checked DH matrices of the model's study (:func:`app.files.datasets.load_labelled`).
     position_mm : ndarray of shape (n, T, 3)
         Their measured positions.
     tolerance_mm : float, optional

@@ -39,10 +39,10 @@ from app.analysis.rare import importance_sampling, subset_simulation
 from app.analysis.report import REPORT_HTML
 from app.analysis.response import MaxDeviation
 from app.analysis.sensitivity import MAX_BASE, sobol_indices
-from app.atomic import write_atomic
-from app.cluster import Runner
 from app.domain.study import TOLERANCE_MAX_MM
 from app.domain.uncertainty import sample_dh
+from app.files.atomic import write_atomic
+from app.runs.cluster import Runner
 from app.scoring import ServedModel
 
 __all__ = [
@@ -176,7 +176,7 @@ def reliability(
         Past this, :class:`app.analysis.response.WorkLimitExceeded` (checked between chunks).
     progress : callable, optional
         ``progress(evaluations, stage)`` after every chunk.
-    runner : app.cluster.Runner, optional
+    runner : app.runs.cluster.Runner, optional
         Where the crude Monte Carlo pass runs (default: this process; its numbers are the same
         on any runner); the rare-event and Sobol stages run here.
 

@@ -16,7 +16,7 @@ the same, bit for bit, whatever ``chunk`` is, apart from the timings.
 The work of a chunk is :func:`evaluate_chunk`, which draws its own trajectories
 (:func:`app.domain.uncertainty.sample_dh_range`) and returns counts, the statistics of the
 blocks that lie wholly in it and the errors of the pieces of blocks it shares with its
-neighbours; an :class:`app.cluster.Runner` maps it, in this process or on a cluster's
+neighbours; an :class:`app.runs.cluster.Runner` maps it, in this process or on a cluster's
 workers, and the results are reduced in chunk order, block by block, a shared block's
 pieces joined first. So a cluster gives the report of one process with the same ``chunk``,
 bit for bit, apart from the timings, which are then the sums of the workers' seconds.
@@ -43,11 +43,11 @@ from numpy.typing import NDArray
 from app.analysis import figures as fig
 from app.analysis import html
 from app.analysis.curve import default_tolerances, mc_point
-from app.atomic import write_atomic
-from app.cluster import Chunk, InProcess, Runner, chunks
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
 from app.domain.uncertainty import sample_dh_range
+from app.files.atomic import write_atomic
+from app.runs.cluster import Chunk, InProcess, Runner, chunks
 from app.scoring import ServedModel, score
 
 __all__ = [
@@ -338,7 +338,7 @@ def evaluate(
         Trajectories per chunk; changes memory and timings only.
     progress : callable, optional
         Called with ``(done, total)`` after every chunk.
-    runner : app.cluster.Runner, optional
+    runner : app.runs.cluster.Runner, optional
         Where the chunks run (default: this process); the report is the same on any.
 
     Returns

@@ -60,7 +60,7 @@ from app.api.body import NPY
 from app.api.errors import ApiProblem
 from app.api.metrics import Metrics
 from app.domain.study import SPEC_STUDY
-from app.npzfile import read_npy_header
+from app.files.npzfile import read_npy_header
 
 __all__ = [
     "SMALL_BODY",

@@ -10,7 +10,7 @@ import pydantic_core
 
 from app.api.gcpause import gc_paused
 from app.api.runtime import Loaded
-from app.npzfile import npz_bytes
+from app.files.npzfile import npz_bytes
 from app.scoring import OUTPUTS, Scores
 
 __all__ = ["batch_body", "json_bytes", "npz_body", "result_body", "summary_body"]

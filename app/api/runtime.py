@@ -76,7 +76,7 @@ class StoreSource:
     """
 
     def plan(self, settings: Settings) -> Plan:
-        from app import store  # lazy: the store is optional until serving
+        from app.bundles import store  # lazy: the store is optional until serving
 
         root = settings.store
         names = list(settings.models or dict.fromkeys(name for name, _ in store.list_bundles(root)))
@@ -97,7 +97,7 @@ class StoreSource:
         return [(name, version if name == default else None) for name in names], default
 
     def load(self, settings: Settings, name: str, version: str | None) -> ServedModel:
-        from app.bundle import load_served_model
+        from app.bundles.load import load_served_model
 
         served: ServedModel = load_served_model(settings.store, name, version)
         return served

@@ -150,7 +150,7 @@ class Problem(BaseModel):
     errors: list[ProblemField]
 
 
-# What app.train writes (store.publish adds name, version, created, libraries, artifacts);
+# What app.runs.train writes (store.publish adds name, version, created, libraries, artifacts);
 # tests/api/test_schemas.py holds it to a trained bundle's manifest.
 _MANIFEST_EXAMPLE: dict[str, Any] = {
     **_MODEL_EXAMPLE,

@@ -13,8 +13,8 @@ from typing import Annotated, Literal
 from pydantic import AllowInfNan, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from app.bundles.store import StoreError, check_name
 from app.domain.study import TOLERANCE_MAX_MM
-from app.store import StoreError, check_name
 
 __all__ = ["ENV_PREFIX", "Settings"]
 

@@ -10,11 +10,11 @@ import pytest
 
 from app.analysis import measured as measured_module
 from app.analysis.measured import MEASURED_JSON, MEASURED_MD, evaluate_measured, write_measured_report
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
+from app.bundles.store import Bundle
 from app.domain.failure import step_pass
 from app.domain.uncertainty import sample_dh
 from app.scoring import ServedModel, score
-from app.store import Bundle
 
 N = 5000
 OFFSET_MM = np.array([0.0, 0.45, -0.2])  # a "real arm": the DH model misses this

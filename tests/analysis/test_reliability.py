@@ -13,7 +13,7 @@ import pytest
 
 from app.analysis.reliability import MAX_SAMPLES, reliability, write_reliability
 from app.analysis.response import WorkLimitExceeded
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import iter_dh
 from app.scoring import ServedModel

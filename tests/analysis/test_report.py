@@ -16,14 +16,14 @@ import pytest
 from numpy.typing import NDArray
 
 from app.analysis.report import RELIABILITY_MD, REPORT_HTML, REPORT_JSON, Z95, evaluate, write_report
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
+from app.bundles.store import SIGNING_KEY_ENV
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS, forward_kinematics
 from app.domain.uncertainty import sample_dh
 from app.learning.config import load_config
+from app.runs.train import train
 from app.scoring import Scores, ServedModel, score
-from app.store import SIGNING_KEY_ENV
-from app.train import train
 
 N = 20_000
 SEED = 1  # the bundle is trained on seed 0

@@ -14,7 +14,7 @@ import pytest
 from app.analysis.html import fmt
 from app.analysis.reliability import reliability, write_reliability
 from app.analysis.report import evaluate, write_report
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
 from app.scoring import ServedModel
 
 from browser import Browser, Page

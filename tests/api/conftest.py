@@ -1,7 +1,7 @@
 """Fixtures for the service tests.
 
 Everything is built on ``served_model`` (and ``other_model``, of another study): swap it
-for a loaded bundle (``app.bundle.load_served_model``) to run the whole suite against a
+for a loaded bundle (``app.bundles.load.load_served_model``) to run the whole suite against a
 trained model.
 """
 

@@ -14,8 +14,8 @@ import pytest
 
 from app.api.main import _on_sighup, create_app
 from app.api.settings import Settings
+from app.bundles.store import BundleNotFound
 from app.scoring import ServedModel
-from app.store import BundleNotFound
 
 from . import fake
 from .conftest import MakeClient

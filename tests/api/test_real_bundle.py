@@ -11,7 +11,7 @@ import pytest
 
 from app.api.main import create_app
 from app.api.settings import Settings
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
 from app.domain.uncertainty import sample_dh
 from app.scoring import OUTPUTS, score
 

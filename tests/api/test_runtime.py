@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app import store
 from app.api.metrics import Metrics
 from app.api.runtime import Plan, Runtime, Source, StoreSource
 from app.api.settings import Settings
+from app.bundles import store
 from app.scoring import ServedModel
 
 from . import fake

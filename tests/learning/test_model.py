@@ -9,6 +9,7 @@ import joblib
 import numpy as np
 import pytest
 
+from app.bundles.store import Bundle
 from app.domain.failure import deviation_mm
 from app.domain.kinematics import COLUMNS
 from app.domain.study import SPEC_STUDY
@@ -18,7 +19,6 @@ from app.learning.model import ATGPRegressor
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.reference import predict_one_by_one
 from app.learning.source_domain import synthetic_source
-from app.store import Bundle
 
 EPS = np.finfo(np.float64).eps
 TOLERANCE_MM = 1.35

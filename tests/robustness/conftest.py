@@ -8,7 +8,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from app.store import SIGNING_KEY_ENV
+from app.bundles.store import SIGNING_KEY_ENV
 
 from . import support
 

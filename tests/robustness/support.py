@@ -18,7 +18,7 @@ from typing import Any
 
 import httpx
 
-from app import store
+from app.bundles import store
 
 with warnings.catch_warnings():
     # Starlette deprecates its TestClient on plain httpx in favour of httpx2 (as tests/api/helpers.py).

@@ -34,7 +34,7 @@ from hypothesis.extra import numpy as hnp
 
 from app.api.main import create_app
 from app.api.settings import Settings
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
 from app.domain.study import SPEC_STUDY, Study, load_study
 from app.domain.uncertainty import sample_dh
 from app.scoring import ServedModel, score

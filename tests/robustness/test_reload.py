@@ -15,9 +15,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app import store
 from app.api.server import WORKER_HEALTHCHECK_S, serve
 from app.api.settings import Settings
+from app.bundles import store
 from app.domain.study import SPEC_STUDY
 
 from .support import EXTENDED_ENV, Server, copy_store, flip_byte, metric, record, republish, worker_pids

@@ -1,7 +1,7 @@
 """Reproducibility through the command line: retraining from a manifest's own config and seed,
 in fresh processes (one with two BLAS threads), gives the same model bit for bit.
 
-tests/test_train.py trains twice in process and compares; here the manifest is the only input,
+tests/runs/test_train.py trains twice in process and compares; here the manifest is the only input,
 so it has to record everything that decides the model.
 """
 
@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app import store
-from app.bundle import load_served_model
+from app.bundles import store
+from app.bundles.load import load_served_model
 from app.domain.uncertainty import sample_dh
 from app.learning.config import TrainConfig
 from app.scoring import ServedModel

@@ -1,6 +1,6 @@
 """Model store faults, seen from the real command line and the service.
 
-tests/test_store.py proves the store's own guarantees with small artifacts; here the same
+tests/bundles/test_store.py proves the store's own guarantees with small artifacts; here the same
 faults are injected into a real trained bundle and observed where users meet them: the
 service (not ready, with the store's one-line reason; a failed reload keeps the old model),
 ``atgp score`` (exit 1, one line naming the file), real ``atgp train`` processes run twice at
@@ -28,10 +28,10 @@ import numpy as np
 import pytest
 from pydantic import SecretStr
 
-from app import store
 from app.api.main import create_app
 from app.api.settings import Settings
-from app.bundle import load_served_model
+from app.bundles import store
+from app.bundles.load import load_served_model
 from app.cli import main as cli
 from app.domain.study import SPEC_STUDY
 

@@ -2,7 +2,7 @@
 
 Labels come from one of three places: the study's exact FK (simulated candidates, the
 default), a labelled pool of the user's (``target_data``: the loop picks from it and a
-label reveals a stored position), or a :class:`~app.learning.labels.LabelSource` that
+label reveals a stored position), or a :class:`~app.runs.labels.LabelSource` that
 measures the simulated candidates the loop picks (``labels``: a program, a campaign).
 """
 
@@ -17,13 +17,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app import store
-from app.datasets import load_labelled
+from app.bundles import store
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import sample_dh
+from app.files.datasets import load_labelled
 from app.learning.active import Iteration, LoopResult, run_active_loop
 from app.learning.config import TrainConfig
-from app.learning.labels import LabelSource, check_measured
+from app.runs.labels import LabelSource, check_measured
 
 __all__ = ["Trained", "run_training", "train"]
 
@@ -65,7 +65,7 @@ def run_training(
 
     ``target_data``: an NPZ of ``dh`` and ``position_mm`` to pick from instead of simulated
     candidates. ``labels``: measures the simulated candidates the loop picks instead of
-    the study's FK; its failures (:class:`~app.learning.labels.LabelError`) propagate.
+    the study's FK; its failures (:class:`~app.runs.labels.LabelError`) propagate.
     """
     if target_data is not None and labels is not None:
         raise ValueError("give either target data or a label source, not both")

@@ -11,14 +11,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app import store
+from app.bundles import store
 from app.cli import main
 from app.domain.kinematics import forward_kinematics
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.config import TrainConfig, load_config
 from app.learning.model import ATGPRegressor
-from app.train import train
+from app.runs.train import train
 
 # SPEC "Inputs and outputs": the API contract, never reordered.
 SPEC_COLUMNS = [
@@ -198,7 +198,7 @@ def test_label_source_conflicts_are_refused_before_any_call(tmp_path: Path, smal
 
 
 def test_a_failing_label_source_publishes_nothing(tmp_path: Path, small: TrainConfig) -> None:
-    from app.learning.labels import LabelError
+    from app.runs.labels import LabelError
 
     class Broken(_Offset):
         def measure(self, dh: np.ndarray) -> np.ndarray:

@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app import store
-from app.bundle import load_served_model
+from app.bundles import store
+from app.bundles.load import load_served_model
 from app.cli import main
 from app.domain.study import load_study
 from app.domain.uncertainty import sample_dh
 
-STUDIES = Path(__file__).resolve().parents[1] / "docs" / "studies"
+STUDIES = Path(__file__).resolve().parents[2] / "docs" / "studies"
 
 
 def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:

@@ -11,7 +11,7 @@ process and on any cluster; :meth:`Runner.map_reduce` is that loop with progress
 ``local:N``, a ``distributed.LocalCluster`` of N single-threaded worker processes started
 for the run; ``tcp://HOST:PORT`` (or ``tls://``), a running scheduler. On a cluster the
 bundle's files are sent once to every worker (:class:`Shipment`, broadcast) and loaded
-there once per worker process, before the first chunk, by :func:`app.bundle.load_served_model`,
+there once per worker process, before the first chunk, by :func:`app.bundles.load.load_served_model`,
 which verifies signature, library versions, sizes and hashes; a worker that cannot fails
 the run with the store's one-line error before anything is written. A worker that dies is replaced (the nanny restarts it) and its
 chunks are run again elsewhere; since a chunk's result depends on the chunk alone, the run's
@@ -112,7 +112,7 @@ class Shipment:
 
     @classmethod
     def from_store(cls, store_dir: Path, name: str, version: str) -> Shipment:
-        from app import store
+        from app.bundles import store
 
         directory = Path(store_dir) / name / version
         try:
@@ -130,7 +130,7 @@ _MODELS_LOCK = threading.Lock()
 def _worker_model(shipment: Shipment) -> ServedModel:
     """The shipped model, loaded and verified once per process (from a private copy of its
     files, by the same code as every other load)."""
-    from app.bundle import load_served_model
+    from app.bundles.load import load_served_model
 
     with _MODELS_LOCK:
         model = _MODELS.get(shipment.manifest_sha256)

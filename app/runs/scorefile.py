@@ -1,6 +1,6 @@
 """Scoring a file of DH matrices into a file of outputs, chunk by chunk: NPZ, Zarr, or a summary.
 
-``atgp score`` reads a :class:`app.datasets.DhSource` in chunks, checks each with the
+``atgp score`` reads a :class:`app.files.datasets.DhSource` in chunks, checks each with the
 study's one check (trajectories numbered across chunks), scores it with
 :func:`app.scoring.score` and writes one array per :data:`OUTPUTS` entry, plus the Pf
 summary reduced from per-chunk counts (:class:`Counts`, integers, so the order of the
@@ -8,17 +8,17 @@ reduction cannot change them):
 
 - ``.npz``: in this process, reading, scoring and writing overlapped (chunks read and
   scored by two threads while the finished ones are written), the file laid out once and filled in place
-  (:class:`app.npzfile.NpzWriter`) under a temporary name renamed at the end
-  (:func:`app.atomic.replacing`); ``summary_json`` is its last member.
+  (:class:`app.files.npzfile.NpzWriter`) under a temporary name renamed at the end
+  (:func:`app.files.atomic.replacing`); ``summary_json`` is its last member.
 - ``.zarr``: a Zarr group, chunked along trajectories as the run is and compressed (Blosc
   LZ4 with byte shuffle: about 2× on these outputs at a small cost), each chunk written by
   whichever process scored it, a cluster worker included: nothing is gathered. It is
-  filled under a hidden temporary name and renamed at the end (:func:`app.atomic.creating_dir`),
+  filled under a hidden temporary name and renamed at the end (:func:`app.files.atomic.creating_dir`),
   so a run that stops early leaves nothing that looks like an output; the summary is the
   group's ``summary`` attribute.
 - no output (``--summary-only``): the counts alone, so 10^9 trajectories cost no disk.
 
-The per-chunk work is :func:`score_chunk`, mapped by an :class:`app.cluster.Runner`; the
+The per-chunk work is :func:`score_chunk`, mapped by an :class:`app.runs.cluster.Runner`; the
 scores of a trajectory do not depend on the chunk it is scored in, so outputs and summary are
 the same on any runner.
 """
@@ -36,11 +36,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.atomic import creating_dir, replacing
-from app.cluster import Chunk, InProcess, Runner, chunks
-from app.datasets import DataError, DhSource, check_dh, zarr_module
 from app.domain.failure import FailureEstimate
-from app.npzfile import NpzWriter
+from app.files.atomic import creating_dir, replacing
+from app.files.datasets import DataError, DhSource, check_dh, zarr_module
+from app.files.npzfile import NpzWriter
+from app.runs.cluster import Chunk, InProcess, Runner, chunks
 from app.scoring import OUTPUTS, Scores, ServedModel, score
 
 __all__ = ["Counts", "ZarrSink", "score_chunk", "score_file"]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app import store
+from app.bundles import store
 from app.domain.study import Study, StudyError
 from app.learning.model import ATGPRegressor
 from app.scoring import ServedModel
@@ -19,7 +19,7 @@ def load_served_model(
 ) -> ServedModel:
     """Load, verify (hashes, libraries, signature if a key is set) and assemble a bundle.
 
-    Raises :class:`app.store.StoreError` subclasses with a one-line reason.
+    Raises :class:`app.bundles.store.StoreError` subclasses with a one-line reason.
     """
     bundle = store.load(store_dir, name, version)
     where = f"bundle {bundle.name}/{bundle.version}"

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.store import (
+from app.bundles.store import (
     LATEST,
     MANIFEST,
     SIGNATURE,
@@ -40,7 +40,7 @@ from app.store import (
     resolve,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BAD_TOKENS = ["../x", "a/b", "..", ".", "", "/abs", "/tmp", "a\x00b", "x" * 65, ".hidden", "latest", "a..b"]
 
 
@@ -496,7 +496,7 @@ def test_crash_between_rename_and_pointers(
 ) -> None:
     # The window between the bundle's rename and the pointer moves is too short for the
     # SIGKILL test to hit reliably; fail the first or second pointer write instead.
-    import app.store as store_mod
+    import app.bundles.store as store_mod
 
     before = _small(store)
     real, calls = store_mod._write_pointer, []
@@ -557,7 +557,7 @@ def test_concurrent_publishes_from_two_processes(store: Path) -> None:
 _CHILD = """
 import sys
 import numpy as np
-from app.store import publish
+from app.bundles.store import publish
 big = np.arange(3_000_000, dtype=np.float64)  # 24 MB: publishing takes long enough to interrupt
 print("ready", flush=True)
 publish(sys.argv[1], "big", {"x": big, "y": [1, 2, 3]}, {"kind": "kill-test"})

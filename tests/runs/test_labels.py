@@ -13,7 +13,7 @@ import pytest
 
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
-from app.learning.labels import CommandLabels, LabelError, check_measured, load_measured
+from app.runs.labels import CommandLabels, LabelError, check_measured, load_measured
 
 PY = sys.executable
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.npzfile import NpzWriter, npz_bytes, read_npy_header
+from app.files.npzfile import NpzWriter, npz_bytes, read_npy_header
 
 
 def test_rows_appended_in_chunks_read_back_as_savez(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ A campaign is one directory::
 
 Nothing but ``measured.npz`` changes after ``start``: what the loop asks next is not
 stored but recomputed by replaying the deterministic active loop (the trainer's own
-:func:`app.train.run_training`, on the pool the config's seed draws) over the stored
+:func:`app.runs.train.run_training`, on the pool the config's seed draws) over the stored
 measurements, with a label source that stops the loop (:class:`Unmeasured`) at the first
 trajectory not yet measured. So the asked trajectories, the stopping criterion and the
 published model are the ones ``atgp train --label-command`` gets from the same
@@ -22,7 +22,7 @@ order. A measured NPY carries no identity; it must hold the asked trajectories i
 asked order (the same contract as a label command's output). Positions equal to the last
 bit to ones already told are refused (the same answer told twice).
 
-Crash safety, as in :mod:`app.store`, every file written through :mod:`app.atomic`:
+Crash safety, as in :mod:`app.bundles.store`, every file written through :mod:`app.files.atomic`:
 ``start`` writes and fsyncs ``campaign.json`` in a temporary directory beside the target
 and renames it into place, so a campaign directory is complete or absent. ``tell`` writes
 the new ``measured.npz`` to an fsynced temporary file in the directory, ``os.replace``-s
@@ -53,19 +53,19 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
-from app import store
-from app.atomic import fsync_dir, locked, replacing, write_atomic
-from app.datasets import MEASURED_COLUMNS, load_measured_positions
+from app.bundles import store
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.study import Study, StudyError
 from app.domain.uncertainty import iter_dh, sample_dh
+from app.files.atomic import fsync_dir, locked, replacing, write_atomic
+from app.files.datasets import MEASURED_COLUMNS, load_measured_positions
 from app.learning.active import Iteration, resolve_prior
 from app.learning.config import TrainConfig
 from app.learning.features import choose_features
-from app.learning.labels import LabelError
 from app.learning.preprocessing import PreprocessingChain
+from app.runs.labels import LabelError
+from app.runs.train import Trained, run_training
 from app.scoring import ServedModel, score
-from app.train import Trained, run_training
 
 __all__ = [
     "FORMAT",

@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app import store
-from app.bundle import load_served_model
+from app.bundles import store
+from app.bundles.load import load_served_model
 from app.domain.failure import p_fail
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh, simulate

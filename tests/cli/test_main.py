@@ -13,16 +13,17 @@ from typing import Any
 
 import numpy as np
 import pytest
-from analysis.helpers import exact_model  # tests/ is on sys.path (the rootdir conftest)
-from cli_helpers import assert_one_line_error, run
 
-from app.bundle import load_served_model
+from app.bundles.load import load_served_model
+from app.bundles.store import list_bundles
 from app.cli import main
 from app.domain.kinematics import forward_kinematics
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import simulate
 from app.scoring import OUTPUTS, score
-from app.store import list_bundles
+
+from analysis.helpers import exact_model  # tests/ is on sys.path (the rootdir conftest)
+from cli.helpers import assert_one_line_error, run
 
 
 @pytest.fixture(scope="module")
@@ -208,7 +209,7 @@ def test_reliability_refuses_bad_input(
     assert_one_line_error(err, "reliability", "samples must be between 1 and")
     # a study with no uncertain column has no sensitivity
     fixed = Study.from_dict({**SPEC_STUDY.to_dict(), "name": "fixed", "uncertainty": {}})
-    monkeypatch.setattr("app.bundle.load_served_model", lambda *a: exact_model(fixed))
+    monkeypatch.setattr("app.bundles.load.load_served_model", lambda *a: exact_model(fixed))
     code, _, err = run(capsys, *base, "--sensitivity", "--samples", "100")
     assert code == 1
     assert_one_line_error(err, "reliability", "no uncertain column")
@@ -445,7 +446,7 @@ def test_evaluate_needs_a_set(capsys: pytest.CaptureFixture[str], tmp_path: Path
 
 
 # -- labels from a program ----------------------------------------------------------------------
-ARM = [sys.executable, str(Path(__file__).resolve().parents[1] / "bench" / "simulated_arm.py"), "--arm", "1"]
+ARM = [sys.executable, str(Path(__file__).resolve().parents[2] / "bench" / "simulated_arm.py"), "--arm", "1"]
 
 
 def _small_config(tmp_path: Path, **fields: object) -> Path:
@@ -539,7 +540,7 @@ def test_score_a_named_model_of_another_study(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, two_study_store: Path
 ) -> None:
     """``--model NAME --model-version V`` scores with that bundle, checked by its study."""
-    from app import store
+    from app.bundles import store
     from app.domain.uncertainty import sample_dh
 
     served = load_served_model(two_study_store, "ur10e-place")
@@ -621,7 +622,7 @@ def test_score_refuses_bad_cluster_input(
 ) -> None:
     import zarr
 
-    monkeypatch.setattr("app.cluster.CONNECT_TIMEOUT_S", 0.5)
+    monkeypatch.setattr("app.runs.cluster.CONNECT_TIMEOUT_S", 0.5)
     data, out, extra = tmp_path / "in.zarr", tmp_path / "out.zarr", []
     dh, _ = simulate(5, 1)
     if case == "zarr of the wrong shape":

@@ -17,10 +17,12 @@ import numpy as np
 import pytest
 from distributed import Client, LocalCluster
 
-from app import store
 from app.analysis.report import evaluate
-from app.bundle import load_served_model
-from app.cluster import (
+from app.bundles import store
+from app.bundles.load import load_served_model
+from app.domain.uncertainty import sample_dh
+from app.files.datasets import DataError, open_dh
+from app.runs.cluster import (
     Chunk,
     ClusterError,
     InProcess,
@@ -30,9 +32,7 @@ from app.cluster import (
     chunks,
     open_runner,
 )
-from app.datasets import DataError, open_dh
-from app.domain.uncertainty import sample_dh
-from app.scorefile import score_file
+from app.runs.scorefile import score_file
 from app.scoring import OUTPUTS, ServedModel
 
 cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the jobs below, on the workers
@@ -65,7 +65,7 @@ def test_without_a_cluster_the_runner_is_this_process(default_store: Path) -> No
 
 
 def test_an_unreachable_scheduler_is_one_line(default_store: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr("app.cluster.CONNECT_TIMEOUT_S", 0.5)
+    monkeypatch.setattr("app.runs.cluster.CONNECT_TIMEOUT_S", 0.5)
     model = load_served_model(default_store)
     started = time.monotonic()
     with (

@@ -12,20 +12,21 @@ from typing import Any
 
 import numpy as np
 import pytest
-from cli_helpers import assert_one_line_error, run
 
-from app import campaign as campaign_module
-from app.bundle import load_served_model
-from app.campaign import Campaign, CampaignError, trajectory_id
+from app.bundles.load import load_served_model
+from app.bundles.store import list_bundles
 from app.cli import main
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.config import TrainConfig, load_config
-from app.learning.labels import CommandLabels
-from app.store import list_bundles
-from app.train import train
+from app.runs import campaign as campaign_module
+from app.runs.campaign import Campaign, CampaignError, trajectory_id
+from app.runs.labels import CommandLabels
+from app.runs.train import train
 
-ROOT = Path(__file__).resolve().parents[1]
+from cli.helpers import assert_one_line_error, run
+
+ROOT = Path(__file__).resolve().parents[2]
 ARM = [sys.executable, str(ROOT / "bench" / "simulated_arm.py"), "--arm", "2"]
 FIELDS = {"pool_size": 300, "max_labels": 13}
 

@@ -148,7 +148,7 @@ class NpzWriter:
 
     def finish(self, extra: Mapping[str, NDArray[Any]]) -> None:
         """Add the whole arrays ``extra`` as the last members, then the CRCs and the central
-        directory; closes the file (not fsynced: :func:`app.atomic.replacing` does)."""
+        directory; closes the file (not fsynced: :func:`app.files.atomic.replacing` does)."""
         try:
             for key, member in self._members.items():
                 if member.written != member.size - len(member.head):

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import zarr
 
-from app.bundle import load_served_model
-from app.datasets import DataError, open_dh
+from app.bundles.load import load_served_model
 from app.domain.failure import failure_probability
 from app.domain.uncertainty import sample_dh
-from app.scorefile import score_file
+from app.files.datasets import DataError, open_dh
+from app.runs.scorefile import score_file
 from app.scoring import OUTPUTS, ServedModel, score
 
 N = 3000
@@ -160,7 +160,7 @@ def test_a_run_that_stops_leaves_no_output(
             raise KeyboardInterrupt
         return real(*args, **kwargs)  # type: ignore[arg-type]
 
-    monkeypatch.setattr("app.scorefile.score", interrupted)
+    monkeypatch.setattr("app.runs.scorefile.score", interrupted)
     with pytest.raises(KeyboardInterrupt):
         score_file(model, open_dh(_save(tmp_path / "in.npy", dh), model.study), tmp_path / out, chunk=500)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.npy"]
@@ -176,7 +176,7 @@ def test_an_existing_zarr_output_is_never_replaced(model: ServedModel, dh: np.nd
 
 
 def test_a_cluster_needs_chunkable_input_and_a_zarr_output(model: ServedModel, dh: np.ndarray, tmp_path: Path) -> None:
-    from app.cluster import Runner
+    from app.runs.cluster import Runner
 
     elsewhere = Runner()  # any runner whose chunks run in other processes
     np.savez_compressed(tmp_path / "c.npz", dh=dh)

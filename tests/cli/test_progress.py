@@ -7,8 +7,8 @@ import io
 
 import pytest
 
-from app import progress
-from app.progress import Progress
+from app.cli import progress
+from app.cli.progress import Progress
 
 
 class Terminal(io.StringIO):

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.atomic import locked, new_file, replacing, write_atomic, write_new
+from app.files.atomic import locked, new_file, replacing, write_atomic, write_new
 
 
 def test_write_atomic_replaces_the_file_whole(tmp_path: Path) -> None:
@@ -60,7 +60,7 @@ def test_new_files_are_never_overwrites(tmp_path: Path) -> None:
 
 
 def test_creating_dir_appears_whole_or_not_at_all(tmp_path: Path) -> None:
-    from app.atomic import creating_dir
+    from app.files.atomic import creating_dir
 
     target = tmp_path / "sub" / "out.zarr"
     with creating_dir(target) as tmp:

@@ -21,14 +21,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from app.atomic import replacing
-from app.datasets import DataError
+from app.cli.progress import Progress
 from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study, StudyError, load_study
+from app.files.atomic import replacing
+from app.files.datasets import DataError
 from app.learning.config import PRESETS, ConfigError, load_config
-from app.progress import Progress
 
 if TYPE_CHECKING:
-    from app.cluster import Runner
+    from app.runs.cluster import Runner
 
 __all__ = ["main"]
 
@@ -71,13 +71,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from app.train import train
+    from app.runs.train import train
 
     study = _study(args)
     config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
     labels = None
     if args.label_command is not None:
-        from app.learning.labels import CommandLabels
+        from app.runs.labels import CommandLabels
 
         labels = CommandLabels(args.label_command, study, args.label_timeout)
     bar = Progress(f"train {config.preset}", config.max_labels, args.quiet, unit="labels")
@@ -107,8 +107,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from app.analysis import figures
     from app.analysis.report import evaluate, write_report
-    from app.bundle import load_served_model
-    from app.cluster import open_runner
+    from app.bundles.load import load_served_model
+    from app.runs.cluster import open_runner
 
     model = load_served_model(_store(args), args.model, args.model_version)
     if args.data:
@@ -144,8 +144,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_reliability(args: argparse.Namespace) -> int:
     from app.analysis.reliability import check_options, reliability, write_reliability
-    from app.bundle import load_served_model
-    from app.cluster import open_runner
+    from app.bundles.load import load_served_model
+    from app.runs.cluster import open_runner
 
     check_options(args.tolerance_mm, args.samples, args.method, None)  # before loading anything
     model = load_served_model(_store(args), args.model, args.model_version)
@@ -194,7 +194,7 @@ def _pct(share: float | None) -> str:
 
 def _evaluate_measured(args: argparse.Namespace, model: Any) -> int:
     from app.analysis.measured import evaluate_measured, write_measured_report
-    from app.datasets import load_labelled
+    from app.files.datasets import load_labelled
 
     if args.samples is not None or args.seed is not None:
         raise DataError("--data evaluates the measured set as given: --samples and --seed do not apply")
@@ -224,7 +224,7 @@ def _evaluate_measured(args: argparse.Namespace, model: Any) -> int:
 
 def _progress(label: str, total: int, quiet: bool, runner: Runner, unit: str = "trajectories") -> Progress:
     """The progress of a run, after saying where it runs when that is not here."""
-    from app.cluster import InProcess
+    from app.runs.cluster import InProcess
 
     if not quiet and not isinstance(runner, InProcess):
         print(f"{label}: on {runner.where}", file=sys.stderr)
@@ -232,10 +232,10 @@ def _progress(label: str, total: int, quiet: bool, runner: Runner, unit: str = "
 
 
 def cmd_score(args: argparse.Namespace) -> int:
-    from app.bundle import load_served_model
-    from app.cluster import open_runner
-    from app.datasets import open_dh
-    from app.scorefile import score_file
+    from app.bundles.load import load_served_model
+    from app.files.datasets import open_dh
+    from app.runs.cluster import open_runner
+    from app.runs.scorefile import score_file
 
     model = load_served_model(_store(args), args.model, args.model_version)
     source = open_dh(Path(args.input), model.study)
@@ -265,8 +265,8 @@ def cmd_score(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app import store
-    from app.train import train
+    from app.bundles import store
+    from app.runs.train import train
 
     store_dir = _store(args)
     if not args.model and not args.models and not store.list_bundles(store_dir):
@@ -307,7 +307,7 @@ def _replaying(config: Any, quiet: bool) -> Iterator[Callable[[Any], None]]:
 
 
 def cmd_campaign_start(args: argparse.Namespace) -> int:
-    from app.campaign import Campaign
+    from app.runs.campaign import Campaign
 
     config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
     campaign = Campaign.start(Path(args.dir), _study(args), config)
@@ -321,7 +321,7 @@ def cmd_campaign_start(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign_next(args: argparse.Namespace) -> int:
-    from app.campaign import Campaign
+    from app.runs.campaign import Campaign
 
     campaign = Campaign.open(Path(args.dir))
     with _replaying(campaign.config, args.quiet) as progress:
@@ -346,7 +346,7 @@ def cmd_campaign_next(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign_tell(args: argparse.Namespace) -> int:
-    from app.campaign import Campaign
+    from app.runs.campaign import Campaign
 
     campaign = Campaign.open(Path(args.dir))
     with _replaying(campaign.config, args.quiet) as progress:
@@ -360,7 +360,7 @@ def cmd_campaign_tell(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign_status(args: argparse.Namespace) -> int:
-    from app.campaign import Campaign
+    from app.runs.campaign import Campaign
 
     campaign = Campaign.open(Path(args.dir))
     config = campaign.config
@@ -418,7 +418,7 @@ def cmd_campaign_status(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign_publish(args: argparse.Namespace) -> int:
-    from app.campaign import Campaign
+    from app.runs.campaign import Campaign
 
     campaign = Campaign.open(Path(args.dir))
     with _replaying(campaign.config, args.quiet) as progress:
@@ -471,7 +471,7 @@ def _tolerance_mm(text: str) -> float:
 
 
 def _cluster(text: str) -> str:
-    from app.cluster import check_cluster
+    from app.runs.cluster import check_cluster
 
     try:
         return check_cluster(text)
@@ -714,9 +714,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pydantic import ValidationError
 
     from app.analysis.response import WorkLimitExceeded
-    from app.cluster import ClusterError
-    from app.learning.labels import LabelError
-    from app.store import StoreError
+    from app.bundles.store import StoreError
+    from app.runs.cluster import ClusterError
+    from app.runs.labels import LabelError
 
     args = build_parser().parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.datasets import DataError, check_dh, load_dh, load_labelled
 from app.domain.uncertainty import simulate
+from app.files.datasets import DataError, check_dh, load_dh, load_labelled
 
 
 @pytest.fixture(scope="module")

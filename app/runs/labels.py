@@ -2,7 +2,7 @@
 
 A :class:`LabelSource` measures k DH matrices of a study, (k, T, C), and returns their
 measured end-effector positions, (k, T, 3) float64 mm, in the same order. The trainer
-(:func:`app.train.train`) draws the candidates from the study's uncertainty model and asks
+(:func:`app.runs.train.train`) draws the candidates from the study's uncertainty model and asks
 its label source for the initial design, then for every trajectory the loop picks.
 
 :class:`CommandLabels` runs a program outside this process for every call (a laser

@@ -49,7 +49,7 @@ from typing import Any
 
 import joblib
 
-from app.atomic import fsync_dir, locked, new_file, write_atomic, write_new
+from app.files.atomic import fsync_dir, locked, new_file, write_atomic, write_new
 
 __all__ = [
     "SIGNING_KEY_ENV",

@@ -28,8 +28,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.study import SPEC_STUDY, InputError, Study
-from app.learning.labels import LabelError, load_measured
-from app.npzfile import read_npy_header
+from app.files.npzfile import read_npy_header
+from app.runs.labels import LabelError, load_measured
 
 __all__ = [
     "MEASURED_COLUMNS",

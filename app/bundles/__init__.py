@@ -1,0 +1,1 @@
+"""Model bundles: the versioned store on disk and loading a bundle into a served model."""

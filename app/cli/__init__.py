@@ -1,0 +1,5 @@
+"""The command line, ``atgp``."""
+
+from app.cli.main import main
+
+__all__ = ["main"]

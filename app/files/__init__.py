@@ -1,0 +1,1 @@
+"""Files: atomic writes, NPY/NPZ reading and writing, and the data sets of DH matrices."""

@@ -1,0 +1,1 @@
+"""Runs: training, measurement campaigns, label commands, score files and the cluster."""
