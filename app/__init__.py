@@ -1,10 +1,18 @@
-"""ur5-atgp: a Gaussian-process surrogate of UR5 forward kinematics under DH uncertainty.
+"""ur5-atgp: a Gaussian-process surrogate of robot forward kinematics under DH uncertainty.
 
-The folders read as the architecture, arrows pointing one way (service → model →
-kinematics): domain (``kinematics``, ``uncertainty``, ``reliability``), learning
-(``preprocessing``, ``source_domain``, ``model``, ``active``, ``config``, ``train``),
-store (``store``, ``bundle``), the shared scoring path (``scoring``), evaluation
-(``report``, ``figures``), the command line (``cli``) and the service (``api``).
+The packages are the layers, bottom to top; each imports only those below it
+(``tests/test_layers.py`` holds the rule):
+
+- ``errors``: the one exception tree;
+- ``domain``: kinematics, studies and robots, the sampler, deviation and Pf;
+- ``files``: atomic writes, NPY/NPZ, data sets;
+- ``learning``: preprocessing, features, the GP model, the active loop;
+- ``scoring``: the one ``score()`` every entry point calls, and its outputs table;
+- ``bundles``: the store on disk and loading a bundle;
+- ``runs``: training, campaigns, label commands, score files, the cluster;
+- ``analysis``: evaluation, reliability analysis, reports and figures;
+- ``api``: the HTTP service;
+- ``cli``: the ``atgp`` command line.
 """
 
 __version__ = "0.1.0"

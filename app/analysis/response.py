@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.uncertainty import FactorSpace
+from app.errors import WorkTimeout
 from app.scoring import ServedModel
 
 __all__ = ["CHUNK", "MaxDeviation", "WorkLimitExceeded"]
@@ -28,7 +29,7 @@ __all__ = ["CHUNK", "MaxDeviation", "WorkLimitExceeded"]
 CHUNK = 32768  # trajectories per surrogate call (a few tens of MB of DH matrices)
 
 
-class WorkLimitExceeded(RuntimeError):
+class WorkLimitExceeded(WorkTimeout):
     """The analysis ran past its deadline (``max_seconds``); nothing was written."""
 
 

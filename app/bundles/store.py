@@ -49,6 +49,7 @@ from typing import Any
 
 import joblib
 
+from app.errors import BundleRefused
 from app.files.atomic import fsync_dir, locked, new_file, write_atomic, write_new
 
 __all__ = [
@@ -89,12 +90,8 @@ _POINTER_MAX = 256
 _CHUNK = 1 << 20
 
 
-class StoreError(Exception):
+class StoreError(BundleRefused):
     """Base of every store error; ``str(e)`` is one line naming the bundle and file."""
-
-    def __init__(self, message: str) -> None:
-        # One line whatever the wrapped exception said, so logs and HTTP bodies stay tidy.
-        super().__init__(" ".join(message.split()))
 
 
 class BundleNotFound(StoreError):

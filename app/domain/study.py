@@ -30,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 
 from app.domain.kinematics import DHLayout, forward_kinematics
 from app.domain.robots import ROBOTS, Joint
+from app.errors import BadInput
 
 __all__ = [
     "ANGLE_LIMIT_DEG",
@@ -56,11 +57,11 @@ _KINDS = ("theta", "d", "a", "alpha")
 _DRAW_ORDER = {"a": 0, "d": 1, "alpha": 2, "theta": 3}
 
 
-class StudyError(ValueError):
+class StudyError(BadInput):
     """A study file or dict that cannot be used; the message is one line naming the key."""
 
 
-class InputError(ValueError):
+class InputError(BadInput):
     """DH matrices that do not fit a study; ``errors`` lists ``{"loc", "msg", "type"}`` entries.
 
     ``loc`` indexes the (n, T, C) array: ``[trajectory, step, column]``.

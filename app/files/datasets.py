@@ -28,17 +28,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.study import SPEC_STUDY, InputError, Study
+from app.errors import BadFile
 from app.files.npzfile import read_npy_header
-from app.runs.labels import LabelError, load_measured
 
 __all__ = [
     "MEASURED_COLUMNS",
     "DataError",
     "DhSource",
     "check_dh",
+    "check_measured",
     "check_positions",
     "load_dh",
     "load_labelled",
+    "load_measured",
     "load_measured_positions",
     "open_dh",
     "zarr_module",
@@ -47,7 +49,7 @@ __all__ = [
 MEASURED_COLUMNS = ("id", "step", "x_mm", "y_mm", "z_mm")  # a measured CSV, one row per step
 
 
-class DataError(ValueError):
+class DataError(BadFile):
     """A data file or array that cannot be used."""
 
 
@@ -103,6 +105,45 @@ def check_positions(position: NDArray[np.generic], n: int, what: str, study: Stu
     return out
 
 
+def check_measured(positions: object, k: int, study: Study, what: str) -> NDArray[np.float64]:
+    """``positions`` if it is a float64 array of shape (k, T, 3) with finite values, else
+    DataError naming ``what``."""
+    shape = (k, study.n_steps, 3)
+    if not isinstance(positions, np.ndarray):
+        raise DataError(f"{what}: expected an array of shape {shape}, got {type(positions).__name__}")
+    if positions.dtype != np.float64:
+        raise DataError(f"{what}: expected dtype float64, got {positions.dtype}")
+    if positions.shape != shape:
+        raise DataError(
+            f"{what}: expected shape {shape} (k trajectories, T steps, x y z), got {positions.shape}"
+        )
+    if not np.isfinite(positions).all():
+        i, t, _ = np.argwhere(~np.isfinite(positions))[0]
+        raise DataError(
+            f"{what}: trajectory {i}, step {t}: not a finite number ({positions[i, t].tolist()})"
+        )
+    return np.array(positions)  # a plain in-memory copy, never a view into a file
+
+
+def load_measured(path: Path, k: int, study: Study, what: str) -> NDArray[np.float64]:
+    """Measured positions (k, T, 3) float64 from an NPY file, read with ``allow_pickle=False``;
+    DataError naming ``what`` if it is not one (a pickle, an NPZ, another shape or dtype, NaN)."""
+    try:
+        with open(path, "rb") as f:
+            if f.read(6) != b"\x93NUMPY":
+                raise DataError(f"{what}: not an NPY file")
+        loaded = np.load(path, allow_pickle=False)
+    except DataError:
+        raise
+    except FileNotFoundError:
+        raise DataError(f"{what}: no such file") from None
+    except ValueError as exc:  # a pickle (object array), a malformed header
+        raise DataError(f"{what}: not a plain numeric NPY file ({exc})") from None
+    except (OSError, EOFError) as exc:
+        raise DataError(f"{what}: cannot be read as NPY ({exc})") from None
+    return check_measured(loaded, k, study, what)
+
+
 def load_labelled(path: Path, study: Study = SPEC_STUDY) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``dh`` (n, T, C) and ``position_mm`` (n, T, 3) from an NPZ written by ``atgp simulate``."""
     npz = _open(path, mmap=False)
@@ -138,10 +179,7 @@ def load_measured_positions(path: Path, ids: list[str], study: Study) -> NDArray
     row per trajectory and step, with the asked ids and steps in the asked order.
     """
     if path.suffix.lower() == ".npy":
-        try:
-            return load_measured(path, len(ids), study, str(path))
-        except LabelError as exc:
-            raise DataError(str(exc)) from None
+        return load_measured(path, len(ids), study, str(path))
     if path.suffix.lower() == ".csv":
         return _measured_csv(path, ids, study)
     raise DataError(f"{path}: expected a measured .npy (k, T, 3) or .csv ({', '.join(MEASURED_COLUMNS)})")

@@ -15,12 +15,14 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from app.errors import BadInput
+
 __all__ = ["PRESETS", "ConfigError", "TrainConfig", "load_config"]
 
 EVALUATION_SIZE = 550_000  # the paper's evaluation set; its target pool is 15 % of it
 
 
-class ConfigError(ValueError):
+class ConfigError(BadInput):
     """A config that cannot be used; the message is one line."""
 
 

@@ -57,6 +57,7 @@ from app.bundles import store
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.study import Study, StudyError
 from app.domain.uncertainty import iter_dh, sample_dh
+from app.errors import BadFile
 from app.files.atomic import fsync_dir, locked, replacing, write_atomic
 from app.files.datasets import MEASURED_COLUMNS, load_measured_positions
 from app.learning.active import Iteration, resolve_prior
@@ -88,11 +89,8 @@ ID_HEX = 16  # 64 bits of SHA-256: no collision among any pool's trajectories
 _SCORE_CHUNK = 65536
 
 
-class CampaignError(ValueError):
+class CampaignError(BadFile):
     """A campaign directory or a measured file that cannot be used; one line."""
-
-    def __init__(self, message: str) -> None:
-        super().__init__(" ".join(message.split()))
 
 
 class Unmeasured(LabelError):

@@ -40,6 +40,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from app.errors import Unavailable
+
 if TYPE_CHECKING:  # imported where used: `atgp --help` and argument checks stay light
     from app.scoring import ServedModel
 
@@ -66,11 +68,8 @@ R = TypeVar("R")
 A = TypeVar("A")
 
 
-class ClusterError(Exception):
+class ClusterError(Unavailable):
     """The cluster cannot be started or reached, or lost a chunk; one line."""
-
-    def __init__(self, message: str) -> None:
-        super().__init__(" ".join(message.split()))
 
 
 @dataclass(frozen=True)

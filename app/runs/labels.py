@@ -31,25 +31,22 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.study import Study
+from app.errors import Unavailable
+from app.files.datasets import DataError, load_measured
 
 __all__ = [
     "DEFAULT_TIMEOUT_S",
     "CommandLabels",
     "LabelError",
     "LabelSource",
-    "check_measured",
-    "load_measured",
 ]
 
 DEFAULT_TIMEOUT_S = 600.0
 _QUOTED_CHARS = 200  # of the command's last log line, in an error message
 
 
-class LabelError(Exception):
+class LabelError(Unavailable):
     """A label source that could not deliver; ``str(e)`` is one line."""
-
-    def __init__(self, message: str) -> None:
-        super().__init__(" ".join(message.split()))
 
 
 class LabelSource(Protocol):
@@ -58,26 +55,6 @@ class LabelSource(Protocol):
     def measure(self, dh: NDArray[np.float64]) -> NDArray[np.float64]: ...
 
     def describe(self) -> dict[str, Any]: ...  # plain JSON for the manifest
-
-
-def check_measured(positions: object, k: int, study: Study, what: str) -> NDArray[np.float64]:
-    """``positions`` if it is a float64 array of shape (k, T, 3) with finite values, else
-    LabelError naming ``what``."""
-    shape = (k, study.n_steps, 3)
-    if not isinstance(positions, np.ndarray):
-        raise LabelError(f"{what}: expected an array of shape {shape}, got {type(positions).__name__}")
-    if positions.dtype != np.float64:
-        raise LabelError(f"{what}: expected dtype float64, got {positions.dtype}")
-    if positions.shape != shape:
-        raise LabelError(
-            f"{what}: expected shape {shape} (k trajectories, T steps, x y z), got {positions.shape}"
-        )
-    if not np.isfinite(positions).all():
-        i, t, _ = np.argwhere(~np.isfinite(positions))[0]
-        raise LabelError(
-            f"{what}: trajectory {i}, step {t}: not a finite number ({positions[i, t].tolist()})"
-        )
-    return np.array(positions)  # a plain in-memory copy, never a view into a file
 
 
 def _last_line(log: Path) -> str:
@@ -164,23 +141,7 @@ class CommandLabels:
                 raise LabelError(
                     f"{where}: exited 0 but wrote no output file (expected an NPY at the second path)"
                 )
-            return load_measured(out, k, self.study, f"{where}: output")
-
-
-def load_measured(path: Path, k: int, study: Study, what: str) -> NDArray[np.float64]:
-    """Measured positions (k, T, 3) float64 from an NPY file, read with ``allow_pickle=False``;
-    LabelError naming ``what`` if it is not one (a pickle, an NPZ, another shape or dtype, NaN)."""
-    try:
-        with open(path, "rb") as f:
-            if f.read(6) != b"\x93NUMPY":
-                raise LabelError(f"{what}: not an NPY file")
-        loaded = np.load(path, allow_pickle=False)
-    except LabelError:
-        raise
-    except FileNotFoundError:
-        raise LabelError(f"{what}: no such file") from None
-    except ValueError as exc:  # a pickle (object array), a malformed header
-        raise LabelError(f"{what}: not a plain numeric NPY file ({exc})") from None
-    except (OSError, EOFError) as exc:
-        raise LabelError(f"{what}: cannot be read as NPY ({exc})") from None
-    return check_measured(loaded, k, study, what)
+            try:
+                return load_measured(out, k, self.study, f"{where}: output")
+            except DataError as exc:
+                raise LabelError(str(exc)) from None

@@ -20,10 +20,10 @@ from numpy.typing import NDArray
 from app.bundles import store
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import sample_dh
-from app.files.datasets import load_labelled
+from app.files.datasets import DataError, check_measured, load_labelled
 from app.learning.active import Iteration, LoopResult, run_active_loop
 from app.learning.config import TrainConfig
-from app.runs.labels import LabelSource, check_measured
+from app.runs.labels import LabelError, LabelSource
 
 __all__ = ["Trained", "run_training", "train"]
 
@@ -92,7 +92,10 @@ def run_training(
         calls.append(len(indices))
         if labels is not None:
             measured = labels.measure(pool_dh[indices])
-            return check_measured(measured, len(indices), study, "label source")
+            try:
+                return check_measured(measured, len(indices), study, "label source")
+            except DataError as exc:
+                raise LabelError(str(exc)) from None
         return pool_mm[indices] if pool_mm is not None else study.forward_kinematics(pool_dh[indices])
 
     truth = None

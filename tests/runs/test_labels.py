@@ -13,7 +13,8 @@ import pytest
 
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
-from app.runs.labels import CommandLabels, LabelError, check_measured, load_measured
+from app.files.datasets import DataError, check_measured, load_measured
+from app.runs.labels import CommandLabels, LabelError
 
 PY = sys.executable
 
@@ -138,9 +139,9 @@ def test_bad_command_settings(command: str, timeout: float, needle: str) -> None
 def test_check_and_load_measured(tmp_path: Path) -> None:
     good = np.ones((2, 10, 3))
     np.testing.assert_array_equal(check_measured(good, 2, SPEC_STUDY, "x"), good)
-    with pytest.raises(LabelError, match="x: expected an array"):
+    with pytest.raises(DataError, match="x: expected an array"):
         check_measured([[1.0]], 2, SPEC_STUDY, "x")
     np.save(tmp_path / "m.npy", good)
     np.testing.assert_array_equal(load_measured(tmp_path / "m.npy", 2, SPEC_STUDY, "m"), good)
-    with pytest.raises(LabelError, match="m: no such file"):
+    with pytest.raises(DataError, match="m: no such file"):
         load_measured(tmp_path / "none.npy", 2, SPEC_STUDY, "m")
