@@ -344,7 +344,7 @@ def evaluate(
     Returns
     -------
     report : dict
-        JSON-serialisable (plain ints, floats, lists): see the module docs and the README.
+        JSON-serialisable (plain ints, floats, lists): see the module docs and docs/cli.md.
     """
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")

@@ -77,10 +77,12 @@ class Settings(BaseSettings):
     drain_timeout_s: float = Field(
         default=30.0, ge=0, allow_inf_nan=False, description="On SIGTERM, longest wait for admitted requests."
     )
-    log_level: Literal["debug", "info", "warning", "error", "critical"] = "info"
-    workers: int = Field(default=1, gt=0)
-    host: str = "127.0.0.1"
-    port: int = Field(default=8000, ge=0, le=65535)
+    log_level: Literal["debug", "info", "warning", "error", "critical"] = Field(
+        default="info", description="Logs are JSON lines on stderr: request id, route, status, latency."
+    )
+    workers: int = Field(default=1, gt=0, description="uvicorn worker processes.")
+    host: str = Field(default="127.0.0.1", description="Address to listen on.")
+    port: int = Field(default=8000, ge=0, le=65535, description="Port to listen on.")
     admin_token: SecretStr | None = Field(
         default=None, description="Enables POST /admin/reload, guarded by 'Authorization: Bearer <token>'."
     )

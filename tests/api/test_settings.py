@@ -65,3 +65,15 @@ def test_to_env_round_trip(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> N
     for key, value in env.items():
         monkeypatch.setenv(key, value)
     assert Settings() == original
+
+
+def test_the_settings_table_in_docs_is_generated_from_settings() -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run(
+        [sys.executable, str(root / "scripts" / "settings_table.py"), "--check"], capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr

@@ -4,7 +4,7 @@ Given a route, the shape of the model it names and the request (body text parsed
 Python's ``json`` parses it: last duplicate key wins, ``NaN``/``Infinity`` literals become
 non-finite floats), each function returns ``None`` when the request is invalid, else the
 :class:`Expected` scoring call. The bounds and strictness rules are those of
-``app/api/README.md`` and STUDY.md (angles within ±360 deg; a length keeps its nominal's
+``docs/service.md`` and STUDY.md (angles within ±360 deg; a length keeps its nominal's
 sign, within 10,000 mm), restated here rather than imported, so that a change in the
 service shows up as a disagreement. What the oracle takes from a study is only its facts:
 the number of steps, the columns' names and the nominal row.
