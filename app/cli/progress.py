@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from tqdm import tqdm
 
-__all__ = ["LINE_EVERY_S", "Progress"]
+if TYPE_CHECKING:
+    from app.runs.cluster import Runner
+
+__all__ = ["LINE_EVERY_S", "Progress", "run_progress"]
 
 LINE_EVERY_S = 2.0
 _clock = time.perf_counter
@@ -72,3 +75,12 @@ class Progress:
         )
         self.stream.write(line + "\n")
         self.stream.flush()
+
+
+def run_progress(label: str, total: int, quiet: bool, runner: Runner, unit: str = "trajectories") -> Progress:
+    """The progress of a run, after saying where it runs when that is not here."""
+    from app.runs.cluster import InProcess
+
+    if not quiet and not isinstance(runner, InProcess):
+        print(f"{label}: on {runner.where}", file=sys.stderr)
+    return Progress(label, total, quiet, unit=unit)

@@ -1,0 +1,201 @@
+"""``atgp campaign``: measurements by hand, in a directory the active loop resumes from."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from app.cli.options import common, load_study_option, nonneg_int, positive_int, store_dir
+from app.cli.progress import Progress
+from app.learning.config import PRESETS, load_config
+
+__all__ = ["register"]
+
+
+@contextmanager
+def _replaying(config: Any, quiet: bool) -> Iterator[Callable[[Any], None]]:
+    """A progress callback for the loop's replay over a campaign's measurements."""
+    bar = Progress("replay", config.max_labels, quiet, unit="labels")
+    try:
+        yield lambda it: bar.update(it.labels, f"criterion {it.criterion:.3g}")
+    finally:
+        bar.close()  # the replay stops where the measurements end
+
+
+def cmd_campaign_start(args: argparse.Namespace) -> int:
+    from app.runs.campaign import Campaign
+
+    config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
+    campaign = Campaign.start(Path(args.dir), load_study_option(args), config)
+    if not args.quiet:
+        print(
+            f"started campaign {campaign.directory}: study {campaign.study.name}, preset {config.preset}, "
+            f"seed {config.seed}, {config.initial_samples} initial trajectories, at most {config.max_labels}; "
+            f"next: atgp campaign next --dir {campaign.directory}"
+        )
+    return 0
+
+
+def cmd_campaign_next(args: argparse.Namespace) -> int:
+    from app.runs.campaign import Campaign
+
+    campaign = Campaign.open(Path(args.dir))
+    with _replaying(campaign.config, args.quiet) as progress:
+        state = campaign.replay(progress)
+    paths = campaign.write_next(state)
+    if state.asked_dh is None:
+        if not args.quiet:
+            print(
+                f"the loop is done after {state.measured} measured trajectories: "
+                f"atgp campaign publish --dir {campaign.directory}"
+            )
+        return 0
+    if not args.quiet:
+        k, steps = len(state.asked_ids), campaign.study.n_steps
+        print(
+            f"measure {k} {'trajectory' if k == 1 else 'trajectories'} ({state.measured} measured so far): "
+            f"{paths[0]} {state.asked_dh.shape}, {paths[1]} ({k * steps} rows: id, step, "
+            f"{', '.join(campaign.study.columns)}); then atgp campaign tell --dir {campaign.directory} FILE "
+            f"with an NPY ({k}, {steps}, 3) in mm in this order, or {paths[2]} filled in"
+        )
+    return 0
+
+
+def cmd_campaign_tell(args: argparse.Namespace) -> int:
+    from app.runs.campaign import Campaign
+
+    campaign = Campaign.open(Path(args.dir))
+    with _replaying(campaign.config, args.quiet) as progress:
+        before = campaign.tell(Path(args.file), progress)
+    if not args.quiet:
+        print(
+            f"took {len(before.asked_ids)} measured trajectories from {args.file}: "
+            f"{before.measured + len(before.asked_ids)} measured; next: atgp campaign next --dir {campaign.directory}"
+        )
+    return 0
+
+
+def cmd_campaign_status(args: argparse.Namespace) -> int:
+    from app.runs.campaign import Campaign
+
+    campaign = Campaign.open(Path(args.dir))
+    config = campaign.config
+    with _replaying(config, args.quiet) as progress:
+        state = campaign.replay(progress)
+    seed = config.seed + 1 if args.seed is None else args.seed
+    status: dict[str, Any] = {
+        "campaign": str(campaign.directory),
+        "study": campaign.study.name,
+        "preset": config.preset,
+        "measured": state.measured,
+        "initial_samples": config.initial_samples,
+        "max_labels": config.max_labels,
+        "asked": len(state.asked_ids),
+        "done": state.done,
+        "criterion": None,
+        "pf": None,
+    }
+    if state.history:
+        last = state.history[-1]
+        target = config.stop_std_mm if config.selection == "max_std" else config.stop_u
+        status["criterion"] = {"rule": config.selection, "value": last.criterion, "stops_at": target}
+    with _replaying(config, args.quiet) as progress:
+        trained = campaign.current(state, progress)
+    if trained is not None:
+        bar = Progress("status Pf", args.samples, args.quiet, unit="trajectories")
+        status["pf"] = campaign.failure_estimate(trained, args.samples, seed, lambda d, _n: bar.update(d))
+    if args.json:
+        print(json.dumps(status))
+        return 0
+    if args.quiet:
+        return 0
+    print(
+        f"campaign {campaign.directory}: study {campaign.study.name}, preset {config.preset}; "
+        f"{state.measured} trajectories measured ({config.initial_samples} initial, at most {config.max_labels})"
+        + ("; the loop is done: publish" if state.done else f"; asked next: {len(state.asked_ids)}")
+    )
+    if status["criterion"] is not None:
+        c = status["criterion"]
+        unit = " mm" if c["rule"] == "max_std" else ""
+        side = "below" if c["rule"] == "max_std" else "above"
+        goal = "none" if c["stops_at"] is None else f"{side} {c['stops_at']:g}"
+        print(f"stopping criterion ({c['rule']}): {c['value']:.3g}{unit}, stops {goal}{unit}")
+    pf = status["pf"]
+    if pf is None:
+        print(f"no model yet: the initial {config.initial_samples} trajectories are not all measured")
+    else:
+        for label, key in (("current model", "model"), ("DH model alone", "dh_model")):
+            lo, hi = pf[key]["pf_ci95"]
+            print(
+                f"Pf, {label}: {pf[key]['pf']:.4%} [{lo:.4%}, {hi:.4%}] "
+                f"on {pf['samples']} fresh trajectories (seed {pf['seed']})"
+            )
+    return 0
+
+
+def cmd_campaign_publish(args: argparse.Namespace) -> int:
+    from app.runs.campaign import Campaign
+
+    campaign = Campaign.open(Path(args.dir))
+    with _replaying(campaign.config, args.quiet) as progress:
+        bundle = campaign.publish(store_dir(args), args.name, progress)
+    t = bundle.manifest["training"]
+    if not args.quiet:
+        print(
+            f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
+            f"{t['labels']['measured']} measured trajectories, stopped on {t['stopped']}"
+        )
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "campaign",
+        help="measurements by hand: the active loop asks, you measure and tell, it publishes",
+        description="A measurement campaign in one directory: start it, then repeat next (what to measure) "
+        "and tell (the measured file) until next says the loop is done, then publish. It resumes from the "
+        "directory in any process, on any day; status says how far it is.",
+    )
+    steps = p.add_subparsers(dest="step", required=True, metavar="STEP")
+    q = steps.add_parser("start", help="create a campaign directory for a study and a training config")
+    q.add_argument("--dir", required=True, help="the campaign directory (absent or empty)")
+    q.add_argument("--study", help="study file (STUDY.md); default: SPEC's UR5 problem")
+    q.add_argument("--preset", default="default", choices=sorted(PRESETS), help="how to train")
+    q.add_argument("--config", help="JSON file overriding any config field")
+    q.add_argument("--seed", type=nonneg_int, help="training seed (default: the preset's)")
+    common(q, store=False)
+    q.set_defaults(func=cmd_campaign_start)
+    q = steps.add_parser(
+        "next", help="write the trajectories to measure now: next.npy, next.csv, next-measured.csv"
+    )
+    q.add_argument("--dir", required=True, help="the campaign directory")
+    common(q, store=False)
+    q.set_defaults(func=cmd_campaign_next)
+    q = steps.add_parser("tell", help="take back the measured positions of the asked trajectories")
+    q.add_argument(
+        "file",
+        help="measured positions: an NPY (k, T, 3) float64 mm in the asked order, or a CSV with the "
+        "columns id, step, x_mm, y_mm, z_mm (next-measured.csv filled in)",
+    )
+    q.add_argument("--dir", required=True, help="the campaign directory")
+    common(q, store=False)
+    q.set_defaults(func=cmd_campaign_tell)
+    q = steps.add_parser(
+        "status", help="labels so far, the stopping criterion, Pf of the current model on a fresh sample"
+    )
+    q.add_argument("--dir", required=True, help="the campaign directory")
+    q.add_argument("--samples", type=positive_int, default=100_000, help="fresh trajectories for Pf")
+    q.add_argument("--seed", type=nonneg_int, help="their seed (default: the training seed + 1)")
+    q.add_argument("--json", action="store_true", help="print the status as one JSON object")
+    common(q, store=False)
+    q.set_defaults(func=cmd_campaign_status)
+    q = steps.add_parser("publish", help="publish the finished loop's model to the store")
+    q.add_argument("--dir", required=True, help="the campaign directory")
+    q.add_argument("--name", help="bundle name (default: the study's name)")
+    common(q)
+    q.set_defaults(func=cmd_campaign_publish)
+
