@@ -9,9 +9,17 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from app.cli.options import common, load_study_option, nonneg_int, positive_int, store_dir
+from app.cli.options import (
+    add_common,
+    add_study,
+    add_training,
+    load_study_option,
+    nonneg_int,
+    positive_int,
+    store_dir,
+)
 from app.cli.progress import Progress
-from app.learning.config import PRESETS, load_config
+from app.learning.config import load_config
 
 __all__ = ["register"]
 
@@ -163,17 +171,15 @@ def register(sub: Any) -> None:
     steps = p.add_subparsers(dest="step", required=True, metavar="STEP")
     q = steps.add_parser("start", help="create a campaign directory for a study and a training config")
     q.add_argument("--dir", required=True, help="the campaign directory (absent or empty)")
-    q.add_argument("--study", help="study file (STUDY.md); default: SPEC's UR5 problem")
-    q.add_argument("--preset", default="default", choices=sorted(PRESETS), help="how to train")
-    q.add_argument("--config", help="JSON file overriding any config field")
-    q.add_argument("--seed", type=nonneg_int, help="training seed (default: the preset's)")
-    common(q, store=False)
+    add_study(q)
+    add_training(q)
+    add_common(q, store=False)
     q.set_defaults(func=cmd_campaign_start)
     q = steps.add_parser(
         "next", help="write the trajectories to measure now: next.npy, next.csv, next-measured.csv"
     )
     q.add_argument("--dir", required=True, help="the campaign directory")
-    common(q, store=False)
+    add_common(q, store=False)
     q.set_defaults(func=cmd_campaign_next)
     q = steps.add_parser("tell", help="take back the measured positions of the asked trajectories")
     q.add_argument(
@@ -182,7 +188,7 @@ def register(sub: Any) -> None:
         "columns id, step, x_mm, y_mm, z_mm (next-measured.csv filled in)",
     )
     q.add_argument("--dir", required=True, help="the campaign directory")
-    common(q, store=False)
+    add_common(q, store=False)
     q.set_defaults(func=cmd_campaign_tell)
     q = steps.add_parser(
         "status", help="labels so far, the stopping criterion, Pf of the current model on a fresh sample"
@@ -191,11 +197,11 @@ def register(sub: Any) -> None:
     q.add_argument("--samples", type=positive_int, default=100_000, help="fresh trajectories for Pf")
     q.add_argument("--seed", type=nonneg_int, help="their seed (default: the training seed + 1)")
     q.add_argument("--json", action="store_true", help="print the status as one JSON object")
-    common(q, store=False)
+    add_common(q, store=False)
     q.set_defaults(func=cmd_campaign_status)
     q = steps.add_parser("publish", help="publish the finished loop's model to the store")
     q.add_argument("--dir", required=True, help="the campaign directory")
     q.add_argument("--name", help="bundle name (default: the study's name)")
-    common(q)
+    add_common(q)
     q.set_defaults(func=cmd_campaign_publish)
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from app.cli.options import common, load_study_option, nonneg_int, positive_int
+from app.cli.options import add_common, add_study, load_study_option, nonneg_int, positive_int
 from app.cli.progress import Progress
 from app.files.atomic import replacing
 from app.files.datasets import DataError
@@ -47,6 +47,6 @@ def register(sub: Any) -> None:
     p.add_argument("--samples", type=positive_int, required=True, help="number of trajectories")
     p.add_argument("--seed", type=nonneg_int, required=True)
     p.add_argument("--out", required=True, help="output .npz (keys dh, position_mm)")
-    p.add_argument("--study", help="study file (STUDY.md); default: SPEC's UR5 problem")
-    common(p, store=False)
+    add_study(p)
+    add_common(p, store=False)
     p.set_defaults(func=cmd_simulate)

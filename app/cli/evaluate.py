@@ -7,7 +7,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.cli.options import cluster_option, common, nonneg_int, positive_int, store_dir, tolerance_mm
+from app.cli.options import (
+    add_cluster,
+    add_common,
+    add_model,
+    add_tolerance,
+    nonneg_int,
+    positive_int,
+    store_dir,
+)
 from app.cli.progress import Progress, run_progress
 from app.files.datasets import DataError
 
@@ -90,8 +98,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser(
         "evaluate", help="crude Monte Carlo vs the surrogate: report.json, figures, reliability.md"
     )
-    p.add_argument("--model", help="bundle name (default: the store's latest)")
-    p.add_argument("--model-version", help="bundle version (default: the name's latest)")
+    add_model(p)
     p.add_argument("--samples", type=positive_int, help="size of the simulated evaluation set")
     p.add_argument("--seed", type=nonneg_int, help="evaluation seed (must differ from training)")
     p.add_argument(
@@ -100,9 +107,9 @@ def register(sub: Any) -> None:
         help="a measured hold-out set (dh, position_mm) instead of a simulated one: the surrogate and the "
         "DH model alone against it; writes measured.json and measured.md",
     )
-    p.add_argument("--tolerance-mm", type=tolerance_mm, help="default: the bundle's")
+    add_tolerance(p)
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    cluster_option(p)
-    common(p)
+    add_cluster(p)
+    add_common(p)
     p.set_defaults(func=cmd_evaluate)

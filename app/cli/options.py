@@ -1,4 +1,8 @@
-"""What the commands share: argument types, the store and study options, --cluster."""
+"""What the commands share: the argument types and every option that more than one command takes.
+
+Each shared option is declared here once, with its help, so that ``--model`` or
+``--study`` means the same on every command that takes it.
+"""
 
 from __future__ import annotations
 
@@ -8,8 +12,23 @@ import os
 from pathlib import Path
 
 from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study, load_study
+from app.learning.config import PRESETS
 
-__all__ = ["STORE_ENV", "cluster_option", "common", "load_study_option", "store_dir"]
+__all__ = [
+    "STORE_ENV",
+    "add_cluster",
+    "add_common",
+    "add_model",
+    "add_study",
+    "add_tolerance",
+    "add_training",
+    "load_study_option",
+    "nonneg_int",
+    "positive_float",
+    "positive_int",
+    "store_dir",
+    "tolerance_mm",
+]
 
 STORE_ENV = "ATGP_STORE"
 
@@ -19,7 +38,7 @@ def store_dir(args: argparse.Namespace) -> Path:
 
 
 def load_study_option(args: argparse.Namespace) -> Study:
-    """The study of ``--study FILE``, else SPEC's built-in one."""
+    """The study of ``--study FILE``, else the paper's problem (the command line's default)."""
     return load_study(args.study) if args.study else SPEC_STUDY
 
 
@@ -67,7 +86,7 @@ def _cluster(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def cluster_option(p: argparse.ArgumentParser, what: str = "the chunks") -> None:
+def add_cluster(p: argparse.ArgumentParser, what: str = "the chunks") -> None:
     p.add_argument(
         "--cluster",
         type=_cluster,
@@ -78,7 +97,33 @@ def cluster_option(p: argparse.ArgumentParser, what: str = "the chunks") -> None
     )
 
 
-def common(p: argparse.ArgumentParser, store: bool = True) -> None:
+def add_common(p: argparse.ArgumentParser, store: bool = True) -> None:
+    """``--quiet``, and ``--store`` unless the command needs no store."""
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     if store:
         p.add_argument("--store", help=f"model store directory (default ${STORE_ENV} or model_store/)")
+
+
+def add_model(p: argparse.ArgumentParser) -> None:
+    """The bundle a command uses: ``--model`` and ``--model-version``."""
+    p.add_argument("--model", help="bundle name (default: the store's latest)")
+    p.add_argument("--model-version", help="bundle version (default: the name's latest)")
+
+
+def add_study(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--study",
+        help="study file: the arm, path, uncertainty and tolerance (docs/study-format.md); default: the "
+        "paper's UR5 problem",
+    )
+
+
+def add_training(p: argparse.ArgumentParser) -> None:
+    """How to train: ``--preset``, ``--config`` and ``--seed``."""
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="how to train")
+    p.add_argument("--config", help="JSON file overriding any config field")
+    p.add_argument("--seed", type=nonneg_int, help="training seed (default: the preset's)")
+
+
+def add_tolerance(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tolerance-mm", type=tolerance_mm, help="default: the bundle's")

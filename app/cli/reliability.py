@@ -6,7 +6,15 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from app.cli.options import cluster_option, common, nonneg_int, positive_int, store_dir, tolerance_mm
+from app.cli.options import (
+    add_cluster,
+    add_common,
+    add_model,
+    nonneg_int,
+    positive_int,
+    store_dir,
+    tolerance_mm,
+)
 from app.cli.progress import run_progress
 
 __all__ = ["cmd_reliability", "register"]
@@ -68,8 +76,7 @@ def register(sub: Any) -> None:
         "(subset simulation), auto (crude MC, then importance sampling and subset simulation where "
         "MC's coefficient of variation exceeds 10 %).",
     )
-    p.add_argument("--model", help="bundle name (default: the store's latest)")
-    p.add_argument("--model-version", help="bundle version (default: the name's latest)")
+    add_model(p)
     p.add_argument(
         "--tolerance-mm",
         type=tolerance_mm,
@@ -88,6 +95,6 @@ def register(sub: Any) -> None:
     p.add_argument("--sensitivity", action="store_true", help="also Sobol first-order and total indices")
     p.add_argument("--seed", type=nonneg_int, default=1, help="seed of every draw (default 1)")
     p.add_argument("--out", required=True, help="output directory")
-    cluster_option(p, "its crude Monte Carlo pass")
-    common(p)
+    add_cluster(p, "its crude Monte Carlo pass")
+    add_common(p)
     p.set_defaults(func=cmd_reliability)

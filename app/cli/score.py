@@ -7,7 +7,14 @@ import json
 from pathlib import Path
 from typing import Any
 
-from app.cli.options import cluster_option, common, positive_int, store_dir, tolerance_mm
+from app.cli.options import (
+    add_cluster,
+    add_common,
+    add_model,
+    add_tolerance,
+    positive_int,
+    store_dir,
+)
 from app.cli.progress import run_progress
 from app.files.datasets import DataError
 
@@ -70,12 +77,11 @@ def register(sub: Any) -> None:
         action="store_true",
         help="write no outputs: print the Pf summary, reduced from per-chunk counts",
     )
-    p.add_argument("--tolerance-mm", type=tolerance_mm, help="default: the bundle's")
-    p.add_argument("--model", help="bundle name (default: the store's latest)")
-    p.add_argument("--model-version", help="bundle version (default: the name's latest)")
+    add_tolerance(p)
+    add_model(p)
     p.add_argument(
         "--chunk", type=positive_int, default=65536, help="trajectories per chunk (and per Zarr chunk)"
     )
-    cluster_option(p)
-    common(p)
+    add_cluster(p)
+    add_common(p)
     p.set_defaults(func=cmd_score)

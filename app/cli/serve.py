@@ -7,7 +7,7 @@ import os
 import sys
 from typing import Any
 
-from app.cli.options import common, nonneg_float, positive_float, positive_int, store_dir, tolerance_mm
+from app.cli.options import add_common, nonneg_float, positive_float, positive_int, store_dir, tolerance_mm
 from app.learning.config import load_config
 
 __all__ = ["cmd_serve", "register"]
@@ -86,5 +86,5 @@ def register(sub: Any) -> None:
         type=nonneg_float,
         help="ATGP_DRAIN_TIMEOUT_S (default 30): on SIGTERM, longest wait for admitted requests",
     )
-    common(p)
+    add_common(p)
     p.set_defaults(func=cmd_serve)

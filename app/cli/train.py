@@ -6,9 +6,9 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from app.cli.options import common, load_study_option, nonneg_int, positive_float, store_dir
+from app.cli.options import add_common, add_study, add_training, load_study_option, positive_float, store_dir
 from app.cli.progress import Progress
-from app.learning.config import PRESETS, load_config
+from app.learning.config import load_config
 
 __all__ = ["cmd_train", "register"]
 
@@ -30,7 +30,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         Path(args.target_data) if args.target_data else None,
         progress=lambda it: bar.update(it.labels, f"criterion {it.criterion:.3g}"),
         study=study,
-        # a study's bundle is published under the study's name (STUDY.md)
+        # a study's bundle is published under the study's name (docs/study-format.md)
         name=args.name or (study.name if args.study else None),
         labels=labels,
     )
@@ -49,10 +49,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     p = sub.add_parser("train", help="train a preset on a study and publish a bundle to the store")
-    p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="how to train")
-    p.add_argument("--config", help="JSON file overriding any config field")
-    p.add_argument("--study", help="study file (STUDY.md): what to train; default: SPEC's UR5 problem")
-    p.add_argument("--seed", type=nonneg_int, help="training seed (default: the preset's)")
+    add_training(p)
+    add_study(p)
     p.add_argument("--name", help="bundle name (default: the study's name with --study, else the preset's)")
     source = p.add_mutually_exclusive_group()
     source.add_argument(
@@ -72,5 +70,5 @@ def register(sub: Any) -> None:
         metavar="S",
         help="seconds one label-command call may take before it is killed (default 600)",
     )
-    common(p)
+    add_common(p)
     p.set_defaults(func=cmd_train)
