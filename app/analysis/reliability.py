@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import TypeAdapter, ValidationError
 
 from app.analysis import html
 from app.analysis.curve import CurvePoint, default_tolerances, mc_curve
@@ -39,7 +40,7 @@ from app.analysis.rare import importance_sampling, subset_simulation
 from app.analysis.report import REPORT_HTML
 from app.analysis.response import MaxDeviation
 from app.analysis.sensitivity import MAX_BASE, sobol_indices
-from app.domain.study import TOLERANCE_MAX_MM
+from app.domain.study import TOLERANCE_MAX_MM, Tolerance
 from app.domain.uncertainty import sample_dh
 from app.files.atomic import write_atomic
 from app.runs.cluster import Runner
@@ -68,6 +69,7 @@ TARGET_COV = 0.10  # auto: an estimate with a larger CoV is not resolved
 FIGURE_SAMPLES = 3  # the sampler's first trajectories, shown in the report beside the most extreme one
 
 Progress = Callable[[int, str], None]
+_TOLERANCE: TypeAdapter[float] = TypeAdapter(Tolerance)
 
 
 def check_options(
@@ -82,10 +84,12 @@ def check_options(
         if not 1 <= len(tolerances_mm) <= MAX_TOLERANCES:
             raise ValueError(f"give 1 to {MAX_TOLERANCES} tolerances, got {len(tolerances_mm)}")
         for t in tolerances_mm:
-            if not (math.isfinite(t) and 0 < t <= TOLERANCE_MAX_MM):
+            try:
+                _TOLERANCE.validate_python(t)
+            except ValidationError:
                 raise ValueError(
                     f"tolerance_mm must be a finite number of mm in (0, {TOLERANCE_MAX_MM:g}], got {t}"
-                )
+                ) from None
     if max_seconds is not None and not (math.isfinite(max_seconds) and max_seconds > 0):
         raise ValueError(f"max_seconds must be a finite number > 0, got {max_seconds}")
 

@@ -19,9 +19,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from pydantic import TypeAdapter
 
 from app.api.runtime import Loaded
-from app.domain.study import TOLERANCE_MAX_MM, Study
+from app.domain.study import Study, Tolerance
 from app.scoring import OUTPUTS, Output, score
 
 __all__ = ["KINDS", "components", "generic_components", "result_fields"]
@@ -37,8 +38,7 @@ KINDS = (
 _REF = "#/components/schemas/{name}"
 TOLERANCE: dict[str, Any] = {
     "type": "number",
-    "exclusiveMinimum": 0,
-    "maximum": TOLERANCE_MAX_MM,
+    **TypeAdapter(Tolerance).json_schema(),  # the bounds
     "description": "Step tolerance in mm; the model's default when omitted.",
 }
 _MODEL_REF = {"$ref": _REF.format(name="ModelRef")}

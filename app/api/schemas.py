@@ -18,7 +18,8 @@ from typing import Annotated, Any, Literal, cast
 from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, Strict, create_model
 from pydantic.types import FailFast
 
-from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study
+from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import Tolerance as StepTolerance
 from app.scoring import OUTPUTS
 
 __all__ = [
@@ -43,14 +44,9 @@ __all__ = [
 
 Number = Annotated[float, Strict(), AllowInfNan(False)]
 Tolerance = Annotated[
-    float,
+    StepTolerance,
     Strict(),
-    AllowInfNan(False),
-    Field(
-        gt=0,
-        le=TOLERANCE_MAX_MM,
-        description="Step tolerance in mm (0 < tolerance ≤ 1e6); the model's default when omitted.",
-    ),
+    Field(description="Step tolerance in mm (0 < tolerance ≤ 1e6); the model's default when omitted."),
 ]
 
 

@@ -14,7 +14,7 @@ from pydantic import AllowInfNan, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from app.bundles.store import StoreError, check_name
-from app.domain.study import TOLERANCE_MAX_MM
+from app.domain.study import Tolerance
 
 __all__ = ["ENV_PREFIX", "Settings"]
 
@@ -42,7 +42,7 @@ class Settings(BaseSettings):
     model_version: str | None = Field(
         default=None, description="The default model's version; its latest when unset."
     )
-    tolerance_mm: Annotated[float, AllowInfNan(False), Field(gt=0, le=TOLERANCE_MAX_MM)] | None = Field(
+    tolerance_mm: Tolerance | None = Field(
         default=None, description="Overrides the bundle's default tolerance (mm)."
     )
     max_batch_json: int = Field(default=10_000, gt=0, description="Most trajectories in one JSON request.")

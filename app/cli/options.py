@@ -11,7 +11,9 @@ import math
 import os
 from pathlib import Path
 
-from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study, load_study
+from pydantic import TypeAdapter, ValidationError
+
+from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study, Tolerance, load_study
 from app.learning.config import PRESETS
 
 __all__ = [
@@ -31,6 +33,7 @@ __all__ = [
 ]
 
 STORE_ENV = "ATGP_STORE"
+_TOLERANCE: TypeAdapter[float] = TypeAdapter(Tolerance)
 
 
 def store_dir(args: argparse.Namespace) -> Path:
@@ -71,10 +74,10 @@ def nonneg_float(text: str) -> float:
 
 
 def tolerance_mm(text: str) -> float:
-    value = float(text)
-    if not (0 < value <= TOLERANCE_MAX_MM):  # NaN fails too
-        raise argparse.ArgumentTypeError(f"must be a number of mm in (0, {TOLERANCE_MAX_MM:g}], got {text}")
-    return value
+    try:
+        return _TOLERANCE.validate_python(float(text))
+    except ValidationError:
+        raise argparse.ArgumentTypeError(f"must be a number of mm in (0, {TOLERANCE_MAX_MM:g}], got {text}") from None
 
 
 def _cluster(text: str) -> str:

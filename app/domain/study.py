@@ -26,7 +26,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from app.domain.kinematics import DHLayout, forward_kinematics
 from app.domain.robots import ROBOTS, Joint
@@ -41,12 +41,15 @@ __all__ = [
     "Spread",
     "Study",
     "StudyError",
+    "Tolerance",
     "load_study",
 ]
 
 ANGLE_LIMIT_DEG = 360.0  # |angle| ≤ 360 deg, every theta and alpha
 LENGTH_MAX_MM = 10_000.0  # |length| ≤ 10 m
 TOLERANCE_MAX_MM = 1e6  # p_fail squares the tolerance; beyond this nothing is meaningful
+# A step tolerance in mm, wherever one is given: a study, a request, a setting, a flag.
+Tolerance = Annotated[float, AllowInfNan(False), Field(gt=0, le=TOLERANCE_MAX_MM)]
 # A normal length spread must keep this many standard deviations between the nominal and
 # zero, so that the sign rule holds for every draw (P(beyond 6 std) ≈ 2e-9).
 _SIGN_MARGIN_STD = 6.0
@@ -115,7 +118,7 @@ class _StudyFile(_Strict):
     robot: str | dict[str, Any]  # a preset name, or checked as _RobotFile
     path: list[Any] | dict[str, Any]  # rows, checked as _ROWS, or checked as _LineFile
     uncertainty: dict[str, _SpreadFile]
-    tolerance_mm: _Finite = Field(gt=0, le=TOLERANCE_MAX_MM)
+    tolerance_mm: Tolerance
 
 
 _TYPE_NAMES = {"str", "int", "float", "bool", "dict", "list"}
