@@ -8,15 +8,16 @@ before uvicorn spawns them.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import AllowInfNan, Field, SecretStr, field_validator
+from pydantic import AllowInfNan, Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from app.bundles.store import StoreError, check_name
 from app.domain.study import Tolerance
+from app.errors import BadInput
 
-__all__ = ["ENV_PREFIX", "Settings"]
+__all__ = ["ENV_PREFIX", "Settings", "load_settings"]
 
 ENV_PREFIX = "ATGP_"
 
@@ -77,10 +78,12 @@ class Settings(BaseSettings):
     drain_timeout_s: float = Field(
         default=30.0, ge=0, allow_inf_nan=False, description="On SIGTERM, longest wait for admitted requests."
     )
-    log_level: Literal["debug", "info", "warning", "error", "critical"] = "info"
-    workers: int = Field(default=1, gt=0)
-    host: str = "127.0.0.1"
-    port: int = Field(default=8000, ge=0, le=65535)
+    log_level: Literal["debug", "info", "warning", "error", "critical"] = Field(
+        default="info", description="Least severe level that the service logs."
+    )
+    workers: int = Field(default=1, gt=0, description="Worker processes, each serving every model.")
+    host: str = Field(default="127.0.0.1", description="Address to listen on.")
+    port: int = Field(default=8000, ge=0, le=65535, description="Port to listen on (0: any free one).")
     admin_token: SecretStr | None = Field(
         default=None, description="Enables POST /admin/reload, guarded by 'Authorization: Bearer <token>'."
     )
@@ -119,3 +122,13 @@ class Settings(BaseSettings):
                 value = ",".join(value)
             env[ENV_PREFIX + name.upper()] = str(value)
         return env
+
+
+def load_settings(**overrides: Any) -> Settings:
+    """The settings of ``ATGP_*`` variables and ``overrides`` (which win); BadInput naming
+    the first field that does not validate."""
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise BadInput(f"{'.'.join(map(str, first['loc']))}: {first['msg']}") from None

@@ -54,7 +54,7 @@ def positive_int(text: str) -> int:
 
 def positive_float(text: str) -> float:
     value = float(text)
-    if not (0 < value < float("inf")):  # NaN fails too
+    if not (0 < value < math.inf):  # NaN fails too
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
 
@@ -63,13 +63,6 @@ def nonneg_int(text: str) -> int:
     value = int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
-    return value
-
-
-def nonneg_float(text: str) -> float:
-    value = float(text)
-    if not (0 <= value < math.inf):
-        raise argparse.ArgumentTypeError(f"must be a non-negative number, got {text}")
     return value
 
 
