@@ -1,4 +1,4 @@
-"""Problem details (RFC 9457): the service's one exception type and all its handlers.
+"""Problem details (RFC 9457): the service's exception type and all its handlers.
 
 Every error leaves the service as ``application/problem+json``::
 
@@ -7,7 +7,10 @@ Every error leaves the service as ``application/problem+json``::
 except under ``/v2`` (the Open Inference Protocol), whose spec fixes the body as
 ``{"error": "<message>"}`` and validation failures as 400 rather than 422.
 
-    ApiProblem          raised by routes and the body/array helpers
+    ApiProblem          raised by routes and the body/array helpers (an AtgpError)
+    AtgpError           any other error the client can act on, by its class (:data:`STATUS`):
+                        BadInput and BadFile 422, BundleRefused and Unavailable 503,
+                        WorkTimeout 504
     RequestValidationError, HTTPException   FastAPI's and Starlette's, re-rendered
     Exception           anything else: a bug, logged with its traceback, 500
 """
@@ -25,14 +28,18 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException
 
+from app.errors import AtgpError, BadFile, BadInput, BundleRefused, Unavailable, WorkTimeout
+
 __all__ = [
     "PROBLEM_MEDIA_TYPE",
+    "STATUS",
     "ApiProblem",
     "FieldError",
     "format_loc",
     "from_validation_error",
     "install_handlers",
     "invalid_input",
+    "problem_of",
 ]
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
@@ -44,7 +51,7 @@ FieldError = dict[str, Any]  # {"loc": [str | int, ...], "msg": str, "type"?: st
 _log = logging.getLogger("atgp.error")
 
 
-class ApiProblem(Exception):
+class ApiProblem(AtgpError):
     """An error with an HTTP status, rendered as problem+json (or OIP's ``{"error"}``)."""
 
     def __init__(
@@ -64,6 +71,26 @@ class ApiProblem(Exception):
         self.detail = detail
         self.errors = list(errors)
         self.headers = dict(headers or {})
+
+
+# An AtgpError that reaches the service's edge, by its class: (status, problem type slug).
+STATUS: tuple[tuple[type[AtgpError], int, str], ...] = (
+    (BadInput, 422, "invalid-input"),
+    (BadFile, 422, "invalid-input"),
+    (BundleRefused, 503, "bundle-refused"),
+    (Unavailable, 503, "unavailable"),
+    (WorkTimeout, 504, "work-timeout"),
+)
+
+
+def problem_of(exc: AtgpError) -> ApiProblem:
+    """The problem an AtgpError is at the HTTP edge (:data:`STATUS`); its message is the detail."""
+    if isinstance(exc, ApiProblem):
+        return exc
+    for kind, status, slug in STATUS:
+        if isinstance(exc, kind):
+            return ApiProblem(status, slug, str(exc), title="Invalid input" if status == 422 else None)
+    return ApiProblem(400, "bad-request", str(exc))
 
 
 def invalid_input(errors: Sequence[FieldError], detail: str | None = None) -> ApiProblem:
@@ -121,8 +148,8 @@ def _strip_body(loc: Sequence[str | int]) -> Sequence[str | int]:
 
 
 async def _on_problem(request: Request, exc: Exception) -> JSONResponse:
-    assert isinstance(exc, ApiProblem)
-    return render(request, exc)
+    assert isinstance(exc, AtgpError)  # an ApiProblem itself, or any other error of the tree
+    return render(request, problem_of(exc))
 
 
 async def _on_request_validation(request: Request, exc: Exception) -> JSONResponse:
@@ -156,7 +183,7 @@ async def _on_bug(request: Request, exc: Exception) -> JSONResponse:
 
 
 def install_handlers(app: FastAPI) -> None:
-    app.add_exception_handler(ApiProblem, _on_problem)
+    app.add_exception_handler(AtgpError, _on_problem)  # ApiProblem among them
     app.add_exception_handler(RequestValidationError, _on_request_validation)
     app.add_exception_handler(HTTPException, _on_http)
     app.add_exception_handler(Exception, _on_bug)

@@ -204,3 +204,47 @@ def test_the_server_keeps_serving_after_errors(client: TestClient) -> None:
 )
 def test_format_loc(loc: list[Any], text: str) -> None:
     assert format_loc(loc) == text
+
+
+@pytest.mark.parametrize(
+    ("kind", "status", "slug"),
+    [
+        ("BadInput", 422, "invalid-input"),
+        ("BadFile", 422, "invalid-input"),
+        ("BundleRefused", 503, "bundle-refused"),
+        ("Unavailable", 503, "unavailable"),
+        ("WorkTimeout", 504, "work-timeout"),
+    ],
+)
+def test_every_atgp_error_is_a_problem_by_its_class(kind: str, status: int, slug: str) -> None:
+    """Errors of the tree that reach the edge are mapped in one place (app.api.errors), a
+    bug stays a logged 500; under /v2 both take OIP's body."""
+    import app.errors
+    from fastapi import FastAPI
+
+    from app.api.errors import ApiProblem, install_handlers
+
+    error = getattr(app.errors, kind)
+    assert issubclass(ApiProblem, app.errors.AtgpError)
+    service = FastAPI()
+    install_handlers(service)
+
+    @service.get("/fails")
+    @service.get("/v2/fails")
+    def fails() -> None:
+        raise error("what is wrong,\n  and where")
+
+    @service.get("/bug")
+    def bug() -> None:
+        raise ValueError("a bug")
+
+    with TestClient(service, raise_server_exceptions=False) as test_client:
+        response = test_client.get("/fails")
+        assert response.status_code == status
+        assert response.headers["content-type"] == "application/problem+json"
+        body = response.json()
+        assert body["type"] == f"urn:ur5-atgp:problem:{slug}" and body["detail"] == "what is wrong, and where"
+        oip = test_client.get("/v2/fails")
+        assert oip.status_code == (400 if status == 422 else status)
+        assert oip.json() == {"error": "what is wrong, and where"}
+        assert test_client.get("/bug").status_code == 500
