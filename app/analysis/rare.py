@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 
 from app.analysis.curve import Z95, CurvePoint, lognormal_interval
 from app.domain.failure import FailureEstimate
+from app.errors import BadInput
 
 __all__ = ["MAX_LEVELS", "P0", "importance_sampling", "subset_simulation"]
 
@@ -152,7 +153,7 @@ def subset_simulation(
     beyond the last level's samples gets Pf 0 with an upper bound.
     """
     if dim == 0:
-        raise ValueError("the study has no uncertain column: there is nothing to sample")
+        raise BadInput("the study has no uncertain column: there is nothing to sample")
     n = max(10, min(LEVEL_MAX, samples // 10) // 10 * 10)  # a multiple of 1 / P0
     start = evaluations()
     rng = np.random.default_rng(np.random.SeedSequence([seed, _TAG_SUBSET]))
@@ -207,7 +208,7 @@ def importance_sampling(
     rest, drawn in chunks.
     """
     if dim == 0:
-        raise ValueError("the study has no uncertain column: there is nothing to sample")
+        raise BadInput("the study has no uncertain column: there is nothing to sample")
     start = evaluations()
     rng = np.random.default_rng(np.random.SeedSequence([seed, _TAG_IS]))
     n_level = min(max(CE_MIN_LEVEL, samples // 20), CE_LEVEL_MAX, max(1, samples // 4))

@@ -42,6 +42,7 @@ from app.analysis.response import MaxDeviation
 from app.analysis.sensitivity import MAX_BASE, sobol_indices
 from app.domain.study import TOLERANCE_MAX_MM, Tolerance
 from app.domain.uncertainty import sample_dh
+from app.errors import BadInput
 from app.files.atomic import write_atomic
 from app.runs.cluster import Runner
 from app.scoring import ServedModel
@@ -75,23 +76,23 @@ _TOLERANCE: TypeAdapter[float] = TypeAdapter(Tolerance)
 def check_options(
     tolerances_mm: list[float] | None, samples: int, method: str, max_seconds: float | None
 ) -> None:
-    """Refuse options no analysis can run with: one-line ValueError naming the option."""
+    """Refuse options no analysis can run with: a BadInput naming the option."""
     if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        raise BadInput(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if not 1 <= samples <= MAX_SAMPLES:
-        raise ValueError(f"samples must be between 1 and {MAX_SAMPLES:,}, got {samples:,}")
+        raise BadInput(f"samples must be between 1 and {MAX_SAMPLES:,}, got {samples:,}")
     if tolerances_mm is not None:
         if not 1 <= len(tolerances_mm) <= MAX_TOLERANCES:
-            raise ValueError(f"give 1 to {MAX_TOLERANCES} tolerances, got {len(tolerances_mm)}")
+            raise BadInput(f"give 1 to {MAX_TOLERANCES} tolerances, got {len(tolerances_mm)}")
         for t in tolerances_mm:
             try:
                 _TOLERANCE.validate_python(t)
             except ValidationError:
-                raise ValueError(
+                raise BadInput(
                     f"tolerance_mm must be a finite number of mm in (0, {TOLERANCE_MAX_MM:g}], got {t}"
                 ) from None
     if max_seconds is not None and not (math.isfinite(max_seconds) and max_seconds > 0):
-        raise ValueError(f"max_seconds must be a finite number > 0, got {max_seconds}")
+        raise BadInput(f"max_seconds must be a finite number > 0, got {max_seconds}")
 
 
 def _best(a: CurvePoint, b: CurvePoint) -> CurvePoint:
@@ -184,14 +185,14 @@ def reliability(
         Where the crude Monte Carlo pass runs (default: this process; its numbers are the same
         on any runner); the rare-event and Sobol stages run here.
 
-    Raises ValueError (one line) for options no analysis can run with.
+    Raises BadInput for options no analysis can run with.
     """
     check_options(tolerances_mm, samples, method, max_seconds)
     study = model.study
     if sensitivity and not study.uncertain_columns:
-        raise ValueError(f"study {study.name} has no uncertain column: there is no sensitivity to compute")
+        raise BadInput(f"study {study.name} has no uncertain column: there is no sensitivity to compute")
     if method in ("is", "subset") and not study.uncertain_columns:
-        raise ValueError(
+        raise BadInput(
             f"study {study.name} has no uncertain column: there is nothing for {method} to sample"
         )
     tolerances = (

@@ -46,6 +46,7 @@ from app.analysis.curve import default_tolerances, mc_point
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
 from app.domain.uncertainty import sample_dh_range
+from app.errors import BadInput
 from app.files.atomic import write_atomic
 from app.runs.cluster import Chunk, InProcess, Runner, chunks
 from app.scoring import ServedModel, score
@@ -347,18 +348,18 @@ def evaluate(
         JSON-serialisable (plain ints, floats, lists): see the module docs and the README.
     """
     if samples < 1:
-        raise ValueError(f"samples must be >= 1, got {samples}")
+        raise BadInput(f"samples must be >= 1, got {samples}")
     if chunk < 1:
-        raise ValueError(f"chunk must be >= 1, got {chunk}")
+        raise BadInput(f"chunk must be >= 1, got {chunk}")
     training_seed = model.manifest.get("seed")
     if training_seed is not None and int(seed) == int(training_seed):
-        raise ValueError(
+        raise BadInput(
             f"evaluation seed {seed} is the training seed of {model.name}/{model.version}; "
             "choose another seed so the evaluation set is independent of the training pool"
         )
     tol = model.tolerance_mm if tolerance_mm is None else float(tolerance_mm)
     if not tol > 0:
-        raise ValueError(f"tolerance_mm must be > 0, got {tolerance_mm}")
+        raise BadInput(f"tolerance_mm must be > 0, got {tolerance_mm}")
 
     study = model.study
     runner = runner or InProcess(model)

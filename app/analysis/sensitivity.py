@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from app.analysis.curve import Z95
 from app.domain.uncertainty import FactorSpace
+from app.errors import BadInput
 
 __all__ = ["SobolIndices", "sobol_indices"]
 
@@ -89,9 +90,9 @@ def sobol_indices(response: Response, space: FactorSpace, base_samples: int, see
     """First-order and total Sobol indices of ``response`` over the study's factors."""
     k = len(space.factors)
     if k == 0:
-        raise ValueError(f"study {space.study.name} has no uncertain column: sensitivity needs at least one")
+        raise BadInput(f"study {space.study.name} has no uncertain column: sensitivity needs at least one")
     if not 2 <= base_samples <= MAX_BASE:
-        raise ValueError(f"sensitivity needs 2 to {MAX_BASE:,} base samples, got {base_samples}")
+        raise BadInput(f"sensitivity needs 2 to {MAX_BASE:,} base samples, got {base_samples}")
     n = base_samples
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x534F]))
     f_a, f_b, f_ab = np.empty(n), np.empty(n), np.empty((n, k))

@@ -19,6 +19,7 @@ from app.cli.options import (
     store_dir,
 )
 from app.cli.progress import Progress
+from app.files.atomic import user_files
 from app.learning.config import load_config
 
 __all__ = ["register"]
@@ -38,7 +39,8 @@ def cmd_campaign_start(args: argparse.Namespace) -> int:
     from app.runs.campaign import Campaign
 
     config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
-    campaign = Campaign.start(Path(args.dir), load_study_option(args), config)
+    with user_files():
+        campaign = Campaign.start(Path(args.dir), load_study_option(args), config)
     if not args.quiet:
         print(
             f"started campaign {campaign.directory}: study {campaign.study.name}, preset {config.preset}, "
@@ -54,7 +56,8 @@ def cmd_campaign_next(args: argparse.Namespace) -> int:
     campaign = Campaign.open(Path(args.dir))
     with _replaying(campaign.config, args.quiet) as progress:
         state = campaign.replay(progress)
-    paths = campaign.write_next(state)
+    with user_files():
+        paths = campaign.write_next(state)
     if state.asked_dh is None:
         if not args.quiet:
             print(
@@ -77,7 +80,7 @@ def cmd_campaign_tell(args: argparse.Namespace) -> int:
     from app.runs.campaign import Campaign
 
     campaign = Campaign.open(Path(args.dir))
-    with _replaying(campaign.config, args.quiet) as progress:
+    with _replaying(campaign.config, args.quiet) as progress, user_files():
         before = campaign.tell(Path(args.file), progress)
     if not args.quiet:
         print(

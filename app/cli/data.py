@@ -11,7 +11,7 @@ import numpy as np
 
 from app.cli.options import add_common, add_study, load_study_option, nonneg_int, positive_int
 from app.cli.progress import Progress
-from app.files.atomic import replacing
+from app.files.atomic import replacing, user_files
 from app.files.datasets import DataError
 
 __all__ = ["cmd_simulate", "register"]
@@ -25,7 +25,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if out.suffix != ".npz":
         raise DataError(f"{out}: --out must end in .npz")
     shape = (args.samples, study.n_steps, study.n_columns)
-    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
+    with user_files(), tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
         dh_mm = np.lib.format.open_memmap(Path(tmpdir) / "dh.npy", "w+", np.float64, shape)
         pos_mm = np.lib.format.open_memmap(Path(tmpdir) / "pos.npy", "w+", np.float64, (*shape[:2], 3))
         bar = Progress("simulate", args.samples, args.quiet, unit="trajectories")

@@ -17,6 +17,7 @@ from app.cli.options import (
     store_dir,
 )
 from app.cli.progress import Progress, run_progress
+from app.files.atomic import user_files
 from app.files.datasets import DataError
 
 __all__ = ["cmd_evaluate", "register"]
@@ -45,7 +46,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             progress=lambda done, _total: bar.update(done),
             runner=runner,
         )
-    paths = write_report(report, Path(args.out), model, figures=not args.no_figures)
+    with user_files():
+        paths = write_report(report, Path(args.out), model, figures=not args.no_figures)
     if not args.quiet:
         mcs, sur = report["mcs"], report["surrogate"]
         print(
@@ -75,7 +77,8 @@ def _evaluate_measured(args: argparse.Namespace, model: Any) -> int:
     report = evaluate_measured(
         model, dh, position_mm, args.tolerance_mm, str(args.data), progress=lambda done, _n: bar.update(done)
     )
-    paths = write_measured_report(report, Path(args.out))
+    with user_files():
+        paths = write_measured_report(report, Path(args.out))
     if not args.quiet:
         meas, sur, phys = report["measured"], report["surrogate"], report["dh_model"]
         for label, est in (("surrogate", sur), ("DH model alone", phys)):

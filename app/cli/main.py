@@ -1,23 +1,26 @@
 """`atgp`: simulate, train, evaluate, reliability, score, campaign and serve (thin: parse, call, print).
 
-Errors the user can fix print one line to stderr and exit 1 (2 for bad arguments, from
-argparse); nothing half-written is left behind. Each command family is a module of this
-package with its parser entry and its ``cmd_*`` functions; this one builds the parser
-and maps errors to exit codes.
+An error the user can fix (any :class:`app.errors.AtgpError`) prints one line to stderr
+and exits 1 (2 for bad arguments, from argparse); nothing half-written is left behind.
+Any other exception is a bug: it keeps its traceback and exits 70.
+
+Each command family is a module of this package with its parser entry and its ``cmd_*``
+functions; this one builds the parser and maps errors to exit codes.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 
 from app.cli import campaign, data, evaluate, reliability, score, serve, train
-from app.domain.study import StudyError
-from app.files.datasets import DataError
-from app.learning.config import ConfigError
+from app.errors import AtgpError
 
-__all__ = ["build_parser", "main"]
+__all__ = ["EXIT_BUG", "build_parser", "main"]
+
+EXIT_BUG = 70  # EX_SOFTWARE (sysexits.h): an internal software error
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,31 +34,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from pydantic import ValidationError
-
-    from app.analysis.response import WorkLimitExceeded
-    from app.bundles.store import StoreError
-    from app.runs.cluster import ClusterError
-    from app.runs.labels import LabelError
-
+    """Run one command; its exit status: 0, 1 for an error the user can fix (one line on
+    stderr), 2 for bad arguments (argparse), 70 for a bug (its traceback), 130 if interrupted."""
     args = build_parser().parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)
-    except (
-        ConfigError, DataError, StudyError, StoreError, ClusterError, LabelError, ValueError, OSError, WorkLimitExceeded
-    ) as exc:
+    except AtgpError as exc:
         print(f"atgp {args.command}: error: {exc}", file=sys.stderr)
-        return 1
-    except ValidationError as exc:  # settings from ATGP_* variables
-        first = exc.errors()[0]
-        print(
-            f"atgp {args.command}: error: {'.'.join(map(str, first['loc']))}: {first['msg']}", file=sys.stderr
-        )
         return 1
     except KeyboardInterrupt:
         print(f"atgp {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception:
+        traceback.print_exc()
+        print(f"atgp {args.command}: internal error: the traceback above is a bug of atgp, not of your input", file=sys.stderr)
+        return EXIT_BUG
 
 
 if __name__ == "__main__":

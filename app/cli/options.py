@@ -14,6 +14,7 @@ from pathlib import Path
 from pydantic import TypeAdapter, ValidationError
 
 from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study, Tolerance, load_study
+from app.errors import BadInput
 from app.learning.config import PRESETS
 
 __all__ = [
@@ -78,7 +79,7 @@ def _cluster(text: str) -> str:
 
     try:
         return check_cluster(text)
-    except ValueError as exc:
+    except BadInput as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 

@@ -16,6 +16,7 @@ from app.cli.options import (
     tolerance_mm,
 )
 from app.cli.progress import run_progress
+from app.files.atomic import user_files
 
 __all__ = ["cmd_reliability", "register"]
 
@@ -43,7 +44,8 @@ def cmd_reliability(args: argparse.Namespace) -> int:
             runner=runner,
         )
     bar.close()  # auto may skip its rare-event stages: the bar ends where the work did
-    paths = write_reliability(doc, Path(args.out), model)
+    with user_files():
+        paths = write_reliability(doc, Path(args.out), model)
     if not args.quiet:
         details = doc["details"]
         print(

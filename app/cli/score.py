@@ -16,6 +16,7 @@ from app.cli.options import (
     store_dir,
 )
 from app.cli.progress import run_progress
+from app.files.atomic import user_files
 from app.files.datasets import DataError
 
 __all__ = ["cmd_score", "register"]
@@ -37,7 +38,7 @@ def cmd_score(args: argparse.Namespace) -> int:
             raise DataError(f"{out}: exists; remove it or choose another output")
         if args.cluster and out.suffix == ".npz":
             raise DataError(f"{out}: with --cluster the workers write the output: use a .zarr directory")
-    with open_runner(args.cluster, model, store_dir(args)) as runner:
+    with open_runner(args.cluster, model, store_dir(args)) as runner, user_files():
         bar = run_progress("score", source.n, args.quiet, runner)
         summary = score_file(
             model,

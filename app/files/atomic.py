@@ -10,8 +10,9 @@ directory written by many hands (a Zarr store whose chunks cluster workers write
 filled under a hidden temporary name beside the target, every file and directory in it
 fsynced, then renamed to the target, which must not exist; on failure it is removed.
 :func:`locked` serialises the writers of one directory (a store's publishes, a campaign's
-tells) with an advisory lock. This module imports nothing of the project, so every layer
-may use it.
+tells) with an advisory lock. :func:`user_files` marks a block that writes where the user
+said: its OSErrors are the user's to fix (:class:`app.errors.BadFile`). This module
+imports only the exception tree, so every layer may use it.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
+from app.errors import BadFile
+
 __all__ = [
     "creating_dir",
     "fsync_dir",
@@ -33,6 +36,7 @@ __all__ = [
     "locked",
     "new_file",
     "replacing",
+    "user_files",
     "write_atomic",
     "write_new",
 ]
@@ -150,3 +154,14 @@ def locked(lock_path: Path, timeout_s: float, busy: Callable[[], Exception]) -> 
         yield
     finally:
         os.close(fd)  # releases the flock
+
+
+@contextmanager
+def user_files() -> Iterator[None]:
+    """Run a block that writes files or directories the user named (``--out``, ``--dir``):
+    an OSError in it (a missing or read-only directory, a full disk) is raised as a
+    :class:`~app.errors.BadFile` with the same message."""
+    try:
+        yield
+    except OSError as exc:
+        raise BadFile(str(exc)) from exc

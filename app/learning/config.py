@@ -33,7 +33,8 @@ class TrainConfig(BaseModel):
 
     preset: str = Field(description="Name of the preset this config started from.")
     name: str = Field(description="Bundle name in the store.", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-    seed: int = Field(0, ge=0, description="Seed of every random draw in training.")
+    # scikit-learn takes a random_state below 2**32
+    seed: int = Field(0, ge=0, le=2**32 - 1, description="Seed of every random draw in training.")
     # Target domain
     pool_size: int = Field(
         ge=10, description="Candidate target trajectories (simulated unless --target-data)."

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from app.errors import Unavailable
+from app.errors import BadInput, Unavailable
 
 if TYPE_CHECKING:  # imported where used: `atgp --help` and argument checks stay light
     from app.scoring import ServedModel
@@ -93,10 +93,10 @@ def chunks(n: int, size: int) -> list[Chunk]:
 
 def check_cluster(text: str) -> str:
     """``text`` if it names a cluster (``local``, ``local:N``, ``tcp://HOST:PORT``,
-    ``tls://HOST:PORT``), else ValueError saying what is expected."""
+    ``tls://HOST:PORT``), else BadInput saying what is expected."""
     if _LOCAL.fullmatch(text) or _ADDRESS.fullmatch(text):
         return text
-    raise ValueError(f"expected local, local:N (N workers, 1-9999) or tcp://HOST:PORT, got {text!r}")
+    raise BadInput(f"expected local, local:N (N workers, 1-9999) or tcp://HOST:PORT, got {text!r}")
 
 
 # -- the model on the workers -----------------------------------------------------------
@@ -267,16 +267,19 @@ _WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": 
 def _local_cluster(workers: int | None) -> Any:
     import dask
 
-    with dask.config.set(_WORKER_CONFIG):
-        return _distributed().LocalCluster(
-            n_workers=workers or os.cpu_count() or 1,
-            threads_per_worker=1,  # a chunk's NumPy work is one core's; the nanny sets BLAS threads to 1
-            processes=True,
-            dashboard_address=None,
-            # a restarted worker, or a heartbeat racing the shutdown, is the scheduler's business:
-            # the run's own errors reach the user as the chunk's exception
-            silence_logs=logging.CRITICAL,
-        )
+    try:
+        with dask.config.set(_WORKER_CONFIG):
+            return _distributed().LocalCluster(
+                n_workers=workers or os.cpu_count() or 1,
+                threads_per_worker=1,  # a chunk's NumPy work is one core's; the nanny sets BLAS threads to 1
+                processes=True,
+                dashboard_address=None,
+                # a restarted worker, or a heartbeat racing the shutdown, is the scheduler's business:
+                # the run's own errors reach the user as the chunk's exception
+                silence_logs=logging.CRITICAL,
+            )
+    except (OSError, RuntimeError, TimeoutError) as exc:  # distributed: "Cluster failed to start: ..."
+        raise ClusterError(f"cannot start a local Dask cluster: {exc}") from None
 
 
 @contextmanager

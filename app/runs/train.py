@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from app.bundles import store
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import sample_dh
+from app.errors import BadInput
 from app.files.datasets import DataError, check_measured, load_labelled
 from app.learning.active import Iteration, LoopResult, run_active_loop
 from app.learning.config import TrainConfig
@@ -68,17 +69,19 @@ def run_training(
     the study's FK; its failures (:class:`~app.runs.labels.LabelError`) propagate.
     """
     if target_data is not None and labels is not None:
-        raise ValueError("give either target data or a label source, not both")
+        raise BadInput("give either target data or a label source, not both")
     if labels is not None and config.selection == "max_error":
-        raise ValueError(
+        raise BadInput(
             "selection max_error needs every candidate's true position, and a label source measures "
             "only what the loop picks: choose selection max_std or u"
         )
+    if not study.uncertain_columns:
+        raise BadInput(f"study {study.name} has no uncertain column: there is nothing to learn")
     start = time.perf_counter()
     if target_data is not None:
         pool_dh, pool_mm = load_labelled(target_data, study)
         if len(pool_dh) < config.max_labels:
-            raise ValueError(
+            raise DataError(
                 f"{target_data}: {len(pool_dh)} trajectories, fewer than max_labels={config.max_labels}"
             )
         source = str(target_data)

@@ -536,6 +536,50 @@ def test_serve_refuses_bad_limits(capsys: pytest.CaptureFixture[str], flag: list
     assert exited.value.code == 2 and flag[0] in capsys.readouterr().err
 
 
+def test_serve_flags_are_the_settings_fields(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """Each flag's help states its field's description, variable and default; a flag wins
+    over its variable, which wins over the default; nothing is exported by the command."""
+    from app.api.settings import Settings
+    from app.cli.serve import SERVE_FLAGS
+
+    code, out, _ = run(capsys, "serve", "--help")
+    assert code == 0
+    text = " ".join(out.split())
+    for name in SERVE_FLAGS:
+        field = Settings.model_fields[name]
+        assert f"--{name.replace('_', '-')}" in text and f"ATGP_{name.upper()}" in text
+        assert " ".join(str(field.description).split()) in text
+        if field.default is not None:
+            shown = f"{field.default:g}" if isinstance(field.default, float) else str(field.default)
+            assert f"ATGP_{name.upper()}; default {shown})" in text
+    served: list[Settings] = []
+    monkeypatch.setattr("app.api.server.serve", served.append)
+    monkeypatch.setenv("ATGP_WORKERS", "3")
+    monkeypatch.setenv("ATGP_PORT", "8100")
+    monkeypatch.delenv("ATGP_HOST", raising=False)
+    before = dict(os.environ)
+    assert main(["serve", "--model", "m", "--store", str(tmp_path), "--port", "8200", "--log-level", "debug"]) == 0
+    (settings,) = served
+    assert (settings.port, settings.workers, settings.log_level, settings.host) == (8200, 3, "debug", "127.0.0.1")
+    assert settings.store == tmp_path and dict(os.environ) == before
+
+
+def test_serve_refuses_a_bad_variable_in_one_line(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    served: list[Any] = []
+    monkeypatch.setattr("app.api.server.serve", served.append)
+    monkeypatch.setenv("ATGP_PORT", "eighty")
+    code, _, err = run(capsys, "serve", "--model", "m", "--store", str(tmp_path))
+    assert code == 1 and served == []
+    assert_one_line_error(err, "serve", "port: Input should be a valid integer")
+    code, _, err = run(capsys, "serve", "--models", " , ", "--port", "8000", "--store", str(tmp_path))
+    assert code == 1 and served == []
+    assert_one_line_error(err, "serve", "models: Value error, name at least one bundle")
+
+
 def test_score_a_named_model_of_another_study(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, two_study_store: Path
 ) -> None:
@@ -727,3 +771,76 @@ def test_score_on_a_running_scheduler(capsys: pytest.CaptureFixture[str], tmp_pa
         for proc in (worker, scheduler):
             proc.terminate()
             proc.wait(timeout=60)
+
+
+# -- exit codes: one line and 1 for what the user can fix, a traceback and 70 for a bug ----------
+@pytest.mark.parametrize("kind", ["BadInput", "BadFile", "BundleRefused", "Unavailable", "WorkTimeout"])
+def test_every_atgp_error_is_one_line_and_exit_1(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path, kind: str
+) -> None:
+    import app.errors
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise getattr(app.errors, kind)("what is wrong,\n  and where")
+
+    monkeypatch.setattr("app.domain.uncertainty.iter_dh", fail)
+    code, out, err = run(capsys, "simulate", "--samples", "5", "--seed", "1", "--out", str(tmp_path / "d.npz"))
+    assert code == 1 and out == ""
+    assert err == "atgp simulate: error: what is wrong, and where\n"
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("bug", [ValueError("a bug"), OSError(5, "a bug"), KeyError("a bug"), RuntimeError("a bug")])
+def test_a_bug_keeps_its_traceback_and_exits_70(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path, bug: Exception
+) -> None:
+    def fail(*args: object, **kwargs: object) -> None:
+        raise bug
+
+    monkeypatch.setattr("app.bundles.load.load_served_model", fail)
+    code, out, err = run(capsys, "score", "--input", "x.npy", "--out", str(tmp_path / "s.npz"))
+    assert code == 70 and out == ""
+    lines = err.strip().splitlines()
+    assert lines[0] == "Traceback (most recent call last):" and f"{type(bug).__name__}: " in lines[-2]
+    assert lines[-1] == "atgp score: internal error: the traceback above is a bug of atgp, not of your input"
+    assert not any(line.startswith("atgp score: error:") for line in lines)
+
+
+def test_interrupted_exits_130(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    def interrupt(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("app.domain.uncertainty.iter_dh", interrupt)
+    code, _, err = run(capsys, "simulate", "--samples", "5", "--seed", "1", "--out", str(tmp_path / "d.npz"))
+    assert code == 130 and err == "atgp simulate: interrupted\n"
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate", "--samples", "5", "--seed", "1", "--out", "{blocked}/d.npz"],
+        ["evaluate", "--samples", "100", "--seed", "9", "--no-figures", "--out", "{blocked}/report"],
+        ["evaluate", "--data", "{data}", "--out", "{blocked}/measured"],
+        ["reliability", "--samples", "1000", "--method", "mc", "--out", "{blocked}/rel"],
+        ["score", "--input", "{data}", "--out", "{blocked}/s.npz"],
+        ["score", "--input", "{data}", "--out", "{blocked}/s.zarr"],
+        ["campaign", "start", "--dir", "{blocked}/camp"],
+    ],
+    ids=lambda argv: " ".join(argv[:2]).replace("--", "").strip(),
+)
+def test_an_output_that_cannot_be_written_is_one_line_and_exit_1(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path, argv: list[str]
+) -> None:
+    data = _simulate(tmp_path, 20, 5)
+    blocked = tmp_path / "a-file"  # a file where the output's directory would be
+    blocked.write_bytes(b"")
+    argv = [a.format(blocked=blocked, data=data) for a in argv]
+    if argv[0] != "campaign" and argv[:2] != ["simulate", "--samples"]:
+        argv += ["--store", str(cli_store)]
+    before = sorted(tmp_path.rglob("*"))
+    code, out, err = run(capsys, *argv, "--quiet")
+    assert code == 1 and out == ""
+    assert_one_line_error(err, argv[0])
+    assert "Not a directory" in err or "File exists" in err
+    assert sorted(tmp_path.rglob("*")) == before

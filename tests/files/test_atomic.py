@@ -89,3 +89,18 @@ def test_locked_excludes_a_second_holder_until_released(tmp_path: Path) -> None:
     with locked(lock, 0.1, Busy):  # released on exit
         pass
 
+
+
+def test_user_files_raises_os_errors_as_bad_file_with_their_message(tmp_path: Path) -> None:
+    from app.errors import BadFile
+    from app.files.atomic import user_files, write_atomic
+
+    (tmp_path / "file").write_bytes(b"")
+    target = tmp_path / "file" / "out.json"
+    with pytest.raises(OSError) as plain:
+        write_atomic(target, b"{}")
+    with pytest.raises(BadFile) as info, user_files():
+        write_atomic(target, b"{}")
+    assert str(info.value) == str(plain.value) and info.value.__cause__ is not None and type(info.value.__cause__) is type(plain.value)
+    with pytest.raises(KeyError), user_files():  # anything else passes through
+        raise KeyError("a bug")

@@ -62,6 +62,7 @@ def _error(tmp_path: Path, content: str | bytes | None = None, **overrides: Any)
         ('{"bogus": 1}', {}, "bogus"),
         ('{"seed": "abc"}', {}, "seed"),
         ('{"seed": -1}', {}, "seed"),
+        ('{"seed": 4294967296}', {}, "seed: Input should be less than or equal to 4294967295"),
         ('{"kernel": "cubic"}', {}, "kernel"),
         ('{"variance_share": 1.5}', {}, "variance_share"),
         ('{"initial_samples": 20, "max_labels": 15}', {}, "initial_samples must not exceed max_labels"),

@@ -14,8 +14,9 @@ import pytest
 from app.bundles import store
 from app.cli import main
 from app.domain.kinematics import forward_kinematics
-from app.domain.study import SPEC_STUDY
+from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import sample_dh
+from app.errors import BadInput
 from app.learning.config import TrainConfig, load_config
 from app.learning.model import ATGPRegressor
 from app.runs.train import train
@@ -148,6 +149,13 @@ def test_target_data_smaller_than_the_budget_is_refused(tmp_path: Path, small: T
     with pytest.raises(ValueError, match="fewer than max_labels=30"):
         train(small, tmp_path / "store", target_data=path)
     assert not (tmp_path / "store").exists() or not store.list_bundles(tmp_path / "store")
+
+
+def test_a_study_with_no_uncertain_column_is_refused_before_training(tmp_path: Path, small: TrainConfig) -> None:
+    fixed = Study.from_dict({**SPEC_STUDY.to_dict(), "name": "fixed", "uncertainty": {}})
+    with pytest.raises(BadInput, match="study fixed has no uncertain column: there is nothing to learn"):
+        train(small, tmp_path / "store", study=fixed)
+    assert not (tmp_path / "store").exists()
 
 
 class _Offset:
