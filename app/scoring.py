@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.failure import FailureEstimate, deviation_mm, failure_probability, p_fail
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import Study
 
 __all__ = ["OUTPUTS", "Output", "Scores", "ServedModel", "Surrogate", "score"]
 
@@ -99,7 +99,7 @@ class ServedModel:
     nominal_mm: NDArray[np.float64]  # (T, 3)
     tolerance_mm: float
     manifest: dict[str, Any] = field(default_factory=dict)
-    study: Study = SPEC_STUDY
+    study: Study = field(kw_only=True)  # required: what the model is of, never assumed
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from typing import Any
 from app.analysis.report import evaluate
 from app.bundles import store
 from app.bundles.load import load_served_model
+from app.domain.study import SPEC_STUDY
 from app.learning.config import load_config
 from app.runs.train import train
 
@@ -46,7 +47,7 @@ def _row(key: str, store_dir: Path, samples: int, seed: int, reuse: bool) -> dic
     config = load_config(preset, **overrides)
     known = dict(store.list_bundles(store_dir)) if store_dir.exists() else {}
     if not (reuse and config.name in known):
-        train(config, store_dir)
+        train(config, store_dir, study=SPEC_STUDY)
     model = load_served_model(store_dir, config.name)
     report = evaluate(model, samples, seed)
     return {"key": key, "label": label, "bundle": f"{model.name}/{model.version}", "report": report}

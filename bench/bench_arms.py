@@ -64,7 +64,7 @@ def arm_case(number: int, noise_mm: float, dh: Any, store: Path) -> dict[str, An
     ]
     t0 = time.perf_counter()
     bundle = train(
-        load_config("default"), store, labels=CommandLabels(command, SPEC_STUDY), name=f"arm{number}"
+        load_config("default"), store, labels=CommandLabels(command, SPEC_STUDY), name=f"arm{number}", study=SPEC_STUDY
     )
     seconds = time.perf_counter() - t0
     model = load_served_model(store, bundle.name, bundle.version)
@@ -88,7 +88,7 @@ def arm_case(number: int, noise_mm: float, dh: Any, store: Path) -> dict[str, An
 
 
 def synthetic_case(samples: int, store: Path) -> dict[str, Any]:
-    bundle = train(load_config("default"), store, name="synthetic")
+    bundle = train(load_config("default"), store, name="synthetic", study=SPEC_STUDY)
     model = load_served_model(store, bundle.name, bundle.version)
     report = evaluate(model, samples, EVAL_SEED)
     return {
@@ -208,7 +208,7 @@ def main() -> None:
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
     start_load = uptime()
-    dh = sample_dh(args.samples, EVAL_SEED)
+    dh = sample_dh(args.samples, EVAL_SEED, study=SPEC_STUDY)
     cases = []
     with tempfile.TemporaryDirectory(prefix="atgp-arms-") as tmp:
         for noise in args.noise:

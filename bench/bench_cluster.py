@@ -62,7 +62,7 @@ def run_once(store: Path, source_path: Path, out: Path | None, cluster: str | No
 
     cpu0 = _cpu_seconds()
     model = load_served_model(store)
-    source = open_dh(source_path, model.study)
+    source = open_dh(source_path, study=model.study)
     t0 = time.perf_counter()
     with open_runner(cluster, model, store) as runner:
         t1 = time.perf_counter()
@@ -123,19 +123,20 @@ def child(args: list[str]) -> dict[str, Any]:
 
 
 def prepare(work: Path, n: int) -> tuple[Path, Path]:
+    from app.domain.study import SPEC_STUDY
     from app.domain.uncertainty import iter_dh
     from app.learning.config import load_config
     from app.runs.train import train
 
     store = work / "store"
     if not store.exists():
-        train(load_config("default"), store)
+        train(load_config("default"), store, study=SPEC_STUDY)
     data = work / f"dh-{n}.npy"
     if not data.exists():
         tmp = work / f".dh-{n}.npy"
         mm = np.lib.format.open_memmap(tmp, "w+", np.float64, (n, 10, 15))
         done = 0
-        for part in iter_dh(n, 5, 1 << 18):
+        for part in iter_dh(n, 5, 1 << 18, study=SPEC_STUDY):
             mm[done : done + len(part)] = part
             done += len(part)
         mm.flush()

@@ -191,8 +191,8 @@ def run(args: argparse.Namespace) -> str:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     lines: list[str] = []
     print(f"sampling {n_traj} trajectories ...", flush=True)
-    t_sample, _ = median_time(lambda: sample_dh(n_traj, args.seed), max(1, min(repeats, 3)))
-    dh = sample_dh(n_traj, args.seed)
+    t_sample, _ = median_time(lambda: sample_dh(n_traj, args.seed, study=SPEC_STUDY), max(1, min(repeats, 3)))
+    dh = sample_dh(n_traj, args.seed, study=SPEC_STUDY)
     n_poses = n_traj * SPEC_STUDY.n_steps
 
     print("timing ours ...", flush=True)

@@ -47,6 +47,7 @@ from app.analysis.rare import importance_sampling, subset_simulation  # noqa: E4
 from app.analysis.response import MaxDeviation  # noqa: E402
 from app.analysis.sensitivity import SobolIndices, sobol_indices  # noqa: E402
 from app.bundles.load import load_served_model  # noqa: E402
+from app.domain.study import SPEC_STUDY  # noqa: E402
 from app.domain.uncertainty import iter_dh  # noqa: E402
 from app.learning.config import load_config  # noqa: E402
 from app.runs.train import train  # noqa: E402
@@ -89,7 +90,7 @@ def curve_section(model: ServedModel, repeats: int) -> tuple[list[str], dict[str
         cpus.append(time.process_time() - c0)
     t0, c0 = time.perf_counter(), time.process_time()
     failures = 0
-    for dh in iter_dh(1_000_000, 11, 32768, model.study):
+    for dh in iter_dh(1_000_000, 11, 32768, study=model.study):
         failures += int(np.count_nonzero(~score(model, dh, study_tol).trajectory_pass))
     score_s, score_cpu = time.perf_counter() - t0, time.process_time() - c0
     at = points[tolerances.index(study_tol)]
@@ -237,7 +238,7 @@ def main() -> None:
 
     with threadpool_limits(limits=1), tempfile.TemporaryDirectory() as store:
         t0 = time.perf_counter()
-        train(load_config("default"), store)
+        train(load_config("default"), store, study=SPEC_STUDY)
         model = load_served_model(store)
         trained = time.perf_counter() - t0
         loads = [load_average()]

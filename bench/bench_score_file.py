@@ -68,6 +68,7 @@ def main() -> None:
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
 
+    from app.domain.study import SPEC_STUDY
     from app.domain.uncertainty import sample_dh
     from app.learning.config import load_config
     from app.runs.train import train
@@ -76,10 +77,10 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     store = work / "store"
     if not store.exists():
-        train(load_config("default"), store)
+        train(load_config("default"), store, study=SPEC_STUDY)
     data = work / f"dh-{args.samples}.npy"
     if not data.exists():
-        np.save(data, sample_dh(args.samples, 5))
+        np.save(data, sample_dh(args.samples, 5, study=SPEC_STUDY))
     baseline = baseline_tree(args.baseline)
     env = dict(os.environ)
     commands = {

@@ -57,6 +57,7 @@ from common import (
 
 from app.bundles.load import load_served_model
 from app.domain.failure import deviation_mm, p_fail
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.blas import single_threaded_blas
 from app.learning.config import load_config
@@ -143,7 +144,7 @@ def get_served(args: argparse.Namespace) -> tuple[ServedModel, str]:
 def child_peak(args: argparse.Namespace) -> int:
     """Fresh process: load, sample, score once; print peak RSS (MiB) as JSON."""
     served = load_served_model(args.store)
-    dh = sample_dh(args.samples, args.seed)
+    dh = sample_dh(args.samples, args.seed, study=SPEC_STUDY)
     after_data = peak_rss_mib()
     if args.child_peak == "chunked":
         score_all(served, dh, args.chunk)
@@ -223,7 +224,7 @@ def run(args: argparse.Namespace) -> str:
     peak = {mode: measure_peak(args, args.store, mode) for mode in ("data", "chunked", "whole")}
     print(f"peak RSS: {peak}", flush=True)
 
-    dh = sample_dh(n, args.seed)
+    dh = sample_dh(n, args.seed, study=SPEC_STUDY)
     score_all(served, dh[: args.chunk], args.chunk)  # warm-up
 
     print("timing score() ...", flush=True)
@@ -258,7 +259,7 @@ def run(args: argparse.Namespace) -> str:
 
     print("calibrating the naive loop ...", flush=True)
     naive_served = ServedModel(
-        served.name, served.version, NaiveSurrogate(model), served.nominal_mm, served.tolerance_mm
+        served.name, served.version, NaiveSurrogate(model), served.nominal_mm, served.tolerance_mm, study=SPEC_STUDY
     )
     calib = min(2000, n)
     with single_threaded_blas():
@@ -515,7 +516,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.store is None:
         args.store = Path(tempfile.mkdtemp(prefix="atgp-bench-store-"))
         print(f"training the default preset into {args.store} ...", flush=True)
-        args.trained_seconds, _ = timed(lambda: train(load_config("default"), args.store))
+        args.trained_seconds, _ = timed(lambda: train(load_config("default"), args.store, study=SPEC_STUDY))
     publish(run(args), args.output, not args.no_write)
     print(machine_note())
     return 0

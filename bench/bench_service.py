@@ -486,6 +486,7 @@ def report(
 
 
 def run(args: argparse.Namespace, workdir: Path) -> str:
+    from app.domain.study import SPEC_STUDY
     from app.domain.uncertainty import sample_dh
 
     started = dt.datetime.now(dt.UTC)
@@ -497,13 +498,13 @@ def run(args: argparse.Namespace, workdir: Path) -> str:
 
         store = workdir / "store"
         print("training the default preset into a temporary store ...", flush=True)
-        bundle = train(load_config("default"), store)
+        bundle = train(load_config("default"), store, study=SPEC_STUDY)
         bundle_name = "default preset, trained for this run"
     else:
         bundle_name = f"the default bundle of `{store}`"
         bundle = None
     bodies = workdir / "bodies.jsonl"
-    single = sample_dh(64, seed=1)
+    single = sample_dh(64, seed=1, study=SPEC_STUDY)
     bodies.write_text("".join(json.dumps({"dh": dh.tolist()}) + "\n" for dh in single))
 
     python = sys.executable
@@ -562,9 +563,9 @@ def run(args: argparse.Namespace, workdir: Path) -> str:
 
         print("batches ...", flush=True)
         loads.append(os.getloadavg()[0])
-        json_body = json.dumps({"dh": sample_dh(10_000, seed=2).tolist()}).encode()
+        json_body = json.dumps({"dh": sample_dh(10_000, seed=2, study=SPEC_STUDY).tolist()}).encode()
         buffer = io.BytesIO()
-        np.save(buffer, sample_dh(100_000, seed=3))
+        np.save(buffer, sample_dh(100_000, seed=3, study=SPEC_STUDY))
         npy_body = buffer.getvalue()
         del buffer
         kinds = [

@@ -49,7 +49,7 @@ def _evaluate(served: Any, study: Study, samples: int) -> dict[str, Any]:
     nominal, tol = study.nominal_trajectory_mm(), study.tolerance_mm
     n = abs_sum = covered = true_fail = sur_fail = wrong = ood = 0
     worst = 0.0
-    for dh in iter_dh(samples, EVAL_SEED, 50_000, study):
+    for dh in iter_dh(samples, EVAL_SEED, 50_000, study=study):
         truth = study.forward_kinematics(dh)
         s = score(served, dh, tol)
         err = np.abs(s.mean_mm - truth)
@@ -141,7 +141,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         pool = Path(tmp) / "pool.npz"
         allj = _all_joints_ur5()
-        dh, pos = simulate(20_000, 0, allj)
+        dh, pos = simulate(20_000, 0, study=allj)
         np.savez(pool, dh=dh, position_mm=pos)
         rows.append(_run("ur5-all-joints pool (--target-data)", SPEC_STUDY, args.samples, args.repeats, pool, allj))
     rows.append(_run("ur5-paper (SPEC)", SPEC_STUDY, args.spec_samples, args.repeats))

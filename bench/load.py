@@ -72,12 +72,12 @@ PREDICT = json.dumps({"dh": SPEC_STUDY.nominal_dh().tolist()}).encode()
 # -- bodies and the server's memory ---------------------------------------------------------------------
 def npy_body(n: int, dtype: str = "<f8", seed: int = 1) -> bytes:
     buffer = io.BytesIO()
-    np.save(buffer, sample_dh(n, seed).astype(dtype))
+    np.save(buffer, sample_dh(n, seed, study=SPEC_STUDY).astype(dtype))
     return buffer.getvalue()
 
 
 def json_body(n: int, decimals: int | None = None, seed: int = 1) -> bytes:
-    dh = sample_dh(n, seed)
+    dh = sample_dh(n, seed, study=SPEC_STUDY)
     return json.dumps({"dh": (dh if decimals is None else np.round(dh, decimals)).tolist()}).encode()
 
 
@@ -164,7 +164,7 @@ def case_body(kind: str, n: int) -> tuple[bytes, str]:
     if kind.startswith("npy"):
         return npy_body(n, "<f4" if kind == "npy-f4" else "<f8"), "application/x-npy"
     if kind == "npy-f8-far":  # alpha1, fixed in training, 1e-3 deg off
-        dh = sample_dh(n, 1)
+        dh = sample_dh(n, 1, study=SPEC_STUDY)
         dh[:, :, 12] += 1e-3
         buffer = io.BytesIO()
         np.save(buffer, dh)

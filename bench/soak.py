@@ -516,7 +516,7 @@ class BatchLoad:
         self.port, self.clients = port, clients
         self.bodies = []
         for label, n, media, answer in self.BATCHES:
-            dh = sample_dh(n, 7)
+            dh = sample_dh(n, 7, study=SPEC_STUDY)
             if media == "application/json":
                 body = json.dumps({"dh": dh.tolist()}).encode()
             else:
@@ -660,7 +660,7 @@ def store_or_tiny(store: Path | None, work: Path) -> Path:
 
     print("training a tiny default-preset bundle (pool 2,000) ...", file=sys.stderr, flush=True)
     with threadpool_limits(limits=1):
-        train(load_config("default", pool_size=2000), work / "store")
+        train(load_config("default", pool_size=2000), work / "store", study=SPEC_STUDY)
     return work / "store"
 
 

@@ -12,6 +12,7 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from app.bundles.store import Bundle
+from app.domain.study import SPEC_STUDY
 from app.learning.config import TrainConfig, load_config
 
 from browser import REQUIRE_ENV, Browser, find_chromium
@@ -47,7 +48,7 @@ def default_bundle(tmp_path_factory: pytest.TempPathFactory, default_config: Tra
     """The default preset on a 3,000-trajectory pool (seed 0), published to a session store."""
     from app.runs.train import train
 
-    return train(default_config, tmp_path_factory.mktemp("store"))
+    return train(default_config, tmp_path_factory.mktemp("store"), study=SPEC_STUDY)
 
 
 @pytest.fixture(scope="session")
@@ -78,5 +79,5 @@ def two_study_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     store_dir = tmp_path_factory.mktemp("two-studies")
     study = load_study(OTHER_STUDY_FILE)
     train(load_config("default", pool_size=300), store_dir, study=study, name=study.name)
-    train(load_config("default", pool_size=300), store_dir)
+    train(load_config("default", pool_size=300), store_dir, study=SPEC_STUDY)
     return store_dir

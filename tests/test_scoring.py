@@ -18,9 +18,9 @@ from app.scoring import OUTPUTS, Scores, ServedModel, score
 
 @pytest.fixture(scope="module")
 def served() -> ServedModel:
-    dh, pos = simulate(300, 3)
-    model = ATGPRegressor(chain=PreprocessingChain().fit(dh), angle_squares="largest").fit(dh[:25], pos[:25])
-    return ServedModel("m", "v", model, SPEC_STUDY.nominal_trajectory_mm(), 1.35, {}, SPEC_STUDY)
+    dh, pos = simulate(300, 3, study=SPEC_STUDY)
+    model = ATGPRegressor(chain=PreprocessingChain().fit(dh), angle_squares="largest", study=SPEC_STUDY).fit(dh[:25], pos[:25])
+    return ServedModel("m", "v", model, SPEC_STUDY.nominal_trajectory_mm(), 1.35, {}, study=SPEC_STUDY)
 
 
 def test_out_of_domain_falls_back_to_the_dh_model(served: ServedModel) -> None:
@@ -49,7 +49,7 @@ def test_the_outputs_table_is_the_scores(served: ServedModel) -> None:
     """Every output of the table is a Scores attribute of its dtype and shape, and the other way round."""
     fields = {f.name for f in dataclasses.fields(Scores)} - {"tolerance_mm"}
     assert [o.name for o in OUTPUTS] == [f.name for f in dataclasses.fields(Scores) if f.name in fields]
-    s = score(served, sample_dh(4, 1))
+    s = score(served, sample_dh(4, 1, study=SPEC_STUDY))
     for output in OUTPUTS:
         value = getattr(s, output.name)
         assert value.dtype == output.numpy_dtype and value.shape == output.shape(4, SPEC_STUDY.n_steps)
@@ -62,7 +62,7 @@ def test_one_trajectory_is_scored_as_the_general_path_scores_it(
     same numbers, bit for bit, as with both switched off."""
     from app.domain import failure
 
-    dh = sample_dh(200, 7)
+    dh = sample_dh(200, 7, study=SPEC_STUDY)
     dh[3, :, COLUMNS.index("theta2")] += 5.0  # one out of domain: the fallback
     cheap = [score(served, dh[i : i + 1], tol) for i in range(len(dh)) for tol in (None, 0.4)]
     with monkeypatch.context() as patch:

@@ -97,7 +97,7 @@ def mc_chunk(
     """The per-chunk job of :func:`mc_curve`: trajectories ``chunk`` of ``seed``, their largest
     deviations and how many exceed each of the sorted ``tolerances``."""
     response = MaxDeviation(model, exact=exact, chunk=size)
-    y = np.sort(response.of_dh(sample_dh_range(chunk.start, chunk.stop, seed, model.study)))
+    y = np.sort(response.of_dh(sample_dh_range(chunk.start, chunk.stop, seed, study=model.study)))
     counts = len(y) - np.searchsorted(y, tolerances, side="right")
     return _Exceedances(len(y), counts, response.worst_mm, response.worst_dh)
 

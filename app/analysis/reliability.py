@@ -225,7 +225,7 @@ def reliability(
         doc["sensitivity"] = sobol_indices(response, response.space, base, seed).as_dict()
     shown = [
         _trajectory(response, dh, f"sample #{i}")
-        for i, dh in enumerate(sample_dh(FIGURE_SAMPLES, seed, study))
+        for i, dh in enumerate(sample_dh(FIGURE_SAMPLES, seed, study=study))
     ]
     if response.design_dh is not None:
         label = f"most probable failure found at {tolerances[-1]:g} mm (‖u‖ = {response.design_radius:.2f})"

@@ -206,7 +206,7 @@ def evaluate_chunk(
     """Crude MC and the surrogate on trajectories ``chunk.start`` to ``chunk.stop`` of ``seed``."""
     study = model.study
     t0 = time.perf_counter()
-    dh = sample_dh_range(chunk.start, chunk.stop, seed, study)
+    dh = sample_dh_range(chunk.start, chunk.stop, seed, study=study)
     t1 = time.perf_counter()
     truth = study.forward_kinematics(dh)
     truth_pass: NDArray[np.bool_] = np.asarray(step_pass(truth, model.nominal_mm, tol).all(axis=1))

@@ -34,8 +34,8 @@ def load_served_model(
             dict(bundle.manifest["model"]),
             bundle.artifacts["preprocessing"],
             bundle.artifacts["regressors"],
-            study,
-            bundle.manifest.get("fallback_std_mm"),
+            study=study,
+            fallback_std_mm=bundle.manifest.get("fallback_std_mm"),
         )
         nominal = np.asarray(bundle.manifest["nominal_mm"], dtype=np.float64).reshape(study.n_steps, 3)
         tolerance = float(bundle.manifest["tolerance_mm"])
@@ -43,4 +43,4 @@ def load_served_model(
         raise store.BundleInvalid(
             f"{where}: manifest or artifacts do not describe an ATGP model ({exc})"
         ) from None
-    return ServedModel(bundle.name, bundle.version, surrogate, nominal, tolerance, bundle.manifest, study)
+    return ServedModel(bundle.name, bundle.version, surrogate, nominal, tolerance, bundle.manifest, study=study)

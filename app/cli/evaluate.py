@@ -72,7 +72,7 @@ def _evaluate_measured(args: argparse.Namespace, model: Any) -> int:
 
     if args.samples is not None or args.seed is not None:
         raise DataError("--data evaluates the measured set as given: --samples and --seed do not apply")
-    dh, position_mm = load_labelled(Path(args.data), model.study)
+    dh, position_mm = load_labelled(Path(args.data), study=model.study)
     bar = Progress("evaluate", len(dh), args.quiet, unit="trajectories")
     report = evaluate_measured(
         model, dh, position_mm, args.tolerance_mm, str(args.data), progress=lambda done, _n: bar.update(done)

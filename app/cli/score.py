@@ -29,7 +29,7 @@ def cmd_score(args: argparse.Namespace) -> int:
     from app.runs.scorefile import score_file
 
     model = load_served_model(store_dir(args), args.model, args.model_version)
-    source = open_dh(Path(args.input), model.study)
+    source = open_dh(Path(args.input), study=model.study)
     out = None if args.summary_only else Path(args.out)
     if out is not None:  # before any cluster starts, so a bad output costs nothing
         if out.suffix not in (".npz", ".zarr"):

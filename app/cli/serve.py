@@ -17,6 +17,7 @@ from pydantic import TypeAdapter, ValidationError
 from pydantic.fields import FieldInfo
 
 from app.cli.options import add_common, store_dir
+from app.domain.study import SPEC_STUDY
 from app.learning.config import load_config
 
 __all__ = ["SERVE_FLAGS", "cmd_serve", "register"]
@@ -50,7 +51,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if not args.model and not args.models and not store.list_bundles(store_path):
         if not args.quiet:
             print(f"no bundle in {store_path}: training the default preset first", file=sys.stderr)
-        train(load_config("default"), store_path)
+        train(load_config("default"), store_path, study=SPEC_STUDY)
     serve(settings)
     return 0
 

@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import erf
 
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import Study
 
 __all__ = [
     "ANGLE_STD_DEG",
@@ -184,9 +184,7 @@ class _Filler:
             done += take
 
 
-def iter_dh(
-    n_samples: int, seed: int, chunk: int = 65536, study: Study = SPEC_STUDY
-) -> Iterator[NDArray[np.float64]]:
+def iter_dh(n_samples: int, seed: int, chunk: int = 65536, *, study: Study) -> Iterator[NDArray[np.float64]]:
     """Yield the ``n_samples`` DH matrices of ``seed`` in chunks of ``chunk`` (the last one shorter).
 
     The data do not depend on ``chunk``: trajectory i is the same whatever the chunking.
@@ -200,7 +198,7 @@ def iter_dh(
         yield out
 
 
-def sample_dh(n_samples: int, seed: int, study: Study = SPEC_STUDY) -> NDArray[np.float64]:
+def sample_dh(n_samples: int, seed: int, *, study: Study) -> NDArray[np.float64]:
     """``n_samples`` DH matrices of shape (n_samples, T, C) drawn with ``seed``."""
     if n_samples < 0:
         raise ValueError("n_samples must be >= 0")
@@ -209,7 +207,7 @@ def sample_dh(n_samples: int, seed: int, study: Study = SPEC_STUDY) -> NDArray[n
     return out
 
 
-def sample_dh_range(start: int, stop: int, seed: int, study: Study = SPEC_STUDY) -> NDArray[np.float64]:
+def sample_dh_range(start: int, stop: int, seed: int, *, study: Study) -> NDArray[np.float64]:
     """Trajectories ``start`` to ``stop`` (excluded) of ``seed``: rows of ``sample_dh(stop, seed)``,
     drawn alone (a chunk of a population, for a worker that holds no other)."""
     if not 0 <= start <= stop:
@@ -219,9 +217,7 @@ def sample_dh_range(start: int, stop: int, seed: int, study: Study = SPEC_STUDY)
     return out
 
 
-def simulate(
-    n_samples: int, seed: int, study: Study = SPEC_STUDY
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def simulate(n_samples: int, seed: int, *, study: Study) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """DH matrices and their exact end-effector positions ``(dh, position_mm)``."""
-    dh = sample_dh(n_samples, seed, study)
+    dh = sample_dh(n_samples, seed, study=study)
     return dh, study.forward_kinematics(dh)

@@ -27,7 +27,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.study import SPEC_STUDY, InputError, Study
+from app.domain.study import InputError, Study
 from app.errors import BadFile
 from app.files.npzfile import read_npy_header
 
@@ -53,9 +53,7 @@ class DataError(BadFile):
     """A data file or array that cannot be used."""
 
 
-def check_dh(
-    dh: NDArray[np.generic], what: str = "dh", study: Study = SPEC_STUDY, first: int = 0
-) -> NDArray[np.float64]:
+def check_dh(dh: NDArray[np.generic], what: str = "dh", *, study: Study, first: int = 0) -> NDArray[np.float64]:
     """``dh`` as float64 if ``study`` accepts it (shape, finiteness, bounds), else DataError
     naming ``what`` and the first offending entry (trajectories numbered from ``first``)."""
     if len(dh) == 0 and dh.ndim == 3:
@@ -144,18 +142,18 @@ def load_measured(path: Path, k: int, study: Study, what: str) -> NDArray[np.flo
     return check_measured(loaded, k, study, what)
 
 
-def load_labelled(path: Path, study: Study = SPEC_STUDY) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def load_labelled(path: Path, *, study: Study) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``dh`` (n, T, C) and ``position_mm`` (n, T, 3) from an NPZ written by ``atgp simulate``."""
     npz = _open(path, mmap=False)
     if not isinstance(npz, np.lib.npyio.NpzFile):
         raise DataError(f"{path}: expected an NPZ file with keys 'dh' and 'position_mm'")
     with npz:
-        dh = check_dh(_member(npz, "dh", path), f"{path}: dh", study)
+        dh = check_dh(_member(npz, "dh", path), f"{path}: dh", study=study)
         pos = _member(npz, "position_mm", path)
     return dh, check_positions(pos, len(dh), f"{path}: position_mm", study)
 
 
-def load_dh(path: Path, study: Study = SPEC_STUDY) -> NDArray[np.generic]:
+def load_dh(path: Path, *, study: Study) -> NDArray[np.generic]:
     """The (n, T, C) DH array of an NPY file (memory-mapped) or of an NPZ's ``dh`` key.
 
     Only the dtype and shape are checked here; values are checked chunk by chunk as they
@@ -346,7 +344,7 @@ def _npz_dh(path: Path, study: Study) -> DhSource:
     return DhSource(str(path), "npz", int(shape[0]), member=(offset, dtype.str, bool(fortran), tuple(shape)))
 
 
-def open_dh(path: Path, study: Study = SPEC_STUDY) -> DhSource:
+def open_dh(path: Path, *, study: Study) -> DhSource:
     """The DH input at ``path`` (see the module docs), its dtype and shape checked for
     ``study``; DataError (one line) for anything else."""
     if path.is_dir():

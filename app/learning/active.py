@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.failure import deviation_mm
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import Study
 from app.learning.blas import single_threaded_blas
 from app.learning.config import TrainConfig
 from app.learning.features import choose_features
@@ -129,7 +129,8 @@ def run_active_loop(
     label: Labeller,
     pool_truth_mm: NDArray[np.float64] | None = None,
     progress: Callable[[Iteration], None] | None = None,
-    study: Study = SPEC_STUDY,
+    *,
+    study: Study,
 ) -> LoopResult:
     """Train an :class:`ATGPRegressor` by active enrichment from a candidate pool.
 
@@ -166,7 +167,7 @@ def _run_active_loop(
     source_dh, source_mm = (None, None)
     if config.source_samples and prior == "none":  # with the DH model as prior, it is the source
         source_dh, source_mm = synthetic_source(
-            chain, config.source_samples, config.source_noise_std_mm, config.seed, study
+            chain, config.source_samples, config.source_noise_std_mm, config.seed, study=study
         )
     features: Features
     if config.features != "auto":

@@ -58,7 +58,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Kernel, WhiteKernel
 from sklearn.utils.validation import check_is_fitted
 
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import Study
 from app.learning.blas import single_threaded_blas
 from app.learning.features import AngleSquares, derive_structure
 from app.learning.preprocessing import PreprocessingChain, flatten
@@ -127,7 +127,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
     def __init__(
         self,
         chain: PreprocessingChain | None = None,
-        study: Study = SPEC_STUDY,
+        *,
+        study: Study,
         features: Features = "kinematic",
         kernel: KernelName = "linear",
         angle_squares: AngleSquares = "none",
@@ -217,7 +218,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         if source_dh is not None and source_position_mm is not None and len(source_dh):
             all_dh = np.concatenate([dh, source_dh])
             y_all = np.concatenate([y_target, flatten(source_position_mm)])
-            misfit = flatten(simplified_forward_kinematics(dh, self.study)) - y_target
+            misfit = flatten(simplified_forward_kinematics(dh, study=self.study)) - y_target
             source_misfit = np.mean(misfit**2, axis=0)
         else:
             all_dh, y_all, source_misfit = dh, y_target, np.zeros(y_target.shape[1])
@@ -313,7 +314,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         params: dict[str, Any],
         chain: PreprocessingChain,
         regressors: list[GaussianProcessRegressor],
-        study: Study = SPEC_STUDY,
+        *,
+        study: Study,
         fallback_std_mm: Any = None,
     ) -> ATGPRegressor:
         """Rebuild a fitted estimator from its saved chain and regressors (a bundle's

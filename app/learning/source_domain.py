@@ -13,13 +13,13 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import Study
 from app.learning.preprocessing import PreprocessingChain
 
 __all__ = ["simplified_forward_kinematics", "synthetic_source"]
 
 
-def simplified_forward_kinematics(dh: NDArray[np.floating], study: Study = SPEC_STUDY) -> NDArray[np.float64]:
+def simplified_forward_kinematics(dh: NDArray[np.floating], *, study: Study) -> NDArray[np.float64]:
     """FK with every parameter nominal except theta1: (n, T, C) → (n, T, 3)."""
     theta1 = study.columns.index("theta1")
     simple = np.broadcast_to(study.nominal_dh(), np.shape(dh)).copy()
@@ -28,7 +28,7 @@ def simplified_forward_kinematics(dh: NDArray[np.floating], study: Study = SPEC_
 
 
 def synthetic_source(
-    chain: PreprocessingChain, n_samples: int, noise_std_mm: float, seed: int, study: Study = SPEC_STUDY
+    chain: PreprocessingChain, n_samples: int, noise_std_mm: float, seed: int, *, study: Study
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``n_samples`` synthetic (dh, position_mm) pairs from a chain fitted on ``study``'s pool.
 
@@ -40,7 +40,7 @@ def synthetic_source(
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,)))
     components = rng.uniform(chain.pca_min_, chain.pca_max_, (n_samples, chain.n_components_))
     dh = chain.inverse_transform(components)
-    position = simplified_forward_kinematics(dh, study) + rng.normal(
+    position = simplified_forward_kinematics(dh, study=study) + rng.normal(
         0.0, noise_std_mm, (n_samples, *dh.shape[1:2], 3)
     )
     return dh, position

@@ -278,7 +278,7 @@ class Campaign:
                 progress(it)
 
         try:
-            state.trained = run_training(config or self.config, self.study, labels=labels, progress=seen)
+            state.trained = run_training(config or self.config, study=self.study, labels=labels, progress=seen)
         except Unmeasured as asked:
             state.asked_ids, state.asked_dh = asked.ids, asked.dh
         state.initial = labels.first
@@ -317,7 +317,7 @@ class Campaign:
             and resolve_prior(config.prior, positions, self.study.forward_kinematics(dh)) == "none"
         ):
             chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(
-                sample_dh(config.pool_size, config.seed, self.study)
+                sample_dh(config.pool_size, config.seed, study=self.study)
             )
             update["features"] = choose_features(chain, self.study, config.angle_squares, config.max_labels)
         now = self.replay(progress, config.model_copy(update=update))
@@ -396,10 +396,10 @@ class Campaign:
                 f"seed {seed} is the campaign's training seed; choose another for a fresh sample"
             )
         model = ServedModel("campaign", "current", trained.result.model, self.study.nominal_trajectory_mm(),
-                            self.study.tolerance_mm, trained.manifest, self.study)  # fmt: skip
+                            self.study.tolerance_mm, trained.manifest, study=self.study)  # fmt: skip
         nominal, tol = self.study.nominal_trajectory_mm(), self.study.tolerance_mm
         model_fail = dh_fail = done = 0
-        for dh in iter_dh(samples, seed, _SCORE_CHUNK, self.study):
+        for dh in iter_dh(samples, seed, _SCORE_CHUNK, study=self.study):
             model_fail += int(np.count_nonzero(~score(model, dh).trajectory_pass))
             dh_fail += int(
                 np.count_nonzero(~step_pass(self.study.forward_kinematics(dh), nominal, tol).all(axis=1))
@@ -423,7 +423,7 @@ class Campaign:
         name = store.check_name(name or self.study.name)
         labels = StoredLabels(self.measurements(), str(self.directory.resolve()))
         try:
-            trained = run_training(self.config, self.study, labels=labels, progress=progress)
+            trained = run_training(self.config, study=self.study, labels=labels, progress=progress)
         except Unmeasured as asked:
             raise CampaignError(
                 f"campaign {self.directory}: the loop still asks for {len(asked.ids)} trajectories "

@@ -95,7 +95,7 @@ class ZarrSink:
 
 
 def _read(source: DhSource, chunk: Chunk, what: str, model: ServedModel) -> NDArray[np.float64]:
-    return check_dh(source.read(chunk.start, chunk.stop), what, model.study, first=chunk.start)
+    return check_dh(source.read(chunk.start, chunk.stop), what, study=model.study, first=chunk.start)
 
 
 def score_chunk(

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.bundles import store
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import Study
 from app.domain.uncertainty import sample_dh
 from app.errors import BadInput
 from app.files.datasets import DataError, check_measured, load_labelled
@@ -43,7 +43,8 @@ def train(
     store_dir: Path,
     target_data: Path | None = None,
     progress: Callable[[Iteration], None] | None = None,
-    study: Study = SPEC_STUDY,
+    *,
+    study: Study,
     name: str | None = None,
     labels: LabelSource | None = None,
 ) -> store.Bundle:
@@ -51,13 +52,14 @@ def train(
     the config's); returns it. See :func:`run_training` for ``target_data`` and ``labels``."""
     name = name or config.name
     store.check_name(name)  # refuse a name publish would refuse before training, not after
-    trained = run_training(config, study, target_data, labels, progress)
+    trained = run_training(config, study=study, target_data=target_data, labels=labels, progress=progress)
     return store.publish(store_dir, name, trained.artifacts, trained.manifest)
 
 
 def run_training(
     config: TrainConfig,
-    study: Study = SPEC_STUDY,
+    *,
+    study: Study,
     target_data: Path | None = None,
     labels: LabelSource | None = None,
     progress: Callable[[Iteration], None] | None = None,
@@ -79,14 +81,14 @@ def run_training(
         raise BadInput(f"study {study.name} has no uncertain column: there is nothing to learn")
     start = time.perf_counter()
     if target_data is not None:
-        pool_dh, pool_mm = load_labelled(target_data, study)
+        pool_dh, pool_mm = load_labelled(target_data, study=study)
         if len(pool_dh) < config.max_labels:
             raise DataError(
                 f"{target_data}: {len(pool_dh)} trajectories, fewer than max_labels={config.max_labels}"
             )
         source = str(target_data)
     else:
-        pool_dh = sample_dh(config.pool_size, config.seed, study)
+        pool_dh = sample_dh(config.pool_size, config.seed, study=study)
         pool_mm = None
         source = f"simulated, seed {config.seed}"
     calls: list[int] = []
@@ -104,7 +106,7 @@ def run_training(
     truth = None
     if config.selection == "max_error":  # the paper's oracle needs every candidate's truth
         truth = pool_mm if pool_mm is not None else study.forward_kinematics(pool_dh)
-    result = run_active_loop(config, pool_dh, label, truth, progress, study)
+    result = run_active_loop(config, pool_dh, label, truth, progress, study=study)
     model = result.model
     chain = model.chain_
     summary = result.summary() | {

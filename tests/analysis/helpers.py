@@ -27,5 +27,5 @@ class ExactSurrogate:
 
 def exact_model(study: Study, name: str = "exact") -> ServedModel:
     return ServedModel(
-        name, "v1", ExactSurrogate(study), study.nominal_trajectory_mm(), study.tolerance_mm, {}, study
+        name, "v1", ExactSurrogate(study), study.nominal_trajectory_mm(), study.tolerance_mm, {}, study=study
     )

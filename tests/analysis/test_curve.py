@@ -19,7 +19,7 @@ from .helpers import exact_model
 def test_counts_equal_direct_counts_and_do_not_depend_on_the_chunk() -> None:
     model = exact_model(SPEC_STUDY)
     n, seed = 9_000, 4
-    dh = sample_dh(n, seed)
+    dh = sample_dh(n, seed, study=SPEC_STUDY)
     y = np.linalg.norm(SPEC_STUDY.forward_kinematics(dh) - model.nominal_mm, axis=-1).max(axis=1)
     tolerances = [1.6, 0.5, 1.35, 1.0, 10.0]  # any order; the points follow it
     points = mc_curve(MaxDeviation(model, chunk=2_500), tolerances, n, seed)
@@ -39,7 +39,7 @@ def test_a_step_at_the_tolerance_passes() -> None:
     """Failure is strictly beyond: Y == τ passes, as step_pass does."""
     model = exact_model(SPEC_STUDY)
     response = MaxDeviation(model)
-    y = float(response.of_dh(sample_dh(1, 0))[0])
+    y = float(response.of_dh(sample_dh(1, 0, study=SPEC_STUDY))[0])
     assert mc_curve(response, [y], 1, 0)[0].pf == 0.0
     assert mc_curve(response, [np.nextafter(y, 0.0)], 1, 0)[0].pf == 1.0
 

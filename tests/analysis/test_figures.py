@@ -41,7 +41,7 @@ class _Surrogate:
 
 
 def _model(manifest: dict[str, Any]) -> ServedModel:
-    return ServedModel("fake", "v1", _Surrogate(), SPEC_STUDY.nominal_trajectory_mm(), 1.35, manifest)
+    return ServedModel("fake", "v1", _Surrogate(), SPEC_STUDY.nominal_trajectory_mm(), 1.35, manifest, study=SPEC_STUDY)
 
 
 def _png_size(path: Path) -> tuple[int, int]:
@@ -78,7 +78,7 @@ def test_pca_figure_falls_back_to_the_fitted_chain(report: dict[str, Any], tmp_p
 
 
 def test_pca_figure_skipped_without_a_pca_summary(report: dict[str, Any], tmp_path: Path) -> None:
-    model = ServedModel("fake", "v1", object(), SPEC_STUDY.nominal_trajectory_mm(), 1.35, {})  # type: ignore[arg-type]
+    model = ServedModel("fake", "v1", object(), SPEC_STUDY.nominal_trajectory_mm(), 1.35, {}, study=SPEC_STUDY)  # type: ignore[arg-type]
     paths = figures.write_figures(report, tmp_path, model)
     assert [p.name for p in paths] == [figures.TRAJECTORY_PNG, figures.ERRORS_PNG]
 

@@ -13,6 +13,7 @@ from app.analysis.measured import MEASURED_JSON, MEASURED_MD, evaluate_measured,
 from app.bundles.load import load_served_model
 from app.bundles.store import Bundle
 from app.domain.failure import step_pass
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.scoring import ServedModel, score
 
@@ -27,7 +28,7 @@ def model(default_bundle: Bundle, default_store: Path) -> ServedModel:
 
 @pytest.fixture(scope="module")
 def data(model: ServedModel) -> tuple[np.ndarray, np.ndarray]:
-    dh = sample_dh(N, 31)
+    dh = sample_dh(N, 31, study=SPEC_STUDY)
     return dh, model.study.forward_kinematics(dh) + OFFSET_MM
 
 
@@ -68,7 +69,7 @@ def test_figures_match_direct_computation(model: ServedModel, data: tuple[np.nda
 
 
 def test_against_the_study_fk_the_dh_model_is_exact(model: ServedModel) -> None:
-    dh = sample_dh(2000, 32)
+    dh = sample_dh(2000, 32, study=SPEC_STUDY)
     report = evaluate_measured(model, dh, model.study.forward_kinematics(dh))
     assert report["dh_model"]["misclassified"] == 0 and report["dh_model"]["errors_mm"]["max"] == 0.0
     assert report["dh_model"]["pf_relative_error"] == 0.0

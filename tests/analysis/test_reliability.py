@@ -37,7 +37,7 @@ def exact_mc() -> dict[float, tuple[float, float]]:
     """Crude Monte Carlo on the exact FK: tolerance → (Pf, standard error), 10^6 trajectories."""
     nominal = SPEC_STUDY.nominal_trajectory_mm()
     failures = np.zeros(len(TOLERANCES), np.int64)
-    for dh in iter_dh(EXACT_SAMPLES, 77):
+    for dh in iter_dh(EXACT_SAMPLES, 77, study=SPEC_STUDY):
         y = np.linalg.norm(SPEC_STUDY.forward_kinematics(dh) - nominal, axis=-1).max(axis=1)
         failures += (y[:, None] > np.array(TOLERANCES)).sum(axis=0)
     out = {}

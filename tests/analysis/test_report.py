@@ -20,6 +20,7 @@ from app.bundles.load import load_served_model
 from app.bundles.store import SIGNING_KEY_ENV
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS, forward_kinematics
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.config import load_config
 from app.runs.train import train
@@ -50,13 +51,13 @@ def model(tmp_path_factory: pytest.TempPathFactory) -> ServedModel:
     store_dir = tmp_path_factory.mktemp("store")
     with pytest.MonkeyPatch.context() as mp:
         mp.delenv(SIGNING_KEY_ENV, raising=False)
-        train(load_config("default", pool_size=2000), store_dir)
+        train(load_config("default", pool_size=2000), store_dir, study=SPEC_STUDY)
         return load_served_model(store_dir)
 
 
 @pytest.fixture(scope="module")
 def direct(model: ServedModel) -> Direct:
-    dh = sample_dh(N, SEED)
+    dh = sample_dh(N, SEED, study=SPEC_STUDY)
     truth = forward_kinematics(dh)
     truth_pass = np.asarray(step_pass(truth, model.nominal_mm, model.tolerance_mm).all(axis=1))
     return Direct(dh, truth, truth_pass, score(model, dh))

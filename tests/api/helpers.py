@@ -35,7 +35,7 @@ def nominal() -> list[list[float]]:
 
 def perturbed(n: int, seed: int = 0) -> NDArray[np.float64]:
     """SPEC-distributed DH matrices; a few fail the default tolerance."""
-    return sample_dh(n, seed)
+    return sample_dh(n, seed, study=SPEC_STUDY)
 
 
 def assert_problem(response: Any, status: int, loc: list[Any] | None = None) -> dict[str, Any]:

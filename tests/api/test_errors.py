@@ -219,9 +219,9 @@ def test_format_loc(loc: list[Any], text: str) -> None:
 def test_every_atgp_error_is_a_problem_by_its_class(kind: str, status: int, slug: str) -> None:
     """Errors of the tree that reach the edge are mapped in one place (app.api.errors), a
     bug stays a logged 500; under /v2 both take OIP's body."""
-    import app.errors
     from fastapi import FastAPI
 
+    import app.errors
     from app.api.errors import ApiProblem, install_handlers
 
     error = getattr(app.errors, kind)

@@ -21,7 +21,7 @@ from .helpers import TestClient
 @pytest.mark.parametrize(("name", "prefix"), [("default", "/v1"), ("default", "/v1/models/default"), ("ur10e-place", "/v1/models/ur10e-place")])
 def test_served_values_equal_score_on_trained_bundles(two_study_store: Path, name: str, prefix: str) -> None:
     model = load_served_model(two_study_store, name)
-    dh = sample_dh(64, 11, model.study)
+    dh = sample_dh(64, 11, study=model.study)
     expected = score(model, dh, 1.0)
     with TestClient(create_app(Settings(store=two_study_store))) as client:
         manifest = client.get(f"{prefix}/model" if prefix == "/v1" else prefix).json()

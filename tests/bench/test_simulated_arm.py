@@ -23,7 +23,7 @@ PERFECT = Arm(0, 0.0, (np.inf, np.inf), (0.0,) * 6, (0.0,) * 6, 0.0, (0.0, 0.0, 
 
 @pytest.fixture(scope="module")
 def dh() -> np.ndarray:
-    return sample_dh(2000, 21)
+    return sample_dh(2000, 21, study=SPEC_STUDY)
 
 
 def test_an_arm_without_errors_is_the_dh_model(dh: np.ndarray) -> None:

@@ -19,7 +19,7 @@ from app.scoring import score
 
 def _in_memory(bundle: store.Bundle) -> ATGPRegressor:
     return ATGPRegressor.from_parts(
-        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
+        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"], study=SPEC_STUDY
     )
 
 
@@ -31,7 +31,7 @@ def test_loaded_model_predicts_what_the_trained_one_does(
     assert served.tolerance_mm == 1.35
     np.testing.assert_array_equal(served.nominal_mm, SPEC_STUDY.nominal_trajectory_mm())
     assert served.manifest == default_bundle.manifest
-    dh = sample_dh(3000, 99)
+    dh = sample_dh(3000, 99, study=SPEC_STUDY)
     mean, std = served.surrogate.predict(dh, return_std=True)
     ref_mean, ref_std = _in_memory(default_bundle).predict(dh, return_std=True)
     np.testing.assert_array_equal(mean, ref_mean)
@@ -42,7 +42,7 @@ def test_loaded_model_predicts_what_the_trained_one_does(
 
 def test_score_agrees_with_its_definitions(default_store: Path) -> None:
     served = load_served_model(default_store)
-    dh, truth = simulate(4000, 2024)
+    dh, truth = simulate(4000, 2024, study=SPEC_STUDY)
     s = score(served, dh)
     mean, std = served.surrogate.predict(dh, return_std=True)
     np.testing.assert_array_equal(s.mean_mm, mean)

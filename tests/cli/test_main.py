@@ -94,7 +94,7 @@ def test_console_script(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == f"wrote {out}: 7 trajectories of study ur5-paper, seed 3"
-    dh, pos = simulate(7, 3)
+    dh, pos = simulate(7, 3, study=SPEC_STUDY)
     with np.load(out) as f:
         np.testing.assert_array_equal(f["dh"], dh)
         np.testing.assert_array_equal(f["position_mm"], pos)
@@ -110,7 +110,7 @@ def test_simulate_writes_the_seeded_data_set(tmp_path: Path) -> None:
         assert dh.shape == (5000, 10, 15) and pos.shape == (5000, 10, 3)
         assert dh.tobytes() == fb["dh"].tobytes() and pos.tobytes() == fb["position_mm"].tobytes()
         assert not np.array_equal(dh, fc["dh"])
-    ref_dh, ref_pos = simulate(5000, 8)
+    ref_dh, ref_pos = simulate(5000, 8, study=SPEC_STUDY)
     np.testing.assert_array_equal(dh, ref_dh)
     np.testing.assert_array_equal(pos, forward_kinematics(dh))
     np.testing.assert_array_equal(pos, ref_pos)
@@ -143,7 +143,7 @@ def test_evaluate(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store:
     )
     assert code == 0, err
     report = json.loads((out / "report.json").read_text())
-    _, truth = simulate(3000, 99)
+    _, truth = simulate(3000, 99, study=SPEC_STUDY)
     failures = int((~(np.linalg.norm(truth - SPEC_STUDY.nominal_trajectory_mm(), axis=-1) <= 1.35).all(axis=1)).sum())
     assert report["samples"] == 3000 and report["tolerance_mm"] == 1.35
     assert report["mcs"]["failures"] == failures > 10
@@ -287,7 +287,7 @@ def test_atgp_store_env_is_honoured(
 
 # -- bad inputs: exit 1 (2 from argparse), one line, no output ----------------------------------
 def _bad_input(kind: str, path: Path) -> tuple[Path, list[str]]:
-    dh, _ = simulate(30, 1)
+    dh, _ = simulate(30, 1, study=SPEC_STUDY)
     if kind == "missing":
         return path / "absent.npz", []
     if kind == "wrong keys":
@@ -399,7 +399,7 @@ def test_argument_errors_exit_2(
 
 # -- evaluate against measurements --------------------------------------------------------------
 def test_evaluate_against_a_measured_set(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
-    dh, pos = simulate(2000, 41)
+    dh, pos = simulate(2000, 41, study=SPEC_STUDY)
     data = tmp_path / "measured.npz"
     np.savez(data, dh=dh, position_mm=pos + np.array([0.0, 0.5, 0.0]))
     out = tmp_path / "eval"
@@ -424,7 +424,7 @@ def test_evaluate_data_argument_errors(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path, extra: list[str], needle: str
 ) -> None:
     data = tmp_path / "m.npz"
-    dh, pos = simulate(20, 41)
+    dh, pos = simulate(20, 41, study=SPEC_STUDY)
     np.savez(data, dh=dh, position_mm=pos)
     code, stdout, err = run(capsys, "evaluate", "--data", str(data), "--out", str(tmp_path / "o"), "--store", str(cli_store), *extra)
     assert code == 1 and stdout == ""
@@ -437,7 +437,7 @@ def test_evaluate_needs_a_set(capsys: pytest.CaptureFixture[str], tmp_path: Path
     assert code == 1
     assert_one_line_error(err, "evaluate", "give --samples and --seed")
     bad = tmp_path / "bad.npz"
-    dh, pos = simulate(20, 41)
+    dh, pos = simulate(20, 41, study=SPEC_STUDY)
     np.savez(bad, dh=dh, position_mm=pos[:, :4])
     code, _, err = run(capsys, "evaluate", "--data", str(bad), "--out", str(tmp_path / "o"), "--store", str(cli_store))
     assert code == 1
@@ -589,7 +589,7 @@ def test_score_a_named_model_of_another_study(
 
     served = load_served_model(two_study_store, "ur10e-place")
     version = store.resolve(two_study_store, "ur10e-place")[1]
-    dh = sample_dh(40, 9, served.study)
+    dh = sample_dh(40, 9, study=served.study)
     data = tmp_path / "ur10e.npy"
     np.save(data, dh)
     out = tmp_path / "scores.npz"
@@ -668,7 +668,7 @@ def test_score_refuses_bad_cluster_input(
 
     monkeypatch.setattr("app.runs.cluster.CONNECT_TIMEOUT_S", 0.5)
     data, out, extra = tmp_path / "in.zarr", tmp_path / "out.zarr", []
-    dh, _ = simulate(5, 1)
+    dh, _ = simulate(5, 1, study=SPEC_STUDY)
     if case == "zarr of the wrong shape":
         zarr.create_array(str(data), data=dh[..., :9])
     elif case == "zarr of the wrong dtype":

@@ -31,7 +31,7 @@ def test_simulate_and_train_a_ur3_study(capsys: pytest.CaptureFixture[str], tmp_
     assert code == 0 and "study ur3-bench" in out
     with np.load(data) as f:
         assert f["dh"].shape == (40, 8, 15) and f["position_mm"].shape == (40, 8, 3)
-        np.testing.assert_array_equal(f["dh"], sample_dh(40, 3, study))
+        np.testing.assert_array_equal(f["dh"], sample_dh(40, 3, study=study))
         np.testing.assert_array_equal(f["position_mm"], study.forward_kinematics(f["dh"]))
     config = tmp_path / "small.json"
     config.write_text(json.dumps({"pool_size": 300}))

@@ -151,7 +151,7 @@ def test_pinned_values_of_the_first_implementation() -> None:
              [109.56964903411843, 685.1690814279555, 207.28191112738494]],
         ]
     )  # fmt: skip
-    p = forward_kinematics(sample_dh(5000, 0)[[0, 4096, 4999]])
+    p = forward_kinematics(sample_dh(5000, 0, study=SPEC_STUDY)[[0, 4096, 4999]])
     assert np.abs(p[:, [0, 9]] - pinned).max() <= 1e-12
 
 
@@ -263,7 +263,7 @@ def _wide_study(robot: Any, n: int, rng: np.random.Generator) -> Study:
 def test_every_preset_matches_roboticstoolbox(preset: str) -> None:
     rng = np.random.default_rng(sum(map(ord, preset)))
     study = _wide_study(preset, len(ROBOTS[preset].joints), rng)
-    dh = _sample(8, 1, study)
+    dh = _sample(8, 1, study=study)
     np.testing.assert_allclose(forward_kinematics(dh, study.layout), _rtb_positions(study.layout, dh), rtol=0, atol=1e-9)
 
 
@@ -276,7 +276,7 @@ def test_random_tables_match_roboticstoolbox(n_joints: int) -> None:
         for _ in range(n_joints)
     ]  # fmt: skip
     study = _wide_study({"dh": joints}, n_joints, rng)
-    dh = _sample(6, 2, study)
+    dh = _sample(6, 2, study=study)
     np.testing.assert_allclose(forward_kinematics(dh, study.layout), _rtb_positions(study.layout, dh), rtol=0, atol=1e-9)
     # the last joint's shortcut (no rotation of an on-axis origin) must hold with and without a_n
     assert study.forward_kinematics(dh).shape == (6, 3, 3)

@@ -48,12 +48,12 @@ def _sha256(a: np.ndarray) -> str:
 
 
 def test_seed0_values_are_pinned() -> None:
-    dh = sample_dh(5000, 0)
+    dh = sample_dh(5000, 0, study=SPEC_STUDY)
     assert dh.shape == (5000, 10, len(COLUMNS))
     for (i, t, c), value in PINNED_SEED0.items():
         assert dh[i, t, c] == value, (i, t, c)
     assert _sha256(dh) == PINNED_SEED0_SHA256
-    assert sample_dh(5, 1)[0, 0, 0] == 89.97845853022058
+    assert sample_dh(5, 1, study=SPEC_STUDY)[0, 0, 0] == 89.97845853022058
     assert np.array_equal(dh[:, :, 1], np.broadcast_to(SPEC_STUDY.nominal_dh()[:, 1], (5000, 10)))
 
 
@@ -64,7 +64,7 @@ N_STATS = 200_000
 
 @pytest.fixture(scope="module")
 def sample() -> np.ndarray:
-    return sample_dh(N_STATS, 11)
+    return sample_dh(N_STATS, 11, study=SPEC_STUDY)
 
 
 def test_lengths_normal_per_trajectory(sample: np.ndarray) -> None:
@@ -136,7 +136,7 @@ def test_everything_else_exactly_nominal(sample: np.ndarray) -> None:
 
 
 def test_same_seed_same_data_other_seed_other_data() -> None:
-    a, b, c = sample_dh(3000, 5), sample_dh(3000, 5), sample_dh(3000, 6)
+    a, b, c = sample_dh(3000, 5, study=SPEC_STUDY), sample_dh(3000, 5, study=SPEC_STUDY), sample_dh(3000, 6, study=SPEC_STUDY)
     assert np.array_equal(a, b)
     assert not np.array_equal(a[:, :, 0], c[:, :, 0])
     assert np.mean(a == c) < 0.6  # only the fixed columns coincide
@@ -144,33 +144,33 @@ def test_same_seed_same_data_other_seed_other_data() -> None:
 
 def test_prefix_property_and_chunking() -> None:
     n = 2 * BLOCK + 321
-    full = sample_dh(n, 9)
+    full = sample_dh(n, 9, study=SPEC_STUDY)
     for m in (1, 17, BLOCK, BLOCK + 1, n - 1):
-        assert np.array_equal(sample_dh(m, 9), full[:m]), m
+        assert np.array_equal(sample_dh(m, 9, study=SPEC_STUDY), full[:m]), m
     for chunk in (1, 100, BLOCK - 1, BLOCK, 5000, 65536):
-        parts = list(iter_dh(n, 9, chunk=chunk))
+        parts = list(iter_dh(n, 9, chunk=chunk, study=SPEC_STUDY))
         assert all(len(p) == chunk for p in parts[:-1]) and 0 < len(parts[-1]) <= chunk
         assert np.array_equal(np.concatenate(parts), full), chunk
-    assert sample_dh(0, 9).shape == (0, SPEC_STUDY.n_steps, len(COLUMNS))
-    assert list(iter_dh(0, 9)) == []
+    assert sample_dh(0, 9, study=SPEC_STUDY).shape == (0, SPEC_STUDY.n_steps, len(COLUMNS))
+    assert list(iter_dh(0, 9, study=SPEC_STUDY)) == []
     with pytest.raises(ValueError):
-        sample_dh(-1, 9)
+        sample_dh(-1, 9, study=SPEC_STUDY)
     with pytest.raises(ValueError):
-        next(iter_dh(10, 9, chunk=0))
+        next(iter_dh(10, 9, chunk=0, study=SPEC_STUDY))
 
 
 def test_a_range_is_the_same_rows_drawn_alone() -> None:
     n = 2 * BLOCK + 321
-    full = sample_dh(n, 9)
+    full = sample_dh(n, 9, study=SPEC_STUDY)
     for start, stop in ((0, n), (0, 1), (5, BLOCK + 3), (BLOCK, 2 * BLOCK), (BLOCK - 1, n), (n, n)):
-        assert np.array_equal(sample_dh_range(start, stop, 9), full[start:stop]), (start, stop)
+        assert np.array_equal(sample_dh_range(start, stop, 9, study=SPEC_STUDY), full[start:stop]), (start, stop)
     with pytest.raises(ValueError):
-        sample_dh_range(3, 2, 9)
+        sample_dh_range(3, 2, 9, study=SPEC_STUDY)
 
 
 def test_simulate_returns_exact_positions() -> None:
-    dh, pos = simulate(50, 4)
-    assert np.array_equal(dh, sample_dh(50, 4))
+    dh, pos = simulate(50, 4, study=SPEC_STUDY)
+    assert np.array_equal(dh, sample_dh(50, 4, study=SPEC_STUDY))
     assert pos.shape == (50, SPEC_STUDY.n_steps, 3)
     assert np.abs(pos - SPEC_STUDY.nominal_trajectory_mm()).max() < 5.0  # perturbations of ~0.1 %, a few mm at most
 
@@ -181,7 +181,7 @@ def test_simulate_returns_exact_positions() -> None:
 def test_crude_monte_carlo_pf_near_spec() -> None:
     """SPEC: tolerance 1.35 mm gives Pf near 1.4 % (paper MCS: 1.35 %)."""
     n = 200_000
-    _, pos = simulate(n, 0)
+    _, pos = simulate(n, 0, study=SPEC_STUDY)
     est = failure_probability(step_pass(pos, SPEC_STUDY.nominal_trajectory_mm(), 1.35).all(axis=1))
     se = np.sqrt(0.014 * 0.986 / n)
     assert abs(est.pf - 0.014) <= 4 * se + 0.0005, est.pf
@@ -211,15 +211,15 @@ MIXED = Study.from_dict(
 
 
 def test_any_study_prefix_and_chunk_invariant() -> None:
-    whole = sample_dh(BLOCK + 100, 9, MIXED)
+    whole = sample_dh(BLOCK + 100, 9, study=MIXED)
     assert whole.shape == (BLOCK + 100, 8, MIXED.n_columns)
-    assert np.array_equal(sample_dh(37, 9, MIXED), whole[:37])
+    assert np.array_equal(sample_dh(37, 9, study=MIXED), whole[:37])
     assert np.array_equal(np.concatenate(list(iter_dh(BLOCK + 100, 9, chunk=777, study=MIXED))), whole)
-    assert not np.array_equal(sample_dh(37, 10, MIXED), whole[:37])
+    assert not np.array_equal(sample_dh(37, 10, study=MIXED), whole[:37])
 
 
 def test_any_study_spreads_and_per() -> None:
-    dh = sample_dh(100_000, 4, MIXED)
+    dh = sample_dh(100_000, 4, study=MIXED)
     nominal = MIXED.nominal_dh()
     off = dh - nominal
     col = MIXED.columns.index
@@ -243,7 +243,7 @@ def test_any_study_spreads_and_per() -> None:
 
 
 def test_simulate_uses_the_studys_kinematics() -> None:
-    dh, pos = simulate(50, 3, MIXED)
+    dh, pos = simulate(50, 3, study=MIXED)
     assert np.array_equal(pos, MIXED.forward_kinematics(dh))
     assert pos.shape == (50, 8, 3)
 
@@ -286,7 +286,7 @@ def test_factor_space_maps_standard_normals_to_the_samplers_law(study: Study) ->
     space = FactorSpace(study)
     n = 40_000
     u = np.random.default_rng(1).standard_normal((n, space.dim))
-    dh, ref = space.to_dh(u), sample_dh(n, 2, study)
+    dh, ref = space.to_dh(u), sample_dh(n, 2, study=study)
     nominal = study.nominal_dh()
     pvalues = []
     for i, name in enumerate(space.factors):

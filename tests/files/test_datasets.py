@@ -9,13 +9,14 @@ from typing import Any
 import numpy as np
 import pytest
 
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import simulate
 from app.files.datasets import DataError, check_dh, load_dh, load_labelled
 
 
 @pytest.fixture(scope="module")
 def data() -> tuple[np.ndarray, np.ndarray]:
-    return simulate(6, 2)
+    return simulate(6, 2, study=SPEC_STUDY)
 
 
 def _refused(call: Any, *args: Any, match: str) -> str:
@@ -29,24 +30,24 @@ def _refused(call: Any, *args: Any, match: str) -> str:
 def test_good_npz_loads(tmp_path: Path, data: tuple[np.ndarray, np.ndarray]) -> None:
     path = tmp_path / "good.npz"
     np.savez(path, dh=data[0], position_mm=data[1])
-    dh, pos = load_labelled(path)
+    dh, pos = load_labelled(path, study=SPEC_STUDY)
     assert dh.dtype == pos.dtype == np.float64
     np.testing.assert_array_equal(dh, data[0])
     np.testing.assert_array_equal(pos, data[1])
-    np.testing.assert_array_equal(load_dh(path), data[0])
+    np.testing.assert_array_equal(load_dh(path, study=SPEC_STUDY), data[0])
 
 
 def test_npy_is_memory_mapped(tmp_path: Path, data: tuple[np.ndarray, np.ndarray]) -> None:
     path = tmp_path / "dh.npy"
     np.save(path, data[0])
-    loaded = load_dh(path)
+    loaded = load_dh(path, study=SPEC_STUDY)
     assert isinstance(loaded, np.memmap)
     np.testing.assert_array_equal(loaded, data[0])
 
 
 def test_integer_dh_is_accepted_as_float() -> None:
     dh = np.zeros((2, 10, 15), dtype=np.int32) + 7
-    out = check_dh(dh)
+    out = check_dh(dh, study=SPEC_STUDY)
     assert out.dtype == np.float64 and np.all(out == 7.0)
 
 

@@ -20,7 +20,7 @@ POOL = 80
 
 @pytest.fixture(scope="module")
 def pool() -> tuple[np.ndarray, np.ndarray]:
-    return simulate(POOL, 5)
+    return simulate(POOL, 5, study=SPEC_STUDY)
 
 
 def _config(**changes: Any) -> TrainConfig:
@@ -57,7 +57,7 @@ def _run(config: TrainConfig, pool: tuple[np.ndarray, np.ndarray]) -> tuple[Loop
     spy = Spy(truth)
     seen: list[Iteration] = []
     oracle = truth if config.selection == "max_error" else None
-    result = run_active_loop(config, dh, spy, oracle, progress=seen.append)
+    result = run_active_loop(config, dh, spy, oracle, progress=seen.append, study=SPEC_STUDY)
     return result, spy, seen
 
 
@@ -68,7 +68,7 @@ def _independent_choice(
     dh, truth = pool
     oracle = truth if config.selection == "max_error" else None
     chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(dh, oracle)
-    source = synthetic_source(chain, config.source_samples, config.source_noise_std_mm, config.seed)
+    source = synthetic_source(chain, config.source_samples, config.source_noise_std_mm, config.seed, study=SPEC_STUDY)
     model = ATGPRegressor(
         chain=chain,
         features=config.features,
@@ -76,7 +76,8 @@ def _independent_choice(
         angle_squares=config.angle_squares,
         weight_source=config.weight_source,
         random_state=config.seed,
-    ).fit(dh[labelled], truth[labelled], *source)
+        study=SPEC_STUDY,
+            ).fit(dh[labelled], truth[labelled], *source)
     candidates = np.flatnonzero(chain.inlier_mask(dh, oracle))
     remaining = np.array([i for i in candidates if i not in set(labelled)])
     mean, std = model.predict(dh[remaining], return_std=True)
@@ -172,7 +173,7 @@ def test_std_target_stops_at_the_first_fit_below_it(pool: tuple[np.ndarray, np.n
 def test_max_error_needs_the_truth(pool: tuple[np.ndarray, np.ndarray]) -> None:
     dh, truth = pool
     chain = PreprocessingChain().fit(dh)
-    model = ATGPRegressor(chain=chain).fit(dh[:12], truth[:12])
+    model = ATGPRegressor(chain=chain, study=SPEC_STUDY).fit(dh[:12], truth[:12])
     with pytest.raises(ValueError, match="true positions"):
         selection_scores(model, dh[12:], "max_error", 1.35)
     scores = selection_scores(model, dh[12:], "max_std", 1.35)
@@ -189,6 +190,6 @@ def test_auto_prior_tells_the_studys_simulator_from_measurements(pool: tuple[np.
     # measured labels: the loop learns the discrepancy with linear features and no synthetic source
     config = _config(features="auto", prior="auto", max_labels=12)
     measured = truth + 0.2
-    result = run_active_loop(config, dh, lambda idx: measured[idx], None)
+    result = run_active_loop(config, dh, lambda idx: measured[idx], None, study=SPEC_STUDY)
     assert (result.model.prior, result.model.features, result.source_samples) == ("dh", "linear", 0)
     assert result.model.n_source_ == 0

@@ -32,7 +32,7 @@ ALL_JOINTS = Study.from_dict(
 
 @pytest.fixture(scope="module")
 def pool() -> dict[str, Any]:
-    dh, pos = simulate(2000, 3, ALL_JOINTS)
+    dh, pos = simulate(2000, 3, study=ALL_JOINTS)
     return {"dh": dh, "pos": pos, "chain": PreprocessingChain().fit(dh, pos)}
 
 
@@ -47,7 +47,7 @@ def test_inputs_are_what_varies_and_moves(pool: dict[str, Any]) -> None:
 
 
 def test_auto_is_kinematic_for_spec_and_taylor_for_the_all_joints_arm(pool: dict[str, Any]) -> None:
-    dh, pos = simulate(1000, 1)
+    dh, pos = simulate(1000, 1, study=SPEC_STUDY)
     spec_chain = PreprocessingChain().fit(dh, pos)
     assert derive_structure("kinematic", spec_chain, SPEC_STUDY, "largest").n_features + 1 == 22
     assert choose_features(spec_chain, SPEC_STUDY, "largest", max_labels=30) == "kinematic"  # 22 ≤ 30 − 8
@@ -90,7 +90,7 @@ def test_taylor_forms_are_the_dh_models_hessian(pool: dict[str, Any]) -> None:
 
 def test_taylor_model_fused_equals_one_by_one_and_is_accurate(pool: dict[str, Any]) -> None:
     model = ATGPRegressor(chain=pool["chain"], study=ALL_JOINTS, features="taylor").fit(pool["dh"][:30], pool["pos"][:30])
-    test_dh, test_mm = simulate(500, 9, ALL_JOINTS)
+    test_dh, test_mm = simulate(500, 9, study=ALL_JOINTS)
     mean, std = model.predict(test_dh, return_std=True)
     ref_mean, ref_std = predict_one_by_one(model, test_dh)
     np.testing.assert_allclose(mean, ref_mean, rtol=0, atol=1e-8)
@@ -112,7 +112,7 @@ def test_structure_needs_angles_only_where_they_exist() -> None:
     lengths_only = Study.from_dict(
         {**SPEC_STUDY.to_dict(), "uncertainty": {"a2": {"dist": "normal", "rel_std": 0.001}}}
     )
-    dh = sample_dh(300, 1, lengths_only)
+    dh = sample_dh(300, 1, study=lengths_only)
     chain = PreprocessingChain().fit(dh)
     for kind in ("kinematic", "taylor", "linear"):
         s = derive_structure(kind, chain, lengths_only, "largest")  # type: ignore[arg-type]

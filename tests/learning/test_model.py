@@ -26,10 +26,10 @@ TOLERANCE_MM = 1.35
 
 @pytest.fixture(scope="module")
 def tiny() -> dict[str, Any]:
-    dh, pos = simulate(400, 3)
+    dh, pos = simulate(400, 3, study=SPEC_STUDY)
     chain = PreprocessingChain().fit(dh, pos)
-    source_dh, source_mm = synthetic_source(chain, 30, 0.1, seed=0)
-    test_dh, test_mm = simulate(300, 9)
+    source_dh, source_mm = synthetic_source(chain, 30, 0.1, seed=0, study=SPEC_STUDY)
+    test_dh, test_mm = simulate(300, 9, study=SPEC_STUDY)
     return {
         "dh": dh,
         "pos": pos,
@@ -40,7 +40,7 @@ def tiny() -> dict[str, Any]:
 
 
 def _fit(tiny: dict[str, Any], n: int, **params: Any) -> ATGPRegressor:
-    return ATGPRegressor(chain=tiny["chain"], **params).fit(tiny["dh"][:n], tiny["pos"][:n], *tiny["source"])
+    return ATGPRegressor(chain=tiny["chain"], **{"study": SPEC_STUDY, **params}).fit(tiny["dh"][:n], tiny["pos"][:n], *tiny["source"])
 
 
 def _prior_variance_mm2(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray:
@@ -97,7 +97,7 @@ def test_fused_predict_equals_one_by_one(tiny: dict[str, Any], n: int, features:
 
 def test_fused_predict_matches_on_the_trained_default_model(default_bundle: Bundle) -> None:
     model = _served(default_bundle)
-    dh = sample_dh(2000, 77)
+    dh = sample_dh(2000, 77, study=SPEC_STUDY)
     mean, std = model.predict(dh, return_std=True)
     ref_mean, ref_std = predict_one_by_one(model, dh)
     # Measured ~1.5e-9 mm: the ill-conditioned weights make 1e-9 too tight here, but the
@@ -163,12 +163,12 @@ def test_from_parts_and_pickle_round_trips_are_exact(tiny: dict[str, Any]) -> No
     model = _fit(tiny, 25, angle_squares="largest")
     params = model.get_model_params()
     assert "chain" not in params and params["angle_squares"] == "largest" and params["kernel"] == "linear"
-    rebuilt = ATGPRegressor.from_parts(params, model.chain_, model.regressors_)
+    rebuilt = ATGPRegressor.from_parts(params, model.chain_, model.regressors_, study=SPEC_STUDY)
     buffer = io.BytesIO()
     joblib.dump({"chain": model.chain_, "regressors": model.regressors_}, buffer)
     buffer.seek(0)
     parts = joblib.load(buffer)
-    reloaded = ATGPRegressor.from_parts(params, parts["chain"], parts["regressors"])
+    reloaded = ATGPRegressor.from_parts(params, parts["chain"], parts["regressors"], study=SPEC_STUDY)
     dh = tiny["test"][0]
     mean, std = model.predict(dh, return_std=True)
     for other in (rebuilt, reloaded):
@@ -182,21 +182,21 @@ def test_from_parts_refuses_wrong_regressors(tiny: dict[str, Any]) -> None:
     model = _fit(tiny, 12)
     params = model.get_model_params()
     with pytest.raises(ValueError, match="30"):
-        ATGPRegressor.from_parts(params, model.chain_, model.regressors_[:29])
+        ATGPRegressor.from_parts(params, model.chain_, model.regressors_[:29], study=SPEC_STUDY)
     with pytest.raises(ValueError, match="GaussianProcessRegressor"):
-        ATGPRegressor.from_parts(params, model.chain_, [*model.regressors_[:29], object()])  # type: ignore[list-item]
+        ATGPRegressor.from_parts(params, model.chain_, [*model.regressors_[:29], object()], study=SPEC_STUDY)  # type: ignore[list-item]
 
 
 # -- the trained default model ------------------------------------------------------------------
 def _served(bundle: Bundle) -> ATGPRegressor:
     return ATGPRegressor.from_parts(
-        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
+        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"], study=SPEC_STUDY
     )
 
 
 @pytest.fixture(scope="module")
 def fresh() -> tuple[np.ndarray, np.ndarray]:
-    return simulate(20_000, 12_345)  # the training pool is seed 0
+    return simulate(20_000, 12_345, study=SPEC_STUDY)  # the training pool is seed 0
 
 
 def test_out_of_domain(default_bundle: Bundle, fresh: tuple[np.ndarray, np.ndarray]) -> None:
@@ -262,8 +262,8 @@ def _arm(dh: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
 def test_prior_dh_learns_the_discrepancy_and_its_std_is_the_true_positions(tiny: dict[str, Any]) -> None:
     dh = tiny["dh"][:30]
     measured = _arm(dh, np.random.default_rng(7))
-    model = ATGPRegressor(chain=tiny["chain"], features="linear", prior="dh").fit(dh, measured)
-    test_dh = sample_dh(4000, 99)
+    model = ATGPRegressor(chain=tiny["chain"], features="linear", prior="dh", study=SPEC_STUDY).fit(dh, measured)
+    test_dh = sample_dh(4000, 99, study=SPEC_STUDY)
     truth = _arm(test_dh)
     mean, std = model.predict(test_dh, return_std=True)
     ref_mean, ref_std = predict_one_by_one(model, test_dh)
@@ -291,11 +291,11 @@ def test_fallback_is_the_dh_model_with_the_fitted_std(tiny: dict[str, Any]) -> N
     np.testing.assert_array_equal(mean, SPEC_STUDY.forward_kinematics(far))
     assert std.shape == mean.shape and np.all(std == 1e-6)
     params = model.get_model_params()
-    rebuilt = ATGPRegressor.from_parts(params, model.chain_, model.regressors_, SPEC_STUDY, [0.1, 0.2, 0.3])
+    rebuilt = ATGPRegressor.from_parts(params, model.chain_, model.regressors_, study=SPEC_STUDY, fallback_std_mm=[0.1, 0.2, 0.3])
     np.testing.assert_array_equal(rebuilt.fallback(far)[1][0, 0], [0.1, 0.2, 0.3])
     for bad in ([0.1, 0.2], [0.1, -1.0, 0.3], [np.nan, 1.0, 1.0]):
         with pytest.raises(ValueError, match="fallback_std_mm"):
-            ATGPRegressor.from_parts(params, model.chain_, model.regressors_, SPEC_STUDY, bad)
+            ATGPRegressor.from_parts(params, model.chain_, model.regressors_, study=SPEC_STUDY, fallback_std_mm=bad)
 
 
 def test_float32_inputs_stay_in_domain(tiny: dict[str, Any]) -> None:

@@ -129,7 +129,7 @@ def _reference_loop(
     source_dh, source_mm = (None, None)
     if config.source_samples:
         source_dh, source_mm = synthetic_source(
-            chain, config.source_samples, config.source_noise_std_mm, config.seed
+            chain, config.source_samples, config.source_noise_std_mm, config.seed, study=SPEC_STUDY
         )
     criteria, chosen_all = [], []
     while True:
@@ -141,7 +141,8 @@ def _reference_loop(
             n_restarts_optimizer=config.n_restarts_optimizer,
             weight_source=config.weight_source,
             random_state=config.seed,
-        ).fit(pool_dh[labelled], labels, source_dh, source_mm)
+            study=SPEC_STUDY,
+                ).fit(pool_dh[labelled], labels, source_dh, source_mm)
         remaining = np.setdiff1d(candidates, labelled)
         truth = pool_truth_mm[remaining] if pool_truth_mm is not None else None
         scores = _reference_scores(model, pool_dh[remaining], config.selection, SPEC_STUDY.tolerance_mm, truth)
@@ -163,13 +164,13 @@ def _reference_loop(
 # -- fixtures --------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def small() -> dict[str, Any]:
-    dh, pos = simulate(400, 3)
+    dh, pos = simulate(400, 3, study=SPEC_STUDY)
     chain = PreprocessingChain().fit(dh, pos)
-    return {"dh": dh, "pos": pos, "chain": chain, "source": synthetic_source(chain, 30, 0.1, seed=0)}
+    return {"dh": dh, "pos": pos, "chain": chain, "source": synthetic_source(chain, 30, 0.1, seed=0, study=SPEC_STUDY)}
 
 
 def _fit(small: dict[str, Any], n: int, **params: Any) -> ATGPRegressor:
-    return ATGPRegressor(chain=small["chain"], **params).fit(small["dh"][:n], small["pos"][:n], *small["source"])
+    return ATGPRegressor(chain=small["chain"], **{"study": SPEC_STUDY, **params}).fit(small["dh"][:n], small["pos"][:n], *small["source"])
 
 
 def _assert_close(actual: np.ndarray, expected: np.ndarray, rel: float = REL) -> None:
@@ -192,7 +193,7 @@ def _assert_close(actual: np.ndarray, expected: np.ndarray, rel: float = REL) ->
 def test_fast_predict_equals_the_replaced_predict(small: dict[str, Any], n: int, features: str, squares: str) -> None:
     model = _fit(small, n, features=features, angle_squares=squares)
     # Crosses a chunk boundary of the fast path, with a partial last chunk.
-    dh = sample_dh(model_module._FAST_CHUNK + 37, 21)
+    dh = sample_dh(model_module._FAST_CHUNK + 37, 21, study=SPEC_STUDY)
     mean, std = model.predict(dh, return_std=True)
     ref_mean, ref_std = _reference_predict(model, dh)
     _assert_close(mean, ref_mean)
@@ -205,7 +206,7 @@ def test_fast_predict_equals_the_replaced_predict(small: dict[str, Any], n: int,
 
 
 def test_fast_inputs_are_bit_identical(small: dict[str, Any]) -> None:
-    dh = sample_dh(500, 4)
+    dh = sample_dh(500, 4, study=SPEC_STUDY)
     for squares in ("none", "largest", "all"):
         model = _fit(small, 12, angle_squares=squares)
         np.testing.assert_array_equal(model.regressor_inputs(dh), _reference_inputs(model, dh))
@@ -213,9 +214,9 @@ def test_fast_inputs_are_bit_identical(small: dict[str, Any]) -> None:
 
 def test_empty_and_single_inputs(small: dict[str, Any]) -> None:
     model = _fit(small, 25, angle_squares="largest")
-    mean, std = model.predict(sample_dh(0, 1), return_std=True)
+    mean, std = model.predict(sample_dh(0, 1, study=SPEC_STUDY), return_std=True)
     assert mean.shape == std.shape == (0, SPEC_STUDY.n_steps, 3)
-    one = sample_dh(1, 2)
+    one = sample_dh(1, 2, study=SPEC_STUDY)
     ref_mean, ref_std = _reference_predict(model, one)
     mean, std = model.predict(one, return_std=True)
     _assert_close(mean, ref_mean)
@@ -237,7 +238,7 @@ def test_empty_and_single_inputs(small: dict[str, Any]) -> None:
 def test_predict_one_is_predict_bit_for_bit(small: dict[str, Any], features: str, squares: str, prior: str) -> None:
     """The single-trajectory path (all steps in one stacked product) gives predict's numbers."""
     model = _fit(small, 25, features=features, angle_squares=squares, prior=prior)
-    dh = sample_dh(300, 8)
+    dh = sample_dh(300, 8, study=SPEC_STUDY)
     for i in range(len(dh)):
         mean, std = model.predict(dh[i : i + 1], return_std=True)
         one_mean, one_std = model.predict_one(dh[i : i + 1])
@@ -247,7 +248,7 @@ def test_predict_one_is_predict_bit_for_bit(small: dict[str, Any], features: str
 
 def test_non_linear_kernel_is_unchanged(small: dict[str, Any]) -> None:
     model = _fit(small, 12, features="pca", kernel="rbf")
-    dh = sample_dh(300, 6)
+    dh = sample_dh(300, 6, study=SPEC_STUDY)
     mean, std = model.predict(dh, return_std=True)
     ref_mean, ref_std = _reference_predict(model, dh)
     np.testing.assert_array_equal(mean, ref_mean)
@@ -256,7 +257,7 @@ def test_non_linear_kernel_is_unchanged(small: dict[str, Any]) -> None:
 
 def test_prepared_inputs_give_predict_numbers(small: dict[str, Any]) -> None:
     model = _fit(small, 25, angle_squares="largest")
-    dh = sample_dh(model_module._FAST_CHUNK + 5, 8)
+    dh = sample_dh(model_module._FAST_CHUNK + 5, 8, study=SPEC_STUDY)
     prepared = model.prepare(dh)
     mean, std = model.predict(dh, return_std=True)
     p_mean, p_std = model.predict_prepared(prepared)
@@ -274,7 +275,7 @@ def test_prepared_inputs_give_predict_numbers(small: dict[str, Any]) -> None:
 # -- domain ----------------------------------------------------------------------------------
 def test_out_of_domain_equals_the_replaced_test(small: dict[str, Any]) -> None:
     model = _fit(small, 12)
-    dh = sample_dh(model_module._OOD_CHUNK + 300, 5)
+    dh = sample_dh(model_module._OOD_CHUNK + 300, 5, study=SPEC_STUDY)
     dh[::7, 3, 6] += 0.5  # a length 5.6 sd away: inside 6 IQR for some, outside for others
     dh[::11, 2, 1] += 2e-6  # a fixed joint moved beyond 1e-6
     dh[::13, 4, 12] += 5e-7  # a fixed twist moved within 1e-6
@@ -303,13 +304,13 @@ def test_out_of_domain_equals_the_replaced_test(small: dict[str, Any]) -> None:
 )
 def test_active_loop_makes_the_same_picks_and_model(overrides: dict[str, Any]) -> None:
     config = load_config("default", **overrides)
-    pool = sample_dh(config.pool_size, config.seed)
+    pool = sample_dh(config.pool_size, config.seed, study=SPEC_STUDY)
     truth = forward_kinematics(pool) if config.selection == "max_error" else None
 
     def label(indices: np.ndarray) -> np.ndarray:
         return np.asarray(forward_kinematics(pool[indices]))
 
-    result = run_active_loop(config, pool, label, truth)
+    result = run_active_loop(config, pool, label, truth, study=SPEC_STUDY)
     ref = _reference_loop(config, pool, label, truth)
     np.testing.assert_array_equal(result.labelled, ref["labelled"])
     assert [it.chosen for it in result.history] == ref["chosen"]
@@ -317,7 +318,7 @@ def test_active_loop_makes_the_same_picks_and_model(overrides: dict[str, Any]) -
     for fast, slow in zip(result.model.regressors_, ref["model"].regressors_, strict=True):
         np.testing.assert_array_equal(fast.alpha_, slow.alpha_)
         np.testing.assert_array_equal(fast.X_train_, slow.X_train_)
-    dh = sample_dh(200, 12)
+    dh = sample_dh(200, 12, study=SPEC_STUDY)
     ref_mean, ref_std = _reference_predict(ref["model"], dh)
     mean, std = result.model.predict(dh, return_std=True)
     _assert_close(mean, ref_mean)
@@ -326,7 +327,7 @@ def test_active_loop_makes_the_same_picks_and_model(overrides: dict[str, Any]) -
 
 def test_selection_scores_equal_the_replaced_scores(small: dict[str, Any]) -> None:
     model = _fit(small, 25, angle_squares="largest")
-    dh, truth = simulate(600, 13)
+    dh, truth = simulate(600, 13, study=SPEC_STUDY)
     for rule in ("max_std", "u"):
         scores = selection_scores(model, dh, rule, 1.35, truth)
         _assert_close(scores, _reference_scores(model, dh, rule, 1.35, truth), rel=1e-10)

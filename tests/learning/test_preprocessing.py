@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import simulate
 from app.learning.preprocessing import ModifiedZScoreFilter, PreprocessingChain, RobustScaler, flatten
 
@@ -146,7 +147,7 @@ def test_pca_inverse_of_transform_is_identity_on_low_rank_data() -> None:
 
 
 def test_chain_drops_flagged_samples_on_inputs_and_outputs() -> None:
-    dh, pos = simulate(400, 11)
+    dh, pos = simulate(400, 11, study=SPEC_STUDY)
     dh, pos = dh.copy(), pos.copy()
     dh[17, 3, 10] += 10.0  # a2 at one step 10 mm off: an input outlier
     pos[230, 5, 1] += 50.0  # an output outlier
@@ -162,7 +163,7 @@ def test_chain_drops_flagged_samples_on_inputs_and_outputs() -> None:
 
 
 def test_spec_data_keep_about_twenty_components() -> None:
-    dh, pos = simulate(2000, 6)
+    dh, pos = simulate(2000, 6, study=SPEC_STUDY)
     chain = PreprocessingChain().fit(dh, pos)
     assert 15 <= chain.n_components_ <= 25
     k = chain.n_components_

@@ -61,7 +61,7 @@ OTHER_STUDY_FILE = Path(__file__).resolve().parents[1] / "fixtures" / "ur10e-pla
 STUDIES: dict[str, Study] = {"default": SPEC_STUDY, "ur10e-place": load_study(OTHER_STUDY_FILE)}
 SHAPES_OF = {name: oracle.Shape.of(study) for name, study in STUDIES.items()}
 GOOD_ROWS: dict[str, list[list[list[float]]]] = {
-    name: sample_dh(MAX_BATCH + 2, 5, study).tolist() for name, study in STUDIES.items()
+    name: sample_dh(MAX_BATCH + 2, 5, study=study).tolist() for name, study in STUDIES.items()
 }
 # Route keys: the unnamed routes of the default model, the same model by name, the other model.
 PATHS = {

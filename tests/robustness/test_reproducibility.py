@@ -17,6 +17,7 @@ import pytest
 
 from app.bundles import store
 from app.bundles.load import load_served_model
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.config import TrainConfig
 from app.scoring import ServedModel
@@ -36,7 +37,7 @@ def _timeless(doc: Any) -> Any:
 
 
 def _predictions(model: ServedModel) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]:
-    dh = np.concatenate([sample_dh(300, 99), sample_dh(20, 100) * 1.001])  # in and a little out of domain
+    dh = np.concatenate([sample_dh(300, 99, study=SPEC_STUDY), sample_dh(20, 100, study=SPEC_STUDY) * 1.001])  # in and a little out of domain
     mean, std = model.surrogate.predict(dh, return_std=True)
     return np.asarray(mean), np.asarray(std)
 

@@ -92,7 +92,7 @@ def finished(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     assert (
         main(["campaign", "publish", "--dir", str(directory), "--store", str(tmp / "store"), "--quiet"]) == 0
     )
-    reference = train(_config(), tmp / "reference", labels=CommandLabels(ARM, SPEC_STUDY))
+    reference = train(_config(), tmp / "reference", labels=CommandLabels(ARM, SPEC_STUDY), study=SPEC_STUDY)
     return {
         "dir": directory,
         "tmp": tmp,
@@ -107,7 +107,7 @@ def test_the_campaign_publishes_the_label_command_model(finished: dict[str, Any]
     published = load_served_model(finished["tmp"] / "store")
     reference = load_served_model(finished["tmp"] / "reference")
     assert published.name == SPEC_STUDY.name  # the study's name, as train --study publishes
-    fresh = sample_dh(2000, 777)
+    fresh = sample_dh(2000, 777, study=SPEC_STUDY)
     mean_a, std_a = published.surrogate.predict(fresh, return_std=True)
     mean_b, std_b = reference.surrogate.predict(fresh, return_std=True)
     np.testing.assert_array_equal(mean_a, mean_b)  # bit for bit
@@ -124,7 +124,7 @@ def test_the_campaign_publishes_the_label_command_model(finished: dict[str, Any]
 def test_it_asks_the_initial_design_then_one_trajectory_at_a_time(finished: dict[str, Any]) -> None:
     sizes = [len(dh) for dh in finished["asked"]]
     assert sizes == [10, 1, 1, 1]
-    pool = {trajectory_id(m): m for m in sample_dh(FIELDS["pool_size"], 0)}
+    pool = {trajectory_id(m): m for m in sample_dh(FIELDS["pool_size"], 0, study=SPEC_STUDY)}
     for dh, state in zip(finished["asked"], finished["statuses"], strict=True):
         assert state.asked_ids == [trajectory_id(m) for m in dh]
         assert all(np.array_equal(pool[key], m) for key, m in zip(state.asked_ids, dh, strict=True))

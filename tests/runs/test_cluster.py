@@ -20,6 +20,7 @@ from distributed import Client, LocalCluster
 from app.analysis.report import evaluate
 from app.bundles import store
 from app.bundles.load import load_served_model
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.files.datasets import DataError, open_dh
 from app.runs.cluster import (
@@ -112,7 +113,7 @@ def on_cluster(client: Any, default_store: Path) -> OnCluster:
 @pytest.fixture(scope="module")
 def dh_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("cluster") / "dh.npy"
-    np.save(path, sample_dh(5000, 21))
+    np.save(path, sample_dh(5000, 21, study=SPEC_STUDY))
     return path
 
 
@@ -138,12 +139,12 @@ def test_zarr_and_summary_on_the_cluster_equal_one_process(
     import zarr
 
     model = load_served_model(default_store)
-    source = open_dh(dh_file, model.study)
+    source = open_dh(dh_file, study=model.study)
     reference = tmp_path / "one.npz"
     one = score_file(model, source, reference, chunk=1024)
     many = score_file(model, source, tmp_path / "many.zarr", chunk=1024, runner=on_cluster)
     zarr.create_array(str(tmp_path / "in.zarr"), data=np.load(dh_file), chunks=(1024, 10, 15))
-    from_zarr = open_dh(tmp_path / "in.zarr", model.study)
+    from_zarr = open_dh(tmp_path / "in.zarr", study=model.study)
     summary_only = score_file(model, from_zarr, None, chunk=1024, runner=on_cluster)  # read by the workers
     assert one == many == summary_only
     group = zarr.open_group(str(tmp_path / "many.zarr"), mode="r")
@@ -171,11 +172,11 @@ def test_evaluate_on_the_cluster_equals_one_process(on_cluster: OnCluster, defau
 def test_a_bad_value_in_a_later_chunk_names_its_trajectory(
     on_cluster: OnCluster, default_store: Path, tmp_path: Path
 ) -> None:
-    dh = sample_dh(3000, 5)
+    dh = sample_dh(3000, 5, study=SPEC_STUDY)
     dh[2345, 4, 1] = np.nan
     np.save(tmp_path / "bad.npy", dh)
     model = load_served_model(default_store)
-    source = open_dh(tmp_path / "bad.npy", model.study)
+    source = open_dh(tmp_path / "bad.npy", study=model.study)
     with pytest.raises(DataError, match=r"trajectory 2345, step 4: .* must be a finite number") as info:
         score_file(model, source, tmp_path / "out.zarr", chunk=500, runner=on_cluster)
     assert "\n" not in str(info.value)
@@ -193,8 +194,8 @@ def test_a_worker_that_cannot_verify_fails_the_run(
     with pytest.raises(store.BundleInvalid, match=r"regressors\.joblib") as info:
         OnCluster(on_cluster.client, replace(shipment, files=files, manifest_sha256="tampered"), "test")
     assert "\n" not in str(info.value) and "sha256 mismatch" in str(info.value)
-    np.save(tmp_path / "dh.npy", sample_dh(600, 3))
-    source = open_dh(tmp_path / "dh.npy", model.study)
+    np.save(tmp_path / "dh.npy", sample_dh(600, 3, study=SPEC_STUDY))
+    source = open_dh(tmp_path / "dh.npy", study=model.study)
     monkeypatch.setattr(OnCluster, "_load_on", lambda self, addresses: None)  # as workers that join later
     late = OnCluster(on_cluster.client, replace(shipment, files=files, manifest_sha256="tampered-late"), "test")
     with pytest.raises(store.BundleInvalid, match=r"regressors\.joblib"):
@@ -209,7 +210,7 @@ def test_a_killed_worker_is_replaced_and_the_result_is_the_same(
     import zarr
 
     model = load_served_model(default_store)
-    source = open_dh(dh_file, model.study)
+    source = open_dh(dh_file, study=model.study)
     undisturbed = score_file(model, source, tmp_path / "calm.zarr", chunk=250, runner=on_cluster)
     before = set(client.run(os.getpid).values())
     killed: list[int] = []

@@ -34,7 +34,7 @@ FK = (
 
 @pytest.fixture(scope="module")
 def dh() -> np.ndarray:
-    return sample_dh(3, 12)
+    return sample_dh(3, 12, study=SPEC_STUDY)
 
 
 def test_measures_through_the_program(tmp_path: Path, dh: np.ndarray) -> None:

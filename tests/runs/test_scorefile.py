@@ -12,6 +12,7 @@ import zarr
 
 from app.bundles.load import load_served_model
 from app.domain.failure import failure_probability
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.files.datasets import DataError, open_dh
 from app.runs.scorefile import score_file
@@ -28,7 +29,7 @@ def model(default_store: Path) -> ServedModel:
 
 @pytest.fixture(scope="module")
 def dh() -> np.ndarray:
-    return sample_dh(N, 12)
+    return sample_dh(N, 12, study=SPEC_STUDY)
 
 
 def scored(model: ServedModel, dh: np.ndarray, tolerance_mm: float | None = None) -> dict[str, np.ndarray]:
@@ -45,7 +46,7 @@ def expected(model: ServedModel, dh: np.ndarray) -> dict[str, np.ndarray]:
 def test_npz_equals_scoring_at_once(model: ServedModel, dh: np.ndarray, expected: dict, tmp_path: Path) -> None:
     np.save(tmp_path / "dh.npy", dh)
     done: list[int] = []
-    doc = score_file(model, open_dh(tmp_path / "dh.npy", model.study), tmp_path / "out.npz", chunk=CHUNK, progress=done.append)
+    doc = score_file(model, open_dh(tmp_path / "dh.npy", study=model.study), tmp_path / "out.npz", chunk=CHUNK, progress=done.append)
     assert done == [700, 1400, 2100, 2800, 3000]
     with np.load(tmp_path / "out.npz") as f:
         assert f.files == [*expected, "summary_json"]
@@ -64,7 +65,7 @@ def test_npz_equals_scoring_at_once(model: ServedModel, dh: np.ndarray, expected
 
 def test_zarr_is_chunked_compressed_and_equal(model: ServedModel, dh: np.ndarray, expected: dict, tmp_path: Path) -> None:
     np.save(tmp_path / "dh.npy", dh)
-    doc = score_file(model, open_dh(tmp_path / "dh.npy", model.study), tmp_path / "out.zarr", chunk=CHUNK, tolerance_mm=1.2)
+    doc = score_file(model, open_dh(tmp_path / "dh.npy", study=model.study), tmp_path / "out.zarr", chunk=CHUNK, tolerance_mm=1.2)
     group = zarr.open_group(str(tmp_path / "out.zarr"), mode="r")
     assert group.attrs["summary"] == doc and doc["tolerance_mm"] == 1.2
     reference = scored(model, dh, 1.2)
@@ -77,7 +78,7 @@ def test_zarr_is_chunked_compressed_and_equal(model: ServedModel, dh: np.ndarray
 
 def test_summary_only_writes_nothing(model: ServedModel, dh: np.ndarray, expected: dict, tmp_path: Path) -> None:
     np.save(tmp_path / "dh.npy", dh)
-    doc = score_file(model, open_dh(tmp_path / "dh.npy", model.study), None, chunk=CHUNK)
+    doc = score_file(model, open_dh(tmp_path / "dh.npy", study=model.study), None, chunk=CHUNK)
     assert doc["n"] == N and doc["failures"] == int((~expected["trajectory_pass"]).sum())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dh.npy"]
 
@@ -97,9 +98,9 @@ def _write_inputs(dh: np.ndarray, root: Path) -> list[Path]:
 
 
 def test_every_input_kind_scores_the_same(model: ServedModel, dh: np.ndarray, tmp_path: Path) -> None:
-    reference = score_file(model, open_dh(_save(tmp_path / "dh.npy", dh), model.study), None, chunk=CHUNK)
+    reference = score_file(model, open_dh(_save(tmp_path / "dh.npy", dh), study=model.study), None, chunk=CHUNK)
     for path in _write_inputs(dh, tmp_path):
-        source = open_dh(path, model.study)
+        source = open_dh(path, study=model.study)
         assert source.n == N
         np.testing.assert_array_equal(
             source.read(999, 1002), dh[999:1002].astype(np.float32) if "group" in path.name else dh[999:1002]
@@ -129,13 +130,13 @@ def test_bad_inputs_are_one_line(make: object, needle: str, model: ServedModel, 
     path = tmp_path / "in.zarr"
     make(path)  # type: ignore[operator]
     with pytest.raises(DataError, match=needle) as info:
-        open_dh(path, model.study)
+        open_dh(path, study=model.study)
     assert "\n" not in str(info.value)
 
 
 def test_missing_zarr_is_one_line(model: ServedModel, tmp_path: Path) -> None:
     with pytest.raises(DataError, match="no such Zarr store"):
-        open_dh(tmp_path / "none.zarr", model.study)
+        open_dh(tmp_path / "none.zarr", study=model.study)
 
 
 def test_values_are_checked_with_offsets_across_chunks(model: ServedModel, dh: np.ndarray, tmp_path: Path) -> None:
@@ -143,7 +144,7 @@ def test_values_are_checked_with_offsets_across_chunks(model: ServedModel, dh: n
     bad[2222, 3, 6] = 1e9
     for out in (tmp_path / "o.npz", tmp_path / "o.zarr", None):
         with pytest.raises(DataError, match=r"^in.npy: trajectory 2222, step 3: .* is outside"):
-            score_file(model, open_dh(_save(tmp_path / "in.npy", bad), model.study), out, what="in.npy", chunk=1000)
+            score_file(model, open_dh(_save(tmp_path / "in.npy", bad), study=model.study), out, what="in.npy", chunk=1000)
         assert sorted(p.name for p in tmp_path.iterdir()) == ["in.npy"]  # nothing half-written
 
 
@@ -162,7 +163,7 @@ def test_a_run_that_stops_leaves_no_output(
 
     monkeypatch.setattr("app.runs.scorefile.score", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        score_file(model, open_dh(_save(tmp_path / "in.npy", dh), model.study), tmp_path / out, chunk=500)
+        score_file(model, open_dh(_save(tmp_path / "in.npy", dh), study=model.study), tmp_path / out, chunk=500)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.npy"]
 
 
@@ -170,7 +171,7 @@ def test_an_existing_zarr_output_is_never_replaced(model: ServedModel, dh: np.nd
     (tmp_path / "o.zarr").mkdir()
     (tmp_path / "o.zarr" / "keep").write_text("mine")
     with pytest.raises(FileExistsError, match=r"o\.zarr: exists"):
-        score_file(model, open_dh(_save(tmp_path / "in.npy", dh), model.study), tmp_path / "o.zarr")
+        score_file(model, open_dh(_save(tmp_path / "in.npy", dh), study=model.study), tmp_path / "o.zarr")
     assert (tmp_path / "o.zarr" / "keep").read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.npy", "o.zarr"]
 
@@ -181,9 +182,9 @@ def test_a_cluster_needs_chunkable_input_and_a_zarr_output(model: ServedModel, d
     elsewhere = Runner()  # any runner whose chunks run in other processes
     np.savez_compressed(tmp_path / "c.npz", dh=dh)
     with pytest.raises(DataError, match=r"c\.npz: a compressed NPZ cannot be read by chunks in other processes"):
-        score_file(model, open_dh(tmp_path / "c.npz", model.study), None, runner=elsewhere)
+        score_file(model, open_dh(tmp_path / "c.npz", study=model.study), None, runner=elsewhere)
     with pytest.raises(DataError, match=r"with --cluster the workers write the output: use a \.zarr directory"):
-        score_file(model, open_dh(_save(tmp_path / "in.npy", dh), model.study), tmp_path / "o.npz", runner=elsewhere)
+        score_file(model, open_dh(_save(tmp_path / "in.npy", dh), study=model.study), tmp_path / "o.npz", runner=elsewhere)
     with pytest.raises(DataError, match=r"--out must end in \.npz or \.zarr"):
-        score_file(model, open_dh(tmp_path / "in.npy", model.study), tmp_path / "o.h5")
+        score_file(model, open_dh(tmp_path / "in.npy", study=model.study), tmp_path / "o.h5")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz", "in.npy"]

@@ -30,7 +30,7 @@ SPEC_COLUMNS = [
 
 def _model(bundle: store.Bundle) -> ATGPRegressor:
     return ATGPRegressor.from_parts(
-        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
+        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"], study=SPEC_STUDY
     )
 
 
@@ -95,7 +95,7 @@ def small() -> TrainConfig:
 
 
 def _fresh_predictions(bundle: store.Bundle) -> tuple[np.ndarray, np.ndarray]:
-    result: tuple[np.ndarray, np.ndarray] = _model(bundle).predict(sample_dh(500, 4242), return_std=True)
+    result: tuple[np.ndarray, np.ndarray] = _model(bundle).predict(sample_dh(500, 4242, study=SPEC_STUDY), return_std=True)
     return result
 
 
@@ -106,8 +106,8 @@ def _without_timings(training: dict[str, Any]) -> dict[str, Any]:
 
 
 def test_same_seed_and_config_give_identical_models(tmp_path: Path, small: TrainConfig) -> None:
-    a = train(small, tmp_path / "a")
-    b = train(small, tmp_path / "b")
+    a = train(small, tmp_path / "a", study=SPEC_STUDY)
+    b = train(small, tmp_path / "b", study=SPEC_STUDY)
     (ma, sa), (mb, sb) = _fresh_predictions(a), _fresh_predictions(b)
     np.testing.assert_array_equal(ma, mb)  # bit for bit
     np.testing.assert_array_equal(sa, sb)
@@ -115,7 +115,7 @@ def test_same_seed_and_config_give_identical_models(tmp_path: Path, small: Train
     for ga, gb in zip(a.artifacts["regressors"], b.artifacts["regressors"], strict=True):
         np.testing.assert_array_equal(ga.X_train_, gb.X_train_)
     # ...and a different seed gives a different model (the comparison can fail).
-    c = train(small.model_copy(update={"seed": 1}), tmp_path / "c")
+    c = train(small.model_copy(update={"seed": 1}), tmp_path / "c", study=SPEC_STUDY)
     assert not np.array_equal(_fresh_predictions(c)[0], ma)
 
 
@@ -124,13 +124,13 @@ def test_training_from_target_data_picks_only_from_that_pool(tmp_path: Path, sma
     assert main(["simulate", "--samples", "250", "--seed", "31", "--out", str(path), "--quiet"]) == 0
     with np.load(path) as f:
         pool_dh = f["dh"]
-    bundle = train(small, tmp_path / "store", target_data=path)
+    bundle = train(small, tmp_path / "store", target_data=path, study=SPEC_STUDY)
     t = bundle.manifest["training"]
     assert t["pool"] == {"size": 250, "source": str(path)}
     model = _model(bundle)
     # Inputs the regressors were trained on: every target row is a row of the file's pool.
     features = model.regressor_inputs(pool_dh)
-    simulated = model.regressor_inputs(sample_dh(small.pool_size, small.seed))
+    simulated = model.regressor_inputs(sample_dh(small.pool_size, small.seed, study=SPEC_STUDY))
     for j, gpr in enumerate(bundle.artifacts["regressors"]):
         if j % 3:
             continue
@@ -147,7 +147,7 @@ def test_target_data_smaller_than_the_budget_is_refused(tmp_path: Path, small: T
     path = tmp_path / "few.npz"
     assert main(["simulate", "--samples", "12", "--seed", "3", "--out", str(path), "--quiet"]) == 0
     with pytest.raises(ValueError, match="fewer than max_labels=30"):
-        train(small, tmp_path / "store", target_data=path)
+        train(small, tmp_path / "store", target_data=path, study=SPEC_STUDY)
     assert not (tmp_path / "store").exists() or not store.list_bundles(tmp_path / "store")
 
 
@@ -177,7 +177,7 @@ def test_a_label_source_measures_the_simulated_candidates_the_loop_picks(
     tmp_path: Path, small: TrainConfig
 ) -> None:
     labels = _Offset(0.4)
-    bundle = train(small, tmp_path / "store", labels=labels)
+    bundle = train(small, tmp_path / "store", labels=labels, study=SPEC_STUDY)
     t = bundle.manifest["training"]
     calls = [len(a) for a in labels.asked]
     assert calls == [small.initial_samples] + [1] * (len(calls) - 1)
@@ -185,9 +185,9 @@ def test_a_label_source_measures_the_simulated_candidates_the_loop_picks(
     assert t["target_labels"] == sum(calls)  # every measured trajectory is trained on
     assert t["pool"] == {"size": small.pool_size, "source": "simulated, seed 0"}
     # every measured matrix is a candidate of the seed's pool, and the model learned the offset
-    pool = {m.tobytes() for m in sample_dh(small.pool_size, small.seed)}
+    pool = {m.tobytes() for m in sample_dh(small.pool_size, small.seed, study=SPEC_STUDY)}
     assert all(m.tobytes() in pool for a in labels.asked for m in a)
-    fresh = sample_dh(200, 4242)
+    fresh = sample_dh(200, 4242, study=SPEC_STUDY)
     mean = _model(bundle).predict(fresh)
     np.testing.assert_allclose(mean, SPEC_STUDY.forward_kinematics(fresh) + 0.4, atol=1e-3)
 
@@ -199,9 +199,9 @@ def test_without_a_label_source_the_manifest_is_as_before(default_bundle: store.
 def test_label_source_conflicts_are_refused_before_any_call(tmp_path: Path, small: TrainConfig) -> None:
     labels = _Offset(0.0)
     with pytest.raises(ValueError, match="selection max_error needs every candidate's true position"):
-        train(small.model_copy(update={"selection": "max_error"}), tmp_path / "s", labels=labels)
+        train(small.model_copy(update={"selection": "max_error"}), tmp_path / "s", labels=labels, study=SPEC_STUDY)
     with pytest.raises(ValueError, match="either target data or a label source"):
-        train(small, tmp_path / "s", target_data=tmp_path / "pool.npz", labels=labels)
+        train(small, tmp_path / "s", target_data=tmp_path / "pool.npz", labels=labels, study=SPEC_STUDY)
     assert labels.asked == [] and not (tmp_path / "s").exists()
 
 
@@ -215,7 +215,7 @@ def test_a_failing_label_source_publishes_nothing(tmp_path: Path, small: TrainCo
             return super().measure(dh)
 
     with pytest.raises(LabelError, match="tracker lost the target"):
-        train(small, tmp_path / "store", labels=Broken(0.0))
+        train(small, tmp_path / "store", labels=Broken(0.0), study=SPEC_STUDY)
     assert not store.list_bundles(tmp_path / "store")
 
     class Wrong(_Offset):
@@ -223,5 +223,5 @@ def test_a_failing_label_source_publishes_nothing(tmp_path: Path, small: TrainCo
             return super().measure(dh)[:, :5]
 
     with pytest.raises(LabelError, match=r"label source: expected shape \(10, 10, 3\)"):
-        train(small, tmp_path / "store", labels=Wrong(0.0))
+        train(small, tmp_path / "store", labels=Wrong(0.0), study=SPEC_STUDY)
     assert not store.list_bundles(tmp_path / "store")
