@@ -274,6 +274,9 @@ def _local_cluster(workers: int | None) -> Any:
                 threads_per_worker=1,  # a chunk's NumPy work is one core's; the nanny sets BLAS threads to 1
                 processes=True,
                 dashboard_address=None,
+                # the scheduler's HTTP server (metrics) on a free port: its default, 8787, may be
+                # another cluster's, and taking another then is a warning
+                scheduler_kwargs={"dashboard_address": ":0"},
                 # a restarted worker, or a heartbeat racing the shutdown, is the scheduler's business:
                 # the run's own errors reach the user as the chunk's exception
                 silence_logs=logging.CRITICAL,

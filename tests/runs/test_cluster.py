@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import sys
 import time
 from collections.abc import Iterator
@@ -97,11 +98,29 @@ def _model_identity(model: ServedModel, chunk: Chunk) -> tuple[int, int]:
 @pytest.fixture(scope="module")
 def client() -> Iterator[Any]:
     with (
-        LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+            scheduler_kwargs={"dashboard_address": ":0"},  # 8787 may be another cluster's
+        ) as cluster,
         Client(cluster) as c,
     ):
         c.wait_for_workers(2, timeout=120)
         yield c
+
+
+@pytest.mark.slow
+def test_a_local_cluster_starts_while_another_holds_the_default_http_port(default_store: Path) -> None:
+    """Dask's default scheduler port for HTTP, 8787, taken (by us, or by another cluster):
+    ``--cluster local`` takes a free one, without the warning (an error under pytest)."""
+    model = load_served_model(default_store)
+    with socket.socket() as sock:
+        try:
+            sock.bind(("0.0.0.0", 8787))
+            sock.listen()
+        except OSError:
+            pass  # another process has it: the same case
+        with open_runner("local:1", model, default_store) as runner:
+            assert len(set(runner.map(_model_identity, chunks(4, 2)))) == 1
 
 
 @pytest.fixture(scope="module")
