@@ -48,6 +48,7 @@ import json, sys, tempfile, time, resource
 from collections import defaultdict
 from pathlib import Path
 import app, app.learning.active as A, app.learning.model as M, app.learning.preprocessing as P, app.bundles.store as S, app.runs.train as T
+from app.domain.study import SPEC_STUDY
 from app.learning.config import load_config
 
 preset = sys.argv[1]
@@ -76,7 +77,7 @@ wrap(A, "_prepared_scores" if hasattr(A, "_prepared_scores") else "selection_sco
 wrap(S, "publish", "publish")
 history = []
 t0 = time.perf_counter()
-bundle = T.train(load_config(preset), Path(tempfile.mkdtemp()), progress=history.append)
+bundle = T.train(load_config(preset), Path(tempfile.mkdtemp()), progress=history.append, study=SPEC_STUDY)
 total = time.perf_counter() - t0
 training = bundle.manifest["training"]
 loop = history[-1].seconds if history else 0.0
