@@ -47,6 +47,7 @@ from app.analysis.rare import importance_sampling, subset_simulation  # noqa: E4
 from app.analysis.response import MaxDeviation  # noqa: E402
 from app.analysis.sensitivity import SobolIndices, sobol_indices  # noqa: E402
 from app.bundles.load import load_served_model  # noqa: E402
+from app.domain.failure import Z95  # noqa: E402
 from app.domain.study import SPEC_STUDY  # noqa: E402
 from app.domain.uncertainty import iter_dh  # noqa: E402
 from app.learning.config import load_config  # noqa: E402
@@ -55,7 +56,6 @@ from app.scoring import ServedModel, score  # noqa: E402
 
 SECTION = "## Reliability analysis"
 TAU_1E6 = 2.33  # mm: Pf ≈ 1e-6 for SPEC's study
-Z95 = 1.959963984540054
 
 
 def _rare(

@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from common import DOC, load_average, machine_note, publish  # noqa: E402
 
 from app.bundles.load import load_served_model  # noqa: E402
-from app.domain.failure import deviation_mm  # noqa: E402
+from app.domain.failure import Z95, deviation_mm  # noqa: E402
 from app.domain.study import SPEC_STUDY, Study, load_study  # noqa: E402
 from app.domain.uncertainty import iter_dh, simulate  # noqa: E402
 from app.learning.config import load_config  # noqa: E402
@@ -57,7 +57,7 @@ def _evaluate(served: Any, study: Study, samples: int) -> dict[str, Any]:
         n += len(dh)
         abs_sum += float(err.sum())
         worst = max(worst, float(err.max()))
-        covered += int(np.count_nonzero(err <= 1.959963984540054 * s.std_mm))
+        covered += int(np.count_nonzero(err <= Z95 * s.std_mm))
         true_fail += int(np.count_nonzero(~truth_pass))
         sur_fail += int(np.count_nonzero(~s.trajectory_pass))
         wrong += int(np.count_nonzero(truth_pass != s.trajectory_pass))

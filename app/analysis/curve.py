@@ -23,14 +23,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.analysis.response import MaxDeviation
-from app.domain.failure import FailureEstimate
+from app.domain.failure import Z95, FailureEstimate
 from app.domain.uncertainty import sample_dh_range
 from app.runs.cluster import Chunk, InProcess, Runner, chunks
 from app.scoring import ServedModel
 
 __all__ = ["CurvePoint", "default_tolerances", "lognormal_interval", "mc_curve", "mc_point"]
 
-Z95 = 1.959963984540054
 GRID_POINTS = 25
 GRID_SPAN = (0.5, 2.0)  # the default grid, as multiples of the study's tolerance
 

@@ -25,8 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.analysis.report import Z95
-from app.domain.failure import FailureEstimate, step_pass
+from app.domain.failure import Z95, FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
 from app.files.atomic import write_atomic
 from app.scoring import ServedModel, score

@@ -36,8 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from app.analysis.curve import Z95, CurvePoint, lognormal_interval
-from app.domain.failure import FailureEstimate
+from app.analysis.curve import CurvePoint, lognormal_interval
+from app.domain.failure import Z95, FailureEstimate
 from app.errors import BadInput
 
 __all__ = ["MAX_LEVELS", "P0", "importance_sampling", "subset_simulation"]

@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 from app.analysis import figures as fig
 from app.analysis import html
 from app.analysis.curve import default_tolerances, mc_point
-from app.domain.failure import FailureEstimate, step_pass
+from app.domain.failure import Z95, FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
 from app.domain.uncertainty import sample_dh_range
 from app.errors import BadInput
@@ -57,7 +57,6 @@ __all__ = [
     "RELIABILITY_MD",
     "REPORT_HTML",
     "REPORT_JSON",
-    "Z95",
     "ChunkResult",
     "evaluate",
     "evaluate_chunk",
@@ -69,7 +68,6 @@ REPORT_HTML = "report.html"
 RELIABILITY_MD = "reliability.md"
 BLOCK = 8192  # trajectories per accumulation block (fixed: keeps the sums chunk-independent)
 FIGURE_SAMPLES = 3  # the first trajectories of the set kept for the trajectory figure
-Z95 = 1.959963984540054  # two-sided 95 % normal quantile ("1.96")
 
 # Paper Table 4 (550,000 trajectories; its tolerance is not stated).
 PAPER: dict[str, Any] = {

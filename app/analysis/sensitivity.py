@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from app.analysis.curve import Z95
+from app.domain.failure import Z95
 from app.domain.uncertainty import FactorSpace
 from app.errors import BadInput
 

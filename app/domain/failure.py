@@ -20,9 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtr, ndtri
 
-__all__ = ["FailureEstimate", "deviation_mm", "failure_probability", "p_fail", "step_pass"]
+__all__ = ["Z95", "FailureEstimate", "deviation_mm", "failure_probability", "p_fail", "step_pass"]
 
-_Z95 = 1.959963984540054
+Z95 = 1.959963984540054  # the two-sided 95 % normal quantile, Φ⁻¹(0.975) ("1.96")
 
 
 def deviation_mm(position_mm: NDArray[np.floating], nominal_mm: NDArray[np.floating]) -> NDArray[np.float64]:
@@ -433,9 +433,9 @@ class FailureEstimate:
     def pf_ci95(self) -> tuple[float, float]:
         if self.n == 0:
             return (0.0, 1.0)
-        n, p, z2 = self.n, self.pf, _Z95**2
+        n, p, z2 = self.n, self.pf, Z95**2
         centre = (p + z2 / (2 * n)) / (1 + z2 / n)
-        half = _Z95 * np.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+        half = Z95 * np.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
         return (max(0.0, float(centre - half)), min(1.0, float(centre + half)))
 
     def as_dict(self) -> dict[str, object]:

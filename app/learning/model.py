@@ -58,6 +58,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Kernel, WhiteKernel
 from sklearn.utils.validation import check_is_fitted
 
+from app.domain.failure import Z95
 from app.domain.study import Study
 from app.learning.blas import single_threaded_blas
 from app.learning.features import AngleSquares, derive_structure
@@ -71,7 +72,6 @@ Features = Literal["pca", "kinematic", "taylor", "linear"]
 Prior = Literal["none", "dh"]
 KernelName = Literal["rbf", "linear"]
 
-_Z975 = 1.959963984540054
 _CHUNK = 16384  # rows per scikit-learn predict call (non-linear kernels)
 # Trajectories per chunk of the weight-space path: the (3p, k) projections of one step
 # (~1.1 MB at p = 22) and the (T, p, k) design (~3.6 MB at T = 10) stay in a 4 MiB L2.
@@ -302,7 +302,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             residual = y - design @ coef
             estimate = float(residual @ residual) / dof
             noise = max(estimate, _NOISE_FLOOR)
-            inflate = (float(student_t.ppf(0.975, dof)) / _Z975) ** 2
+            inflate = (float(student_t.ppf(0.975, dof)) / Z95) ** 2
         else:
             noise, inflate = _UNDETERMINED_NOISE, 1.0
         kernel = ConstantKernel(inflate, "fixed") * DotProduct(1.0, "fixed") + WhiteKernel(noise * inflate, "fixed")

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from app.analysis.report import RELIABILITY_MD, REPORT_HTML, REPORT_JSON, Z95, evaluate, write_report
+from app.analysis.report import RELIABILITY_MD, REPORT_HTML, REPORT_JSON, evaluate, write_report
 from app.bundles.load import load_served_model
 from app.bundles.store import SIGNING_KEY_ENV
-from app.domain.failure import FailureEstimate, step_pass
+from app.domain.failure import Z95, FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS, forward_kinematics
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
