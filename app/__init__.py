@@ -15,4 +15,9 @@ The packages are the layers, bottom to top; each imports only those below it
 - ``cli``: the ``atgp`` command line.
 """
 
-__version__ = "0.1.0"
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("ur5-atgp")  # pyproject.toml's, the one place the version is written
+except PackageNotFoundError:  # a source tree run without being installed
+    __version__ = "0+unknown"

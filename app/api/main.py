@@ -18,6 +18,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi_offline import FastAPIOffline
 
+from app import __version__
 from app.api.errors import install_handlers
 from app.api.guard import Guard, GuardMiddleware, on_stop_signals
 from app.api.logs import RequestMiddleware, configure_logging
@@ -32,7 +33,6 @@ from app.learning.blas import single_threaded_blas
 
 __all__ = ["create_app"]
 
-VERSION = "0.1.0"
 _log = logging.getLogger("atgp.app")
 
 _DESCRIPTION = """Gaussian-process surrogates of robot-arm forward kinematics under DH-parameter uncertainty.
@@ -65,7 +65,7 @@ def create_app(settings: Settings | None = None, source: Source | None = None) -
     # (fastapi-offline), not from a CDN: robot cells often have no route to the internet.
     app = FastAPIOffline(
         title="ATGP surrogate",
-        version=VERSION,
+        version=__version__,
         description=_DESCRIPTION,
         lifespan=_lifespan,
         # FastAPI's OpenTelemetry hooks cost the hot path ~15 µs a request even with no

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, ValidationError
 from pydantic.types import FailFast
 
+from app import __version__
 from app.api.decode import check_batch_size, check_dh, wrong_shape
 from app.api.errors import ApiProblem, from_validation_error, invalid_input
 from app.api.runtime import Catalog, Loaded
@@ -143,7 +144,7 @@ class ModelMetadata(BaseModel):
 
 class ServerMetadata(BaseModel):
     model_config = ConfigDict(
-        json_schema_extra={"examples": [{"name": "ur5-atgp", "version": "0.1.0", "extensions": []}]}
+        json_schema_extra={"examples": [{"name": "ur5-atgp", "version": __version__, "extensions": []}]}
     )
 
     name: str
