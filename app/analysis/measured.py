@@ -27,6 +27,8 @@ from numpy.typing import NDArray
 
 from app.domain.failure import Z95, FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
+from app.domain.positions import check_positions
+from app.errors import BadInput
 from app.files.atomic import write_atomic
 from app.scoring import ServedModel, score
 
@@ -97,7 +99,7 @@ def evaluate_measured(
     dh : ndarray of shape (n, T, C)
         Checked DH matrices of the model's study (:func:`app.files.datasets.load_labelled`).
     position_mm : ndarray of shape (n, T, 3)
-        Their measured positions.
+        Their measured positions, float64 and finite (:func:`app.domain.positions.check_positions`).
     tolerance_mm : float, optional
         The model's default when omitted.
     source : str
@@ -110,8 +112,10 @@ def evaluate_measured(
         ``dh_model`` (Pf, relative error, misclassified, errors), ``interval_coverage_95``.
     """
     n = len(dh)
-    if n == 0 or position_mm.shape != (n, model.study.n_steps, 3):
-        raise ValueError(f"expected n ≥ 1 trajectories and positions of shape (n, {model.study.n_steps}, 3)")
+    try:
+        position_mm = check_positions(position_mm, n, model.study.n_steps)
+    except BadInput as exc:
+        raise BadInput(f"position_mm: {exc}") from None
     tol = model.tolerance_mm if tolerance_mm is None else float(tolerance_mm)
     study = model.study
     surrogate, physics = _Tally(study.n_steps), _Tally(study.n_steps)

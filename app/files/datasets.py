@@ -27,8 +27,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from app.domain.positions import check_positions
 from app.domain.study import InputError, Study
-from app.errors import BadFile
+from app.errors import BadFile, BadInput
 from app.files.npzfile import read_npy_header
 
 __all__ = [
@@ -37,7 +38,6 @@ __all__ = [
     "DhSource",
     "check_dh",
     "check_measured",
-    "check_positions",
     "load_dh",
     "load_labelled",
     "load_measured",
@@ -90,37 +90,13 @@ def _member(npz: object, key: str, path: Path) -> NDArray[np.generic]:
         raise DataError(f"{path}: key {key!r} is not a plain numeric array ({exc})") from None
 
 
-def check_positions(position: NDArray[np.generic], n: int, what: str, study: Study) -> NDArray[np.float64]:
-    """Positions (n, T, 3) as float64, real and finite, else DataError naming ``what``."""
-    shape = (n, study.n_steps, 3)
-    if position.dtype.kind not in "fiu" or position.shape != shape:
-        raise DataError(
-            f"{what} must be a float array of shape {shape}, got {position.dtype} {position.shape}"
-        )
-    out: NDArray[np.float64] = np.asarray(position, dtype=np.float64)
-    if not np.isfinite(out).all():
-        raise DataError(f"{what} contains NaN or infinite values")
-    return out
-
-
 def check_measured(positions: object, k: int, study: Study, what: str) -> NDArray[np.float64]:
-    """``positions`` if it is a float64 array of shape (k, T, 3) with finite values, else
-    DataError naming ``what``."""
-    shape = (k, study.n_steps, 3)
-    if not isinstance(positions, np.ndarray):
-        raise DataError(f"{what}: expected an array of shape {shape}, got {type(positions).__name__}")
-    if positions.dtype != np.float64:
-        raise DataError(f"{what}: expected dtype float64, got {positions.dtype}")
-    if positions.shape != shape:
-        raise DataError(
-            f"{what}: expected shape {shape} (k trajectories, T steps, x y z), got {positions.shape}"
-        )
-    if not np.isfinite(positions).all():
-        i, t, _ = np.argwhere(~np.isfinite(positions))[0]
-        raise DataError(
-            f"{what}: trajectory {i}, step {t}: not a finite number ({positions[i, t].tolist()})"
-        )
-    return np.array(positions)  # a plain in-memory copy, never a view into a file
+    """``positions`` of ``k`` trajectories of ``study`` by the one rule
+    (:func:`app.domain.positions.check_positions`), else DataError naming ``what``."""
+    try:
+        return check_positions(positions, k, study.n_steps)
+    except BadInput as exc:
+        raise DataError(f"{what}: {exc}") from None
 
 
 def load_measured(path: Path, k: int, study: Study, what: str) -> NDArray[np.float64]:
@@ -150,7 +126,7 @@ def load_labelled(path: Path, *, study: Study) -> tuple[NDArray[np.float64], NDA
     with npz:
         dh = check_dh(_member(npz, "dh", path), f"{path}: dh", study=study)
         pos = _member(npz, "position_mm", path)
-    return dh, check_positions(pos, len(dh), f"{path}: position_mm", study)
+    return dh, check_measured(pos, len(dh), study, f"{path}: position_mm")
 
 
 def load_dh(path: Path, *, study: Study) -> NDArray[np.generic]:

@@ -98,7 +98,7 @@ def test_written_report(tmp_path: Path, model: ServedModel, data: tuple[np.ndarr
 
 def test_bad_arrays_are_refused(model: ServedModel, data: tuple[np.ndarray, np.ndarray]) -> None:
     dh, truth = data
-    with pytest.raises(ValueError, match="positions of shape"):
+    with pytest.raises(ValueError, match="position_mm: expected shape"):
         evaluate_measured(model, dh, truth[:-1])
-    with pytest.raises(ValueError, match="n ≥ 1"):
+    with pytest.raises(ValueError, match="position_mm: expected at least one trajectory"):
         evaluate_measured(model, dh[:0], truth[:0])

@@ -441,7 +441,7 @@ def test_evaluate_needs_a_set(capsys: pytest.CaptureFixture[str], tmp_path: Path
     np.savez(bad, dh=dh, position_mm=pos[:, :4])
     code, _, err = run(capsys, "evaluate", "--data", str(bad), "--out", str(tmp_path / "o"), "--store", str(cli_store))
     assert code == 1
-    assert_one_line_error(err, "evaluate", "position_mm must be a float array of shape (20, 10, 3)")
+    assert_one_line_error(err, "evaluate", "position_mm: expected shape (20, 10, 3)")
     assert not (tmp_path / "o").exists()
 
 

@@ -21,7 +21,7 @@ def data() -> tuple[np.ndarray, np.ndarray]:
 
 def _refused(call: Any, *args: Any, match: str) -> str:
     with pytest.raises(DataError, match=match) as info:
-        call(*args)
+        call(*args, study=SPEC_STUDY)
     message = str(info.value)
     assert "\n" not in message
     return message
@@ -95,8 +95,8 @@ def test_labelled_refuses_bad_arrays(tmp_path: Path, data: tuple[np.ndarray, np.
         ({"dh": dh, "position_mm": pos[:5]}, r"\(6, 10, 3\)"),
         ({"dh": dh, "position_mm": pos[..., :2]}, r"\(6, 10, 3\)"),
         ({"dh": dh.astype(np.complex64), "position_mm": pos}, "complex"),
-        ({"dh": dh, "position_mm": pos.astype(np.complex128)}, "position_mm must be a float array"),
-        ({"dh": dh, "position_mm": np.full(pos.shape, "x")}, "position_mm must be a float array"),
+        ({"dh": dh, "position_mm": pos.astype(np.complex128)}, "position_mm: expected dtype float64"),
+        ({"dh": dh, "position_mm": np.full(pos.shape, "x")}, "position_mm: expected dtype float64"),
         ({"dh": dh[:0], "position_mm": pos[:0]}, "no trajectories"),
     ]
     for arrays, match in cases:
@@ -104,7 +104,7 @@ def test_labelled_refuses_bad_arrays(tmp_path: Path, data: tuple[np.ndarray, np.
     bad_dh, bad_pos = dh.copy(), pos.copy()
     bad_dh[5, 9, 0], bad_pos[2, 1, 2] = np.nan, np.inf
     _refused(load_labelled, _npz(tmp_path, dh=bad_dh, position_mm=pos), match="dh: trajectory 5, step 9: theta1 must be a finite number, got nan")
-    _refused(load_labelled, _npz(tmp_path, dh=dh, position_mm=bad_pos), match="position_mm contains NaN")
+    _refused(load_labelled, _npz(tmp_path, dh=dh, position_mm=bad_pos), match=r"position_mm: trajectory 2, step 1: not a finite number \(\[.*, inf\]\)")
 
 
 @pytest.mark.parametrize(
