@@ -24,8 +24,7 @@ bit for bit, apart from the timings, which are then the sums of the workers' sec
 :func:`write_report` writes ``report.json``, ``reliability.md`` and ``report.html``
 (:mod:`app.analysis.html`) atomically and, when matplotlib is installed, the PNG figures of
 :mod:`app.analysis.figures`, which the page embeds. The report also holds crude-MC Pf
-against tolerance on the same set, exact FK and surrogate (``curve``). (~530 lines: the
-evaluator's chunk job and its reduction, its report and the report's writers belong together.)
+against tolerance on the same set, exact FK and surrogate (``curve``).
 """
 
 from __future__ import annotations

@@ -38,8 +38,8 @@ bound (as many numbers as its bytes allow at 4 bytes a number, at most the whole
 once it is in, :mod:`app.api.guard` counts its commas (at memory speed) and the hold is set
 to what that many numbers cost, which is judged against the budget like any estimate.
 
-One module (~430 lines) because the cost model, the budget and the per-request hold are
-one accounting: splitting them would put the same bytes in three places.
+The cost model, the budget and the per-request hold are one accounting of the same bytes:
+what a request is estimated at is what it holds and what the budget counts.
 """
 
 from __future__ import annotations

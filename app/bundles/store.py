@@ -21,8 +21,8 @@ tokens, the manifest's signature (when a key is configured) before anything else
 versions next, then the size and SHA-256 of every artifact, and only then ``joblib.load``
 from the verified in-memory bytes.
 
-One module (~650 lines) because publish and load are the two halves of these invariants:
-the order of writes in one is what the checks of the other rely on.
+Publish and load are the two halves of these invariants: the order of writes in one is
+what the checks of the other rely on.
 """
 
 from __future__ import annotations

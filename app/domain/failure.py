@@ -5,9 +5,10 @@ when the true position is distributed as the surrogate's predictive distribution
 ``p ~ N(mean, diag(std²))``: the tail of a generalised non-central chi-square. It is
 evaluated as a 3-D Gaussian integral, not approximated by moments; see :func:`p_fail`.
 
-One module (~450 lines) because the pass rule, ``p_fail``'s bounds and quadrature and the
-Pf estimate are one definition of failure; most of the length is ``p_fail``'s quadrature
-and its exits where bounds already decide a step.
+The pass rule (:func:`step_pass`), ``p_fail`` and the Pf estimate with its Wilson interval
+(:class:`FailureEstimate`) are one definition of failure, used alike by the service, the
+evaluator, the reliability analysis and campaigns. Most of ``p_fail``'s cost is avoided
+where its bounds already decide a step; only the undecided steps reach the quadrature.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Studies (STUDY.md): the user's arm, path, uncertainty and tolerance, read and checked.
+"""Studies (docs/study-format.md): the user's arm, path, uncertainty and tolerance, read and checked.
 
 A study file is parsed by :func:`load_study` (or :meth:`Study.from_dict`) into a frozen
 :class:`Study`, which then answers everything the rest of the product asks of "the
@@ -9,9 +9,9 @@ problem as a study, the built-in default.
 
 Every problem with a file is a :class:`StudyError` whose message is one line naming the key.
 
-One module (~500 lines) because the file's rules and the study they define are one
-contract, STUDY.md's: the columns rule, the sign rule and the bounds are read by the parser
-and by :meth:`Study.check_dh` alike.
+The file's rules and the study they define are one contract (docs/study-format.md): the
+columns rule, the sign rule and the bounds are read by the parser and by
+:meth:`Study.check_dh` alike.
 """
 
 from __future__ import annotations

@@ -37,9 +37,9 @@ one (3p, p) @ (p, k) product for the three ``Rᵀψ``, whose squared norms come 
 ``einsum`` pass), otherwise by reusing one feature matrix across the regressors. Fitting,
 compiling and predicting run BLAS single-threaded (:mod:`app.learning.blas`).
 
-One module (~550 lines) because fit, the weight-space plan it compiles, and the predicts
-that read the plan are one estimator: splitting them would make the plan a second public
-object that every caller must keep consistent with the regressors.
+Fit, the weight-space plan it compiles and the predicts that read the plan are one
+estimator: the plan is fitted state like the regressors (``_compile``), never an object
+that a caller must keep consistent with them.
 """
 
 from __future__ import annotations

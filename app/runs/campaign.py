@@ -31,9 +31,6 @@ new ones, never a mix, and a refused file changes nothing. ``tell`` holds ``.loc
 its replay to its replace, so two tells cannot both answer the same question; the debris
 of a crashed tell (``.measured.npz.*.npz``) is removed by the next one, under the lock.
 ``next``'s files are derived and each replaced whole.
-
-One module for the directory's whole life cycle (~450 lines), since the crash-safety
-argument above spans all of it.
 """
 
 from __future__ import annotations
