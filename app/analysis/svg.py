@@ -50,6 +50,15 @@ def _num(v: float) -> str:
     return f"{v:.2f}"
 
 
+def _marker(line: tuple[object, ...], label: tuple[object, object], name: str, colour: str) -> list[str]:
+    """A dashed reference line from (x1, y1) to (x2, y2) and its label, coordinates as written."""
+    x1, y1, x2, y2 = line
+    return [
+        f'<line x1="{x1}" y1="{y1}" x2="{x2}" y2="{y2}" stroke="{colour}" stroke-width="1.5" stroke-dasharray="2 3"/>',
+        f'<text x="{label[0]}" y="{label[1]}" font-size="12" fill="{colour}">{escape(name)}</text>',
+    ]
+
+
 def _ticks(lo: float, hi: float, count: int = 6) -> list[float]:
     """Round tick values covering [lo, hi] on a linear axis."""
     if hi <= lo:
@@ -179,23 +188,11 @@ def line_chart(
         points = " ".join(f"{_num(x)},{_num(y)}" for x, y in upper + lower[::-1])
         body.append(f'<polygon points="{points}" fill="{b.colour}" fill-opacity="0.22" stroke="none"/>')
     for value, name, colour in hlines:
-        yp = frame.py(value)
-        body.append(
-            f'<line x1="{frame.left}" y1="{_num(yp)}" x2="{frame.left + frame.w}" y2="{_num(yp)}" '
-            f'stroke="{colour}" stroke-width="1.5" stroke-dasharray="2 3"/>'
-        )
-        body.append(
-            f'<text x="{frame.left + 6}" y="{_num(yp - 4)}" font-size="12" fill="{colour}">{escape(name)}</text>'
-        )
+        yp = _num(frame.py(value))
+        body += _marker((frame.left, yp, frame.left + frame.w, yp), (frame.left + 6, _num(frame.py(value) - 4)), name, colour)
     for value, name, colour in vlines:
-        xp = frame.px(value)
-        body.append(
-            f'<line x1="{_num(xp)}" y1="{frame.top}" x2="{_num(xp)}" y2="{frame.top + frame.h}" '
-            f'stroke="{colour}" stroke-width="1.5" stroke-dasharray="2 3"/>'
-        )
-        body.append(
-            f'<text x="{_num(xp + 4)}" y="{frame.top + frame.h - 6}" font-size="12" fill="{colour}">{escape(name)}</text>'
-        )
+        xp = _num(frame.px(value))
+        body += _marker((xp, frame.top, xp, frame.top + frame.h), (_num(frame.px(value) + 4), frame.top + frame.h - 6), name, colour)
     for line in lines:
         pts = [(frame.px(x), frame.py(y)) for x, y in zip(line.x, line.y, strict=True) if y > 0 or not log_y]
         dash = ' stroke-dasharray="6 4"' if line.dashed else ""

@@ -7,7 +7,7 @@ import json
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from app.cli.options import (
     add_common,
@@ -22,7 +22,17 @@ from app.cli.progress import Progress
 from app.files.atomic import user_files
 from app.learning.config import load_config
 
+if TYPE_CHECKING:
+    from app.runs.campaign import Campaign
+
 __all__ = ["register"]
+
+
+def _open(args: argparse.Namespace) -> Campaign:
+    """The campaign of ``--dir``."""
+    from app.runs.campaign import Campaign
+
+    return Campaign.open(Path(args.dir))
 
 
 @contextmanager
@@ -51,9 +61,7 @@ def cmd_campaign_start(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign_next(args: argparse.Namespace) -> int:
-    from app.runs.campaign import Campaign
-
-    campaign = Campaign.open(Path(args.dir))
+    campaign = _open(args)
     with _replaying(campaign.config, args.quiet) as progress:
         state = campaign.replay(progress)
     with user_files():
@@ -77,9 +85,7 @@ def cmd_campaign_next(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign_tell(args: argparse.Namespace) -> int:
-    from app.runs.campaign import Campaign
-
-    campaign = Campaign.open(Path(args.dir))
+    campaign = _open(args)
     with _replaying(campaign.config, args.quiet) as progress, user_files():
         before = campaign.tell(Path(args.file), progress)
     if not args.quiet:
@@ -91,9 +97,7 @@ def cmd_campaign_tell(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign_status(args: argparse.Namespace) -> int:
-    from app.runs.campaign import Campaign
-
-    campaign = Campaign.open(Path(args.dir))
+    campaign = _open(args)
     config = campaign.config
     with _replaying(config, args.quiet) as progress:
         state = campaign.replay(progress)
@@ -149,9 +153,7 @@ def cmd_campaign_status(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign_publish(args: argparse.Namespace) -> int:
-    from app.runs.campaign import Campaign
-
-    campaign = Campaign.open(Path(args.dir))
+    campaign = _open(args)
     with _replaying(campaign.config, args.quiet) as progress:
         bundle = campaign.publish(store_dir(args), args.name, progress)
     t = bundle.manifest["training"]

@@ -12,6 +12,7 @@ from app.cli.options import (
     add_common,
     add_model,
     add_tolerance,
+    load_model,
     nonneg_int,
     positive_int,
     store_dir,
@@ -26,10 +27,9 @@ __all__ = ["cmd_evaluate", "register"]
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from app.analysis import figures
     from app.analysis.report import evaluate, write_report
-    from app.bundles.load import load_served_model
     from app.runs.cluster import open_runner
 
-    model = load_served_model(store_dir(args), args.model, args.model_version)
+    model = load_model(args)
     if args.data:
         if args.cluster:
             raise DataError("--cluster runs simulated evaluation sets: a measured set (--data) is evaluated here")

@@ -10,12 +10,16 @@ import argparse
 import math
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pydantic import TypeAdapter, ValidationError
 
 from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study, Tolerance, load_study
 from app.errors import BadInput
 from app.learning.config import PRESETS
+
+if TYPE_CHECKING:
+    from app.scoring import ServedModel
 
 __all__ = [
     "STORE_ENV",
@@ -25,6 +29,7 @@ __all__ = [
     "add_study",
     "add_tolerance",
     "add_training",
+    "load_model",
     "load_study_option",
     "nonneg_int",
     "positive_float",
@@ -39,6 +44,13 @@ _TOLERANCE: TypeAdapter[float] = TypeAdapter(Tolerance)
 
 def store_dir(args: argparse.Namespace) -> Path:
     return Path(args.store or os.environ.get(STORE_ENV) or "model_store")
+
+
+def load_model(args: argparse.Namespace) -> ServedModel:
+    """The bundle of ``--store``, ``--model`` and ``--model-version``, loaded and verified."""
+    from app.bundles.load import load_served_model
+
+    return load_served_model(store_dir(args), args.model, args.model_version)
 
 
 def load_study_option(args: argparse.Namespace) -> Study:

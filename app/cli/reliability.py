@@ -10,6 +10,7 @@ from app.cli.options import (
     add_cluster,
     add_common,
     add_model,
+    load_model,
     nonneg_int,
     positive_int,
     store_dir,
@@ -23,11 +24,10 @@ __all__ = ["cmd_reliability", "register"]
 
 def cmd_reliability(args: argparse.Namespace) -> int:
     from app.analysis.reliability import check_options, reliability, write_reliability
-    from app.bundles.load import load_served_model
     from app.runs.cluster import open_runner
 
     check_options(args.tolerance_mm, args.samples, args.method, None)  # before loading anything
-    model = load_served_model(store_dir(args), args.model, args.model_version)
+    model = load_model(args)
     # at most: crude MC, importance sampling, subset simulation (auto), the Sobol design
     stages = {"auto": 3, "mc": 1, "subset": 1, "is": 1}[args.method] + (1 if args.sensitivity else 0)
     total = args.samples * stages

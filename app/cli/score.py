@@ -12,6 +12,7 @@ from app.cli.options import (
     add_common,
     add_model,
     add_tolerance,
+    load_model,
     positive_int,
     store_dir,
 )
@@ -23,12 +24,11 @@ __all__ = ["cmd_score", "register"]
 
 
 def cmd_score(args: argparse.Namespace) -> int:
-    from app.bundles.load import load_served_model
     from app.files.datasets import open_dh
     from app.runs.cluster import open_runner
     from app.runs.scorefile import score_file
 
-    model = load_served_model(store_dir(args), args.model, args.model_version)
+    model = load_model(args)
     source = open_dh(Path(args.input), study=model.study)
     out = None if args.summary_only else Path(args.out)
     if out is not None:  # before any cluster starts, so a bad output costs nothing
