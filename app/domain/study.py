@@ -5,7 +5,8 @@ A study file is parsed by :func:`load_study` (or :meth:`Study.from_dict`) into a
 problem": its DH columns and their units, the nominal matrix and trajectory, the spreads
 of its uncertain columns, the bounds a DH matrix must keep (:meth:`Study.check_dh`), and a
 canonical JSON form for manifests (:meth:`Study.to_dict`). :data:`SPEC_STUDY` is SPEC's
-problem as a study, the built-in default.
+problem as a study: the command line's default. Below the command line every function takes
+its study as a required argument, so that none silently means the UR5.
 
 Every problem with a file is a :class:`StudyError` whose message is one line naming the key.
 

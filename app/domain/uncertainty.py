@@ -3,7 +3,7 @@
 Every uncertain column is its nominal plus a draw: ``normal`` N(0, std²) or ``uniform``
 U(−std·√3, std·√3); ``per: trajectory`` draws once per trajectory (the same value in
 every row: one physical robot), ``per: step`` afresh at every step. Everything else stays
-nominal. For SPEC's study (the default) that is SPEC's Table 3: the six lengths normal
+nominal. For SPEC's study (:data:`app.domain.study.SPEC_STUDY`) that is SPEC's Table 3: the six lengths normal
 with 0.1 % of their nominal per trajectory, theta1 and theta5 uniform with std 0.0183 deg
 per step.
 
