@@ -23,14 +23,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.analysis.response import MaxDeviation
-from app.domain.failure import FailureEstimate
+from app.domain.failure import Z95, FailureEstimate
 from app.domain.uncertainty import sample_dh_range
 from app.runs.cluster import Chunk, InProcess, Runner, chunks
 from app.scoring import ServedModel
 
 __all__ = ["CurvePoint", "default_tolerances", "lognormal_interval", "mc_curve", "mc_point"]
 
-Z95 = 1.959963984540054
 GRID_POINTS = 25
 GRID_SPAN = (0.5, 2.0)  # the default grid, as multiples of the study's tolerance
 
@@ -97,7 +96,7 @@ def mc_chunk(
     """The per-chunk job of :func:`mc_curve`: trajectories ``chunk`` of ``seed``, their largest
     deviations and how many exceed each of the sorted ``tolerances``."""
     response = MaxDeviation(model, exact=exact, chunk=size)
-    y = np.sort(response.of_dh(sample_dh_range(chunk.start, chunk.stop, seed, model.study)))
+    y = np.sort(response.of_dh(sample_dh_range(chunk.start, chunk.stop, seed, study=model.study)))
     counts = len(y) - np.searchsorted(y, tolerances, side="right")
     return _Exceedances(len(y), counts, response.worst_mm, response.worst_dh)
 

@@ -5,9 +5,10 @@ when the true position is distributed as the surrogate's predictive distribution
 ``p ~ N(mean, diag(std²))``: the tail of a generalised non-central chi-square. It is
 evaluated as a 3-D Gaussian integral, not approximated by moments; see :func:`p_fail`.
 
-One module (~450 lines) because the pass rule, ``p_fail``'s bounds and quadrature and the
-Pf estimate are one definition of failure; most of the length is ``p_fail``'s quadrature
-and its exits where bounds already decide a step.
+The pass rule (:func:`step_pass`), ``p_fail`` and the Pf estimate with its Wilson interval
+(:class:`FailureEstimate`) are one definition of failure, used alike by the service, the
+evaluator, the reliability analysis and campaigns. Most of ``p_fail``'s cost is avoided
+where its bounds already decide a step; only the undecided steps reach the quadrature.
 """
 
 from __future__ import annotations
@@ -20,9 +21,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtr, ndtri
 
-__all__ = ["FailureEstimate", "deviation_mm", "failure_probability", "p_fail", "step_pass"]
+__all__ = ["Z95", "FailureEstimate", "deviation_mm", "failure_probability", "p_fail", "step_pass"]
 
-_Z95 = 1.959963984540054
+Z95 = 1.959963984540054  # the two-sided 95 % normal quantile, Φ⁻¹(0.975) ("1.96")
 
 
 def deviation_mm(position_mm: NDArray[np.floating], nominal_mm: NDArray[np.floating]) -> NDArray[np.float64]:
@@ -433,9 +434,9 @@ class FailureEstimate:
     def pf_ci95(self) -> tuple[float, float]:
         if self.n == 0:
             return (0.0, 1.0)
-        n, p, z2 = self.n, self.pf, _Z95**2
+        n, p, z2 = self.n, self.pf, Z95**2
         centre = (p + z2 / (2 * n)) / (1 + z2 / n)
-        half = _Z95 * np.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+        half = Z95 * np.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
         return (max(0.0, float(centre - half)), min(1.0, float(centre + half)))
 
     def as_dict(self) -> dict[str, object]:

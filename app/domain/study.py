@@ -1,17 +1,18 @@
-"""Studies (STUDY.md): the user's arm, path, uncertainty and tolerance, read and checked.
+"""Studies (docs/study-format.md): the user's arm, path, uncertainty and tolerance, read and checked.
 
 A study file is parsed by :func:`load_study` (or :meth:`Study.from_dict`) into a frozen
 :class:`Study`, which then answers everything the rest of the product asks of "the
 problem": its DH columns and their units, the nominal matrix and trajectory, the spreads
 of its uncertain columns, the bounds a DH matrix must keep (:meth:`Study.check_dh`), and a
 canonical JSON form for manifests (:meth:`Study.to_dict`). :data:`SPEC_STUDY` is SPEC's
-problem as a study, the built-in default.
+problem as a study: the command line's default. Below the command line every function takes
+its study as a required argument, so that none silently means the UR5.
 
 Every problem with a file is a :class:`StudyError` whose message is one line naming the key.
 
-One module (~500 lines) because the file's rules and the study they define are one
-contract, STUDY.md's: the columns rule, the sign rule and the bounds are read by the parser
-and by :meth:`Study.check_dh` alike.
+The file's rules and the study they define are one contract (docs/study-format.md): the
+columns rule, the sign rule and the bounds are read by the parser and by
+:meth:`Study.check_dh` alike.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from app.domain.kinematics import DHLayout, forward_kinematics
 from app.domain.robots import ROBOTS, Joint
@@ -41,12 +42,15 @@ __all__ = [
     "Spread",
     "Study",
     "StudyError",
+    "Tolerance",
     "load_study",
 ]
 
 ANGLE_LIMIT_DEG = 360.0  # |angle| ≤ 360 deg, every theta and alpha
 LENGTH_MAX_MM = 10_000.0  # |length| ≤ 10 m
 TOLERANCE_MAX_MM = 1e6  # p_fail squares the tolerance; beyond this nothing is meaningful
+# A step tolerance in mm, wherever one is given: a study, a request, a setting, a flag.
+Tolerance = Annotated[float, AllowInfNan(False), Field(gt=0, le=TOLERANCE_MAX_MM)]
 # A normal length spread must keep this many standard deviations between the nominal and
 # zero, so that the sign rule holds for every draw (P(beyond 6 std) ≈ 2e-9).
 _SIGN_MARGIN_STD = 6.0
@@ -115,7 +119,7 @@ class _StudyFile(_Strict):
     robot: str | dict[str, Any]  # a preset name, or checked as _RobotFile
     path: list[Any] | dict[str, Any]  # rows, checked as _ROWS, or checked as _LineFile
     uncertainty: dict[str, _SpreadFile]
-    tolerance_mm: _Finite = Field(gt=0, le=TOLERANCE_MAX_MM)
+    tolerance_mm: Tolerance
 
 
 _TYPE_NAMES = {"str", "int", "float", "bool", "dict", "list"}

@@ -37,9 +37,9 @@ one (3p, p) @ (p, k) product for the three ``Rᵀψ``, whose squared norms come 
 ``einsum`` pass), otherwise by reusing one feature matrix across the regressors. Fitting,
 compiling and predicting run BLAS single-threaded (:mod:`app.learning.blas`).
 
-One module (~550 lines) because fit, the weight-space plan it compiles, and the predicts
-that read the plan are one estimator: splitting them would make the plan a second public
-object that every caller must keep consistent with the regressors.
+Fit, the weight-space plan it compiles and the predicts that read the plan are one
+estimator: the plan is fitted state like the regressors (``_compile``), never an object
+that a caller must keep consistent with them.
 """
 
 from __future__ import annotations
@@ -58,7 +58,8 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Kernel, WhiteKernel
 from sklearn.utils.validation import check_is_fitted
 
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.failure import Z95
+from app.domain.study import Study
 from app.learning.blas import single_threaded_blas
 from app.learning.features import AngleSquares, derive_structure
 from app.learning.preprocessing import PreprocessingChain, flatten
@@ -71,7 +72,6 @@ Features = Literal["pca", "kinematic", "taylor", "linear"]
 Prior = Literal["none", "dh"]
 KernelName = Literal["rbf", "linear"]
 
-_Z975 = 1.959963984540054
 _CHUNK = 16384  # rows per scikit-learn predict call (non-linear kernels)
 # Trajectories per chunk of the weight-space path: the (3p, k) projections of one step
 # (~1.1 MB at p = 22) and the (T, p, k) design (~3.6 MB at T = 10) stay in a 4 MiB L2.
@@ -127,7 +127,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
     def __init__(
         self,
         chain: PreprocessingChain | None = None,
-        study: Study = SPEC_STUDY,
+        *,
+        study: Study,
         features: Features = "kinematic",
         kernel: KernelName = "linear",
         angle_squares: AngleSquares = "none",
@@ -217,7 +218,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         if source_dh is not None and source_position_mm is not None and len(source_dh):
             all_dh = np.concatenate([dh, source_dh])
             y_all = np.concatenate([y_target, flatten(source_position_mm)])
-            misfit = flatten(simplified_forward_kinematics(dh, self.study)) - y_target
+            misfit = flatten(simplified_forward_kinematics(dh, study=self.study)) - y_target
             source_misfit = np.mean(misfit**2, axis=0)
         else:
             all_dh, y_all, source_misfit = dh, y_target, np.zeros(y_target.shape[1])
@@ -301,7 +302,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             residual = y - design @ coef
             estimate = float(residual @ residual) / dof
             noise = max(estimate, _NOISE_FLOOR)
-            inflate = (float(student_t.ppf(0.975, dof)) / _Z975) ** 2
+            inflate = (float(student_t.ppf(0.975, dof)) / Z95) ** 2
         else:
             noise, inflate = _UNDETERMINED_NOISE, 1.0
         kernel = ConstantKernel(inflate, "fixed") * DotProduct(1.0, "fixed") + WhiteKernel(noise * inflate, "fixed")
@@ -313,7 +314,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         params: dict[str, Any],
         chain: PreprocessingChain,
         regressors: list[GaussianProcessRegressor],
-        study: Study = SPEC_STUDY,
+        *,
+        study: Study,
         fallback_std_mm: Any = None,
     ) -> ATGPRegressor:
         """Rebuild a fitted estimator from its saved chain and regressors (a bundle's

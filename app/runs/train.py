@@ -18,8 +18,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.bundles import store
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import Study
 from app.domain.uncertainty import sample_dh
+from app.errors import BadInput
 from app.files.datasets import DataError, check_measured, load_labelled
 from app.learning.active import Iteration, LoopResult, run_active_loop
 from app.learning.config import TrainConfig
@@ -42,7 +43,8 @@ def train(
     store_dir: Path,
     target_data: Path | None = None,
     progress: Callable[[Iteration], None] | None = None,
-    study: Study = SPEC_STUDY,
+    *,
+    study: Study,
     name: str | None = None,
     labels: LabelSource | None = None,
 ) -> store.Bundle:
@@ -50,13 +52,14 @@ def train(
     the config's); returns it. See :func:`run_training` for ``target_data`` and ``labels``."""
     name = name or config.name
     store.check_name(name)  # refuse a name publish would refuse before training, not after
-    trained = run_training(config, study, target_data, labels, progress)
+    trained = run_training(config, study=study, target_data=target_data, labels=labels, progress=progress)
     return store.publish(store_dir, name, trained.artifacts, trained.manifest)
 
 
 def run_training(
     config: TrainConfig,
-    study: Study = SPEC_STUDY,
+    *,
+    study: Study,
     target_data: Path | None = None,
     labels: LabelSource | None = None,
     progress: Callable[[Iteration], None] | None = None,
@@ -68,22 +71,24 @@ def run_training(
     the study's FK; its failures (:class:`~app.runs.labels.LabelError`) propagate.
     """
     if target_data is not None and labels is not None:
-        raise ValueError("give either target data or a label source, not both")
+        raise BadInput("give either target data or a label source, not both")
     if labels is not None and config.selection == "max_error":
-        raise ValueError(
+        raise BadInput(
             "selection max_error needs every candidate's true position, and a label source measures "
             "only what the loop picks: choose selection max_std or u"
         )
+    if not study.uncertain_columns:
+        raise BadInput(f"study {study.name} has no uncertain column: there is nothing to learn")
     start = time.perf_counter()
     if target_data is not None:
-        pool_dh, pool_mm = load_labelled(target_data, study)
+        pool_dh, pool_mm = load_labelled(target_data, study=study)
         if len(pool_dh) < config.max_labels:
-            raise ValueError(
+            raise DataError(
                 f"{target_data}: {len(pool_dh)} trajectories, fewer than max_labels={config.max_labels}"
             )
         source = str(target_data)
     else:
-        pool_dh = sample_dh(config.pool_size, config.seed, study)
+        pool_dh = sample_dh(config.pool_size, config.seed, study=study)
         pool_mm = None
         source = f"simulated, seed {config.seed}"
     calls: list[int] = []
@@ -101,7 +106,7 @@ def run_training(
     truth = None
     if config.selection == "max_error":  # the paper's oracle needs every candidate's truth
         truth = pool_mm if pool_mm is not None else study.forward_kinematics(pool_dh)
-    result = run_active_loop(config, pool_dh, label, truth, progress, study)
+    result = run_active_loop(config, pool_dh, label, truth, progress, study=study)
     model = result.model
     chain = model.chain_
     summary = result.summary() | {

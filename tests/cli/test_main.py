@@ -94,7 +94,7 @@ def test_console_script(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == f"wrote {out}: 7 trajectories of study ur5-paper, seed 3"
-    dh, pos = simulate(7, 3)
+    dh, pos = simulate(7, 3, study=SPEC_STUDY)
     with np.load(out) as f:
         np.testing.assert_array_equal(f["dh"], dh)
         np.testing.assert_array_equal(f["position_mm"], pos)
@@ -110,7 +110,7 @@ def test_simulate_writes_the_seeded_data_set(tmp_path: Path) -> None:
         assert dh.shape == (5000, 10, 15) and pos.shape == (5000, 10, 3)
         assert dh.tobytes() == fb["dh"].tobytes() and pos.tobytes() == fb["position_mm"].tobytes()
         assert not np.array_equal(dh, fc["dh"])
-    ref_dh, ref_pos = simulate(5000, 8)
+    ref_dh, ref_pos = simulate(5000, 8, study=SPEC_STUDY)
     np.testing.assert_array_equal(dh, ref_dh)
     np.testing.assert_array_equal(pos, forward_kinematics(dh))
     np.testing.assert_array_equal(pos, ref_pos)
@@ -143,7 +143,7 @@ def test_evaluate(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store:
     )
     assert code == 0, err
     report = json.loads((out / "report.json").read_text())
-    _, truth = simulate(3000, 99)
+    _, truth = simulate(3000, 99, study=SPEC_STUDY)
     failures = int((~(np.linalg.norm(truth - SPEC_STUDY.nominal_trajectory_mm(), axis=-1) <= 1.35).all(axis=1)).sum())
     assert report["samples"] == 3000 and report["tolerance_mm"] == 1.35
     assert report["mcs"]["failures"] == failures > 10
@@ -287,7 +287,7 @@ def test_atgp_store_env_is_honoured(
 
 # -- bad inputs: exit 1 (2 from argparse), one line, no output ----------------------------------
 def _bad_input(kind: str, path: Path) -> tuple[Path, list[str]]:
-    dh, _ = simulate(30, 1)
+    dh, _ = simulate(30, 1, study=SPEC_STUDY)
     if kind == "missing":
         return path / "absent.npz", []
     if kind == "wrong keys":
@@ -399,7 +399,7 @@ def test_argument_errors_exit_2(
 
 # -- evaluate against measurements --------------------------------------------------------------
 def test_evaluate_against_a_measured_set(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
-    dh, pos = simulate(2000, 41)
+    dh, pos = simulate(2000, 41, study=SPEC_STUDY)
     data = tmp_path / "measured.npz"
     np.savez(data, dh=dh, position_mm=pos + np.array([0.0, 0.5, 0.0]))
     out = tmp_path / "eval"
@@ -424,7 +424,7 @@ def test_evaluate_data_argument_errors(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path, extra: list[str], needle: str
 ) -> None:
     data = tmp_path / "m.npz"
-    dh, pos = simulate(20, 41)
+    dh, pos = simulate(20, 41, study=SPEC_STUDY)
     np.savez(data, dh=dh, position_mm=pos)
     code, stdout, err = run(capsys, "evaluate", "--data", str(data), "--out", str(tmp_path / "o"), "--store", str(cli_store), *extra)
     assert code == 1 and stdout == ""
@@ -437,11 +437,11 @@ def test_evaluate_needs_a_set(capsys: pytest.CaptureFixture[str], tmp_path: Path
     assert code == 1
     assert_one_line_error(err, "evaluate", "give --samples and --seed")
     bad = tmp_path / "bad.npz"
-    dh, pos = simulate(20, 41)
+    dh, pos = simulate(20, 41, study=SPEC_STUDY)
     np.savez(bad, dh=dh, position_mm=pos[:, :4])
     code, _, err = run(capsys, "evaluate", "--data", str(bad), "--out", str(tmp_path / "o"), "--store", str(cli_store))
     assert code == 1
-    assert_one_line_error(err, "evaluate", "position_mm must be a float array of shape (20, 10, 3)")
+    assert_one_line_error(err, "evaluate", "position_mm: expected shape (20, 10, 3)")
     assert not (tmp_path / "o").exists()
 
 
@@ -536,6 +536,50 @@ def test_serve_refuses_bad_limits(capsys: pytest.CaptureFixture[str], flag: list
     assert exited.value.code == 2 and flag[0] in capsys.readouterr().err
 
 
+def test_serve_flags_are_the_settings_fields(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """Each flag's help states its field's description, variable and default; a flag wins
+    over its variable, which wins over the default; nothing is exported by the command."""
+    from app.api.settings import Settings
+    from app.cli.serve import SERVE_FLAGS
+
+    code, out, _ = run(capsys, "serve", "--help")
+    assert code == 0
+    text = " ".join(out.split())
+    for name in SERVE_FLAGS:
+        field = Settings.model_fields[name]
+        assert f"--{name.replace('_', '-')}" in text and f"ATGP_{name.upper()}" in text
+        assert " ".join(str(field.description).split()) in text
+        if field.default is not None:
+            shown = f"{field.default:g}" if isinstance(field.default, float) else str(field.default)
+            assert f"ATGP_{name.upper()}; default {shown})" in text
+    served: list[Settings] = []
+    monkeypatch.setattr("app.api.server.serve", served.append)
+    monkeypatch.setenv("ATGP_WORKERS", "3")
+    monkeypatch.setenv("ATGP_PORT", "8100")
+    monkeypatch.delenv("ATGP_HOST", raising=False)
+    before = dict(os.environ)
+    assert main(["serve", "--model", "m", "--store", str(tmp_path), "--port", "8200", "--log-level", "debug"]) == 0
+    (settings,) = served
+    assert (settings.port, settings.workers, settings.log_level, settings.host) == (8200, 3, "debug", "127.0.0.1")
+    assert settings.store == tmp_path and dict(os.environ) == before
+
+
+def test_serve_refuses_a_bad_variable_in_one_line(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    served: list[Any] = []
+    monkeypatch.setattr("app.api.server.serve", served.append)
+    monkeypatch.setenv("ATGP_PORT", "eighty")
+    code, _, err = run(capsys, "serve", "--model", "m", "--store", str(tmp_path))
+    assert code == 1 and served == []
+    assert_one_line_error(err, "serve", "port: Input should be a valid integer")
+    code, _, err = run(capsys, "serve", "--models", " , ", "--port", "8000", "--store", str(tmp_path))
+    assert code == 1 and served == []
+    assert_one_line_error(err, "serve", "models: Value error, name at least one bundle")
+
+
 def test_score_a_named_model_of_another_study(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, two_study_store: Path
 ) -> None:
@@ -545,7 +589,7 @@ def test_score_a_named_model_of_another_study(
 
     served = load_served_model(two_study_store, "ur10e-place")
     version = store.resolve(two_study_store, "ur10e-place")[1]
-    dh = sample_dh(40, 9, served.study)
+    dh = sample_dh(40, 9, study=served.study)
     data = tmp_path / "ur10e.npy"
     np.save(data, dh)
     out = tmp_path / "scores.npz"
@@ -624,7 +668,7 @@ def test_score_refuses_bad_cluster_input(
 
     monkeypatch.setattr("app.runs.cluster.CONNECT_TIMEOUT_S", 0.5)
     data, out, extra = tmp_path / "in.zarr", tmp_path / "out.zarr", []
-    dh, _ = simulate(5, 1)
+    dh, _ = simulate(5, 1, study=SPEC_STUDY)
     if case == "zarr of the wrong shape":
         zarr.create_array(str(data), data=dh[..., :9])
     elif case == "zarr of the wrong dtype":
@@ -727,3 +771,76 @@ def test_score_on_a_running_scheduler(capsys: pytest.CaptureFixture[str], tmp_pa
         for proc in (worker, scheduler):
             proc.terminate()
             proc.wait(timeout=60)
+
+
+# -- exit codes: one line and 1 for what the user can fix, a traceback and 70 for a bug ----------
+@pytest.mark.parametrize("kind", ["BadInput", "BadFile", "BundleRefused", "Unavailable", "WorkTimeout"])
+def test_every_atgp_error_is_one_line_and_exit_1(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path, kind: str
+) -> None:
+    import app.errors
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise getattr(app.errors, kind)("what is wrong,\n  and where")
+
+    monkeypatch.setattr("app.domain.uncertainty.iter_dh", fail)
+    code, out, err = run(capsys, "simulate", "--samples", "5", "--seed", "1", "--out", str(tmp_path / "d.npz"))
+    assert code == 1 and out == ""
+    assert err == "atgp simulate: error: what is wrong, and where\n"
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("bug", [ValueError("a bug"), OSError(5, "a bug"), KeyError("a bug"), RuntimeError("a bug")])
+def test_a_bug_keeps_its_traceback_and_exits_70(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path, bug: Exception
+) -> None:
+    def fail(*args: object, **kwargs: object) -> None:
+        raise bug
+
+    monkeypatch.setattr("app.bundles.load.load_served_model", fail)
+    code, out, err = run(capsys, "score", "--input", "x.npy", "--out", str(tmp_path / "s.npz"))
+    assert code == 70 and out == ""
+    lines = err.strip().splitlines()
+    assert lines[0] == "Traceback (most recent call last):" and f"{type(bug).__name__}: " in lines[-2]
+    assert lines[-1] == "atgp score: internal error: the traceback above is a bug of atgp, not of your input"
+    assert not any(line.startswith("atgp score: error:") for line in lines)
+
+
+def test_interrupted_exits_130(capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    def interrupt(*args: object, **kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("app.domain.uncertainty.iter_dh", interrupt)
+    code, _, err = run(capsys, "simulate", "--samples", "5", "--seed", "1", "--out", str(tmp_path / "d.npz"))
+    assert code == 130 and err == "atgp simulate: interrupted\n"
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate", "--samples", "5", "--seed", "1", "--out", "{blocked}/d.npz"],
+        ["evaluate", "--samples", "100", "--seed", "9", "--no-figures", "--out", "{blocked}/report"],
+        ["evaluate", "--data", "{data}", "--out", "{blocked}/measured"],
+        ["reliability", "--samples", "1000", "--method", "mc", "--out", "{blocked}/rel"],
+        ["score", "--input", "{data}", "--out", "{blocked}/s.npz"],
+        ["score", "--input", "{data}", "--out", "{blocked}/s.zarr"],
+        ["campaign", "start", "--dir", "{blocked}/camp"],
+    ],
+    ids=lambda argv: " ".join(argv[:2]).replace("--", "").strip(),
+)
+def test_an_output_that_cannot_be_written_is_one_line_and_exit_1(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path, argv: list[str]
+) -> None:
+    data = _simulate(tmp_path, 20, 5)
+    blocked = tmp_path / "a-file"  # a file where the output's directory would be
+    blocked.write_bytes(b"")
+    argv = [a.format(blocked=blocked, data=data) for a in argv]
+    if argv[0] != "campaign" and argv[:2] != ["simulate", "--samples"]:
+        argv += ["--store", str(cli_store)]
+    before = sorted(tmp_path.rglob("*"))
+    code, out, err = run(capsys, *argv, "--quiet")
+    assert code == 1 and out == ""
+    assert_one_line_error(err, argv[0])
+    assert "Not a directory" in err or "File exists" in err
+    assert sorted(tmp_path.rglob("*")) == before
