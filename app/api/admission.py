@@ -69,6 +69,7 @@ __all__ = [
     "Hold",
     "Output",
     "body_cost",
+    "declare_body",
     "declare_output",
     "estimate",
     "hold_of",
@@ -77,7 +78,7 @@ __all__ = [
     "retry_after",
 ]
 
-Output = Literal["json", "npz", "summary"]
+Output = Literal["json", "npz", "binary", "summary"]
 
 _MiB = 2**20
 # A request that held this much hands its freed memory back to the system when it ends
@@ -111,7 +112,8 @@ _SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), f
 # Scoring's out-of-domain fallback (app.scoring.score): a copy of each such trajectory and its
 # physics positions. Costed as if every trajectory were out of domain: a body cannot say.
 _FALLBACK = 1_450
-_OUTPUT = {"json": 9_000, "npz": 700, "summary": 0}  # per trajectory
+# per trajectory; binary: the OIP binary tensors, one copy of each output as NPZ writes it
+_OUTPUT = {"json": 9_000, "npz": 700, "binary": 700, "summary": 0}
 _PER_NUMBER = 56  # a JSON number parsed: a Python float in a list, and its float64 copy
 _MIN_BYTES_PER_NUMBER = 4  # "1.0," the shortest a client writes numbers (json.dumps: "1.0, ")
 _NPY_HEADER = 128  # what numpy.save writes before the data of an (N, 10, 15) array
@@ -236,6 +238,10 @@ def body_cost(
     return BodyCost(json_cost(size), what, recost=json_cost)
 
 
+# (the body's first bytes, None before any has arrived; its Content-Length) → its estimate
+BodyCoster = Callable[[bytes | None, int | None], BodyCost]
+
+
 def retry_after(seconds: float) -> dict[str, str]:
     return {"Retry-After": str(max(1, math.ceil(seconds)))}
 
@@ -357,7 +363,7 @@ class Hold:
     """What one request holds of the budget. Released when the request ends, or, while a
     worker thread still runs for it (``pin``), when the last such thread ends."""
 
-    __slots__ = ("budget", "cost", "ended", "output", "pins", "reserved", "shape")
+    __slots__ = ("budget", "cost", "coster", "ended", "header_bytes", "output", "pins", "reserved", "shape")
 
     def __init__(self, budget: Budget) -> None:
         self.budget = budget
@@ -367,6 +373,9 @@ class Hold:
         self.reserved = False  # a route reserved its cost: the body needs no estimate
         self.output: Output = "json"
         self.shape: tuple[int, int] = SPEC_SHAPE  # the (T, C) of the route's model
+        # A body that starts with a header of its own (declare_body): its length, and its coster.
+        self.header_bytes: int | None = None
+        self.coster: BodyCoster | None = None
 
     def add(self, cost: int) -> None:
         self.cost += cost
@@ -409,6 +418,17 @@ def declare_output(request: Request, output: Output, shape: tuple[int, int] | No
         hold.output = output
         if shape is not None:
             hold.shape = shape
+
+
+def declare_body(request: Request, header_bytes: int, coster: BodyCoster) -> None:
+    """Tell the admission that the body starts with a header of ``header_bytes`` saying what
+    the rest holds (an OIP binary request's JSON), and how to cost it: the header is read
+    first (at most SMALL_BODY bytes of it), as an NPY header is, and ``coster(prefix,
+    declared length)`` is the estimate."""
+    hold = hold_of(request)
+    if hold is not None:
+        hold.header_bytes = header_bytes
+        hold.coster = coster
 
 
 async def reserve(request: Request, cost: int, what: str) -> None:

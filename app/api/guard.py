@@ -225,6 +225,8 @@ class _Gate:
             return
 
         def cost(prefix: bytes | None) -> BodyCost:
+            if hold.coster is not None:
+                return hold.coster(prefix, declared)
             return body_cost(
                 media,
                 declared,
@@ -235,6 +237,14 @@ class _Gate:
                 shape=hold.shape,
             )
 
+        # A body whose first bytes say what it holds (an NPY header, a route's declared
+        # header) is costed from them: they are read first.
+        header_in: Callable[[bytes], bool] | None = None
+        if hold.header_bytes is not None:
+            wanted = min(hold.header_bytes, SMALL_BODY)
+            header_in = lambda p: len(p) >= wanted  # noqa: E731
+        elif media == NPY:
+            header_in = lambda p: npy_header(p) is not None or len(p) >= SMALL_BODY  # noqa: E731
         if expects and declared is not None:
             # "Expect: 100-continue": the client sends its body only after uvicorn's "100
             # Continue", which the first read sends. So nothing is read (or watched) until
@@ -242,19 +252,23 @@ class _Gate:
             first = cost(None)
             if not await self._take(first, watch=False):
                 return
-            if media != NPY:
+            if header_in is None:
                 self._recost = first  # count its numbers as it comes
                 return
-            prefix = await self._read_ahead(lambda p: npy_header(p) is not None or len(p) >= SMALL_BODY)
+            prefix = await self._read_ahead(header_in)
             final = cost(prefix)
             if final.cost < hold.cost:
                 hold.shrink(final.cost)
             elif final.cost > hold.cost:  # not float64 as first assumed: the difference too
                 await self._take(final, watch=False, extra=final.cost - hold.cost)
+            if final.recost is not None:  # it turned out to be JSON: count its numbers
+                self._recost = final
+                self._commas = sum(m.get("body", b"").count(b",") for m in self._stash)
+            self._allowed = final.body_limit
             return
         prefix = b""
-        if media == NPY:
-            prefix = await self._read_ahead(lambda p: npy_header(p) is not None or len(p) >= SMALL_BODY)
+        if header_in is not None:
+            prefix = await self._read_ahead(header_in)
         elif declared is None:
             prefix = await self._read_ahead(lambda p: len(p) >= SMALL_BODY)
         end = self._stashed_end()

@@ -8,17 +8,16 @@ routes, each also under ``/versions/{version}`` for the version served.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
-from app.api import admission
+from app.api import admission, binary
 from app.api.body import JSON, parse_json, read_body, require_media
 from app.api.deps import ModelDep, RuntimeDep, Serving
-from app.api.encode import json_bytes
-from app.api.errors import ApiProblem
 from app.api.limits import run_blocking
 from app.api.oip import (
     InferRequest,
@@ -133,25 +132,46 @@ async def infer(request: Request, serving: ModelDep) -> Response:
     """Score the ``dh`` tensor ([N, T, C] of the model's study, FP32 or FP64, flat or nested
     data). The document shows one trajectory (shape [1, T, C]): JSON Schema cannot tie the
     length of ``data`` to ``shape[0]``; N trajectories (shape [N, T, C], N ≤
-    ``ATGP_MAX_BATCH_JSON``, data N·T·C flat or N nested) are accepted all the same."""
-    if "inference-header-content-length" in request.headers:
-        raise ApiProblem(400, "unsupported-extension", "the binary tensor data extension is not supported")
+    ``ATGP_MAX_BATCH_JSON``, data N·T·C flat or N nested) are accepted all the same.
+
+    The binary tensor data extension too, as Triton's clients send it by default: with an
+    ``Inference-Header-Content-Length`` header, the body is that many bytes of this JSON
+    (the input with ``parameters.binary_data_size`` instead of ``data``) followed by the
+    tensor's bytes, little-endian row-major (N ≤ ``ATGP_MAX_BATCH_NPY``). Outputs asked for
+    with ``parameters.binary_data`` (or all, with the request's ``binary_data_output``) come
+    back the same way: ``application/octet-stream``, the header saying where the JSON ends."""
     # KServe and Triton clients do not always label their JSON.
     require_media(request, (JSON, _OCTET), missing=JSON)
+    header_bytes = binary.header_length(request.headers.get(binary.HEADER))
+    settings = serving.runtime.settings
     study = serving.loaded.model.study
-    admission.declare_output(request, "json", (study.n_steps, study.n_columns))
-    body = await read_body(request, serving.runtime.settings.max_body_bytes)
+    shape = (study.n_steps, study.n_columns)
+    admission.declare_output(request, "json", shape)
+    if header_bytes is not None:
+        coster = functools.partial(
+            binary.body_cost,
+            header_bytes=header_bytes,
+            max_body_bytes=settings.max_body_bytes,
+            max_json_trajectories=settings.max_batch_json,
+            shape=shape,
+        )
+        admission.declare_body(request, header_bytes, coster)
+    body = await read_body(request, settings.max_body_bytes)
     request_id = request.scope.get("atgp.request_id")
-    return await run_blocking(request, _infer, serving, body, request_id)
+    return await run_blocking(request, _infer, serving, body, header_bytes, request_id)
 
 
-def _infer(serving: Serving, body: bytes, request_id: str | None) -> Response:
+def _infer(serving: Serving, body: bytes, header_bytes: int | None, request_id: str | None) -> Response:
     runtime, loaded = serving.runtime, serving.loaded
-    request = parse_json(InferRequest, body)
-    inference = parse_infer(request, loaded, serving.catalog, runtime.settings.max_batch_json)
+    header, tail = binary.split(body, header_bytes)
+    request = parse_json(InferRequest, header)
+    inference = parse_infer(request, loaded, serving.catalog, runtime.settings, tail)
     scores = runtime.score(loaded, inference.dh, inference.tolerance_mm)
-    response = infer_response(inference, request.id or request_id, loaded, scores)
-    return Response(json_bytes(response), media_type=JSON)
+    response, arrays = infer_response(inference, request.id or request_id, loaded, scores)
+    content, json_length = binary.encode(response, arrays)
+    if json_length is None:
+        return Response(content, media_type=JSON)
+    return Response(content, media_type=_OCTET, headers={binary.HEADER: str(json_length)})
 
 
 def _model_route(path: str, endpoint: Callable[..., Any], method: str, **kwargs: Any) -> None:

@@ -200,8 +200,8 @@ def test_infer_malformed_and_unsupported(client: TestClient) -> None:
     assert_oip_error(
         client.post(INFER, content=b"x", headers={"Content-Type": "text/plain"}), 415, "Content-Type"
     )
-    binary = client.post(INFER, content=b"{}", headers={"Inference-Header-Content-Length": "2"})
-    assert_oip_error(binary, 400, "binary tensor data extension")
+    binary = client.post(INFER, content=b"{}", headers={"Inference-Header-Content-Length": "3"})
+    assert_oip_error(binary, 400, "Inference-Header-Content-Length is 3 bytes, beyond the body's 2")
     assert_oip_error(
         client.post("/v2/models/other/infer", json={"inputs": [tensor(perturbed(1))]}), 404, "unknown model"
     )
