@@ -17,7 +17,7 @@ from fastapi import Depends, Request
 from app.api.errors import ApiProblem
 from app.api.runtime import Catalog, Loaded, Runtime
 
-__all__ = ["DefaultDep", "ModelDep", "RuntimeDep", "Serving", "default_model", "named_model"]
+__all__ = ["DefaultDep", "ModelDep", "RuntimeDep", "Serving", "default_model", "named_model", "serving_of"]
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,11 @@ def default_model(request: Request) -> Serving:
 def named_model(request: Request, name: str, version: str | None = None) -> Serving:
     """The served model ``name`` (at ``version``, when given); 404 for a name or version not
     served, 503 for a name whose bundle could not be loaded (or while nothing could be listed)."""
-    runtime = cast(Runtime, request.app.state.runtime)
+    return serving_of(cast(Runtime, request.app.state.runtime), name, version)
+
+
+def serving_of(runtime: Runtime, name: str, version: str | None = None) -> Serving:
+    """:func:`named_model` for any transport (gRPC's requests are no HTTP requests)."""
     catalog = runtime.catalog
     loaded = catalog.models.get(name)
     if loaded is None:

@@ -33,6 +33,7 @@ __all__ = [
     "from_validation_error",
     "install_handlers",
     "invalid_input",
+    "oip_message",
 ]
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
@@ -110,10 +111,16 @@ def render(request: Request, problem: ApiProblem) -> JSONResponse:
 
 
 def _render_oip(problem: ApiProblem, headers: dict[str, str]) -> JSONResponse:
-    message = problem.detail
+    status = 400 if problem.status == 422 else problem.status
+    return JSONResponse({"error": oip_message(problem)}, status, headers=headers)
+
+
+def oip_message(problem: ApiProblem) -> str:
+    """The Open Inference Protocol's error message (REST's ``error``, gRPC's status details):
+    the field errors, each naming its field, else the detail."""
     if problem.errors and problem.status == 422:
-        message = "; ".join(f"{format_loc(_strip_body(e['loc']))}: {e['msg']}" for e in problem.errors[:3])
-    return JSONResponse({"error": message}, 400 if problem.status == 422 else problem.status, headers=headers)
+        return "; ".join(f"{format_loc(_strip_body(e['loc']))}: {e['msg']}" for e in problem.errors[:3])
+    return problem.detail
 
 
 def _strip_body(loc: Sequence[str | int]) -> Sequence[str | int]:

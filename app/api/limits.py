@@ -26,11 +26,11 @@ from typing import ParamSpec, TypeVar, cast
 import anyio.to_thread
 from fastapi import Request
 
-from app.api.admission import hold_of
+from app.api.admission import Hold, hold_of
 from app.api.errors import ApiProblem
 from app.api.runtime import Runtime
 
-__all__ = ["WorkCancelled", "checkpoint", "run_blocking", "run_blocking_for"]
+__all__ = ["WorkCancelled", "checkpoint", "run_blocking", "run_blocking_for", "run_held"]
 
 P = ParamSpec("P")
 T = TypeVar("T")
@@ -62,8 +62,16 @@ async def run_blocking_for(
     request: Request, timeout_s: float, func: Callable[P, T], *args: P.args, **kwargs: P.kwargs
 ) -> T:
     """:func:`run_blocking` with a route's own limit of ``timeout_s`` seconds."""
+    runtime = cast(Runtime, request.app.state.runtime)
+    return await run_held(hold_of(request), runtime, timeout_s, func, *args, **kwargs)
+
+
+async def run_held(
+    hold: Hold | None, runtime: Runtime, timeout_s: float, func: Callable[P, T], *args: P.args, **kwargs: P.kwargs
+) -> T:
+    """:func:`run_blocking_for` for work that holds ``hold`` of the budget outside an HTTP
+    request (gRPC's)."""
     loop = asyncio.get_running_loop()
-    hold = hold_of(request)
     lock = threading.Lock()
     state = {"started": False, "abandoned": False}
 
@@ -95,7 +103,6 @@ async def run_blocking_for(
                 if hold is not None:
                     hold.unpin()
     assert scope.cancelled_caught
-    runtime = cast(Runtime, request.app.state.runtime)
     runtime.metrics.refused.labels(reason="work_timeout").inc()
     raise ApiProblem(
         504,

@@ -1,4 +1,6 @@
-"""The app factory and its lifespan: load the models once, reload them on SIGHUP, drain on SIGTERM.
+"""The app factory and its lifespan: load the models once, reload them on SIGHUP (every worker:
+:mod:`app.api.workers`), serve gRPC beside REST when asked (:mod:`app.api.grpc_server`), drain
+on SIGTERM.
 
 ``uvicorn --factory app.api.main:create_app`` builds the app from ``ATGP_*`` variables;
 tests pass :class:`~app.api.settings.Settings` and a :class:`~app.api.runtime.Source` directly.
@@ -9,25 +11,30 @@ from __future__ import annotations
 import asyncio
 import gc
 import logging
+import os
 import signal
 import threading
 from collections.abc import AsyncIterator, Callable, Coroutine
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
 from fastapi_offline import FastAPIOffline
 
 from app.api.errors import install_handlers
+from app.api.grpc_server import start_grpc
 from app.api.guard import Guard, GuardMiddleware, on_stop_signals
 from app.api.logs import RequestMiddleware, configure_logging
 from app.api.metrics import Metrics
 from app.api.oip import InferResponse
 from app.api.openapi import install as install_openapi
-from app.api.routes import models, ops, reliability, v1, v2
+from app.api.routes import models, ops, reliability, repository, v1, v2
 from app.api.runtime import Runtime, Source, StoreSource
 from app.api.schemas import ModelRef, RepositoryIndexRequest, Summary
+from app.api.server import SHUTDOWN_AFTER_DRAIN_S
 from app.api.settings import Settings
+from app.api.workers import DIR_ENV, Change, Workers
 from app.learning.blas import single_threaded_blas
 
 __all__ = ["create_app"]
@@ -74,6 +81,8 @@ def create_app(settings: Settings | None = None, source: Source | None = None) -
     )
     app.state.runtime = runtime
     app.state.guard = Guard(settings, metrics)
+    shared = os.environ.get(DIR_ENV) if settings.workers > 1 else None  # set by app.api.server.serve
+    app.state.workers = Workers(runtime, Path(shared) if shared else None, settings.reload_timeout_s)
     install_handlers(app)
     app.add_middleware(GuardMiddleware, guard=app.state.guard)  # inside: the request middleware sees its 503s
     app.add_middleware(RequestMiddleware, metrics=metrics)
@@ -84,6 +93,7 @@ def create_app(settings: Settings | None = None, source: Source | None = None) -
     app.include_router(models.router)
     app.include_router(reliability.router)
     app.include_router(v2.router)
+    app.include_router(repository.router)
     app.include_router(ops.router)
     if settings.admin_token is not None:
         app.include_router(ops.admin_router)
@@ -98,24 +108,31 @@ def create_app(settings: Settings | None = None, source: Source | None = None) -
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     runtime: Runtime = app.state.runtime
+    workers: Workers = app.state.workers
     # Every product the service computes is small: BLAS on one thread for the app's whole
     # life. The model limits it around each predict too; inside this block that costs a
     # counter, where changing OpenBLAS's thread count there and back cost ~45 µs a request.
     with single_threaded_blas():
-        await runtime.reload("startup")  # a failure leaves the app up, live and not ready
+        workers.adopt()  # a worker started late serves what the others do
+        outcome = await runtime.reload("startup")  # a failure leaves the app up, live and not ready
+        await workers.start(outcome)
         if threading.current_thread() is threading.main_thread():  # a server process, not a test client
             # What startup made (modules, the models, schemas) lives as long as the process:
             # out of the cyclic collector's sight, a full collection under load no longer
             # stops the loop for ~80 ms (200 concurrent uploads, docs/reliability.md).
             gc.collect()
             gc.freeze()
-        remove_handler = _on_sighup(lambda: runtime.reload("signal"))
+        remove_handler = _on_sighup(lambda: workers.trigger(Change("signal")))
+        grpc = await start_grpc(app)
         restore_stop_signals = on_stop_signals(app.state.guard)  # drain on SIGTERM / SIGINT
         try:
             yield
         finally:
             restore_stop_signals()
             remove_handler()
+            if grpc is not None:
+                await grpc.stop(SHUTDOWN_AFTER_DRAIN_S)
+            await workers.stop()
 
 
 def _on_sighup(reload: Callable[[], Coroutine[Any, Any, object]]) -> Callable[[], None]:

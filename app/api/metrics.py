@@ -9,6 +9,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, gene
 
 if TYPE_CHECKING:
     from app.api.runtime import Loaded
+    from app.api.workers import WorkerState
 
 __all__ = ["Metrics"]
 
@@ -64,6 +65,29 @@ class Metrics:
         self.draining = Gauge(
             "atgp_draining", "1 from a stop signal until the process exits.", registry=self.registry
         )
+        self.grpc_requests = Counter(
+            "atgp_grpc_requests", "gRPC calls (ATGP_GRPC_PORT).", ["method", "code"], registry=self.registry
+        )
+        self.grpc_latency = Histogram(
+            "atgp_grpc_request_duration_seconds",
+            "gRPC call latency, from the message in to the answer handed to gRPC.",
+            ["method", "code"],
+            buckets=_BUCKETS,
+            registry=self.registry,
+        )
+        # With several worker processes: each one's versions and reload generation (app.api.workers).
+        self.worker_model = Gauge(
+            "atgp_worker_model_info",
+            "1 for each model each worker process serves (several workers only).",
+            ["pid", "name", "version"],
+            registry=self.registry,
+        )
+        self.worker_generation = Gauge(
+            "atgp_worker_reload_generation",
+            "The reloads each worker process has applied (several workers only).",
+            ["pid"],
+            registry=self.registry,
+        )
         # labels() costs a lock and a dict lookup; the hot path reuses the children.
         self._children: dict[tuple[str, str, int], tuple[Counter, Histogram]] = {}
 
@@ -83,6 +107,15 @@ class Metrics:
         for loaded in models:
             self.model.labels(**loaded.ref).set(1)
         self.ready.set(1 if default_ready else 0)
+
+    def workers_seen(self, states: Iterable[WorkerState]) -> None:
+        """Every worker's versions, as just read: until they agree, they differ here."""
+        self.worker_model.clear()
+        self.worker_generation.clear()
+        for state in states:
+            for name, version in state.models.items():
+                self.worker_model.labels(pid=str(state.pid), name=name, version=version).set(1)
+            self.worker_generation.labels(pid=str(state.pid)).set(state.generation)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

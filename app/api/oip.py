@@ -173,7 +173,7 @@ class ModelMetadata(BaseModel):
 
 class ServerMetadata(BaseModel):
     model_config = ConfigDict(
-        json_schema_extra={"examples": [{"name": "ur5-atgp", "version": "0.1.0", "extensions": []}]}
+        json_schema_extra={"examples": [{"name": "ur5-atgp", "version": "0.1.0", "extensions": ["binary_tensor_data", "model_repository"]}]}
     )
 
     name: str

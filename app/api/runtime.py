@@ -7,10 +7,13 @@ it. A reload builds the next catalog in a worker thread and swaps it in with a s
 attribute assignment, so a request that already holds the old catalog (or one model of
 it) finishes with it.
 
-A reload loads every name afresh. A name whose load fails keeps serving its previous
-model if it had one (the index says the reload failed and why), and is not served
-otherwise; the other names are not affected. Where the names come from is a
-:class:`Source`: by default the store (:class:`StoreSource`), tests pass their own.
+A reload loads every name afresh, or only the names it is given (the repository
+extension's load). A name whose load fails keeps serving its previous model if it had one
+(the index says the reload failed and why), and is not served otherwise; the other names
+are not affected. The repository extension also changes which names are served:
+:attr:`Runtime.unloaded` are left out of every reload until loaded again, and
+:attr:`Runtime.added` are served beside the source's plan. Where the names come from is
+a :class:`Source`: by default the store (:class:`StoreSource`), tests pass their own.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import json
 import logging
 import math
 import threading
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -63,6 +66,10 @@ class Source(Protocol):
         """One bundle, verified."""
         ...
 
+    def names(self, settings: Settings) -> list[str]:
+        """Every bundle name there is to load, served or not (the repository extension loads any)."""
+        ...
+
 
 class StoreSource:
     """The bundles of ``settings.store``: the names ``settings.models`` lists, else every name
@@ -101,6 +108,11 @@ class StoreSource:
 
         served: ServedModel = load_served_model(settings.store, name, version)
         return served
+
+    def names(self, settings: Settings) -> list[str]:
+        from app.bundles import store
+
+        return list(dict.fromkeys(name for name, _ in store.list_bundles(settings.store)))
 
 
 @dataclass(frozen=True)
@@ -168,6 +180,9 @@ class Runtime:
         self.last_reload: ReloadOutcome | None = None
         self._source = source
         self._lock = threading.Lock()  # one load at a time (startup, SIGHUP, /admin/reload)
+        # The repository extension's changes to what is served, kept across reloads.
+        self.unloaded: frozenset[str] = frozenset()
+        self.added: tuple[str, ...] = ()
 
     @property
     def current(self) -> Loaded | None:
@@ -190,11 +205,19 @@ class Runtime:
         self.metrics.trajectories.inc(len(dh))
         return scores
 
-    async def reload(self, trigger: str) -> ReloadOutcome:
-        """Load every model again in a thread; never raises, the outcome says what happened."""
-        return await anyio.to_thread.run_sync(self.reload_sync, trigger)
+    def names(self) -> list[str]:
+        """Every name the source could load; [] when it cannot be listed."""
+        try:
+            return self._source.names(self.settings)
+        except Exception:  # the store cannot be read: nothing to load
+            return []
 
-    def reload_sync(self, trigger: str) -> ReloadOutcome:
+    async def reload(self, trigger: str, names: Collection[str] | None = None) -> ReloadOutcome:
+        """Load every model again (or only ``names``) in a thread; never raises, the outcome
+        says what happened."""
+        return await anyio.to_thread.run_sync(self.reload_sync, trigger, names)
+
+    def reload_sync(self, trigger: str, names: Collection[str] | None = None) -> ReloadOutcome:
         with self._lock:
             at = datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
             try:
@@ -203,7 +226,9 @@ class Runtime:
                 outcome = ReloadOutcome(False, at, trigger, f"{type(exc).__name__}: {exc}")
                 _log.error("model load failed", extra={"trigger": trigger, "error": outcome.error})
             else:
-                catalog, errors = self._load(plan, default)
+                listed = [name for name, _ in plan]
+                plan = [*plan, *((name, None) for name in self.added if name not in listed)]
+                catalog, errors = self._load(plan, default, names)
                 self.catalog = catalog  # the atomic swap
                 outcome = ReloadOutcome(not errors, at, trigger, "; ".join(errors) or None)
                 self.metrics.models_loaded(catalog.models.values(), catalog.current is not None)
@@ -213,12 +238,23 @@ class Runtime:
             self.metrics.reloads.labels(trigger=trigger, result="success" if outcome.ok else "failure").inc()
             return outcome
 
-    def _load(self, plan: list[tuple[str, str | None]], default: str | None) -> tuple[Catalog, list[str]]:
+    def _load(
+        self, plan: list[tuple[str, str | None]], default: str | None, only: Collection[str] | None
+    ) -> tuple[Catalog, list[str]]:
         previous = self.catalog.models
         models: dict[str, Loaded] = {}
         index: list[BundleState] = []
         errors: list[str] = []
         for name, version in plan:
+            entry = self.catalog.state(name)
+            if name in self.unloaded:
+                index.append(BundleState(name, None, "UNAVAILABLE", "unloaded"))
+                continue
+            if only is not None and name not in only and entry is not None and entry.reason != "unloaded":
+                if name in previous:  # not asked for: as it was
+                    models[name] = previous[name]
+                index.append(entry)
+                continue
             try:
                 loaded = self._prepare(self._source.load(self.settings, name, version))
             except Exception as exc:  # any failure of one bundle leaves the others serving

@@ -36,6 +36,8 @@ __all__ = [
     "RepositoryIndexRequest",
     "Summary",
     "Tolerance",
+    "WorkerEntry",
+    "WorkersReport",
     "model_schema",
     "request_models",
     "trajectory_type",
@@ -278,6 +280,14 @@ class ModelListEntry(BaseModel):
     shape: list[int] | None = Field(description="[T, C] of one trajectory's DH matrix.")
 
 
+class WorkerEntry(BaseModel):
+    pid: int
+    generation: int = Field(description="The reloads this worker has applied (app.api.workers).")
+    models: dict[str, str] = Field(description="Name → the version it serves.")
+    ok: bool = Field(description="Its last reload succeeded.")
+    error: str | None = Field(None, description="Why not: it kept its previous versions.")
+
+
 class ModelList(BaseModel):
     model_config = ConfigDict(
         json_schema_extra={
@@ -301,6 +311,9 @@ class ModelList(BaseModel):
 
     default: str | None
     models: list[ModelListEntry]
+    workers: list[WorkerEntry] | None = Field(
+        None, description="With several worker processes: each one's versions (null with one)."
+    )
 
 
 class RepositoryIndexRequest(BaseModel):
@@ -319,7 +332,7 @@ class RepositoryIndexEntry(BaseModel):
 class ReloadStatus(BaseModel):
     ok: bool
     at: str = Field(description="UTC time of the attempt, ISO 8601.")
-    trigger: str = Field(description="startup, signal or http.")
+    trigger: str = Field(description="startup, signal, http, load or unload.")
     error: str | None = None
 
 
@@ -355,6 +368,21 @@ class Readiness(BaseModel):
     last_reload: ReloadStatus | None
 
 
+class WorkerFailure(BaseModel):
+    pid: int
+    error: str
+
+
+class WorkersReport(BaseModel):
+    """How the worker processes took a reload (app.api.workers)."""
+
+    generation: int
+    workers: int = Field(description="The live workers asked.")
+    switched: int = Field(description="The workers that reloaded without error.")
+    failed: list[WorkerFailure] = Field(description="Workers whose load failed: each keeps its previous version.")
+    late: list[int] = Field(description="Workers that had not reloaded within ATGP_RELOAD_TIMEOUT_S.")
+
+
 class ReloadResult(BaseModel):
     model_config = ConfigDict(
         json_schema_extra={
@@ -373,3 +401,5 @@ class ReloadResult(BaseModel):
     model: ModelRef | None = Field(description="The default model after the reload.")
     previous: ModelRef | None
     models: list[RepositoryIndexEntry]
+    workers: WorkersReport | None = None
+

@@ -46,7 +46,9 @@ class Settings(BaseSettings):
         default=None, description="Overrides the bundle's default tolerance (mm)."
     )
     max_batch_json: int = Field(default=10_000, gt=0, description="Most trajectories in one JSON request.")
-    max_batch_npy: int = Field(default=100_000, gt=0, description="Most trajectories in one NPY request.")
+    max_batch_npy: int = Field(
+        default=100_000, gt=0, description="Most trajectories in one NPY (or OIP binary-tensor) request."
+    )
     # 100,000 x 10 x 15 float64 is 120,000,000 bytes; 10,000 JSON trajectories are ~30 MB.
     max_body_bytes: int = Field(default=128 * _MiB, gt=0, description="Largest request body, in bytes.")
     reliability_max_samples: int = Field(
@@ -81,6 +83,20 @@ class Settings(BaseSettings):
     workers: int = Field(default=1, gt=0)
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)
+    grpc_port: int | None = Field(
+        default=None,
+        ge=0,
+        le=65535,
+        description="Also serve the Open Inference Protocol over gRPC on this port (same host, models, limits "
+        "and keys as REST); off when unset.",
+    )
+    reload_timeout_s: float = Field(
+        default=60.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="With several workers, longest a reload's trigger waits for every worker to switch before "
+        "answering with those that did.",
+    )
     admin_token: SecretStr | None = Field(
         default=None, description="Enables POST /admin/reload, guarded by 'Authorization: Bearer <token>'."
     )

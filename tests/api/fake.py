@@ -124,6 +124,11 @@ class Source:
     def load(self, settings: Settings, name: str, version: str | None) -> ServedModel:
         return self._load(name, version)
 
+    def names(self, settings: Settings) -> list[str]:
+        return [*self._names, *self.also]
+
+    also: tuple[str, ...] = ()  # names there are to load beyond the plan
+
 
 def serving(*models: ServedModel, default: str | None = None) -> Source:
     """A source serving exactly these models (the first is the default)."""

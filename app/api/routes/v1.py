@@ -12,6 +12,7 @@ scored and encoded in the thread pool so that the event loop keeps serving.
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request, Response
@@ -26,6 +27,7 @@ from app.api.encode import batch_body, json_bytes, npz_body, result_body, summar
 from app.api.limits import run_blocking
 from app.api.openapi import kind, problems, request_body
 from app.api.schemas import ApiSchema, ModelList, ModelManifest, model_schema
+from app.api.workers import Workers
 from app.domain.study import TOLERANCE_MAX_MM
 from app.scoring import OUTPUTS
 
@@ -202,9 +204,10 @@ async def default_schema(serving: DefaultDep) -> dict[str, Any]:
 
 
 @router.get("/models", summary="The served models", operation_id="models", response_model=ModelList)
-async def models(runtime: RuntimeDep) -> dict[str, Any]:
+async def models(request: Request, runtime: RuntimeDep) -> dict[str, Any]:
     """Every bundle name the service was asked to serve: its version, state (READY or
-    UNAVAILABLE, with the reason), study and shape, and which one is the default."""
+    UNAVAILABLE, with the reason), study and shape, and which one is the default. With
+    several worker processes, ``workers`` lists the versions each one serves."""
     catalog = runtime.catalog
     entries = []
     for entry in catalog.index:
@@ -218,4 +221,6 @@ async def models(runtime: RuntimeDep) -> dict[str, Any]:
                 "shape": [study.n_steps, study.n_columns] if study else None,
             }
         )
-    return {"default": catalog.default, "models": entries}
+    workers: Workers = request.app.state.workers
+    shared = [asdict(s) for s in workers.states()] if workers.shared else None
+    return {"default": catalog.default, "models": entries, "workers": shared}

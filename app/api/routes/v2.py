@@ -1,5 +1,6 @@
-"""The Open Inference Protocol (KServe V2) over REST: health, metadata, inference, and the
-model-repository extension's index.
+"""The Open Inference Protocol (KServe V2) over REST: health, metadata, inference (with the
+binary tensor data extension, :mod:`app.api.binary`), and the model-repository extension's
+index (its load and unload: :mod:`app.api.routes.repository`).
 
 Errors under ``/v2`` have the protocol's ``{"error": "..."}`` body (see
 :mod:`app.api.errors`). Every served model has its metadata, readiness and inference
@@ -72,9 +73,14 @@ async def ready(request: Request, runtime: RuntimeDep) -> JSONResponse:
     return JSONResponse(body, 200 if reason is None else 503)
 
 
+def extensions() -> list[str]:
+    """The protocol's extensions this server offers (REST and gRPC alike)."""
+    return ["binary_tensor_data", "model_repository"]
+
+
 @router.get("", summary="Server metadata", response_model=ServerMetadata)
 async def server_metadata(request: Request) -> dict[str, Any]:
-    return {"name": SERVER_NAME, "version": request.app.version, "extensions": []}
+    return {"name": SERVER_NAME, "version": request.app.version, "extensions": extensions()}
 
 
 @router.post(
@@ -104,11 +110,10 @@ async def server_metadata(request: Request) -> dict[str, Any]:
     },
 )
 async def repository_index(request: Request, runtime: RuntimeDep) -> list[dict[str, Any]]:
-    """Every bundle name the service was asked to serve, with its version, state (READY or
-    UNAVAILABLE) and the reason (a failed load, or a failed reload while the previous
-    version keeps serving). ``{"ready": true}`` lists only the ready ones. (Of the
-    model-repository extension only the index is offered: models are loaded by
-    ``ATGP_MODELS`` and reloaded by SIGHUP or ``POST /admin/reload``, not by load/unload.)"""
+    """Every bundle name the service was asked to serve (or loaded since), with its version,
+    state (READY or UNAVAILABLE) and the reason (a failed load, a failed reload while the
+    previous version keeps serving, or "unloaded"). ``{"ready": true}`` lists only the
+    ready ones. Load and unload: ``POST /v2/repository/models/{name}/load|unload``."""
     body = await read_body(request, runtime.settings.max_body_bytes)
     only_ready = False
     if body.strip():

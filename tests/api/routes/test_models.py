@@ -40,6 +40,7 @@ def test_the_list_names_every_model_its_study_and_shape_and_the_default(client: 
             {"name": fake.OTHER, "version": "fake-1", "state": "READY", "reason": "", "default": False,
              "study": fake.OTHER_STUDY.name, "shape": [8, 15]},
         ],
+        "workers": None,  # one process
     }  # fmt: skip
 
 

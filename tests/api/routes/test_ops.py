@@ -89,6 +89,7 @@ def test_reload_swaps_the_version(make_client: MakeClient) -> None:
             "model": {"name": "ur5-atgp", "version": "v2"},
             "previous": {"name": "ur5-atgp", "version": "v1"},
             "models": [{"name": "ur5-atgp", "version": "v2", "state": "READY", "reason": ""}],
+            "workers": {"generation": 1, "workers": 1, "switched": 1, "failed": [], "late": []},
         }
         assert client.post("/v1/predict", json={"dh": nominal()}).json()["model"]["version"] == "v2"
         assert client.get("/v2/health/ready").json()["last_reload"]["trigger"] == "http"

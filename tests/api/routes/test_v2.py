@@ -57,7 +57,7 @@ def test_not_ready_is_live_but_503(make_client: MakeClient) -> None:
 
 
 def test_server_metadata(client: TestClient) -> None:
-    assert client.get("/v2").json() == {"name": "ur5-atgp", "version": "0.1.0", "extensions": []}
+    assert client.get("/v2").json() == {"name": "ur5-atgp", "version": "0.1.0", "extensions": ["binary_tensor_data", "model_repository"]}
 
 
 def test_model_metadata_and_readiness(client: TestClient, served_model: ServedModel) -> None:
