@@ -1,15 +1,31 @@
-"""Run the service with uvicorn: ``python -m app.api.server`` (settings from ``ATGP_*``)."""
+"""Run the service with uvicorn: ``python -m app.api.server`` (settings from ``ATGP_*``).
+
+With several workers, the main process is uvicorn's supervisor with one change: SIGHUP no
+longer replaces the workers one by one (which dropped requests); it publishes a reload that
+every worker applies in place (:mod:`app.api.workers`), through a directory made here for
+this server's workers and removed when it exits.
+"""
 
 from __future__ import annotations
 
+import logging
 import os
+import shutil
+import socket
 import sys
+import tempfile
+from pathlib import Path
+from typing import Any
 
 import uvicorn
 from pydantic import ValidationError
+from uvicorn.supervisors import Multiprocess
 
 from app.api.logs import uvicorn_log_config
 from app.api.settings import ENV_PREFIX, Settings
+from app.api.workers import DIR_ENV, Change, publish
+
+_log = logging.getLogger("atgp.server")
 
 __all__ = ["APP_FACTORY", "SHUTDOWN_AFTER_DRAIN_S", "WORKER_HEALTHCHECK_S", "serve"]
 
@@ -24,7 +40,8 @@ def serve(settings: Settings, factory: str = APP_FACTORY) -> None:
 
     Every worker builds its app with ``factory()`` from the environment, so the settings
     are exported as ``ATGP_*`` first (fields left unset are removed, so that stale
-    variables cannot override them). Access logs are ours (JSON), not uvicorn's.
+    variables cannot override them). Access logs are ours (JSON), not uvicorn's. With
+    several workers, SIGHUP to this process reloads every worker in place.
     """
     env = settings.to_env()
     for name in type(settings).model_fields:
@@ -33,8 +50,7 @@ def serve(settings: Settings, factory: str = APP_FACTORY) -> None:
             os.environ[key] = env[key]
         else:
             os.environ.pop(key, None)
-    uvicorn.run(
-        factory,
+    options: dict[str, Any] = dict(
         factory=True,
         host=settings.host,
         port=settings.port,
@@ -42,15 +58,44 @@ def serve(settings: Settings, factory: str = APP_FACTORY) -> None:
         log_level=settings.log_level,
         log_config=uvicorn_log_config(settings.log_level),
         access_log=False,
-        # With workers > 1, uvicorn's supervisor waits this long for a replacement worker to be
-        # ready (SIGHUP to the supervisor) or for a worker to answer its health ping. Its default,
-        # 5 s, is less than a new worker takes to import, load and check a bundle on a busy
-        # machine: the restart was then aborted and the old model kept serving.
+        # With workers > 1, uvicorn's supervisor waits this long for a worker to answer its
+        # health ping, or for a replacement (after a crash) to be ready. Its default, 5 s, is
+        # less than a new worker takes to import, load and check a bundle on a busy machine.
         timeout_worker_healthcheck=WORKER_HEALTHCHECK_S,
         # The app drains first (app.api.guard: up to ATGP_DRAIN_TIMEOUT_S for the requests in
         # flight); uvicorn then waits only this long for what is left before cancelling it.
         timeout_graceful_shutdown=SHUTDOWN_AFTER_DRAIN_S,
     )
+    if settings.workers == 1:
+        uvicorn.run(factory, **options)  # SIGHUP reloads in place (app.api.main)
+        return
+    directory = Path(tempfile.mkdtemp(prefix="atgp-workers-"))
+    os.environ[DIR_ENV] = str(directory)
+    try:
+        supervise(uvicorn.Config(factory, **options), directory)
+    finally:
+        shutil.rmtree(directory, ignore_errors=True)
+
+
+def supervise(config: uvicorn.Config, directory: Path) -> None:
+    """Run ``config.workers`` workers on one socket until a stop signal (uvicorn's supervisor)."""
+    _Supervisor(config, sockets=[config.bind_socket()], directory=directory).run()
+
+
+class _Supervisor(Multiprocess):
+    """uvicorn's supervisor of the worker processes, SIGHUP reloading them in place."""
+
+    def __init__(self, config: uvicorn.Config, sockets: list[socket.socket], directory: Path) -> None:
+        super().__init__(config, sockets)
+        self.directory = directory
+
+    def handle_hup(self) -> None:
+        try:
+            record = publish(self.directory, Change("signal"))
+        except (OSError, TimeoutError) as exc:  # the workers keep serving what they have
+            _log.error("reload not published", extra={"error": str(exc)})
+            return
+        _log.info("SIGHUP: every worker reloads in place", extra={"generation": record.generation})
 
 
 def main() -> None:

@@ -280,6 +280,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         "ATGP_MODEL_VERSION": args.model_version,
         "ATGP_HOST": args.host,
         "ATGP_PORT": None if args.port is None else str(args.port),
+        "ATGP_GRPC_PORT": None if args.grpc_port is None else str(args.grpc_port),
         "ATGP_WORKERS": None if args.workers is None else str(args.workers),
         "ATGP_TOLERANCE_MM": None if args.tolerance_mm is None else str(args.tolerance_mm),
         "ATGP_LOG_LEVEL": args.log_level,
@@ -677,6 +678,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-version", help="the default model's version (ATGP_MODEL_VERSION; default: its latest)")
     p.add_argument("--host", help="ATGP_HOST (default 127.0.0.1)")
     p.add_argument("--port", type=_positive_int, help="ATGP_PORT (default 8000)")
+    p.add_argument(
+        "--grpc-port", type=_positive_int, help="ATGP_GRPC_PORT: also serve the Open Inference Protocol over gRPC here"
+    )
     p.add_argument("--workers", type=_positive_int, help="ATGP_WORKERS (default 1)")
     p.add_argument("--tolerance-mm", type=_tolerance_mm, help="override the bundle's default tolerance")
     p.add_argument("--log-level", choices=["debug", "info", "warning", "error"])

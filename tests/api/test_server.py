@@ -19,6 +19,7 @@ from pydantic import SecretStr
 
 from app.api import server
 from app.api.settings import Settings
+from app.api.workers import DIR_ENV
 
 from .helpers import nominal
 
@@ -31,7 +32,7 @@ def test_serve_exports_the_settings_and_runs_the_factory(
     calls: list[tuple[tuple[Any, ...], dict[str, Any]]] = []
     monkeypatch.setattr("uvicorn.run", lambda *a, **kw: calls.append((a, kw)))
     monkeypatch.setattr(os, "environ", dict(os.environ))  # serve() writes to it
-    settings = Settings(store=tmp_path, port=9001, workers=3, log_level="warning", admin_token=SecretStr("t"))
+    settings = Settings(store=tmp_path, port=9001, log_level="warning", admin_token=SecretStr("t"))
     os.environ["ATGP_MODEL"] = "stale"  # a leftover must not override the settings
     server.serve(settings)
     ((args, kwargs),) = calls
@@ -40,12 +41,27 @@ def test_serve_exports_the_settings_and_runs_the_factory(
     assert (kwargs["host"], kwargs["port"], kwargs["workers"], kwargs["log_level"]) == (
         "127.0.0.1",
         9001,
-        3,
+        1,
         "warning",
     )
-    assert os.environ["ATGP_STORE"] == str(tmp_path) and os.environ["ATGP_WORKERS"] == "3"
+    assert os.environ["ATGP_STORE"] == str(tmp_path) and os.environ["ATGP_WORKERS"] == "1"
     assert os.environ["ATGP_ADMIN_TOKEN"] == "t" and "ATGP_MODEL" not in os.environ
     assert Settings().port == 9001  # what a worker would read
+
+
+def test_several_workers_share_a_directory_for_the_reloads(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    seen: list[tuple[Any, Path, bool]] = []
+
+    def supervise(config: Any, directory: Path) -> None:
+        seen.append((config, directory, directory.is_dir()))
+
+    monkeypatch.setattr(server, "supervise", supervise)
+    monkeypatch.setattr(os, "environ", dict(os.environ))
+    server.serve(Settings(store=tmp_path, port=9001, workers=3))
+    ((config, directory, existed),) = seen
+    assert (config.workers, config.port, config.factory) == (3, 9001, True)
+    assert existed and os.environ[DIR_ENV] == str(directory)  # what the workers read
+    assert not directory.exists()  # removed when the server exits
 
 
 def test_main_reports_bad_settings_in_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
