@@ -178,11 +178,11 @@ class Workers:
     """This worker's side of the reloads: adopt the current generation at startup, apply
     every new one, publish the changes it is asked for and report how they were taken."""
 
-    def __init__(self, runtime: Runtime, directory: Path | None, timeout_s: float) -> None:
+    def __init__(self, runtime: Runtime, directory: Path | None, timeout_s: float, pid: int | None = None) -> None:
         self.runtime = runtime
         self.directory = directory
         self.timeout_s = timeout_s
-        self.pid = os.getpid()
+        self.pid = os.getpid() if pid is None else pid  # another: tests play two workers in one process
         self.generation = 0
         self._record = Record()  # the last applied, or this process's own without a directory
         self._lock = asyncio.Lock()

@@ -1,0 +1,241 @@
+"""OIP over gRPC, in process: the app's lifespan serves it beside REST on a free port, and
+these tests call it through the generated stub, as any gRPC client would (Triton's own
+client against a real server: tests/api/test_clients.py)."""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterator
+from typing import Any
+
+import grpc
+import numpy as np
+import pytest
+
+from app.api.proto import grpc_service_pb2 as pb
+from app.api.proto.grpc_service_pb2_grpc import GRPCInferenceServiceStub
+from app.scoring import OUTPUTS, ServedModel, score
+
+from . import fake
+from .conftest import MakeClient
+from .fake import NAME, OTHER
+from .helpers import ADMIN_TOKEN, TestClient, perturbed
+
+ADMIN = (("authorization", f"Bearer {ADMIN_TOKEN}"),)
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+class Served:
+    """A running app (REST through ``rest``) and a stub on its gRPC port."""
+
+    def __init__(self, rest: TestClient, stub: GRPCInferenceServiceStub) -> None:
+        self.rest, self.stub = rest, stub
+
+
+@pytest.fixture
+def serve(make_client: MakeClient) -> Iterator[Any]:
+    opened: list[tuple[TestClient, grpc.Channel]] = []
+
+    def start(**settings: Any) -> Served:
+        port = free_port()
+        rest = make_client(grpc_port=port, **settings)
+        rest.__enter__()
+        channel = grpc.insecure_channel(f"127.0.0.1:{port}", options=[("grpc.max_send_message_length", -1)])
+        opened.append((rest, channel))
+        return Served(rest, GRPCInferenceServiceStub(channel))
+
+    yield start
+    for rest, channel in opened:
+        channel.close()
+        rest.__exit__(None, None, None)
+
+
+def infer_request(dh: np.ndarray[Any, Any], datatype: str = "FP32", *, typed: bool = False, **fields: Any) -> pb.ModelInferRequest:
+    array = np.ascontiguousarray(dh, dtype={"FP32": "<f4", "FP64": "<f8"}.get(datatype, "<f4"))
+    tensor = pb.ModelInferRequest.InferInputTensor(name="dh", datatype=datatype, shape=list(dh.shape))
+    request = pb.ModelInferRequest(model_name=fields.pop("model_name", NAME), inputs=[tensor], **fields)
+    if typed:
+        getattr(request.inputs[0].contents, f"{datatype.lower()}_contents").extend(array.ravel().tolist())
+    else:
+        request.raw_input_contents.append(array.tobytes())
+    return request
+
+
+def outputs(response: pb.ModelInferResponse) -> dict[str, np.ndarray[Any, Any]]:
+    dtypes = {"FP64": "<f8", "BOOL": "|b1"}
+    return {
+        o.name: np.frombuffer(raw, dtype=dtypes[o.datatype]).reshape(list(o.shape))
+        for o, raw in zip(response.outputs, response.raw_output_contents, strict=True)
+    }
+
+
+def code_of(call: Any) -> tuple[grpc.StatusCode, str]:
+    with pytest.raises(grpc.RpcError) as info:
+        call()
+    return info.value.code(), info.value.details()
+
+
+def test_health_and_metadata(serve: Any, served_model: ServedModel) -> None:
+    s = serve()
+    assert s.stub.ServerLive(pb.ServerLiveRequest()).live
+    assert s.stub.ServerReady(pb.ServerReadyRequest()).ready
+    meta = s.stub.ServerMetadata(pb.ServerMetadataRequest())
+    assert (meta.name, list(meta.extensions)) == ("ur5-atgp", ["binary_tensor_data", "model_repository"])
+    model = s.stub.ModelMetadata(pb.ModelMetadataRequest(name=NAME))
+    rest = s.rest.get(f"/v2/models/{NAME}").json()
+    assert (model.name, list(model.versions), model.platform) == (rest["name"], rest["versions"], rest["platform"])
+    as_dicts = [{"name": t.name, "datatype": t.datatype, "shape": list(t.shape)} for t in model.outputs]
+    assert as_dicts == rest["outputs"] and [o.name for o in model.outputs] == [o.name for o in OUTPUTS]
+    assert s.stub.ModelReady(pb.ModelReadyRequest(name=OTHER)).ready
+    assert s.stub.ModelReady(pb.ModelReadyRequest(name=NAME, version=served_model.version)).ready
+    code, details = code_of(lambda: s.stub.ModelReady(pb.ModelReadyRequest(name=NAME, version="v0")))
+    assert code == grpc.StatusCode.NOT_FOUND and "unknown version 'v0'" in details
+    code, details = code_of(lambda: s.stub.ModelMetadata(pb.ModelMetadataRequest(name="nope")))
+    assert code == grpc.StatusCode.NOT_FOUND and "this server serves" in details
+
+
+@pytest.mark.parametrize("datatype", ["FP32", "FP64"])
+@pytest.mark.parametrize("typed", [False, True])
+def test_infer_raw_and_typed_equals_score_and_rest_bit_for_bit(
+    serve: Any, served_model: ServedModel, datatype: str, typed: bool
+) -> None:
+    s = serve()
+    dh = perturbed(30, seed=7).astype({"FP32": np.float32, "FP64": np.float64}[datatype])
+    response = s.stub.ModelInfer(infer_request(dh, datatype, typed=typed, id="g-1"))
+    assert (response.model_name, response.model_version, response.id) == (NAME, served_model.version, "g-1")
+    assert response.parameters["tolerance_mm"].double_param == served_model.tolerance_mm
+    got = outputs(response)
+    want = score(served_model, dh.astype(np.float64))
+    assert list(got) == [o.name for o in OUTPUTS]
+    for o in OUTPUTS:
+        expected = np.asarray(getattr(want, o.name), dtype=o.numpy_dtype)
+        assert got[o.name].shape == expected.shape and got[o.name].tobytes() == expected.tobytes(), o.name
+    v1 = s.rest.post(f"/v1/models/{NAME}/predict/batch", json={"dh": dh.astype(np.float64).tolist()}).json()
+    assert np.asarray(v1["mean_mm"]).tobytes() == got["mean_mm"].tobytes()
+
+
+def test_infer_outputs_tolerance_and_another_model(serve: Any) -> None:
+    s = serve()
+    request = infer_request(perturbed(3), "FP64", parameters={"tolerance_mm": pb.InferParameter(double_param=0.5)})
+    request.outputs.add(name="step_pass")
+    request.outputs.add(name="p_fail")
+    response = s.stub.ModelInfer(request)
+    assert [o.name for o in response.outputs] == ["step_pass", "p_fail"] and response.id  # an id is made
+    assert response.parameters["tolerance_mm"].double_param == 0.5
+    other = np.repeat(fake.OTHER_STUDY.nominal_dh()[None], 2, axis=0)
+    got = outputs(s.stub.ModelInfer(infer_request(other, "FP32", model_name=OTHER)))
+    assert got["mean_mm"].shape == (2, 8, 3) and got["trajectory_pass"].all()
+
+
+def _with(request: pb.ModelInferRequest, change: Any) -> pb.ModelInferRequest:
+    change(request)
+    return request
+
+
+@pytest.mark.parametrize(
+    ("make", "fragments"),
+    [
+        (lambda: infer_request(perturbed(1), "BYTES"), ["inputs[0].datatype", "'BYTES'"]),
+        (lambda: infer_request(perturbed(1), "BF16"), ["inputs[0].datatype", "'BF16'"]),
+        (
+            lambda: _with(infer_request(perturbed(1)), lambda r: r.inputs[0].shape.__setitem__(0, 2)),
+            ["raw_input_contents[0]", "needs 1200 bytes", "got 600"],
+        ),
+        (
+            lambda: _with(infer_request(perturbed(1)), lambda r: r.raw_input_contents.append(b"")),
+            ["one raw_input_contents per input"],
+        ),
+        (
+            lambda: _with(infer_request(perturbed(1)), lambda r: r.inputs[0].contents.fp32_contents.append(1.0)),
+            ["either raw_input_contents or contents"],
+        ),
+        (
+            lambda: _with(
+                infer_request(perturbed(1), typed=True),
+                lambda r: r.inputs[0].contents.fp64_contents.append(1.0),
+            ),
+            ["go in fp32_contents"],
+        ),
+        (
+            lambda: _with(infer_request(perturbed(1), typed=True), lambda r: r.inputs[0].contents.fp32_contents.pop()),
+            ["inputs[0].contents.fp32_contents", "149 values", "does not match"],
+        ),
+        (lambda: _with(infer_request(perturbed(1)), lambda r: r.inputs[0].__setattr__("name", "x")), ["exactly one input"]),
+        (lambda: _with(infer_request(perturbed(1)), lambda r: r.outputs.add(name="nope")), ["unknown outputs"]),
+        (
+            lambda: infer_request(perturbed(1), parameters={"tolerance_mm": pb.InferParameter(double_param=-1)}),
+            ["parameters.tolerance_mm", "greater than 0"],
+        ),
+        (lambda: infer_request(400 + perturbed(1)), ["raw_input_contents[0][0]", "theta1"]),
+    ],
+)
+def test_bad_infer_requests_are_invalid_argument_naming_the_field(serve: Any, make: Any, fragments: list[str]) -> None:
+    s = serve()
+    code, details = code_of(lambda: s.stub.ModelInfer(make()))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT, details
+    for fragment in fragments:
+        assert fragment in details, details
+    assert s.stub.ModelInfer(infer_request(perturbed(1))).outputs  # and it goes on
+
+
+def test_limits_size_budget_and_batches(serve: Any) -> None:
+    s = serve(max_body_bytes=100_000, max_batch_json=2, max_batch_npy=3)
+    code, details = code_of(lambda: s.stub.ModelInfer(infer_request(perturbed(200))))
+    assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and "larger than max" in details  # gRPC's own refusal
+    assert s.stub.ModelInfer(infer_request(perturbed(3))).outputs
+    code, details = code_of(lambda: s.stub.ModelInfer(infer_request(perturbed(4))))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "ATGP_MAX_BATCH_NPY" in details
+    code, details = code_of(lambda: s.stub.ModelInfer(infer_request(perturbed(3), typed=True)))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "ATGP_MAX_BATCH_JSON" in details
+    small = serve(memory_budget_mb=16)
+    code, details = code_of(lambda: small.stub.ModelInfer(infer_request(perturbed(1000))))
+    assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and "ATGP_MEMORY_BUDGET_MB" in details
+    assert small.rest.app.state.guard.budget.in_use == 0
+
+
+def test_repository_over_grpc_needs_the_admin_scope(serve: Any) -> None:
+    s = serve()
+    names = {m.name: m.state for m in s.stub.RepositoryIndex(pb.RepositoryIndexRequest()).models}
+    assert names == {NAME: "READY", OTHER: "READY"}
+    unload = pb.RepositoryModelUnloadRequest(model_name=OTHER)
+    code, _ = code_of(lambda: s.stub.RepositoryModelUnload(unload))
+    assert code == grpc.StatusCode.UNAUTHENTICATED
+    wrong = (("authorization", "Bearer wrong"),)
+    assert code_of(lambda: s.stub.RepositoryModelUnload(unload, metadata=wrong))[0] == grpc.StatusCode.PERMISSION_DENIED
+    s.stub.RepositoryModelUnload(unload, metadata=ADMIN)
+    assert not s.stub.ModelReady(pb.ModelReadyRequest(name=OTHER)).ready
+    ready = s.stub.RepositoryIndex(pb.RepositoryIndexRequest(ready=True)).models
+    assert [m.name for m in ready] == [NAME]
+    code, details = code_of(lambda: s.stub.ModelInfer(infer_request(perturbed(1), model_name=OTHER)))
+    assert code == grpc.StatusCode.UNAVAILABLE and "unloaded" in details
+    s.stub.RepositoryModelLoad(pb.RepositoryModelLoadRequest(model_name=OTHER), metadata=ADMIN)
+    assert s.stub.ModelReady(pb.ModelReadyRequest(name=OTHER)).ready
+    code, details = code_of(lambda: s.stub.RepositoryModelLoad(pb.RepositoryModelLoadRequest(model_name="nope"), metadata=ADMIN))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "the store has no bundle 'nope'" in details
+    code, details = code_of(lambda: s.stub.RepositoryModelUnload(pb.RepositoryModelUnloadRequest(model_name=NAME), metadata=ADMIN))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "default model" in details
+
+
+def test_draining_refuses_new_calls_but_health(serve: Any) -> None:
+    s = serve()
+    s.rest.app.state.guard.start_draining()
+    assert s.stub.ServerLive(pb.ServerLiveRequest()).live
+    assert not s.stub.ServerReady(pb.ServerReadyRequest()).ready
+    code, details = code_of(lambda: s.stub.ModelInfer(infer_request(perturbed(1))))
+    assert code == grpc.StatusCode.UNAVAILABLE and "shutting down" in details
+
+
+def test_calls_are_counted_and_the_rest_unimplemented(serve: Any) -> None:
+    s = serve()
+    s.stub.ModelInfer(infer_request(perturbed(1)))
+    code_of(lambda: s.stub.ModelInfer(infer_request(perturbed(1), "BYTES")))
+    assert code_of(lambda: s.stub.ModelConfig(pb.ModelConfigRequest(name=NAME)))[0] == grpc.StatusCode.UNIMPLEMENTED
+    text = s.rest.get("/metrics").text
+    assert 'atgp_grpc_requests_total{code="OK",method="ModelInfer"} 1.0' in text
+    assert 'atgp_grpc_requests_total{code="INVALID_ARGUMENT",method="ModelInfer"} 1.0' in text
