@@ -1,0 +1,362 @@
+"""The Open Inference Protocol as its clients use it: Triton's own clients (tritonclient.http
+with its defaults, that is binary tensors, and with JSON tensors; tritonclient.grpc) against
+``atgp serve --grpc-port`` in a process of its own, on a store of two bundles of different
+studies; and one version across ``--workers 2``, reloaded by every trigger under load."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import tritonclient.grpc as grpcclient
+import tritonclient.http as httpclient
+from tritonclient.utils import InferenceServerException
+
+from app.bundles import store
+from app.domain.study import SPEC_STUDY, load_study
+from app.domain.uncertainty import sample_dh
+from app.scoring import OUTPUTS
+
+pytestmark = pytest.mark.slow
+
+TOKEN = "oip-admin-token"
+HTTP_ADMIN = {"Authorization": f"Bearer {TOKEN}"}
+GRPC_ADMIN = {"authorization": f"Bearer {TOKEN}"}  # gRPC metadata keys are lower case
+OTHER = "ur10e-place"
+OTHER_STUDY = load_study(Path(__file__).resolve().parent / "fixtures" / "ur10e-place.study.json")
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+@dataclass
+class Server:
+    url: str  # REST, host:port as tritonclient takes it
+    grpc_url: str
+    process: subprocess.Popen[bytes]
+    store: Path
+    log: Path
+    versions: dict[str, str] = field(default_factory=dict)
+
+
+def _start(store_dir: Path, log: Path, *extra: str, workers: int = 1) -> Server:
+    port, grpc_port = _free_port(), _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ATGP_")}
+    env |= {"ATGP_ADMIN_TOKEN": TOKEN, "OPENBLAS_NUM_THREADS": "1"}
+    atgp = Path(sys.executable).with_name("atgp")
+    command = [str(atgp), "serve", "--store", str(store_dir), "--port", str(port), "--grpc-port", str(grpc_port)]
+    command += ["--workers", str(workers), *extra]
+    with log.open("wb") as err:
+        process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=err)
+    server = Server(f"127.0.0.1:{port}", f"127.0.0.1:{grpc_port}", process, store_dir, log)
+    deadline = time.monotonic() + 120
+    while True:
+        assert process.poll() is None, log.read_text(errors="replace")
+        try:
+            listed = httpx.get(f"http://{server.url}/v1/models", timeout=2).json()
+            if all(m["state"] == "READY" for m in listed["models"]) and len(listed["workers"] or [0]) == workers:
+                server.versions = {m["name"]: m["version"] for m in listed["models"]}
+                return server
+        except (httpx.TransportError, ValueError):
+            pass
+        assert time.monotonic() < deadline, "server not ready in time: " + log.read_text(errors="replace")
+        time.sleep(0.2)
+
+
+def _stop(server: Server) -> None:
+    if server.process.poll() is None:
+        server.process.send_signal(signal.SIGTERM)
+        try:
+            server.process.wait(30)
+        except subprocess.TimeoutExpired:
+            server.process.kill()
+            server.process.wait()
+
+
+@pytest.fixture(scope="module")
+def server(two_study_store: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    work = tmp_path_factory.mktemp("oip")
+    shutil.copytree(two_study_store, work / "store")
+    running = _start(work / "store", work / "serve.log")
+    try:
+        yield running
+    finally:
+        _stop(running)
+
+
+def _dh(name: str, n: int, dtype: Any) -> np.ndarray[Any, Any]:
+    if name == OTHER:
+        rng = np.random.default_rng(5)
+        dh = OTHER_STUDY.nominal_dh() + rng.normal(0, 0.05, (n, OTHER_STUDY.n_steps, OTHER_STUDY.n_columns))
+    else:
+        dh = sample_dh(n, 11)
+    return np.asarray(dh, dtype=dtype)
+
+
+def _v1(server: Server, name: str, dh: np.ndarray[Any, Any]) -> dict[str, np.ndarray[Any, Any]]:
+    """The outputs of /v1's JSON route for the same numbers (as float64, as they arrive)."""
+    body = httpx.post(
+        f"http://{server.url}/v1/models/{name}/predict/batch", json={"dh": dh.astype(np.float64).tolist()}, timeout=30
+    ).json()
+    return {o.name: np.asarray(body[o.name], dtype=o.numpy_dtype) for o in OUTPUTS}
+
+
+def _same_bits(result: Any, want: dict[str, np.ndarray[Any, Any]]) -> None:
+    for name, expected in want.items():
+        got = result.as_numpy(name)
+        assert got is not None and got.dtype == expected.dtype and got.shape == expected.shape, name
+        assert got.tobytes() == expected.tobytes(), name
+
+
+# -- tritonclient.http ----------------------------------------------------------------------------
+def test_http_client_health_and_metadata(server: Server) -> None:
+    client = httpclient.InferenceServerClient(server.url)
+    assert client.is_server_live() and client.is_server_ready()
+    assert client.get_server_metadata()["extensions"] == ["binary_tensor_data", "model_repository"]
+    for name in ("default", OTHER):
+        metadata = client.get_model_metadata(name)
+        assert metadata["versions"] == [server.versions[name]] and metadata["inputs"][0]["name"] == "dh"
+        assert [o["name"] for o in metadata["outputs"]] == [o.name for o in OUTPUTS]
+        assert client.is_model_ready(name) and client.is_model_ready(name, server.versions[name])
+        assert not client.is_model_ready(name, "19700101T000000000000Z")
+    index = client.get_model_repository_index()
+    assert {e["name"]: e["state"] for e in index} == {"default": "READY", OTHER: "READY"}
+
+
+@pytest.mark.parametrize("binary", [True, False], ids=["defaults (binary tensors)", "JSON tensors"])
+@pytest.mark.parametrize("datatype", ["FP32", "FP64"])
+@pytest.mark.parametrize("name", ["default", OTHER])
+def test_http_client_infers_what_v1_answers_bit_for_bit(server: Server, name: str, datatype: str, binary: bool) -> None:
+    client = httpclient.InferenceServerClient(server.url)
+    dh = _dh(name, 25, np.float32 if datatype == "FP32" else np.float64)
+    tensor = httpclient.InferInput("dh", list(dh.shape), datatype)
+    if binary:
+        tensor.set_data_from_numpy(dh)  # the client's default: binary data
+        result = client.infer(name, [tensor])  # no outputs named: every output, as binary data
+    else:
+        tensor.set_data_from_numpy(dh, binary_data=False)
+        outputs = [httpclient.InferRequestedOutput(o.name, binary_data=False) for o in OUTPUTS]
+        result = client.infer(name, [tensor], outputs=outputs, model_version=server.versions[name])
+    response = result.get_response()
+    assert response["model_version"] == server.versions[name]
+    assert all(("data" in o) != binary for o in response["outputs"])
+    _same_bits(result, _v1(server, name, dh))
+
+
+def test_http_client_bad_requests(server: Server) -> None:
+    client = httpclient.InferenceServerClient(server.url)
+    dh = _dh("default", 2, np.float32)
+
+    def refused(call: Any, status: str, *fragments: str) -> None:
+        with pytest.raises(InferenceServerException) as info:
+            call()
+        assert info.value.status() == status, info.value.message()
+        for fragment in fragments:
+            assert fragment in (info.value.message() or ""), info.value.message()
+
+    short = httpclient.InferInput("dh", [2, 10, 15], "FP32")
+    short.set_data_from_numpy(dh)
+    short._raw_data = short._raw_data[:-8]  # binary_data_size says 8 bytes more than are sent
+    refused(lambda: client.infer("default", [short]), "400", "binary_data_size", "holds 1192")
+    shape = httpclient.InferInput("dh", [3, 10, 15], "FP32")
+    shape.set_data_from_numpy(np.zeros((3, 10, 15), np.float32))
+    shape._raw_data = dh.tobytes()  # and the size says so too: the shape wants 3 trajectories
+    shape._parameters["binary_data_size"] = len(shape._raw_data)
+    refused(lambda: client.infer("default", [shape]), "400", "shape [3, 10, 15] of FP32 needs 1800 bytes")
+    for datatype in ("BYTES", "BF16"):
+        wrong = httpclient.InferInput("dh", [2, 10, 15], datatype)
+        wrong._raw_data, wrong._parameters = dh.tobytes(), {"binary_data_size": dh.nbytes}
+        refused(lambda w=wrong: client.infer("default", [w]), "400", "inputs[0].datatype", repr(datatype))
+    other = httpclient.InferInput("dh", [2, 10, 15], "FP32")
+    other.set_data_from_numpy(dh)
+    refused(lambda: client.infer(OTHER, [other]), "400", "10 × 15 matrices", "model ur10e-place expects 8 steps")
+    refused(lambda: client.infer("nope", [other]), "404", "unknown model 'nope'")
+    refused(lambda: client.load_model("nope", headers=HTTP_ADMIN), "400", "the store has no bundle 'nope'")
+    refused(lambda: client.unload_model(OTHER), "401", "Authorization")
+    assert client.infer("default", [other]).as_numpy("trajectory_pass").shape == (2,)  # it goes on
+
+
+def test_http_header_beyond_the_body(server: Server) -> None:
+    response = httpx.post(
+        f"http://{server.url}/v2/models/default/infer", content=b"{}", headers={"Inference-Header-Content-Length": "9"}
+    )
+    assert response.status_code == 400 and "beyond the body" in response.json()["error"]
+
+
+# -- tritonclient.grpc ----------------------------------------------------------------------------
+def test_grpc_client_health_and_metadata(server: Server) -> None:
+    client = grpcclient.InferenceServerClient(server.grpc_url)
+    assert client.is_server_live() and client.is_server_ready()
+    assert list(client.get_server_metadata().extensions) == ["binary_tensor_data", "model_repository"]
+    for name in ("default", OTHER):
+        metadata = client.get_model_metadata(name, as_json=True)
+        assert metadata["versions"] == [server.versions[name]]
+        assert client.is_model_ready(name) and client.is_model_ready(name, server.versions[name])
+    index = client.get_model_repository_index(as_json=True)["models"]
+    assert {e["name"]: e["state"] for e in index} == {"default": "READY", OTHER: "READY"}
+
+
+@pytest.mark.parametrize("datatype", ["FP32", "FP64"])
+@pytest.mark.parametrize("name", ["default", OTHER])
+def test_grpc_client_infers_what_v1_answers_bit_for_bit(server: Server, name: str, datatype: str) -> None:
+    client = grpcclient.InferenceServerClient(server.grpc_url)
+    dh = _dh(name, 25, np.float32 if datatype == "FP32" else np.float64)
+    tensor = grpcclient.InferInput("dh", list(dh.shape), datatype)
+    tensor.set_data_from_numpy(dh)
+    result = client.infer(name, [tensor], model_version=server.versions[name], request_id="r-1")
+    assert result.get_response().id == "r-1"
+    _same_bits(result, _v1(server, name, dh))
+    some = client.infer(name, [tensor], outputs=[grpcclient.InferRequestedOutput("p_fail")])
+    assert [o.name for o in some.get_response().outputs] == ["p_fail"]
+
+
+def test_grpc_client_bad_requests(server: Server) -> None:
+    client = grpcclient.InferenceServerClient(server.grpc_url)
+    dh = _dh("default", 2, np.float32)
+
+    def refused(call: Any, status: str, *fragments: str) -> None:
+        with pytest.raises(InferenceServerException) as info:
+            call()
+        assert info.value.status() == status, info.value.message()
+        for fragment in fragments:
+            assert fragment in (info.value.message() or ""), info.value.message()
+
+    for datatype in ("BYTES", "BF16"):
+        wrong = grpcclient.InferInput("dh", [2, 10, 15], datatype)
+        wrong._raw_content = dh.tobytes()
+        refused(lambda w=wrong: client.infer("default", [w]), "StatusCode.INVALID_ARGUMENT", "inputs[0].datatype")
+    shape = grpcclient.InferInput("dh", [3, 10, 15], "FP32")
+    shape._raw_content = dh.tobytes()
+    refused(lambda: client.infer("default", [shape]), "StatusCode.INVALID_ARGUMENT", "raw_input_contents[0]", "needs 1800")
+    huge = np.zeros((240_000, 10, 15), np.float32)  # 144 MB: beyond ATGP_MAX_BODY_BYTES
+    big = grpcclient.InferInput("dh", list(huge.shape), "FP32")
+    big.set_data_from_numpy(huge)
+    refused(lambda: client.infer("default", [big]), "StatusCode.RESOURCE_EXHAUSTED", "larger than max")
+    refused(lambda: client.infer("nope", [shape]), "StatusCode.NOT_FOUND", "unknown model 'nope'")
+    refused(lambda: client.load_model("nope", headers=GRPC_ADMIN), "StatusCode.INVALID_ARGUMENT", "no bundle 'nope'")
+    refused(lambda: client.unload_model(OTHER), "StatusCode.UNAUTHENTICATED")
+    good = grpcclient.InferInput("dh", [2, 10, 15], "FP32")
+    good.set_data_from_numpy(dh)
+    assert client.infer("default", [good]).as_numpy("mean_mm").shape == (2, 10, 3)  # it goes on
+
+
+# -- the repository, with both clients ------------------------------------------------------------
+def test_load_and_unload_with_both_clients(server: Server) -> None:
+    http = httpclient.InferenceServerClient(server.url)
+    grpc = grpcclient.InferenceServerClient(server.grpc_url)
+    http.unload_model(OTHER, headers=HTTP_ADMIN)
+    assert not http.is_model_ready(OTHER) and not grpc.is_model_ready(OTHER)
+    assert [e["name"] for e in http.get_model_repository_index() if e["state"] == "READY"] == ["default"]
+    grpc.load_model(OTHER, headers=GRPC_ADMIN)
+    assert http.is_model_ready(OTHER) and grpc.is_model_ready(OTHER)
+    grpc.unload_model(OTHER, headers=GRPC_ADMIN)
+    index = grpc.get_model_repository_index(as_json=True)["models"]
+    assert {e["name"]: e.get("reason", "") for e in index}[OTHER] == "unloaded"
+    http.load_model(OTHER, headers=HTTP_ADMIN)
+    dh = _dh(OTHER, 3, np.float32)
+    tensor = httpclient.InferInput("dh", list(dh.shape), "FP32")
+    tensor.set_data_from_numpy(dh)
+    assert http.infer(OTHER, [tensor]).as_numpy("mean_mm").shape == (3, 8, 3)
+
+
+# -- one version across workers --------------------------------------------------------------------
+def _republish(store_dir: Path, name: str) -> str:
+    """A new version of ``name``: the same model, published again."""
+    bundle = store.load(store_dir, name)
+    manifest = {k: v for k, v in bundle.manifest.items() if k not in ("name", "version", "created", "libraries", "artifacts")}
+    return store.publish(store_dir, name, bundle.artifacts, manifest).version
+
+
+@dataclass
+class Load:
+    """4 clients posting /v1/predict on keep-alive connections until told to stop."""
+
+    url: str
+    answers: list[tuple[float, float, int, str | None]] = field(default_factory=list)  # (sent, received, status, version)
+    failures: list[str] = field(default_factory=list)
+    stop: threading.Event = field(default_factory=threading.Event)
+
+    def run(self) -> None:
+        body = {"dh": SPEC_STUDY.nominal_dh().tolist()}
+        with httpx.Client(base_url=f"http://{self.url}", timeout=30) as client:
+            while not self.stop.is_set():
+                sent = time.monotonic()
+                try:
+                    response = client.post("/v1/predict", json=body)
+                except httpx.TransportError as exc:  # a reset, a refused connection
+                    self.failures.append(f"{type(exc).__name__}: {exc}")
+                    continue
+                version = response.json()["model"]["version"] if response.status_code == 200 else None
+                self.answers.append((sent, time.monotonic(), response.status_code, version))
+                time.sleep(0.002)  # busy, not saturating: the machine is shared
+
+
+def _fresh_versions(url: str, count: int = 10) -> set[str]:
+    """The default model's version as ``count`` fresh connections find it (any worker may take each)."""
+    return {httpx.get(f"http://{url}/v1/model", timeout=10).json()["version"] for _ in range(count)}
+
+
+def test_two_workers_switch_together_whatever_triggers_the_reload(two_study_store: Path, tmp_path: Path) -> None:
+    shutil.copytree(two_study_store, tmp_path / "store")
+    server = _start(tmp_path / "store", tmp_path / "serve.log", workers=2)
+    load = Load(server.url)
+    clients = [threading.Thread(target=load.run) for _ in range(4)]
+    for thread in clients:
+        thread.start()
+    switches: list[tuple[str, str, float, float]] = []  # (trigger, version, answered, all switched)
+    try:
+        http = httpclient.InferenceServerClient(server.url)
+        for trigger in ("http", "load", "signal"):
+            for _ in range(3):
+                version = _republish(server.store, "default")
+                if trigger == "http":
+                    answer = httpx.post(f"http://{server.url}/admin/reload", headers=HTTP_ADMIN, timeout=60)
+                    assert answer.status_code == 200, answer.text
+                    assert answer.json()["workers"] | {"generation": 0} == {
+                        "generation": 0, "workers": 2, "switched": 2, "failed": [], "late": []
+                    }  # fmt: skip
+                elif trigger == "load":
+                    http.load_model("default", headers=HTTP_ADMIN)
+                else:
+                    server.process.send_signal(signal.SIGHUP)
+                answered = time.monotonic()
+                while True:
+                    listed = httpx.get(f"http://{server.url}/v1/models", timeout=10).json()
+                    if all(w["models"]["default"] == version for w in listed["workers"]) and len(listed["workers"]) == 2:
+                        break
+                    assert time.monotonic() - answered < 5, f"{trigger}: not every worker switched in 5 s: {listed}"
+                    time.sleep(0.05)
+                switched = time.monotonic()
+                switches.append((trigger, version, answered, switched))
+                assert _fresh_versions(server.url) == {version}, trigger
+    finally:
+        load.stop.set()
+        for thread in clients:
+            thread.join(60)
+        _stop(server)
+    assert load.failures == []  # no connection reset, no refused connection
+    assert len(load.answers) > 100 and {status for _, _, status, _ in load.answers} == {200}
+    for trigger, version, answered, switched in switches:
+        # from the trigger's answer on (for a signal: from the moment every worker says it switched)
+        since = answered if trigger != "signal" else switched
+        later = [v for sent, _, _, v in load.answers if sent > since and v is not None]
+        newer = {s[1] for s in switches if s[2] > answered}
+        assert later and set(later) <= {version} | newer, (trigger, version, set(later))
+    assert b"restarting" not in server.log.read_bytes()  # reloaded in place: no worker replaced
