@@ -1,6 +1,7 @@
 """Load benchmarks of the admission control and limits (a script, not a test).
 
     .venv/bin/python bench/load.py calibrate   # memory per request, by format and size: the cost model
+    .venv/bin/python bench/load.py calibrate --cases oip   # only the OIP binary tensors
     .venv/bin/python bench/load.py batches     # 60 concurrent 100,000-trajectory NPY batches
     .venv/bin/python bench/load.py stalled     # 200 stalled uploads, /v1/predict timed meanwhile
     ... [--store DIR] [--out FILE.json]
@@ -18,7 +19,9 @@ traffic, every client bounded in time, the server stopped at the end whatever ha
   :func:`app.api.admission.body_cost` gives for it. The constants in app/api/admission.py
   come from this table.
 - **batches**: ``--clients`` (60) clients at once, each POSTing the same ``--trajectories``
-  (100,000) float64 NPY batch (``Accept: application/x-npz``, or ``--answer``), default
+  (100,000) float64 NPY batch (``Accept: application/x-npz``, or ``--answer``), or with
+  ``--body binary`` the same numbers as an OIP binary tensor to /v2/models/default/infer
+  (FP64, every output as binary data; ``--answer json``: as JSON), default
   settings (2,048 MiB budget, 10 s queue timeout); the server's peak RSS (VmHWM, and VmRSS
   every 0.1 s) against the budget + 512 MiB, every answer a 200 with the full NPZ or a 503
   with Retry-After, no reset; ready afterwards. ``--client expect`` (default) sends
@@ -37,6 +40,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import io
 import json
 import socket
@@ -59,6 +63,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from app.api import binary  # noqa: E402
 from app.api.admission import SMALL_BODY, body_cost  # noqa: E402
 from app.api.settings import Settings  # noqa: E402
 from app.domain.study import SPEC_STUDY  # noqa: E402
@@ -74,6 +79,20 @@ def npy_body(n: int, dtype: str = "<f8", seed: int = 1) -> bytes:
     buffer = io.BytesIO()
     np.save(buffer, sample_dh(n, seed).astype(dtype))
     return buffer.getvalue()
+
+
+def binary_body(n: int, answer: str = "npz", datatype: str = "FP64", seed: int = 1) -> tuple[bytes, dict[str, str]]:
+    """An OIP inference request with ``dh`` as binary data (as tritonclient.http sends it),
+    every output as binary data (``answer`` "npz") or JSON; and its headers."""
+    data = sample_dh(n, seed).astype("<f8" if datatype == "FP64" else "<f4").tobytes()
+    tensor = {"name": "dh", "shape": [n, 10, 15], "datatype": datatype, "parameters": {"binary_data_size": len(data)}}
+    request: dict[str, Any] = {
+        "inputs": [tensor],
+        "parameters": {"binary_data_output": answer != "json"},
+    }
+    header = json.dumps(request).encode()
+    headers = {"Content-Type": "application/octet-stream", "Inference-Header-Content-Length": str(len(header))}
+    return header + data, headers
 
 
 def json_body(n: int, decimals: int | None = None, seed: int = 1) -> bytes:
@@ -157,6 +176,11 @@ CASES: list[tuple[str, int, str]] = [
     ("json-1.0", 10_000, "summary"),  # every number written "1.0": the dearest per byte
     ("npy-f8-far", 100_000, "npz"),  # every trajectory out of domain: scoring's fallback
     ("npy-f8-far", 100_000, "summary"),
+    # OIP binary tensors to /v2/models/default/infer ("npz": every output as binary data)
+    ("oip-f8", 100_000, "npz"),
+    ("oip-f4", 100_000, "npz"),
+    ("oip-f8", 10_000, "json"),
+    ("oip-f4", 10_000, "npz"),
 ]
 
 
@@ -189,25 +213,55 @@ def estimated(body: bytes, media: str, answer: Any) -> tuple[int, int]:
     return counted, cost.cost
 
 
+def _oip_case(kind: str, n: int, answer: str) -> tuple[bytes, dict[str, str]]:
+    return binary_body(n, answer, "FP32" if kind == "oip-f4" else "FP64")
+
+
+def _send(
+    client: httpx.Client, base: str, content: bytes, headers: dict[str, str], *, media: str, answer: str
+) -> httpx.Response:
+    """A calibration request: an OIP binary one when it has ``headers``, else a batch."""
+    if headers:
+        return client.post(base + "/v2/models/default/infer", content=content, headers=headers, timeout=180)
+    return batch_request(client, base, content, media, answer)
+
+
 def calibrate(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]:
     rows = []
-    for kind, n, answer in CASES:
-        body, media = case_body(kind, n)
-        warm, _ = case_body(kind, 200)
+    for kind, n, answer in [c for c in CASES if c[0].startswith(args.cases or "")]:
+        oip = kind.startswith("oip")
+        if oip:
+            (body, body_headers), (warm, warm_headers) = _oip_case(kind, n, answer), _oip_case(kind, 200, answer)
+            media = "application/octet-stream"
+        else:
+            (body, media), (warm, _) = case_body(kind, n), case_body(kind, 200)
+            body_headers = warm_headers = {}
+        send = functools.partial(_send, media=media, answer=answer)
         with soak.server(store, 1, work / "calibrate.log", memory_budget_mb="1000000") as (port, _, pids):
             base, pid = f"http://127.0.0.1:{port}", pids[0]
             with httpx.Client() as client:
                 for _ in range(2):
-                    batch_request(client, base, warm, media, answer).raise_for_status()
+                    send(client, base, warm, warm_headers).raise_for_status()
                 time.sleep(0.5)
                 reset_peak(pid)
                 before = status_kib(pid, "VmRSS")
                 t0 = time.perf_counter()
-                response = batch_request(client, base, body, media, answer)
+                response = send(client, base, body, body_headers)
                 seconds = time.perf_counter() - t0
                 response.raise_for_status()
                 peak = status_kib(pid, "VmHWM")
-        estimate, arriving = estimated(body, media, answer)
+        if oip:
+            length = int(body_headers["Inference-Header-Content-Length"])
+            cost = binary.body_cost(
+                body[:SMALL_BODY], len(body), header_bytes=length, max_body_bytes=DEFAULTS.max_body_bytes,
+                max_json_trajectories=DEFAULTS.max_batch_json,
+            )  # fmt: skip
+            estimate, arriving = cost.cost, binary.body_cost(
+                None, len(body), header_bytes=length, max_body_bytes=DEFAULTS.max_body_bytes,
+                max_json_trajectories=DEFAULTS.max_batch_json,
+            ).cost  # fmt: skip
+        else:
+            estimate, arriving = estimated(body, media, answer)
         measured = (peak - before) * 1024
         row = {
             "body": kind,
@@ -237,14 +291,25 @@ def calibrate(store: Path, work: Path, args: argparse.Namespace) -> dict[str, An
 
 # -- batches -----------------------------------------------------------------------------------------------
 def batches(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]:
-    body = npy_body(args.trajectories)
-    warm = npy_body(1000)
+    if args.body == "binary":
+        (body, binary_headers), (warm, _) = binary_body(args.trajectories, args.answer), binary_body(1000, args.answer)
+        target = "/v2/models/default/infer"
+    else:
+        body, warm, binary_headers = npy_body(args.trajectories), npy_body(1000), {}
+        target = "/v1/predict/batch" + ("?summary_only=true" if args.answer == "summary" else "")
+
+    def post(client: httpx.Client, base: str, content: bytes) -> httpx.Response:
+        if not binary_headers:
+            return batch_request(client, base, content, "application/x-npy", args.answer)
+        headers = binary_headers if content is body else binary_body(1000, args.answer)[1]
+        return client.post(base + target, content=content, headers=headers, timeout=180)
+
     outcomes: list[dict[str, Any]] = []
     lock = threading.Lock()
     with soak.server(store, 1, work / "batches.log") as (port, proc, pids):
         base, pid = f"http://127.0.0.1:{port}", pids[0]
         with httpx.Client() as client:
-            batch_request(client, base, warm, "application/x-npy", args.answer).raise_for_status()
+            post(client, base, warm).raise_for_status()
         time.sleep(0.5)
         reset_peak(pid)
         rss_before = status_kib(pid, "VmRSS")
@@ -257,8 +322,8 @@ def batches(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]
             outcome: dict[str, Any] = {"client": i}
             try:
                 with httpx.Client() as client:
-                    r = batch_request(client, base, body, "application/x-npy", args.answer)
-                outcome |= _judge(r.status_code, dict(r.headers), r.content, args.trajectories, args.answer)
+                    r = post(client, base, body)
+                outcome |= _judge(r.status_code, dict(r.headers), r.content, args.trajectories, args.answer, bool(binary_headers))
             except httpx.HTTPError as exc:
                 outcome |= {"status": None, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
             outcome["seconds"] = round(time.perf_counter() - t0, 2)
@@ -268,15 +333,15 @@ def batches(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]
         async def expecting(i: int) -> None:  # --client expect: one event loop for all
             t0 = time.perf_counter()
             outcome: dict[str, Any] = {"client": i}
-            headers = {"Content-Type": "application/x-npy"}
-            if args.answer == "npz":
+            headers = binary_headers or {"Content-Type": "application/x-npy"}
+            if args.answer == "npz" and not binary_headers:
                 headers["Accept"] = "application/x-npz"
-            target = "/v1/predict/batch" + ("?summary_only=true" if args.answer == "summary" else "")
             try:
                 status, head, content, sent = await asyncio.wait_for(
                     post_expecting(port, target, body, headers), 600
                 )
-                outcome |= _judge(status, head, content, args.trajectories, args.answer) | {"body_sent": sent}
+                judged = _judge(status, head, content, args.trajectories, args.answer, bool(binary_headers))
+                outcome |= judged | {"body_sent": sent}
             except (OSError, asyncio.IncompleteReadError, TimeoutError, ValueError) as exc:
                 outcome |= {"status": None, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
             outcome["seconds"] = round(time.perf_counter() - t0, 2)
@@ -306,6 +371,7 @@ def batches(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]
     return {
         "clients": args.clients,
         "client": args.client,
+        "body": args.body,
         "trajectories": args.trajectories,
         "answer": args.answer,
         "bodies_sent": sum(1 for o in outcomes if o.get("body_sent", True)),
@@ -331,13 +397,20 @@ def batches(store: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]
     }
 
 
-def _judge(status: int, headers: dict[str, str], content: bytes, n: int, answer: str) -> dict[str, Any]:
+def _judge(status: int, headers: dict[str, str], content: bytes, n: int, answer: str, oip: bool = False) -> dict[str, Any]:
     """A 200 must carry the whole answer; a 503 must say when to retry; nothing else is designed."""
     if status == 503:
-        ok = "retry-after" in headers and json.loads(content)["status"] == 503
+        problem = json.loads(content)  # problem+json, or under /v2 the protocol's {"error"}
+        ok = "retry-after" in headers and (problem.get("status") == 503 or "error" in problem)
         return {"status": status, "ok": ok, "retry_after": headers.get("retry-after")}
     if status != 200:
         return {"status": status, "ok": False, "error": content[:300].decode(errors="replace")}
+    if oip:
+        length = int(headers.get("inference-header-content-length", len(content)))
+        outputs = {o["name"]: o for o in json.loads(content[:length])["outputs"]}
+        mean = outputs["mean_mm"]
+        size = (mean.get("parameters") or {}).get("binary_data_size", len(mean.get("data", ())) * 8)
+        return {"status": status, "ok": mean["shape"] == [n, 10, 3] and size == n * 30 * 8, "answer_bytes": len(content)}
     if answer == "npz":
         with np.load(io.BytesIO(content), allow_pickle=False) as npz:
             ok = (
@@ -551,9 +624,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("command", choices=[*sorted(COMMANDS), *HIDDEN])
     parser.add_argument("--store", type=Path, help="model store to serve (default: train a tiny bundle)")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
+    parser.add_argument("--cases", help="calibrate: only the cases whose body starts so (npy, json, oip)")
     parser.add_argument("--clients", type=int, help="batches: 60; stalled: 200")
     parser.add_argument("--trajectories", type=int, default=100_000, help="batches: per request (100,000)")
     parser.add_argument("--answer", choices=["npz", "summary", "json"], default="npz", help="batches: npz")
+    parser.add_argument(
+        "--body", choices=["npy", "binary"], default="npy", help="batches: an NPY body, or an OIP binary tensor"
+    )
     parser.add_argument(
         "--client",
         choices=["expect", "httpx"],
