@@ -112,34 +112,44 @@ def body_cost(
     """The admission's estimate for a body whose first ``header_bytes`` are its JSON header
     (``prefix``: what has arrived of the body, None before anything has).
 
-    From the header: the trajectories its binary input declares (exact) and whether any
-    output is asked for as JSON (the dearest answer). Without the header yet, or with one
-    that does not parse, from the sizes alone: as many FP32 trajectories as the bytes after
-    the header can hold, answered as JSON. A header that sends its numbers as JSON is costed
-    as the JSON body it is.
+    From the header: the trajectories its binary input declares (exact; 0 for one the route
+    will refuse before decoding it) and whether any output is asked for as JSON (the dearest
+    answer). Before anything has arrived (a client waiting for "100 Continue"), the body is
+    taken to be what Triton's client sends by default: FP64 bytes, every output as binary
+    data; the header, once read, corrects that, as an NPY header does. A header too long
+    to be read first (over 64 KiB) holds numbers of its own: that body is costed as JSON.
     """
     size = declared if declared is not None else max_body_bytes
     values = shape[0] * shape[1]
+    if prefix is not None and len(prefix) < header_bytes:  # only a header this long holds its numbers
+        return _as_json(prefix, declared, max_body_bytes, max_json_trajectories, shape)
     request = _header(prefix, header_bytes)
     if request is not None and _json_input(request):
-        return json_body_cost(
-            JSON, declared, prefix, output="json", max_body_bytes=max_body_bytes,
-            max_json_trajectories=max_json_trajectories, shape=shape,
-        )  # fmt: skip
+        return _as_json(prefix, declared, max_body_bytes, max_json_trajectories, shape)
     limit = None
-    if request is not None:
+    output: Output = "binary"
+    if prefix is None:
+        datatype, n, data_bytes = "FP64", max(0, size - header_bytes) // (values * 8), size - header_bytes
+    elif request is None:  # not a JSON object: refused before anything is decoded
+        datatype, n, data_bytes = "unreadable", 0, size - header_bytes
+    else:
         datatype, n, data_bytes = _binary_input(request, shape)
+        n = min(n, data_bytes // (values * _BYTES.get(datatype, 8)))
+        output = "json" if _any_json_output(request) else "binary"
         if declared is None:  # the header says how long the body is
             size = limit = header_bytes + data_bytes
-        n = min(n, data_bytes // (values * _BYTES.get(datatype, 8)))
-        output: Output = "json" if _any_json_output(request) else "binary"
-        what = f"{n:,} {datatype} trajectories as binary tensors, answered as {output}"
-    else:
-        n = max(0, size - header_bytes) // (values * _BYTES["FP32"])
-        output = "json"
-        what = f"up to {n:,} trajectories as binary tensors ({size:,} bytes), answered as json"
+    what = f"{n:,} {datatype} trajectories as binary tensors, answered as {output}"
     # converted: FP32 to float64, or FP64 copied to an aligned array (the header ends anywhere)
     return BodyCost(estimate(size, output=output, npy=(n, True), shape=shape), what, body_limit=limit)
+
+
+def _as_json(
+    prefix: bytes | None, declared: int | None, max_body_bytes: int, max_json_trajectories: int, shape: tuple[int, int]
+) -> BodyCost:
+    return json_body_cost(
+        JSON, declared, prefix, output="json", max_body_bytes=max_body_bytes,
+        max_json_trajectories=max_json_trajectories, shape=shape,
+    )  # fmt: skip
 
 
 def _header(prefix: bytes | None, header_bytes: int) -> dict[str, Any] | None:

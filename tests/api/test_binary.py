@@ -16,7 +16,7 @@ from fastapi import Request
 from fastapi.responses import JSONResponse
 
 from app.api import admission, binary
-from app.api.admission import hold_of
+from app.api.admission import SMALL_BODY, hold_of
 from app.api.body import read_body
 from app.api.main import create_app
 from app.api.settings import Settings
@@ -256,7 +256,8 @@ def test_a_binary_body_is_costed_from_its_json_header_before_the_rest_is_read(tm
     assert exact.what == "500 FP32 trajectories as binary tensors, answered as binary"
     assert exact.cost == admission.estimate(len(body), output="binary", npy=(500, True))
     blind = binary.body_cost(None, len(body), header_bytes=length, max_body_bytes=2**30, max_json_trajectories=10)
-    assert blind.cost >= exact.cost and "answered as json" in blind.what  # from the sizes alone: the dearest
+    # before anything has arrived: what tritonclient sends by default, FP64 answered as binary
+    assert blind.what == "250 FP64 trajectories as binary tensors, answered as binary" and blind.cost < exact.cost
 
     async def test() -> None:
         sized = [("content-length", str(len(body))), *((k.lower(), v) for k, v in headers.items())]
@@ -291,6 +292,11 @@ def test_json_outputs_cost_more_and_json_data_in_the_header_is_costed_as_json(tm
     text = json.dumps({"inputs": [{"name": "dh", "shape": [500, 10, 15], "datatype": "FP64", "data": dh.ravel().tolist()}]})
     header_only = cost(text.encode(), {binary.HEADER: str(len(text))})
     assert header_only.recost is not None and "JSON body" in header_only.what
+    # a header too long to read first (> 64 KiB) is costed as the JSON it must hold
+    long = binary.body_cost(text.encode()[:SMALL_BODY], len(text), header_bytes=len(text), max_body_bytes=2**30, max_json_trajectories=10_000)
+    assert long.recost is not None
+    unreadable = cost(b"[1, 2]" + bytes(12_000), {binary.HEADER: "6"})
+    assert unreadable.what.startswith("0 unreadable trajectories")
 
 
 def test_a_binary_request_over_the_whole_budget_is_413_before_its_data_is_read(make_client: MakeClient) -> None:
