@@ -25,6 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 import soak  # bench/soak.py: the server, the machine's load
 from common import DOC, free_port, machine_note, publish
@@ -41,6 +42,9 @@ from app.scoring import OUTPUTS  # noqa: E402
 
 SECTION = "## Open Inference Protocol: JSON, binary and gRPC"
 TRANSPORTS = ("JSON tensors", "binary REST", "gRPC")
+# The same two REST requests with their bodies built once, posted with httpx: the service's
+# share of the time (the answers' JSON still parsed; the binary ones read as arrays).
+PREBUILT = ("JSON tensors, body prebuilt", "binary REST, body prebuilt")
 SIZES = (1_000, 10_000)
 
 
@@ -69,6 +73,29 @@ def _grpc_call(url: str, dh: np.ndarray[Any, Any], datatype: str) -> Callable[[]
     return call
 
 
+def _prebuilt_call(url: str, dh: np.ndarray[Any, Any], datatype: str, binary: bool) -> Callable[[], dict[str, Any]]:
+    """The request tritonclient.http would send, built once; each call posts it with httpx and
+    reads the answer's outputs (JSON lists, or binary data) as arrays."""
+    from tritonclient.http._utils import _get_inference_request
+
+    tensor = httpclient.InferInput("dh", list(dh.shape), datatype)
+    tensor.set_data_from_numpy(dh, binary_data=binary)
+    outputs = [httpclient.InferRequestedOutput(o.name, binary_data=binary) for o in OUTPUTS]
+    body, json_size = _get_inference_request([tensor], "", outputs, 0, False, False, 0, None, None)
+    headers = {} if json_size is None else {"Inference-Header-Content-Length": str(json_size)}
+    client = httpx.Client(base_url=f"http://{url}", timeout=120)
+
+    def call() -> dict[str, Any]:
+        response = client.post("/v2/models/default/infer", content=body, headers=headers)
+        response.raise_for_status()
+        result = httpclient.InferResult.from_response_body(
+            response.content, header_length=response.headers.get("inference-header-content-length")
+        )
+        return {o.name: result.as_numpy(o.name) for o in OUTPUTS}
+
+    return call
+
+
 def measure(store: Path, work: Path, repeats: int, datatype: str) -> dict[str, Any]:
     grpc_port = free_port()
     dtype = np.float32 if datatype == "FP32" else np.float64
@@ -83,6 +110,8 @@ def measure(store: Path, work: Path, repeats: int, datatype: str) -> dict[str, A
                 "JSON tensors": _http_call(url, dh, datatype, binary=False),
                 "binary REST": _http_call(url, dh, datatype, binary=True),
                 "gRPC": _grpc_call(grpc_url, dh, datatype),
+                PREBUILT[0]: _prebuilt_call(url, dh, datatype, binary=False),
+                PREBUILT[1]: _prebuilt_call(url, dh, datatype, binary=True),
             }
         for n in SIZES:  # warm-up, and every transport's answer the same arrays
             answers = {name: call() for name, call in calls[n].items()}
@@ -107,7 +136,7 @@ def section(result: dict[str, Any], repeats: int, datatype: str) -> str:
     ]
     for n in SIZES:
         base = statistics.median(seconds[(n, "JSON tensors")])
-        for name in TRANSPORTS:
+        for name in (*TRANSPORTS, *PREBUILT):
             times = seconds[(n, name)]
             median = statistics.median(times)
             rows.append(
@@ -121,7 +150,9 @@ def section(result: dict[str, Any], repeats: int, datatype: str) -> str:
             "(one worker) on loopback, Triton's clients (tritonclient 2.75) in one process beside it; each "
             f"request {datatype} `dh` in, every output out, timed from building the request to holding every "
             "output as a NumPy array; the three transports in turn within each repetition, medians of "
-            f"{repeats}. Every transport's arrays are the same, bit for bit. Load average "
+            f"{repeats}. Every transport's arrays are the same, bit for bit. The \"body prebuilt\" rows post "
+            "the body tritonclient.http builds, built once, with httpx: the time without the client's own "
+            "encoding of the request (its JSON tensors are the dearest part of that path). Load average "
             f"{loads[0]:.1f} before, {loads[1]:.1f} after; {machine_note()}.",
             "",
             *rows,

@@ -21,7 +21,7 @@ import uvicorn
 from pydantic import ValidationError
 from uvicorn.supervisors import Multiprocess
 
-from app.api.logs import uvicorn_log_config
+from app.api.logs import configure_logging, uvicorn_log_config
 from app.api.settings import ENV_PREFIX, Settings
 from app.api.workers import DIR_ENV, Change, publish
 
@@ -69,6 +69,7 @@ def serve(settings: Settings, factory: str = APP_FACTORY) -> None:
     if settings.workers == 1:
         uvicorn.run(factory, **options)  # SIGHUP reloads in place (app.api.main)
         return
+    configure_logging(settings.log_level)  # the supervisor's own lines (SIGHUP) as JSON too
     directory = Path(tempfile.mkdtemp(prefix="atgp-workers-"))
     os.environ[DIR_ENV] = str(directory)
     try:
