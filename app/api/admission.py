@@ -11,7 +11,9 @@ queued request holds no body: uvicorn stops reading a connection whose request b
 app is not reading, so what waits is in the kernel's socket buffers, not in this process.
 
 The admission itself happens in :mod:`app.api.guard`, the first time a route reads the body;
-routes only say what they will answer with (:func:`declare_output`), and a route whose work
+routes only say what they will answer with (:func:`declare_output`), or that their body
+starts with a header of its own that says what it holds (:func:`declare_body`: an OIP binary
+request's JSON, read first and costed by :mod:`app.api.binary`), and a route whose work
 the body does not show (an analysis asked for in a small JSON body) reserves its own cost
 (:func:`reserve`). A reservation is held until the response has been sent, and past it while
 a worker thread abandoned at its deadline still runs (:mod:`app.api.limits`).

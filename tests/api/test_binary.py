@@ -307,3 +307,9 @@ def test_a_binary_request_over_the_whole_budget_is_413_before_its_data_is_read(m
         assert "20,000 FP32 trajectories as binary tensors" in response.json()["error"]
         assert client.app.state.guard.budget.in_use == 0
 
+
+
+def test_a_compressed_body_is_refused_by_its_encoding(client: TestClient) -> None:
+    body, headers = binary_request(perturbed(1), "FP32")
+    response = client.post(INFER, content=body, headers={**headers, "Content-Encoding": "gzip"})
+    assert response.status_code == 415 and "Content-Encoding 'gzip'" in response.json()["error"]

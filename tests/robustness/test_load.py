@@ -20,13 +20,16 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import grpc
 import httpx
 import numpy as np
 import pytest
 
+from app.api.proto import grpc_service_pb2 as pb
+from app.api.proto.grpc_service_pb2_grpc import GRPCInferenceServiceStub
 from app.domain.study import SPEC_STUDY
 
-from .support import Server, metric, record
+from .support import Server, free_port, metric, record
 
 PREDICT = json.dumps({"dh": SPEC_STUDY.nominal_dh().tolist()}).encode()
 JSON = {"content-type": "application/json"}
@@ -324,3 +327,38 @@ def test_sigterm_lets_admitted_batches_finish_and_refuses_new_work(tmp_path: Pat
         drained = [e for e in srv.log_entries() if e.get("msg") == "draining"]
         assert drained and drained[0]["in_flight"] >= 4
         assert not [e for e in srv.log_entries() if e.get("level") == "error"], srv.log_text()
+
+
+@pytest.mark.slow
+def test_sigterm_drains_grpc_calls_as_it_does_requests(tmp_path: Path) -> None:
+    port = free_port()
+    dh = np.broadcast_to(SPEC_STUDY.nominal_dh(), (2, 10, 15)).astype("<f8")
+    tensor = pb.ModelInferRequest.InferInputTensor(name="dh", datatype="FP64", shape=[2, 10, 15])
+    request = pb.ModelInferRequest(model_name="ur5-atgp", inputs=[tensor], raw_input_contents=[dh.tobytes()])
+    with serving(tmp_path, delay_s=2, drain_timeout_s="20", grpc_port=str(port)) as srv:
+        channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+        stub = GRPCInferenceServiceStub(channel)
+        assert stub.ServerReady(pb.ServerReadyRequest(), timeout=10).ready
+        answers: list[str] = []
+
+        def infer() -> None:
+            response = stub.ModelInfer(request, timeout=30)
+            answers.append("ok" if list(response.outputs[0].shape) == [2, 10, 3] else "wrong")
+
+        threads = [threading.Thread(target=infer) for _ in range(2)]
+        for thread in threads:
+            thread.start()
+        time.sleep(0.8)  # both in the thread pool, scoring
+        assert srv.proc is not None
+        srv.proc.send_signal(signal.SIGTERM)
+        _until(lambda: not stub.ServerReady(pb.ServerReadyRequest(), timeout=5).ready, 2, "gRPC readiness false")
+        with pytest.raises(grpc.RpcError) as refused:
+            stub.ModelInfer(request, timeout=10)
+        assert refused.value.code() == grpc.StatusCode.UNAVAILABLE and "shutting down" in refused.value.details()
+        for thread in threads:
+            thread.join(30)
+        assert answers == ["ok", "ok"]
+        srv.proc.wait(20)
+        channel.close()
+        drained = [e for e in srv.log_entries() if e.get("msg") == "draining"]
+        assert drained and drained[0]["in_flight"] >= 2

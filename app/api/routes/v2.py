@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse
 from app.api import admission, binary
 from app.api.body import JSON, parse_json, read_body, require_media
 from app.api.deps import ModelDep, RuntimeDep, Serving
+from app.api.errors import ApiProblem
 from app.api.limits import run_blocking
 from app.api.oip import (
     InferRequest,
@@ -147,6 +148,14 @@ async def infer(request: Request, serving: ModelDep) -> Response:
     back the same way: ``application/octet-stream``, the header saying where the JSON ends."""
     # KServe and Triton clients do not always label their JSON.
     require_media(request, (JSON, _OCTET), missing=JSON)
+    encoding = request.headers.get("content-encoding", "identity").strip().lower()
+    if encoding != "identity":  # tritonclient compresses when asked to: say so, not "malformed JSON"
+        raise ApiProblem(
+            415,
+            "unsupported-encoding",
+            f"Content-Encoding {encoding!r} is not accepted; send the body uncompressed",
+            errors=[{"loc": ["header", "content-encoding"], "msg": "expected identity"}],
+        )
     header_bytes = binary.header_length(request.headers.get(binary.HEADER))
     settings = serving.runtime.settings
     study = serving.loaded.model.study
