@@ -11,10 +11,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
 
+from app.api import server
 from app.api.server import WORKER_HEALTHCHECK_S, serve
 from app.api.settings import Settings
 from app.bundles import store
@@ -138,8 +140,8 @@ def test_reloads_under_load_drop_nothing(default_store: Path, tmp_path: Path) ->
 
 @pytest.mark.slow
 def test_reload_under_load_with_two_workers(default_store: Path, tmp_path: Path) -> None:
-    """With ATGP_WORKERS=2 reloads are per process: SIGHUP to each worker switches both, with
-    nothing failing meanwhile."""
+    """With ATGP_WORKERS=2, SIGHUP to each worker (each publishes a reload every worker applies,
+    app.api.workers) switches both, with nothing failing meanwhile."""
     store_dir = copy_store(default_store, tmp_path / "store")
     v1 = store.resolve(store_dir)[1]
     with Server(tmp_path, store_dir, workers=2) as srv:
@@ -162,24 +164,23 @@ def test_reload_under_load_with_two_workers(default_store: Path, tmp_path: Path)
 
 
 def test_serve_gives_a_new_worker_time_to_load(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """uvicorn's supervisor gives a replacement worker timeout_worker_healthcheck seconds to be
-    ready; its default, 5 s, aborted SIGHUP restarts under load (the old model kept serving)."""
-    calls: list[dict[str, object]] = []
-    monkeypatch.setattr("uvicorn.run", lambda *a, **kw: calls.append(kw))
+    """uvicorn's supervisor gives a replacement worker (after a crash) timeout_worker_healthcheck
+    seconds to be ready; its default, 5 s, is less than a worker takes to load under load."""
+    calls: list[Any] = []
+    monkeypatch.setattr(server, "supervise", lambda config, directory: calls.append(config))
     monkeypatch.setattr(os, "environ", dict(os.environ))  # serve() exports the settings
     serve(Settings(store=tmp_path, workers=2))
-    (kwargs,) = calls
-    assert kwargs["timeout_worker_healthcheck"] == WORKER_HEALTHCHECK_S >= 30
+    (config,) = calls
+    assert config.timeout_worker_healthcheck == WORKER_HEALTHCHECK_S >= 30
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get(EXTENDED_ENV), reason=f"extended: set {EXTENDED_ENV}=1 (~20 s)")
-def test_sighup_to_the_supervisor_replaces_both_workers_under_load(
+def test_sighup_to_the_supervisor_reloads_both_workers_in_place_under_load(
     default_store: Path, tmp_path: Path
 ) -> None:
-    """SIGHUP to uvicorn's supervisor replaces the workers one by one, each replacement loading
-    the new bundle. A retired worker's keep-alive connections can be reset, so clients may see
-    an error there: counted, and bounded, not forbidden (SIGHUP each worker for zero)."""
+    """SIGHUP to the supervisor publishes a reload that both workers apply in place
+    (app.api.workers): the same worker processes, the new bundle, no request failed."""
     store_dir = copy_store(default_store, tmp_path / "store")
     v1 = store.resolve(store_dir)[1]
     with Server(tmp_path, store_dir, workers=2) as srv:
@@ -190,14 +191,12 @@ def test_sighup_to_the_supervisor_replaces_both_workers_under_load(
             _until(lambda: load.total > 60, what="the load to start")
             v2 = republish(store_dir).version
             os.kill(srv.pid, signal.SIGHUP)
-            _until(
-                lambda: len(set(worker_pids(srv.pid)) - set(first)) == 2, timeout=120, what="both replaced"
-            )
             _until(lambda: all(set(seen[-20:]) == {v2} for seen in load.versions), what=f"only {v2}")
+        assert worker_pids(srv.pid) == first  # reloaded, not replaced
     for seen in load.versions:
         assert set(seen) <= {v1, v2}
-    assert len(load.failures) <= 0.01 * load.total, load.failures[:5]
+    assert load.failures == [], load.failures[:5]
     record(
         "reload under load (2 workers, SIGHUP to the supervisor)",
-        f"{load.total} requests, {len(load.failures)} failed (connection reset)",
+        f"{load.total} requests, {len(load.failures)} failed",
     )
