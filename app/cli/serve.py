@@ -28,6 +28,7 @@ SERVE_FLAGS = (
     "model_version",
     "host",
     "port",
+    "grpc_port",
     "workers",
     "tolerance_mm",
     "log_level",

@@ -1,5 +1,6 @@
-"""The Open Inference Protocol (KServe V2) over REST: health, metadata, inference, and the
-model-repository extension's index.
+"""The Open Inference Protocol (KServe V2) over REST: health, metadata, inference (with the
+binary tensor data extension, :mod:`app.api.binary`), and the model-repository extension's
+index (its load and unload: :mod:`app.api.routes.repository`).
 
 Errors under ``/v2`` have the protocol's ``{"error": "..."}`` body (see
 :mod:`app.api.errors`). Every served model has its metadata, readiness and inference
@@ -8,16 +9,16 @@ routes, each also under ``/versions/{version}`` for the version served.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
-from app.api import admission
+from app.api import admission, binary
 from app.api.body import JSON, parse_json, read_body, require_media
 from app.api.deps import ModelDep, RuntimeDep, Serving
-from app.api.encode import json_bytes
 from app.api.errors import ApiProblem
 from app.api.limits import run_blocking
 from app.api.oip import (
@@ -73,9 +74,14 @@ async def ready(request: Request, runtime: RuntimeDep) -> JSONResponse:
     return JSONResponse(body, 200 if reason is None else 503)
 
 
+def extensions() -> list[str]:
+    """The protocol's extensions this server offers (REST and gRPC alike)."""
+    return ["binary_tensor_data", "model_repository"]
+
+
 @router.get("", summary="Server metadata", response_model=ServerMetadata)
 async def server_metadata(request: Request) -> dict[str, Any]:
-    return {"name": SERVER_NAME, "version": request.app.version, "extensions": []}
+    return {"name": SERVER_NAME, "version": request.app.version, "extensions": extensions()}
 
 
 @router.post(
@@ -105,11 +111,10 @@ async def server_metadata(request: Request) -> dict[str, Any]:
     },
 )
 async def repository_index(request: Request, runtime: RuntimeDep) -> list[dict[str, Any]]:
-    """Every bundle name the service was asked to serve, with its version, state (READY or
-    UNAVAILABLE) and the reason (a failed load, or a failed reload while the previous
-    version keeps serving). ``{"ready": true}`` lists only the ready ones. (Of the
-    model-repository extension only the index is offered: models are loaded by
-    ``ATGP_MODELS`` and reloaded by SIGHUP or ``POST /admin/reload``, not by load/unload.)"""
+    """Every bundle name the service was asked to serve (or loaded since), with its version,
+    state (READY or UNAVAILABLE) and the reason (a failed load, a failed reload while the
+    previous version keeps serving, or "unloaded"). ``{"ready": true}`` lists only the
+    ready ones. Load and unload: ``POST /v2/repository/models/{name}/load|unload``."""
     body = await read_body(request, runtime.settings.max_body_bytes)
     only_ready = False
     if body.strip():
@@ -133,25 +138,54 @@ async def infer(request: Request, serving: ModelDep) -> Response:
     """Score the ``dh`` tensor ([N, T, C] of the model's study, FP32 or FP64, flat or nested
     data). The document shows one trajectory (shape [1, T, C]): JSON Schema cannot tie the
     length of ``data`` to ``shape[0]``; N trajectories (shape [N, T, C], N ≤
-    ``ATGP_MAX_BATCH_JSON``, data N·T·C flat or N nested) are accepted all the same."""
-    if "inference-header-content-length" in request.headers:
-        raise ApiProblem(400, "unsupported-extension", "the binary tensor data extension is not supported")
+    ``ATGP_MAX_BATCH_JSON``, data N·T·C flat or N nested) are accepted all the same.
+
+    The binary tensor data extension too, as Triton's clients send it by default: with an
+    ``Inference-Header-Content-Length`` header, the body is that many bytes of this JSON
+    (the input with ``parameters.binary_data_size`` instead of ``data``) followed by the
+    tensor's bytes, little-endian row-major (N ≤ ``ATGP_MAX_BATCH_NPY``). Outputs asked for
+    with ``parameters.binary_data`` (or all, with the request's ``binary_data_output``) come
+    back the same way: ``application/octet-stream``, the header saying where the JSON ends."""
     # KServe and Triton clients do not always label their JSON.
     require_media(request, (JSON, _OCTET), missing=JSON)
+    encoding = request.headers.get("content-encoding", "identity").strip().lower()
+    if encoding != "identity":  # tritonclient compresses when asked to: say so, not "malformed JSON"
+        raise ApiProblem(
+            415,
+            "unsupported-encoding",
+            f"Content-Encoding {encoding!r} is not accepted; send the body uncompressed",
+            errors=[{"loc": ["header", "content-encoding"], "msg": "expected identity"}],
+        )
+    header_bytes = binary.header_length(request.headers.get(binary.HEADER))
+    settings = serving.runtime.settings
     study = serving.loaded.model.study
-    admission.declare_output(request, "json", (study.n_steps, study.n_columns))
-    body = await read_body(request, serving.runtime.settings.max_body_bytes)
+    shape = (study.n_steps, study.n_columns)
+    admission.declare_output(request, "json", shape)
+    if header_bytes is not None:
+        coster = functools.partial(
+            binary.body_cost,
+            header_bytes=header_bytes,
+            max_body_bytes=settings.max_body_bytes,
+            max_json_trajectories=settings.max_batch_json,
+            shape=shape,
+        )
+        admission.declare_body(request, header_bytes, coster)
+    body = await read_body(request, settings.max_body_bytes)
     request_id = request.scope.get("atgp.request_id")
-    return await run_blocking(request, _infer, serving, body, request_id)
+    return await run_blocking(request, _infer, serving, body, header_bytes, request_id)
 
 
-def _infer(serving: Serving, body: bytes, request_id: str | None) -> Response:
+def _infer(serving: Serving, body: bytes, header_bytes: int | None, request_id: str | None) -> Response:
     runtime, loaded = serving.runtime, serving.loaded
-    request = parse_json(InferRequest, body)
-    inference = parse_infer(request, loaded, serving.catalog, runtime.settings.max_batch_json)
+    header, tail = binary.split(body, header_bytes)
+    request = parse_json(InferRequest, header)
+    inference = parse_infer(request, loaded, serving.catalog, runtime.settings, tail)
     scores = runtime.score(loaded, inference.dh, inference.tolerance_mm)
-    response = infer_response(inference, request.id or request_id, loaded, scores)
-    return Response(json_bytes(response), media_type=JSON)
+    response, arrays = infer_response(inference, request.id or request_id, loaded, scores)
+    content, json_length = binary.encode(response, arrays)
+    if json_length is None:
+        return Response(content, media_type=JSON)
+    return Response(content, media_type=_OCTET, headers={binary.HEADER: str(json_length)})
 
 
 def _model_route(path: str, endpoint: Callable[..., Any], method: str, **kwargs: Any) -> None:
