@@ -15,6 +15,11 @@ target is met. Rules:
     AK-MCS's learning function on the failure margin: ``U = |tolerance − deviation| / σ``
     per step (σ: predictive std of the deviation, to first order), the smallest over the
     steps per trajectory; label the smallest U; stop when every U is above ``stop_u``.
+
+Those targets are for labels from the study's own FK. With measured labels (``prior: dh``)
+the loop stops on :mod:`app.learning.stopping`'s ``settled`` rule instead, whatever the
+selection. Either way it never stops by its rule below ``min_labels`` and always at
+``max_labels``; :attr:`LoopResult.stop` records why it stopped and at what figures.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from app.learning.features import choose_features
 from app.learning.model import ATGPRegressor, Features, Prepared, Prior
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.source_domain import synthetic_source
+from app.learning.stopping import StopCheck, check_selection_target, check_settled, stop_rule
 
 __all__ = ["Iteration", "LoopResult", "resolve_prior", "run_active_loop", "selection_scores"]
 
@@ -44,9 +50,17 @@ Labeller = Callable[[NDArray[np.intp]], NDArray[np.float64]]
 @dataclass(frozen=True)
 class Iteration:
     labels: int  # target samples in the training set at this fit
-    criterion: float  # the rule's figure over the remaining candidates (mm, or U)
+    criterion: float  # the stop rule's figure (mm, U, or for settled its largest figure/threshold)
     chosen: int | None  # pool index labelled next (None: stopped)
     seconds: float  # since the loop started
+    check: StopCheck | None = None  # the stop rule's figures and thresholds at this fit
+
+    def as_dict(self) -> dict[str, Any]:
+        """The manifest's history entry; the settled rule's figures where it applies."""
+        out = {k: v for k, v in asdict(self).items() if k != "check"}
+        if self.check is not None and self.check.rule == "settled":
+            out["figures"] = dict(self.check.figures)
+        return out
 
 
 @dataclass
@@ -54,9 +68,22 @@ class LoopResult:
     model: ATGPRegressor
     labelled: NDArray[np.intp]
     history: list[Iteration] = field(default_factory=list)
-    stopped: str = "budget"
+    stopped: str = "budget"  # "target" (the rule) or "budget" (the ceiling or an exhausted pool)
     source_samples: int = 0
     candidates: int = 0
+    reason: str = "budget"  # why the loop stopped: "rule", "budget" or "pool"
+
+    @property
+    def stop(self) -> dict[str, Any]:
+        """Why the loop stopped, after how many labels, and the rule's figures and thresholds there."""
+        check = self.history[-1].check if self.history else None
+        return {
+            "reason": self.reason,
+            "labels": len(self.labelled),
+            "rule": None if check is None else check.rule,
+            "criterion": {} if check is None else dict(check.figures),
+            "threshold": {} if check is None else dict(check.thresholds),
+        }
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -64,7 +91,8 @@ class LoopResult:
             "source_samples": self.source_samples,
             "candidates": self.candidates,
             "stopped": self.stopped,
-            "history": [asdict(it) for it in self.history],
+            "stop": self.stop,
+            "history": [it.as_dict() for it in self.history],
             "seconds": self.history[-1].seconds if self.history else 0.0,
         }
 
@@ -130,6 +158,7 @@ def run_active_loop(
     pool_truth_mm: NDArray[np.float64] | None = None,
     progress: Callable[[Iteration], None] | None = None,
     study: Study = SPEC_STUDY,
+    fitted: Callable[[ATGPRegressor], None] | None = None,
 ) -> LoopResult:
     """Train an :class:`ATGPRegressor` by active enrichment from a candidate pool.
 
@@ -137,6 +166,9 @@ def run_active_loop(
     it is called once for the initial design, then once per labelled sample.
     ``pool_truth_mm`` is needed by the ``max_error`` rule only. ``features: auto`` is
     resolved here, once the chain is fitted (:func:`app.learning.features.choose_features`).
+    ``fitted`` sees every fitted model, before its iteration reaches ``progress``: the model
+    of the labels so far, when ``label`` then fails (a campaign asking for what it has not
+    measured).
 
     The chain is fitted once and fixed, so the candidates' model inputs are built once
     (:meth:`ATGPRegressor.prepare`) and every iteration scores all candidates, the labelled
@@ -145,7 +177,7 @@ def run_active_loop(
     single-threaded throughout (see :mod:`app.learning.blas`).
     """
     with single_threaded_blas():
-        return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study)
+        return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study, fitted)
 
 
 def _run_active_loop(
@@ -155,6 +187,7 @@ def _run_active_loop(
     pool_truth_mm: NDArray[np.float64] | None,
     progress: Callable[[Iteration], None] | None,
     study: Study,
+    fitted: Callable[[ATGPRegressor], None] | None,
 ) -> LoopResult:
     start = time.perf_counter()
     chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(pool_dh, pool_truth_mm)
@@ -198,6 +231,8 @@ def _run_active_loop(
         ).fit(pool_dh[labelled], labels, source_dh, source_mm)
         if prepared is None:
             prepared = model.prepare(pool_dh[candidates])
+        if fitted is not None:
+            fitted(model)
         n_remaining = len(candidates) - len(labelled)
         scores = _prepared_scores(model, prepared, config.selection, study.tolerance_mm, truth)
         scores[is_labelled] = -np.inf
@@ -206,21 +241,24 @@ def _run_active_loop(
             criterion = float("nan")
         else:
             criterion = float(-scores[best]) if config.selection == "u" else float(scores[best])
-        # A std target is met only by a model the targets determine: an undetermined
+        # A target is met only by a model the targets determine: an undetermined
         # regressor's std is a prior's (or, for taylor's, the float64 floor), not an estimate.
-        met = bool(model.determined_.all()) and (
-            (config.selection == "max_std" and config.stop_std_mm is not None and criterion < config.stop_std_mm)
-            or (config.selection == "u" and config.stop_u is not None and criterion > config.stop_u)
-        )
+        determined = bool(model.determined_.all())
+        if stop_rule(config, model) == "settled":
+            check = check_settled(config, model, prepared, study, best if n_remaining else None, determined)
+        else:
+            check = check_selection_target(config, criterion, determined)
+        met = check.met and len(labelled) >= (config.min_labels or 0)
         done = met or len(labelled) >= config.max_labels or n_remaining == 0
         chosen = None if done else int(candidates[best])
-        iteration = Iteration(len(labelled), criterion, chosen, time.perf_counter() - start)
+        iteration = Iteration(len(labelled), check.criterion, chosen, time.perf_counter() - start, check)
         result.history.append(iteration)
         if progress is not None:
             progress(iteration)
         if done:
             result.model, result.labelled = model, labelled
             result.stopped = "target" if met else "budget"
+            result.reason = "rule" if met else ("budget" if len(labelled) >= config.max_labels else "pool")
             return result
         assert chosen is not None
         is_labelled[best] = True

@@ -39,7 +39,10 @@ class TrainConfig(BaseModel):
         ge=10, description="Candidate target trajectories (simulated unless --target-data)."
     )
     initial_samples: int = Field(10, ge=2, description="Target samples labelled before the active loop.")
-    max_labels: int = Field(ge=2, description="Label budget: calls of the true FK on target samples.")
+    min_labels: int | None = Field(
+        None, ge=2, description="Floor: the stop rule is not applied below this many labels (default: initial_samples)."
+    )
+    max_labels: int = Field(ge=2, description="Ceiling, the label budget: the loop stops here whatever its rule says.")
     # Preprocessing
     z_threshold: float = Field(3.5, gt=0, description="Modified Z-score threshold for outliers.")
     variance_share: float = Field(0.95, gt=0, le=1, description="PCA keeps this share of the variance.")
@@ -74,11 +77,32 @@ class TrainConfig(BaseModel):
         None, gt=0, description="max_std: stop when every candidate's std is below."
     )
     stop_u: float | None = Field(None, gt=0, description="u: stop when every candidate's U is above.")
+    # The stop rule for measured labels (prior dh): app.learning.stopping, docs/design.md
+    stop_std_to_noise: float = Field(
+        1.0, gt=0, description="measured labels: the model's std (rms over the pool) at most this times the noise it learnt."
+    )
+    stop_flips: float = Field(
+        0.002, gt=0, le=1, description="measured labels: one more measurement is expected to change at most this "
+        "share of the pool's pass/fail verdicts.",
+    )
+    stop_pf_shift: float = Field(
+        0.5, gt=0, description="measured labels: one more measurement is expected to move Pf by at most this "
+        "times the half-width of its 95 % interval on the pool.",
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> TrainConfig:
         if self.initial_samples > self.max_labels:
-            raise ValueError("initial_samples must not exceed max_labels")
+            raise ValueError(
+                f"initial_samples must not exceed max_labels (the initial design is {self.initial_samples} "
+                f"labels, the budget {self.max_labels})"
+            )
+        if self.min_labels is not None and self.min_labels < self.initial_samples:
+            raise ValueError(
+                f"min_labels ({self.min_labels}) is below the initial design (initial_samples {self.initial_samples})"
+            )
+        if self.min_labels is not None and self.min_labels > self.max_labels:
+            raise ValueError(f"min_labels ({self.min_labels}) exceeds max_labels ({self.max_labels})")
         if self.max_labels > self.pool_size:
             raise ValueError("max_labels must not exceed pool_size")
         return self
@@ -133,5 +157,6 @@ def load_config(preset: str, config_file: Path | None = None, **overrides: Any) 
         return TrainConfig(**fields)
     except ValidationError as exc:
         first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "config"
-        raise ConfigError(f"invalid config: {where}: {first['msg']}") from None
+        where = ".".join(str(p) for p in first["loc"])
+        message = first["msg"].removeprefix("Value error, ")
+        raise ConfigError(f"invalid config: {where}: {message}" if where else f"invalid config: {message}") from None

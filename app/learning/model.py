@@ -344,7 +344,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         self.plan_: _LinearPlan | None = None
         if self.kernel != "linear":
             return
-        w, r, noise, y_mean, y_std = [], [], [], [], []
+        w, r, noise, label_noise, y_mean, y_std = [], [], [], [], [], []
         for gpr in self.regressors_:
             params = gpr.kernel_.get_params()
             c, sigma0, white = params["k1__k1__constant_value"], params["k1__k2__sigma_0"], params["k2__noise_level"]
@@ -364,6 +364,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             vals, vecs = np.linalg.eigh(cov)
             r.append(vecs * np.sqrt(np.clip(vals, 0.0, None)))
             noise.append(0.0 if self.prior == "dh" else white)  # dh: the std of the true position
+            label_noise.append((white, white / c))  # a label's noise variance, with and without the t scale
             y_mean.append(mean_at)
             y_std.append(scale)
         steps, p = self.study.n_steps, len(w[0])
@@ -374,6 +375,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             w=np.ascontiguousarray(np.array(w).reshape(steps, 3, p)),
             r=np.ascontiguousarray(rr.transpose(0, 1, 3, 2).reshape(steps, 3 * p, p)),
             noise=np.array(noise).reshape(steps, 3, 1),
+            label_noise=np.array(label_noise).reshape(steps, 3, 2),
             y_mean=np.array(y_mean).reshape(steps, 3, 1),
             y_std=np.array(y_std).reshape(steps, 3, 1),
         )
@@ -528,6 +530,51 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
                 out_mean[part] += prior
         return (out_mean if mean else None), out_std
 
+    # -- what one more label would change (the active loop's stop rule for measured labels) ----
+    def noise_std_mm(self) -> NDArray[np.float64]:
+        """The labels' noise each linear regressor learnt, (T, 3) mm: its restricted-maximum-
+        likelihood estimate ``sqrt(RSS / (n − p))``, without the Student-t scale. With
+        ``prior="dh"`` this is the measurement noise (the tracker's, and any misfit of the
+        features)."""
+        plan = self._linear_plan()
+        return np.asarray(np.sqrt(plan.label_noise[:, :, 1]) * plan.y_std[:, :, 0])
+
+    def one_more_label(self, prepared: Prepared, at: int) -> NDArray[np.float64]:
+        """The std (n, T, 3) mm of the change in each prepared trajectory's mean that labelling
+        prepared trajectory ``at`` would bring, known before its label is.
+
+        Each regressor is Bayesian linear regression: a label ``y*`` at ``x*`` moves the mean at
+        ``x`` by ``cov(x, x*) / var(y*) · (y* − mean(x*))``, and under the model ``y* − mean(x*)``
+        is normal with variance ``var(y*)``, the posterior variance at ``x*`` plus the label's
+        noise; so the move is normal with std ``|cov(x, x*)| / sqrt(var(y*))``. A label costs
+        little change where its noise dominates ``var(y*)``, much where the weights are unknown.
+        """
+        plan = self._linear_plan()
+        if prepared.key != self._input_key():
+            raise ValueError("inputs were prepared for a model with another chain or other features")
+        if not 0 <= at < prepared.n:
+            raise IndexError(f"trajectory {at} of {prepared.n} prepared")
+        part = next(i for i, s in enumerate(prepared.parts) if s.start <= at < s.stop)
+        star = prepared.chunks[part][:, :, at - prepared.parts[part].start]  # (S, p)
+        out = np.empty((prepared.n, self.study.n_steps, 3))
+        with single_threaded_blas():
+            for t in range(self.study.n_steps):
+                s = min(t, star.shape[0] - 1)  # PCA designs are shared by every step
+                proj_star = (plan.r[t] @ star[s]).reshape(3, plan.p)  # Rᵀψ* per axis
+                var_label = np.einsum("aj,aj->a", proj_star, proj_star) + plan.label_noise[t, :, 0]
+                gain = plan.y_std[t, :, 0] / np.sqrt(var_label)
+                for chunk_part, chunk in zip(prepared.parts, prepared.chunks, strict=True):
+                    proj = (plan.r[t] @ chunk[s]).reshape(3, plan.p, -1)
+                    cross = np.einsum("ajk,aj->ak", proj, proj_star)  # cov(x, x*) per axis, normalised
+                    out[chunk_part, t, :] = (np.abs(cross) * gain[:, None]).T
+        return out
+
+    def _linear_plan(self) -> _LinearPlan:
+        check_is_fitted(self, "regressors_")
+        if self.plan_ is None:
+            raise ValueError(f"the {self.kernel} kernel has no weight-space form; the linear one has")
+        return self.plan_
+
     def _input_key(self) -> tuple[int, int, str, str, str, bool]:
         return (id(self.chain_), id(self.study), self.features, self.angle_squares, self.prior, self.plan_ is not None)
 
@@ -570,6 +617,7 @@ class _LinearPlan:
     w: NDArray[np.float64]  # (T, 3, p)
     r: NDArray[np.float64]  # (T, 3p, p); rows a p … a p + p − 1: axis a's Rᵀ
     noise: NDArray[np.float64]  # (T, 3, 1), normalised units
+    label_noise: NDArray[np.float64]  # (T, 3, 2): the white noise, and its REML estimate (unscaled by t)
     y_mean: NDArray[np.float64]  # (T, 3, 1), mm
     y_std: NDArray[np.float64]  # (T, 3, 1), mm
 

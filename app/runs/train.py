@@ -23,6 +23,7 @@ from app.domain.uncertainty import sample_dh
 from app.files.datasets import DataError, check_measured, load_labelled
 from app.learning.active import Iteration, LoopResult, run_active_loop
 from app.learning.config import TrainConfig
+from app.learning.model import ATGPRegressor
 from app.runs.labels import LabelError, LabelSource
 
 __all__ = ["Trained", "run_training", "train"]
@@ -60,12 +61,17 @@ def run_training(
     target_data: Path | None = None,
     labels: LabelSource | None = None,
     progress: Callable[[Iteration], None] | None = None,
+    fitted: Callable[[ATGPRegressor], None] | None = None,
 ) -> Trained:
     """The active loop on ``study`` and the manifest of its model, nothing written.
 
     ``target_data``: an NPZ of ``dh`` and ``position_mm`` to pick from instead of simulated
     candidates. ``labels``: measures the simulated candidates the loop picks instead of
     the study's FK; its failures (:class:`~app.runs.labels.LabelError`) propagate.
+    ``fitted`` sees every model the loop fits (:func:`~app.learning.active.run_active_loop`).
+    The manifest's ``training.stop`` says why the loop stopped (``reason``: ``rule``,
+    ``budget`` or ``pool``), after how many ``labels``, and the rule's figures
+    (``criterion``) against their ``threshold``.
     """
     if target_data is not None and labels is not None:
         raise ValueError("give either target data or a label source, not both")
@@ -101,7 +107,7 @@ def run_training(
     truth = None
     if config.selection == "max_error":  # the paper's oracle needs every candidate's truth
         truth = pool_mm if pool_mm is not None else study.forward_kinematics(pool_dh)
-    result = run_active_loop(config, pool_dh, label, truth, progress, study)
+    result = run_active_loop(config, pool_dh, label, truth, progress, study, fitted)
     model = result.model
     chain = model.chain_
     summary = result.summary() | {
