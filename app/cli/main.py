@@ -74,7 +74,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from app.runs.train import train
 
     study = _study(args)
-    config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
+    config = _train_config(args)
     labels = None
     if args.label_command is not None:
         from app.runs.labels import CommandLabels
@@ -98,7 +98,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(
             f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
             f"{t['target_labels']} target labels, {t['source_samples']} source samples, "
-            f"stopped on {t['stopped']}, {t['seconds']:.1f} s"
+            f"stopped on {t['stop']['reason']}, {t['seconds']:.1f} s"
             + measured
         )
     return 0
@@ -309,7 +309,7 @@ def _replaying(config: Any, quiet: bool) -> Iterator[Callable[[Any], None]]:
 def cmd_campaign_start(args: argparse.Namespace) -> int:
     from app.runs.campaign import Campaign
 
-    config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
+    config = _train_config(args)
     campaign = Campaign.start(Path(args.dir), _study(args), config)
     if not args.quiet:
         print(
@@ -329,8 +329,10 @@ def cmd_campaign_next(args: argparse.Namespace) -> int:
     paths = campaign.write_next(state)
     if state.asked_dh is None:
         if not args.quiet:
+            reason = state.stop["reason"] if state.stop else "budget"
+            why = "its stop rule is met" if reason == "rule" else f"its {reason} is spent"
             print(
-                f"the loop is done after {state.measured} measured trajectories: "
+                f"the loop is done after {state.measured} measured trajectories ({why}): "
                 f"atgp campaign publish --dir {campaign.directory}"
             )
         return 0
@@ -363,57 +365,19 @@ def cmd_campaign_status(args: argparse.Namespace) -> int:
     from app.runs.campaign import Campaign
 
     campaign = Campaign.open(Path(args.dir))
-    config = campaign.config
-    with _replaying(config, args.quiet) as progress:
-        state = campaign.replay(progress)
-    seed = config.seed + 1 if args.seed is None else args.seed
-    status: dict[str, Any] = {
-        "campaign": str(campaign.directory),
-        "study": campaign.study.name,
-        "preset": config.preset,
-        "measured": state.measured,
-        "initial_samples": config.initial_samples,
-        "max_labels": config.max_labels,
-        "asked": len(state.asked_ids),
-        "done": state.done,
-        "criterion": None,
-        "pf": None,
-    }
-    if state.history:
-        last = state.history[-1]
-        target = config.stop_std_mm if config.selection == "max_std" else config.stop_u
-        status["criterion"] = {"rule": config.selection, "value": last.criterion, "stops_at": target}
-    with _replaying(config, args.quiet) as progress:
-        trained = campaign.current(state, progress)
-    if trained is not None:
-        bar = Progress("status Pf", args.samples, args.quiet, unit="trajectories")
-        status["pf"] = campaign.failure_estimate(trained, args.samples, seed, lambda d, _n: bar.update(d))
+    bars: list[Progress] = []  # the Pf bar starts after the replay's
+
+    def pf_progress(done: int, total: int) -> None:
+        if not bars:
+            bars.append(Progress("status Pf", total, args.quiet, unit="trajectories"))
+        bars[0].update(done)
+
+    with _replaying(campaign.config, args.quiet) as progress:
+        status = campaign.status(args.samples, args.seed, progress, pf_progress)
     if args.json:
-        print(json.dumps(status))
-        return 0
-    if args.quiet:
-        return 0
-    print(
-        f"campaign {campaign.directory}: study {campaign.study.name}, preset {config.preset}; "
-        f"{state.measured} trajectories measured ({config.initial_samples} initial, at most {config.max_labels})"
-        + ("; the loop is done: publish" if state.done else f"; asked next: {len(state.asked_ids)}")
-    )
-    if status["criterion"] is not None:
-        c = status["criterion"]
-        unit = " mm" if c["rule"] == "max_std" else ""
-        side = "below" if c["rule"] == "max_std" else "above"
-        goal = "none" if c["stops_at"] is None else f"{side} {c['stops_at']:g}"
-        print(f"stopping criterion ({c['rule']}): {c['value']:.3g}{unit}, stops {goal}{unit}")
-    pf = status["pf"]
-    if pf is None:
-        print(f"no model yet: the initial {config.initial_samples} trajectories are not all measured")
-    else:
-        for label, key in (("current model", "model"), ("DH model alone", "dh_model")):
-            lo, hi = pf[key]["pf_ci95"]
-            print(
-                f"Pf, {label}: {pf[key]['pf']:.4%} [{lo:.4%}, {hi:.4%}] "
-                f"on {pf['samples']} fresh trajectories (seed {pf['seed']})"
-            )
+        print(json.dumps(status.as_dict()))
+    elif not args.quiet:
+        print("\n".join(status.lines()))
     return 0
 
 
@@ -427,12 +391,35 @@ def cmd_campaign_publish(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(
             f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
-            f"{t['labels']['measured']} measured trajectories, stopped on {t['stopped']}"
+            f"{t['labels']['measured']} measured trajectories, stopped on {t['stop']['reason']}"
         )
     return 0
 
 
+def _train_config(args: argparse.Namespace) -> Any:
+    """The preset, the config file, then --seed, --min-labels and --max-labels."""
+    config_file = Path(args.config) if args.config else None
+    return load_config(
+        args.preset, config_file, seed=args.seed, min_labels=args.min_labels, max_labels=args.max_labels
+    )
+
+
 # -- parser -----------------------------------------------------------------------------
+def label_budget_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--min-labels",
+        type=_positive_int,
+        metavar="N",
+        help="never stop by the stop rule below N labels (default: the initial design's)",
+    )
+    p.add_argument(
+        "--max-labels",
+        type=_positive_int,
+        metavar="N",
+        help="the label budget: stop at N labels whatever the rule says (default: the preset's, 30)",
+    )
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value <= 0:
@@ -514,6 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="JSON file overriding any config field")
     p.add_argument("--study", help="study file (STUDY.md): what to train; default: SPEC's UR5 problem")
     p.add_argument("--seed", type=_nonneg_int, help="training seed (default: the preset's)")
+    label_budget_options(p)
     p.add_argument("--name", help="bundle name (default: the study's name with --study, else the preset's)")
     source = p.add_mutually_exclusive_group()
     source.add_argument(
@@ -635,6 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--preset", default="default", choices=sorted(PRESETS), help="how to train")
     q.add_argument("--config", help="JSON file overriding any config field")
     q.add_argument("--seed", type=_nonneg_int, help="training seed (default: the preset's)")
+    label_budget_options(q)
     common(q, store=False)
     q.set_defaults(func=cmd_campaign_start)
     q = steps.add_parser(

@@ -19,7 +19,7 @@ from app.cli import main
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.config import TrainConfig, load_config
-from app.runs import campaign as campaign_module
+from app.runs import campaign_files
 from app.runs.campaign import Campaign, CampaignError, trajectory_id
 from app.runs.labels import CommandLabels
 from app.runs.train import train
@@ -148,25 +148,46 @@ def test_status_follows_the_loop(capsys: pytest.CaptureFixture[str], finished: d
     assert code == 0, err
     status = json.loads(out)
     assert status["done"] is True and status["measured"] == 13 and status["asked"] == 0
-    assert (
-        status["criterion"]["rule"] == "max_std" and status["criterion"]["value"] == history[-1]["criterion"]
-    )
+    criterion = status["criterion"]  # measured labels: the settled rule, its figures against its thresholds
+    assert criterion["rule"] == "settled" and criterion["value"] == history[-1]["criterion"]
+    assert criterion["figures"] == history[-1]["figures"] and criterion["stops_at"] == 1.0
+    assert set(criterion["thresholds"]) == {"std_to_noise", "flips", "pf_shift"}
+    assert status["stop"] == load_served_model(finished["tmp"] / "reference").manifest["training"]["stop"]
+    assert status["stop"]["reason"] == "budget" and status["stop"]["labels"] == 13  # 13 < the rule's 15
     pf = status["pf"]
     assert pf["samples"] == 5000 and pf["seed"] == 1
     lo, hi = pf["model"]["pf_ci95"]
     assert lo <= pf["model"]["pf"] <= hi and pf["model"]["pf"] != pf["dh_model"]["pf"]
 
 
-def test_status_mid_campaign_uses_the_current_model(tmp_path: Path, finished: dict[str, Any]) -> None:
+def test_status_mid_campaign_uses_the_current_model(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, finished: dict[str, Any]
+) -> None:
     directory = _start(tmp_path)
-    assert Campaign.open(directory).current(Campaign.open(directory).replay()) is None  # nothing measured
+    assert Campaign.open(directory).replay().model is None  # nothing measured
     _tell_npy(directory, _arm(_next(directory)), tmp_path)  # type: ignore[arg-type]
     _tell_npy(directory, _arm(_next(directory)), tmp_path)  # type: ignore[arg-type]
-    current = Campaign.open(directory).current(Campaign.open(directory).replay())
-    assert current is not None and current.result.model.n_target_labels_ == 11
+    replays = []
+    real_replay = Campaign.replay
+    monkeypatch.setattr(Campaign, "replay", lambda self, *a: replays.append(1) or real_replay(self, *a))
+    status = Campaign.open(directory).status(2000, 5)
+    assert replays == [1]  # one replay gives what is asked, the current model and the rule's figures
+    monkeypatch.undo()
+    state = Campaign.open(directory).replay()
+    current = state.model
+    assert current is not None and current.n_target_labels_ == 11 and not state.done
+    assert status.pf is not None and status.pf["model"]["n"] == 2000 and status.check == state.history[-1].check
     final = load_served_model(finished["tmp"] / "reference").surrogate
-    for mid, last in zip(current.result.model.regressors_, final.regressors_, strict=True):  # type: ignore[attr-defined]
+    for mid, last in zip(current.regressors_, final.regressors_, strict=True):  # type: ignore[attr-defined]
         np.testing.assert_array_equal(mid.X_train_[:11], last.X_train_[:11])  # the same first 11 trajectories
+    # ...and it is the model the loop fitted on those 11: the label command's run with a budget of 11
+    alone = train(load_config("default", **(FIELDS | {"max_labels": 11})), tmp_path / "s11",
+                  labels=CommandLabels(ARM, SPEC_STUDY)).artifacts["regressors"]  # fmt: skip
+    fresh = sample_dh(500, 778)
+    np.testing.assert_array_equal(
+        current.predict(fresh), load_served_model(tmp_path / "s11").surrogate.predict(fresh)
+    )
+    assert len(alone) == len(current.regressors_)
     estimate = Campaign.open(directory).failure_estimate(current, 3000, 5)
     assert estimate["model"]["n"] == 3000 and 0 < estimate["model"]["pf"] < 1
     with pytest.raises(CampaignError, match="training seed"):
@@ -361,11 +382,11 @@ def test_a_crash_while_telling_leaves_the_old_state_or_the_new(
     def crash(src: str, dst: str) -> None:
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(campaign_module.os, "replace", crash)
+    monkeypatch.setattr(campaign_files.os, "replace", crash)
     with pytest.raises(OSError):
         Campaign.open(directory).tell(tmp_path / "m.npy")
     assert _measured_bytes(directory) is None and not list(directory.glob(".measured*"))
-    monkeypatch.setattr(campaign_module.os, "replace", real_replace)
+    monkeypatch.setattr(campaign_files.os, "replace", real_replace)
     # a process killed between writing its temporary and replacing leaves debris: ignored, then removed
     debris = directory / ".measured.npz.dead.npz"
     debris.write_bytes(b"half a file")
@@ -377,7 +398,7 @@ def test_a_crash_while_telling_leaves_the_old_state_or_the_new(
 def test_tell_waits_for_the_lock(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     directory = _start(tmp_path)
     np.save(tmp_path / "m.npy", _arm(_next(directory)))  # type: ignore[arg-type]
-    monkeypatch.setattr(campaign_module, "LOCK_TIMEOUT_S", 0.2)
+    monkeypatch.setattr(campaign_files, "LOCK_TIMEOUT_S", 0.2)
     fd = os.open(directory / ".lock", os.O_RDWR | os.O_CREAT)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)  # as another tell would hold it
@@ -417,7 +438,9 @@ def test_campaign_cli_output(capsys: pytest.CaptureFixture[str], tmp_path: Path)
         capsys, "campaign", "status", "--dir", str(directory), "--samples", "2000", "--seed", "9"
     )
     assert code == 0
-    assert "stopping criterion (max_std)" in out and "Pf, current model" in out and "(seed 9)" in out
+    assert "stop rule (settled): not yet" in out and "Pf, current model" in out and "(seed 9)" in out
+    assert "positions: the model's std is" in out and "(stops at 1 or below)" in out
+    assert "verdicts: one more measurement is expected to change" in out and "(stops at 0.200% or below)" in out
     assert shlex.split(out)  # plain text
 
 
