@@ -1,6 +1,6 @@
 """A simulated real arm: measured positions that the DH model alone cannot predict.
 
-    python bench/simulated_arm.py [--arm N] [--noise-mm S] [--study FILE] DH.npy OUT.npy
+    python bench/simulated_arm.py [--arm N] [--noise-mm S] [--error-scale K] [--study FILE] DH.npy OUT.npy
     python bench/simulated_arm.py --arm N --noise-mm 0 SIM.npz MEASURED.npz
     python bench/simulated_arm.py --arm N --describe
 
@@ -31,6 +31,9 @@ drawn once from ``default_rng(N)`` within the ranges below (``--describe`` print
    drawn from a seed made of the arm number and the SHA-256 of the trajectory's DH
    matrix, so a trajectory's measurement does not depend on the batch it came in (and
    measuring it again gives the same numbers).
+
+``--error-scale K`` multiplies errors 1–4 by K (the compliance through 1/K of the stiffness):
+K = 4 makes an arm whose non-geometric errors reach 2–4 mm.
 
 Angles bend before the FK (compliance from the torques of the commanded pose, one pass:
 the deflection is a millionth of a radian's worth of a change in the torque). The FK here
@@ -74,18 +77,19 @@ class Arm:
     MASSES_KG = (8.4, 2.3, 2.7)  # upper arm, forearm, wrist (payload added)
 
     @classmethod
-    def draw(cls, number: int, n_joints: int = 6) -> Arm:
+    def draw(cls, number: int, n_joints: int = 6, scale: float = 1.0) -> Arm:
+        """Arm ``number``'s errors, each multiplied by ``scale`` (the same draws)."""
         rng = np.random.default_rng(number)
         sign = rng.choice([-1.0, 1.0], size=4)
         amplitude = [rng.uniform(0.003, 0.01) if i < 3 else rng.uniform(0.005, 0.02) for i in range(n_joints)]
         return cls(
             number=number,
             payload_kg=float(rng.uniform(0.0, 3.0)),
-            stiffness_nm_per_rad=(float(rng.uniform(1e5, 2.5e5)), float(rng.uniform(2e4, 5e4))),
-            gear_amplitude_deg=tuple(float(a) for a in amplitude),
+            stiffness_nm_per_rad=(float(rng.uniform(1e5, 2.5e5)) / scale, float(rng.uniform(2e4, 5e4)) / scale),
+            gear_amplitude_deg=tuple(float(a) * scale for a in amplitude),
             gear_phase_rad=tuple(float(p) for p in rng.uniform(0.0, 2 * np.pi, n_joints)),
-            beta_deg=float(sign[0] * rng.uniform(0.02, 0.06)),
-            tcp_mm=tuple(float(s * rng.uniform(0.05, 0.35)) for s in sign[1:]),  # type: ignore[arg-type]
+            beta_deg=float(sign[0] * rng.uniform(0.02, 0.06)) * scale,
+            tcp_mm=tuple(float(s * rng.uniform(0.05, 0.35)) * scale for s in sign[1:]),  # type: ignore[arg-type]
         )
 
 
@@ -180,11 +184,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("out", nargs="?", help="output NPY of measured positions (k, T, 3) mm, or NPZ")
     parser.add_argument("--arm", type=int, default=1, help="which arm (seed of its errors)")
     parser.add_argument("--noise-mm", type=float, default=0.005, help="tracker noise std per coordinate")
+    parser.add_argument("--error-scale", type=float, default=1.0, help="multiply the non-geometric errors by this")
     parser.add_argument("--study", help="study file; default SPEC's UR5 problem")
     parser.add_argument("--describe", action="store_true", help="print the arm's parameters as JSON")
     args = parser.parse_args(argv)
     study = load_study(args.study) if args.study else SPEC_STUDY
-    arm = Arm.draw(args.arm, study.n_joints)
+    arm = Arm.draw(args.arm, study.n_joints, args.error_scale)
     if args.describe:
         print(json.dumps(asdict(arm), indent=2))
         return 0

@@ -82,7 +82,7 @@ class TrainConfig(BaseModel):
         1.0, gt=0, description="measured labels: the model's std (rms over the pool) at most this times the noise it learnt."
     )
     stop_flips: float = Field(
-        0.002, gt=0, le=1, description="measured labels: one more measurement is expected to change at most this "
+        0.0025, gt=0, le=1, description="measured labels: one more measurement is expected to change at most this "
         "share of the pool's pass/fail verdicts.",
     )
     stop_pf_shift: float = Field(

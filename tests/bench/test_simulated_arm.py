@@ -90,3 +90,15 @@ def test_the_program(tmp_path: Path, dh: np.ndarray) -> None:
         np.testing.assert_array_equal(f["position_mm"], true_positions(dh[:4], Arm.draw(2)))
     described = subprocess.run([*program, "--describe"], check=True, capture_output=True, text=True).stdout
     assert json.loads(described)["number"] == 2
+
+
+def test_the_error_scale_multiplies_every_error_of_the_same_draw(dh: np.ndarray) -> None:
+    fk = SPEC_STUDY.forward_kinematics(dh)
+    assert Arm.draw(3, scale=1.0) == Arm.draw(3)
+    base, big = Arm.draw(3), Arm.draw(3, scale=4.0)
+    assert big.tcp_mm == tuple(4 * t for t in base.tcp_mm) and big.beta_deg == 4 * base.beta_deg
+    assert big.stiffness_nm_per_rad == tuple(k / 4 for k in base.stiffness_nm_per_rad)
+    error = np.linalg.norm(true_positions(dh, big) - fk, axis=-1)
+    small = np.linalg.norm(true_positions(dh, base) - fk, axis=-1)
+    np.testing.assert_allclose(error, 4 * small, rtol=0.02)  # nearly linear in the errors at this size
+    assert 1.0 < error.max() <= 4.0
