@@ -368,8 +368,37 @@ def test_train_refuses_bad_config(
 
 
 @pytest.mark.parametrize(
+    ("flags", "needle"),
+    [
+        (["--min-labels", "40"], "min_labels (40) exceeds max_labels (30)"),
+        (["--min-labels", "5"], "min_labels (5) is below the initial design (initial_samples 10)"),
+        (["--max-labels", "5"], "initial_samples must not exceed max_labels"),
+        (["--min-labels", "20", "--max-labels", "15"], "min_labels (20) exceeds max_labels (15)"),
+        (["--max-labels", "50000"], "max_labels must not exceed pool_size"),
+    ],
+)
+@pytest.mark.parametrize("command", [["train"], ["campaign", "start", "--dir", "camp"]])
+def test_label_floor_and_ceiling_refused(
+    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    command: list[str],
+    flags: list[str],
+    needle: str,
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    code, stdout, err = run(capsys, *command, *flags, "--quiet", *(["--store", "store"] if command == ["train"] else []))
+    assert code == 1 and stdout == ""
+    assert_one_line_error(err, command[0], needle)
+    assert list(tmp_path.iterdir()) == []  # nothing trained, no campaign started
+
+
+@pytest.mark.parametrize(
     "argv",
     [
+        ["train", "--min-labels", "0"],
+        ["train", "--max-labels", "ten"],
+        ["campaign", "start", "--dir", "c", "--min-labels", "-3"],
         ["train", "--preset", "nope"],
         ["simulate", "--samples", "-5", "--seed", "1", "--out", "x.npz"],
         ["simulate", "--samples", "0", "--seed", "1", "--out", "x.npz"],

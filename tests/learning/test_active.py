@@ -192,3 +192,55 @@ def test_auto_prior_tells_the_studys_simulator_from_measurements(pool: tuple[np.
     result = run_active_loop(config, dh, lambda idx: measured[idx], None)
     assert (result.model.prior, result.model.features, result.source_samples) == ("dh", "linear", 0)
     assert result.model.n_source_ == 0
+
+
+def _measured(pool: tuple[np.ndarray, np.ndarray], noise_mm: float = 0.005) -> Any:
+    """Labels of a real arm: an offset the DH model does not hold, and tracker noise."""
+    truth = pool[1]
+    measured = truth + 0.2 + np.random.default_rng(4).normal(0.0, noise_mm, truth.shape)
+    return lambda idx: measured[idx]
+
+
+def test_measured_labels_stop_on_the_settled_rule_and_record_it(pool: tuple[np.ndarray, np.ndarray]) -> None:
+    config = _config(features="auto", prior="auto", max_labels=30, stop_std_mm=1e-4)
+    result = run_active_loop(config, pool[0], _measured(pool), None)
+    stop = result.stop
+    assert result.reason == "rule" == stop["reason"] and result.stopped == "target"
+    assert stop["rule"] == "settled" and stop["labels"] == len(result.labelled) < config.max_labels
+    last = result.history[-1]
+    assert last.check is not None and last.check.met and stop["criterion"] == last.check.figures
+    assert all(stop["criterion"][k] <= stop["threshold"][k] for k in stop["threshold"])
+    # every earlier fit missed at least one threshold, and its figures are in the history
+    for it in result.history[:-1]:
+        assert it.check is not None and not it.check.met and it.criterion > 1
+        assert it.as_dict()["figures"] == it.check.figures
+    assert result.summary()["stop"] == stop
+
+
+def test_min_labels_is_a_floor_under_the_rule(pool: tuple[np.ndarray, np.ndarray]) -> None:
+    config = _config(features="auto", prior="auto", max_labels=30)
+    free = run_active_loop(config, pool[0], _measured(pool), None)
+    floor = len(free.labelled) + 3
+    held = run_active_loop(config.model_copy(update={"min_labels": floor}), pool[0], _measured(pool), None)
+    assert len(held.labelled) == floor and held.reason == "rule"  # met all along, applied from the floor
+    assert [it.chosen for it in held.history[: len(free.history) - 1]] == [it.chosen for it in free.history[:-1]]
+    capped = run_active_loop(config.model_copy(update={"max_labels": floor - 5}), pool[0], _measured(pool), None)
+    assert len(capped.labelled) == floor - 5 and capped.reason == "budget" and capped.stop["rule"] == "settled"
+    assert capped.stop["labels"] == floor - 5 and not capped.history[-1].check.met  # type: ignore[union-attr]
+
+
+def test_the_stop_record_of_the_studys_own_fk(pool: tuple[np.ndarray, np.ndarray]) -> None:
+    result, _, _ = _run(_config(stop_std_mm=1e9, max_labels=30), pool)
+    assert result.stop == {
+        "reason": "rule",
+        "labels": 23,  # the first determined fit (22 kinematic coefficients)
+        "rule": "max_std",
+        "criterion": {"max_std_mm": result.history[-1].criterion},
+        "threshold": {"max_std_mm": 1e9},
+    }
+    assert "figures" not in result.summary()["history"][-1]  # the history as before the settled rule
+    # a pool (a user's labelled one) with fewer candidates than the budget: every candidate labelled
+    config = _config(pool_size=20, max_labels=20, features="linear")
+    exhausted = run_active_loop(config, pool[0][:15], Spy(pool[1][:15]), None)
+    assert exhausted.candidates == 15 == exhausted.stop["labels"]
+    assert exhausted.stop["reason"] == "pool" and exhausted.stopped == "budget"

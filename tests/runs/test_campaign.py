@@ -28,7 +28,7 @@ from cli.helpers import assert_one_line_error, run
 
 ROOT = Path(__file__).resolve().parents[2]
 ARM = [sys.executable, str(ROOT / "bench" / "simulated_arm.py"), "--arm", "2"]
-FIELDS = {"pool_size": 300, "max_labels": 13}
+FIELDS = {"pool_size": 300, "max_labels": 20}  # the stop rule ends the loop before 20
 
 
 def _config() -> TrainConfig:
@@ -113,7 +113,9 @@ def test_the_campaign_publishes_the_label_command_model(finished: dict[str, Any]
     np.testing.assert_array_equal(mean_a, mean_b)  # bit for bit
     np.testing.assert_array_equal(std_a, std_b)
     a, b = published.manifest["training"], reference.manifest["training"]
-    assert a["labels"]["calls"] == b["labels"]["calls"] == [10, 1, 1, 1]
+    n = b["target_labels"]
+    assert a["labels"]["calls"] == b["labels"]["calls"] == [10] + [1] * (n - 10)
+    assert a["stop"] == b["stop"] and b["stop"]["reason"] == "rule" and n < FIELDS["max_labels"]
     assert a["labels"]["source"] == "campaign" and b["labels"]["source"] == "command"
     assert [(h["labels"], h["criterion"], h["chosen"]) for h in a["history"]] == [
         (h["labels"], h["criterion"], h["chosen"]) for h in b["history"]
@@ -123,7 +125,8 @@ def test_the_campaign_publishes_the_label_command_model(finished: dict[str, Any]
 
 def test_it_asks_the_initial_design_then_one_trajectory_at_a_time(finished: dict[str, Any]) -> None:
     sizes = [len(dh) for dh in finished["asked"]]
-    assert sizes == [10, 1, 1, 1]
+    n = finished["reference"].manifest["training"]["target_labels"]
+    assert sizes == [10] + [1] * (n - 10)
     pool = {trajectory_id(m): m for m in sample_dh(FIELDS["pool_size"], 0)}
     for dh, state in zip(finished["asked"], finished["statuses"], strict=True):
         assert state.asked_ids == [trajectory_id(m) for m in dh]
@@ -147,13 +150,18 @@ def test_status_follows_the_loop(capsys: pytest.CaptureFixture[str], finished: d
     )
     assert code == 0, err
     status = json.loads(out)
-    assert status["done"] is True and status["measured"] == 13 and status["asked"] == 0
+    n = len(history) + 9
+    assert status["done"] is True and status["measured"] == n and status["asked"] == 0
     criterion = status["criterion"]  # measured labels: the settled rule, its figures against its thresholds
     assert criterion["rule"] == "settled" and criterion["value"] == history[-1]["criterion"]
     assert criterion["figures"] == history[-1]["figures"] and criterion["stops_at"] == 1.0
     assert set(criterion["thresholds"]) == {"std_to_noise", "flips", "pf_shift"}
     assert status["stop"] == load_served_model(finished["tmp"] / "reference").manifest["training"]["stop"]
-    assert status["stop"]["reason"] == "budget" and status["stop"]["labels"] == 13  # 13 < the rule's 15
+    assert status["stop"]["reason"] == "rule" and status["stop"]["labels"] == n < FIELDS["max_labels"]
+    assert all(criterion["figures"][k] <= v for k, v in criterion["thresholds"].items())  # met
+    code, out, err = run(capsys, "campaign", "status", "--dir", str(finished["dir"]), "--samples", "2000")
+    assert code == 0 and f"{n} trajectories measured" in out and "the loop is done (its stop rule is met)" in out
+    assert "stop rule (settled): met" in out
     pf = status["pf"]
     assert pf["samples"] == 5000 and pf["seed"] == 1
     lo, hi = pf["model"]["pf_ci95"]
@@ -362,7 +370,8 @@ def test_the_loop_order_is_enforced_at_both_ends(
     assert code == 1
     assert_one_line_error(err, "campaign", "the loop is done")
     code, out, _ = run(capsys, "campaign", "next", "--dir", str(finished["dir"]))
-    assert code == 0 and "the loop is done after 13 measured trajectories" in out
+    n = finished["reference"].manifest["training"]["target_labels"]
+    assert code == 0 and f"the loop is done after {n} measured trajectories (its stop rule is met)" in out
     directory = _start(tmp_path)
     code, _, err = run(
         capsys, "campaign", "publish", "--dir", str(directory), "--store", str(tmp_path / "s"), "--quiet"
@@ -440,7 +449,7 @@ def test_campaign_cli_output(capsys: pytest.CaptureFixture[str], tmp_path: Path)
     assert code == 0
     assert "stop rule (settled): not yet" in out and "Pf, current model" in out and "(seed 9)" in out
     assert "positions: the model's std is" in out and "(stops at 1 or below)" in out
-    assert "verdicts: one more measurement is expected to change" in out and "(stops at 0.200% or below)" in out
+    assert "verdicts: one more measurement is expected to change" in out and "(stops at 0.250% or below)" in out
     assert shlex.split(out)  # plain text
 
 

@@ -84,6 +84,14 @@ def test_manifest(default_bundle: store.Bundle, default_config: TrainConfig, def
     assert t["source_samples"] == 100 and t["oracle"] is False
     assert [h["labels"] for h in t["history"]] == list(range(10, t["target_labels"] + 1))
     assert t["stopped"] in ("target", "budget") and t["seconds"] > 0
+    # labels from the study's own FK: today's rule, the largest std against stop_std_mm
+    assert t["stop"] == {
+        "reason": "rule" if t["stopped"] == "target" else "budget",
+        "labels": t["target_labels"],
+        "rule": "max_std",
+        "criterion": {"max_std_mm": t["history"][-1]["criterion"]},
+        "threshold": {"max_std_mm": default_config.stop_std_mm},
+    }
     assert t["pool"] == {"size": 3000, "source": "simulated, seed 0"}
     assert 15 <= t["pca_components"] <= 25
 
@@ -175,6 +183,12 @@ def test_a_label_source_measures_the_simulated_candidates_the_loop_picks(
     assert calls == [small.initial_samples] + [1] * (len(calls) - 1)
     assert t["labels"] == {"source": "offset", "offset_mm": 0.4, "measured": sum(calls), "calls": calls}
     assert t["target_labels"] == sum(calls)  # every measured trajectory is trained on
+    # measured labels: the settled rule stopped the loop before its budget, and says at what figures
+    stop = t["stop"]
+    assert stop["reason"] == "rule" and stop["rule"] == "settled" and stop["labels"] == sum(calls) < small.max_labels
+    assert set(stop["criterion"]) == set(stop["threshold"]) == {"std_to_noise", "flips", "pf_shift"}
+    assert all(stop["criterion"][k] <= stop["threshold"][k] for k in stop["threshold"])
+    assert stop["criterion"] == t["history"][-1]["figures"]
     assert t["pool"] == {"size": small.pool_size, "source": "simulated, seed 0"}
     # every measured matrix is a candidate of the seed's pool, and the model learned the offset
     pool = {m.tobytes() for m in sample_dh(small.pool_size, small.seed)}
