@@ -130,9 +130,13 @@ class CampaignFiles:
             raise CampaignError(
                 f"{path}: campaign format version {doc.get('version')!r}, this atgp reads {VERSION}"
             )
+        fields = doc.get("config", {})
+        if isinstance(fields, dict) and "min_labels" not in fields:
+            # started before measured labels had a stop rule: it runs to its budget, as it did then
+            fields = fields | {"min_labels": fields.get("max_labels")}
         try:
             study = Study.from_dict(doc.get("study"))
-            config = TrainConfig(**doc.get("config", {}))
+            config = TrainConfig(**fields)
         except StudyError as exc:
             raise CampaignError(f"{path}: study: {exc}") from None
         except (ValidationError, TypeError) as exc:

@@ -466,3 +466,14 @@ def test_an_earlier_answer_told_again_is_refused(capsys: pytest.CaptureFixture[s
     assert code == 1
     assert_one_line_error(err, "campaign", "an earlier answer told again")
     assert _measured_bytes(directory) == before
+
+
+def test_a_campaign_started_before_the_stop_rule_runs_to_its_budget(tmp_path: Path) -> None:
+    directory = _start(tmp_path)
+    doc = json.loads((directory / "campaign.json").read_text())
+    for field in ("min_labels", "stop_std_to_noise", "stop_flips", "stop_pf_shift"):
+        del doc["config"][field]  # what campaign.json held before them
+    (directory / "campaign.json").write_text(json.dumps(doc))
+    config = Campaign.open(directory).config
+    assert config.min_labels == config.max_labels == FIELDS["max_labels"]
+    assert Campaign.open(_start(tmp_path, "new")).config.min_labels is None
