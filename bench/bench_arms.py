@@ -80,6 +80,7 @@ def arm_case(
         "arm_error_mm": (float(error.min()), float(error.max())),
         "measured": t["labels"]["measured"],
         "stop": t["stop"],
+        "before": t["history"][-2].get("figures", {}) if len(t["history"]) > 1 else {},
         "train_s": seconds,
         "report": evaluate_measured(model, dh, truth, source=f"arm {number}, noiseless"),
     }
@@ -107,7 +108,11 @@ def stop_cell(c: dict[str, Any]) -> str:
     f = s["criterion"]
     if s["rule"] != "settled":
         return f"{c['measured']}, {s['reason']}"
-    return f"{c['measured']}, {s['reason']} (std/noise {f['std_to_noise']:.2f}, flips {100 * f['flips']:.3f} %)"
+    held = [k for k, v in c["before"].items() if v > s["threshold"][k]]  # what kept it going one fit earlier
+    return (
+        f"{c['measured']}, {s['reason']} (std/noise {f['std_to_noise']:.2f}, flips {100 * f['flips']:.3f} %; "
+        f"one fit earlier: {', '.join(held) or 'none'})"
+    )
 
 
 def pair_table(pairs: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[str]:
@@ -162,8 +167,8 @@ def verdicts(cases: list[dict[str, Any]]) -> list[str]:
     lines.append(
         f"- 95 % interval coverage in [0.90, 0.99]: {min(cov):.3f}–{max(cov):.3f}: {met(lo <= min(cov) and max(cov) <= hi)}."
     )
-    by_rule = sum(c["stop"]["reason"] == "rule" for c in cases)
-    lines.append(f"- Stopped by the rule: {by_rule} of {len(cases)} runs (the others by the budget).")
+    by_rule = sum(c["stop"]["reason"] == "target" for c in cases)
+    lines.append(f"- Stopped by the rule (reason `target`) in {by_rule} of {len(cases)} runs, the rest by the budget.")
     return lines
 
 
@@ -229,7 +234,8 @@ def main() -> None:
         f"{EVAL_SEED}) against the arm's noiseless positions (`evaluate_measured`, as `atgp evaluate --data`). "
         "The figures in the stop column are the rule's at its last fit: the model's std against the noise it learnt "
         "(stops at ≤ 1), and the share of the pool's verdicts one more measurement was expected to change (stops "
-        "at ≤ 0.25 % and at ≤ half Pf's 95 % half-width on the pool).",
+        "at ≤ 0.25 % and, as the bound of Pf's move, at ≤ half Pf's 95 % half-width on the pool); then the parts "
+        "still above their thresholds one fit earlier (`std_to_noise`, `flips`, `pf_shift`).",
         "",
         *pair_table(pairs),
         "",

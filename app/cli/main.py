@@ -330,7 +330,7 @@ def cmd_campaign_next(args: argparse.Namespace) -> int:
     if state.asked_dh is None:
         if not args.quiet:
             reason = state.stop["reason"] if state.stop else "budget"
-            why = "its stop rule is met" if reason == "rule" else f"its {reason} is spent"
+            why = "its stop rule is met" if reason == "target" else f"its {reason} is spent"
             print(
                 f"the loop is done after {state.measured} measured trajectories ({why}): "
                 f"atgp campaign publish --dir {campaign.directory}"

@@ -71,7 +71,7 @@ class LoopResult:
     stopped: str = "budget"  # "target" (the rule) or "budget" (the ceiling or an exhausted pool)
     source_samples: int = 0
     candidates: int = 0
-    reason: str = "budget"  # why the loop stopped: "rule", "budget" or "pool"
+    reason: str = "budget"  # why it stopped: "target" (the rule is met), "budget", "pool" (all labelled)
 
     @property
     def stop(self) -> dict[str, Any]:
@@ -258,7 +258,7 @@ def _run_active_loop(
         if done:
             result.model, result.labelled = model, labelled
             result.stopped = "target" if met else "budget"
-            result.reason = "rule" if met else ("budget" if len(labelled) >= config.max_labels else "pool")
+            result.reason = "target" if met else ("budget" if len(labelled) >= config.max_labels else "pool")
             return result
         assert chosen is not None
         is_labelled[best] = True

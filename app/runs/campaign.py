@@ -318,7 +318,7 @@ class CampaignStatus:
         c = self.config
         floor = f", at least {c.min_labels}" if c.min_labels and c.min_labels > c.initial_samples else ""
         if self.stop is not None:
-            why = "its stop rule is met" if self.stop["reason"] == "rule" else f"its {self.stop['reason']} is spent"
+            why = "its stop rule is met" if self.stop["reason"] == "target" else f"its {self.stop['reason']} is spent"
             where = f"; the loop is done ({why}): publish"
         else:
             where = f"; asked next: {self.asked}"

@@ -69,7 +69,7 @@ def run_training(
     candidates. ``labels``: measures the simulated candidates the loop picks instead of
     the study's FK; its failures (:class:`~app.runs.labels.LabelError`) propagate.
     ``fitted`` sees every model the loop fits (:func:`~app.learning.active.run_active_loop`).
-    The manifest's ``training.stop`` says why the loop stopped (``reason``: ``rule``,
+    The manifest's ``training.stop`` says why the loop stopped (``reason``: ``target``,
     ``budget`` or ``pool``), after how many ``labels``, and the rule's figures
     (``criterion``) against their ``threshold``.
     """

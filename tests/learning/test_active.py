@@ -205,7 +205,7 @@ def test_measured_labels_stop_on_the_settled_rule_and_record_it(pool: tuple[np.n
     config = _config(features="auto", prior="auto", max_labels=30, stop_std_mm=1e-4)
     result = run_active_loop(config, pool[0], _measured(pool), None)
     stop = result.stop
-    assert result.reason == "rule" == stop["reason"] and result.stopped == "target"
+    assert result.reason == "target" == stop["reason"] and result.stopped == "target"
     assert stop["rule"] == "settled" and stop["labels"] == len(result.labelled) < config.max_labels
     last = result.history[-1]
     assert last.check is not None and last.check.met and stop["criterion"] == last.check.figures
@@ -222,7 +222,7 @@ def test_min_labels_is_a_floor_under_the_rule(pool: tuple[np.ndarray, np.ndarray
     free = run_active_loop(config, pool[0], _measured(pool), None)
     floor = len(free.labelled) + 3
     held = run_active_loop(config.model_copy(update={"min_labels": floor}), pool[0], _measured(pool), None)
-    assert len(held.labelled) == floor and held.reason == "rule"  # met all along, applied from the floor
+    assert len(held.labelled) == floor and held.reason == "target"  # met all along, applied from the floor
     assert [it.chosen for it in held.history[: len(free.history) - 1]] == [it.chosen for it in free.history[:-1]]
     capped = run_active_loop(config.model_copy(update={"max_labels": floor - 5}), pool[0], _measured(pool), None)
     assert len(capped.labelled) == floor - 5 and capped.reason == "budget" and capped.stop["rule"] == "settled"
@@ -232,7 +232,7 @@ def test_min_labels_is_a_floor_under_the_rule(pool: tuple[np.ndarray, np.ndarray
 def test_the_stop_record_of_the_studys_own_fk(pool: tuple[np.ndarray, np.ndarray]) -> None:
     result, _, _ = _run(_config(stop_std_mm=1e9, max_labels=30), pool)
     assert result.stop == {
-        "reason": "rule",
+        "reason": "target",
         "labels": 23,  # the first determined fit (22 kinematic coefficients)
         "rule": "max_std",
         "criterion": {"max_std_mm": result.history[-1].criterion},

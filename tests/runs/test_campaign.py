@@ -115,7 +115,7 @@ def test_the_campaign_publishes_the_label_command_model(finished: dict[str, Any]
     a, b = published.manifest["training"], reference.manifest["training"]
     n = b["target_labels"]
     assert a["labels"]["calls"] == b["labels"]["calls"] == [10] + [1] * (n - 10)
-    assert a["stop"] == b["stop"] and b["stop"]["reason"] == "rule" and n < FIELDS["max_labels"]
+    assert a["stop"] == b["stop"] and b["stop"]["reason"] == "target" and n < FIELDS["max_labels"]
     assert a["labels"]["source"] == "campaign" and b["labels"]["source"] == "command"
     assert [(h["labels"], h["criterion"], h["chosen"]) for h in a["history"]] == [
         (h["labels"], h["criterion"], h["chosen"]) for h in b["history"]
@@ -157,7 +157,7 @@ def test_status_follows_the_loop(capsys: pytest.CaptureFixture[str], finished: d
     assert criterion["figures"] == history[-1]["figures"] and criterion["stops_at"] == 1.0
     assert set(criterion["thresholds"]) == {"std_to_noise", "flips", "pf_shift"}
     assert status["stop"] == load_served_model(finished["tmp"] / "reference").manifest["training"]["stop"]
-    assert status["stop"]["reason"] == "rule" and status["stop"]["labels"] == n < FIELDS["max_labels"]
+    assert status["stop"]["reason"] == "target" and status["stop"]["labels"] == n < FIELDS["max_labels"]
     assert all(criterion["figures"][k] <= v for k, v in criterion["thresholds"].items())  # met
     code, out, err = run(capsys, "campaign", "status", "--dir", str(finished["dir"]), "--samples", "2000")
     assert code == 0 and f"{n} trajectories measured" in out and "the loop is done (its stop rule is met)" in out

@@ -86,7 +86,7 @@ def test_manifest(default_bundle: store.Bundle, default_config: TrainConfig, def
     assert t["stopped"] in ("target", "budget") and t["seconds"] > 0
     # labels from the study's own FK: today's rule, the largest std against stop_std_mm
     assert t["stop"] == {
-        "reason": "rule" if t["stopped"] == "target" else "budget",
+        "reason": t["stopped"],
         "labels": t["target_labels"],
         "rule": "max_std",
         "criterion": {"max_std_mm": t["history"][-1]["criterion"]},
@@ -185,7 +185,7 @@ def test_a_label_source_measures_the_simulated_candidates_the_loop_picks(
     assert t["target_labels"] == sum(calls)  # every measured trajectory is trained on
     # measured labels: the settled rule stopped the loop before its budget, and says at what figures
     stop = t["stop"]
-    assert stop["reason"] == "rule" and stop["rule"] == "settled" and stop["labels"] == sum(calls) < small.max_labels
+    assert stop["reason"] == "target" and stop["rule"] == "settled" and stop["labels"] == sum(calls) < small.max_labels
     assert set(stop["criterion"]) == set(stop["threshold"]) == {"std_to_noise", "flips", "pf_shift"}
     assert all(stop["criterion"][k] <= stop["threshold"][k] for k in stop["threshold"])
     assert stop["criterion"] == t["history"][-1]["figures"]
