@@ -356,7 +356,7 @@ def _check_lines(check: StopCheck, config: TrainConfig) -> list[str]:
     f, t = check.figures, check.thresholds
     met = "met" if check.met else "not yet"
     return [
-        f"stop rule (settled): {met}; {check.criterion:.3g} of its threshold (stops at 1 or below)",
+        f"stop rule (settled): {met}; largest figure/threshold {check.criterion:.3g} (stops at 1 or below)",
         f"  positions: the model's std is {f['std_to_noise']:.3g} x the measurement noise it learnt "
         f"(stops at {t['std_to_noise']:g} or below)",
         f"  verdicts: one more measurement is expected to change {f['flips']:.3%} of the pool's verdicts "
