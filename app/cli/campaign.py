@@ -17,10 +17,10 @@ from app.cli.options import (
     nonneg_int,
     positive_int,
     store_dir,
+    training_config,
 )
 from app.cli.progress import Progress
 from app.files.atomic import user_files
-from app.learning.config import load_config
 
 if TYPE_CHECKING:
     from app.runs.campaign import Campaign
@@ -48,7 +48,7 @@ def _replaying(config: Any, quiet: bool) -> Iterator[Callable[[Any], None]]:
 def cmd_campaign_start(args: argparse.Namespace) -> int:
     from app.runs.campaign import Campaign
 
-    config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
+    config = training_config(args)
     with user_files():
         campaign = Campaign.start(Path(args.dir), load_study_option(args), config)
     if not args.quiet:
@@ -68,8 +68,10 @@ def cmd_campaign_next(args: argparse.Namespace) -> int:
         paths = campaign.write_next(state)
     if state.asked_dh is None:
         if not args.quiet:
+            reason = state.stop["reason"] if state.stop else "budget"
+            why = "its stop rule is met" if reason == "target" else f"its {reason} is spent"
             print(
-                f"the loop is done after {state.measured} measured trajectories: "
+                f"the loop is done after {state.measured} measured trajectories ({why}): "
                 f"atgp campaign publish --dir {campaign.directory}"
             )
         return 0
@@ -98,57 +100,19 @@ def cmd_campaign_tell(args: argparse.Namespace) -> int:
 
 def cmd_campaign_status(args: argparse.Namespace) -> int:
     campaign = _open(args)
-    config = campaign.config
-    with _replaying(config, args.quiet) as progress:
-        state = campaign.replay(progress)
-    seed = config.seed + 1 if args.seed is None else args.seed
-    status: dict[str, Any] = {
-        "campaign": str(campaign.directory),
-        "study": campaign.study.name,
-        "preset": config.preset,
-        "measured": state.measured,
-        "initial_samples": config.initial_samples,
-        "max_labels": config.max_labels,
-        "asked": len(state.asked_ids),
-        "done": state.done,
-        "criterion": None,
-        "pf": None,
-    }
-    if state.history:
-        last = state.history[-1]
-        target = config.stop_std_mm if config.selection == "max_std" else config.stop_u
-        status["criterion"] = {"rule": config.selection, "value": last.criterion, "stops_at": target}
-    with _replaying(config, args.quiet) as progress:
-        trained = campaign.current(state, progress)
-    if trained is not None:
-        bar = Progress("status Pf", args.samples, args.quiet, unit="trajectories")
-        status["pf"] = campaign.failure_estimate(trained, args.samples, seed, lambda d, _n: bar.update(d))
+    bars: list[Progress] = []  # the Pf bar starts after the replay's
+
+    def pf_progress(done: int, total: int) -> None:
+        if not bars:
+            bars.append(Progress("status Pf", total, args.quiet, unit="trajectories"))
+        bars[0].update(done)
+
+    with _replaying(campaign.config, args.quiet) as progress:
+        status = campaign.status(args.samples, args.seed, progress, pf_progress)
     if args.json:
-        print(json.dumps(status))
-        return 0
-    if args.quiet:
-        return 0
-    print(
-        f"campaign {campaign.directory}: study {campaign.study.name}, preset {config.preset}; "
-        f"{state.measured} trajectories measured ({config.initial_samples} initial, at most {config.max_labels})"
-        + ("; the loop is done: publish" if state.done else f"; asked next: {len(state.asked_ids)}")
-    )
-    if status["criterion"] is not None:
-        c = status["criterion"]
-        unit = " mm" if c["rule"] == "max_std" else ""
-        side = "below" if c["rule"] == "max_std" else "above"
-        goal = "none" if c["stops_at"] is None else f"{side} {c['stops_at']:g}"
-        print(f"stopping criterion ({c['rule']}): {c['value']:.3g}{unit}, stops {goal}{unit}")
-    pf = status["pf"]
-    if pf is None:
-        print(f"no model yet: the initial {config.initial_samples} trajectories are not all measured")
-    else:
-        for label, key in (("current model", "model"), ("DH model alone", "dh_model")):
-            lo, hi = pf[key]["pf_ci95"]
-            print(
-                f"Pf, {label}: {pf[key]['pf']:.4%} [{lo:.4%}, {hi:.4%}] "
-                f"on {pf['samples']} fresh trajectories (seed {pf['seed']})"
-            )
+        print(json.dumps(status.as_dict()))
+    elif not args.quiet:
+        print("\n".join(status.lines()))
     return 0
 
 
@@ -160,7 +124,7 @@ def cmd_campaign_publish(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(
             f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
-            f"{t['labels']['measured']} measured trajectories, stopped on {t['stopped']}"
+            f"{t['labels']['measured']} measured trajectories, stopped on {t['stop']['reason']}"
         )
     return 0
 

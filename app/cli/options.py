@@ -16,7 +16,7 @@ from pydantic import TypeAdapter, ValidationError
 
 from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study, Tolerance, load_study
 from app.errors import BadInput
-from app.learning.config import PRESETS
+from app.learning.config import PRESETS, TrainConfig, load_config
 
 if TYPE_CHECKING:
     from app.scoring import ServedModel
@@ -128,10 +128,30 @@ def add_study(p: argparse.ArgumentParser) -> None:
 
 
 def add_training(p: argparse.ArgumentParser) -> None:
-    """How to train: ``--preset``, ``--config`` and ``--seed``."""
+    """How to train: ``--preset``, ``--config``, ``--seed``, ``--min-labels`` and ``--max-labels``."""
     p.add_argument("--preset", default="default", choices=sorted(PRESETS), help="how to train")
     p.add_argument("--config", help="JSON file overriding any config field")
     p.add_argument("--seed", type=nonneg_int, help="training seed (default: the preset's)")
+    p.add_argument(
+        "--min-labels",
+        type=positive_int,
+        metavar="N",
+        help="never stop by the stop rule below N labels (default: the initial design's)",
+    )
+    p.add_argument(
+        "--max-labels",
+        type=positive_int,
+        metavar="N",
+        help="the label budget: stop at N labels whatever the rule says (default: the preset's, 30)",
+    )
+
+
+def training_config(args: argparse.Namespace) -> TrainConfig:
+    """The options of :func:`add_training`: the preset, the config file, then the flags."""
+    config_file = Path(args.config) if args.config else None
+    return load_config(
+        args.preset, config_file, seed=args.seed, min_labels=args.min_labels, max_labels=args.max_labels
+    )
 
 
 def add_tolerance(p: argparse.ArgumentParser) -> None:

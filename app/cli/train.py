@@ -6,9 +6,16 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from app.cli.options import add_common, add_study, add_training, load_study_option, positive_float, store_dir
+from app.cli.options import (
+    add_common,
+    add_study,
+    add_training,
+    load_study_option,
+    positive_float,
+    store_dir,
+    training_config,
+)
 from app.cli.progress import Progress
-from app.learning.config import load_config
 
 __all__ = ["cmd_train", "register"]
 
@@ -17,7 +24,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from app.runs.train import train
 
     study = load_study_option(args)
-    config = load_config(args.preset, Path(args.config) if args.config else None, seed=args.seed)
+    config = training_config(args)
     labels = None
     if args.label_command is not None:
         from app.runs.labels import CommandLabels
@@ -41,7 +48,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(
             f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
             f"{t['target_labels']} target labels, {t['source_samples']} source samples, "
-            f"stopped on {t['stopped']}, {t['seconds']:.1f} s"
+            f"stopped on {t['stop']['reason']}, {t['seconds']:.1f} s"
             + measured
         )
     return 0

@@ -19,7 +19,7 @@ from app.cli import main
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.config import TrainConfig, load_config
-from app.runs import campaign as campaign_module
+from app.runs import campaign_files
 from app.runs.campaign import Campaign, CampaignError, trajectory_id
 from app.runs.labels import CommandLabels
 from app.runs.train import train
@@ -28,7 +28,7 @@ from cli.helpers import assert_one_line_error, run
 
 ROOT = Path(__file__).resolve().parents[2]
 ARM = [sys.executable, str(ROOT / "bench" / "simulated_arm.py"), "--arm", "2"]
-FIELDS = {"pool_size": 300, "max_labels": 13}
+FIELDS = {"pool_size": 300, "max_labels": 20}  # the stop rule ends the loop before 20
 
 
 def _config() -> TrainConfig:
@@ -113,7 +113,9 @@ def test_the_campaign_publishes_the_label_command_model(finished: dict[str, Any]
     np.testing.assert_array_equal(mean_a, mean_b)  # bit for bit
     np.testing.assert_array_equal(std_a, std_b)
     a, b = published.manifest["training"], reference.manifest["training"]
-    assert a["labels"]["calls"] == b["labels"]["calls"] == [10, 1, 1, 1]
+    n = b["target_labels"]
+    assert a["labels"]["calls"] == b["labels"]["calls"] == [10] + [1] * (n - 10)
+    assert a["stop"] == b["stop"] and b["stop"]["reason"] == "target" and n < FIELDS["max_labels"]
     assert a["labels"]["source"] == "campaign" and b["labels"]["source"] == "command"
     assert [(h["labels"], h["criterion"], h["chosen"]) for h in a["history"]] == [
         (h["labels"], h["criterion"], h["chosen"]) for h in b["history"]
@@ -123,7 +125,8 @@ def test_the_campaign_publishes_the_label_command_model(finished: dict[str, Any]
 
 def test_it_asks_the_initial_design_then_one_trajectory_at_a_time(finished: dict[str, Any]) -> None:
     sizes = [len(dh) for dh in finished["asked"]]
-    assert sizes == [10, 1, 1, 1]
+    n = finished["reference"].manifest["training"]["target_labels"]
+    assert sizes == [10] + [1] * (n - 10)
     pool = {trajectory_id(m): m for m in sample_dh(FIELDS["pool_size"], 0, study=SPEC_STUDY)}
     for dh, state in zip(finished["asked"], finished["statuses"], strict=True):
         assert state.asked_ids == [trajectory_id(m) for m in dh]
@@ -147,26 +150,52 @@ def test_status_follows_the_loop(capsys: pytest.CaptureFixture[str], finished: d
     )
     assert code == 0, err
     status = json.loads(out)
-    assert status["done"] is True and status["measured"] == 13 and status["asked"] == 0
-    assert (
-        status["criterion"]["rule"] == "max_std" and status["criterion"]["value"] == history[-1]["criterion"]
-    )
+    n = len(history) + 9
+    assert status["done"] is True and status["measured"] == n and status["asked"] == 0
+    criterion = status["criterion"]  # measured labels: the settled rule, its figures against its thresholds
+    assert criterion["rule"] == "settled" and criterion["value"] == history[-1]["criterion"]
+    assert criterion["figures"] == history[-1]["figures"] and criterion["stops_at"] == 1.0
+    assert set(criterion["thresholds"]) == {"std_to_noise", "flips", "pf_shift"}
+    assert status["stop"] == load_served_model(finished["tmp"] / "reference").manifest["training"]["stop"]
+    assert status["stop"]["reason"] == "target" and status["stop"]["labels"] == n < FIELDS["max_labels"]
+    assert all(criterion["figures"][k] <= v for k, v in criterion["thresholds"].items())  # met
+    code, out, err = run(capsys, "campaign", "status", "--dir", str(finished["dir"]), "--samples", "2000")
+    assert code == 0 and f"{n} trajectories measured" in out and "the loop is done (its stop rule is met)" in out
+    assert "stop rule (settled): met" in out
     pf = status["pf"]
     assert pf["samples"] == 5000 and pf["seed"] == 1
     lo, hi = pf["model"]["pf_ci95"]
     assert lo <= pf["model"]["pf"] <= hi and pf["model"]["pf"] != pf["dh_model"]["pf"]
 
 
-def test_status_mid_campaign_uses_the_current_model(tmp_path: Path, finished: dict[str, Any]) -> None:
+def test_status_mid_campaign_uses_the_current_model(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, finished: dict[str, Any]
+) -> None:
     directory = _start(tmp_path)
-    assert Campaign.open(directory).current(Campaign.open(directory).replay()) is None  # nothing measured
+    assert Campaign.open(directory).replay().model is None  # nothing measured
     _tell_npy(directory, _arm(_next(directory)), tmp_path)  # type: ignore[arg-type]
     _tell_npy(directory, _arm(_next(directory)), tmp_path)  # type: ignore[arg-type]
-    current = Campaign.open(directory).current(Campaign.open(directory).replay())
-    assert current is not None and current.result.model.n_target_labels_ == 11
+    replays = []
+    real_replay = Campaign.replay
+    monkeypatch.setattr(Campaign, "replay", lambda self, *a: replays.append(1) or real_replay(self, *a))
+    status = Campaign.open(directory).status(2000, 5)
+    assert replays == [1]  # one replay gives what is asked, the current model and the rule's figures
+    monkeypatch.undo()
+    state = Campaign.open(directory).replay()
+    current = state.model
+    assert current is not None and current.n_target_labels_ == 11 and not state.done
+    assert status.pf is not None and status.pf["model"]["n"] == 2000 and status.check == state.history[-1].check
     final = load_served_model(finished["tmp"] / "reference").surrogate
-    for mid, last in zip(current.result.model.regressors_, final.regressors_, strict=True):  # type: ignore[attr-defined]
+    for mid, last in zip(current.regressors_, final.regressors_, strict=True):  # type: ignore[attr-defined]
         np.testing.assert_array_equal(mid.X_train_[:11], last.X_train_[:11])  # the same first 11 trajectories
+    # ...and it is the model the loop fitted on those 11: the label command's run with a budget of 11
+    alone = train(load_config("default", **(FIELDS | {"max_labels": 11})), tmp_path / "s11",
+                  labels=CommandLabels(ARM, SPEC_STUDY), study=SPEC_STUDY).artifacts["regressors"]  # fmt: skip
+    fresh = sample_dh(500, 778, study=SPEC_STUDY)
+    np.testing.assert_array_equal(
+        current.predict(fresh), load_served_model(tmp_path / "s11").surrogate.predict(fresh)
+    )
+    assert len(alone) == len(current.regressors_)
     estimate = Campaign.open(directory).failure_estimate(current, 3000, 5)
     assert estimate["model"]["n"] == 3000 and 0 < estimate["model"]["pf"] < 1
     with pytest.raises(CampaignError, match="training seed"):
@@ -341,7 +370,8 @@ def test_the_loop_order_is_enforced_at_both_ends(
     assert code == 1
     assert_one_line_error(err, "campaign", "the loop is done")
     code, out, _ = run(capsys, "campaign", "next", "--dir", str(finished["dir"]))
-    assert code == 0 and "the loop is done after 13 measured trajectories" in out
+    n = finished["reference"].manifest["training"]["target_labels"]
+    assert code == 0 and f"the loop is done after {n} measured trajectories (its stop rule is met)" in out
     directory = _start(tmp_path)
     code, _, err = run(
         capsys, "campaign", "publish", "--dir", str(directory), "--store", str(tmp_path / "s"), "--quiet"
@@ -361,11 +391,11 @@ def test_a_crash_while_telling_leaves_the_old_state_or_the_new(
     def crash(src: str, dst: str) -> None:
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(campaign_module.os, "replace", crash)
+    monkeypatch.setattr(campaign_files.os, "replace", crash)
     with pytest.raises(OSError):
         Campaign.open(directory).tell(tmp_path / "m.npy")
     assert _measured_bytes(directory) is None and not list(directory.glob(".measured*"))
-    monkeypatch.setattr(campaign_module.os, "replace", real_replace)
+    monkeypatch.setattr(campaign_files.os, "replace", real_replace)
     # a process killed between writing its temporary and replacing leaves debris: ignored, then removed
     debris = directory / ".measured.npz.dead.npz"
     debris.write_bytes(b"half a file")
@@ -377,7 +407,7 @@ def test_a_crash_while_telling_leaves_the_old_state_or_the_new(
 def test_tell_waits_for_the_lock(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     directory = _start(tmp_path)
     np.save(tmp_path / "m.npy", _arm(_next(directory)))  # type: ignore[arg-type]
-    monkeypatch.setattr(campaign_module, "LOCK_TIMEOUT_S", 0.2)
+    monkeypatch.setattr(campaign_files, "LOCK_TIMEOUT_S", 0.2)
     fd = os.open(directory / ".lock", os.O_RDWR | os.O_CREAT)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)  # as another tell would hold it
@@ -417,7 +447,9 @@ def test_campaign_cli_output(capsys: pytest.CaptureFixture[str], tmp_path: Path)
         capsys, "campaign", "status", "--dir", str(directory), "--samples", "2000", "--seed", "9"
     )
     assert code == 0
-    assert "stopping criterion (max_std)" in out and "Pf, current model" in out and "(seed 9)" in out
+    assert "stop rule (settled): not yet" in out and "Pf, current model" in out and "(seed 9)" in out
+    assert "positions: the model's std is" in out and "(stops at 1 or below)" in out
+    assert "verdicts: one more measurement is expected to change" in out and "(stops at 0.250% or below)" in out
     assert shlex.split(out)  # plain text
 
 
@@ -434,3 +466,14 @@ def test_an_earlier_answer_told_again_is_refused(capsys: pytest.CaptureFixture[s
     assert code == 1
     assert_one_line_error(err, "campaign", "an earlier answer told again")
     assert _measured_bytes(directory) == before
+
+
+def test_a_campaign_started_before_the_stop_rule_runs_to_its_budget(tmp_path: Path) -> None:
+    directory = _start(tmp_path)
+    doc = json.loads((directory / "campaign.json").read_text())
+    for field in ("min_labels", "stop_std_to_noise", "stop_flips", "stop_pf_shift"):
+        del doc["config"][field]  # what campaign.json held before them
+    (directory / "campaign.json").write_text(json.dumps(doc))
+    config = Campaign.open(directory).config
+    assert config.min_labels == config.max_labels == FIELDS["max_labels"]
+    assert Campaign.open(_start(tmp_path, "new")).config.min_labels is None
