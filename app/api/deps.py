@@ -1,4 +1,10 @@
-"""Which model a request is for, as dependencies (``Annotated`` aliases) and plain functions.
+"""Who a request is from and which model it is for, as dependencies and plain functions.
+
+Every route names the scope it needs once, where it is registered: a FastAPI route with
+``dependencies=[Depends(Requires(scope))]``, a hot route or a mounted app through
+:func:`authorize` / :class:`Scoped`; :func:`required_scope` reads it back (the OpenAPI
+document's security requirements, and the tests that walk the router). The key checks
+themselves are :mod:`app.api.auth`'s; here they become 401 and 403 problems.
 
 A request takes the runtime's catalog once (:class:`Serving`) and uses that snapshot
 throughout, whatever reloads happen meanwhile. All dependencies are ``async def``: FastAPI
@@ -13,11 +19,85 @@ from dataclasses import dataclass
 from typing import Annotated, cast
 
 from fastapi import Depends, Request
+from fastapi.routing import APIRoute
+from starlette.routing import BaseRoute, Mount
+from starlette.types import ASGIApp, Receive, Scope, Send
 
+from app.api import auth
 from app.api.errors import ApiProblem
 from app.api.runtime import Catalog, Loaded, Runtime
 
-__all__ = ["DefaultDep", "ModelDep", "RuntimeDep", "Serving", "default_model", "named_model"]
+__all__ = [
+    "DefaultDep",
+    "ModelDep",
+    "Requires",
+    "RuntimeDep",
+    "Scoped",
+    "Serving",
+    "authorize",
+    "default_model",
+    "named_model",
+    "principal_of",
+    "required_scope",
+]
+
+
+def authorize(request: Request, scope: auth.Scope) -> auth.Principal:
+    """The request's principal if it holds ``scope``: 401 without a valid key, 403 without
+    the scope (problem+json with ``WWW-Authenticate``). The principal is kept in the request's
+    scope for the access log, the metrics and the admission (``atgp.principal``)."""
+    keys = cast(auth.KeyRing, request.app.state.keys)
+    try:
+        principal = keys.authenticate(request.headers.get("authorization"))
+        request.scope["atgp.principal"] = principal
+        auth.require(principal, scope)
+    except auth.Unauthenticated as exc:
+        raise ApiProblem(401, "unauthorized", str(exc), headers={"WWW-Authenticate": exc.challenge}) from None
+    except auth.Forbidden as exc:
+        raise ApiProblem(403, "forbidden", str(exc), headers={"WWW-Authenticate": exc.challenge}) from None
+    return principal
+
+
+def principal_of(scope: Scope) -> auth.Principal | None:
+    """The principal :func:`authorize` found for a request (None: not authenticated)."""
+    principal = scope.get("atgp.principal")
+    return principal if isinstance(principal, auth.Principal) else None
+
+
+class Requires:
+    """A route dependency: the request must hold ``scope`` (:func:`authorize`)."""
+
+    def __init__(self, scope: auth.Scope) -> None:
+        self.scope = scope
+
+    async def __call__(self, request: Request) -> auth.Principal:
+        return authorize(request, self.scope)
+
+
+class Scoped:
+    """An ASGI app (a mounted one: the docs' static files) behind :func:`authorize`."""
+
+    def __init__(self, app: ASGIApp, scope: auth.Scope) -> None:
+        self.app = app
+        self.scope = scope
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            authorize(Request(scope, receive), self.scope)
+        await self.app(scope, receive, send)
+
+
+def required_scope(route: BaseRoute) -> auth.Scope | None:
+    """The scope a route needs, as registered (None: open to all, as health and readiness)."""
+    if isinstance(route, APIRoute):
+        for dependency in route.dependencies:
+            if isinstance(dependency.dependency, Requires):
+                return dependency.dependency.scope
+        return None
+    if isinstance(route, Mount):
+        return route.app.scope if isinstance(route.app, Scoped) else None
+    scope: auth.Scope | None = getattr(route, "required_scope", None)
+    return scope
 
 
 @dataclass(frozen=True)

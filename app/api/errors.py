@@ -5,7 +5,10 @@ Every error leaves the service as ``application/problem+json``::
     {"type", "title", "status", "detail", "instance", "errors": [{"loc": [...], "msg": ...}]}
 
 except under ``/v2`` (the Open Inference Protocol), whose spec fixes the body as
-``{"error": "<message>"}`` and validation failures as 400 rather than 422.
+``{"error": "<message>"}`` and validation failures as 400 rather than 422. A 401 or 403 (no
+API key, or one without the scope) is problem+json everywhere; under ``/v2`` it carries the
+protocol's ``error`` member too (an extension member, as RFC 9457 allows), so that OIP clients
+read its message.
 
     ApiProblem          raised by routes and the body/array helpers
     RequestValidationError, HTTPException   FastAPI's and Starlette's, re-rendered
@@ -96,9 +99,10 @@ def format_loc(loc: Iterable[str | int]) -> str:
 
 def render(request: Request, problem: ApiProblem) -> JSONResponse:
     headers = dict(problem.headers)
-    if request.url.path == OIP_PREFIX or request.url.path.startswith(OIP_PREFIX + "/"):
+    oip = request.url.path == OIP_PREFIX or request.url.path.startswith(OIP_PREFIX + "/")
+    if oip and problem.status not in (401, 403):
         return _render_oip(problem, headers)
-    body = {
+    body: dict[str, Any] = {
         "type": problem.type,
         "title": problem.title,
         "status": problem.status,
@@ -106,6 +110,8 @@ def render(request: Request, problem: ApiProblem) -> JSONResponse:
         "instance": request.url.path,
         "errors": problem.errors,
     }
+    if oip:
+        body["error"] = problem.detail
     return JSONResponse(body, problem.status, headers=headers, media_type=PROBLEM_MEDIA_TYPE)
 
 

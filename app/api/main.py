@@ -1,4 +1,5 @@
-"""The app factory and its lifespan: load the models once, reload them on SIGHUP, drain on SIGTERM.
+"""The app factory and its lifespan: load the models once, reload them (and the API keys) on
+SIGHUP, drain on SIGTERM.
 
 ``uvicorn --factory app.api.main:create_app`` builds the app from ``ATGP_*`` variables;
 tests pass :class:`~app.api.settings.Settings` and a :class:`~app.api.runtime.Source` directly.
@@ -16,15 +17,19 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
-from fastapi_offline import FastAPIOffline
+from starlette.datastructures import Headers
+from starlette.middleware.trustedhost import TrustedHostMiddleware
+from starlette.requests import Request
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.api.errors import install_handlers
+from app.api.auth import KeyRing
+from app.api.errors import ApiProblem, install_handlers, render
 from app.api.guard import Guard, GuardMiddleware, on_stop_signals
 from app.api.logs import RequestMiddleware, configure_logging
 from app.api.metrics import Metrics
 from app.api.oip import InferResponse
 from app.api.openapi import install as install_openapi
-from app.api.routes import models, ops, reliability, v1, v2
+from app.api.routes import docs, ops, reliability, v1, v2
 from app.api.runtime import Runtime, Source, StoreSource
 from app.api.schemas import ModelRef, RepositoryIndexRequest, Summary
 from app.api.settings import Settings
@@ -55,44 +60,81 @@ Inference Protocol's `{"error": "..."}` applies.
 
 def create_app(settings: Settings | None = None, source: Source | None = None) -> FastAPI:
     """Build the service. ``source`` lists and loads the models (default: the store); it runs
-    at startup and on every reload."""
+    at startup and on every reload. A keys file that cannot be used raises
+    :class:`~app.api.auth.KeysFileError` (one line naming the file and the field)."""
     settings = settings or Settings()
     configure_logging(settings.log_level)
+    keys = KeyRing(settings.api_keys_file)
     metrics = Metrics()
     runtime = Runtime(settings, source or StoreSource(), metrics)
 
-    # /docs and /redoc load Swagger UI's and ReDoc's assets from this installed package
-    # (fastapi-offline), not from a CDN: robot cells often have no route to the internet.
-    app = FastAPIOffline(
+    app = FastAPI(
         title="ATGP surrogate",
         version=VERSION,
         description=_DESCRIPTION,
         lifespan=_lifespan,
+        openapi_url=None,  # app.api.routes.docs serves the documents, each with its scope
+        docs_url=None,
+        redoc_url=None,
         # FastAPI's OpenTelemetry hooks cost the hot path ~15 µs a request even with no
         # provider configured; this service reports through /metrics and its JSON logs.
         telemetry={"tracing": False, "metrics": False, "logs": False, "operation_spans": False},
     )
     app.state.runtime = runtime
+    app.state.keys = keys
     app.state.guard = Guard(settings, metrics)
     install_handlers(app)
     app.add_middleware(GuardMiddleware, guard=app.state.guard)  # inside: the request middleware sees its 503s
+    if settings.trusted_hosts is not None:
+        app.add_middleware(TrustedHosts, allowed_hosts=settings.trusted_hosts)
     app.add_middleware(RequestMiddleware, metrics=metrics)
+    hot, routers, hot_paths = v1.routes()
     # First: the router tries its routes in order, and these are the hot path (no path of the
-    # docs' routes before them can match theirs).
-    app.router.routes[:0] = [*v1.HOT_ROUTES, *models.HOT_ROUTES]
-    app.include_router(v1.router)
-    app.include_router(models.router)
-    app.include_router(reliability.router)
-    app.include_router(v2.router)
-    app.include_router(ops.router)
-    if settings.admin_token is not None:
-        app.include_router(ops.admin_router)
+    # other routes before them can match theirs).
+    app.router.routes[:0] = hot
+    for router in (*routers, v2.router, ops.router, ops.admin_router):
+        app.include_router(router)
+    docs.install(app, public=settings.public_docs)
     install_openapi(
         app,
         (ModelRef, Summary, RepositoryIndexRequest, InferResponse, reliability.ReliabilityRequest),
-        {**v1.OPENAPI_PATHS, **models.OPENAPI_PATHS},
+        hot_paths,
+        secured=keys.enabled,
     )
     return app
+
+
+class TrustedHosts(TrustedHostMiddleware):
+    """Starlette's ``TrustedHostMiddleware`` (``ATGP_TRUSTED_HOSTS``), refusing with a
+    problem+json 400 instead of its plain text."""
+
+    def __init__(self, app: ASGIApp, allowed_hosts: tuple[str, ...]) -> None:
+        super().__init__(self._allowed, allowed_hosts=allowed_hosts, www_redirect=False)
+        self.next = app
+
+    async def _allowed(self, scope: Scope, receive: Receive, send: Send) -> None:
+        scope["atgp.trusted_host"] = True
+        await self.next(scope, receive, send)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.next(scope, receive, send)
+            return
+
+        async def send_if_allowed(message: Message) -> None:  # drops Starlette's own refusal
+            if scope.get("atgp.trusted_host"):
+                await send(message)
+
+        await super().__call__(scope, receive, send_if_allowed)
+        if not scope.get("atgp.trusted_host"):
+            host = Headers(scope=scope).get("host")
+            problem = ApiProblem(
+                400,
+                "untrusted-host",
+                f"Host {host!r} is not one this service answers to (ATGP_TRUSTED_HOSTS)",
+                errors=[{"loc": ["header", "host"], "msg": "not a trusted host"}],
+            )
+            await render(Request(scope), problem)(scope, receive, send)
 
 
 @asynccontextmanager
@@ -109,7 +151,13 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
             # stops the loop for ~80 ms (200 concurrent uploads, docs/reliability.md).
             gc.collect()
             gc.freeze()
-        remove_handler = _on_sighup(lambda: runtime.reload("signal"))
+        keys: KeyRing = app.state.keys
+
+        async def on_sighup() -> object:
+            keys.reload("signal")
+            return await runtime.reload("signal")
+
+        remove_handler = _on_sighup(on_sighup)
         restore_stop_signals = on_stop_signals(app.state.guard)  # drain on SIGTERM / SIGINT
         try:
             yield

@@ -12,7 +12,12 @@ Routes refer to study-dependent schemas by *kind* (:func:`kind`, the names in
 (``PredictRequest_<model>``, built by :func:`app.api.contract.components`). The prediction
 routes parse raw bytes (to enforce size limits while reading and to skip FastAPI's
 re-validation), so their bodies are declared through ``openapi_extra`` (:func:`request_body`)
-and the hot routes' operations are written by hand (``OPENAPI_PATHS`` of the route modules).
+and the hot routes' operations are written by hand (:func:`app.api.routes.v1.model_routes`).
+
+With API keys, the document declares the bearer scheme (``APIKey``) and on each operation the
+scope its route was registered with (:func:`app.api.deps.required_scope`; none on health and
+readiness), so that Swagger UI's Authorize button sends the key, and clients and schemathesis
+know which operations need one.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel
 
+from app.api.deps import required_scope
 from app.api.errors import PROBLEM_MEDIA_TYPE
 from app.api.schemas import Problem
 
@@ -38,8 +44,8 @@ _REF = "#/components/schemas/{model}"
 
 _PHRASES = {
     400: "Malformed body (not JSON, not NPY, bad Content-Length).",
-    401: "No bearer token.",
-    403: "Wrong bearer token.",
+    401: "No API key, or one that is not valid: send `Authorization: Bearer <key>` (WWW-Authenticate).",
+    403: "The API key lacks the scope of this operation.",
     404: "Unknown model or route.",
     408: "The body did not arrive within ATGP_BODY_TIMEOUT_S.",
     413: "Body or batch over its limit, or its estimated memory over the whole ATGP_MEMORY_BUDGET_MB.",
@@ -95,10 +101,20 @@ def oip_errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
     }
 
 
-def install(app: FastAPI, models: Iterable[type[BaseModel]], paths: dict[str, Any]) -> None:
+SCHEME = "APIKey"
+_SCHEME_DOC = (
+    "An API key of the service's keys file (ATGP_API_KEYS_FILE), sent as `Authorization: Bearer <key>`. "
+    "Each operation names the scope it needs: infer, analyze, read, metrics or admin."
+)
+
+
+def install(
+    app: FastAPI, models: Iterable[type[BaseModel]], paths: dict[str, Any], *, secured: bool = False
+) -> None:
     """Serve the document for the current catalog: FastAPI's (with ``models`` and what they
     use in its components, and ``paths``, the hand-written operations, first) generated
-    once, then expanded per served model each time the catalog changes."""
+    once, then expanded per served model each time the catalog changes. ``secured``: the
+    service checks API keys, and the document says so (the scheme, each operation's scope)."""
     documented: tuple[type[BaseModel], ...] = (*models, Problem)
     cached: dict[str, Any] = {}
 
@@ -121,6 +137,8 @@ def install(app: FastAPI, models: Iterable[type[BaseModel]], paths: dict[str, An
                 model_schema = model.model_json_schema(ref_template=_REF)
                 components.update(model_schema.pop("$defs", {}))
                 components.setdefault(model.__name__, model_schema)
+            if secured:
+                _secure(schema, app)
             cached["base"] = schema
         document: dict[str, Any] = cached["base"]
         return document
@@ -135,6 +153,24 @@ def install(app: FastAPI, models: Iterable[type[BaseModel]], paths: dict[str, An
         return document
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _secure(schema: dict[str, Any], app: FastAPI) -> None:
+    """The bearer scheme, and on each operation its route's scope with the 401 and 403 it may
+    answer (an open operation: an empty requirement)."""
+    schema["components"]["securitySchemes"] = {
+        SCHEME: {"type": "http", "scheme": "bearer", "description": _SCHEME_DOC}
+    }
+    for route in app.routes:
+        operations = schema["paths"].get(getattr(route, "path", None), {})
+        for method in getattr(route, "methods", None) or ():
+            operation = operations.get(method.lower())
+            if operation is None:
+                continue
+            scope = required_scope(route)
+            operation["security"] = [{SCHEME: [scope]}] if scope else []
+            if scope:
+                operation.setdefault("responses", {}).update(problems(401, 403))
 
 
 def expand(base: dict[str, Any], catalog: Catalog, max_batch: int) -> dict[str, Any]:

@@ -110,7 +110,8 @@ class Loaded:
     model: ServedModel
     ref: dict[str, str]  # {"name", "version"}
     nominal_mm: list[list[float]]
-    manifest_json: bytes
+    manifest_json: bytes  # the whole manifest (the admin scope)
+    public_manifest_json: bytes  # what any reader sees (:func:`public_manifest`)
 
     @property
     def name(self) -> str:
@@ -255,7 +256,44 @@ class Runtime:
             manifest_json = json.dumps(manifest, allow_nan=False).encode()
         except ValueError as exc:  # NaN or infinity
             raise ValueError(f"the manifest is not strict JSON: {exc}") from None
-        return Loaded(model=model, ref=ref, nominal_mm=nominal.tolist(), manifest_json=manifest_json)
+        return Loaded(
+            model=model,
+            ref=ref,
+            nominal_mm=nominal.tolist(),
+            manifest_json=manifest_json,
+            public_manifest_json=json.dumps(public_manifest(manifest)).encode(),
+        )
+
+
+# What a manifest may show to any reader, by key: an allowlist, so that a field the trainer
+# adds later (a path, a command) stays private until it is listed here.
+_PUBLIC = (
+    "name", "version", "created", "study", "config", "seed", "model", "schema", "nominal_mm",
+    "tolerance_mm", "fallback_std_mm", "training",
+)  # fmt: skip
+_PUBLIC_TRAINING = (
+    "preset", "target_labels", "source_samples", "stopped", "oracle", "candidates", "history",
+    "pca_components", "pca_cumulative_variance", "outliers_removed", "seconds", "structure",
+)  # fmt: skip
+
+
+def public_manifest(manifest: Mapping[str, Any]) -> dict[str, Any]:
+    """The manifest without what a stranger should not learn: label command lines and
+    campaign directories (``training.labels``), local paths of training data
+    (``training.pool.source`` unless simulated), library versions and artifact files."""
+    public = {key: manifest[key] for key in _PUBLIC if key in manifest}
+    training = manifest.get("training")
+    if isinstance(training, Mapping):
+        shown = {key: training[key] for key in _PUBLIC_TRAINING if key in training}
+        pool = training.get("pool")
+        if isinstance(pool, Mapping):
+            source = pool.get("source")
+            simulated = isinstance(source, str) and source.startswith("simulated")
+            shown["pool"] = {"size": pool.get("size"), "source": source if simulated else "data file"}
+        if isinstance(training.get("labels"), Mapping):
+            shown["labels"] = {"source": training["labels"].get("source"), "measured": training["labels"].get("measured")}
+        public["training"] = shown
+    return public
 
 
 def _jsonable(value: Any) -> Any:

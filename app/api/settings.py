@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import AllowInfNan, Field, SecretStr, field_validator
+from pydantic import AllowInfNan, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from app.bundles.store import StoreError, check_name
@@ -81,15 +81,60 @@ class Settings(BaseSettings):
     workers: int = Field(default=1, gt=0)
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)
-    admin_token: SecretStr | None = Field(
-        default=None, description="Enables POST /admin/reload, guarded by 'Authorization: Bearer <token>'."
+    # Who may call, and how (app.api.auth, docs/deploy.md).
+    api_keys_file: Path | None = Field(
+        default=None,
+        description="JSON file of the API keys: {\"keys\": [{\"name\", \"sha256\", \"scopes\"}]}, the SHA-256 "
+        "of each key only. Unset: no authentication, allowed on a loopback host only (or with insecure_no_auth).",
+    )
+    insecure_no_auth: bool = Field(
+        default=False,
+        description="Serve a non-loopback host without API keys: anyone who reaches the port may use everything.",
+    )
+    public_docs: bool = Field(
+        default=False, description="/docs, /redoc and /openapi.json without a key (else they need the read scope)."
+    )
+    client_share: Annotated[float, AllowInfNan(False)] = Field(
+        default=0.5,
+        gt=0,
+        le=1,
+        description="With API keys: the most one key may hold of the memory budget, of the queue and of the "
+        "concurrent reliability analyses (a share; its other requests wait, or get 503 / 429).",
+    )
+    trusted_hosts: Annotated[tuple[str, ...], NoDecode] | None = Field(
+        default=None,
+        description="Host header values accepted, comma-separated (e.g. atgp.cell.local,*.plant.example); "
+        "others get 400. Unset: any host.",
+    )
+    limit_concurrency: int | None = Field(
+        default=None,
+        gt=0,
+        description="Most connections and requests at once per worker process; beyond it uvicorn answers 503.",
+    )
+    ssl_certfile: Path | None = Field(default=None, description="Serve HTTPS with this PEM certificate (chain).")
+    ssl_keyfile: Path | None = Field(
+        default=None, description="The certificate's PEM private key (when not in the certificate file)."
     )
 
-    @field_validator("models", mode="before")
+    @field_validator("trusted_hosts")
     @classmethod
-    def _split_models(cls, value: object) -> object:
+    def _check_hosts(cls, value: tuple[str, ...] | None) -> tuple[str, ...] | None:
+        for host in value or ():
+            if "*" in host[1:] or (host.startswith("*") and host != "*" and not host.startswith("*.")):
+                raise ValueError(f"{host!r}: a wildcard is '*' alone or '*.' before a domain (*.example.com)")
+        return value
+
+    @model_validator(mode="after")
+    def _check_tls(self) -> Settings:
+        if self.ssl_keyfile is not None and self.ssl_certfile is None:
+            raise ValueError("ssl_keyfile needs ssl_certfile")
+        return self
+
+    @field_validator("models", "trusted_hosts", mode="before")
+    @classmethod
+    def _split_commas(cls, value: object) -> object:
         if isinstance(value, str):
-            value = tuple(name.strip() for name in value.split(",") if name.strip())
+            value = tuple(item.strip() for item in value.split(",") if item.strip())
         return value
 
     @field_validator("models")
@@ -113,9 +158,7 @@ class Settings(BaseSettings):
             value = getattr(self, name)
             if value is None:
                 continue
-            if isinstance(value, SecretStr):
-                value = value.get_secret_value()
-            elif isinstance(value, tuple):
+            if isinstance(value, tuple):
                 value = ",".join(value)
             env[ENV_PREFIX + name.upper()] = str(value)
         return env

@@ -12,7 +12,6 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
-from pydantic import SecretStr
 
 from app.api.main import create_app
 from app.api.runtime import Source
@@ -20,7 +19,7 @@ from app.api.settings import ENV_PREFIX, Settings
 from app.scoring import ServedModel
 
 from . import fake
-from .helpers import ADMIN_TOKEN, TestClient
+from .helpers import TestClient
 
 MakeClient = Callable[..., TestClient]
 
@@ -47,7 +46,7 @@ def other_model() -> ServedModel:
 
 @pytest.fixture
 def settings(tmp_path: Any) -> Settings:
-    return Settings(store=tmp_path, admin_token=SecretStr(ADMIN_TOKEN))
+    return Settings(store=tmp_path)
 
 
 @pytest.fixture

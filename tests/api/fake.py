@@ -81,7 +81,14 @@ def manifest(name: str, version: str, study: Study) -> dict[str, Any]:
         "schema": study.io_schema(),
         "nominal_mm": study.nominal_trajectory_mm(),  # an array, as a careless trainer might leave it
         "tolerance_mm": study.tolerance_mm,
-        "training": {"target_labels": 0, "seconds": 0.0, "pf_mcs": 0.0135},
+        "training": {
+            "target_labels": 0,
+            "seconds": 0.0,
+            "pf_mcs": 0.0135,
+            # what a real arm's bundle says of its data, and no stranger should read
+            "pool": {"size": 40, "source": "/home/cell/data/ur5-measured.npz"},
+            "labels": {"source": "command", "command": "/opt/cell/bin/measure --arm 10.0.3.7", "measured": 12},
+        },
         "libraries": {"numpy": np.__version__},
         "artifacts": {},
     }

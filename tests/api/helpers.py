@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import json
+import secrets
 import warnings
+from collections.abc import Iterable, Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from app.api.auth import hash_key
 from app.api.metrics import Metrics
 from app.api.runtime import Catalog, Runtime
 from app.api.settings import Settings
@@ -23,9 +28,7 @@ with warnings.catch_warnings():
     warnings.filterwarnings("ignore", r"Using `httpx` with `starlette.testclient` is deprecated")
     from fastapi.testclient import TestClient
 
-__all__ = ["ADMIN_TOKEN", "TestClient", "assert_problem", "catalog", "nominal", "perturbed"]
-
-ADMIN_TOKEN = "test-admin-token"
+__all__ = ["TestClient", "assert_problem", "bearer", "catalog", "nominal", "perturbed", "write_keys"]
 
 
 def nominal() -> list[list[float]]:
@@ -50,6 +53,19 @@ def assert_problem(response: Any, status: int, loc: list[Any] | None = None) -> 
         locs = [e["loc"] for e in body["errors"]]
         assert loc in locs, locs
     return body
+
+
+def write_keys(path: Path, scopes: Mapping[str, Iterable[str]]) -> dict[str, str]:
+    """Write a keys file at ``path`` with one fresh key per name, holding its scopes; returns
+    each name's key."""
+    keys = {name: secrets.token_urlsafe(32) for name in scopes}
+    entries = [{"name": name, "sha256": hash_key(keys[name]), "scopes": list(s)} for name, s in scopes.items()]
+    path.write_text(json.dumps({"keys": entries}))
+    return keys
+
+
+def bearer(key: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {key}"}
 
 
 def catalog(*models: ServedModel) -> Catalog:

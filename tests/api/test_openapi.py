@@ -15,7 +15,7 @@ from app.scoring import OUTPUTS
 
 from . import fake
 from .conftest import MakeClient
-from .helpers import ADMIN_TOKEN, TestClient
+from .helpers import TestClient
 
 VERSION = "fake-1"
 
@@ -68,8 +68,9 @@ def test_every_route_of_every_model_is_documented(spec: dict[str, Any]) -> None:
     ]
     for name in (fake.NAME, fake.OTHER):
         wanted += [
-            (f"/v1/models/{name}/reliability", "post"),  # added by its own module, documented per model
+            (f"/v1/models/{name}/reliability", "post"),
             (f"/v1/models/{name}", "get"),
+            (f"/admin/models/{name}/manifest", "get"),
             (f"/v1/models/{name}/schema", "get"),
             (f"/v1/models/{name}/predict", "post"),
             (f"/v1/models/{name}/predict/batch", "post"),
@@ -217,7 +218,7 @@ def test_the_document_follows_the_served_models(make_client: MakeClient) -> None
         first = client.get("/openapi.json").json()
         assert f"/v1/models/{fake.OTHER}/predict" not in first["paths"]
         assert client.get("/openapi.json").json() == first  # the same catalog, the same document
-        assert client.post("/admin/reload", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}).status_code == 200
+        assert client.post("/admin/reload").status_code == 200
         second = client.get("/openapi.json").json()
         assert f"/v2/models/{fake.OTHER}/versions/o2/infer" in second["paths"]
 

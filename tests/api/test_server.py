@@ -15,7 +15,6 @@ from typing import Any
 
 import httpx
 import pytest
-from pydantic import SecretStr
 
 from app.api import server
 from app.api.settings import Settings
@@ -31,7 +30,7 @@ def test_serve_exports_the_settings_and_runs_the_factory(
     calls: list[tuple[tuple[Any, ...], dict[str, Any]]] = []
     monkeypatch.setattr("uvicorn.run", lambda *a, **kw: calls.append((a, kw)))
     monkeypatch.setattr(os, "environ", dict(os.environ))  # serve() writes to it
-    settings = Settings(store=tmp_path, port=9001, workers=3, log_level="warning", admin_token=SecretStr("t"))
+    settings = Settings(store=tmp_path, port=9001, workers=3, log_level="warning", public_docs=True)
     os.environ["ATGP_MODEL"] = "stale"  # a leftover must not override the settings
     server.serve(settings)
     ((args, kwargs),) = calls
@@ -44,7 +43,7 @@ def test_serve_exports_the_settings_and_runs_the_factory(
         "warning",
     )
     assert os.environ["ATGP_STORE"] == str(tmp_path) and os.environ["ATGP_WORKERS"] == "3"
-    assert os.environ["ATGP_ADMIN_TOKEN"] == "t" and "ATGP_MODEL" not in os.environ
+    assert os.environ["ATGP_PUBLIC_DOCS"] == "True" and "ATGP_MODEL" not in os.environ
     assert Settings().port == 9001  # what a worker would read
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from pydantic import SecretStr, ValidationError
+from pydantic import ValidationError
 
 from app.api.settings import Settings
 
@@ -13,7 +13,7 @@ from app.api.settings import Settings
 def test_defaults() -> None:
     s = Settings()
     assert s.store == Path("model_store") and s.model is None and s.model_version is None
-    assert s.tolerance_mm is None and s.admin_token is None
+    assert s.tolerance_mm is None and s.api_keys_file is None and not s.insecure_no_auth
     assert (s.max_batch_json, s.max_batch_npy) == (10_000, 100_000)
     assert s.max_body_bytes >= 100_000 * 10 * 15 * 8 + 128  # 100,000 float64 trajectories as NPY
     assert (s.host, s.port, s.workers, s.log_level) == ("127.0.0.1", 8000, 1, "info")
@@ -24,12 +24,13 @@ def test_defaults() -> None:
 def test_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("ATGP_MODEL", "ur5")
     monkeypatch.setenv("ATGP_MAX_BATCH_JSON", "5")
-    monkeypatch.setenv("ATGP_ADMIN_TOKEN", "t0ken")
+    monkeypatch.setenv("ATGP_API_KEYS_FILE", "/run/secrets/keys.json")
+    monkeypatch.setenv("ATGP_TRUSTED_HOSTS", "atgp.cell.local, *.plant.example")
     monkeypatch.setenv("ATGP_TOLERANCE_MM", "0.5")
     s = Settings()
     assert (s.model, s.max_batch_json, s.tolerance_mm) == ("ur5", 5, 0.5)
-    assert s.admin_token is not None and s.admin_token.get_secret_value() == "t0ken"
-    assert "t0ken" not in repr(s)
+    assert s.api_keys_file == Path("/run/secrets/keys.json")
+    assert s.trusted_hosts == ("atgp.cell.local", "*.plant.example")
 
 
 @pytest.mark.parametrize(
@@ -48,6 +49,11 @@ def test_environment(monkeypatch: pytest.MonkeyPatch) -> None:
         ("ATGP_BODY_TIMEOUT_S", "0"),
         ("ATGP_WORK_TIMEOUT_S", "nan"),
         ("ATGP_DRAIN_TIMEOUT_S", "-1"),
+        ("ATGP_CLIENT_SHARE", "0"),
+        ("ATGP_CLIENT_SHARE", "1.5"),
+        ("ATGP_LIMIT_CONCURRENCY", "0"),
+        ("ATGP_SSL_KEYFILE", "key.pem"),  # without a certificate
+        ("ATGP_TRUSTED_HOSTS", "atgp.*.example"),
     ],
 )
 def test_invalid_environment(monkeypatch: pytest.MonkeyPatch, name: str, value: str) -> None:
@@ -58,10 +64,18 @@ def test_invalid_environment(monkeypatch: pytest.MonkeyPatch, name: str, value: 
 
 def test_to_env_round_trip(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     original = Settings(
-        store=tmp_path, model="m", tolerance_mm=2.0, max_batch_npy=7, admin_token=SecretStr("s"), port=0
+        store=tmp_path,
+        model="m",
+        tolerance_mm=2.0,
+        max_batch_npy=7,
+        port=0,
+        api_keys_file=tmp_path / "keys.json",
+        insecure_no_auth=True,
+        trusted_hosts=("a.example", "b.example"),
+        client_share=0.25,
     )
     env = original.to_env()
-    assert env["ATGP_ADMIN_TOKEN"] == "s" and "ATGP_MODEL_VERSION" not in env
+    assert env["ATGP_API_KEYS_FILE"] == str(tmp_path / "keys.json") and "ATGP_MODEL_VERSION" not in env
     for key, value in env.items():
         monkeypatch.setenv(key, value)
     assert Settings() == original

@@ -1,21 +1,23 @@
-"""``POST /v1/reliability`` and ``POST /v1/models/{name}/reliability``: the reliability analysis
-of ``atgp reliability`` over HTTP, returning the document of ``reliability.json``.
+"""``POST …/reliability``: the reliability analysis of ``atgp reliability`` over HTTP, returning
+the document of ``reliability.json`` (registered for every model by
+:func:`app.api.routes.v1.model_routes`, with the ``analyze`` scope).
 
 The work is :func:`analyse` (plain, synchronous: a served model, the request, the settings
 → the document), run in a worker thread so the event loop keeps serving. It is bounded by
 the settings: at most ``ATGP_RELIABILITY_MAX_SAMPLES`` samples a stage and
 ``ATGP_RELIABILITY_MAX_SECONDS`` seconds (a request may ask for less with ``max_seconds``;
 the deadline is checked between chunks of work), and at most
-``ATGP_RELIABILITY_CONCURRENCY`` analyses at a time per process (429 beyond). Options past
+``ATGP_RELIABILITY_CONCURRENCY`` analyses at a time per process (429 beyond), of which one API
+key may hold ``ATGP_CLIENT_SHARE`` (at least one). Options past
 the limits get 422 before any work; an analysis that runs past its time gets 504
 ``work-timeout``, as any work past its limit does (:mod:`app.api.limits`). What an analysis
 holds in memory does not grow with its samples (it evaluates chunks of
 :data:`app.analysis.response.CHUNK`): it reserves :data:`ANALYSIS_BYTES` of the memory budget
-(:func:`app.api.admission.reserve`), so that analyses and batches share one budget.
+(:func:`app.api.admission.reserve`), so that analyses and batches share one budget. A client
+that hangs up stops its analysis at the next chunk (:func:`app.api.limits.checkpoint`).
 
-``/v1/reliability`` analyses the default model; ``/v1/models/{name}/reliability`` the model
-named (404 for a name not served), documented for every served model by
-:mod:`app.api.openapi` as every ``{name}`` route is.
+The body must be ``application/json`` (``{}`` for every default): a web page's cross-site
+form post, whose types are text/plain and the form encodings, is refused with 415.
 """
 
 from __future__ import annotations
@@ -23,25 +25,24 @@ from __future__ import annotations
 import threading
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Request, Response
+from fastapi import Request, Response
 from pydantic import AllowInfNan, BaseModel, ConfigDict, Field
 
 from app.analysis.reliability import DEFAULT_SAMPLES, MAX_SAMPLES, MAX_TOLERANCES, reliability
 from app.analysis.response import WorkLimitExceeded
 from app.api.admission import reserve
+from app.api.auth import KeyRing
 from app.api.body import JSON, parse_json, read_body, require_media
-from app.api.deps import DefaultDep, ModelDep
+from app.api.deps import Serving, principal_of
 from app.api.encode import json_bytes
 from app.api.errors import ApiProblem, invalid_input
-from app.api.limits import run_blocking_for
+from app.api.limits import checkpoint, run_blocking_for
 from app.api.openapi import problems, ref, request_body
 from app.api.settings import Settings
 from app.domain.study import TOLERANCE_MAX_MM
 from app.scoring import ServedModel
 
-__all__ = ["ReliabilityDocument", "ReliabilityRequest", "analyse", "router"]
-
-router = APIRouter(prefix="/v1", tags=["reliability"])
+__all__ = ["DOC", "OPENAPI", "RESPONSES", "ReliabilityDocument", "ReliabilityRequest", "analyse", "serve"]
 
 # Measured (tracemalloc, default model): 77 MiB peak for 10^5 and 10^6 samples of crude MC,
 # 79 MiB with --sensitivity, 108 MiB for method auto (importance sampling and subset
@@ -142,20 +143,21 @@ class ReliabilityDocument(BaseModel):
     details: dict[str, Any] = Field(description="What the run was: seed, samples, time, evaluations, figures' data.")
 
 
-_DOC = """Pf against tolerance (each with its 95 % interval, CoV, method and surrogate
+DOC = """Pf against tolerance (each with its 95 % interval, CoV, method and surrogate
 evaluations), rare events by importance sampling or subset simulation, and optionally Sobol
 indices, for the served model's study: the document `atgp reliability` writes as
 `reliability.json`. Failure: any step deviating from the nominal trajectory by more than the
-tolerance. The body is optional (all defaults)."""
-_RESPONSES: dict[int | str, dict[str, Any]] = {
+tolerance. Send `{}` for every default; the body must be `application/json` (415 otherwise, even
+when empty)."""
+RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {"model": ReliabilityDocument, "description": "The reliability document."},
     **problems(400, 404, 413, 415, 422, 429, 503, 504),
 }
-_OPENAPI = request_body(ref(ReliabilityRequest))
-_OPENAPI["requestBody"]["required"] = False
+OPENAPI = request_body(ref(ReliabilityRequest))
 
-# analyses running in this process, against ATGP_RELIABILITY_CONCURRENCY
+# analyses running in this process, against ATGP_RELIABILITY_CONCURRENCY, and per API key
 _running = 0
+_by_key: dict[str, int] = {}
 _lock = threading.Lock()
 
 
@@ -182,6 +184,7 @@ def analyse(model: ServedModel, options: ReliabilityRequest, settings: Settings)
             options.sensitivity,
             options.seed,
             max_seconds=seconds,
+            progress=lambda _evaluations, _stage: checkpoint(),  # after every chunk
         )
     except WorkLimitExceeded:
         raise ApiProblem(
@@ -195,52 +198,43 @@ def analyse(model: ServedModel, options: ReliabilityRequest, settings: Settings)
         raise invalid_input([{"loc": ["body", field], "msg": str(exc), "type": "value_error"}]) from None
 
 
-async def _serve(request: Request, settings: Settings, model: ServedModel) -> Response:
+def _too_many(detail: str) -> ApiProblem:
+    return ApiProblem(429, "too-many-analyses", detail, headers={"Retry-After": "5"})
+
+
+async def serve(serving: Serving, request: Request) -> Response:
+    """The analysis of the model ``serving`` holds, as asked by ``request``'s body."""
     global _running
+    settings, model = serving.runtime.settings, serving.loaded.model
+    require_media(request, (JSON,))
     body = await read_body(request, settings.max_body_bytes)
-    if body.strip():
-        require_media(request, (JSON,))
     options = parse_json(ReliabilityRequest, body if body.strip() else b"{}")
     await reserve(request, ANALYSIS_BYTES, "a reliability analysis")  # 503 if the budget stays full
+    keys: KeyRing = request.app.state.keys
+    principal = principal_of(request.scope)
+    key = principal.name if keys.enabled and principal is not None else None
+    most = max(1, int(settings.client_share * settings.reliability_concurrency))
     with _lock:
         if _running >= settings.reliability_concurrency:
-            raise ApiProblem(
-                429,
-                "too-many-analyses",
-                f"{_running} reliability analyses are running (ATGP_RELIABILITY_CONCURRENCY); retry later",
-                headers={"Retry-After": "5"},
+            raise _too_many(
+                f"{_running} reliability analyses are running (ATGP_RELIABILITY_CONCURRENCY); retry later"
+            )
+        if key is not None and _by_key.get(key, 0) >= most:
+            raise _too_many(
+                f"the API key {key!r} runs {_by_key[key]} reliability analyses, its share "
+                "(ATGP_CLIENT_SHARE of ATGP_RELIABILITY_CONCURRENCY); retry when one has finished"
             )
         _running += 1
+        if key is not None:
+            _by_key[key] = _by_key.get(key, 0) + 1
     try:
         seconds = (options.max_seconds or settings.reliability_max_seconds) + _BACKSTOP_S
         doc = await run_blocking_for(request, seconds, analyse, model, options, settings)
     finally:
         with _lock:
             _running -= 1
+            if key is not None:
+                _by_key[key] -= 1
+                if not _by_key[key]:
+                    del _by_key[key]
     return Response(json_bytes(doc), media_type=JSON)
-
-
-@router.post(
-    "/reliability",
-    summary="Reliability analysis of the default model's study",
-    description=_DOC,
-    operation_id="reliability",
-    response_class=Response,
-    responses=_RESPONSES,
-    openapi_extra=_OPENAPI,
-)
-async def reliability_default(request: Request, serving: DefaultDep) -> Response:
-    return await _serve(request, serving.runtime.settings, serving.loaded.model)
-
-
-@router.post(
-    "/models/{name}/reliability",
-    summary="Reliability analysis of a named model's study",
-    description=_DOC,
-    operation_id="model_reliability",
-    response_class=Response,
-    responses=_RESPONSES,
-    openapi_extra=_OPENAPI,
-)
-async def reliability_named(request: Request, serving: ModelDep) -> Response:
-    return await _serve(request, serving.runtime.settings, serving.loaded.model)

@@ -4,6 +4,11 @@ model-repository extension's index.
 Errors under ``/v2`` have the protocol's ``{"error": "..."}`` body (see
 :mod:`app.api.errors`). Every served model has its metadata, readiness and inference
 routes, each also under ``/versions/{version}`` for the version served.
+
+Scopes (:mod:`app.api.auth`), as Triton's restricted API groups: health and readiness (the
+server's and each model's) are open, so that probes need no key; inference needs ``infer``;
+the server's and the models' metadata and the repository index need ``read``. OIP clients
+send the key as every client does (tritonclient: ``headers={"Authorization": "Bearer …"}``).
 """
 
 from __future__ import annotations
@@ -11,12 +16,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import JSONResponse
 
 from app.api import admission
+from app.api.auth import Scope
 from app.api.body import JSON, parse_json, read_body, require_media
-from app.api.deps import ModelDep, RuntimeDep, Serving
+from app.api.deps import ModelDep, Requires, RuntimeDep, Serving
 from app.api.encode import json_bytes
 from app.api.errors import ApiProblem
 from app.api.limits import run_blocking
@@ -73,7 +79,7 @@ async def ready(request: Request, runtime: RuntimeDep) -> JSONResponse:
     return JSONResponse(body, 200 if reason is None else 503)
 
 
-@router.get("", summary="Server metadata", response_model=ServerMetadata)
+@router.get("", summary="Server metadata", response_model=ServerMetadata, dependencies=[Depends(Requires("read"))])
 async def server_metadata(request: Request) -> dict[str, Any]:
     return {"name": SERVER_NAME, "version": request.app.version, "extensions": []}
 
@@ -82,6 +88,7 @@ async def server_metadata(request: Request) -> dict[str, Any]:
     "/repository/index",
     summary="Model repository index",
     operation_id="repository_index",
+    dependencies=[Depends(Requires("read"))],
     response_model=list[RepositoryIndexEntry],
     responses={
         200: {
@@ -110,11 +117,10 @@ async def repository_index(request: Request, runtime: RuntimeDep) -> list[dict[s
     version keeps serving). ``{"ready": true}`` lists only the ready ones. (Of the
     model-repository extension only the index is offered: models are loaded by
     ``ATGP_MODELS`` and reloaded by SIGHUP or ``POST /admin/reload``, not by load/unload.)"""
+    # tritonclient sends no Content-Type with its empty body; any other type is refused
+    require_media(request, (JSON,), missing=JSON)
     body = await read_body(request, runtime.settings.max_body_bytes)
-    only_ready = False
-    if body.strip():
-        require_media(request, (JSON,), missing=JSON)
-        only_ready = parse_json(RepositoryIndexRequest, body).ready
+    only_ready = parse_json(RepositoryIndexRequest, body).ready if body.strip() else False
     return [e.as_dict() for e in runtime.catalog.index if not only_ready or e.state == "READY"]
 
 
@@ -154,12 +160,21 @@ def _infer(serving: Serving, body: bytes, request_id: str | None) -> Response:
     return Response(json_bytes(response), media_type=JSON)
 
 
-def _model_route(path: str, endpoint: Callable[..., Any], method: str, **kwargs: Any) -> None:
-    """Register ``endpoint`` at /models/{name}<path> and /models/{name}/versions/{version}<path>."""
+def _model_route(
+    path: str, endpoint: Callable[..., Any], method: str, scope: Scope | None, **kwargs: Any
+) -> None:
+    """Register ``endpoint`` at /models/{name}<path> and /models/{name}/versions/{version}<path>,
+    needing ``scope`` (None: open)."""
     extra = kwargs.pop("openapi_extra", {})
+    dependencies = [] if scope is None else [Depends(Requires(scope))]
     for prefix, more in (("/models/{name}", {}), ("/models/{name}/versions/{version}", _VERSION_PARAM)):
         router.add_api_route(
-            prefix + path, endpoint, methods=[method], openapi_extra={**extra, **more}, **kwargs
+            prefix + path,
+            endpoint,
+            methods=[method],
+            openapi_extra={**extra, **more},
+            dependencies=dependencies,
+            **kwargs,
         )
 
 
@@ -167,6 +182,7 @@ _model_route(
     "",
     metadata,
     "GET",
+    "read",
     summary="Model metadata",
     response_model=ModelMetadata,
     responses=oip_errors(404, 503),
@@ -175,6 +191,7 @@ _model_route(
     "/ready",
     model_ready,
     "GET",
+    None,
     summary="Model readiness",
     response_model=ModelReady,
     responses=oip_errors(404, 503),
@@ -183,6 +200,7 @@ _model_route(
     "/infer",
     infer,
     "POST",
+    "infer",
     summary="Inference",
     response_class=Response,
     responses={

@@ -1,4 +1,5 @@
-"""/metrics and /admin/reload: counters after requests, reload success and failure, the token."""
+"""/metrics and /admin/reload: counters after requests, reload success and failure (the keys and
+scopes of these routes: tests/api/test_auth.py)."""
 
 from __future__ import annotations
 
@@ -14,9 +15,7 @@ from app.scoring import ServedModel
 
 from .. import fake
 from ..conftest import MakeClient
-from ..helpers import ADMIN_TOKEN, TestClient, assert_problem, nominal, perturbed
-
-AUTH = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+from ..helpers import TestClient, assert_problem, nominal, perturbed
 
 
 def samples(client: TestClient) -> dict[tuple[str, frozenset[tuple[str, str]]], float]:
@@ -82,7 +81,7 @@ def test_each_app_has_its_own_registry(make_client: MakeClient) -> None:
 def test_reload_swaps_the_version(make_client: MakeClient) -> None:
     with make_client(source=versions("v1", "v2")) as client:
         assert client.get("/v1/model").json()["version"] == "v1"
-        response = client.post("/admin/reload", headers=AUTH)
+        response = client.post("/admin/reload")
         assert response.status_code == 200
         assert response.json() == {
             "ok": True,
@@ -99,7 +98,7 @@ def test_reload_swaps_the_version(make_client: MakeClient) -> None:
 
 def test_a_failed_reload_keeps_the_old_model(make_client: MakeClient) -> None:
     with make_client(source=versions("v1", RuntimeError("bundle is corrupt"))) as client:
-        response = client.post("/admin/reload", headers=AUTH)
+        response = client.post("/admin/reload")
         body = assert_problem(response, 503)
         assert "bundle is corrupt" in body["detail"] and "v1" in body["detail"]
         assert client.post("/v1/predict", json={"dh": nominal()}).json()["model"]["version"] == "v1"
@@ -114,31 +113,8 @@ def test_a_failed_reload_keeps_the_old_model(make_client: MakeClient) -> None:
 def test_reload_after_a_failed_start_makes_the_app_ready(make_client: MakeClient) -> None:
     with make_client(source=versions(RuntimeError("empty store"), "v1")) as client:
         assert client.get("/v2/health/ready").status_code == 503
-        assert client.post("/admin/reload", headers=AUTH).json()["previous"] is None
+        assert client.post("/admin/reload").json()["previous"] is None
         assert client.get("/v2/health/ready").status_code == 200
-
-
-@pytest.mark.parametrize(
-    ("headers", "status"),
-    [
-        ({}, 401),
-        ({"Authorization": ADMIN_TOKEN}, 401),
-        ({"Authorization": "Basic dXNlcjpwYXNz"}, 401),
-        ({"Authorization": "Bearer "}, 401),
-        ({"Authorization": "Bearer wrong"}, 403),
-        ({"Authorization": f"Bearer {ADMIN_TOKEN}x"}, 403),
-    ],
-)
-def test_reload_requires_the_token(client: TestClient, headers: dict[str, str], status: int) -> None:
-    response = client.post("/admin/reload", headers=headers)
-    assert_problem(response, status)
-    if status == 401:
-        assert response.headers["www-authenticate"].startswith("Bearer")
-
-
-def test_no_token_no_admin_route(make_client: MakeClient) -> None:
-    with make_client(admin_token=None) as client:
-        assert_problem(client.post("/admin/reload", headers=AUTH), 404)
 
 
 class _Gate:
@@ -176,7 +152,7 @@ def test_in_flight_requests_finish_with_the_model_they_started_with(
         )
         batch.start()
         assert gate.entered.wait(10)
-        assert client.post("/admin/reload", headers=AUTH).status_code == 200  # while the batch is in flight
+        assert client.post("/admin/reload").status_code == 200  # while the batch is in flight
         assert (
             client.post("/v1/predict", json={"dh": nominal()}).json()["model"]["version"]
             == served_model.version
@@ -190,7 +166,7 @@ def test_in_flight_requests_finish_with_the_model_they_started_with(
 def test_a_reload_that_fails_for_one_model_leaves_the_others_swapped_in(make_client: MakeClient) -> None:
     source = versions("v1", "v2", other=["o1", RuntimeError("sha256 mismatch in regressors.joblib")])
     with make_client(source=source) as client:
-        response = client.post("/admin/reload", headers=AUTH)
+        response = client.post("/admin/reload")
         body = assert_problem(response, 503)
         assert "ur10e-place: RuntimeError: sha256 mismatch" in body["detail"]
         assert "ur5-atgp v2" in body["detail"] and "ur10e-place o1" in body["detail"]  # what serves

@@ -76,10 +76,21 @@ def test_non_finite_tolerance_and_bad_bodies(client: TestClient) -> None:
     assert_problem(client.post("/v1/reliability", content=b"x", headers={"Content-Type": "text/plain"}), 415)
 
 
+@pytest.mark.parametrize(
+    "headers",
+    [{}, {"Content-Type": "text/plain"}, {"Content-Type": "application/x-www-form-urlencoded"}],
+)
+def test_an_empty_body_of_another_type_starts_nothing(client: TestClient, headers: dict[str, str]) -> None:
+    """What a web page's cross-site form post or plain fetch sends: refused before any work."""
+    response = client.post("/v1/reliability", content=b"", headers=headers)
+    assert_problem(response, 415, ["header", "content-type"])
+
+
 def test_empty_body_means_the_defaults_and_the_time_limit_holds(make_client: MakeClient) -> None:
-    """No body: every default (10^6 samples, auto, 25 tolerances): far more than 0.3 s of work."""
+    """An empty JSON body: every default (10^6 samples, auto, 25 tolerances): far more than 0.3 s
+    of work."""
     with make_client(reliability_max_seconds=0.3) as client:
-        body = assert_problem(client.post("/v1/reliability"), 504)
+        body = assert_problem(client.post("/v1/reliability", headers={"Content-Type": "application/json"}), 504)
         assert body["type"].endswith(":work-timeout") and "within 0.3 s" in body["detail"]
         assert client.get("/v2/health/ready").status_code == 200  # and the worker stays healthy
 

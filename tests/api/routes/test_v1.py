@@ -476,7 +476,15 @@ def test_model_returns_the_manifest(client: TestClient, served_model: ServedMode
     np.testing.assert_allclose(
         body["nominal_mm"], served_model.nominal_mm
     )  # an array in the manifest, JSON here
-    assert body["training"]["pf_mcs"] == 0.0135
+    assert body["training"] == {
+        "target_labels": 0,
+        "seconds": 0.0,
+        "pool": {"size": 40, "source": "data file"},
+        "labels": {"source": "command", "measured": 12},
+    }  # no command line, no path, nothing unlisted (pf_mcs)
+    assert "libraries" not in body and "artifacts" not in body
+    text = response.text
+    assert "/home/cell" not in text and "/opt/cell" not in text and "10.0.3.7" not in text
 
 
 def test_model_reports_the_tolerance_override(make_client: MakeClient) -> None:
