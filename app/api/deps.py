@@ -15,11 +15,12 @@ directly.
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Annotated, cast
 
 from fastapi import Depends, Request
-from fastapi.routing import APIRoute
+from fastapi.routing import APIRoute, iter_route_contexts
 from starlette.routing import BaseRoute, Mount
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -39,6 +40,7 @@ __all__ = [
     "named_model",
     "principal_of",
     "required_scope",
+    "scoped_routes",
 ]
 
 
@@ -98,6 +100,15 @@ def required_scope(route: BaseRoute) -> auth.Scope | None:
         return route.app.scope if isinstance(route.app, Scoped) else None
     scope: auth.Scope | None = getattr(route, "required_scope", None)
     return scope
+
+
+def scoped_routes(routes: Sequence[BaseRoute]) -> Iterator[tuple[str, frozenset[str], auth.Scope | None]]:
+    """(path, methods, scope) of every route an app serves, included routers flattened (a
+    mount: GET; a Starlette route's automatic HEAD left out)."""
+    for context in iter_route_contexts(routes):
+        route = context.route
+        methods = frozenset({"GET"}) if isinstance(route, Mount) else frozenset(context.methods or ()) - {"HEAD"}
+        yield str(context.path), methods, required_scope(route)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@
 microseconds a request): it gives each request an id (the client's ``X-Request-ID`` when it
 is sane, else a fresh one), echoes it in the response, and on completion records one access
 log line and the request metrics under the route *template* (``/v2/models/{name}/infer``),
-so that paths do not explode the metrics' label sets.
+so that paths do not explode the metrics' label sets, with the name of the request's API key
+(``key``; never the key itself).
 """
 
 from __future__ import annotations
@@ -116,7 +117,9 @@ class RequestMiddleware:
         route = scope.get("route")
         template = getattr(route, "path", None) or "<unmatched>"
         method = scope["method"] if scope["method"] in _METHODS else "OTHER"
-        self.metrics.observe(template, method, status, seconds)
+        principal = scope.get("atgp.principal")  # app.api.deps.authorize's
+        key = principal.name if principal is not None else "none"
+        self.metrics.observe(template, method, status, seconds, key)
         if access_log.isEnabledFor(logging.INFO):
             access_log.info(
                 "request",
@@ -126,6 +129,7 @@ class RequestMiddleware:
                     "route": template,
                     "path": scope["path"],
                     "status": status,
+                    "key": key,
                     "latency_ms": round(seconds * 1e3, 3),
                 },
             )

@@ -29,6 +29,13 @@ class Metrics:
             buckets=_BUCKETS,
             registry=self.registry,
         )
+        self.by_key = Counter(
+            "atgp_http_requests_by_key",
+            "HTTP requests by the name of the API key that made them (anonymous: authentication off; "
+            "none: no valid key, as a probe or a 401).",
+            ["key", "status"],
+            registry=self.registry,
+        )
         self.trajectories = Counter(
             "atgp_trajectories_scored", "Trajectories scored.", registry=self.registry
         )
@@ -65,17 +72,22 @@ class Metrics:
             "atgp_draining", "1 from a stop signal until the process exits.", registry=self.registry
         )
         # labels() costs a lock and a dict lookup; the hot path reuses the children.
-        self._children: dict[tuple[str, str, int], tuple[Counter, Histogram]] = {}
+        self._children: dict[tuple[str, str, int, str], tuple[Counter, Histogram, Counter]] = {}
 
-    def observe(self, route: str, method: str, status: int, seconds: float) -> None:
-        key = (route, method, status)
-        children = self._children.get(key)
+    def observe(self, route: str, method: str, status: int, seconds: float, key: str = "none") -> None:
+        """One answered request; ``key`` is the name of its API key (never the key)."""
+        children = self._children.get((route, method, status, key))
         if children is None:
             labels = {"route": route, "method": method, "status": str(status)}
-            children = (self.requests.labels(**labels), self.latency.labels(**labels))
-            self._children[key] = children
+            children = (
+                self.requests.labels(**labels),
+                self.latency.labels(**labels),
+                self.by_key.labels(key=key, status=str(status)),
+            )
+            self._children[(route, method, status, key)] = children
         children[0].inc()
         children[1].observe(seconds)
+        children[2].inc()
 
     def models_loaded(self, models: Iterable[Loaded], default_ready: bool) -> None:
         """The served models after a reload: ``atgp_model_info`` lists exactly these."""

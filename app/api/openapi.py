@@ -31,7 +31,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel
 
-from app.api.deps import required_scope
+from app.api.deps import scoped_routes
 from app.api.errors import PROBLEM_MEDIA_TYPE
 from app.api.schemas import Problem
 
@@ -161,13 +161,12 @@ def _secure(schema: dict[str, Any], app: FastAPI) -> None:
     schema["components"]["securitySchemes"] = {
         SCHEME: {"type": "http", "scheme": "bearer", "description": _SCHEME_DOC}
     }
-    for route in app.routes:
-        operations = schema["paths"].get(getattr(route, "path", None), {})
-        for method in getattr(route, "methods", None) or ():
+    for path, methods, scope in scoped_routes(app.routes):
+        operations = schema["paths"].get(path, {})
+        for method in methods:
             operation = operations.get(method.lower())
             if operation is None:
                 continue
-            scope = required_scope(route)
             operation["security"] = [{SCHEME: [scope]}] if scope else []
             if scope:
                 operation.setdefault("responses", {}).update(problems(401, 403))

@@ -1,31 +1,79 @@
-"""Run the service with uvicorn: ``python -m app.api.server`` (settings from ``ATGP_*``)."""
+"""Run the service with uvicorn: ``python -m app.api.server`` (settings from ``ATGP_*``).
+
+Secure by default: :func:`check_serving` refuses, in one line, a non-loopback host without
+API keys (unless ``ATGP_INSECURE_NO_AUTH``), a keys file that cannot be used, and TLS files
+that cannot be loaded, before anything starts. TLS and the connection cap are uvicorn's own
+(``ssl_certfile``/``ssl_keyfile``, ``limit_concurrency``).
+"""
 
 from __future__ import annotations
 
+import ipaddress
+import logging
 import os
+import ssl
 import sys
 
 import uvicorn
 from pydantic import ValidationError
 
-from app.api.logs import uvicorn_log_config
+from app.api.auth import KeyRing
+from app.api.logs import configure_logging, uvicorn_log_config
 from app.api.settings import ENV_PREFIX, Settings
+from app.errors import AtgpError, BadFile, BadInput
 
-__all__ = ["APP_FACTORY", "SHUTDOWN_AFTER_DRAIN_S", "WORKER_HEALTHCHECK_S", "serve"]
+__all__ = ["APP_FACTORY", "SHUTDOWN_AFTER_DRAIN_S", "WORKER_HEALTHCHECK_S", "check_serving", "is_loopback", "serve"]
+
+_log = logging.getLogger("atgp.server")
 
 APP_FACTORY = "app.api.main:create_app"
 WORKER_HEALTHCHECK_S = 60
 SHUTDOWN_AFTER_DRAIN_S = 2
 
 
+def is_loopback(host: str) -> bool:
+    """True for ``localhost`` and the loopback addresses (127.0.0.0/8, ::1)."""
+    if host.lower().rstrip(".") == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # a host name: it may resolve to anything
+        return False
+
+
+def check_serving(settings: Settings) -> None:
+    """Refuse, in one line, what must not be served: API keys that cannot be read, TLS files
+    that cannot be loaded, or no keys at all on an address other hosts reach."""
+    if settings.api_keys_file is not None:
+        KeyRing(settings.api_keys_file)  # KeysFileError naming the file and the field
+    elif not is_loopback(settings.host) and not settings.insecure_no_auth:
+        raise BadInput(
+            f"refusing to serve {settings.host}:{settings.port} without API keys: anyone who reaches it could "
+            "use everything; give a keys file (ATGP_API_KEYS_FILE or --api-keys-file; docs/deploy.md), or serve "
+            "it open on purpose with ATGP_INSECURE_NO_AUTH=1 (--insecure-no-auth)"
+        )
+    if settings.ssl_certfile is not None:
+        try:
+            ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(
+                settings.ssl_certfile, settings.ssl_keyfile
+            )
+        except (OSError, ssl.SSLError) as exc:
+            files = ", ".join(str(f) for f in (settings.ssl_certfile, settings.ssl_keyfile) if f is not None)
+            raise BadFile(f"TLS certificate or key {files}: cannot be loaded ({exc})") from None
+
+
 def serve(settings: Settings, factory: str = APP_FACTORY) -> None:
     """Serve ``settings`` until interrupted, with the app that ``factory`` ("module:function")
-    builds.
+    builds, once :func:`check_serving` has passed (its errors are :class:`~app.errors.AtgpError`).
 
     Every worker builds its app with ``factory()`` from the environment, so the settings
     are exported as ``ATGP_*`` first (fields left unset are removed, so that stale
     variables cannot override them). Access logs are ours (JSON), not uvicorn's.
     """
+    check_serving(settings)
+    configure_logging(settings.log_level)
+    if settings.api_keys_file is None and not is_loopback(settings.host):
+        _log.warning("serving without API keys (ATGP_INSECURE_NO_AUTH): anyone who reaches the port may use everything")
     env = settings.to_env()
     for name in type(settings).model_fields:
         key = ENV_PREFIX + name.upper()
@@ -50,6 +98,9 @@ def serve(settings: Settings, factory: str = APP_FACTORY) -> None:
         # The app drains first (app.api.guard: up to ATGP_DRAIN_TIMEOUT_S for the requests in
         # flight); uvicorn then waits only this long for what is left before cancelling it.
         timeout_graceful_shutdown=SHUTDOWN_AFTER_DRAIN_S,
+        limit_concurrency=settings.limit_concurrency,
+        ssl_certfile=settings.ssl_certfile,
+        ssl_keyfile=settings.ssl_keyfile,
     )
 
 
@@ -61,7 +112,10 @@ def main() -> None:
             f"{ENV_PREFIX}{'.'.join(map(str, e['loc'])).upper()}: {e['msg']}" for e in exc.errors()
         )
         sys.exit(f"invalid settings: {problems}")
-    serve(settings)
+    try:
+        serve(settings)
+    except AtgpError as exc:
+        sys.exit(f"atgp server: error: {exc}")
 
 
 if __name__ == "__main__":

@@ -265,14 +265,12 @@ def cmd_score(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    from app.api.server import check_serving, serve
+    from app.api.settings import Settings
     from app.bundles import store
     from app.runs.train import train
 
     store_dir = _store(args)
-    if not args.model and not args.models and not store.list_bundles(store_dir):
-        if not args.quiet:
-            print(f"no bundle in {store_dir}: training the default preset first", file=sys.stderr)
-        train(load_config("default"), store_dir)
     env = {
         "ATGP_STORE": str(store_dir),
         "ATGP_MODELS": args.models,
@@ -288,11 +286,18 @@ def cmd_serve(args: argparse.Namespace) -> int:
             for name in _SERVE_LIMITS
         },
     }
+    for name in _SERVE_ACCESS:
+        value = getattr(args, name)
+        if value is not None and value is not False:
+            env[f"ATGP_{name.upper()}"] = str(value)
     os.environ.update({k: v for k, v in env.items() if v is not None})
-    from app.api.server import serve
-    from app.api.settings import Settings
-
-    serve(Settings())
+    settings = Settings()
+    check_serving(settings)  # before any training: a refusal changes nothing
+    if not args.model and not args.models and not store.list_bundles(store_dir):
+        if not args.quiet:
+            print(f"no bundle in {store_dir}: training the default preset first", file=sys.stderr)
+        train(load_config("default"), store_dir)
+    serve(settings)
     return 0
 
 
@@ -462,6 +467,17 @@ def _nonneg_float(text: str) -> float:
 
 
 _SERVE_LIMITS = ("memory_budget_mb", "queue_timeout_s", "body_timeout_s", "work_timeout_s", "drain_timeout_s")
+# who may call and how (docs/deploy.md): Settings fields of the same names
+_SERVE_ACCESS: dict[str, tuple[Callable[[str], Any], str]] = {
+    "api_keys_file": (str, "the API keys file (SHA-256 hashes, names, scopes); without one, only a loopback host"),
+    "insecure_no_auth": (bool, "serve a non-loopback host without API keys (anyone may use everything)"),
+    "public_docs": (bool, "/docs, /redoc and /openapi.json without a key (else the read scope)"),
+    "client_share": (str, "the most of the memory budget, queue and analyses one key may hold (default 0.5)"),
+    "trusted_hosts": (str, "Host header values accepted, comma-separated (default: any)"),
+    "limit_concurrency": (_positive_int, "most connections at once per worker, then 503 (default: no cap)"),
+    "ssl_certfile": (str, "serve HTTPS with this PEM certificate"),
+    "ssl_keyfile": (str, "its PEM private key, when not in the certificate file"),
+}
 
 def _tolerance_mm(text: str) -> float:
     value = float(text)
@@ -705,6 +721,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=_nonneg_float,
         help="ATGP_DRAIN_TIMEOUT_S (default 30): on SIGTERM, longest wait for admitted requests",
     )
+    for name, (kind, help_text) in _SERVE_ACCESS.items():
+        flag = "--" + name.replace("_", "-")
+        if kind is bool:
+            p.add_argument(flag, action="store_true", default=None, help=f"ATGP_{name.upper()}: {help_text}")
+        else:
+            p.add_argument(flag, type=kind, help=f"ATGP_{name.upper()}: {help_text}")
     common(p)
     p.set_defaults(func=cmd_serve)
     return parser

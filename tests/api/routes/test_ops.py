@@ -8,7 +8,6 @@ import threading
 from typing import Any
 
 import numpy as np
-import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from app.scoring import ServedModel
