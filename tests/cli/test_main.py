@@ -582,6 +582,57 @@ def test_serve_passes_its_models_to_the_service(
     (settings,) = seen
     assert settings.models == ("ur10e-place", "default")
     assert (settings.model, settings.model_version) == ("default", "v1")
+def _no_atgp_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(os, "environ", {k: v for k, v in os.environ.items() if not k.startswith("ATGP_")})
+
+
+def test_serve_refuses_a_public_host_without_keys_and_trains_nothing(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    _no_atgp_env(monkeypatch)
+    code, _, err = run(capsys, "serve", "--host", "0.0.0.0", "--store", str(tmp_path))
+    assert code == 1
+    assert_one_line_error(err, "serve", "refusing to serve 0.0.0.0:8000 without API keys")
+    assert "ATGP_API_KEYS_FILE" in err and "--insecure-no-auth" in err
+    assert list_bundles(tmp_path) == []  # refused before the empty store was trained
+
+
+@pytest.mark.parametrize("how", [["--insecure-no-auth"], ["--api-keys-file", "KEYS"]])
+def test_serve_on_a_public_host_with_keys_or_on_purpose(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, how: list[str]
+) -> None:
+    _no_atgp_env(monkeypatch)
+    keys = tmp_path / "keys.json"
+    keys.write_text('{"keys": []}')
+    seen: list[Any] = []
+    monkeypatch.setattr("app.api.server.serve", seen.append)
+    flags = [str(keys) if flag == "KEYS" else flag for flag in how]
+    assert main(["serve", "--host", "0.0.0.0", "--model", "m", "--store", str(tmp_path), *flags]) == 0
+    (settings,) = seen
+    assert settings.host == "0.0.0.0"
+    assert settings.insecure_no_auth == (how == ["--insecure-no-auth"])
+    assert settings.api_keys_file == (keys if how != ["--insecure-no-auth"] else None)
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ('{"keys": [{"name": "mes", "sha256": "00ff", "scopes": ["infer"]}]}', "keys[0].sha256: not 64 hex digits"),
+        ('{"keys": [{"name": "mes", "sha256": "' + "0" * 64 + '", "scopes": ["predict"]}]}', "keys[0].scopes[0]: unknown scope 'predict'"),
+        ("{", "not JSON"),
+    ],
+)
+def test_serve_refuses_a_bad_keys_file_in_one_line(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path, text: str, field: str
+) -> None:
+    _no_atgp_env(monkeypatch)
+    keys = tmp_path / "keys.json"
+    keys.write_text(text)
+    code, _, err = run(capsys, "serve", "--api-keys-file", str(keys), "--model", "m", "--store", str(tmp_path))
+    assert code == 1
+    assert_one_line_error(err, "serve", f"API keys file {keys}: {field}")
+
+
 # -- Zarr, --summary-only and --cluster ---------------------------------------------------------
 def test_score_to_zarr_and_summary_only(capsys: pytest.CaptureFixture[str], tmp_path: Path, cli_store: Path) -> None:
     import zarr
