@@ -15,7 +15,7 @@ traffic, every client bounded in time, the server stopped at the end whatever ha
   fresh server with an unlimited budget, a warm-up request of the same kind, then one
   request: its cost is the server's peak resident memory during it (``VmHWM``, reset through
   ``/proc/PID/clear_refs``) minus the resident memory before it, beside the estimate that
-  :func:`app.api.admission.body_cost` gives for it. The constants in app/api/admission.py
+  :func:`app.api.cost.body_cost` gives for it. The constants in app/api/cost.py
   come from this table.
 - **batches**: ``--clients`` (60) clients at once, each POSTing the same ``--trajectories``
   (100,000) float64 NPY batch (``Accept: application/x-npz``, or ``--answer``), default
@@ -59,7 +59,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from app.api.admission import SMALL_BODY, body_cost  # noqa: E402
+from app.api.cost import SMALL_BODY, body_cost  # noqa: E402
 from app.api.settings import Settings  # noqa: E402
 from app.domain.study import SPEC_STUDY  # noqa: E402
 from app.domain.uncertainty import sample_dh  # noqa: E402

@@ -1,83 +1,45 @@
 """A memory budget for the work in flight, and a bounded queue in front of it.
 
-Every request with a body larger than :data:`SMALL_BODY` is *admitted* before its body is
-read: its cost in bytes is estimated from what it declares (Content-Length, or the NPY
-header's shape and dtype, and the output it asks for), and it runs once the
-:class:`Budget` (``ATGP_MEMORY_BUDGET_MB``) can hold that cost on top of what the admitted
-requests hold. Until then it waits, first come first served, in a queue of at most
+Every request with a body larger than :data:`~app.api.cost.SMALL_BODY` is *admitted* before
+its body is read: its cost in bytes is estimated from what it declares (Content-Length, or the
+NPY header's shape and dtype, and the output it asks for; :mod:`app.api.cost`), and it runs
+once the :class:`Budget` (``ATGP_MEMORY_BUDGET_MB``) can hold that cost on top of what the
+admitted requests hold. Until then it waits, first come first served, in a queue of at most
 ``ATGP_QUEUE_LENGTH`` requests for at most ``ATGP_QUEUE_TIMEOUT_S``, then gets a 503 with
 ``Retry-After``. A request that would not fit in the whole budget gets a 413 at once. A
 queued request holds no body: uvicorn stops reading a connection whose request body the
 app is not reading, so what waits is in the kernel's socket buffers, not in this process.
+
+**Per client** (with API keys): one key may hold at most ``ATGP_CLIENT_SHARE`` of the budget
+and have at most that share of the queue waiting. Its requests beyond its share wait for its
+own to finish (the others' requests pass them in the queue: a waiter held back by its own
+key's share holds back nobody else), and get the queue's 503 after ``ATGP_QUEUE_TIMEOUT_S``;
+one that could never fit in the share gets a 413 at once. So one client cannot take the whole
+budget or the whole queue from the others. Without keys every caller is one client: no share.
 
 The admission itself happens in :mod:`app.api.guard`, the first time a route reads the body;
 routes only say what they will answer with (:func:`declare_output`), and a route whose work
 the body does not show (an analysis asked for in a small JSON body) reserves its own cost
 (:func:`reserve`). A reservation is held until the response has been sent, and past it while
 a worker thread abandoned at its deadline still runs (:mod:`app.api.limits`).
-
-**The cost model** (:func:`estimate`) is linear in the body's bytes and its trajectories (or,
-for JSON, its numbers), calibrated on the real server with ``bench/load.py calibrate``: one
-request at a time against a fresh server process, its cost the peak resident memory
-(``VmHWM``, reset through ``/proc/PID/clear_refs`` before the request) minus the resident
-memory before it, for NPY (float64, float32) and JSON bodies (full precision, 3 decimals,
-"1.0"), JSON / NPZ / summary answers, 1,000 to 100,000 trajectories. Its terms: the body is
-held twice while it is read (the chunks and the joined bytes); a float32, big-endian or
-Fortran-order NPY body is converted to float64 (1,200 bytes a trajectory); a JSON body is
-parsed into Python floats in lists (~56 bytes a number with its float64 copy, which is 4 to
-10 times the body's size depending on how the numbers are written); then the scores
-(~800 bytes a trajectory) with the out-of-domain fallback (~1,450 bytes a trajectory when
-every one is out of domain), then the answer (NPZ ~700 bytes, JSON
-~9 kB a trajectory: Python lists, then the text). The estimate came to 1.04 to 1.5 times the
-measured peak for every batch of 10,000 trajectories or more, the most for in-domain batches
-answered as NPZ or summary (which do not need the fallback); the table is in
-docs/reliability.md.
-
-A JSON body's numbers are not known before it has arrived: while it does, it holds an upper
-bound (as many numbers as its bytes allow at 4 bytes a number, at most the whole budget);
-once it is in, :mod:`app.api.guard` counts its commas (at memory speed) and the hold is set
-to what that many numbers cost, which is judged against the budget like any estimate.
-
-One module (~430 lines) because the cost model, the budget and the per-request hold are
-one accounting: splitting them would put the same bytes in three places.
 """
 
 from __future__ import annotations
 
 import asyncio
 import ctypes
-import io
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
-import numpy as np
 from fastapi import Request
 
-from app.api.body import NPY
+from app.api.cost import SPEC_SHAPE, Output
 from app.api.errors import ApiProblem
 from app.api.metrics import Metrics
-from app.domain.study import SPEC_STUDY
-from app.files.npzfile import read_npy_header
 
-__all__ = [
-    "SMALL_BODY",
-    "BodyCost",
-    "Budget",
-    "Hold",
-    "Output",
-    "body_cost",
-    "declare_output",
-    "estimate",
-    "hold_of",
-    "npy_header",
-    "reserve",
-    "retry_after",
-]
-
-Output = Literal["json", "npz", "summary"]
+__all__ = ["TRIM_AFTER_BYTES", "Budget", "Hold", "client_of", "declare_output", "hold_of", "reserve", "retry_after"]
 
 _MiB = 2**20
 # A request that held this much hands its freed memory back to the system when it ends
@@ -97,143 +59,6 @@ def _malloc_trim() -> Callable[[], None] | None:
 
 
 _TRIM = _malloc_trim()
-# Bodies up to this size are never queued: one trajectory's JSON is ~2.5 kB, and what so
-# small a body can cost is far below the budget's resolution.
-SMALL_BODY = 64 * 1024
-
-# Calibrated costs (see the module docstring and docs/reliability.md), in bytes.
-_FIXED = 16 * _MiB  # per request: buffers, the model's chunked temporaries, allocator slack
-# Calibrated on SPEC's study, T × C = 10 × 15. A model of another study declares its shape
-# (declare_output): a trajectory's array is then T·C float64s, and the per-step terms (the
-# scores, the fallback, the answer) are T/10 of these.
-SPEC_SHAPE = (SPEC_STUDY.n_steps, SPEC_STUDY.n_columns)
-_SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), flags
-# Scoring's out-of-domain fallback (app.scoring.score): a copy of each such trajectory and its
-# physics positions. Costed as if every trajectory were out of domain: a body cannot say.
-_FALLBACK = 1_450
-_OUTPUT = {"json": 9_000, "npz": 700, "summary": 0}  # per trajectory
-_PER_NUMBER = 56  # a JSON number parsed: a Python float in a list, and its float64 copy
-_MIN_BYTES_PER_NUMBER = 4  # "1.0," the shortest a client writes numbers (json.dumps: "1.0, ")
-_NPY_HEADER = 128  # what numpy.save writes before the data of an (N, 10, 15) array
-
-
-def estimate(
-    body_bytes: int,
-    *,
-    output: Output = "json",
-    npy: tuple[int, bool] | None = None,
-    numbers: int | None = None,
-    max_json_trajectories: int | None = None,
-    shape: tuple[int, int] = SPEC_SHAPE,
-) -> int:
-    """The bytes a request with a body of ``body_bytes`` will hold at its peak.
-
-    ``npy`` is (trajectories, converted) for an NPY body: the count its header declares
-    (exact; 0 for a body the route refuses before decoding it), and whether it must be
-    converted to C-order native float64. Otherwise the body is costed as JSON, by its
-    ``numbers`` (counted in the body once it is in; before that, as many as the bytes allow
-    at 4 a number), of which at most ``max_json_trajectories`` trajectories can be answered.
-
-    The body is held throughout, and twice while it is read (its chunks and the joined
-    bytes); then comes the largest of the decoding (JSON: Python floats in lists), the
-    scoring (the array, the scores, the out-of-domain fallback) and the answer. ``shape`` is
-    the (T, C) of the route's model.
-    """
-    values, per_step = shape[0] * shape[1], shape[0] / SPEC_STUDY.n_steps
-    scores = math.ceil(per_step * _SCORES)
-    if npy is not None:
-        n, converted = npy
-        array = values * 8 if converted else 0
-        decoding = 0
-    else:
-        if numbers is None:
-            numbers = math.ceil(body_bytes / _MIN_BYTES_PER_NUMBER)
-        n = math.ceil(numbers / values)
-        if max_json_trajectories is not None:
-            n = min(n, max_json_trajectories)
-        array, decoding = values * 8, numbers * _PER_NUMBER
-    scoring = n * (array + scores + math.ceil(per_step * _FALLBACK))
-    answering = n * (array + scores + math.ceil(per_step * _OUTPUT[output]))
-    return _FIXED + body_bytes + max(body_bytes, decoding, scoring, answering)
-
-
-def npy_header(prefix: bytes) -> tuple[int, tuple[int, ...], np.dtype[Any], bool] | None:
-    """(header length, shape, dtype, Fortran order) from the start of an NPY body; None while
-    ``prefix`` is too short to hold the header, or when it is no NPY header (the route will
-    say why)."""
-    stream = io.BytesIO(prefix)
-    try:
-        shape, fortran, dtype = read_npy_header(stream)
-    except Exception:  # too short so far, or malformed: numpy raises ValueError and others
-        return None
-    return stream.tell(), shape, dtype, fortran
-
-
-def _npy_trajectories(shape: tuple[int, ...], dtype: np.dtype[Any], expected: tuple[int, int]) -> int:
-    """The trajectories an NPY header declares that the batch routes will decode (0 for an
-    array they refuse on its header: not of the ``expected`` (T, C), or of another dtype)."""
-    if (
-        len(shape) != 3
-        or shape[1:] != expected
-        or dtype.kind != "f"
-        or dtype.itemsize not in (4, 8)
-    ):
-        return 0
-    return shape[0]
-
-
-@dataclass(frozen=True)
-class BodyCost:
-    """A body's estimated cost; for a chunked body, also what is known of its size."""
-
-    cost: int
-    what: str  # for the 413: what the cost is for
-    body_limit: int | None = None  # chunked NPY: the bytes its header promises, at most
-    recost: Callable[[int, int], int] | None = None  # JSON: the cost from (its bytes, its numbers)
-
-
-def body_cost(
-    media: str | None,
-    declared: int | None,
-    prefix: bytes | None,
-    *,
-    output: Output,
-    max_body_bytes: int,
-    max_json_trajectories: int,
-    shape: tuple[int, int] = SPEC_SHAPE,
-) -> BodyCost:
-    """The estimate for a body of ``media`` type and ``declared`` length (None: chunked, of
-    unknown length), whose first bytes are ``prefix`` (what has arrived of it, at least its
-    NPY header when it is NPY). A JSON body is costed for as many numbers as its size allows
-    (a chunked one as the largest allowed), and ``recost`` gives its estimate once it is in
-    and its numbers have been counted. ``prefix`` None: nothing has been read
-    yet (the client waits for "100 Continue"), and an NPY body is taken to be what
-    ``numpy.save`` writes, C-order native float64, until its header says otherwise.
-    ``shape`` is the (T, C) of the model the route serves."""
-    size = declared if declared is not None else max_body_bytes
-    values = shape[0] * shape[1]
-    if media == NPY:
-        n, dtype, limit, converted = 0, np.dtype(np.float64), None, False
-        header = npy_header(prefix) if prefix is not None else None
-        if prefix is None:
-            n = max(0, size - _NPY_HEADER) // (values * 8)
-        elif header is not None:
-            length, array_shape, dtype, fortran = header
-            if declared is None:  # the header says how long the body is
-                size = limit = length + math.prod(array_shape) * dtype.itemsize
-            data = max(0, size - length) // (values * dtype.itemsize)
-            n = min(_npy_trajectories(array_shape, dtype, shape), data)
-            converted = fortran or dtype != np.float64  # np.float64 is the native byte order
-        what = f"{n:,} {dtype.name} trajectories from NPY, answered as {output}"
-        return BodyCost(estimate(size, output=output, npy=(n, converted), shape=shape), what, body_limit=limit)
-
-    def json_cost(size: int, numbers: int | None = None) -> int:
-        return estimate(
-            size, output=output, numbers=numbers, max_json_trajectories=max_json_trajectories, shape=shape
-        )
-
-    what = f"a JSON body of {size:,} bytes, answered as {output}"
-    return BodyCost(json_cost(size), what, recost=json_cost)
 
 
 def retry_after(seconds: float) -> dict[str, str]:
@@ -242,15 +67,29 @@ def retry_after(seconds: float) -> dict[str, str]:
 
 class Budget:
     """Bytes of estimated cost that admitted requests may hold at once; the rest wait in FIFO
-    order. Single event loop: every method runs on the loop that serves the requests."""
+    order. With a ``client_share``, each client (an API key's name; None: not counted) may
+    hold at most that share of it and of the queue. Single event loop: every method runs on
+    the loop that serves the requests."""
 
-    def __init__(self, capacity: int, queue_length: int, queue_timeout_s: float, metrics: Metrics) -> None:
+    def __init__(
+        self,
+        capacity: int,
+        queue_length: int,
+        queue_timeout_s: float,
+        metrics: Metrics,
+        client_share: float | None = None,
+    ) -> None:
         self.capacity = capacity
         self.queue_length = queue_length
         self.queue_timeout_s = queue_timeout_s
         self.in_use = 0
+        self.client_share = client_share
+        self.client_capacity = capacity if client_share is None else int(client_share * capacity)
+        self.client_queue = queue_length if client_share is None else max(1, int(client_share * queue_length))
+        self.held: dict[str, int] = {}  # bytes held per client
+        self._queued: dict[str, int] = {}  # requests waiting per client
         self._metrics = metrics
-        self._waiters: deque[tuple[int, asyncio.Future[None]]] = deque()
+        self._waiters: deque[tuple[int, asyncio.Future[None], str | None]] = deque()
         self._closed: Callable[[], ApiProblem] | None = None
         self._trimming = False
         metrics.budget_bytes.set(capacity)
@@ -263,8 +102,18 @@ class Budget:
     def refuse(self, reason: str) -> None:
         self._metrics.refused.labels(reason=reason).inc()
 
-    def check(self, cost: int, what: str) -> None:
-        """413 when ``cost`` would not fit even in an empty budget."""
+    def check(self, cost: int, what: str, client: str | None = None) -> None:
+        """413 when ``cost`` would not fit even in an empty budget, or in ``client``'s share."""
+        if client is not None and self.client_share is not None and self.capacity >= cost > self.client_capacity:
+            self.refuse("over_share")
+            raise ApiProblem(
+                413,
+                "over-share",
+                f"this request needs an estimated {cost / _MiB:,.0f} MiB ({what}), more than one API key's share "
+                f"of the memory budget, {self.client_capacity / _MiB:,.0f} MiB (ATGP_CLIENT_SHARE × "
+                "ATGP_MEMORY_BUDGET_MB): send fewer trajectories per request, or ask for NPZ or summary_only",
+                errors=[{"loc": ["body"], "msg": f"estimated {cost} bytes, share {self.client_capacity} bytes"}],
+            )
         if cost > self.capacity:
             self.refuse("over_budget")
             raise ApiProblem(
@@ -276,35 +125,55 @@ class Budget:
                 errors=[{"loc": ["body"], "msg": f"estimated {cost} bytes, budget {self.capacity} bytes"}],
             )
 
-    def try_take(self, cost: int) -> bool:
-        """Take ``cost`` now if it fits and nobody is waiting before it."""
-        if self._waiters or self.in_use + cost > self.capacity:
+    def _within_share(self, cost: int, client: str | None) -> bool:
+        return client is None or self.held.get(client, 0) + cost <= self.client_capacity
+
+    def try_take(self, cost: int, client: str | None = None) -> bool:
+        """Take ``cost`` now if it fits (and in ``client``'s share), and nobody waits before it
+        for the budget (a waiter held back by its own client's share does not count)."""
+        if self.in_use + cost > self.capacity or not self._within_share(cost, client):
             return False
-        self.in_use += cost
+        if any(self._within_share(c, who) for c, _, who in self._waiters):
+            return False
+        self._take(cost, client)
         self._update()
         return True
 
-    async def wait(self, cost: int) -> None:
-        """Take ``cost`` once it fits, in turn; 503 with Retry-After when the queue is full,
-        after ``queue_timeout_s``, or when the server starts shutting down meanwhile. If the
-        caller is cancelled (its client went away), its place is given up."""
+    def _take(self, cost: int, client: str | None) -> None:
+        self.in_use += cost
+        if client is not None:
+            self.held[client] = self.held.get(client, 0) + cost
+
+    async def wait(self, cost: int, client: str | None = None) -> None:
+        """Take ``cost`` once it fits, in turn; 503 with Retry-After when the queue (or
+        ``client``'s share of it) is full, after ``queue_timeout_s``, or when the server starts
+        shutting down meanwhile. If the caller is cancelled (its client went away), its place
+        is given up."""
         if self._closed is not None:
             raise self._closed()
         if len(self._waiters) >= self.queue_length:
             self.refuse("queue_full")
             raise self._busy(f"{len(self._waiters)} requests are already waiting (ATGP_QUEUE_LENGTH)")
+        if client is not None and self._queued.get(client, 0) >= self.client_queue:
+            self.refuse("queue_full")
+            raise self._busy(
+                f"{self._queued[client]} requests of the API key {client!r} are already waiting, its share of "
+                "the queue (ATGP_CLIENT_SHARE × ATGP_QUEUE_LENGTH)"
+            )
         future: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        entry = (cost, future)
+        entry = (cost, future, client)
         self._waiters.append(entry)
+        if client is not None:
+            self._queued[client] = self._queued.get(client, 0) + 1
         self._update()
         try:
             async with asyncio.timeout(self.queue_timeout_s):
                 await future
         except BaseException as exc:
             if future.done() and not future.cancelled() and future.exception() is None:
-                self.release(cost)  # granted just as the wait ended: give it back
+                self.release(cost, client)  # granted just as the wait ended: give it back
             elif entry in self._waiters:
-                self._waiters.remove(entry)
+                self._dequeue(entry)
                 self._grant()  # the head may have been the one blocking the others
                 self._update()
             if isinstance(exc, TimeoutError):
@@ -312,8 +181,20 @@ class Budget:
                 raise self._busy(f"waited {self.queue_timeout_s:g} s (ATGP_QUEUE_TIMEOUT_S)") from None
             raise
 
-    def release(self, cost: int) -> None:
+    def _dequeue(self, entry: tuple[int, asyncio.Future[None], str | None]) -> None:
+        self._waiters.remove(entry)
+        client = entry[2]
+        if client is not None:
+            self._queued[client] -= 1
+            if not self._queued[client]:
+                del self._queued[client]
+
+    def release(self, cost: int, client: str | None = None) -> None:
         self.in_use -= cost
+        if client is not None:
+            self.held[client] -= cost
+            if not self.held[client]:
+                del self.held[client]
         self._grant()
         self._update()
         if cost >= TRIM_AFTER_BYTES and _TRIM is not None and not self._trimming:
@@ -327,16 +208,25 @@ class Budget:
         """Refuse every waiting request, and any that would wait from now on, with ``problem()``."""
         self._closed = problem
         while self._waiters:
-            _, future = self._waiters.popleft()
-            if not future.done():
-                future.set_exception(problem())
+            entry = self._waiters[0]
+            self._dequeue(entry)
+            if not entry[1].done():
+                entry[1].set_exception(problem())
         self._update()
 
     def _grant(self) -> None:
-        while self._waiters and self.in_use + self._waiters[0][0] <= self.capacity:
-            cost, future = self._waiters.popleft()
+        """Admit the waiters in order while they fit: one held back by its own client's share
+        is passed over, the first that the budget cannot hold stops the others behind it (a
+        large request is not starved by smaller ones)."""
+        for entry in list(self._waiters):
+            cost, future, client = entry
+            if not self._within_share(cost, client):
+                continue
+            if self.in_use + cost > self.capacity:
+                break
+            self._dequeue(entry)
             if not future.done():
-                self.in_use += cost
+                self._take(cost, client)
                 future.set_result(None)
 
     def _busy(self, why: str) -> ApiProblem:
@@ -355,12 +245,14 @@ class Budget:
 
 class Hold:
     """What one request holds of the budget. Released when the request ends, or, while a
-    worker thread still runs for it (``pin``), when the last such thread ends."""
+    worker thread still runs for it (``pin``), when the last such thread ends. ``client`` is
+    the API key's name whose share it counts against (None: none)."""
 
-    __slots__ = ("budget", "cost", "ended", "output", "pins", "reserved", "shape")
+    __slots__ = ("budget", "client", "cost", "ended", "output", "pins", "reserved", "shape")
 
     def __init__(self, budget: Budget) -> None:
         self.budget = budget
+        self.client: str | None = None
         self.cost = 0
         self.pins = 0
         self.ended = False
@@ -375,7 +267,7 @@ class Hold:
         """Give back what is held beyond ``cost`` (a reservation made before the size was known)."""
         if cost < self.cost:
             extra, self.cost = self.cost - cost, cost
-            self.budget.release(extra)
+            self.budget.release(extra, self.client)
 
     def pin(self) -> None:
         self.pins += 1
@@ -391,7 +283,7 @@ class Hold:
     def _release_if_done(self) -> None:
         if self.ended and self.pins == 0 and self.cost:
             cost, self.cost = self.cost, 0
-            self.budget.release(cost)
+            self.budget.release(cost, self.client)
 
 
 def hold_of(request: Request) -> Hold | None:
@@ -423,8 +315,19 @@ async def reserve(request: Request, cost: int, what: str) -> None:
     if hold is None:
         return
     budget = hold.budget
-    budget.check(hold.cost + cost, what)
+    hold.client = client_of(request.scope, budget)
+    budget.check(hold.cost + cost, what, hold.client)
     hold.reserved = True
-    if not budget.try_take(cost):
-        await budget.wait(cost)
+    if not budget.try_take(cost, hold.client):
+        await budget.wait(cost, hold.client)
     hold.add(cost)
+
+
+def client_of(scope: Any, budget: Budget) -> str | None:
+    """The client whose share a request counts against: its API key's name, when the budget
+    has shares (None otherwise, or before the request was authenticated)."""
+    if budget.client_share is None:
+        return None
+    principal = scope.get("atgp.principal")  # app.api.deps.authorize's
+    name = getattr(principal, "name", None)
+    return name if isinstance(name, str) else None

@@ -2,7 +2,7 @@
 
 :class:`GuardMiddleware` (pure ASGI, so the hot path pays a few µs) wraps each request's
 ``receive``. The first time a route reads a body larger than
-:data:`~app.api.admission.SMALL_BODY`, the request is admitted against the memory budget
+:data:`~app.api.cost.SMALL_BODY`, the request is admitted against the memory budget
 (:mod:`app.api.admission`): its cost estimated from Content-Length, or from the NPY header
 and the bytes that carry it, read first. A JSON body holds an upper bound while it arrives,
 then what its numbers (its commas, counted as it passes) cost; a chunked one is read up to
@@ -36,8 +36,9 @@ from typing import Any
 from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.api.admission import SMALL_BODY, BodyCost, Budget, Hold, body_cost, npy_header, retry_after
+from app.api.admission import Budget, Hold, client_of, retry_after
 from app.api.body import NPY, media_type
+from app.api.cost import SMALL_BODY, BodyCost, body_cost, npy_header
 from app.api.errors import ApiProblem, render
 from app.api.metrics import Metrics
 from app.api.settings import Settings
@@ -62,7 +63,11 @@ class Guard:
         self.settings = settings
         self.metrics = metrics
         self.budget = Budget(
-            settings.memory_budget_mb * _MiB, settings.queue_length, settings.queue_timeout_s, metrics
+            settings.memory_budget_mb * _MiB,
+            settings.queue_length,
+            settings.queue_timeout_s,
+            metrics,
+            client_share=settings.client_share if settings.api_keys_file is not None else None,
         )
         self.in_flight = 0
         self.draining = False
@@ -220,6 +225,7 @@ class _Gate:
         hold, settings = self.hold, self._guard.settings
         if hold.reserved:
             return
+        hold.client = client_of(self._scope, hold.budget)
         declared, media, expects = _headers(self._scope)
         if declared is not None and declared <= SMALL_BODY:
             return
@@ -277,11 +283,11 @@ class _Gate:
         cost = extra if extra is not None else estimate.cost
         bound = estimate.recost is not None
         if bound:
-            cost = min(cost, budget.capacity)
+            cost = min(cost, budget.capacity if hold.client is None else budget.client_capacity)
         try:
             if not bound:
-                budget.check(estimate.cost, estimate.what)
-            if budget.try_take(cost) or await self._wait(cost, watch):
+                budget.check(estimate.cost, estimate.what, hold.client)
+            if budget.try_take(cost, hold.client) or await self._wait(cost, watch):
                 hold.add(cost)
                 return True
             return False
@@ -297,11 +303,11 @@ class _Gate:
         """Wait for the budget (True once admitted); with ``watch``, watching the connection:
         one more message is read and stashed meanwhile, so a client that hangs up while
         queued gives up its place at once (False; the route then reads the disconnect)."""
-        budget = self.hold.budget
+        budget, client = self.hold.budget, self.hold.client
         if not watch:
-            await budget.wait(cost)
+            await budget.wait(cost, client)
             return True
-        waiting = asyncio.ensure_future(budget.wait(cost))
+        waiting = asyncio.ensure_future(budget.wait(cost, client))
         watching = asyncio.ensure_future(self._receive())
         try:
             await asyncio.wait((waiting, watching), return_when=asyncio.FIRST_COMPLETED)

@@ -13,17 +13,9 @@ from fastapi import Request
 from fastapi.responses import JSONResponse
 
 from app.api import admission
-from app.api.admission import (
-    SMALL_BODY,
-    TRIM_AFTER_BYTES,
-    Budget,
-    Hold,
-    body_cost,
-    estimate,
-    npy_header,
-    reserve,
-)
+from app.api.admission import TRIM_AFTER_BYTES, Budget, Hold, reserve
 from app.api.body import JSON, NPY, read_body
+from app.api.cost import SMALL_BODY, body_cost, estimate, npy_header
 from app.api.errors import ApiProblem
 from app.api.main import create_app
 from app.api.metrics import Metrics
@@ -292,3 +284,85 @@ def test_another_study_s_shape_scales_the_estimate() -> None:
     assert estimate(10 * MiB, npy=(n, True), shape=(8, 15)) < spec < estimate(10 * MiB, npy=(n, True), shape=(20, 15))
     # JSON: n trajectories of 8 × 15 are fewer numbers than n of 10 × 15, and cost less.
     assert estimate(MiB, numbers=n * 120, shape=(8, 15)) < estimate(MiB, numbers=n * 150)
+
+
+# -- per client: one API key's share ----------------------------------------------------------
+def test_one_client_holds_at_most_its_share_and_its_waiter_blocks_nobody_else() -> None:
+    async def test() -> None:
+        budget = Budget(100, 4, 5.0, Metrics(), client_share=0.5)
+        assert budget.client_capacity == 50 and budget.client_queue == 2
+        assert budget.try_take(40, "mes")
+        assert not budget.try_take(20, "mes")  # 60 > its 50, though the budget has room
+        waiter = asyncio.create_task(budget.wait(20, "mes"))
+        await asyncio.sleep(0.01)
+        assert budget.queued == 1
+        assert budget.try_take(50, "scada")  # passes mes's waiter: that one waits for mes alone
+        assert budget.held == {"mes": 40, "scada": 50} and budget.in_use == 90
+        budget.release(50, "scada")
+        await asyncio.sleep(0.01)
+        assert not waiter.done()  # room in the budget, none in mes's share
+        budget.release(40, "mes")
+        await asyncio.wait_for(waiter, 1)
+        assert budget.held == {"mes": 20} and budget.queued == 0
+        budget.release(20, "mes")
+        assert budget.held == {} and budget.in_use == 0
+
+    run(test)
+
+
+def test_a_waiter_blocked_by_the_budget_still_keeps_its_place_in_line() -> None:
+    """Shares do not let small requests starve a large one that waits for the budget itself."""
+    async def test() -> None:
+        budget = Budget(100, 4, 5.0, Metrics(), client_share=0.8)
+        assert budget.try_take(60, "a")
+        big = asyncio.create_task(budget.wait(70, "b"))  # fits b's share, not the budget
+        await asyncio.sleep(0.01)
+        assert not budget.try_take(10, "c")  # would jump b
+        budget.release(60, "a")
+        await asyncio.wait_for(big, 1)
+        assert budget.held == {"b": 70}
+
+    run(test)
+
+
+def test_a_client_s_share_of_the_queue_and_a_request_beyond_its_share() -> None:
+    async def test() -> None:
+        metrics = Metrics()
+        budget = Budget(100, 4, 5.0, metrics, client_share=0.5)
+        assert budget.try_take(50, "mes")
+        queued = [asyncio.create_task(budget.wait(10, "mes")) for _ in range(2)]
+        await asyncio.sleep(0.01)
+        with pytest.raises(ApiProblem) as full:
+            await budget.wait(10, "mes")  # its 2 of the 4 places are taken
+        assert full.value.status == 503 and "Retry-After" in full.value.headers
+        assert "'mes'" in full.value.detail and "ATGP_CLIENT_SHARE" in full.value.detail
+        other = asyncio.create_task(budget.wait(60, "scada"))  # the queue still has room for others
+        await asyncio.sleep(0.01)
+        assert budget.queued == 3
+        with pytest.raises(ApiProblem) as over:
+            budget.check(60, "a batch", "scada")
+        assert over.value.status == 413 and "one API key's share" in over.value.detail
+        budget.check(60, "a batch")  # no client: the whole budget
+        assert refused(metrics, "over_share") == 1
+        for task in (*queued, other):
+            task.cancel()
+        await asyncio.gather(*queued, other, return_exceptions=True)
+        assert budget.queued == 0
+
+    run(test)
+
+
+def test_with_keys_a_batch_over_one_key_s_share_is_413_and_without_keys_it_runs(
+    make_client: Any, tmp_path: Any
+) -> None:
+    from .helpers import bearer, write_keys
+
+    keys = write_keys(tmp_path / "keys.json", {"mes": ["infer"]})
+    body = npy(20_000)  # an estimate over a quarter of 512 MiB as JSON
+    headers = {"Content-Type": NPY, **bearer(keys["mes"])}
+    with make_client(memory_budget_mb=512, client_share=0.25, api_keys_file=tmp_path / "keys.json") as client:
+        problem = assert_problem(client.post("/v1/predict/batch", content=body, headers=headers), 413)
+        assert problem["type"].endswith(":over-share") and "ATGP_CLIENT_SHARE" in problem["detail"]
+        assert client.post("/v1/predict/batch?summary_only=true", content=body, headers=headers).status_code == 200
+    with make_client(memory_budget_mb=512, client_share=0.25) as client:
+        assert client.post("/v1/predict/batch", content=body, headers={"Content-Type": NPY}).status_code == 200

@@ -17,8 +17,9 @@ import pytest
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
-from app.api.admission import SMALL_BODY, body_cost, hold_of
+from app.api.admission import hold_of
 from app.api.body import JSON, NPY, read_body
+from app.api.cost import SMALL_BODY, body_cost
 from app.api.guard import Guard, on_stop_signals
 from app.api.main import create_app
 from app.api.metrics import Metrics

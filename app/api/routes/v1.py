@@ -26,6 +26,7 @@ from starlette.types import Scope
 
 from app.api import admission, auth
 from app.api.body import JSON, NPY, NPZ, read_body, require_media, wants_npz
+from app.api.cost import Output
 from app.api.decode import check_batch_size, check_dh, dh_from_json, dh_from_npy
 from app.api.deps import Requires, RuntimeDep, Serving, authorize, default_model, named_model
 from app.api.encode import batch_body, json_bytes, npz_body, result_body, summary_body
@@ -99,7 +100,7 @@ async def predict_batch(
     kind_ = require_media(request, (JSON, NPY))
     npz = wants_npz(request.headers.get("accept")) and not summary_only
     study = serving.loaded.model.study
-    output: admission.Output = "summary" if summary_only else "npz" if npz else "json"
+    output: Output = "summary" if summary_only else "npz" if npz else "json"
     admission.declare_output(request, output, (study.n_steps, study.n_columns))
     body = await read_body(request, serving.runtime.settings.max_body_bytes)
     return await run_blocking(request, _score_batch, serving, kind_, body, tolerance_mm, summary_only, npz)

@@ -16,7 +16,7 @@ from app.scoring import ServedModel
 
 from .. import fake
 from ..conftest import MakeClient
-from ..helpers import TestClient, assert_problem
+from ..helpers import TestClient, assert_problem, bearer, write_keys
 
 OPTIONS = {"tolerance_mm": [1.35, 2.4], "samples": 20_000, "method": "auto", "sensitivity": True, "seed": 3}
 
@@ -167,3 +167,43 @@ def test_a_named_model_of_another_study(client: TestClient, other_model: ServedM
     doc = response.json()
     assert doc["model"] == {"name": other_model.name, "version": other_model.version}
     assert doc["study"] == "ur10e-place" and len(doc["details"]["nominal_mm"]) == 8
+
+
+def test_one_key_runs_at_most_its_share_of_the_analyses(
+    make_client: MakeClient, monkeypatch: pytest.MonkeyPatch, tmp_path: Any
+) -> None:
+    """Two analyses at a time, half each key's: mes's second waits its turn (429), while
+    scada's runs beside mes's first."""
+    keys = write_keys(tmp_path / "keys.json", {"mes": ["analyze"], "scada": ["analyze"]})
+    running, release = threading.Semaphore(0), threading.Event()
+    real = route.reliability
+
+    def held(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        running.release()
+        assert release.wait(30)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(route, "reliability", held)
+    small = {**OPTIONS, "samples": 1000}
+    settings = {"reliability_concurrency": 2, "client_share": 0.5, "api_keys_file": tmp_path / "keys.json"}
+    with make_client(**settings) as client:
+        results: dict[str, Any] = {}
+
+        def post(name: str) -> None:
+            results[name] = client.post("/v1/reliability", json=small, headers=bearer(keys[name]))
+
+        threads = [threading.Thread(target=post, args=(name,)) for name in ("mes", "scada")]
+        try:
+            threads[0].start()
+            assert running.acquire(timeout=30)
+            busy = client.post("/v1/reliability", json=small, headers=bearer(keys["mes"]))
+            problem = assert_problem(busy, 429)
+            assert "'mes'" in problem["detail"] and "ATGP_CLIENT_SHARE" in problem["detail"]
+            assert busy.headers["Retry-After"] == "5"
+            threads[1].start()
+            assert running.acquire(timeout=30)  # both analyses run at once
+        finally:
+            release.set()
+            for thread in threads:
+                thread.join(60)
+        assert results["mes"].status_code == 200 and results["scada"].status_code == 200
