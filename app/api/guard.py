@@ -151,6 +151,7 @@ class _Gate:
         message = self._stash.popleft() if self._stash else self._count(await self._timed())
         if message["type"] != "http.request" or not message.get("more_body", False):
             self._state = _DONE
+            self._scope["atgp.body_read"] = True  # app.api.limits then watches for a hang-up
             if self._recost is not None and message["type"] == "http.request":
                 await self._settle(self._recost)
         if self._allowed is not None and self._received > self._allowed:

@@ -5,9 +5,11 @@ the work will run. :func:`run_blocking` runs a blocking function in the thread p
 most ``ATGP_WORK_TIMEOUT_S`` (or a route's own limit) and answers 504 problem+json beyond
 it, so that the request ends and the event loop and the other requests carry on.
 
-Python cannot stop a thread: the function runs on after the deadline unless it checks
-:func:`checkpoint` between steps (a long analysis should, every chunk), which raises once
-its request has given up. Until the thread ends, the request's share of the memory budget
+While the work runs, the connection is watched: a client that hangs up ends the request at
+once (status 499 in the log and the metrics, ``client_gone`` among the refusals), as a deadline
+does. Python cannot stop a thread: the function runs on after the deadline or the hang-up
+unless it checks :func:`checkpoint` between steps (a long analysis does, every chunk; a batch
+between decoding, scoring and encoding), which raises once its request has given up. Until the thread ends, the request's share of the memory budget
 stays reserved (the memory is still in use), so runaway work throttles new admissions
 instead of overcommitting the process.
 
@@ -83,9 +85,23 @@ async def run_blocking_for(
         hold.pin()  # the budget stays held until the thread ends, even after the request has
     expired = threading.Event()
     token = _expired.set(expired)  # run_sync runs the job in a copy of this context
+    gone = False
+
+    async def watch(scope: anyio.CancelScope) -> None:
+        nonlocal gone
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+        gone = True
+        scope.cancel()
+
     try:
         with anyio.move_on_after(timeout_s) as scope:
-            return await anyio.to_thread.run_sync(job, abandon_on_cancel=True)
+            async with anyio.create_task_group() as group:
+                if request.scope.get("atgp.body_read"):  # the next message can only be a hang-up
+                    group.start_soon(watch, scope)
+                result = await anyio.to_thread.run_sync(job, abandon_on_cancel=True)
+                group.cancel_scope.cancel()
+            return result
     finally:
         _expired.reset(token)
         expired.set()  # from now on, checkpoint() in the job raises
@@ -96,6 +112,11 @@ async def run_blocking_for(
                     hold.unpin()
     assert scope.cancelled_caught
     runtime = cast(Runtime, request.app.state.runtime)
+    if gone:
+        runtime.metrics.refused.labels(reason="client_gone").inc()
+        raise ApiProblem(
+            499, "client-gone", "the client closed the connection; its work was stopped", title="Client Closed Request"
+        )
     runtime.metrics.refused.labels(reason="work_timeout").inc()
     raise ApiProblem(
         504,

@@ -63,7 +63,7 @@ class Metrics:
         self.refused = Counter(
             "atgp_requests_refused",
             "Requests refused or cut by the admission and limits: over_budget, over_share (413), queue_full, "
-            "queue_timeout, shutting_down (503), client_gone (left while queued), body_timeout (408), "
+            "queue_timeout, shutting_down (503), client_gone (left while queued or while its work ran), body_timeout (408), "
             "work_timeout (504).",
             ["reason"],
             registry=self.registry,

@@ -59,9 +59,26 @@ def step_pass(
 # order 16 if there is no kink for |η| ≤ 4, else (std comparable to the distance from the
 # nominal: kinks in the bulk) a directional integral over 4,096 quasi-uniform directions
 # in z-space with the exact radial chi(3) law, which has no such difficulty.
+#
+# Where the std is not small against the tolerance (every positive std ≥ _TALBOT_MIN_STD · ρ,
+# ρ = √t), all of that is replaced by one contour integral: the Laplace transform of the CDF of
+# Q = ‖x + s∘z‖² is L(w) = Π_k (1 + 2 s_k² w)^(-1/2) exp(−Σ_k x_k² w / (1 + 2 s_k² w)) / w, and
+# P(Q ≤ t) is its inverse at t, evaluated by the fixed Talbot rule (Abate & Valkó 2004) with
+# _TALBOT_NODES nodes, in the dimensionless w·t. Its singularities lie on the negative real
+# axis at −t / (2 s_k²), well inside the contour when s_k ≥ _TALBOT_MIN_STD · ρ; measured
+# against a 131,072-direction integral on 1,108 such steps (std from 0.1 to 30 ρ, isotropic to
+# strongly anisotropic, mean from the nominal to 8 std away): worst error 9.5e-6, at about a
+# hundredth of the directional integral's cost. This is the regime where the tolerance is of
+# the order of the std or below it, which is the directional integral's.
+# Far below the std nothing is integrated: the density of N(x, diag s²) is at most
+# (2π)^(-3/2) / Π s_k, so P(inside) ≤ (4/3)πρ³ (2π)^(-3/2) / Π s_k, and where that is ≤ 1e-9
+# the step fails with probability 1 (a tolerance of 5e-324 mm is decided at once). Where the
+# density varies little over the ball, ε = ρ (‖x / s²‖ + 1 / s_min) ≤ _SMALL_BALL, P(inside)
+# is its integral over the ball expanded to second order: a closed form (_small_ball).
 
 _EPS_SATURATED = 1e-9  # a step is 0 or 1 when a rigorous bound puts it within this
 _X_NORMAL = float(-ndtri(_EPS_SATURATED))  # Φ(−x) ≤ eps for x ≥ this
+_LOG_EPS = math.log(_EPS_SATURATED)
 
 
 def _chi3_sf(x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -98,6 +115,23 @@ _N_DIRECTIONS = 4096  # as 2,048 lines through the mean
 _CHUNK = 65536  # steps per block of the saturation pass
 _QUICK_STEPS = 64  # up to this many steps, p_fail first tries the cheapest bounds alone (_decided)
 _BLOCK_NODES = 1 << 16  # steps × nodes per block of a quadrature
+_TALBOT_NODES = 20
+_NARROW_ORDER = 3  # Gauss–Hermite nodes per narrow axis (_narrow_conditioned): order 3 measured as exact as 8
+_SMALL_BALL = 0.05  # ε below which the small-ball expansion's error (~ε⁴/8 relative) is negligible
+_TALBOT_MIN_STD = 0.12  # of ρ: the contour then encloses every singularity with room (see above)
+_LOG_BALL = math.log(4.0 / 3.0 * math.pi) - 1.5 * math.log(2.0 * math.pi)  # log of (4/3)π (2π)^(-3/2)
+
+
+def _talbot_rule(n: int) -> tuple[NDArray[np.complex128], NDArray[np.complex128]]:
+    """Nodes w·t and weights of the fixed Talbot rule with ``n`` nodes (the first one real)."""
+    theta = np.arange(1, n) * np.pi / n
+    cot = 1.0 / np.tan(theta)
+    nodes = np.concatenate([[0.4 * n + 0j], 0.4 * n * theta * (cot + 1j)])
+    weights = np.concatenate([[0.5 + 0j], (1.0 + 1j * (theta + (theta * cot - 1.0) * cot)) / (theta * (cot + 1j))])
+    return nodes, weights / n
+
+
+_TALBOT = _talbot_rule(_TALBOT_NODES)
 
 
 @cache
@@ -252,10 +286,98 @@ def _directional(
     return out
 
 
+def _talbot(x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
+    """p_fail = 1 − P(‖x + s∘z‖² ≤ t) by the inverse Laplace transform (see the notes above);
+    x, s of shape (3, m), t > 0 of shape (m,)."""
+    nodes, weights = _TALBOT
+    out = np.empty(len(t))
+    step = max(1, _BLOCK_NODES // len(nodes))
+    for start in range(0, len(t), step):
+        part = slice(start, start + step)
+        exponent = np.broadcast_to(nodes, (len(t[part]), len(nodes))).copy()
+        root = np.ones_like(exponent)
+        for k in range(3):
+            if not s[k, part].any():  # an axis left out (a narrow one, conditioned on): a factor 1
+                continue
+            a = (s[k, part] * s[k, part] / t[part])[:, None]
+            b = (x[k, part] * x[k, part] / t[part])[:, None]
+            den = 1.0 + 2.0 * a * nodes  # Im > 0 off the first node: the principal root is the branch
+            exponent -= b * nodes / den
+            root *= np.sqrt(den)
+        out[part] = 1.0 - ((np.exp(exponent) / root) @ weights).real
+    return out
+
+
+def _narrow_conditioned(
+    x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64], narrow: NDArray[np.bool_]
+) -> NDArray[np.float64]:
+    """p_fail of steps whose std is broad on some axes and narrow (< _TALBOT_MIN_STD · ρ) on
+    the others (``narrow``, (3, m), one pattern for all the steps): the narrow axes by a product
+    Gauss–Hermite rule, each node's broad remainder by :func:`_talbot` with the radius less the
+    narrow axes' part. The caller ensures that part stays inside the ball to 6 std, where the
+    integrand is smooth."""
+    axes = np.flatnonzero(narrow[:, 0])
+    z, w = np.polynomial.hermite_e.hermegauss(_NARROW_ORDER)
+    grids = np.meshgrid(*([z] * len(axes)), indexing="ij")
+    weights = np.prod(np.meshgrid(*([w / w.sum()] * len(axes)), indexing="ij"), axis=0).ravel()
+    k = len(weights)
+    t_rest = np.repeat(t, k)
+    for axis, grid in zip(axes, grids, strict=True):
+        t_rest = t_rest - (np.repeat(x[axis], k) + np.repeat(s[axis], k) * np.tile(grid.ravel(), len(t))) ** 2
+    broad = ~narrow[:, 0]
+    xb = np.where(broad[:, None], np.repeat(x, k, axis=1), 0.0)
+    sb = np.where(broad[:, None], np.repeat(s, k, axis=1), 0.0)
+    inside = 1.0 - _talbot(xb, sb, t_rest)
+    return np.asarray(1.0 - inside.reshape(len(t), k) @ weights, dtype=np.float64)
+
+
+def _small_ball(x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
+    """p_fail where the ball is small against the std (:data:`_SMALL_BALL`): P(inside) is the
+    density's integral over the ball, expanded to second order around the nominal; the odd
+    terms vanish on the ball, so the first one left out is of order ε⁴ relative."""
+    rho2 = t
+    mu2 = (x * x) / (s * s)
+    log_density = -0.5 * mu2.sum(axis=0) - np.log(s).sum(axis=0) - 1.5 * math.log(2.0 * math.pi)
+    volume = 4.0 / 3.0 * math.pi * rho2 * np.sqrt(rho2)
+    second = rho2 / 10.0 * ((mu2 - 1.0) / (s * s)).sum(axis=0)
+    return np.asarray(1.0 - np.exp(log_density) * volume * (1.0 + second), dtype=np.float64)
+
+
 def _p_fail_unsaturated(
     x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]
 ) -> NDArray[np.float64]:
     """p_fail of steps no bound decides; x, s of shape (3, m), zero-std axes folded into t."""
+    out = np.empty(len(t))
+    rho = np.sqrt(np.maximum(t, 0.0))
+    s_min = np.where(s > 0.0, s, np.inf).min(axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # how much the density varies over the ball: ρ (‖x / s²‖ + 1 / s_min), inf with a zero std
+        epsilon = rho * (np.sqrt(_dot(x / (s * s), x / (s * s))) + 1.0 / s.min(axis=0))
+    small = (t > 0.0) & (epsilon <= _SMALL_BALL)
+    broad = (t > 0.0) & ~small & (s_min >= _TALBOT_MIN_STD * rho)
+    narrow = (s < _TALBOT_MIN_STD * rho) & (s > 0.0)  # (3, m)
+    # narrow axes that stay inside the ball to 6 std, beside at least one broad axis
+    reach = np.where(narrow, (np.abs(x) + 6.0 * s) ** 2, 0.0).sum(axis=0)
+    mixed = (t > 0.0) & ~small & ~broad & (reach < t) & (narrow.sum(axis=0) <= 2) & (s >= _TALBOT_MIN_STD * rho).any(axis=0)
+    done = small | broad | mixed
+    for method, rows in (
+        (_small_ball, np.flatnonzero(small)),
+        (_talbot, np.flatnonzero(broad)),
+        (_p_fail_quadrature, np.flatnonzero(~done)),
+    ):
+        if len(rows):
+            out[rows] = method(x[:, rows], s[:, rows], t[rows])
+    pattern = narrow[0] * 1 + narrow[1] * 2 + narrow[2] * 4
+    for code in np.unique(pattern[mixed]):
+        rows = np.flatnonzero(mixed & (pattern == code))
+        out[rows] = _narrow_conditioned(x[:, rows], s[:, rows], t[rows], narrow[:, rows])
+    return out
+
+
+def _p_fail_quadrature(
+    x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """p_fail of steps whose std is small against the tolerance: Gauss–Hermite or directional."""
     cond = _Conditioned(x, s, t)
     n1, n2, near_only = cond.orders()
     out = np.empty(len(t))
@@ -299,7 +421,10 @@ def _saturation(
     # Each bound ≤ eps. Outside (d > ρ): P(in) ≤ P(x̂·(s∘z) ≤ ρ − d) = Φ((ρ − d) d / g).
     # Inside: P(out) ≤ P(‖z‖ ≥ (ρ − d) / s_max), and, splitting ‖x + s∘z‖² = d² + 2x·(s∘z) + ‖s∘z‖²,
     # P(out) ≤ Φ(−α(ρ² − d²) / 2g) + P(‖z‖² ≥ (1 − α)(ρ² − d²) / s_max²) for any α in [0, 1].
-    surely_out = (t < 0.0) | ((d > rho) & ((d - rho) * d >= _X_NORMAL * g))
+    # Far below the std: P(in) ≤ (4/3)πρ³ (2π)^(-3/2) / Π s (the density's maximum over the ball).
+    with np.errstate(divide="ignore"):
+        log_ball = _LOG_BALL + 1.5 * np.log(np.maximum(t, 0.0)) - (np.log(s[0]) + np.log(s[1]) + np.log(s[2]))
+    surely_out = (t < 0.0) | ((d > rho) & ((d - rho) * d >= _X_NORMAL * g)) | (log_ball <= _LOG_EPS)
     surely_in = (d <= rho) & (
         ((rho - d) >= _X_CHI3 * s_max) | ((t - d2) >= 2.0 * _X_NORMAL_HALF * g + (_X_CHI3_HALF * s_max) ** 2)
     )

@@ -84,3 +84,64 @@ def test_a_job_that_checks_in_stops_soon_after_its_deadline(tmp_path: Any) -> No
         steps.clear()
         assert_problem(client.post("/analysis?n=1000"), 504)
         assert stopped.wait(2) and len(steps) < 100  # stopped at the first check after the deadline
+
+
+class Counting(fake.FakeSurrogate):
+    """Exact kinematics that counts its predict calls (one per chunk of an analysis)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls = 0
+
+    def predict(self, dh: Any, return_std: bool = False) -> Any:
+        self.calls += 1
+        time.sleep(0.02)  # a chunk's worth of a real model's time
+        return super().predict(dh, return_std)
+
+
+def _hang_up(base: str, path: str, body: dict[str, Any]) -> None:
+    """POST ``body`` and hang up before the answer (the client's read timeout)."""
+    import httpx
+
+    try:
+        httpx.post(base + path, json=body, timeout=httpx.Timeout(5, read=0.4))
+    except httpx.ReadTimeout:
+        return
+    raise AssertionError("the request was answered before the client hung up")
+
+
+def test_a_client_that_hangs_up_stops_its_analysis_and_frees_its_share(tmp_path: Any) -> None:
+    """A real server and a real client that goes away mid-analysis: the analysis stops at its
+    next chunk, its 128 MiB of the budget are given back, and the refusal is counted."""
+    import dataclasses
+
+    from .test_docs import live
+
+    surrogate = Counting()
+    model = dataclasses.replace(fake.served_model(), surrogate=surrogate)
+    app = create_app(Settings(store=tmp_path, reliability_max_seconds=60), source=fake.serving(model))
+    budget = app.state.guard.budget
+    options = {"tolerance_mm": [1.35], "samples": 1_000_000, "method": "mc"}  # 31 chunks of 32,768
+    with live(app) as base:
+        _hang_up(base, "/v1/reliability", options)
+        assert _until(lambda: budget.in_use == 0, 10)  # the thread has ended, its share is back
+        stopped_at = surrogate.calls
+        time.sleep(0.5)
+        assert surrogate.calls == stopped_at < 20  # it stopped, far short of the 31 chunks
+        import httpx
+
+        metrics = httpx.get(base + "/metrics").text
+    assert 'atgp_requests_refused_total{reason="client_gone"} 1.0' in metrics
+    assert 'atgp_http_requests_total{method="POST",route="/v1/reliability",status="499"} 1.0' in metrics
+
+
+def test_a_client_that_hangs_up_on_a_batch_frees_its_share(tmp_path: Any) -> None:
+    from .test_docs import live
+
+    model = fake.served_model(delay_s=1.0)
+    app = create_app(Settings(store=tmp_path, work_timeout_s=30), source=fake.serving(model))
+    budget = app.state.guard.budget
+    with live(app) as base:
+        _hang_up(base, "/v1/predict/batch", {"dh": perturbed(100).tolist()})  # > 64 KiB: admitted
+        assert budget.in_use > 0  # the batch's predict still sleeps
+        assert _until(lambda: budget.in_use == 0, 5)

@@ -270,3 +270,64 @@ def test_the_quick_exit_gives_what_the_whole_pass_gives(monkeypatch: pytest.Monk
             whole = p_fail(mean, std, nominal, tol)
         np.testing.assert_array_equal(quick, whole)
     assert 1000 < decided < 3000  # both ways were taken
+
+
+# --- p_fail at extreme tolerances: far below the std, of its order, far above ------------------
+
+
+@pytest.mark.parametrize("tolerance", [5e-324, 1e-300, 1e-100, 1e-12])
+def test_a_tolerance_far_below_the_std_fails_at_once(tolerance: float) -> None:
+    """The density bound decides it: exactly 1, as the isotropic closed form (1 − O(ρ³)) says."""
+    mean = np.array([[2e-6, -1e-6, 3e-6], [0.0, 0.0, 0.0]])
+    std = np.array([[4e-6, 9e-6, 6e-7], [1e-3, 1e-3, 1e-3]])
+    np.testing.assert_array_equal(p_fail(mean, std, ORIGIN, tolerance), [1.0, 1.0])
+
+
+@pytest.mark.parametrize("ratio", [1e-3, 1e-2, 0.05, 0.2, 0.5, 1.0, 2.0, 4.0, 8.0])
+def test_p_fail_from_far_below_to_above_the_std_isotropic_closed_form(ratio: float) -> None:
+    """Tolerances from a thousandth of the std to eight times it, the means around the nominal
+    in std units (the nominal trajectory of a trained bundle: deviation and std alike)."""
+    sigma = 4e-6
+    d = np.linspace(0.05, 4.0, 40) * sigma
+    direction = np.array([0.48, -0.6, 0.64]) / np.linalg.norm([0.48, -0.6, 0.64])
+    mean = d[:, None] * direction
+    got = p_fail(mean, np.full_like(mean, sigma), ORIGIN, ratio * sigma)
+    exact = np.array([_isotropic_exact(float(di), sigma, ratio * sigma) for di in d])
+    assert np.abs(got - exact).max() <= 1e-5
+
+
+def _sampled_at(mean: NDArray[np.float64], std: NDArray[np.float64], tol: float, n: int, seed: int) -> tuple[float, float]:
+    rng = np.random.default_rng(seed)
+    p = mean + std * rng.standard_normal((n, 3))
+    pf = float(np.mean(np.einsum("ij,ij->i", p, p) > tol * tol))
+    return pf, float(np.sqrt(max(pf * (1 - pf), 1.0 / n) / n))
+
+
+def test_p_fail_at_tolerances_of_the_order_of_an_anisotropic_std_against_sampling() -> None:
+    """The nominal trajectory's regime, anisotropic (one axis 17× narrower, as a trained
+    bundle's first step), at tolerances from 0.1 to 10 times the std: crude Monte Carlo."""
+    mean = np.array([1.35e-9, 2.467e-6, 4.015e-7])
+    std = np.array([5.7e-7, 9.883e-6, 4.854e-6])
+    for i, tol in enumerate((1e-6, 3e-6, 1e-5, 3e-5, 6e-5)):
+        got = float(p_fail(mean[None], std[None], ORIGIN, tol)[0])
+        sampled, se = _sampled_at(mean, std, tol, 1_000_000, 40 + i)
+        assert abs(got - sampled) <= 1e-4 + 4 * se, (tol, got, sampled, se)
+
+
+def test_random_steps_at_every_scale_of_tolerance_against_sampling() -> None:
+    """Random anisotropic steps, tolerance from 1e-3 to 30 times their std."""
+    rng = np.random.default_rng(11)
+    n_cases = 30
+    std = np.exp(rng.normal(0, 1.0, (n_cases, 3))) * 1e-5
+    mean = rng.normal(size=(n_cases, 3)) * std * rng.uniform(0, 3, (n_cases, 1))
+    ratio = np.exp(rng.uniform(np.log(1e-3), np.log(30), n_cases))
+    tol = ratio * np.exp(np.log(std).mean(axis=1))
+    for i in range(n_cases):
+        got = float(p_fail(mean[i][None], std[i][None], ORIGIN, float(tol[i]))[0])
+        sampled, se = _sampled_at(mean[i], std[i], float(tol[i]), 200_000, 200 + i)
+        assert abs(got - sampled) <= 1e-4 + 4 * se, (i, ratio[i], got, sampled, se)
+
+
+def test_a_tolerance_far_above_everything_passes_at_once() -> None:
+    mean = np.array([[1.0, -2.0, 0.5]])
+    np.testing.assert_array_equal(p_fail(mean, np.full((1, 3), 0.01), ORIGIN, 1e3), [0.0])
