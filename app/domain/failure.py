@@ -5,9 +5,9 @@ when the true position is distributed as the surrogate's predictive distribution
 ``p ~ N(mean, diag(std²))``: the tail of a generalised non-central chi-square. It is
 evaluated as a 3-D Gaussian integral, not approximated by moments; see :func:`p_fail`.
 
-One module (~450 lines) because the pass rule, ``p_fail``'s bounds and quadrature and the
-Pf estimate are one definition of failure; most of the length is ``p_fail``'s quadrature
-and its exits where bounds already decide a step.
+Where the std is not small against the tolerance, ``p_fail`` takes the exact, cheaper
+methods of :mod:`app.domain.pfail_wide`; everything else of the definition of failure (the
+pass rule, the bounds that decide a step at once, the quadrature, the Pf estimate) is here.
 """
 
 from __future__ import annotations
@@ -19,6 +19,8 @@ from functools import cache
 import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtr, ndtri
+
+from app.domain.pfail_wide import p_fail_wide
 
 __all__ = ["FailureEstimate", "deviation_mm", "failure_probability", "p_fail", "step_pass"]
 
@@ -60,21 +62,8 @@ def step_pass(
 # nominal: kinks in the bulk) a directional integral over 4,096 quasi-uniform directions
 # in z-space with the exact radial chi(3) law, which has no such difficulty.
 #
-# Where the std is not small against the tolerance (every positive std ≥ _TALBOT_MIN_STD · ρ,
-# ρ = √t), all of that is replaced by one contour integral: the Laplace transform of the CDF of
-# Q = ‖x + s∘z‖² is L(w) = Π_k (1 + 2 s_k² w)^(-1/2) exp(−Σ_k x_k² w / (1 + 2 s_k² w)) / w, and
-# P(Q ≤ t) is its inverse at t, evaluated by the fixed Talbot rule (Abate & Valkó 2004) with
-# _TALBOT_NODES nodes, in the dimensionless w·t. Its singularities lie on the negative real
-# axis at −t / (2 s_k²), well inside the contour when s_k ≥ _TALBOT_MIN_STD · ρ; measured
-# against a 131,072-direction integral on 1,108 such steps (std from 0.1 to 30 ρ, isotropic to
-# strongly anisotropic, mean from the nominal to 8 std away): worst error 9.5e-6, at about a
-# hundredth of the directional integral's cost. This is the regime where the tolerance is of
-# the order of the std or below it, which is the directional integral's.
-# Far below the std nothing is integrated: the density of N(x, diag s²) is at most
-# (2π)^(-3/2) / Π s_k, so P(inside) ≤ (4/3)πρ³ (2π)^(-3/2) / Π s_k, and where that is ≤ 1e-9
-# the step fails with probability 1 (a tolerance of 5e-324 mm is decided at once). Where the
-# density varies little over the ball, ε = ρ (‖x / s²‖ + 1 / s_min) ≤ _SMALL_BALL, P(inside)
-# is its integral over the ball expanded to second order: a closed form (_small_ball).
+# All of that is for a std small against the tolerance: where it is not (the tolerance of the
+# std's order or below it), app.domain.pfail_wide has exact, cheaper ways.
 
 _EPS_SATURATED = 1e-9  # a step is 0 or 1 when a rigorous bound puts it within this
 _X_NORMAL = float(-ndtri(_EPS_SATURATED))  # Φ(−x) ≤ eps for x ≥ this
@@ -115,23 +104,8 @@ _N_DIRECTIONS = 4096  # as 2,048 lines through the mean
 _CHUNK = 65536  # steps per block of the saturation pass
 _QUICK_STEPS = 64  # up to this many steps, p_fail first tries the cheapest bounds alone (_decided)
 _BLOCK_NODES = 1 << 16  # steps × nodes per block of a quadrature
-_TALBOT_NODES = 20
-_NARROW_ORDER = 3  # Gauss–Hermite nodes per narrow axis (_narrow_conditioned): order 3 measured as exact as 8
-_SMALL_BALL = 0.05  # ε below which the small-ball expansion's error (~ε⁴/8 relative) is negligible
-_TALBOT_MIN_STD = 0.12  # of ρ: the contour then encloses every singularity with room (see above)
 _LOG_BALL = math.log(4.0 / 3.0 * math.pi) - 1.5 * math.log(2.0 * math.pi)  # log of (4/3)π (2π)^(-3/2)
 
-
-def _talbot_rule(n: int) -> tuple[NDArray[np.complex128], NDArray[np.complex128]]:
-    """Nodes w·t and weights of the fixed Talbot rule with ``n`` nodes (the first one real)."""
-    theta = np.arange(1, n) * np.pi / n
-    cot = 1.0 / np.tan(theta)
-    nodes = np.concatenate([[0.4 * n + 0j], 0.4 * n * theta * (cot + 1j)])
-    weights = np.concatenate([[0.5 + 0j], (1.0 + 1j * (theta + (theta * cot - 1.0) * cot)) / (theta * (cot + 1j))])
-    return nodes, weights / n
-
-
-_TALBOT = _talbot_rule(_TALBOT_NODES)
 
 
 @cache
@@ -286,91 +260,15 @@ def _directional(
     return out
 
 
-def _talbot(x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
-    """p_fail = 1 − P(‖x + s∘z‖² ≤ t) by the inverse Laplace transform (see the notes above);
-    x, s of shape (3, m), t > 0 of shape (m,)."""
-    nodes, weights = _TALBOT
-    out = np.empty(len(t))
-    step = max(1, _BLOCK_NODES // len(nodes))
-    for start in range(0, len(t), step):
-        part = slice(start, start + step)
-        exponent = np.broadcast_to(nodes, (len(t[part]), len(nodes))).copy()
-        root = np.ones_like(exponent)
-        for k in range(3):
-            if not s[k, part].any():  # an axis left out (a narrow one, conditioned on): a factor 1
-                continue
-            a = (s[k, part] * s[k, part] / t[part])[:, None]
-            b = (x[k, part] * x[k, part] / t[part])[:, None]
-            den = 1.0 + 2.0 * a * nodes  # Im > 0 off the first node: the principal root is the branch
-            exponent -= b * nodes / den
-            root *= np.sqrt(den)
-        out[part] = 1.0 - ((np.exp(exponent) / root) @ weights).real
-    return out
-
-
-def _narrow_conditioned(
-    x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64], narrow: NDArray[np.bool_]
-) -> NDArray[np.float64]:
-    """p_fail of steps whose std is broad on some axes and narrow (< _TALBOT_MIN_STD · ρ) on
-    the others (``narrow``, (3, m), one pattern for all the steps): the narrow axes by a product
-    Gauss–Hermite rule, each node's broad remainder by :func:`_talbot` with the radius less the
-    narrow axes' part. The caller ensures that part stays inside the ball to 6 std, where the
-    integrand is smooth."""
-    axes = np.flatnonzero(narrow[:, 0])
-    z, w = np.polynomial.hermite_e.hermegauss(_NARROW_ORDER)
-    grids = np.meshgrid(*([z] * len(axes)), indexing="ij")
-    weights = np.prod(np.meshgrid(*([w / w.sum()] * len(axes)), indexing="ij"), axis=0).ravel()
-    k = len(weights)
-    t_rest = np.repeat(t, k)
-    for axis, grid in zip(axes, grids, strict=True):
-        t_rest = t_rest - (np.repeat(x[axis], k) + np.repeat(s[axis], k) * np.tile(grid.ravel(), len(t))) ** 2
-    broad = ~narrow[:, 0]
-    xb = np.where(broad[:, None], np.repeat(x, k, axis=1), 0.0)
-    sb = np.where(broad[:, None], np.repeat(s, k, axis=1), 0.0)
-    inside = 1.0 - _talbot(xb, sb, t_rest)
-    return np.asarray(1.0 - inside.reshape(len(t), k) @ weights, dtype=np.float64)
-
-
-def _small_ball(x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
-    """p_fail where the ball is small against the std (:data:`_SMALL_BALL`): P(inside) is the
-    density's integral over the ball, expanded to second order around the nominal; the odd
-    terms vanish on the ball, so the first one left out is of order ε⁴ relative."""
-    rho2 = t
-    mu2 = (x * x) / (s * s)
-    log_density = -0.5 * mu2.sum(axis=0) - np.log(s).sum(axis=0) - 1.5 * math.log(2.0 * math.pi)
-    volume = 4.0 / 3.0 * math.pi * rho2 * np.sqrt(rho2)
-    second = rho2 / 10.0 * ((mu2 - 1.0) / (s * s)).sum(axis=0)
-    return np.asarray(1.0 - np.exp(log_density) * volume * (1.0 + second), dtype=np.float64)
-
 
 def _p_fail_unsaturated(
     x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]
 ) -> NDArray[np.float64]:
     """p_fail of steps no bound decides; x, s of shape (3, m), zero-std axes folded into t."""
-    out = np.empty(len(t))
-    rho = np.sqrt(np.maximum(t, 0.0))
-    s_min = np.where(s > 0.0, s, np.inf).min(axis=0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # how much the density varies over the ball: ρ (‖x / s²‖ + 1 / s_min), inf with a zero std
-        epsilon = rho * (np.sqrt(_dot(x / (s * s), x / (s * s))) + 1.0 / s.min(axis=0))
-    small = (t > 0.0) & (epsilon <= _SMALL_BALL)
-    broad = (t > 0.0) & ~small & (s_min >= _TALBOT_MIN_STD * rho)
-    narrow = (s < _TALBOT_MIN_STD * rho) & (s > 0.0)  # (3, m)
-    # narrow axes that stay inside the ball to 6 std, beside at least one broad axis
-    reach = np.where(narrow, (np.abs(x) + 6.0 * s) ** 2, 0.0).sum(axis=0)
-    mixed = (t > 0.0) & ~small & ~broad & (reach < t) & (narrow.sum(axis=0) <= 2) & (s >= _TALBOT_MIN_STD * rho).any(axis=0)
-    done = small | broad | mixed
-    for method, rows in (
-        (_small_ball, np.flatnonzero(small)),
-        (_talbot, np.flatnonzero(broad)),
-        (_p_fail_quadrature, np.flatnonzero(~done)),
-    ):
-        if len(rows):
-            out[rows] = method(x[:, rows], s[:, rows], t[rows])
-    pattern = narrow[0] * 1 + narrow[1] * 2 + narrow[2] * 4
-    for code in np.unique(pattern[mixed]):
-        rows = np.flatnonzero(mixed & (pattern == code))
-        out[rows] = _narrow_conditioned(x[:, rows], s[:, rows], t[rows], narrow[:, rows])
+    out, done = p_fail_wide(x, s, t)
+    rows = np.flatnonzero(~done)
+    if len(rows):
+        out[rows] = _p_fail_quadrature(x[:, rows], s[:, rows], t[rows])
     return out
 
 
@@ -421,7 +319,8 @@ def _saturation(
     # Each bound ≤ eps. Outside (d > ρ): P(in) ≤ P(x̂·(s∘z) ≤ ρ − d) = Φ((ρ − d) d / g).
     # Inside: P(out) ≤ P(‖z‖ ≥ (ρ − d) / s_max), and, splitting ‖x + s∘z‖² = d² + 2x·(s∘z) + ‖s∘z‖²,
     # P(out) ≤ Φ(−α(ρ² − d²) / 2g) + P(‖z‖² ≥ (1 − α)(ρ² − d²) / s_max²) for any α in [0, 1].
-    # Far below the std: P(in) ≤ (4/3)πρ³ (2π)^(-3/2) / Π s (the density's maximum over the ball).
+    # Far below the std: P(in) ≤ (4/3)πρ³ (2π)^(-3/2) / Π s, the density's maximum over the
+    # ball; where that is ≤ eps the step fails (a tolerance of 5e-324 mm is decided at once).
     with np.errstate(divide="ignore"):
         log_ball = _LOG_BALL + 1.5 * np.log(np.maximum(t, 0.0)) - (np.log(s[0]) + np.log(s[1]) + np.log(s[2]))
     surely_out = (t < 0.0) | ((d > rho) & ((d - rho) * d >= _X_NORMAL * g)) | (log_ball <= _LOG_EPS)
@@ -468,12 +367,15 @@ def p_fail(
 
     Method: the 3-D Gaussian integral itself, not a moment approximation. A step that a
     rigorous bound puts within 1e-9 of 0 or 1 gets 0 or 1 (with std ≪ tolerance, most
-    steps). For the others the deviation along the gradient direction is integrated
-    exactly (a quadratic inequality: two normal CDFs) and the two orthogonal directions by
-    Gauss–Hermite quadrature whose order follows the curvature of the tolerance sphere at
-    the scale of the std; where that integrand can have a kink in the bulk (std comparable
-    to the distance from the nominal) a directional integral over 4,096 quasi-uniform
-    directions with the exact radial chi(3) law is used instead. Axes with zero std are
+    steps; with tolerance ≪ std, the density's bound over the ball). Where the std is not
+    small against the tolerance, :mod:`app.domain.pfail_wide`: a closed form for a small
+    ball, the inverse Laplace transform of the CDF (fixed Talbot rule), or Gauss–Hermite on
+    the narrow axes with that inverse on the others. For the rest the deviation along the
+    gradient direction is integrated exactly (a quadratic inequality: two normal CDFs) and
+    the two orthogonal directions by Gauss–Hermite quadrature whose order follows the
+    curvature of the tolerance sphere at the scale of the std; where that integrand can
+    have a kink in the bulk a directional integral over 4,096 quasi-uniform directions
+    with the exact radial chi(3) law is used instead. Axes with zero std are
     folded into the radius exactly; zero std on every axis gives exactly 0 or 1 (the
     boundary passes, as in :func:`step_pass`); a non-finite input gives NaN.
 
@@ -481,14 +383,16 @@ def p_fail(
     strongly anisotropic, some zero, mean near and far from the boundary and at the
     nominal; tolerance 1.35) against order-32/40 quadrature or a 262,144-direction
     integral: worst absolute error 5.3e-5 on the Gauss–Hermite path, 9.6e-5 on the
-    order-16 path, 3.7e-4 on the directional path; ≤ 1e-9 from saturation.
+    order-16 path, 3.7e-4 on the directional path; ≤ 1e-9 from saturation; 9.5e-6 and
+    2.1e-5 on pfail_wide's two integrals (its docstring).
     ``tests/domain/test_failure.py`` checks it against sampling and closed forms. (A
     three-moment approximation is off by up to 0.068 on such steps: why the integral.)
 
     Cost: a few vector operations per saturated step (up to 64 steps that the cheapest
-    bounds all decide, one trajectory's worth, skip the rest of the pass), 4–256 quadrature nodes (one normal
-    CDF each) per unsaturated one, 2,048 lines per directional one: the time depends on
-    how many steps the std leaves undecided, i.e. on the std relative to the tolerance.
+    bounds all decide, one trajectory's worth, skip the rest of the pass), 20–180 complex
+    nodes per step of pfail_wide, 4–256 quadrature nodes (one normal CDF each) per other
+    unsaturated one, 2,048 lines per directional one (now rare: what pfail_wide leaves).
+    ``bench/bench_tolerance.py`` times a batch at tolerances from 5e-324 to 1e3 mm.
 
     Parameters
     ----------
