@@ -1,10 +1,11 @@
 """Shared fixtures: one BLAS thread, one small default-preset bundle for the whole session, a
-store holding two bundles of different studies (SPEC's and a UR10e one), and a headless
-browser (tests/browser.py)."""
+store holding two bundles of different studies (SPEC's and a UR10e one), a headless
+browser (tests/browser.py), and Debian's nginx (tests/test_proxy.py)."""
 
 from __future__ import annotations
 
 import os
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -66,6 +67,22 @@ def browser(tmp_path_factory: pytest.TempPathFactory) -> Browser:
             pytest.fail(f"{message}, and ${REQUIRE_ENV} requires it")
         pytest.skip(message)
     return Browser(executable, tmp_path_factory.mktemp("chromium"))
+
+
+NGINX_REQUIRE_ENV = "TESTS_REQUIRE_NGINX"
+
+
+@pytest.fixture(scope="session")
+def nginx() -> str:
+    """Debian's nginx executable; missing, it fails the test where $TESTS_REQUIRE_NGINX is set
+    (CI) and skips it elsewhere."""
+    executable = shutil.which("nginx") or shutil.which("nginx", path="/usr/sbin:/sbin")
+    if executable is None:
+        message = "no nginx on PATH (Debian: apt-get install nginx)"
+        if os.environ.get(NGINX_REQUIRE_ENV):
+            pytest.fail(f"{message}, and ${NGINX_REQUIRE_ENV} requires it")
+        pytest.skip(message)
+    return executable
 
 
 @pytest.fixture(scope="session")

@@ -100,6 +100,7 @@ _BAND_EDGES = np.array([k for k, _ in _ORDER_BANDS])
 _BAND_ORDERS = np.array([n for _, n in _ORDER_BANDS] + [0])  # 0: beyond the bands
 _DISC_HARD = 4.0  # otherwise, kink-free for |η| ≤ this (mass outside: e^{-8}): order _HARD_ORDER
 _HARD_ORDER = 16
+_CHEAP_NODES = 64  # Gauss–Hermite nodes up to which a smooth step stays on that rule
 _N_DIRECTIONS = 4096  # as 2,048 lines through the mean
 _CHUNK = 65536  # steps per block of the saturation pass
 _QUICK_STEPS = 64  # up to this many steps, p_fail first tries the cheapest bounds alone (_decided)
@@ -264,27 +265,27 @@ def _directional(
 def _p_fail_unsaturated(
     x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]
 ) -> NDArray[np.float64]:
-    """p_fail of steps no bound decides; x, s of shape (3, m), zero-std axes folded into t."""
-    out, done = p_fail_wide(x, s, t)
-    rows = np.flatnonzero(~done)
-    if len(rows):
-        out[rows] = _p_fail_quadrature(x[:, rows], s[:, rows], t[rows])
-    return out
+    """p_fail of steps no bound decides; x, s of shape (3, m), zero-std axes folded into t.
 
-
-def _p_fail_quadrature(
-    x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """p_fail of steps whose std is small against the tolerance: Gauss–Hermite or directional."""
+    A smooth Gauss–Hermite rule of at most _CHEAP_NODES nodes is the cheapest exact way; the
+    other steps take :func:`app.domain.pfail_wide.p_fail_wide` where it applies (a std not
+    small against the tolerance), and what is left the order-16 rule or the directional
+    integral."""
     cond = _Conditioned(x, s, t)
     n1, n2, near_only = cond.orders()
     out = np.empty(len(t))
+    done = np.zeros(len(t), dtype=bool)
+    wide = np.flatnonzero((n1 == 0) | (n1 * n2 > _CHEAP_NODES))
+    if len(wide):
+        values, taken = p_fail_wide(x[:, wide], s[:, wide], t[wide])
+        out[wide[taken]] = values[taken]
+        done[wide[taken]] = True
     key = (n1 * 64 + n2) * 2 + near_only
-    for k in np.unique(key[n1 > 0]):
-        rows = np.flatnonzero(key == k)
+    for k in np.unique(key[(n1 > 0) & ~done]):
+        rows = np.flatnonzero((key == k) & ~done)
         orders = int(k) // 2
         out[rows] = cond.p_fail(orders // 64, orders % 64, rows, near_only=bool(k % 2))
-    hard = n1 == 0
+    hard = (n1 == 0) & ~done
     near = np.flatnonzero(hard & cond.kink_free_near)
     if len(near):
         out[near] = cond.p_fail(_HARD_ORDER, _HARD_ORDER, near, near_only=False)
