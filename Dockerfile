@@ -39,6 +39,9 @@ USER atgp
 WORKDIR /home/atgp
 
 EXPOSE 8000
+# 0.0.0.0 needs API keys (atgp serve refuses otherwise): mount the keys file as a secret and name
+# it, e.g. -v "$PWD/secrets:/run/secrets/atgp:ro" -e ATGP_API_KEYS_FILE=/run/secrets/atgp/keys.json
+# (docs/deploy.md). The health check below asks /v2/health/ready, which needs no key.
 HEALTHCHECK --interval=15s --timeout=3s --start-period=30s --retries=3 \
     CMD ["python", "-c", "import os, sys, urllib.request; url = 'http://127.0.0.1:%s/v2/health/ready' % os.environ.get('ATGP_PORT', '8000'); sys.exit(0 if urllib.request.urlopen(url, timeout=2).status == 200 else 1)"]
 # serve: the README's run command (workers from ATGP_WORKERS)

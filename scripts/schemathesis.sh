@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# Schemathesis against the service's own /openapi.json, on a real server: two tiny bundles of
+# Schemathesis against the service's own /openapi.json, on a real server with API keys (one key
+# holding every scope, sent with every request; the ignored_auth check sends requests without
+# it and expects the 401 of every operation the document secures): two tiny bundles of
 # different studies (SPEC's UR5, 10 x 15, and tests/fixtures' UR10e, 8 x 15 with negative a2
 # and a3) are trained into a temporary store, uvicorn serves both on a free loopback port,
 # schemathesis runs every check over every phase, bounded in examples and time, and the
@@ -25,7 +27,7 @@ SCHEMATHESIS="$(dirname "$PYTHON")/schemathesis"
 MAX_EXAMPLES="${ST_MAX_EXAMPLES:-25}"
 MAX_TIME="${ST_MAX_TIME:-45}"
 SEED="${ST_SEED:-1}"
-TOKEN="schemathesis-admin-token"
+TOKEN="$("$PYTHON" -c 'import secrets; print(secrets.token_urlsafe(32))')"  # an API key with every scope
 
 work="$(mktemp -d)"
 server_pid=""
@@ -54,11 +56,18 @@ for bundle in (
     print(f"published {bundle.name}/{bundle.version}")
 ' "$work/store" | tee "$work/published"
 
+# the keys file holds the key's SHA-256 only (app/api/auth.py)
+"$PYTHON" -c '
+import json, sys
+from app.api.auth import SCOPES, hash_key
+json.dump({"keys": [{"name": "schemathesis", "sha256": hash_key(sys.argv[1]), "scopes": list(SCOPES)}]}, open(sys.argv[2], "w"))
+' "$TOKEN" "$work/keys.json"
+
 port="$("$PYTHON" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
 base="http://127.0.0.1:$port"
 env -u ATGP_MODEL -u ATGP_MODEL_VERSION -u ATGP_SIGNING_KEY \
     ATGP_STORE="$work/store" ATGP_PORT="$port" ATGP_HOST=127.0.0.1 ATGP_WORKERS=1 \
-    ATGP_ADMIN_TOKEN="$TOKEN" ATGP_LOG_LEVEL=warning OPENBLAS_NUM_THREADS=1 \
+    ATGP_API_KEYS_FILE="$work/keys.json" ATGP_LOG_LEVEL=warning OPENBLAS_NUM_THREADS=1 \
     ATGP_MAX_BATCH_JSON=8 ATGP_MAX_BATCH_NPY=8 ATGP_RELIABILITY_MAX_SAMPLES=2000 ATGP_RELIABILITY_MAX_SECONDS=10 \
     "$PYTHON" -m app.api.server 2>"$work/server.log" &
 server_pid=$!
@@ -77,20 +86,28 @@ done
 # The port was free when chosen; on a shared machine another process may have taken it first.
 served="$("$PYTHON" -c '
 import sys, httpx
-models = httpx.get(sys.argv[1], timeout=5).json()["models"]
+models = httpx.get(sys.argv[1], timeout=5, headers={"Authorization": "Bearer " + sys.argv[2]}).json()["models"]
 print("\n".join(sorted("published %s/%s" % (m["name"], m["version"]) for m in models)))
-' "$base/v1/models" || true)"
+' "$base/v1/models" "$TOKEN" || true)"
 if ! kill -0 "$server_pid" 2>/dev/null || [[ "$served" != "$(sort "$work/published")" ]]; then
     echo "schemathesis: $base is not our server (port taken?):" >&2; cat "$work/server.log" >&2; exit 1
 fi
+
+# the document needs the read scope: fetched with the key, then given to schemathesis as a file
+"$PYTHON" -c '
+import sys, httpx
+response = httpx.get(sys.argv[1], timeout=30, headers={"Authorization": "Bearer " + sys.argv[2]})
+response.raise_for_status()
+open(sys.argv[3], "wb").write(response.content)
+' "$base/openapi.json" "$TOKEN" "$work/openapi.json"
 
 echo "schemathesis: server ready on $base; running (max $MAX_EXAMPLES examples per operation, ${MAX_TIME}s)"
 status=0
 hooks="$PWD/scripts"
 cd "$work"  # schemathesis writes its files (.schemathesis/) in the current directory
-PYTHONPATH="$hooks${PYTHONPATH:+:$PYTHONPATH}" SCHEMATHESIS_HOOKS=schemathesis_hooks ST_BASE_URL="$base" \
+PYTHONPATH="$hooks${PYTHONPATH:+:$PYTHONPATH}" SCHEMATHESIS_HOOKS=schemathesis_hooks ST_BASE_URL="$base" ST_API_KEY="$TOKEN" \
 timeout --signal=INT --kill-after=15 "$((MAX_TIME + 60))" \
-    "$SCHEMATHESIS" --config-file "$hooks/schemathesis.toml" run "$base/openapi.json" \
+    "$SCHEMATHESIS" --config-file "$hooks/schemathesis.toml" run "$work/openapi.json" --url "$base" \
     ${ST_CHECKS:+--checks "$ST_CHECKS"} \
     --max-examples "$MAX_EXAMPLES" --max-time "$MAX_TIME" --seed "$SEED" \
     --request-timeout 30 --workers 1 --generation-database none \

@@ -5,7 +5,7 @@ declares NPY bodies as ``format: binary``, and any bytes would count as valid da
 hooks supply what the schema cannot: every NPY body schemathesis sends to a batch route is
 an NPY file of the named model's shape, with values drawn within each column's bounds (read
 from the running service's ``…/schema``). Loaded through ``SCHEMATHESIS_HOOKS``; the
-service's base URL comes from ``ST_BASE_URL``.
+service's base URL comes from ``ST_BASE_URL``, its API key from ``ST_API_KEY``.
 """
 
 from __future__ import annotations
@@ -22,15 +22,16 @@ from hypothesis import strategies as st
 
 _MARK = b"ATGP-NPY:"  # the placeholder: ATGP-NPY:<seed>:<trajectories>
 _BASE = os.environ["ST_BASE_URL"]
+_AUTH = {"Authorization": f"Bearer {os.environ['ST_API_KEY']}"}
 
 
 def _columns() -> dict[str, list[dict[str, Any]]]:
     """Each served model's input columns (name, unit, bounds), and the default's under ""."""
-    listed = httpx.get(f"{_BASE}/v1/models", timeout=30).json()
+    listed = httpx.get(f"{_BASE}/v1/models", timeout=30, headers=_AUTH).json()
     out = {}
     for entry in listed["models"]:
         if entry["state"] == "READY":
-            schema = httpx.get(f"{_BASE}/v1/models/{entry['name']}/schema", timeout=30).json()
+            schema = httpx.get(f"{_BASE}/v1/models/{entry['name']}/schema", timeout=30, headers=_AUTH).json()
             out[entry["name"]] = [schema["input"]["shape"][0], schema["input"]["columns"]]
     out[""] = out[listed["default"]]
     return out

@@ -20,6 +20,8 @@ from app.api.main import create_app
 from app.api.settings import Settings
 from app.scoring import ServedModel
 
+from . import fake
+
 from browser import Browser
 
 
@@ -90,3 +92,69 @@ def test_a_stock_fastapi_docs_page_is_blank_here(browser: Browser) -> None:
         page = browser.render(base + "/docs")
     assert "opblock-summary-path" not in page.dom
     assert not _local(page.requested, base), page.requested  # it asked a CDN, and got nothing
+
+
+# Clicks through Swagger UI as a user would: try GET /v1/models, authorize with the key, try again.
+_DRIVER = """<script>
+(() => {
+  const KEY = %(key)s;
+  const log = [];
+  const $ = (selector, root = document) => root.querySelector(selector);
+  function type(input, value) {
+    Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, "value").set.call(input, value);
+    input.dispatchEvent(new Event("input", {bubbles: true}));
+  }
+  const block = () => $('.opblock-summary-path[data-path="/v1/models"]')?.closest(".opblock");
+  const status = () => $(".live-responses-table tbody .response-col_status", block() || document)?.textContent.trim();
+  const steps = [
+    () => { const b = block(); if (!b) return false; ($(".opblock-summary-control", b) || $(".opblock-summary", b)).click(); return true; },
+    () => { const t = $(".try-out__btn", block()); if (!t) return false; t.click(); return true; },
+    () => { const e = $(".btn.execute", block()); if (!e) return false; e.click(); return true; },
+    () => { const s = status(); if (!s) return false; log.push("before:" + s.slice(0, 3)); return true; },
+    () => { const a = $(".auth-wrapper .btn.authorize"); if (!a) return false; a.click(); return true; },
+    () => { const i = $(".modal-ux input"); if (!i) return false; type(i, KEY); return true; },
+    () => { const b = $(".modal-ux .auth-btn-wrapper .btn.authorize"); if (!b) return false; b.click(); return true; },
+    () => { const c = $(".modal-ux .btn-done") || $(".modal-ux .close-modal"); if (!c) return false; c.click(); return true; },
+    () => { const e = $(".btn.execute", block()) || $(".btn-clear", block()); if (!e) return false; e.click(); return true; },
+    () => { const s = status(); if (!s || s.startsWith("401")) return false; log.push("after:" + s.slice(0, 3)); return true; },
+  ];
+  let step = 0;
+  const progress = document.createElement("pre"); progress.id = "driver-step"; document.body.append(progress);
+  const timer = setInterval(() => {
+    try { if (steps[step]()) step += 1; } catch (err) { log.push("error:" + err); step = steps.length; }
+    progress.textContent = "step " + step + " " + log.join(" ");
+    if (step >= steps.length) {
+      clearInterval(timer);
+      const out = document.createElement("pre"); out.id = "driver-log"; out.textContent = log.join(" ");
+      document.body.append(out);
+    }
+  }, 100);
+})();
+</script>"""
+
+
+def test_swagger_ui_s_authorize_button_sends_the_key(
+    browser: Browser, served_model: ServedModel, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    """With API keys and public documents: Swagger UI's "Try it out" of GET /v1/models is
+    401 before Authorize, and 200 once the key is typed into the Authorize dialog."""
+    import json
+
+    from fastapi.responses import HTMLResponse
+
+    from .helpers import write_keys
+
+    tmp = tmp_path_factory.mktemp("authorize")
+    keys = write_keys(tmp / "keys.json", {"reader": ["read"]})
+    app = create_app(
+        Settings(store=tmp, api_keys_file=tmp / "keys.json", public_docs=True), fake.serving(served_model)
+    )
+    with live(app) as base:
+        page = httpx.get(base + "/docs").text  # the service's own /docs, the driver added
+        driven = page.replace("</body>", _DRIVER % {"key": json.dumps(keys["reader"])} + "</body>")
+
+        app.add_route("/authorize-test", lambda _: HTMLResponse(driven))
+        dom = browser.render(base + "/authorize-test", budget_ms=30_000).dom
+    log = re.search(r'<pre id="driver-log">([^<]*)</pre>', dom)
+    assert log is not None, re.findall(r'<pre id="driver-step">[^<]*</pre>', dom)
+    assert log.group(1) == "before:401 after:200", log.group(1)

@@ -22,8 +22,6 @@ from app.domain.study import SPEC_STUDY
 
 from .support import EXTENDED_ENV, Server, copy_store, flip_byte, metric, record, republish, worker_pids
 
-TOKEN = "reload-admin-token"
-AUTH = {"Authorization": f"Bearer {TOKEN}"}
 GOOD = {"dh": SPEC_STUDY.nominal_dh().tolist()}
 
 
@@ -91,7 +89,7 @@ def _in_order(seen: list[str], order: list[str]) -> bool:
 def test_reloads_under_load_drop_nothing(default_store: Path, tmp_path: Path) -> None:
     store_dir = copy_store(default_store, tmp_path / "store")
     v1 = store.resolve(store_dir)[1]
-    with Server(tmp_path, store_dir, ATGP_ADMIN_TOKEN=TOKEN) as srv:
+    with Server(tmp_path, store_dir) as srv:
         srv.wait_ready()
         with httpx.Client(base_url=srv.base, timeout=30) as admin, Load(srv.base) as load:
             _until(lambda: load.total > 50, what="the load to start")
@@ -102,7 +100,7 @@ def test_reloads_under_load_drop_nothing(default_store: Path, tmp_path: Path) ->
             # 2. Another, picked up through the admin route.
             n = load.total
             v3 = republish(store_dir).version
-            response = admin.post("/admin/reload", headers=AUTH)
+            response = admin.post("/admin/reload")
             assert response.status_code == 200
             assert response.json()["model"]["version"] == v3 and response.json()["previous"]["version"] == v2
             _until(lambda: load.latest() == {v3} and load.total > n + 50, what=f"{v3} after /admin/reload")
@@ -115,7 +113,7 @@ def test_reloads_under_load_drop_nothing(default_store: Path, tmp_path: Path) ->
                 lambda: admin.get("/v2/health/ready").json()["last_reload"]["trigger"] == "signal",
                 what="the failed SIGHUP reload",
             )
-            failed = admin.post("/admin/reload", headers=AUTH)
+            failed = admin.post("/admin/reload")
             assert failed.status_code == 503 and "sha256 mismatch" in failed.json()["detail"]
             _until(lambda: load.total > before + 100, what="more load on the old model")
             ready = admin.get("/v2/health/ready")

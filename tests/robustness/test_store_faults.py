@@ -26,7 +26,6 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from pydantic import SecretStr
 
 from app.api.main import create_app
 from app.api.settings import Settings
@@ -49,8 +48,6 @@ from .support import (
     republish,
 )
 
-TOKEN = "robustness-admin-token"
-AUTH = {"Authorization": f"Bearer {TOKEN}"}
 GOOD = {"dh": SPEC_STUDY.nominal_dh().tolist()}
 SMALL_CONFIG = {"pool_size": 2000}
 
@@ -216,12 +213,12 @@ def test_a_reload_onto_a_damaged_bundle_keeps_the_old_one(
     damage, kind, needles = FAULTS[fault]
     store_dir = copy_store(default_store, tmp_path / "store")
     old = store.resolve(store_dir)[1]
-    with TestClient(create_app(Settings(store=store_dir, admin_token=SecretStr(TOKEN)))) as client:
+    with TestClient(create_app(Settings(store=store_dir))) as client:
         before = client.post("/v1/predict", json=GOOD)
         assert before.json()["model"]["version"] == old
         new = republish(store_dir)
         damage(new.path)
-        response = client.post("/admin/reload", headers=AUTH)
+        response = client.post("/admin/reload")
         assert response.status_code == 503
         detail = response.json()["detail"]
         assert detail.startswith(f"reload failed: default: {kind}: ") and all(n in detail for n in needles), detail
@@ -298,12 +295,12 @@ def test_signing_end_to_end(default_store: Path, tmp_path: Path, monkeypatch: py
         _assert_not_serving(client, "SignatureError", ["does not match"])
     record("signing (ATGP_SIGNING_KEY)", "refused: manifest edited after signing")
     # Reload: with the key configured, a new unsigned bundle is refused and the signed one keeps serving.
-    with TestClient(create_app(Settings(store=signed, admin_token=SecretStr(TOKEN)))) as client:
+    with TestClient(create_app(Settings(store=signed))) as client:
         old = client.get("/v1/model").json()["version"]
         monkeypatch.delenv(store.SIGNING_KEY_ENV)
         republish(signed)  # published without a key: unsigned
         monkeypatch.setenv(store.SIGNING_KEY_ENV, "key-1")
-        response = client.post("/admin/reload", headers=AUTH)
+        response = client.post("/admin/reload")
         assert response.status_code == 503 and "SignatureError" in response.json()["detail"]
         assert client.post("/v1/predict", json=GOOD).json()["model"]["version"] == old
     record("signing (ATGP_SIGNING_KEY)", "reload onto unsigned: old model kept")
