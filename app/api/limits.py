@@ -96,12 +96,13 @@ async def run_blocking_for(
 
     try:
         with anyio.move_on_after(timeout_s) as scope:
-            async with anyio.create_task_group() as group:
-                if request.scope.get("atgp.body_read"):  # the next message can only be a hang-up
-                    group.start_soon(watch, scope)
-                result = await anyio.to_thread.run_sync(job, abandon_on_cancel=True)
-                group.cancel_scope.cancel()
-            return result
+            # not in a task group: the job's own errors (a 422 of its checks) must pass as they are
+            watcher = asyncio.ensure_future(watch(scope)) if request.scope.get("atgp.body_read") else None
+            try:  # the next message can only be a hang-up: the body has been read
+                return await anyio.to_thread.run_sync(job, abandon_on_cancel=True)
+            finally:
+                if watcher is not None:
+                    watcher.cancel()
     finally:
         _expired.reset(token)
         expired.set()  # from now on, checkpoint() in the job raises

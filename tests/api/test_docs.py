@@ -21,7 +21,6 @@ from app.api.settings import Settings
 from app.scoring import ServedModel
 
 from . import fake
-
 from browser import Browser
 
 

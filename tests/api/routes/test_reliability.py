@@ -207,3 +207,11 @@ def test_one_key_runs_at_most_its_share_of_the_analyses(
             for thread in threads:
                 thread.join(60)
         assert results["mes"].status_code == 200 and results["scada"].status_code == 200
+
+
+def test_options_past_the_limits_are_422_from_the_worker_thread(make_client: MakeClient) -> None:
+    """The analysis's own checks run in its thread: their 422 reaches the client as it is."""
+    with make_client(reliability_max_samples=2000, reliability_max_seconds=10) as client:
+        body = assert_problem(client.post("/v1/reliability", json={"samples": 5000}), 422, ["body", "samples"])
+        assert "ATGP_RELIABILITY_MAX_SAMPLES" in body["detail"]
+        assert_problem(client.post("/v1/reliability", json={"samples": 1000, "max_seconds": 11.0}), 422, ["body", "max_seconds"])
