@@ -178,7 +178,9 @@ _MANIFEST_EXAMPLE: dict[str, Any] = {
 
 
 class ModelManifest(BaseModel):
-    """The bundle's manifest as the trainer wrote it (keys not listed here pass through)."""
+    """A bundle's manifest: the public view at ``GET /v1/model`` (no command lines, local paths,
+    library versions or artifacts), the whole of it at ``GET /admin/models/{name}/manifest``
+    (keys not listed here pass through)."""
 
     model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [_MANIFEST_EXAMPLE]})
 

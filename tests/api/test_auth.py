@@ -325,3 +325,13 @@ def test_logs_and_metrics_name_the_key_and_never_show_it(
     assert 'atgp_http_requests_by_key_total{key="none",status="401"} 1.0' in metrics
     text = caplog.text + metrics
     assert all(key not in text for key in keys.values())
+
+
+def test_trusted_hosts_refuse_another_host_with_a_problem(make_client: MakeClient) -> None:
+    with make_client(trusted_hosts=("atgp.cell.local", "*.plant.example")) as client:
+        assert client.get("/v2/health/live", headers={"Host": "atgp.cell.local"}).status_code == 200
+        assert client.get("/v2/health/live", headers={"Host": "a.plant.example:8000"}).status_code == 200
+        response = client.get("/v1/models", headers={"Host": "evil.example"})
+        body = assert_problem(response, 400, ["header", "host"])
+        assert client.get("/v2/health/live", headers={"Host": "evil.example"}).json()["error"]  # OIP's shape
+        assert "'evil.example'" in body["detail"] and "ATGP_TRUSTED_HOSTS" in body["detail"]

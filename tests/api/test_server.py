@@ -33,7 +33,9 @@ def test_serve_exports_the_settings_and_runs_the_factory(
     calls: list[tuple[tuple[Any, ...], dict[str, Any]]] = []
     monkeypatch.setattr("uvicorn.run", lambda *a, **kw: calls.append((a, kw)))
     monkeypatch.setattr(os, "environ", dict(os.environ))  # serve() writes to it
-    settings = Settings(store=tmp_path, port=9001, workers=3, log_level="warning", public_docs=True)
+    settings = Settings(
+        store=tmp_path, port=9001, workers=3, log_level="warning", public_docs=True, limit_concurrency=500
+    )
     os.environ["ATGP_MODEL"] = "stale"  # a leftover must not override the settings
     server.serve(settings)
     ((args, kwargs),) = calls
@@ -46,6 +48,7 @@ def test_serve_exports_the_settings_and_runs_the_factory(
         "warning",
     )
     assert os.environ["ATGP_STORE"] == str(tmp_path) and os.environ["ATGP_WORKERS"] == "3"
+    assert kwargs["limit_concurrency"] == 500 and kwargs["ssl_certfile"] is None  # uvicorn's own cap and TLS
     assert os.environ["ATGP_PUBLIC_DOCS"] == "True" and "ATGP_MODEL" not in os.environ
     assert Settings().port == 9001  # what a worker would read
 
