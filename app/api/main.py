@@ -55,6 +55,10 @@ written for the models served when it was fetched: every model's paths appear wi
 
 Errors are RFC 9457 `application/problem+json`, except under `/v2`, where the Open
 Inference Protocol's `{"error": "..."}` applies.
+
+With API keys, every operation but health and readiness needs `Authorization: Bearer <key>`,
+a key holding the operation's scope (`infer`, `analyze`, `read`, `metrics` or `admin`; each
+operation's security requirement names it): 401 without a valid key, 403 without the scope.
 """
 
 
