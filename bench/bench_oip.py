@@ -37,6 +37,7 @@ if str(ROOT) not in sys.path:
 import tritonclient.grpc as grpcclient  # noqa: E402
 import tritonclient.http as httpclient  # noqa: E402
 
+from app.domain.study import SPEC_STUDY  # noqa: E402
 from app.domain.uncertainty import sample_dh  # noqa: E402
 from app.scoring import OUTPUTS  # noqa: E402
 
@@ -105,7 +106,7 @@ def measure(store: Path, work: Path, repeats: int, datatype: str) -> dict[str, A
         url, grpc_url = f"127.0.0.1:{port}", f"127.0.0.1:{grpc_port}"
         calls = {}
         for n in SIZES:
-            dh = sample_dh(n, 3).astype(dtype)
+            dh = sample_dh(n, 3, study=SPEC_STUDY).astype(dtype)
             calls[n] = {
                 "JSON tensors": _http_call(url, dh, datatype, binary=False),
                 "binary REST": _http_call(url, dh, datatype, binary=True),

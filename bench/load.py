@@ -16,7 +16,7 @@ traffic, every client bounded in time, the server stopped at the end whatever ha
   fresh server with an unlimited budget, a warm-up request of the same kind, then one
   request: its cost is the server's peak resident memory during it (``VmHWM``, reset through
   ``/proc/PID/clear_refs``) minus the resident memory before it, beside the estimate that
-  :func:`app.api.admission.body_cost` gives for it. The constants in app/api/admission.py
+  :func:`app.api.cost.body_cost` gives for it. The constants in app/api/cost.py
   come from this table.
 - **batches**: ``--clients`` (60) clients at once, each POSTing the same ``--trajectories``
   (100,000) float64 NPY batch (``Accept: application/x-npz``, or ``--answer``), or with
@@ -64,7 +64,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from app.api import binary  # noqa: E402
-from app.api.admission import SMALL_BODY, body_cost  # noqa: E402
+from app.api.cost import SMALL_BODY, body_cost  # noqa: E402
 from app.api.settings import Settings  # noqa: E402
 from app.domain.study import SPEC_STUDY  # noqa: E402
 from app.domain.uncertainty import sample_dh  # noqa: E402
@@ -84,7 +84,7 @@ def npy_body(n: int, dtype: str = "<f8", seed: int = 1) -> bytes:
 def binary_body(n: int, answer: str = "npz", datatype: str = "FP64", seed: int = 1) -> tuple[bytes, dict[str, str]]:
     """An OIP inference request with ``dh`` as binary data (as tritonclient.http sends it),
     every output as binary data (``answer`` "npz") or JSON; and its headers."""
-    data = sample_dh(n, seed).astype("<f8" if datatype == "FP64" else "<f4").tobytes()
+    data = sample_dh(n, seed, study=SPEC_STUDY).astype("<f8" if datatype == "FP64" else "<f4").tobytes()
     tensor = {"name": "dh", "shape": [n, 10, 15], "datatype": datatype, "parameters": {"binary_data_size": len(data)}}
     request: dict[str, Any] = {
         "inputs": [tensor],

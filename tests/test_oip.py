@@ -5,6 +5,8 @@ studies; and one version across ``--workers 2``, reloaded by every trigger under
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import shutil
 import signal
@@ -32,9 +34,9 @@ from app.scoring import OUTPUTS
 
 pytestmark = pytest.mark.slow
 
-TOKEN = "oip-admin-token"
-HTTP_ADMIN = {"Authorization": f"Bearer {TOKEN}"}
-GRPC_ADMIN = {"authorization": f"Bearer {TOKEN}"}  # gRPC metadata keys are lower case
+# The keys of the servers started with API keys: "ops" may do everything, "mes" infer and read.
+KEYS = {"ops": "oip-ops-key", "mes": "oip-mes-key"}
+SCOPES = {"ops": ["infer", "read", "admin"], "mes": ["infer", "read"]}
 OTHER = "ur10e-place"
 OTHER_STUDY = load_study(Path(__file__).resolve().parent / "fixtures" / "ur10e-place.study.json")
 
@@ -54,23 +56,45 @@ class Server:
     store: Path
     log: Path
     versions: dict[str, str] = field(default_factory=dict)
+    keys: dict[str, str] = field(default_factory=dict)  # name → key in force (none: no API keys)
+
+    @property
+    def keyed(self) -> bool:
+        return bool(self.keys)
+
+    def http(self, name: str = "mes") -> dict[str, str]:
+        """The headers a client sends as ``name`` (none without keys)."""
+        return {"Authorization": f"Bearer {self.keys[name]}"} if self.keyed else {}
+
+    def grpc(self, name: str = "mes") -> dict[str, str]:
+        return {k.lower(): v for k, v in self.http(name).items()}  # gRPC metadata keys are lower case
 
 
-def _start(store_dir: Path, log: Path, *extra: str, workers: int = 1) -> Server:
+def write_keys(path: Path, keys: dict[str, str]) -> Path:
+    entries = [{"name": n, "sha256": hashlib.sha256(k.encode()).hexdigest(), "scopes": SCOPES[n]} for n, k in keys.items()]
+    path.write_text(json.dumps({"keys": entries}))
+    return path
+
+
+def _start(store_dir: Path, log: Path, *extra: str, workers: int = 1, keys: Path | None = None) -> Server:
     port, grpc_port = _free_port(), _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("ATGP_")}
-    env |= {"ATGP_ADMIN_TOKEN": TOKEN, "OPENBLAS_NUM_THREADS": "1"}
+    env |= {"OPENBLAS_NUM_THREADS": "1"}
+    if keys is not None:
+        env["ATGP_API_KEYS_FILE"] = str(keys)
     atgp = Path(sys.executable).with_name("atgp")
     command = [str(atgp), "serve", "--store", str(store_dir), "--port", str(port), "--grpc-port", str(grpc_port)]
     command += ["--workers", str(workers), *extra]
     with log.open("wb") as err:
         process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=err)
     server = Server(f"127.0.0.1:{port}", f"127.0.0.1:{grpc_port}", process, store_dir, log)
+    if keys is not None:
+        server.keys = dict(KEYS)
     deadline = time.monotonic() + 120
     while True:
         assert process.poll() is None, log.read_text(errors="replace")
         try:
-            listed = httpx.get(f"http://{server.url}/v1/models", timeout=2).json()
+            listed = httpx.get(f"http://{server.url}/v1/models", headers=server.http(), timeout=2).json()
             if all(m["state"] == "READY" for m in listed["models"]) and len(listed["workers"] or [0]) == workers:
                 server.versions = {m["name"]: m["version"] for m in listed["models"]}
                 return server
@@ -90,11 +114,16 @@ def _stop(server: Server) -> None:
             server.process.wait()
 
 
-@pytest.fixture(scope="module")
-def server(two_study_store: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+@pytest.fixture(scope="module", params=["no keys", "API keys"])
+def server(
+    request: pytest.FixtureRequest, two_study_store: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[Server]:
+    """One server for the module's tests: without keys (loopback), then with API keys, every
+    client call sending its key (tritonclient's ``headers=``)."""
     work = tmp_path_factory.mktemp("oip")
     shutil.copytree(two_study_store, work / "store")
-    running = _start(work / "store", work / "serve.log")
+    keys = write_keys(work / "keys.json", KEYS) if request.param == "API keys" else None
+    running = _start(work / "store", work / "serve.log", keys=keys)
     try:
         yield running
     finally:
@@ -106,14 +135,17 @@ def _dh(name: str, n: int, dtype: Any) -> np.ndarray[Any, Any]:
         rng = np.random.default_rng(5)
         dh = OTHER_STUDY.nominal_dh() + rng.normal(0, 0.05, (n, OTHER_STUDY.n_steps, OTHER_STUDY.n_columns))
     else:
-        dh = sample_dh(n, 11)
+        dh = sample_dh(n, 11, study=SPEC_STUDY)
     return np.asarray(dh, dtype=dtype)
 
 
 def _v1(server: Server, name: str, dh: np.ndarray[Any, Any]) -> dict[str, np.ndarray[Any, Any]]:
     """The outputs of /v1's JSON route for the same numbers (as float64, as they arrive)."""
     body = httpx.post(
-        f"http://{server.url}/v1/models/{name}/predict/batch", json={"dh": dh.astype(np.float64).tolist()}, timeout=30
+        f"http://{server.url}/v1/models/{name}/predict/batch",
+        json={"dh": dh.astype(np.float64).tolist()},
+        headers=server.http(),
+        timeout=30,
     ).json()
     return {o.name: np.asarray(body[o.name], dtype=o.numpy_dtype) for o in OUTPUTS}
 
@@ -128,15 +160,16 @@ def _same_bits(result: Any, want: dict[str, np.ndarray[Any, Any]]) -> None:
 # -- tritonclient.http ----------------------------------------------------------------------------
 def test_http_client_health_and_metadata(server: Server) -> None:
     client = httpclient.InferenceServerClient(server.url)
-    assert client.is_server_live() and client.is_server_ready()
-    assert client.get_server_metadata()["extensions"] == ["binary_tensor_data", "model_repository"]
+    assert client.is_server_live() and client.is_server_ready()  # open, as probes need
+    key = server.http()
+    assert client.get_server_metadata(headers=key)["extensions"] == ["binary_tensor_data", "model_repository"]
     for name in ("default", OTHER):
-        metadata = client.get_model_metadata(name)
+        metadata = client.get_model_metadata(name, headers=key)
         assert metadata["versions"] == [server.versions[name]] and metadata["inputs"][0]["name"] == "dh"
         assert [o["name"] for o in metadata["outputs"]] == [o.name for o in OUTPUTS]
         assert client.is_model_ready(name) and client.is_model_ready(name, server.versions[name])
         assert not client.is_model_ready(name, "19700101T000000000000Z")
-    index = client.get_model_repository_index()
+    index = client.get_model_repository_index(headers=key)
     assert {e["name"]: e["state"] for e in index} == {"default": "READY", OTHER: "READY"}
 
 
@@ -149,11 +182,11 @@ def test_http_client_infers_what_v1_answers_bit_for_bit(server: Server, name: st
     tensor = httpclient.InferInput("dh", list(dh.shape), datatype)
     if binary:
         tensor.set_data_from_numpy(dh)  # the client's default: binary data
-        result = client.infer(name, [tensor])  # no outputs named: every output, as binary data
+        result = client.infer(name, [tensor], headers=server.http())  # no outputs named: every output, binary
     else:
         tensor.set_data_from_numpy(dh, binary_data=False)
         outputs = [httpclient.InferRequestedOutput(o.name, binary_data=False) for o in OUTPUTS]
-        result = client.infer(name, [tensor], outputs=outputs, model_version=server.versions[name])
+        result = client.infer(name, [tensor], outputs=outputs, model_version=server.versions[name], headers=server.http())
     response = result.get_response()
     assert response["model_version"] == server.versions[name]
     assert all(("data" in o) != binary for o in response["outputs"])
@@ -162,6 +195,7 @@ def test_http_client_infers_what_v1_answers_bit_for_bit(server: Server, name: st
 
 def test_http_client_bad_requests(server: Server) -> None:
     client = httpclient.InferenceServerClient(server.url)
+    key = server.http()
     dh = _dh("default", 2, np.float32)
 
     def refused(call: Any, status: str, *fragments: str) -> None:
@@ -174,28 +208,34 @@ def test_http_client_bad_requests(server: Server) -> None:
     short = httpclient.InferInput("dh", [2, 10, 15], "FP32")
     short.set_data_from_numpy(dh)
     short._raw_data = short._raw_data[:-8]  # binary_data_size says 8 bytes more than are sent
-    refused(lambda: client.infer("default", [short]), "400", "binary_data_size", "holds 1192")
+    refused(lambda: client.infer("default", [short], headers=key), "400", "binary_data_size", "holds 1192")
     shape = httpclient.InferInput("dh", [3, 10, 15], "FP32")
     shape.set_data_from_numpy(np.zeros((3, 10, 15), np.float32))
     shape._raw_data = dh.tobytes()  # and the size says so too: the shape wants 3 trajectories
     shape._parameters["binary_data_size"] = len(shape._raw_data)
-    refused(lambda: client.infer("default", [shape]), "400", "shape [3, 10, 15] of FP32 needs 1800 bytes")
+    refused(lambda: client.infer("default", [shape], headers=key), "400", "shape [3, 10, 15] of FP32 needs 1800 bytes")
     for datatype in ("BYTES", "BF16"):
         wrong = httpclient.InferInput("dh", [2, 10, 15], datatype)
         wrong._raw_data, wrong._parameters = dh.tobytes(), {"binary_data_size": dh.nbytes}
-        refused(lambda w=wrong: client.infer("default", [w]), "400", "inputs[0].datatype", repr(datatype))
+        refused(lambda w=wrong: client.infer("default", [w], headers=key), "400", "inputs[0].datatype", repr(datatype))
     other = httpclient.InferInput("dh", [2, 10, 15], "FP32")
     other.set_data_from_numpy(dh)
-    refused(lambda: client.infer(OTHER, [other]), "400", "10 × 15 matrices", "model ur10e-place expects 8 steps")
-    refused(lambda: client.infer("nope", [other]), "404", "unknown model 'nope'")
-    refused(lambda: client.load_model("nope", headers=HTTP_ADMIN), "400", "the store has no bundle 'nope'")
-    refused(lambda: client.unload_model(OTHER), "401", "Authorization")
-    assert client.infer("default", [other]).as_numpy("trajectory_pass").shape == (2,)  # it goes on
+    refused(lambda: client.infer(OTHER, [other], headers=key), "400", "10 × 15 matrices", "model ur10e-place expects 8 steps")
+    refused(lambda: client.infer("nope", [other], headers=key), "404", "unknown model 'nope'")
+    refused(lambda: client.load_model("nope", headers=server.http("ops")), "400", "the store has no bundle 'nope'")
+    if server.keyed:
+        refused(lambda: client.unload_model(OTHER), "401", "Authorization: Bearer")
+        refused(lambda: client.unload_model(OTHER, headers=key), "403", "lacks the scope 'admin'")
+        refused(lambda: client.infer("default", [other]), "401", "Authorization: Bearer")
+        refused(lambda: client.get_model_metadata("default", headers={"Authorization": "Bearer x"}), "401", "not valid")
+    assert client.infer("default", [other], headers=key).as_numpy("trajectory_pass").shape == (2,)  # it goes on
 
 
 def test_http_header_beyond_the_body(server: Server) -> None:
     response = httpx.post(
-        f"http://{server.url}/v2/models/default/infer", content=b"{}", headers={"Inference-Header-Content-Length": "9"}
+        f"http://{server.url}/v2/models/default/infer",
+        content=b"{}",
+        headers={"Inference-Header-Content-Length": "9", **server.http()},
     )
     assert response.status_code == 400 and "beyond the body" in response.json()["error"]
 
@@ -203,13 +243,14 @@ def test_http_header_beyond_the_body(server: Server) -> None:
 # -- tritonclient.grpc ----------------------------------------------------------------------------
 def test_grpc_client_health_and_metadata(server: Server) -> None:
     client = grpcclient.InferenceServerClient(server.grpc_url)
-    assert client.is_server_live() and client.is_server_ready()
-    assert list(client.get_server_metadata().extensions) == ["binary_tensor_data", "model_repository"]
+    assert client.is_server_live() and client.is_server_ready()  # open, as probes need
+    key = server.grpc()
+    assert list(client.get_server_metadata(headers=key).extensions) == ["binary_tensor_data", "model_repository"]
     for name in ("default", OTHER):
-        metadata = client.get_model_metadata(name, as_json=True)
+        metadata = client.get_model_metadata(name, headers=key, as_json=True)
         assert metadata["versions"] == [server.versions[name]]
         assert client.is_model_ready(name) and client.is_model_ready(name, server.versions[name])
-    index = client.get_model_repository_index(as_json=True)["models"]
+    index = client.get_model_repository_index(headers=key, as_json=True)["models"]
     assert {e["name"]: e["state"] for e in index} == {"default": "READY", OTHER: "READY"}
 
 
@@ -220,15 +261,16 @@ def test_grpc_client_infers_what_v1_answers_bit_for_bit(server: Server, name: st
     dh = _dh(name, 25, np.float32 if datatype == "FP32" else np.float64)
     tensor = grpcclient.InferInput("dh", list(dh.shape), datatype)
     tensor.set_data_from_numpy(dh)
-    result = client.infer(name, [tensor], model_version=server.versions[name], request_id="r-1")
+    result = client.infer(name, [tensor], model_version=server.versions[name], request_id="r-1", headers=server.grpc())
     assert result.get_response().id == "r-1"
     _same_bits(result, _v1(server, name, dh))
-    some = client.infer(name, [tensor], outputs=[grpcclient.InferRequestedOutput("p_fail")])
+    some = client.infer(name, [tensor], outputs=[grpcclient.InferRequestedOutput("p_fail")], headers=server.grpc())
     assert [o.name for o in some.get_response().outputs] == ["p_fail"]
 
 
 def test_grpc_client_bad_requests(server: Server) -> None:
     client = grpcclient.InferenceServerClient(server.grpc_url)
+    key = server.grpc()
     dh = _dh("default", 2, np.float32)
 
     def refused(call: Any, status: str, *fragments: str) -> None:
@@ -241,39 +283,44 @@ def test_grpc_client_bad_requests(server: Server) -> None:
     for datatype in ("BYTES", "BF16"):
         wrong = grpcclient.InferInput("dh", [2, 10, 15], datatype)
         wrong._raw_content = dh.tobytes()
-        refused(lambda w=wrong: client.infer("default", [w]), "StatusCode.INVALID_ARGUMENT", "inputs[0].datatype")
+        refused(lambda w=wrong: client.infer("default", [w], headers=key), "StatusCode.INVALID_ARGUMENT", "inputs[0].datatype")
     shape = grpcclient.InferInput("dh", [3, 10, 15], "FP32")
     shape._raw_content = dh.tobytes()
-    refused(lambda: client.infer("default", [shape]), "StatusCode.INVALID_ARGUMENT", "raw_input_contents[0]", "needs 1800")
+    refused(lambda: client.infer("default", [shape], headers=key), "StatusCode.INVALID_ARGUMENT", "raw_input_contents[0]", "needs 1800")
     huge = np.zeros((240_000, 10, 15), np.float32)  # 144 MB: beyond ATGP_MAX_BODY_BYTES
     big = grpcclient.InferInput("dh", list(huge.shape), "FP32")
     big.set_data_from_numpy(huge)
-    refused(lambda: client.infer("default", [big]), "StatusCode.RESOURCE_EXHAUSTED", "larger than max")
-    refused(lambda: client.infer("nope", [shape]), "StatusCode.NOT_FOUND", "unknown model 'nope'")
-    refused(lambda: client.load_model("nope", headers=GRPC_ADMIN), "StatusCode.INVALID_ARGUMENT", "no bundle 'nope'")
-    refused(lambda: client.unload_model(OTHER), "StatusCode.UNAUTHENTICATED")
+    refused(lambda: client.infer("default", [big], headers=key), "StatusCode.RESOURCE_EXHAUSTED", "larger than max")
+    refused(lambda: client.infer("nope", [shape], headers=key), "StatusCode.NOT_FOUND", "unknown model 'nope'")
+    refused(lambda: client.load_model("nope", headers=server.grpc("ops")), "StatusCode.INVALID_ARGUMENT", "no bundle 'nope'")
     good = grpcclient.InferInput("dh", [2, 10, 15], "FP32")
     good.set_data_from_numpy(dh)
-    assert client.infer("default", [good]).as_numpy("mean_mm").shape == (2, 10, 3)  # it goes on
+    if server.keyed:
+        refused(lambda: client.unload_model(OTHER), "StatusCode.UNAUTHENTICATED", "Authorization: Bearer")
+        refused(lambda: client.unload_model(OTHER, headers=key), "StatusCode.PERMISSION_DENIED", "lacks the scope 'admin'")
+        refused(lambda: client.infer("default", [good]), "StatusCode.UNAUTHENTICATED", "Authorization: Bearer")
+        refused(lambda: client.get_model_metadata("default", headers={"authorization": "Bearer x"}), "StatusCode.UNAUTHENTICATED")
+    assert client.infer("default", [good], headers=key).as_numpy("mean_mm").shape == (2, 10, 3)  # it goes on
 
 
 # -- the repository, with both clients ------------------------------------------------------------
 def test_load_and_unload_with_both_clients(server: Server) -> None:
     http = httpclient.InferenceServerClient(server.url)
     grpc = grpcclient.InferenceServerClient(server.grpc_url)
-    http.unload_model(OTHER, headers=HTTP_ADMIN)
+    http.unload_model(OTHER, headers=server.http("ops"))
     assert not http.is_model_ready(OTHER) and not grpc.is_model_ready(OTHER)
-    assert [e["name"] for e in http.get_model_repository_index() if e["state"] == "READY"] == ["default"]
-    grpc.load_model(OTHER, headers=GRPC_ADMIN)
+    index = http.get_model_repository_index(headers=server.http())
+    assert [e["name"] for e in index if e["state"] == "READY"] == ["default"]
+    grpc.load_model(OTHER, headers=server.grpc("ops"))
     assert http.is_model_ready(OTHER) and grpc.is_model_ready(OTHER)
-    grpc.unload_model(OTHER, headers=GRPC_ADMIN)
-    index = grpc.get_model_repository_index(as_json=True)["models"]
+    grpc.unload_model(OTHER, headers=server.grpc("ops"))
+    index = grpc.get_model_repository_index(headers=server.grpc(), as_json=True)["models"]
     assert {e["name"]: e.get("reason", "") for e in index}[OTHER] == "unloaded"
-    http.load_model(OTHER, headers=HTTP_ADMIN)
+    http.load_model(OTHER, headers=server.http("ops"))
     dh = _dh(OTHER, 3, np.float32)
     tensor = httpclient.InferInput("dh", list(dh.shape), "FP32")
     tensor.set_data_from_numpy(dh)
-    assert http.infer(OTHER, [tensor]).as_numpy("mean_mm").shape == (3, 8, 3)
+    assert http.infer(OTHER, [tensor], headers=server.http()).as_numpy("mean_mm").shape == (3, 8, 3)
 
 
 # -- one version across workers --------------------------------------------------------------------
@@ -289,13 +336,14 @@ class Load:
     """4 clients posting /v1/predict on keep-alive connections until told to stop."""
 
     url: str
+    headers: dict[str, str]
     answers: list[tuple[float, float, int, str | None]] = field(default_factory=list)  # (sent, received, status, version)
     failures: list[str] = field(default_factory=list)
     stop: threading.Event = field(default_factory=threading.Event)
 
     def run(self) -> None:
         body = {"dh": SPEC_STUDY.nominal_dh().tolist()}
-        with httpx.Client(base_url=f"http://{self.url}", timeout=30) as client:
+        with httpx.Client(base_url=f"http://{self.url}", headers=self.headers, timeout=30) as client:
             while not self.stop.is_set():
                 sent = time.monotonic()
                 try:
@@ -308,15 +356,37 @@ class Load:
                 time.sleep(0.002)  # busy, not saturating: the machine is shared
 
 
-def _fresh_versions(url: str, count: int = 10) -> set[str]:
+def _fresh_versions(server: Server, count: int = 10) -> set[str]:
     """The default model's version as ``count`` fresh connections find it (any worker may take each)."""
-    return {httpx.get(f"http://{url}/v1/model", timeout=10).json()["version"] for _ in range(count)}
+    url = f"http://{server.url}/v1/model"
+    return {httpx.get(url, headers=server.http(), timeout=10).json()["version"] for _ in range(count)}
+
+
+def _fresh_statuses(server: Server, key: str, count: int = 10) -> set[int]:
+    """The statuses of ``count`` fresh connections reading /v1/models with ``key``."""
+    headers = {"Authorization": f"Bearer {key}"}
+    return {httpx.get(f"http://{server.url}/v1/models", headers=headers, timeout=10).status_code for _ in range(count)}
+
+
+def _rotate_in_place(path: Path, old: str, new: str) -> None:
+    """Replace the key ``old`` by ``new`` (of the same length) in the keys file, keeping the
+    file's identity (inode, size, modification time), so that only a reload, not the workers'
+    following of the file, can bring the new key into force."""
+    before = path.stat()
+    digest = {key: hashlib.sha256(key.encode()).hexdigest() for key in (old, new)}
+    text = path.read_text().replace(digest[old], digest[new])
+    with path.open("r+") as f:  # the same inode
+        f.write(text)
+    os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))
+    after = path.stat()
+    assert (after.st_ino, after.st_size, after.st_mtime_ns) == (before.st_ino, before.st_size, before.st_mtime_ns)
 
 
 def test_two_workers_switch_together_whatever_triggers_the_reload(two_study_store: Path, tmp_path: Path) -> None:
     shutil.copytree(two_study_store, tmp_path / "store")
-    server = _start(tmp_path / "store", tmp_path / "serve.log", workers=2)
-    load = Load(server.url)
+    keys = write_keys(tmp_path / "keys.json", KEYS)
+    server = _start(tmp_path / "store", tmp_path / "serve.log", workers=2, keys=keys)
+    load = Load(server.url, server.http())
     clients = [threading.Thread(target=load.run) for _ in range(4)]
     for thread in clients:
         thread.start()
@@ -327,25 +397,48 @@ def test_two_workers_switch_together_whatever_triggers_the_reload(two_study_stor
             for _ in range(3):
                 version = _republish(server.store, "default")
                 if trigger == "http":
-                    answer = httpx.post(f"http://{server.url}/admin/reload", headers=HTTP_ADMIN, timeout=60)
+                    answer = httpx.post(f"http://{server.url}/admin/reload", headers=server.http("ops"), timeout=60)
                     assert answer.status_code == 200, answer.text
                     assert answer.json()["workers"] | {"generation": 0} == {
                         "generation": 0, "workers": 2, "switched": 2, "failed": [], "late": []
                     }  # fmt: skip
                 elif trigger == "load":
-                    http.load_model("default", headers=HTTP_ADMIN)
+                    http.load_model("default", headers=server.http("ops"))
                 else:
                     server.process.send_signal(signal.SIGHUP)
                 answered = time.monotonic()
                 while True:
-                    listed = httpx.get(f"http://{server.url}/v1/models", timeout=10).json()
+                    listed = httpx.get(f"http://{server.url}/v1/models", headers=server.http(), timeout=10).json()
                     if all(w["models"]["default"] == version for w in listed["workers"]) and len(listed["workers"]) == 2:
                         break
                     assert time.monotonic() - answered < 5, f"{trigger}: not every worker switched in 5 s: {listed}"
                     time.sleep(0.05)
                 switched = time.monotonic()
                 switches.append((trigger, version, answered, switched))
-                assert _fresh_versions(server.url) == {version}, trigger
+                assert _fresh_versions(server) == {version}, trigger
+        load.stop.set()
+        # A key rotated: every worker takes it on a reload, by either trigger.
+        for trigger, new in (("http", "oip-ops-kez"), ("signal", "oip-ops-kex")):
+            old = server.keys["ops"]
+            _rotate_in_place(keys, old, new)
+            assert _fresh_statuses(server, old) == {200} and _fresh_statuses(server, new) == {401}  # not yet
+            if trigger == "http":
+                answer = httpx.post(f"http://{server.url}/admin/reload", headers=server.http("ops"), timeout=60)
+                assert answer.status_code == 200 and answer.json()["workers"]["switched"] == 2, answer.text
+            else:
+                listing = f"http://{server.url}/v1/models"
+                workers = httpx.get(listing, headers=server.http(), timeout=10).json()["workers"]
+                generation = max(w["generation"] for w in workers)
+                server.process.send_signal(signal.SIGHUP)
+                deadline = time.monotonic() + 5
+                while True:
+                    workers = httpx.get(listing, headers=server.http(), timeout=10).json()["workers"]
+                    if len(workers) == 2 and all(w["generation"] > generation for w in workers):
+                        break
+                    assert time.monotonic() < deadline, f"not every worker reloaded in 5 s: {workers}"
+                    time.sleep(0.05)
+            server.keys["ops"] = new
+            assert _fresh_statuses(server, new) == {200} and _fresh_statuses(server, old) == {401}, trigger
     finally:
         load.stop.set()
         for thread in clients:

@@ -24,9 +24,9 @@ import numpy as np
 import pydantic_core
 from numpy.typing import NDArray
 
-from app.api.admission import SPEC_SHAPE, BodyCost, Output, estimate
-from app.api.admission import body_cost as json_body_cost
 from app.api.body import JSON
+from app.api.cost import SPEC_SHAPE, BodyCost, Output, estimate
+from app.api.cost import body_cost as json_body_cost
 from app.api.encode import json_bytes
 from app.api.errors import ApiProblem, invalid_input
 

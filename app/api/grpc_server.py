@@ -3,7 +3,7 @@
 With ``ATGP_GRPC_PORT`` (``atgp serve --grpc-port``) the app's lifespan starts a ``grpc.aio``
 server on the same event loop as the REST routes, holding the same things: the runtime's
 catalogue (a call takes one snapshot, as a request does), the memory budget and its queue,
-the work deadline, the drain on SIGTERM, the admin scope. The messages are those of Triton's
+the work deadline, the drain on SIGTERM, the API keys and their scopes. The messages are those of Triton's
 ``grpc_service.proto`` (vendored in :mod:`app.api.proto`), so Triton's and KServe's clients
 speak to it unchanged. Offered: ServerLive, ServerReady, ModelReady, ServerMetadata,
 ModelMetadata, ModelInfer, RepositoryIndex, RepositoryModelLoad and RepositoryModelUnload;
@@ -20,8 +20,12 @@ gRPC's code for it. Unlike an HTTP body, a gRPC message is received whole before
 runs, so a call waiting for the budget holds its message: the budget bounds the work, the
 queue (``ATGP_QUEUE_LENGTH``) how many wait.
 
-Who may call what is decided in one place, :meth:`Service.check` (today: the admin token
-for the repository's load and unload, as REST's ``/admin``).
+Who may call what is decided in one place, :meth:`Service.check`, with REST's keys and
+scopes (:mod:`app.api.auth`): the key in the ``authorization`` metadata (``Bearer <key>``, as
+tritonclient.grpc sends its ``headers=``), ``infer`` for ModelInfer, ``read`` for the
+metadata and the index, ``admin`` for the repository's load and unload; health and readiness
+open (:data:`SCOPES`). No key is UNAUTHENTICATED, a key without the scope PERMISSION_DENIED.
+With API keys, one key's calls hold at most its share of the memory budget, as its requests do.
 """
 
 from __future__ import annotations
@@ -37,8 +41,10 @@ import numpy as np
 from fastapi import FastAPI
 from grpc import aio
 
-from app.api.admission import SMALL_BODY, Hold, estimate
-from app.api.deps import serving_of
+from app.api import auth
+from app.api.admission import Hold, client_of
+from app.api.cost import SMALL_BODY, estimate
+from app.api.deps import check_key, serving_of
 from app.api.errors import ApiProblem, oip_message
 from app.api.guard import Guard
 from app.api.limits import run_held
@@ -54,7 +60,7 @@ from app.api.oip import (
     select_outputs,
 )
 from app.api.proto import grpc_service_pb2 as pb
-from app.api.routes.ops import check_admin, reload_failed
+from app.api.routes.ops import reload_failed
 from app.api.routes.v2 import SERVER_NAME, extensions
 from app.api.runtime import Runtime
 from app.api.workers import Report, Workers
@@ -77,12 +83,14 @@ CODES = {
     503: grpc.StatusCode.UNAVAILABLE,
     504: grpc.StatusCode.DEADLINE_EXCEEDED,
 }
-_SLUG_CODES = {"over-budget": grpc.StatusCode.RESOURCE_EXHAUSTED}  # a 413 the budget, not the request, decides
-# The scope each method needs (Service.check); None: anyone, always (health).
-SCOPES: dict[str, str | None] = {
+# a 413 the budget (or the key's share of it), not the request, decides
+_SLUG_CODES = {"over-budget": grpc.StatusCode.RESOURCE_EXHAUSTED, "over-share": grpc.StatusCode.RESOURCE_EXHAUSTED}
+# The scope each method needs (Service.check), REST's for the same operation; None: anyone
+# (health and readiness, as /v2/health/* and /v2/models/{name}/ready).
+SCOPES: dict[str, auth.Scope | None] = {
     "ServerLive": None,
     "ServerReady": None,
-    "ModelReady": "read",
+    "ModelReady": None,
     "ServerMetadata": "read",
     "ModelMetadata": "read",
     "ModelInfer": "infer",
@@ -104,33 +112,37 @@ class Service:
         self.runtime: Runtime = app.state.runtime
         self.guard: Guard = app.state.guard
         self.workers: Workers = app.state.workers
+        self.keys: auth.KeyRing = app.state.keys
         self.version: str = app.version
 
-    def check(self, metadata: Sequence[tuple[str, str | bytes]], scope: str | None) -> None:
-        """The one place that decides whether a call's metadata may use ``scope``."""
-        if scope == "admin":
+    def check(self, metadata: Sequence[tuple[str, str | bytes]], scope: auth.Scope | None) -> dict[str, Any]:
+        """The one place that decides whether a call's metadata may use ``scope`` (401 and 403
+        problems, as REST's); what it found of the caller (``atgp.principal``)."""
+        seen: dict[str, Any] = {}
+        if scope is not None:
             values = [v for k, v in metadata if k == "authorization"]
             value = values[0] if values else None
-            check_admin(self.runtime.settings, value.decode() if isinstance(value, bytes) else value)
+            check_key(self.keys, value.decode() if isinstance(value, bytes) else value, scope, seen)
+        return seen
 
     # -- health and metadata --------------------------------------------------------------
-    async def ServerLive(self, request: pb.ServerLiveRequest) -> pb.ServerLiveResponse:
+    async def ServerLive(self, request: pb.ServerLiveRequest, caller: dict[str, Any]) -> pb.ServerLiveResponse:
         return pb.ServerLiveResponse(live=True)
 
-    async def ServerReady(self, request: pb.ServerReadyRequest) -> pb.ServerReadyResponse:
+    async def ServerReady(self, request: pb.ServerReadyRequest, caller: dict[str, Any]) -> pb.ServerReadyResponse:
         return pb.ServerReadyResponse(ready=self.runtime.current is not None and not self.guard.draining)
 
-    async def ServerMetadata(self, request: pb.ServerMetadataRequest) -> pb.ServerMetadataResponse:
+    async def ServerMetadata(self, request: pb.ServerMetadataRequest, caller: dict[str, Any]) -> pb.ServerMetadataResponse:
         return pb.ServerMetadataResponse(name=SERVER_NAME, version=self.version, extensions=extensions())
 
-    async def ModelReady(self, request: pb.ModelReadyRequest) -> pb.ModelReadyResponse:
+    async def ModelReady(self, request: pb.ModelReadyRequest, caller: dict[str, Any]) -> pb.ModelReadyResponse:
         catalog = self.runtime.catalog
         if request.name not in catalog.models and catalog.state(request.name) is not None:
             return pb.ModelReadyResponse(ready=False)  # failed to load, or unloaded
         serving_of(self.runtime, request.name, request.version or None)  # NOT_FOUND naming what is served
         return pb.ModelReadyResponse(ready=True)
 
-    async def ModelMetadata(self, request: pb.ModelMetadataRequest) -> pb.ModelMetadataResponse:
+    async def ModelMetadata(self, request: pb.ModelMetadataRequest, caller: dict[str, Any]) -> pb.ModelMetadataResponse:
         loaded = serving_of(self.runtime, request.name, request.version or None).loaded
         metadata = model_metadata(loaded)
         tensors = {
@@ -141,7 +153,7 @@ class Service:
         )
 
     # -- the repository -------------------------------------------------------------------
-    async def RepositoryIndex(self, request: pb.RepositoryIndexRequest) -> pb.RepositoryIndexResponse:
+    async def RepositoryIndex(self, request: pb.RepositoryIndexRequest, caller: dict[str, Any]) -> pb.RepositoryIndexResponse:
         entries = [e for e in self.runtime.catalog.index if not request.ready or e.state == "READY"]
         models = [
             pb.RepositoryIndexResponse.ModelIndex(name=e.name, version=e.version or "", state=e.state, reason=e.reason)
@@ -149,14 +161,16 @@ class Service:
         ]
         return pb.RepositoryIndexResponse(models=models)
 
-    async def RepositoryModelLoad(self, request: pb.RepositoryModelLoadRequest) -> pb.RepositoryModelLoadResponse:
+    async def RepositoryModelLoad(
+        self, request: pb.RepositoryModelLoadRequest, caller: dict[str, Any]
+    ) -> pb.RepositoryModelLoadResponse:
         for key in request.parameters:
             raise _bad("not supported: bundles come from the store (ATGP_STORE)", "parameters", key)
         self._settled(await self.workers.load(request.model_name))
         return pb.RepositoryModelLoadResponse()
 
     async def RepositoryModelUnload(
-        self, request: pb.RepositoryModelUnloadRequest
+        self, request: pb.RepositoryModelUnloadRequest, caller: dict[str, Any]
     ) -> pb.RepositoryModelUnloadResponse:
         for key in request.parameters:
             if key != "unload_dependents":
@@ -169,19 +183,20 @@ class Service:
             raise reload_failed(report, self.runtime.catalog)
 
     # -- inference ------------------------------------------------------------------------
-    async def ModelInfer(self, request: pb.ModelInferRequest) -> pb.ModelInferResponse:
+    async def ModelInfer(self, request: pb.ModelInferRequest, caller: dict[str, Any]) -> pb.ModelInferResponse:
         runtime = self.runtime
         serving = serving_of(runtime, request.model_name, request.model_version or None)
         loaded, settings = serving.loaded, runtime.settings
         study = loaded.model.study
         hold = Hold(self.guard.budget)
+        hold.client = client_of(caller, hold.budget)
         try:
             size = request.ByteSize()
             if size > SMALL_BODY:
                 await self._admit(hold, request, size, (study.n_steps, study.n_columns))
             inference = _parse(request, lambda t: dh_from_tensor(t, loaded, serving.catalog, settings))
             scores = await run_held(
-                hold, runtime, settings.work_timeout_s, runtime.score, loaded, inference.dh, inference.tolerance_mm
+                hold, runtime, settings.work_timeout_s, None, runtime.score, loaded, inference.dh, inference.tolerance_mm
             )
             arrays = output_arrays(inference, scores)
             outputs = [
@@ -212,9 +227,9 @@ class Service:
         n = min(n, size // (values * itemsize))
         cost = estimate(size, output="binary", npy=(n, True), shape=shape) + n * 700 * (_OUTPUT_COPIES - 1)
         budget = hold.budget
-        budget.check(cost, f"{n:,} trajectories over gRPC")
-        if not budget.try_take(cost):
-            await budget.wait(cost)
+        budget.check(cost, f"{n:,} trajectories over gRPC", hold.client)
+        if not budget.try_take(cost, hold.client):
+            await budget.wait(cost, hold.client)
         hold.add(cost)
 
 
@@ -265,7 +280,7 @@ def _handler(service: Service, name: str) -> Callable[[Any, aio.ServicerContext]
     behaviour = getattr(service, name)
     scope = SCOPES[name]
     guard, metrics = service.guard, service.runtime.metrics
-    health = scope is None
+    health = name in ("ServerLive", "ServerReady")  # answered while draining
 
     async def handle(request: Any, context: aio.ServicerContext) -> Any:
         start = time.perf_counter()
@@ -275,8 +290,8 @@ def _handler(service: Service, name: str) -> Callable[[Any, aio.ServicerContext]
             if guard.draining and not health:
                 guard.budget.refuse("shutting_down")
                 raise ApiProblem(503, "shutting-down", "the server is shutting down; send the call again")
-            service.check(context.invocation_metadata() or (), scope)
-            return await behaviour(request)
+            caller = service.check(context.invocation_metadata() or (), scope)
+            return await behaviour(request, caller)
         except ApiProblem as problem:
             code = _code(problem)
             await context.abort(code, oip_message(problem))

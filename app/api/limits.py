@@ -5,11 +5,13 @@ the work will run. :func:`run_blocking` runs a blocking function in the thread p
 most ``ATGP_WORK_TIMEOUT_S`` (or a route's own limit) and answers 504 problem+json beyond
 it, so that the request ends and the event loop and the other requests carry on.
 
-Python cannot stop a thread: the function runs on after the deadline unless it checks
-:func:`checkpoint` between steps (a long analysis should, every chunk), which raises once
-its request has given up. Until the thread ends, the request's share of the memory budget
-stays reserved (the memory is still in use), so runaway work throttles new admissions
-instead of overcommitting the process.
+While the work runs, the connection is watched: a client that hangs up ends the request at
+once (status 499 in the log and the metrics, ``client_gone`` among the refusals), as a deadline
+does. Python cannot stop a thread: the function runs on after the deadline or the hang-up
+unless it checks :func:`checkpoint` between steps (a long analysis does, every chunk; a batch
+between decoding, scoring and encoding), which raises once its request has given up. Until
+the thread ends, the request's share of the memory budget stays reserved (the memory is
+still in use), so runaway work throttles new admissions instead of overcommitting the process.
 
     scores = await limits.run_blocking(request, score_batch, runtime, body)
 """
@@ -19,9 +21,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from contextvars import ContextVar
-from typing import ParamSpec, TypeVar, cast
+from typing import Any, ParamSpec, TypeVar, cast
 
 import anyio.to_thread
 from fastapi import Request
@@ -63,14 +65,28 @@ async def run_blocking_for(
 ) -> T:
     """:func:`run_blocking` with a route's own limit of ``timeout_s`` seconds."""
     runtime = cast(Runtime, request.app.state.runtime)
-    return await run_held(hold_of(request), runtime, timeout_s, func, *args, **kwargs)
+    # the next message can only be a hang-up once the body has been read
+    hang_up = _hang_up(request) if request.scope.get("atgp.body_read") else None
+    return await run_held(hold_of(request), runtime, timeout_s, hang_up, func, *args, **kwargs)
+
+
+async def _hang_up(request: Request) -> None:
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
 
 
 async def run_held(
-    hold: Hold | None, runtime: Runtime, timeout_s: float, func: Callable[P, T], *args: P.args, **kwargs: P.kwargs
+    hold: Hold | None,
+    runtime: Runtime,
+    timeout_s: float,
+    hang_up: Coroutine[Any, Any, None] | None,
+    func: Callable[P, T],
+    *args: P.args,
+    **kwargs: P.kwargs,
 ) -> T:
-    """:func:`run_blocking_for` for work that holds ``hold`` of the budget outside an HTTP
-    request (gRPC's)."""
+    """:func:`run_blocking_for` for work that holds ``hold`` of the budget, outside an HTTP
+    request too (gRPC's, whose cancelled call cancels this coroutine). ``hang_up`` returns
+    when the client has gone (None: not watched): the work is then given up, 499."""
     loop = asyncio.get_running_loop()
     lock = threading.Lock()
     state = {"started": False, "abandoned": False}
@@ -91,9 +107,23 @@ async def run_held(
         hold.pin()  # the budget stays held until the thread ends, even after the request has
     expired = threading.Event()
     token = _expired.set(expired)  # run_sync runs the job in a copy of this context
+    gone = False
+
+    async def watch(scope: anyio.CancelScope, hang_up: Coroutine[Any, Any, None]) -> None:
+        nonlocal gone
+        await hang_up
+        gone = True
+        scope.cancel()
+
     try:
         with anyio.move_on_after(timeout_s) as scope:
-            return await anyio.to_thread.run_sync(job, abandon_on_cancel=True)
+            # not in a task group: the job's own errors (a 422 of its checks) must pass as they are
+            watcher = asyncio.ensure_future(watch(scope, hang_up)) if hang_up is not None else None
+            try:
+                return await anyio.to_thread.run_sync(job, abandon_on_cancel=True)
+            finally:
+                if watcher is not None:
+                    watcher.cancel()
     finally:
         _expired.reset(token)
         expired.set()  # from now on, checkpoint() in the job raises
@@ -103,6 +133,11 @@ async def run_held(
                 if hold is not None:
                     hold.unpin()
     assert scope.cancelled_caught
+    if gone:
+        runtime.metrics.refused.labels(reason="client_gone").inc()
+        raise ApiProblem(
+            499, "client-gone", "the client closed the connection; its work was stopped", title="Client Closed Request"
+        )
     runtime.metrics.refused.labels(reason="work_timeout").inc()
     raise ApiProblem(
         504,

@@ -24,6 +24,10 @@ once, then waits (up to ``ATGP_RELOAD_TIMEOUT_S``) until every live worker's sta
 reached the generation, and answers with a :class:`Report`: how many switched, which
 failed, which did not answer in time. Without the directory (one process, a test's app)
 the same calls apply the change in place, for one worker.
+
+A full reload (SIGHUP, ``POST /admin/reload``) re-reads the API keys file in every worker
+too, so that a rotated key is in force everywhere when the trigger answers; a keys file that
+cannot be used fails that worker's reload (the keys in force stay).
 """
 
 from __future__ import annotations
@@ -34,12 +38,13 @@ import json
 import logging
 import os
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import anyio.to_thread
 
+from app.api.auth import KeyRing
 from app.api.errors import ApiProblem
 from app.api.runtime import ReloadOutcome, Runtime
 from app.files.atomic import locked, write_atomic
@@ -178,8 +183,16 @@ class Workers:
     """This worker's side of the reloads: adopt the current generation at startup, apply
     every new one, publish the changes it is asked for and report how they were taken."""
 
-    def __init__(self, runtime: Runtime, directory: Path | None, timeout_s: float, pid: int | None = None) -> None:
+    def __init__(
+        self,
+        runtime: Runtime,
+        directory: Path | None,
+        timeout_s: float,
+        pid: int | None = None,
+        keys: KeyRing | None = None,
+    ) -> None:
         self.runtime = runtime
+        self.keys = keys  # re-read on every full reload, as the models are
         self.directory = directory
         self.timeout_s = timeout_s
         self.pid = os.getpid() if pid is None else pid  # another: tests play two workers in one process
@@ -269,6 +282,9 @@ class Workers:
             trigger = record.changes[-1]["trigger"] if record.changes else "signal"
             self.runtime.unloaded, self.runtime.added = frozenset(record.unloaded), record.added
             outcome = await self.runtime.reload(trigger, names)
+            if names is None and self.keys is not None and not self.keys.reload(trigger):
+                why = f"the API keys file {self.keys.path} cannot be used (logged; the keys in force stay)"
+                outcome = replace(outcome, ok=False, error="; ".join(filter(None, (outcome.error, why))))
             self.generation, self._record = record.generation, record
             if self.directory is not None:
                 await anyio.to_thread.run_sync(self._write_state, outcome)

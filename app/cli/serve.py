@@ -37,11 +37,21 @@ SERVE_FLAGS = (
     "body_timeout_s",
     "work_timeout_s",
     "drain_timeout_s",
+    # who may call, and how (docs/deploy.md)
+    "api_keys_file",
+    "insecure_no_auth",
+    "public_docs",
+    "client_share",
+    "trusted_hosts",
+    "limit_concurrency",
+    "ssl_certfile",
+    "ssl_keyfile",
 )
+_LISTS = ("models", "trusted_hosts")  # comma-separated, split and checked by Settings itself
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app.api.server import serve
+    from app.api.server import check_serving, serve
     from app.api.settings import load_settings
     from app.bundles import store
     from app.runs.train import train
@@ -49,6 +59,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     store_path = store_dir(args)
     overrides = {name: getattr(args, name) for name in SERVE_FLAGS if getattr(args, name) is not None}
     settings = load_settings(store=store_path, **overrides)
+    check_serving(settings)  # before any training: a refusal changes nothing
     if not args.model and not args.models and not store.list_bundles(store_path):
         if not args.quiet:
             print(f"no bundle in {store_path}: training the default preset first", file=sys.stderr)
@@ -70,7 +81,9 @@ def register(sub: Any) -> None:
         options: dict[str, Any] = {"help": help_text}
         if get_origin(field.annotation) is Literal:
             options["choices"] = get_args(field.annotation)
-        elif name != "models":  # a list, split and checked by Settings itself
+        elif field.annotation is bool:  # a switch: given, it is on
+            options.update(action="store_true", default=None)
+        elif name not in _LISTS:
             options["type"] = _checker(name, field)
         p.add_argument("--" + name.replace("_", "-"), **options)
     add_common(p)

@@ -9,6 +9,8 @@ The pass rule (:func:`step_pass`), ``p_fail`` and the Pf estimate with its Wilso
 (:class:`FailureEstimate`) are one definition of failure, used alike by the service, the
 evaluator, the reliability analysis and campaigns. Most of ``p_fail``'s cost is avoided
 where its bounds already decide a step; only the undecided steps reach the quadrature.
+Where the std is not small against the tolerance, ``p_fail`` takes the exact, cheaper
+methods of :mod:`app.domain.pfail_wide`.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from functools import cache
 import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtr, ndtri
+
+from app.domain.pfail_wide import p_fail_wide
 
 __all__ = ["Z95", "FailureEstimate", "deviation_mm", "failure_probability", "p_fail", "step_pass"]
 
@@ -60,9 +64,13 @@ def step_pass(
 # order 16 if there is no kink for |η| ≤ 4, else (std comparable to the distance from the
 # nominal: kinks in the bulk) a directional integral over 4,096 quasi-uniform directions
 # in z-space with the exact radial chi(3) law, which has no such difficulty.
+#
+# All of that is for a std small against the tolerance: where it is not (the tolerance of the
+# std's order or below it), app.domain.pfail_wide has exact, cheaper ways.
 
 _EPS_SATURATED = 1e-9  # a step is 0 or 1 when a rigorous bound puts it within this
 _X_NORMAL = float(-ndtri(_EPS_SATURATED))  # Φ(−x) ≤ eps for x ≥ this
+_LOG_EPS = math.log(_EPS_SATURATED)
 
 
 def _chi3_sf(x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -95,10 +103,13 @@ _BAND_EDGES = np.array([k for k, _ in _ORDER_BANDS])
 _BAND_ORDERS = np.array([n for _, n in _ORDER_BANDS] + [0])  # 0: beyond the bands
 _DISC_HARD = 4.0  # otherwise, kink-free for |η| ≤ this (mass outside: e^{-8}): order _HARD_ORDER
 _HARD_ORDER = 16
+_CHEAP_NODES = 64  # Gauss–Hermite nodes up to which a smooth step stays on that rule
 _N_DIRECTIONS = 4096  # as 2,048 lines through the mean
 _CHUNK = 65536  # steps per block of the saturation pass
 _QUICK_STEPS = 64  # up to this many steps, p_fail first tries the cheapest bounds alone (_decided)
 _BLOCK_NODES = 1 << 16  # steps × nodes per block of a quadrature
+_LOG_BALL = math.log(4.0 / 3.0 * math.pi) - 1.5 * math.log(2.0 * math.pi)  # log of (4/3)π (2π)^(-3/2)
+
 
 
 @cache
@@ -253,19 +264,31 @@ def _directional(
     return out
 
 
+
 def _p_fail_unsaturated(
     x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]
 ) -> NDArray[np.float64]:
-    """p_fail of steps no bound decides; x, s of shape (3, m), zero-std axes folded into t."""
+    """p_fail of steps no bound decides; x, s of shape (3, m), zero-std axes folded into t.
+
+    A smooth Gauss–Hermite rule of at most _CHEAP_NODES nodes is the cheapest exact way; the
+    other steps take :func:`app.domain.pfail_wide.p_fail_wide` where it applies (a std not
+    small against the tolerance), and what is left the order-16 rule or the directional
+    integral."""
     cond = _Conditioned(x, s, t)
     n1, n2, near_only = cond.orders()
     out = np.empty(len(t))
+    done = np.zeros(len(t), dtype=bool)
+    wide = np.flatnonzero((n1 == 0) | (n1 * n2 > _CHEAP_NODES))
+    if len(wide):
+        values, taken = p_fail_wide(x[:, wide], s[:, wide], t[wide])
+        out[wide[taken]] = values[taken]
+        done[wide[taken]] = True
     key = (n1 * 64 + n2) * 2 + near_only
-    for k in np.unique(key[n1 > 0]):
-        rows = np.flatnonzero(key == k)
+    for k in np.unique(key[(n1 > 0) & ~done]):
+        rows = np.flatnonzero((key == k) & ~done)
         orders = int(k) // 2
         out[rows] = cond.p_fail(orders // 64, orders % 64, rows, near_only=bool(k % 2))
-    hard = n1 == 0
+    hard = (n1 == 0) & ~done
     near = np.flatnonzero(hard & cond.kink_free_near)
     if len(near):
         out[near] = cond.p_fail(_HARD_ORDER, _HARD_ORDER, near, near_only=False)
@@ -300,7 +323,11 @@ def _saturation(
     # Each bound ≤ eps. Outside (d > ρ): P(in) ≤ P(x̂·(s∘z) ≤ ρ − d) = Φ((ρ − d) d / g).
     # Inside: P(out) ≤ P(‖z‖ ≥ (ρ − d) / s_max), and, splitting ‖x + s∘z‖² = d² + 2x·(s∘z) + ‖s∘z‖²,
     # P(out) ≤ Φ(−α(ρ² − d²) / 2g) + P(‖z‖² ≥ (1 − α)(ρ² − d²) / s_max²) for any α in [0, 1].
-    surely_out = (t < 0.0) | ((d > rho) & ((d - rho) * d >= _X_NORMAL * g))
+    # Far below the std: P(in) ≤ (4/3)πρ³ (2π)^(-3/2) / Π s, the density's maximum over the
+    # ball; where that is ≤ eps the step fails (a tolerance of 5e-324 mm is decided at once).
+    with np.errstate(divide="ignore"):
+        log_ball = _LOG_BALL + 1.5 * np.log(np.maximum(t, 0.0)) - (np.log(s[0]) + np.log(s[1]) + np.log(s[2]))
+    surely_out = (t < 0.0) | ((d > rho) & ((d - rho) * d >= _X_NORMAL * g)) | (log_ball <= _LOG_EPS)
     surely_in = (d <= rho) & (
         ((rho - d) >= _X_CHI3 * s_max) | ((t - d2) >= 2.0 * _X_NORMAL_HALF * g + (_X_CHI3_HALF * s_max) ** 2)
     )
@@ -344,12 +371,15 @@ def p_fail(
 
     Method: the 3-D Gaussian integral itself, not a moment approximation. A step that a
     rigorous bound puts within 1e-9 of 0 or 1 gets 0 or 1 (with std ≪ tolerance, most
-    steps). For the others the deviation along the gradient direction is integrated
-    exactly (a quadratic inequality: two normal CDFs) and the two orthogonal directions by
-    Gauss–Hermite quadrature whose order follows the curvature of the tolerance sphere at
-    the scale of the std; where that integrand can have a kink in the bulk (std comparable
-    to the distance from the nominal) a directional integral over 4,096 quasi-uniform
-    directions with the exact radial chi(3) law is used instead. Axes with zero std are
+    steps; with tolerance ≪ std, the density's bound over the ball). Where the std is not
+    small against the tolerance, :mod:`app.domain.pfail_wide`: a closed form for a small
+    ball, the inverse Laplace transform of the CDF (fixed Talbot rule), or Gauss–Hermite on
+    the narrow axes with that inverse on the others. For the rest the deviation along the
+    gradient direction is integrated exactly (a quadratic inequality: two normal CDFs) and
+    the two orthogonal directions by Gauss–Hermite quadrature whose order follows the
+    curvature of the tolerance sphere at the scale of the std; where that integrand can
+    have a kink in the bulk a directional integral over 4,096 quasi-uniform directions
+    with the exact radial chi(3) law is used instead. Axes with zero std are
     folded into the radius exactly; zero std on every axis gives exactly 0 or 1 (the
     boundary passes, as in :func:`step_pass`); a non-finite input gives NaN.
 
@@ -357,14 +387,16 @@ def p_fail(
     strongly anisotropic, some zero, mean near and far from the boundary and at the
     nominal; tolerance 1.35) against order-32/40 quadrature or a 262,144-direction
     integral: worst absolute error 5.3e-5 on the Gauss–Hermite path, 9.6e-5 on the
-    order-16 path, 3.7e-4 on the directional path; ≤ 1e-9 from saturation.
+    order-16 path, 3.7e-4 on the directional path; ≤ 1e-9 from saturation; 9.5e-6 and
+    2.1e-5 on pfail_wide's two integrals (its docstring).
     ``tests/domain/test_failure.py`` checks it against sampling and closed forms. (A
     three-moment approximation is off by up to 0.068 on such steps: why the integral.)
 
     Cost: a few vector operations per saturated step (up to 64 steps that the cheapest
-    bounds all decide, one trajectory's worth, skip the rest of the pass), 4–256 quadrature nodes (one normal
-    CDF each) per unsaturated one, 2,048 lines per directional one: the time depends on
-    how many steps the std leaves undecided, i.e. on the std relative to the tolerance.
+    bounds all decide, one trajectory's worth, skip the rest of the pass), 20–180 complex
+    nodes per step of pfail_wide, 4–256 quadrature nodes (one normal CDF each) per other
+    unsaturated one, 2,048 lines per directional one (now rare: what pfail_wide leaves).
+    ``bench/bench_tolerance.py`` times a batch at tolerances from 5e-324 to 1e3 mm.
 
     Parameters
     ----------

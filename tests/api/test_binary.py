@@ -15,9 +15,10 @@ import pytest
 from fastapi import Request
 from fastapi.responses import JSONResponse
 
-from app.api import admission, binary
-from app.api.admission import SMALL_BODY, hold_of
+from app.api import admission, binary, cost
+from app.api.admission import hold_of
 from app.api.body import read_body
+from app.api.cost import SMALL_BODY
 from app.api.main import create_app
 from app.api.settings import Settings
 from app.scoring import OUTPUTS
@@ -254,7 +255,7 @@ def test_a_binary_body_is_costed_from_its_json_header_before_the_rest_is_read(tm
     length = int(headers[binary.HEADER])
     exact = binary.body_cost(body, len(body), header_bytes=length, max_body_bytes=2**30, max_json_trajectories=10)
     assert exact.what == "500 FP32 trajectories as binary tensors, answered as binary"
-    assert exact.cost == admission.estimate(len(body), output="binary", npy=(500, True))
+    assert exact.cost == cost.estimate(len(body), output="binary", npy=(500, True))
     blind = binary.body_cost(None, len(body), header_bytes=length, max_body_bytes=2**30, max_json_trajectories=10)
     # before anything has arrived: what tritonclient sends by default, FP64 answered as binary
     assert blind.what == "250 FP64 trajectories as binary tensors, answered as binary" and blind.cost < exact.cost
@@ -280,22 +281,22 @@ def test_a_binary_body_is_costed_from_its_json_header_before_the_rest_is_read(tm
 def test_json_outputs_cost_more_and_json_data_in_the_header_is_costed_as_json(tmp_path: Any) -> None:
     dh = perturbed(500)
 
-    def cost(body: bytes, headers: dict[str, str]) -> admission.BodyCost:
+    def cost_of(body: bytes, headers: dict[str, str]) -> cost.BodyCost:
         length = int(headers[binary.HEADER])
         return binary.body_cost(body, len(body), header_bytes=length, max_body_bytes=2**30, max_json_trajectories=10_000)
 
-    as_binary = cost(*binary_request(dh, "FP64"))
-    as_json = cost(*binary_request(dh, "FP64", everything_binary=False))
+    as_binary = cost_of(*binary_request(dh, "FP64"))
+    as_json = cost_of(*binary_request(dh, "FP64", everything_binary=False))
     assert as_json.cost > as_binary.cost and as_json.what.endswith("answered as json")
-    mixed = cost(*binary_request(dh, "FP64", outputs=[("p_fail", True), ("mean_mm", False)]))
+    mixed = cost_of(*binary_request(dh, "FP64", outputs=[("p_fail", True), ("mean_mm", False)]))
     assert mixed.what.endswith("answered as json") and abs(mixed.cost - as_json.cost) < 1000  # its header is longer
     text = json.dumps({"inputs": [{"name": "dh", "shape": [500, 10, 15], "datatype": "FP64", "data": dh.ravel().tolist()}]})
-    header_only = cost(text.encode(), {binary.HEADER: str(len(text))})
+    header_only = cost_of(text.encode(), {binary.HEADER: str(len(text))})
     assert header_only.recost is not None and "JSON body" in header_only.what
     # a header too long to read first (> 64 KiB) is costed as the JSON it must hold
     long = binary.body_cost(text.encode()[:SMALL_BODY], len(text), header_bytes=len(text), max_body_bytes=2**30, max_json_trajectories=10_000)
     assert long.recost is not None
-    unreadable = cost(b"[1, 2]" + bytes(12_000), {binary.HEADER: "6"})
+    unreadable = cost_of(b"[1, 2]" + bytes(12_000), {binary.HEADER: "6"})
     assert unreadable.what.startswith("0 unreadable trajectories")
 
 

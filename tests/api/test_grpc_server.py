@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import socket
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import grpc
 import numpy as np
 import pytest
 
+from app.api.grpc_server import SCOPES
 from app.api.proto import grpc_service_pb2 as pb
 from app.api.proto.grpc_service_pb2_grpc import GRPCInferenceServiceStub
 from app.scoring import OUTPUTS, ServedModel, score
@@ -19,9 +21,11 @@ from app.scoring import OUTPUTS, ServedModel, score
 from . import fake
 from .conftest import MakeClient
 from .fake import NAME, OTHER
-from .helpers import ADMIN_TOKEN, TestClient, perturbed
+from .helpers import TestClient, perturbed, write_keys
 
-ADMIN = (("authorization", f"Bearer {ADMIN_TOKEN}"),)
+
+def metadata(key: str) -> tuple[tuple[str, str], ...]:
+    return (("authorization", f"Bearer {key}"),)  # gRPC metadata keys are lower case
 
 
 def free_port() -> int:
@@ -199,27 +203,81 @@ def test_limits_size_budget_and_batches(serve: Any) -> None:
     assert small.rest.app.state.guard.budget.in_use == 0
 
 
-def test_repository_over_grpc_needs_the_admin_scope(serve: Any) -> None:
-    s = serve()
-    names = {m.name: m.state for m in s.stub.RepositoryIndex(pb.RepositoryIndexRequest()).models}
+def test_repository_over_grpc_needs_the_admin_scope(serve: Any, tmp_path: Path) -> None:
+    keys = write_keys(tmp_path / "keys.json", {"ops": ["admin", "read", "infer"], "mes": ["infer", "read"]})
+    s = serve(api_keys_file=tmp_path / "keys.json")
+    admin, reader = metadata(keys["ops"]), metadata(keys["mes"])
+    names = {m.name: m.state for m in s.stub.RepositoryIndex(pb.RepositoryIndexRequest(), metadata=reader).models}
     assert names == {NAME: "READY", OTHER: "READY"}
     unload = pb.RepositoryModelUnloadRequest(model_name=OTHER)
-    code, _ = code_of(lambda: s.stub.RepositoryModelUnload(unload))
-    assert code == grpc.StatusCode.UNAUTHENTICATED
-    wrong = (("authorization", "Bearer wrong"),)
-    assert code_of(lambda: s.stub.RepositoryModelUnload(unload, metadata=wrong))[0] == grpc.StatusCode.PERMISSION_DENIED
-    s.stub.RepositoryModelUnload(unload, metadata=ADMIN)
+    code, details = code_of(lambda: s.stub.RepositoryModelUnload(unload))
+    assert code == grpc.StatusCode.UNAUTHENTICATED and "Authorization: Bearer" in details
+    code, details = code_of(lambda: s.stub.RepositoryModelUnload(unload, metadata=metadata("wrong")))
+    assert code == grpc.StatusCode.UNAUTHENTICATED and "not valid" in details
+    code, details = code_of(lambda: s.stub.RepositoryModelUnload(unload, metadata=reader))
+    assert code == grpc.StatusCode.PERMISSION_DENIED and "lacks the scope 'admin'" in details
+    assert s.stub.ModelReady(pb.ModelReadyRequest(name=OTHER)).ready  # still served
+    s.stub.RepositoryModelUnload(unload, metadata=admin)
     assert not s.stub.ModelReady(pb.ModelReadyRequest(name=OTHER)).ready
-    ready = s.stub.RepositoryIndex(pb.RepositoryIndexRequest(ready=True)).models
+    ready = s.stub.RepositoryIndex(pb.RepositoryIndexRequest(ready=True), metadata=reader).models
     assert [m.name for m in ready] == [NAME]
-    code, details = code_of(lambda: s.stub.ModelInfer(infer_request(perturbed(1), model_name=OTHER)))
+    code, details = code_of(lambda: s.stub.ModelInfer(infer_request(perturbed(1), model_name=OTHER), metadata=reader))
     assert code == grpc.StatusCode.UNAVAILABLE and "unloaded" in details
-    s.stub.RepositoryModelLoad(pb.RepositoryModelLoadRequest(model_name=OTHER), metadata=ADMIN)
+    s.stub.RepositoryModelLoad(pb.RepositoryModelLoadRequest(model_name=OTHER), metadata=admin)
     assert s.stub.ModelReady(pb.ModelReadyRequest(name=OTHER)).ready
-    code, details = code_of(lambda: s.stub.RepositoryModelLoad(pb.RepositoryModelLoadRequest(model_name="nope"), metadata=ADMIN))
+    code, details = code_of(
+        lambda: s.stub.RepositoryModelLoad(pb.RepositoryModelLoadRequest(model_name="nope"), metadata=admin)
+    )
     assert code == grpc.StatusCode.INVALID_ARGUMENT and "the store has no bundle 'nope'" in details
-    code, details = code_of(lambda: s.stub.RepositoryModelUnload(pb.RepositoryModelUnloadRequest(model_name=NAME), metadata=ADMIN))
+    code, details = code_of(
+        lambda: s.stub.RepositoryModelUnload(pb.RepositoryModelUnloadRequest(model_name=NAME), metadata=admin)
+    )
     assert code == grpc.StatusCode.INVALID_ARGUMENT and "default model" in details
+
+
+# one request of each method, and the scope REST asks of the same operation (None: open)
+CALLS: dict[str, tuple[Any, str | None]] = {
+    "ServerLive": (pb.ServerLiveRequest(), None),
+    "ServerReady": (pb.ServerReadyRequest(), None),
+    "ModelReady": (pb.ModelReadyRequest(name=NAME), None),
+    "ServerMetadata": (pb.ServerMetadataRequest(), "read"),
+    "ModelMetadata": (pb.ModelMetadataRequest(name=NAME), "read"),
+    "RepositoryIndex": (pb.RepositoryIndexRequest(), "read"),
+    "ModelInfer": (infer_request(perturbed(1)), "infer"),
+    "RepositoryModelLoad": (pb.RepositoryModelLoadRequest(model_name=OTHER), "admin"),
+    "RepositoryModelUnload": (pb.RepositoryModelUnloadRequest(model_name=OTHER), "admin"),
+}
+
+
+def test_every_method_needs_the_scope_rest_needs(serve: Any, tmp_path: Path) -> None:
+    assert set(CALLS) == set(SCOPES)  # a new method is added here, with its scope
+    assert {name: scope for name, (_, scope) in CALLS.items()} == SCOPES
+    scopes = ("infer", "analyze", "read", "metrics", "admin")
+    keys = write_keys(tmp_path / "keys.json", {f"only-{scope}": [scope] for scope in scopes})
+    s = serve(api_keys_file=tmp_path / "keys.json")
+    for name, (request, scope) in CALLS.items():
+        method = getattr(s.stub, name)
+        if scope is None:
+            method(request)  # open: no key needed
+            continue
+        code, details = code_of(lambda m=method, r=request: m(r))
+        assert code == grpc.StatusCode.UNAUTHENTICATED, (name, details)
+        for other in scopes:
+            if other == scope:
+                continue
+            code, details = code_of(lambda m=method, r=request, o=other: m(r, metadata=metadata(keys[f"only-{o}"])))
+            assert code == grpc.StatusCode.PERMISSION_DENIED and f"lacks the scope {scope!r}" in details, (name, other)
+        method(request, metadata=metadata(keys[f"only-{scope}"]))  # the scope is enough
+
+
+def test_a_keys_share_of_the_budget_holds_for_grpc_calls(serve: Any, tmp_path: Path) -> None:
+    keys = write_keys(tmp_path / "keys.json", {"mes": ["infer"]})
+    s = serve(api_keys_file=tmp_path / "keys.json", memory_budget_mb=64, client_share=0.5)
+    request = infer_request(perturbed(4000))  # ~40 MiB estimated: within the budget, beyond one key's half
+    code, details = code_of(lambda: s.stub.ModelInfer(request, metadata=metadata(keys["mes"])))
+    assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and "ATGP_CLIENT_SHARE" in details, details
+    assert s.rest.app.state.guard.budget.in_use == 0
+    s.stub.ModelInfer(infer_request(perturbed(100)), metadata=metadata(keys["mes"]))  # a smaller one passes
 
 
 def test_draining_refuses_new_calls_but_health(serve: Any) -> None:

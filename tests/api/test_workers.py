@@ -15,6 +15,7 @@ from typing import Any
 
 import pytest
 
+from app.api.auth import KeyRing, Unauthenticated
 from app.api.metrics import Metrics
 from app.api.runtime import Runtime
 from app.api.settings import Settings
@@ -22,6 +23,7 @@ from app.api.workers import Change, Record, Workers, agree, publish
 from app.scoring import ServedModel
 
 from . import fake
+from .helpers import write_keys
 
 
 def versions(*steps: str | Exception) -> fake.Source:
@@ -38,8 +40,10 @@ def versions(*steps: str | Exception) -> fake.Source:
     return fake.Source(load, [fake.NAME, fake.OTHER])
 
 
-def worker(directory: Path | None, source: fake.Source, pid: int, timeout_s: float = 5.0) -> Workers:
-    return Workers(Runtime(Settings(), source, Metrics()), directory, timeout_s, pid=pid)
+def worker(
+    directory: Path | None, source: fake.Source, pid: int, timeout_s: float = 5.0, keys: KeyRing | None = None
+) -> Workers:
+    return Workers(Runtime(Settings(), source, Metrics()), directory, timeout_s, pid=pid, keys=keys)
 
 
 async def started(w: Workers) -> Workers:
@@ -109,6 +113,46 @@ def test_a_worker_that_fails_to_load_keeps_its_version_and_says_so(tmp_path: Pat
             assert not agree(a.states())
             (state,) = [s for s in a.states() if s.pid == os.getppid()]
             assert not state.ok and state.models[fake.NAME] == "v1" and "bundle is corrupt" in str(state.error)
+        finally:
+            await a.stop()
+            await b.stop()
+
+    asyncio.run(test())
+
+
+def test_a_full_reload_reads_the_keys_file_again_in_every_worker(tmp_path: Path) -> None:
+    """Each worker's ring is frozen in time (it never follows the file by itself): only the
+    reload can bring a rotated key into force, and a load of one name does not."""
+    keys_file = tmp_path / "keys.json"
+    old = write_keys(keys_file, {"mes": ["infer"]})
+
+    def ring() -> KeyRing:
+        return KeyRing(keys_file, clock=lambda: 0.0)
+
+    async def test() -> None:
+        directory = tmp_path / "workers"
+        directory.mkdir()
+        rings = (ring(), ring())
+        a = await started(worker(directory, versions("v1", "v2", "v3"), os.getpid(), keys=rings[0]))
+        b = await started(worker(directory, versions("v1", "v2", "v3"), os.getppid(), keys=rings[1]))
+        try:
+            new = write_keys(keys_file, {"mes": ["infer"]})
+            await a.trigger(Change("load", (fake.OTHER,)))
+            for r in rings:
+                assert r.authenticate(f"Bearer {old['mes']}").name == "mes"  # one name: keys as they were
+            report = await a.trigger(Change("http"))
+            assert report.ok and report.switched == 2
+            for r in rings:
+                assert r.authenticate(f"Bearer {new['mes']}").name == "mes"
+                with pytest.raises(Unauthenticated):
+                    r.authenticate(f"Bearer {old['mes']}")
+            keys_file.write_text("{")  # a bad file: the reload fails in every worker, the keys stay
+            report = await b.trigger(Change("signal"))
+            assert not report.ok and set(report.failed) == {os.getpid(), os.getppid()}
+            assert all("keys.json cannot be used" in why for why in report.failed.values())
+            assert served(a) == served(b) == {fake.NAME: "v3", fake.OTHER: "v3"}  # the models switched all the same
+            for r in rings:
+                assert r.authenticate(f"Bearer {new['mes']}").name == "mes"
         finally:
             await a.stop()
             await b.stop()

@@ -1,28 +1,28 @@
-"""Operations: Prometheus metrics, and the admin reload (only when ``ATGP_ADMIN_TOKEN`` is set)."""
+"""Operations: Prometheus metrics (the ``metrics`` scope), and the admin routes (``admin``):
+reload the models and the API keys, and read a model's full manifest."""
 
 from __future__ import annotations
 
-import hmac
-from typing import Annotated, Any, cast
+from typing import Any, cast
 
-from fastapi import APIRouter, Depends, Header, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
-from app.api.deps import RuntimeDep
+from app.api.body import JSON
+from app.api.deps import ModelDep, Requires, RuntimeDep
 from app.api.errors import ApiProblem
 from app.api.openapi import problems
 from app.api.runtime import Catalog
-from app.api.schemas import ReloadResult
-from app.api.settings import Settings
+from app.api.schemas import ModelManifest, ReloadResult
 from app.api.workers import Change, Report, Workers
 
-__all__ = ["admin_router", "check_admin", "reload_failed", "require_admin", "router", "workers_of"]
+__all__ = ["admin_router", "reload_failed", "router", "workers_of"]
 
 router = APIRouter()
-admin_router = APIRouter(prefix="/admin", tags=["admin"])
+admin_router = APIRouter(prefix="/admin", tags=["admin"], dependencies=[Depends(Requires("admin"))])
 
 
-@router.get("/metrics", include_in_schema=False)
+@router.get("/metrics", include_in_schema=False, dependencies=[Depends(Requires("metrics"))])
 async def metrics(request: Request, runtime: RuntimeDep) -> Response:
     workers = workers_of(request)
     if workers.shared:  # every worker's versions, as their state files say
@@ -30,43 +30,19 @@ async def metrics(request: Request, runtime: RuntimeDep) -> Response:
     return Response(runtime.metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
 
-def check_admin(settings: Settings, authorization: str | None) -> None:
-    """The admin scope: ``Authorization: Bearer <ATGP_ADMIN_TOKEN>`` (401 without, 403 wrong or
-    when no token is set). A plain function, so that gRPC metadata is judged the same way."""
-    token = settings.admin_token
-    if token is None:
-        raise ApiProblem(403, "forbidden", "this needs the admin scope, and no admin token is set (ATGP_ADMIN_TOKEN)")
-    scheme, _, given = (authorization or "").partition(" ")
-    if scheme.lower() != "bearer" or not given.strip():
-        raise ApiProblem(
-            401,
-            "unauthorized",
-            "send 'Authorization: Bearer <admin token>'",
-            headers={"WWW-Authenticate": 'Bearer realm="atgp-admin"'},
-        )
-    if not hmac.compare_digest(given.strip().encode(), token.get_secret_value().encode()):
-        raise ApiProblem(403, "forbidden", "the admin token is wrong")
-
-
-async def require_admin(
-    runtime: RuntimeDep, authorization: Annotated[str | None, Header(include_in_schema=False)] = None
-) -> None:
-    check_admin(runtime.settings, authorization)
-
-
 @admin_router.post(
     "/reload",
-    summary="Reload the models without downtime",
+    summary="Reload the models and the API keys without downtime",
     response_model=ReloadResult,
-    dependencies=[Depends(require_admin)],
-    responses=problems(401, 403, 503),
+    responses=problems(503),
 )
 async def reload(request: Request, runtime: RuntimeDep) -> dict[str, Any]:
-    """Load every served model again (each name's latest version, the default's pinned one
-    if ``ATGP_MODEL_VERSION`` is set) and swap them in, in every worker process. A model
-    whose load fails keeps serving its previous version (or is not served, if it had none)
-    and the answer is 503; the others are swapped in all the same. ``workers`` says how
-    many worker processes switched, and which did not."""
+    """Read the API keys file again and load every served model again (each name's latest
+    version, the default's pinned one if ``ATGP_MODEL_VERSION`` is set) and swap them in, in
+    every worker process. A keys file that cannot be used is logged and the keys in force
+    stay; a model whose load fails keeps serving its previous version (or is not served, if it
+    had none); either way the answer is 503, and the rest is swapped in all the same.
+    ``workers`` says how many worker processes switched, and which did not."""
     previous = runtime.current
     report = await workers_of(request).trigger(Change("http"))
     catalog = runtime.catalog
@@ -94,3 +70,19 @@ def reload_failed(report: Report, catalog: Catalog) -> ApiProblem:
     return ApiProblem(
         503, "reload-failed", f"{detail}{report.summary()}; serving {serving}", title="Reload failed"
     )
+
+
+@admin_router.get(
+    "/models/{name}/manifest",
+    summary="A model's full manifest",
+    operation_id="admin_manifest",
+    response_class=Response,
+    responses={
+        200: {"model": ModelManifest, "description": "The bundle's manifest as the trainer wrote it."},
+        **problems(404, 503),
+    },
+)
+async def full_manifest(serving: ModelDep) -> Response:
+    """The manifest as the trainer wrote it, with what the public one (``GET /v1/models/{name}``)
+    leaves out: label command lines, local paths of training data, library versions, artifacts."""
+    return Response(serving.loaded.manifest_json, media_type=JSON)

@@ -20,14 +20,14 @@ from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel, ConfigDict, Field, Strict
 
 from app.api.body import JSON, parse_json, read_body, require_media
-from app.api.deps import RuntimeDep
-from app.api.routes.ops import reload_failed, require_admin, workers_of
+from app.api.deps import Requires, RuntimeDep
+from app.api.routes.ops import reload_failed, workers_of
 from app.api.schemas import WorkersReport
 from app.api.workers import Report
 
 __all__ = ["router"]
 
-router = APIRouter(prefix="/v2/repository", tags=["Open Inference Protocol (v2)"], dependencies=[Depends(require_admin)])
+router = APIRouter(prefix="/v2/repository", tags=["Open Inference Protocol (v2)"], dependencies=[Depends(Requires("admin"))])
 
 
 class LoadParameters(BaseModel):
@@ -62,7 +62,7 @@ class RepositoryChange(BaseModel):
 
 async def _body(request: Request, model: type[BaseModel], limit: int) -> None:
     body = await read_body(request, limit)
-    if body.strip():
+    if body:  # empty: no parameters (what tritonclient sends); anything else must be JSON
         require_media(request, (JSON,), missing=JSON)
         parse_json(model, body)
 

@@ -5,6 +5,12 @@ index (its load and unload: :mod:`app.api.routes.repository`).
 Errors under ``/v2`` have the protocol's ``{"error": "..."}`` body (see
 :mod:`app.api.errors`). Every served model has its metadata, readiness and inference
 routes, each also under ``/versions/{version}`` for the version served.
+
+Scopes (:mod:`app.api.auth`), as Triton's restricted API groups: health and readiness (the
+server's and each model's) are open, so that probes need no key; inference needs ``infer``;
+the server's and the models' metadata and the repository index need ``read``; the
+repository's load and unload need ``admin``. OIP clients
+send the key as every client does (tritonclient: ``headers={"Authorization": "Bearer …"}``).
 """
 
 from __future__ import annotations
@@ -13,12 +19,13 @@ import functools
 from collections.abc import Callable
 from typing import Any
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import JSONResponse
 
 from app.api import admission, binary
+from app.api.auth import Scope
 from app.api.body import JSON, parse_json, read_body, require_media
-from app.api.deps import ModelDep, RuntimeDep, Serving
+from app.api.deps import ModelDep, Requires, RuntimeDep, Serving
 from app.api.errors import ApiProblem
 from app.api.limits import run_blocking
 from app.api.oip import (
@@ -79,7 +86,7 @@ def extensions() -> list[str]:
     return ["binary_tensor_data", "model_repository"]
 
 
-@router.get("", summary="Server metadata", response_model=ServerMetadata)
+@router.get("", summary="Server metadata", response_model=ServerMetadata, dependencies=[Depends(Requires("read"))])
 async def server_metadata(request: Request) -> dict[str, Any]:
     return {"name": SERVER_NAME, "version": request.app.version, "extensions": extensions()}
 
@@ -88,6 +95,7 @@ async def server_metadata(request: Request) -> dict[str, Any]:
     "/repository/index",
     summary="Model repository index",
     operation_id="repository_index",
+    dependencies=[Depends(Requires("read"))],
     response_model=list[RepositoryIndexEntry],
     responses={
         200: {
@@ -115,11 +123,10 @@ async def repository_index(request: Request, runtime: RuntimeDep) -> list[dict[s
     state (READY or UNAVAILABLE) and the reason (a failed load, a failed reload while the
     previous version keeps serving, or "unloaded"). ``{"ready": true}`` lists only the
     ready ones. Load and unload: ``POST /v2/repository/models/{name}/load|unload``."""
+    # tritonclient sends no Content-Type with its empty body; any other type is refused
+    require_media(request, (JSON,), missing=JSON)
     body = await read_body(request, runtime.settings.max_body_bytes)
-    only_ready = False
-    if body.strip():
-        require_media(request, (JSON,), missing=JSON)
-        only_ready = parse_json(RepositoryIndexRequest, body).ready
+    only_ready = parse_json(RepositoryIndexRequest, body).ready if body else False  # empty: no request; blanks are no JSON
     return [e.as_dict() for e in runtime.catalog.index if not only_ready or e.state == "READY"]
 
 
@@ -188,12 +195,21 @@ def _infer(serving: Serving, body: bytes, header_bytes: int | None, request_id: 
     return Response(content, media_type=_OCTET, headers={binary.HEADER: str(json_length)})
 
 
-def _model_route(path: str, endpoint: Callable[..., Any], method: str, **kwargs: Any) -> None:
-    """Register ``endpoint`` at /models/{name}<path> and /models/{name}/versions/{version}<path>."""
+def _model_route(
+    path: str, endpoint: Callable[..., Any], method: str, scope: Scope | None, **kwargs: Any
+) -> None:
+    """Register ``endpoint`` at /models/{name}<path> and /models/{name}/versions/{version}<path>,
+    needing ``scope`` (None: open)."""
     extra = kwargs.pop("openapi_extra", {})
+    dependencies = [] if scope is None else [Depends(Requires(scope))]
     for prefix, more in (("/models/{name}", {}), ("/models/{name}/versions/{version}", _VERSION_PARAM)):
         router.add_api_route(
-            prefix + path, endpoint, methods=[method], openapi_extra={**extra, **more}, **kwargs
+            prefix + path,
+            endpoint,
+            methods=[method],
+            openapi_extra={**extra, **more},
+            dependencies=dependencies,
+            **kwargs,
         )
 
 
@@ -201,6 +217,7 @@ _model_route(
     "",
     metadata,
     "GET",
+    "read",
     summary="Model metadata",
     response_model=ModelMetadata,
     responses=oip_errors(404, 503),
@@ -209,6 +226,7 @@ _model_route(
     "/ready",
     model_ready,
     "GET",
+    None,
     summary="Model readiness",
     response_model=ModelReady,
     responses=oip_errors(404, 503),
@@ -217,6 +235,7 @@ _model_route(
     "/infer",
     infer,
     "POST",
+    "infer",
     summary="Inference",
     response_class=Response,
     responses={

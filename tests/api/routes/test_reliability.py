@@ -16,7 +16,7 @@ from app.scoring import ServedModel
 
 from .. import fake
 from ..conftest import MakeClient
-from ..helpers import TestClient, assert_problem
+from ..helpers import TestClient, assert_problem, bearer, write_keys
 
 OPTIONS = {"tolerance_mm": [1.35, 2.4], "samples": 20_000, "method": "auto", "sensitivity": True, "seed": 3}
 
@@ -76,10 +76,21 @@ def test_non_finite_tolerance_and_bad_bodies(client: TestClient) -> None:
     assert_problem(client.post("/v1/reliability", content=b"x", headers={"Content-Type": "text/plain"}), 415)
 
 
+@pytest.mark.parametrize(
+    "headers",
+    [{}, {"Content-Type": "text/plain"}, {"Content-Type": "application/x-www-form-urlencoded"}],
+)
+def test_an_empty_body_of_another_type_starts_nothing(client: TestClient, headers: dict[str, str]) -> None:
+    """What a web page's cross-site form post or plain fetch sends: refused before any work."""
+    response = client.post("/v1/reliability", content=b"", headers=headers)
+    assert_problem(response, 415, ["header", "content-type"])
+
+
 def test_empty_body_means_the_defaults_and_the_time_limit_holds(make_client: MakeClient) -> None:
-    """No body: every default (10^6 samples, auto, 25 tolerances): far more than 0.3 s of work."""
+    """An empty JSON body: every default (10^6 samples, auto, 25 tolerances): far more than 0.3 s
+    of work."""
     with make_client(reliability_max_seconds=0.3) as client:
-        body = assert_problem(client.post("/v1/reliability"), 504)
+        body = assert_problem(client.post("/v1/reliability", headers={"Content-Type": "application/json"}), 504)
         assert body["type"].endswith(":work-timeout") and "within 0.3 s" in body["detail"]
         assert client.get("/v2/health/ready").status_code == 200  # and the worker stays healthy
 
@@ -156,3 +167,51 @@ def test_a_named_model_of_another_study(client: TestClient, other_model: ServedM
     doc = response.json()
     assert doc["model"] == {"name": other_model.name, "version": other_model.version}
     assert doc["study"] == "ur10e-place" and len(doc["details"]["nominal_mm"]) == 8
+
+
+def test_one_key_runs_at_most_its_share_of_the_analyses(
+    make_client: MakeClient, monkeypatch: pytest.MonkeyPatch, tmp_path: Any
+) -> None:
+    """Two analyses at a time, half each key's: mes's second waits its turn (429), while
+    scada's runs beside mes's first."""
+    keys = write_keys(tmp_path / "keys.json", {"mes": ["analyze"], "scada": ["analyze"]})
+    running, release = threading.Semaphore(0), threading.Event()
+    real = route.reliability
+
+    def held(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        running.release()
+        assert release.wait(30)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(route, "reliability", held)
+    small = {**OPTIONS, "samples": 1000}
+    settings = {"reliability_concurrency": 2, "client_share": 0.5, "api_keys_file": tmp_path / "keys.json"}
+    with make_client(**settings) as client:
+        results: dict[str, Any] = {}
+
+        def post(name: str) -> None:
+            results[name] = client.post("/v1/reliability", json=small, headers=bearer(keys[name]))
+
+        threads = [threading.Thread(target=post, args=(name,)) for name in ("mes", "scada")]
+        try:
+            threads[0].start()
+            assert running.acquire(timeout=30)
+            busy = client.post("/v1/reliability", json=small, headers=bearer(keys["mes"]))
+            problem = assert_problem(busy, 429)
+            assert "'mes'" in problem["detail"] and "ATGP_CLIENT_SHARE" in problem["detail"]
+            assert busy.headers["Retry-After"] == "5"
+            threads[1].start()
+            assert running.acquire(timeout=30)  # both analyses run at once
+        finally:
+            release.set()
+            for thread in threads:
+                thread.join(60)
+        assert results["mes"].status_code == 200 and results["scada"].status_code == 200
+
+
+def test_options_past_the_limits_are_422_from_the_worker_thread(make_client: MakeClient) -> None:
+    """The analysis's own checks run in its thread: their 422 reaches the client as it is."""
+    with make_client(reliability_max_samples=2000, reliability_max_seconds=10) as client:
+        body = assert_problem(client.post("/v1/reliability", json={"samples": 5000}), 422, ["body", "samples"])
+        assert "ATGP_RELIABILITY_MAX_SAMPLES" in body["detail"]
+        assert_problem(client.post("/v1/reliability", json={"samples": 1000, "max_seconds": 11.0}), 422, ["body", "max_seconds"])

@@ -3,6 +3,7 @@ tests/api/test_workers.py and tests/api/test_clients.py)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -12,9 +13,7 @@ from app.scoring import ServedModel
 from .. import fake
 from ..conftest import MakeClient
 from ..fake import NAME, OTHER
-from ..helpers import ADMIN_TOKEN, nominal
-
-AUTH = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+from ..helpers import bearer, nominal, write_keys
 
 
 def load(name: str) -> str:
@@ -45,7 +44,7 @@ def counting(*extra: str) -> fake.Source:
 
 def test_unload_then_load_again(make_client: MakeClient) -> None:
     with make_client(source=counting()) as client:
-        response = client.post(unload(OTHER), headers=AUTH, json={"parameters": {"unload_dependents": False}})
+        response = client.post(unload(OTHER), json={"parameters": {"unload_dependents": False}})
         assert response.status_code == 200, response.text
         body = response.json()
         assert (body["name"], body["state"], body["reason"]) == (OTHER, "UNAVAILABLE", "unloaded")
@@ -54,9 +53,9 @@ def test_unload_then_load_again(make_client: MakeClient) -> None:
         assert index(client)[OTHER]["state"] == "UNAVAILABLE"
         assert client.post("/v2/repository/index", json={"ready": True}).json()[0]["name"] == NAME
         # a reload of everything leaves it unloaded; the others move on
-        assert client.post("/admin/reload", headers=AUTH).status_code == 200
+        assert client.post("/admin/reload").status_code == 200
         assert index(client)[OTHER]["reason"] == "unloaded" and index(client)[NAME]["version"] == "v2"
-        response = client.post(load(OTHER), headers=AUTH)  # no body, as curl sends it
+        response = client.post(load(OTHER))  # no body, as curl sends it
         assert response.status_code == 200, response.text
         assert response.json()["state"] == "READY" and response.json()["version"] == "v2"
         assert client.get(f"/v2/models/{OTHER}/ready").status_code == 200
@@ -65,14 +64,14 @@ def test_unload_then_load_again(make_client: MakeClient) -> None:
 
 def test_load_reloads_one_name_and_can_serve_a_name_beyond_the_plan(make_client: MakeClient) -> None:
     with make_client(source=counting("extra")) as client:
-        assert client.post(load(NAME), headers=AUTH, json={}).json()["version"] == "v2"
+        assert client.post(load(NAME), json={}).json()["version"] == "v2"
         assert index(client)[OTHER]["version"] == "v1"
         assert client.get(f"/v2/models/{NAME}/versions/v2/ready").status_code == 200
         assert client.post("/v1/predict", json={"dh": nominal()}).json()["model"]["version"] == "v2"
         assert "extra" not in index(client)
-        assert client.post(load("extra"), headers=AUTH).json()["state"] == "READY"
+        assert client.post(load("extra")).json()["state"] == "READY"
         assert index(client)["extra"]["version"] == "v1"
-        assert client.post(load("nope"), headers=AUTH).json() == {"error": "the store has no bundle 'nope'"}
+        assert client.post(load("nope")).json() == {"error": "the store has no bundle 'nope'"}
 
 
 def test_a_failed_load_leaves_the_served_version_serving(make_client: MakeClient) -> None:
@@ -85,7 +84,7 @@ def test_a_failed_load_leaves_the_served_version_serving(make_client: MakeClient
         return fake.served_model(step)
 
     with make_client(source=fake.Source(loader, [NAME])) as client:
-        response = client.post(load(NAME), headers=AUTH)
+        response = client.post(load(NAME))
         assert response.status_code == 503
         assert "bundle is corrupt" in response.json()["error"] and "serving ur5-atgp v1" in response.json()["error"]
         assert client.post("/v1/predict", json={"dh": nominal()}).json()["model"]["version"] == "v1"
@@ -108,16 +107,19 @@ def test_bad_loads_and_unloads_are_400_and_change_nothing(
 ) -> None:
     with make_client(source=counting()) as client:
         before = index(client)
-        response = client.post(path, headers=AUTH, json=body)
+        response = client.post(path, json=body)
         assert response.status_code == status and fragment in response.json()["error"], response.text
         assert index(client) == before
 
 
-def test_load_and_unload_need_the_admin_scope(make_client: MakeClient) -> None:
-    with make_client() as client:
-        assert client.post(unload(OTHER)).status_code == 401
-        assert client.post(unload(OTHER), headers={"Authorization": "Bearer wrong"}).status_code == 403
-    with make_client(admin_token=None) as client:
-        response = client.post(load(OTHER), headers=AUTH)
-        assert response.status_code == 403 and "ATGP_ADMIN_TOKEN" in response.json()["error"]
-        assert client.get(f"/v2/models/{OTHER}/ready").status_code == 200
+def test_load_and_unload_need_the_admin_scope(make_client: MakeClient, tmp_path: Path) -> None:
+    keys = write_keys(tmp_path / "keys.json", {"ops": ["admin"], "mes": ["infer", "read"]})
+    with make_client(api_keys_file=tmp_path / "keys.json") as client:
+        for path in (load(OTHER), unload(OTHER)):
+            assert client.post(path).status_code == 401
+            assert client.post(path, headers=bearer("wrong")).status_code == 401
+            response = client.post(path, headers=bearer(keys["mes"]))
+            assert response.status_code == 403 and "lacks the scope 'admin'" in response.json()["error"]
+        assert client.get(f"/v2/models/{OTHER}/ready").status_code == 200  # nothing changed
+        assert client.post(unload(OTHER), headers=bearer(keys["ops"])).json()["state"] == "UNAVAILABLE"
+        assert client.post(load(OTHER), headers=bearer(keys["ops"])).json()["state"] == "READY"

@@ -227,3 +227,9 @@ def test_nominal_passes(client: TestClient) -> None:
         INFER, json={"inputs": [tensor(dh, "FP64")], "outputs": [{"name": "trajectory_pass"}]}
     ).json()
     assert body["outputs"][0]["data"] == [True]
+
+
+def test_the_repository_index_takes_no_body_or_json(client: TestClient) -> None:
+    assert len(client.post("/v2/repository/index").json()) == 2  # tritonclient's: empty, no Content-Type
+    assert_oip_error(client.post("/v2/repository/index", content=b" ", headers={"Content-Type": "application/json"}), 400)
+    assert_oip_error(client.post("/v2/repository/index", content=b"\n"), 400)
