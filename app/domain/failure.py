@@ -18,7 +18,8 @@ from functools import cache
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import ndtr, ndtri
+
+from app.domain.normal import ndtr
 
 __all__ = ["FailureEstimate", "deviation_mm", "failure_probability", "p_fail", "step_pass"]
 
@@ -61,7 +62,9 @@ def step_pass(
 # in z-space with the exact radial chi(3) law, which has no such difficulty.
 
 _EPS_SATURATED = 1e-9  # a step is 0 or 1 when a rigorous bound puts it within this
-_X_NORMAL = float(-ndtri(_EPS_SATURATED))  # Φ(−x) ≤ eps for x ≥ this
+# Φ(−x) ≤ eps for x ≥ these: −Φ⁻¹(eps) and −Φ⁻¹(eps / 2), precomputed (scipy.special.ndtri;
+# tests/domain/test_normal.py recomputes them).
+_X_NORMAL = 5.9978070150076865
 
 
 def _chi3_sf(x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -82,7 +85,7 @@ def _chi3_isf(eps: float) -> float:
 
 
 _X_CHI3 = _chi3_isf(_EPS_SATURATED)  # P(‖z‖ > x) ≤ eps for x ≥ this
-_X_NORMAL_HALF = float(-ndtri(_EPS_SATURATED / 2))
+_X_NORMAL_HALF = 6.1094102048693975
 _X_CHI3_HALF = _chi3_isf(_EPS_SATURATED / 2)
 _DISC = 6.0  # the smooth case must be kink-free for |η| ≤ this (mass outside: e^{-18})
 # Gauss–Hermite order along each orthogonal axis from its curvature κᵢ = Cᵢᵢ / B₀, as
@@ -213,7 +216,7 @@ class _Conditioned:
             if near_only:  # P(outside | η) = Φ(−ζ₊), ζ₊ = −C / (B + √D)
                 root = np.sqrt(np.maximum(d, 0.0), out=d)
                 root += b
-                p_out = ndtr(np.divide(c, np.maximum(root, 1e-300, out=root), out=c), out=c)
+                p_out = ndtr(np.divide(c, np.maximum(root, 1e-300, out=root), out=c))
             else:  # both roots ζ±; no root: surely outside
                 hit = d > 0.0
                 root = np.sqrt(np.where(hit, d, 0.0))

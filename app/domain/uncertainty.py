@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import erf
 
+from app.domain.normal import erf
 from app.domain.study import SPEC_STUDY, Study
 
 __all__ = [
