@@ -71,8 +71,7 @@ def _erfc_large(x: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def ndtr(a: ArrayLike) -> NDArray[np.float64]:
     """Φ(a), the standard normal CDF, elementwise (NaN for NaN)."""
-    a = np.asarray(a, dtype=np.float64)
-    x = a * _SQRT1_2
+    x: NDArray[np.float64] = np.asarray(a, dtype=np.float64) * _SQRT1_2
     z = np.abs(x)
     out = np.empty_like(x)
     small = z < 1.0
