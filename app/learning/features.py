@@ -29,17 +29,20 @@ angles, whose IQRs are hundredths of a degree).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.study import Study
-from app.learning.preprocessing import PreprocessingChain
 
-__all__ = ["MIN_DOF", "AngleSquares", "Structure", "choose_features", "derive_structure"]
+if TYPE_CHECKING:  # the chain is scikit-learn's; a served surrogate imports this module without it
+    from app.learning.preprocessing import PreprocessingChain
+
+__all__ = ["MIN_DOF", "AngleSquares", "Structure", "choose_features", "derive_structure", "flatten"]
 
 AngleSquares = Literal["none", "largest", "all"]
 StructureKind = Literal["kinematic", "taylor", "linear"]
@@ -48,6 +51,13 @@ StructureKind = Literal["kinematic", "taylor", "linear"]
 # order, by more than this (mm): far below any tolerance, far above FK rounding (~1e-13).
 _MOVES_MM = 1e-9
 _DRAW_ORDER = ("a", "d", "alpha", "theta")
+
+
+def flatten(x: NDArray[np.floating]) -> NDArray[np.float64]:
+    """(n, T, C) or (n, T, 3) → (n, T·C) or (n, 3T), row-major (the paper's features)."""
+    arr: NDArray[np.float64] = np.asarray(x, dtype=np.float64)
+    flat: NDArray[np.float64] = arr.reshape(len(arr), math.prod(arr.shape[1:]))  # also for n = 0
+    return flat
 
 
 def _kind_and_joint(column: str) -> tuple[str, int]:

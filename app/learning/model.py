@@ -32,7 +32,7 @@ learns its hyperparameters by maximum marginal likelihood.
 The fused :meth:`ATGPRegressor.predict` computes the same numbers as calling the
 regressors one by one (:func:`app.learning.reference.predict_one_by_one`), from the same
 fitted state: for the linear kernel in weight space, feature-major on chunks of
-:data:`_FAST_CHUNK` trajectories (per step one (3, p) @ (p, k) product for the means and
+:data:`FAST_CHUNK` trajectories (per step one (3, p) @ (p, k) product for the means and
 one (3p, p) @ (p, k) product for the three ``Rᵀψ``, whose squared norms come from one
 ``einsum`` pass), otherwise by reusing one feature matrix across the regressors. Fitting,
 compiling and predicting run BLAS single-threaded (:mod:`app.learning.blas`).
@@ -45,7 +45,6 @@ object that every caller must keep consistent with the regressors.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal, Self
 
@@ -53,6 +52,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import t as student_t
 from sklearn.base import BaseEstimator, clone
+from sklearn.decomposition import PCA
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Kernel, WhiteKernel
@@ -60,10 +60,12 @@ from sklearn.utils.validation import check_is_fitted
 
 from app.domain.study import SPEC_STUDY, Study
 from app.learning.blas import single_threaded_blas
-from app.learning.features import AngleSquares, derive_structure
-from app.learning.preprocessing import PreprocessingChain, flatten
+from app.learning.features import AngleSquares, derive_structure, flatten
+from app.learning.preprocessing import ModifiedZScoreFilter, PreprocessingChain, RobustScaler
 from app.learning.residual_gp import ResidualGPR
+from app.learning.served import CHUNK, FAST_CHUNK, FittedChain, KernelGP, LinearPlan, ServedSurrogate, chunks
 from app.learning.source_domain import simplified_forward_kinematics
+from app.learning.state import from_state, to_state
 
 __all__ = ["ATGPRegressor", "Prepared"]
 
@@ -72,23 +74,11 @@ Prior = Literal["none", "dh"]
 KernelName = Literal["rbf", "linear"]
 
 _Z975 = 1.959963984540054
-_CHUNK = 16384  # rows per scikit-learn predict call (non-linear kernels)
-# Trajectories per chunk of the weight-space path: the (3p, k) projections of one step
-# (~1.1 MB at p = 22) and the (T, p, k) design (~3.6 MB at T = 10) stay in a 4 MiB L2.
-_FAST_CHUNK = 2048
-_OOD_CHUNK = 4096
 # Smallest noise variance (normalised units) a kernel-space Cholesky of ~30 points stays
 # positive definite with in float64; it bounds the std below at ~1e-6 of the output
 # spread. Also the noise while the target samples cannot estimate it (n ≤ p).
 _NOISE_FLOOR = 1e-12
 _UNDETERMINED_NOISE = 1e-8
-# Out of domain: a varying input further than this many IQRs from the training median
-# (≈ 8.1 standard deviations of a Gaussian length, 6 half-widths of a uniform angle), or a
-# parameter that was constant in training moved by more than _FIXED_ATOL + _FIXED_RTOL
-# of its value (deg or mm): float32 inputs round 89.2 mm to 89.19999695, 3e-6 away.
-_DOMAIN_IQRS = 6.0
-_FIXED_ATOL = 1e-6
-_FIXED_RTOL = 1e-7  # above float32's half-ulp (6e-8)
 _RESIDUAL_FLOOR_MM = 1e-12  # below FK rounding at arm scale (~1e-13 of ~1e3 mm)
 # Residual degrees of freedom before a taylor regressor estimates its residual's scale
 # (until then its std is the conservative float64 floor and it counts as undetermined).
@@ -290,7 +280,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
     def _kernel(self, X: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[Kernel, bool]:
         """The kernel of one regressor, and whether the target samples determine it (n > rank)."""
         if self.kernel == "rbf":  # learns its noise by marginal likelihood
-            return ConstantKernel(1.0, (1e-3, 1e5)) * RBF(1.0, (1e-2, 1e4)) + WhiteKernel(1e-4, (1e-10, 1.0)), True
+            return _rbf_kernel(1.0, 1.0, 1e-4), True
         # Restricted maximum likelihood of the noise on the target samples, then the
         # Student-t correction folded into one scale of the whole kernel.
         design = np.column_stack([np.ones(len(X)), X])
@@ -340,10 +330,24 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
 
     # -- fused prediction -------------------------------------------------------------
     def _compile(self) -> None:
+        """The weight-space plan (linear kernel) and the arrays-only surrogate that predicts."""
+        self.plan_: LinearPlan | None = None
+        if self.kernel == "linear":
+            self.plan_ = self._linear_plan()
+        self.served_ = ServedSurrogate(
+            study=self.study,
+            features=self.features,
+            kernel=self.kernel,
+            prior=self.prior,
+            chain=_fitted_chain(self.chain_),
+            structure=None if self.features == "pca" else self.structure_,
+            plan=self.plan_,
+            regressors=[_kernel_gp(g) for g in self.regressors_],
+            fallback_std_mm=self.fallback_std_mm_,
+        )
+
+    def _linear_plan(self) -> LinearPlan:
         """Weight-space form of each linear regressor: mean = ψ·w, var = ‖Rᵀψ‖² + noise."""
-        self.plan_: _LinearPlan | None = None
-        if self.kernel != "linear":
-            return
         w, r, noise, y_mean, y_std = [], [], [], [], []
         for gpr in self.regressors_:
             params = gpr.kernel_.get_params()
@@ -368,7 +372,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             y_std.append(scale)
         steps, p = self.study.n_steps, len(w[0])
         rr = np.array(r).reshape(steps, 3, p, p)  # Rᵀψ of axis a is row block a of r[t, a]ᵀ
-        self.plan_ = _LinearPlan(
+        return LinearPlan(
             p=p,
             sigma0=float(self.regressors_[0].kernel_.get_params()["k1__k2__sigma_0"]),
             w=np.ascontiguousarray(np.array(w).reshape(steps, 3, p)),
@@ -381,60 +385,31 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
     def predict(self, dh: NDArray[np.floating], return_std: bool = False) -> Any:
         """Predictive mean (and std) in mm, each of shape (n, T, 3)."""
         check_is_fitted(self, "regressors_")
+        if self.plan_ is not None:
+            return self.served_.predict(dh, return_std)
         dh = np.asarray(dh, dtype=np.float64)
         n = len(dh)
         mean = np.empty((n, self.study.n_steps, 3))
         std = np.empty_like(mean) if return_std else None
         with single_threaded_blas():
-            if self.plan_ is not None:
-                for part in _chunks(n, _FAST_CHUNK):
-                    self.predict_design(self.design(dh[part]), mean[part], None if std is None else std[part])
-                    if self.prior == "dh":
-                        mean[part] += self.study.forward_kinematics(dh[part])
-            else:
-                for part in _chunks(n, _CHUNK):
-                    self._predict_inputs(
-                        self.regressor_inputs(dh[part]), mean[part], None if std is None else std[part]
-                    )
-                    if self.prior == "dh":
-                        mean[part] += self.study.forward_kinematics(dh[part])
+            for part in chunks(n, CHUNK):
+                self._predict_inputs(self.regressor_inputs(dh[part]), mean[part], None if std is None else std[part])
+                if self.prior == "dh":
+                    mean[part] += self.study.forward_kinematics(dh[part])
         return (mean, std) if return_std else mean
 
     def fallback(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The DH model's positions (n, T, 3) and the fallback std, for trajectories out of domain."""
         check_is_fitted(self, "fallback_std_mm_")
-        mean = self.study.forward_kinematics(dh)
-        return mean, np.broadcast_to(self.fallback_std_mm_, mean.shape).copy()
+        return self.served_.fallback(dh)
 
     def predict_one(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """``predict(dh, return_std=True)`` for one trajectory, dh of shape (1, T, C): the same
-        numbers bit for bit, at a fraction of the cost.
-
-        :meth:`predict_design` loops over the T steps with one small product each, which for
-        a single trajectory costs more in Python and numpy calls than in arithmetic; here
-        every step's product is one stacked ``matmul`` (numpy runs the same per-step BLAS
-        call inside it) and the elementwise steps act on all steps at once.
-        """
-        plan = self.plan_
-        dh = np.asarray(dh, dtype=np.float64)
-        if plan is None or self.features == "pca" or dh.shape[0] != 1:
+        """``predict(dh, return_std=True)`` for one trajectory (dh of shape (1, T, C)), the
+        same numbers at a fraction of the cost (:meth:`ServedSurrogate.predict_one`)."""
+        if self.plan_ is None:
             mean_std: tuple[NDArray[np.float64], NDArray[np.float64]] = self.predict(dh, return_std=True)
             return mean_std
-        steps = self.study.n_steps
-        with single_threaded_blas():
-            psi = self.design(dh)  # (T, p, 1)
-            v = np.matmul(plan.w, psi)  # (T, 3, 1)
-            proj = np.matmul(plan.r, psi).reshape(steps, 3, plan.p, 1)
-        np.multiply(v, plan.y_std, out=v)
-        np.add(v, plan.y_mean, out=v)
-        var = np.einsum("tajk,tajk->tak", proj, proj)  # ‖Rᵀψ‖² per step and axis
-        np.add(var, plan.noise, out=var)
-        np.sqrt(var, out=var)
-        np.multiply(var, plan.y_std, out=var)
-        mean = v.reshape(1, steps, 3)
-        if self.prior == "dh":
-            mean += self.study.forward_kinematics(dh)
-        return mean, var.reshape(1, steps, 3)
+        return self.served_.predict_one(dh)
 
     def _predict_inputs(
         self, inputs: NDArray[np.float64], mean: NDArray[np.float64], std: NDArray[np.float64] | None
@@ -449,14 +424,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
 
     def design(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
         """Feature-major designs Ψᵀ = [σ0; features]: (T, p, k), or (1, p, k) for PCA."""
-        plan = self.plan_
-        assert plan is not None
-        if self.features == "pca":
-            psi = np.empty((1, plan.p, len(dh)))
-            psi[0, 0] = plan.sigma0
-            psi[0, 1:] = self.chain_.transform(dh).T
-            return psi
-        return self.structure_.design(self._flat(dh), plan.sigma0)
+        return self.served_.design(dh)
 
     def predict_design(
         self,
@@ -464,31 +432,49 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         mean: NDArray[np.float64] | None,
         std: NDArray[np.float64] | None,
     ) -> None:
-        """Weight-space mean and/or std of k trajectories from their designs (S, p, k).
+        """Weight-space mean and/or std of k trajectories from their designs (S, p, k), into
+        the (k, T, 3) views ``mean`` and ``std`` (either may be None: not computed)."""
+        self.served_.predict_design(psi, mean, std)
 
-        ``mean`` and ``std`` are (k, T, 3) views to fill; either may be None (not computed).
-        """
-        plan = self.plan_
-        assert plan is not None
-        k = psi.shape[-1]
-        if psi.shape[1] != plan.p:
-            raise ValueError(f"designs have {psi.shape[1]} features, the model {plan.p}")
-        if k and psi[0, 0, 0] != plan.sigma0:
-            raise ValueError("designs were built for a different bias term")
-        v, proj = np.empty((3, k)), np.empty((3 * plan.p, k))
-        blocks = proj.reshape(3, plan.p, k)
-        for t in range(self.study.n_steps):
-            step = psi[min(t, psi.shape[0] - 1)]  # PCA designs are shared by every step
-            if mean is not None:
-                np.matmul(plan.w[t], step, out=v)
-                np.multiply(v, plan.y_std[t], out=v)
-                np.add(v, plan.y_mean[t], out=mean[:, t].T)
-            if std is not None:
-                np.matmul(plan.r[t], step, out=proj)
-                np.einsum("ajk,ajk->ak", blocks, blocks, out=v)  # ‖Rᵀψ‖² per axis
-                np.add(v, plan.noise[t], out=v)
-                np.sqrt(v, out=v)
-                np.multiply(v, plan.y_std[t], out=std[:, t].T)
+    def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]:
+        """True per trajectory where any input lies outside the training domain
+        (:meth:`ServedSurrogate.out_of_domain`)."""
+        check_is_fitted(self, "regressors_")
+        return self.served_.out_of_domain(dh)
+
+    # -- the bundle's state -----------------------------------------------------------
+    def to_state(self) -> tuple[dict[str, Any], dict[str, NDArray[Any]]]:
+        """The fitted state as JSON and arrays (:mod:`app.learning.state`): a bundle's
+        ``surrogate.json`` and ``surrogate.npz``."""
+        check_is_fitted(self, "served_")
+        return to_state(self.served_)
+
+    @classmethod
+    def from_state(
+        cls,
+        params: dict[str, Any],
+        doc: dict[str, Any],
+        arrays: dict[str, NDArray[Any]],
+        study: Study,
+        fallback_std_mm: Any,
+    ) -> ATGPRegressor:
+        """The fitted estimator, scikit-learn objects and all, that a state describes: what
+        ``atgp export --sklearn`` writes. Its predictions are the state's, bit for bit (it
+        predicts through the same :class:`ServedSurrogate`, and the rbf kernel's through
+        scikit-learn's regressors rebuilt from the same arrays)."""
+        served = from_state(doc, arrays, study, fallback_std_mm)
+        chain = _sklearn_chain(served.chain, study)
+        model = cls(chain=chain, study=study, **params)
+        if (model.features, model.kernel, model.prior) != (served.features, served.kernel, served.prior):
+            raise ValueError("the manifest's model parameters are not those of the state")
+        model.chain_ = chain
+        if served.structure is not None:
+            model.structure_ = served.structure
+        assert served.regressors is not None
+        model.regressors_ = [_sklearn_gpr(gp) for gp in served.regressors]
+        model.fallback_std_mm_ = served.fallback_std_mm
+        model.plan_, model.served_ = served.plan, served
+        return model
 
     # -- reusable inputs (the active loop scores one fixed pool with a model per iteration) ----
     def prepare(self, dh: NDArray[np.floating]) -> Prepared:
@@ -499,11 +485,11 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         check_is_fitted(self, "regressors_")
         dh = np.asarray(dh, dtype=np.float64)
         linear = self.plan_ is not None
-        parts = list(_chunks(len(dh), _FAST_CHUNK if linear else _CHUNK))
+        parts = list(chunks(len(dh), FAST_CHUNK if linear else CHUNK))
         with single_threaded_blas():
-            chunks = [self.design(dh[part]) if linear else self.regressor_inputs(dh[part]) for part in parts]
+            built = [self.design(dh[part]) if linear else self.regressor_inputs(dh[part]) for part in parts]
         prior = [self.study.forward_kinematics(dh[part]) for part in parts] if self.prior == "dh" else None
-        return Prepared(self._input_key(), len(dh), parts, chunks, prior)
+        return Prepared(self._input_key(), len(dh), parts, built, prior)
 
     def predict_prepared(
         self, prepared: Prepared, mean: bool = True, std: bool = True
@@ -531,48 +517,6 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
     def _input_key(self) -> tuple[int, int, str, str, str, bool]:
         return (id(self.chain_), id(self.study), self.features, self.angle_squares, self.prior, self.plan_ is not None)
 
-    # -- domain -----------------------------------------------------------------------
-    def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]:
-        """True per trajectory where any input lies outside the training domain.
-
-        A parameter that varied in the candidate pool is out of domain beyond 6 IQRs from
-        its median; one that was constant (fixed joints and twists) beyond 1e-6 + 1e-7 of
-        its value from it (float32 inputs stay in).
-        """
-        check_is_fitted(self, "regressors_")
-        scaler = self.chain_.scaler_
-        X = self._flat(dh)
-        varying = self.chain_.input_filter_.mad_ > 0
-        # |x − median| > limit per column, limit = 6 IQR (varying) or the fixed tolerance: the
-        # same comparisons as np.where(varying, |Δ| > 6 IQR, |Δ| > tol), in cache-sized chunks.
-        limit = np.where(varying, _DOMAIN_IQRS * scaler.scale_, _FIXED_ATOL + _FIXED_RTOL * np.abs(scaler.center_))
-        n = len(X)
-        if n == 1:  # one trajectory (the service's single request): the same test, no buffers
-            return np.array([bool((np.abs(X[0] - scaler.center_) > limit).any())])
-        far = np.empty(n, dtype=bool)
-        buf = np.empty((min(n, _OOD_CHUNK), *X.shape[1:]))
-        flags = np.empty(buf.shape, dtype=bool)
-        for part in _chunks(n, _OOD_CHUNK):
-            k = part.stop - part.start
-            delta = np.subtract(X[part], scaler.center_, out=buf[:k])
-            np.abs(delta, out=delta)
-            np.greater(delta, limit, out=flags[:k])
-            far[part] = flags[:k].any(axis=1)
-        return far
-
-
-@dataclass(frozen=True)
-class _LinearPlan:
-    """Weight-space arrays per step: means ``w[t] @ Ψᵀ``, projections ``r[t] @ Ψᵀ``."""
-
-    p: int
-    sigma0: float
-    w: NDArray[np.float64]  # (T, 3, p)
-    r: NDArray[np.float64]  # (T, 3p, p); rows a p … a p + p − 1: axis a's Rᵀ
-    noise: NDArray[np.float64]  # (T, 3, 1), normalised units
-    y_mean: NDArray[np.float64]  # (T, 3, 1), mm
-    y_std: NDArray[np.float64]  # (T, 3, 1), mm
-
 
 @dataclass(frozen=True)
 class Prepared:
@@ -585,6 +529,102 @@ class Prepared:
     prior_mm: list[NDArray[np.float64]] | None = None  # prior dh: the DH model's positions per part
 
 
-def _chunks(n: int, size: int) -> Iterator[slice]:
-    for start in range(0, n, size):
-        yield slice(start, min(start + size, n))
+# -- scikit-learn objects <-> arrays ------------------------------------------------------
+
+
+def _rbf_kernel(constant: float, length_scale: Any, noise: float) -> Kernel:
+    """The rbf regressors' kernel (``constant · RBF + white``) with its optimiser's bounds."""
+    return ConstantKernel(constant, (1e-3, 1e5)) * RBF(length_scale, (1e-2, 1e4)) + WhiteKernel(noise, (1e-10, 1.0))
+
+
+def _linear_kernel(constant: float, sigma0: float, noise: float) -> Kernel:
+    return ConstantKernel(constant, "fixed") * DotProduct(sigma0, "fixed") + WhiteKernel(noise, "fixed")
+
+
+def _fitted_chain(chain: PreprocessingChain) -> FittedChain:
+    out = chain.output_filter_
+    return FittedChain(
+        input_median=chain.input_filter_.median_,
+        input_mad=chain.input_filter_.mad_,
+        output_median=None if out is None else out.median_,
+        output_mad=None if out is None else out.mad_,
+        center=chain.scaler_.center_,
+        scale=chain.scaler_.scale_,
+        components=chain.pca_.components_,
+        mean=chain.pca_.mean_,
+        explained_variance=chain.pca_.explained_variance_,
+        whiten=bool(chain.pca_.whiten),
+        cumulative_variance=np.asarray(chain.cumulative_variance_, dtype=np.float64),
+        pca_min=chain.pca_min_,
+        pca_max=chain.pca_max_,
+        z_threshold=float(chain.z_threshold),
+        variance_share=float(chain.variance_share),
+        n_fitted=int(chain.n_fitted_),
+        n_removed=int(chain.n_removed_),
+    )
+
+
+def _sklearn_chain(fitted: FittedChain, study: Study) -> PreprocessingChain:
+    """A fitted :class:`PreprocessingChain` holding ``fitted``'s numbers."""
+    chain = PreprocessingChain(fitted.z_threshold, fitted.variance_share)
+    chain.input_shape_ = (study.n_steps, study.n_columns)
+    chain.input_filter_ = ModifiedZScoreFilter(fitted.z_threshold)
+    chain.input_filter_.median_, chain.input_filter_.mad_ = fitted.input_median, fitted.input_mad
+    chain.output_filter_ = None
+    if fitted.output_median is not None and fitted.output_mad is not None:
+        out = ModifiedZScoreFilter(fitted.z_threshold)
+        out.median_, out.mad_ = fitted.output_median, fitted.output_mad
+        chain.output_filter_ = out
+    chain.n_fitted_, chain.n_removed_ = fitted.n_fitted, fitted.n_removed
+    chain.scaler_ = RobustScaler()
+    chain.scaler_.center_, chain.scaler_.scale_ = fitted.center, fitted.scale
+    pca = PCA(n_components=fitted.n_components, svd_solver="full", whiten=fitted.whiten)
+    pca.components_, pca.mean_, pca.explained_variance_ = fitted.components, fitted.mean, fitted.explained_variance
+    pca.n_components_, pca.n_features_in_ = fitted.n_components, fitted.components.shape[1]
+    chain.pca_, chain.n_components_ = pca, fitted.n_components
+    chain.cumulative_variance_ = fitted.cumulative_variance
+    chain.pca_min_, chain.pca_max_ = fitted.pca_min, fitted.pca_max
+    return chain
+
+
+def _kernel_gp(gpr: GaussianProcessRegressor) -> KernelGP:
+    params = gpr.kernel_.get_params()
+    rbf = "k1__k2__length_scale" in params
+    residual = isinstance(gpr, ResidualGPR)
+    return KernelGP(
+        kernel="rbf" if rbf else "linear",
+        x_train=gpr.X_train_,
+        alpha=gpr.alpha_,
+        chol=gpr.L_,
+        y_train=gpr.y_train_,
+        noise_alpha=np.asarray(gpr.alpha, dtype=np.float64),
+        constant=float(params["k1__k1__constant_value"]),
+        length_scale=np.asarray(params["k1__k2__length_scale"] if rbf else 0.0, dtype=np.float64),
+        sigma0=0.0 if rbf else float(params["k1__k2__sigma_0"]),
+        noise=float(params["k2__noise_level"]),
+        y_mean=float(np.ravel(gpr._y_train_mean)[0]),
+        y_std=float(np.ravel(gpr._y_train_std)[0]),
+        mean_coef=np.asarray(gpr.mean_coef, dtype=np.float64) if residual else None,
+        residual_scale=float(gpr.scale) if residual else 1.0,
+    )
+
+
+def _sklearn_gpr(gp: KernelGP) -> GaussianProcessRegressor:
+    """A fitted regressor holding ``gp``'s numbers, as :meth:`ATGPRegressor.fit` leaves it."""
+    if gp.kernel == "rbf":
+        kernel, fitted = _rbf_kernel(1.0, 1.0, 1e-4), _rbf_kernel(gp.constant, gp.length_scale.tolist(), gp.noise)
+    else:
+        kernel = fitted = _linear_kernel(gp.constant, gp.sigma0, gp.noise)
+    alpha = gp.noise_alpha if gp.noise_alpha.ndim else float(gp.noise_alpha)
+    optimizer = "fmin_l_bfgs_b" if gp.kernel == "rbf" else None
+    gpr: GaussianProcessRegressor
+    if gp.mean_coef is not None:
+        gpr = ResidualGPR(kernel=kernel, mean_coef=gp.mean_coef, scale=gp.residual_scale, alpha=alpha, optimizer=optimizer)
+        gpr._y_train_mean, gpr._y_train_std = np.zeros(1), np.ones(1)
+    else:
+        gpr = GaussianProcessRegressor(kernel=kernel, alpha=alpha, normalize_y=True, optimizer=optimizer)
+        gpr._y_train_mean, gpr._y_train_std = np.float64(gp.y_mean), np.float64(gp.y_std)
+    gpr.kernel_ = clone(fitted)
+    gpr.X_train_, gpr.y_train_, gpr.alpha_, gpr.L_ = gp.x_train, gp.y_train, gp.alpha, gp.chol
+    gpr.n_features_in_ = gp.x_train.shape[1]
+    return gpr

@@ -9,7 +9,6 @@ A sample's T·C inputs are its (T, C) DH matrix flattened row-major, as in the p
 
 from __future__ import annotations
 
-import math
 from typing import Any, Self
 
 import numpy as np
@@ -18,16 +17,11 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from sklearn.decomposition import PCA
 from sklearn.utils.validation import check_is_fitted
 
+from app.learning.features import flatten
+
 __all__ = ["ModifiedZScoreFilter", "PreprocessingChain", "RobustScaler", "flatten"]
 
 _MAD_TO_Z = 0.6745  # the paper's constant: MAD of a standard normal ≈ 0.6745
-
-
-def flatten(x: NDArray[np.floating]) -> NDArray[np.float64]:
-    """(n, T, C) or (n, T, 3) → (n, T·C) or (n, 3T), row-major (the paper's features)."""
-    arr: NDArray[np.float64] = np.asarray(x, dtype=np.float64)
-    flat: NDArray[np.float64] = arr.reshape(len(arr), math.prod(arr.shape[1:]))  # also for n = 0
-    return flat
 
 
 class ModifiedZScoreFilter(BaseEstimator):  # type: ignore[misc]

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
-import app.learning.model as model_module
+import app.learning.served as served_module
 from app.domain.failure import deviation_mm
 from app.domain.kinematics import COLUMNS, forward_kinematics
 from app.domain.study import SPEC_STUDY
@@ -93,8 +93,8 @@ def _reference_out_of_domain(model: ATGPRegressor, dh: np.ndarray) -> np.ndarray
     varying = model.chain_.input_filter_.mad_ > 0
     far = np.where(
         varying,
-        np.abs(X - scaler.center_) > model_module._DOMAIN_IQRS * scaler.scale_,
-        np.abs(X - scaler.center_) > model_module._FIXED_ATOL + model_module._FIXED_RTOL * np.abs(scaler.center_),
+        np.abs(X - scaler.center_) > served_module._DOMAIN_IQRS * scaler.scale_,
+        np.abs(X - scaler.center_) > served_module._FIXED_ATOL + served_module._FIXED_RTOL * np.abs(scaler.center_),
     )
     return np.asarray(far.any(axis=1))
 
@@ -192,7 +192,7 @@ def _assert_close(actual: np.ndarray, expected: np.ndarray, rel: float = REL) ->
 def test_fast_predict_equals_the_replaced_predict(small: dict[str, Any], n: int, features: str, squares: str) -> None:
     model = _fit(small, n, features=features, angle_squares=squares)
     # Crosses a chunk boundary of the fast path, with a partial last chunk.
-    dh = sample_dh(model_module._FAST_CHUNK + 37, 21)
+    dh = sample_dh(served_module.FAST_CHUNK + 37, 21)
     mean, std = model.predict(dh, return_std=True)
     ref_mean, ref_std = _reference_predict(model, dh)
     _assert_close(mean, ref_mean)
@@ -256,7 +256,7 @@ def test_non_linear_kernel_is_unchanged(small: dict[str, Any]) -> None:
 
 def test_prepared_inputs_give_predict_numbers(small: dict[str, Any]) -> None:
     model = _fit(small, 25, angle_squares="largest")
-    dh = sample_dh(model_module._FAST_CHUNK + 5, 8)
+    dh = sample_dh(served_module.FAST_CHUNK + 5, 8)
     prepared = model.prepare(dh)
     mean, std = model.predict(dh, return_std=True)
     p_mean, p_std = model.predict_prepared(prepared)
@@ -274,7 +274,7 @@ def test_prepared_inputs_give_predict_numbers(small: dict[str, Any]) -> None:
 # -- domain ----------------------------------------------------------------------------------
 def test_out_of_domain_equals_the_replaced_test(small: dict[str, Any]) -> None:
     model = _fit(small, 12)
-    dh = sample_dh(model_module._OOD_CHUNK + 300, 5)
+    dh = sample_dh(served_module._OOD_CHUNK + 300, 5)
     dh[::7, 3, 6] += 0.5  # a length 5.6 sd away: inside 6 IQR for some, outside for others
     dh[::11, 2, 1] += 2e-6  # a fixed joint moved beyond 1e-6
     dh[::13, 4, 12] += 5e-7  # a fixed twist moved within 1e-6
