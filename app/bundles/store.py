@@ -1,12 +1,25 @@
-"""Versioned model bundles on disk: atomic publish, verified load.
+"""Versioned model bundles on disk: atomic publish, signed pointers, verified load.
 
 Layout of a store::
 
     <store>/.lock                 flock target that serialises publishers
     <store>/.staging/<id>/        bundles being written; never read by load or list
-    <store>/latest                "name/version" of the store's default bundle
-    <store>/<name>/latest         "version" of that name's newest bundle
-    <store>/<name>/<version>/     manifest.json, [manifest.json.sig], <key>.joblib ...
+    <store>/latest                pointer record: the store's default bundle
+    <store>/<name>/latest         pointer record: that name's current version
+    <store>/<name>/<version>/     manifest.json, [manifest.sig], the artifacts
+
+A bundle is data: its artifacts are files the loader reads as bytes (for a model,
+``surrogate.json`` and ``surrogate.npz``: :mod:`app.bundles.load`); nothing here
+unpickles or runs anything. ``manifest.json`` (:mod:`app.bundles.manifest`) lists every
+artifact's size and SHA-256, and ``manifest.sig`` is an Ed25519 signature of it
+(:mod:`app.bundles.keys`), so the signature covers the whole bundle. A pointer is a JSON
+record ``{"record": {...}, "signature": ...}`` naming a version, the SHA-256 of its
+manifest and the store's publish ``sequence``; each publish takes the next sequence and
+records it in its manifest too. With a verify key, a pointer is followed only if it is
+signed, names the manifest it points at, and its sequence is at least that of every
+signed bundle of its name: an older pointer put back (a replay) is refused, and going
+back to an older version is a new, signed, logged record (:func:`point`, ``atgp
+rollback``).
 
 Crash safety rests on three facts. A bundle is written and fsynced in full under
 ``.staging`` before one ``rename`` makes it appear under its final path, so a bundle
@@ -14,51 +27,69 @@ directory is either absent or complete. Pointers move last, each by ``os.replace
 fsynced temporary file, so they only ever name complete bundles. And a publisher holds an
 flock on its own staging directory for its lifetime, so the next publish can tell a
 crashed publisher's leftovers (lock free) from a live one's work (lock held) without
-trusting pids or clocks.
+trusting pids or clocks. (A crash between the rename and the pointers leaves a signed
+bundle newer than its pointer; a verifying loader then refuses that name until it is
+published again or pointed at with ``atgp rollback``: it cannot tell that from a replay.)
 
-Loading never unpickles bytes it has not verified: pointers and names are checked as plain
-tokens, the manifest's signature (when a key is configured) before anything else, library
-versions next, then the size and SHA-256 of every artifact, and only then ``joblib.load``
-from the verified in-memory bytes.
-
-One module (~650 lines) because publish and load are the two halves of these invariants:
-the order of writes in one is what the checks of the other rely on.
+Loading checks names and pointers as plain tokens and records, reads every file with
+``O_NOFOLLOW`` (a symlinked artifact is refused), verifies the manifest's signature when
+a key is configured, then the size and SHA-256 of every artifact, before a caller sees a
+byte. Errors name the bundle, never the filesystem.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
-import hmac
-import importlib.metadata
-import io
 import json
 import os
 import platform
 import re
 import shutil
-import sys
 import tempfile
 from collections.abc import Mapping
-from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-import joblib
-
-from app.errors import BundleRefused
-from app.files.atomic import fsync_dir, locked, new_file, write_atomic, write_new
+from app.bundles import keys
+from app.bundles.errors import (
+    BundleInvalid,
+    BundleNotFound,
+    InvalidName,
+    SignatureError,
+    StoreBusy,
+    StoreError,
+)
+from app.bundles.manifest import IDENTITY, Manifest
+from app.bundles.pointers import (
+    LATEST,
+    check_pointer,
+    next_sequence,
+    pointer_record,
+    read_pointer,
+    write_pointer,
+)
+from app.bundles.verify import (
+    MANIFEST,
+    MANIFEST_MAX,
+    SIGNATURE,
+    Bundle,
+    read_files,
+    read_regular,
+    sha256,
+    verify,
+)
+from app.files.atomic import fsync_dir, locked, write_new
 
 __all__ = [
-    "SIGNING_KEY_ENV",
+    "MANIFEST",
+    "SIGNATURE",
     "Bundle",
     "BundleInvalid",
     "BundleNotFound",
     "InvalidName",
-    "LibraryMismatch",
     "SignatureError",
     "StoreBusy",
     "StoreError",
@@ -66,67 +97,22 @@ __all__ = [
     "library_versions",
     "list_bundles",
     "load",
+    "point",
     "publish",
     "resolve",
+    "verify_files",
 ]
 
-SIGNING_KEY_ENV = "ATGP_SIGNING_KEY"
-MANIFEST = "manifest.json"
-SIGNATURE = "manifest.json.sig"
-LATEST = "latest"
 LOCK_FILE = ".lock"
 STAGING = ".staging"
 LOCK_TIMEOUT_S = 30.0
 VERSION_FORMAT = "%Y%m%dT%H%M%S%fZ"
+FROM_ENV: Literal["env"] = "env"  # the verify or signing key of the environment
 
 _TOKEN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 _VERSION = re.compile(r"\d{8}T\d{12}Z")
-_SHA256 = re.compile(r"[0-9a-f]{64}")
-_REQUIRED = ("name", "version", "created", "libraries", "artifacts")
-_EXACT = ("scikit-learn", "joblib")  # pickles of their classes change between any releases
-_MINOR = ("numpy", "scipy")  # array pickles are stable within a minor series
-_MODULES = {"numpy": "numpy", "scipy": "scipy", "scikit-learn": "sklearn", "joblib": "joblib"}
-_POINTER_MAX = 256
-_CHUNK = 1 << 20
-
-
-class StoreError(BundleRefused):
-    """Base of every store error; ``str(e)`` is one line naming the bundle and file."""
-
-
-class BundleNotFound(StoreError):
-    """No such name or version, an empty store, or no latest pointer."""
-
-
-class BundleInvalid(StoreError):
-    """The bundle exists but is damaged: manifest, file, size, hash or unpickling."""
-
-
-class LibraryMismatch(BundleInvalid):
-    """The bundle was written with library versions this process cannot safely load."""
-
-
-class SignatureError(BundleInvalid):
-    """A signing key is configured and the signature is missing or wrong."""
-
-
-class InvalidName(StoreError):
-    """A name, version, key or pointer that is not a plain safe token, or escapes the store."""
-
-
-class StoreBusy(StoreError):
-    """The store lock could not be taken in time."""
-
-
-@dataclass(frozen=True)
-class Bundle:
-    """A published bundle: identity, parsed manifest and (optionally) its loaded artifacts."""
-
-    name: str
-    version: str
-    path: Path
-    manifest: dict[str, Any]
-    artifacts: dict[str, Any]  # key -> loaded object; empty when loaded with artifacts=False
+_MODULES = {"numpy": "numpy", "scipy": "scipy", "scikit-learn": "sklearn", "joblib": "joblib", "cryptography": "cryptography"}
+Key = keys.VerifyKey | None | Literal["env"]
 
 
 # --- small helpers ---------------------------------------------------------------------
@@ -139,8 +125,7 @@ def _is_token(value: object) -> bool:
 def _check_token(value: object, what: str, *, pointer_name: bool = True) -> str:
     """Return ``value`` if it is a safe single path component, else raise InvalidName.
 
-    ``latest`` is refused as a name or version because it would collide with a pointer
-    file; artifact keys (``pointer_name=False``) become ``<key>.joblib`` and may use it.
+    ``latest`` is refused as a name or version because it would collide with a pointer file.
     """
     if not _is_token(value) or (pointer_name and value == LATEST):
         shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
@@ -160,77 +145,39 @@ def check_name(name: object) -> str:
 def _check_inside(root: Path, path: Path, what: str) -> None:
     """Refuse a path that symlinks lead out of the store."""
     if not path.resolve().is_relative_to(root.resolve()):
-        raise InvalidName(f"{what}: {path} resolves to {path.resolve()}, outside the store {root.resolve()}")
-
-
-def _write_pointer(root: Path, target: Path, text: str) -> None:
-    # The temporary lives in .staging so that a crash between write and replace leaves
-    # debris only where the next publish cleans up; rename across directories of one
-    # filesystem is still atomic.
-    write_atomic(target, text.encode("ascii"), staging=root / STAGING)
-
-
-def _read_pointer(path: Path) -> str | None:
-    """The stripped text of a pointer file, or None if there is none."""
-    try:
-        with open(path, "rb") as f:
-            raw = f.read(_POINTER_MAX + 1)
-    except (FileNotFoundError, NotADirectoryError):
-        return None
-    except OSError as e:
-        raise InvalidName(f"pointer {path} cannot be read: {e.strerror}") from e
-    if len(raw) > _POINTER_MAX:
-        raise InvalidName(f"pointer {path} is longer than {_POINTER_MAX} bytes; expected a short version")
-    try:
-        return raw.decode("ascii").strip()
-    except UnicodeDecodeError:
-        raise InvalidName(f"pointer {path} holds non-ASCII bytes; expected a plain version token") from None
-
-
-def _sign(raw: bytes, key: bytes) -> str:
-    return hmac.new(key, raw, hashlib.sha256).hexdigest()
-
-
-def _signing_key(explicit: bytes | None) -> bytes | None:
-    if explicit is not None:
-        if not explicit:
-            raise StoreError(
-                "signing key is empty: pass None (use $ATGP_SIGNING_KEY or no key) or a real key"
-            )
-        return explicit
-    env = os.environ.get(SIGNING_KEY_ENV, "")
-    return env.encode("utf-8") if env else None  # an empty variable means "not configured"
-
-
-def _to_json(doc: Mapping[str, Any], what: str) -> bytes:
-    try:
-        text = json.dumps(doc, indent=2, sort_keys=True, allow_nan=False, ensure_ascii=False)
-    except (TypeError, ValueError) as e:
-        # Strict JSON (no NaN, no numpy scalars): the manifest is served over HTTP as is.
-        raise StoreError(f"{what} is not strict JSON: {e}") from e
-    return (text + "\n").encode("utf-8")
+        raise InvalidName(f"{what} resolves outside the store")
 
 
 @cache
 def _library_versions() -> tuple[tuple[str, str], ...]:
+    import importlib.metadata
+    import sys
+
     found = [("python", platform.python_version())]
     for lib, module in _MODULES.items():
-        # An imported module's own version is the truth; otherwise the installed
-        # distribution's, which spares publishers and readers a one-second sklearn import.
         loaded = sys.modules.get(module)
-        version = getattr(loaded, "__version__", None) or importlib.metadata.version(lib)
+        try:
+            version = getattr(loaded, "__version__", None) or importlib.metadata.version(lib)
+        except importlib.metadata.PackageNotFoundError:
+            continue
         found.append((lib, str(version)))
     return tuple(found)
 
 
 def library_versions() -> dict[str, str]:
-    """Versions of python, numpy, scipy, scikit-learn and joblib in this process."""
+    """Versions of python and the libraries that wrote a bundle (recorded, not enforced: a
+    bundle of arrays reads the same with any numpy)."""
     return dict(_library_versions())
 
 
-def _major_minor(version: str) -> tuple[int, int] | None:
-    m = re.match(r"(\d+)\.(\d+)", version)
-    return (int(m.group(1)), int(m.group(2))) if m else None
+def _signing_key(explicit: keys.SigningKey | Literal["env"] | None) -> keys.SigningKey | None:
+    keys.check_retired_key()
+    return keys.signing_key() if explicit == FROM_ENV else explicit
+
+
+def _verify_key(explicit: Key) -> keys.VerifyKey | None:
+    keys.check_retired_key()
+    return keys.verify_key() if explicit == FROM_ENV else explicit
 
 
 # --- locking and staging ---------------------------------------------------------------
@@ -298,37 +245,16 @@ def _new_version(name_dir: Path) -> tuple[datetime, str]:
     return when, when.strftime(VERSION_FORMAT)
 
 
-def _dump(directory: Path, key: str, obj: Any, name: str) -> dict[str, Any]:
-    file = f"{key}.joblib"
-    path = directory / file
-    try:
-        with new_file(path) as f:
-            joblib.dump(obj, f)
-    except OSError:
-        raise  # disk trouble: publish reports it with the path
-    except Exception as e:  # pickling errors come in many types
-        raise StoreError(
-            f"cannot publish {name}: artifact {key!r} cannot be serialised ({type(e).__name__}: {e})"
-        ) from e
-    digest = hashlib.sha256()
-    size = 0
-    with open(path, "rb") as f:  # hash what is on disk, not what we think we wrote
-        while chunk := f.read(_CHUNK):
-            digest.update(chunk)
-            size += len(chunk)
-    return {"file": file, "sha256": digest.hexdigest(), "bytes": size}
-
-
 # --- publish ---------------------------------------------------------------------------
 
 
 def publish(
     store: Path | str,
     name: str,
-    artifacts: Mapping[str, Any],
-    manifest: Mapping[str, Any],
+    files: Mapping[str, bytes],
+    fields: Mapping[str, Any],
     *,
-    signing_key: bytes | None = None,
+    signing_key: keys.SigningKey | Literal["env"] | None = FROM_ENV,
     lock_timeout: float = LOCK_TIMEOUT_S,
 ) -> Bundle:
     """Write a new version of bundle ``name`` and make it the latest, atomically.
@@ -337,27 +263,26 @@ def publish(
     ----------
     store : path of the store (created if missing).
     name : bundle name, a plain token.
-    artifacts : key -> object; each is ``joblib.dump``-ed to ``<key>.joblib``.
-    manifest : extra JSON fields; ``name``, ``version``, ``created``, ``libraries`` and
-        ``artifacts`` are reserved and filled in here.
-    signing_key : HMAC key; default ``$ATGP_SIGNING_KEY``; with a key, ``manifest.json.sig``
-        is written.
+    files : artifact file name -> its bytes (each a plain token, e.g. ``surrogate.npz``).
+    fields : the manifest's fields other than :data:`app.bundles.manifest.IDENTITY`, which
+        are set here (format, name, version, created, sequence, libraries, artifacts).
+    signing_key : the Ed25519 key that signs the manifest and the pointers; default
+        ``$ATGP_SIGNING_KEY_FILE`` (none: unsigned).
     lock_timeout : seconds to wait for the store lock before raising StoreBusy.
-
-    Returns
-    -------
-    Bundle whose ``artifacts`` are the caller's objects and ``manifest`` the written one.
     """
     _check_token(name, "bundle name")
-    keys = sorted(_check_token(k, "artifact key", pointer_name=False) for k in artifacts)
-    reserved = sorted(set(manifest) & set(_REQUIRED))
+    for file in files:
+        _check_token(file, "artifact file", pointer_name=False)
+        if file in (MANIFEST, SIGNATURE, LATEST):
+            raise StoreError(f"cannot publish {name}: {file!r} is the store's own file name")
+    reserved = sorted(set(fields) & set(IDENTITY))
     if reserved:
-        raise StoreError(
-            f"cannot publish {name}: manifest field(s) {reserved} are reserved and set by publish"
-        )
+        raise StoreError(f"cannot publish {name}: manifest field(s) {reserved} are reserved and set by publish")
     key = _signing_key(signing_key)
-    fields = dict(manifest)
-    _to_json(fields, f"manifest for {name}")  # fail before writing any large artifact
+    artifacts = {f: {"file": f, "sha256": sha256(data), "bytes": len(data)} for f, data in sorted(files.items())}
+    identity = {"format": 2, "name": name, "version": "0", "created": "-", "sequence": 1,
+                "libraries": library_versions(), "artifacts": artifacts}  # fmt: skip
+    Manifest.from_dict({**fields, **identity}, f"{name} (new)")  # refuse bad fields before writing anything
     root = Path(store)
     staging_root = root / STAGING
     try:
@@ -367,7 +292,8 @@ def publish(
             _remove_stale_staging(staging_root)
             stage = _Staging(staging_root)
         try:
-            entries = {k: _dump(stage.path, k, artifacts[k], name) for k in keys}
+            for file, data in files.items():
+                write_new(stage.path / file, data)
             with _store_lock(root, lock_timeout):
                 name_dir = root / name
                 if not name_dir.exists():
@@ -375,88 +301,131 @@ def publish(
                     fsync_dir(root)
                 _check_inside(root, name_dir, f"bundle name {name!r}")
                 when, version = _new_version(name_dir)
-                doc = {
-                    **fields,
-                    "name": name,
-                    "version": version,
-                    "created": when.isoformat(timespec="microseconds").replace("+00:00", "Z"),
-                    "libraries": library_versions(),
-                    "artifacts": entries,
-                }
-                # The manifest is written under the lock because it carries the version,
-                # which is only unique once chosen under the lock; it is small.
-                raw = _to_json(doc, f"manifest for {name}")
+                sequence = next_sequence(root, name)
+                # The manifest is written under the lock: its version and sequence are only
+                # unique once chosen under the lock. It is small.
+                created = when.isoformat(timespec="microseconds").replace("+00:00", "Z")
+                manifest = Manifest.from_dict(
+                    {**fields, **identity, "version": version, "created": created, "sequence": sequence}, name
+                )
+                raw = manifest.to_bytes()
+                written = {**files, MANIFEST: raw}
                 write_new(stage.path / MANIFEST, raw)
                 if key is not None:
-                    write_new(stage.path / SIGNATURE, _sign(raw, key).encode("ascii"))
+                    signature = json.dumps(key.sign("manifest", raw)).encode("ascii")
+                    write_new(stage.path / SIGNATURE, signature)
+                    written[SIGNATURE] = signature
                 fsync_dir(stage.path)
                 target = name_dir / version
                 os.rename(stage.path, target)
                 stage.published = True
                 fsync_dir(name_dir)
                 fsync_dir(staging_root)
-                _write_pointer(root, name_dir / LATEST, version)
-                _write_pointer(root, root / LATEST, f"{name}/{version}")
+                for pointer, label in ((name_dir / LATEST, f"{name}/{LATEST}"), (root / LATEST, LATEST)):
+                    write_pointer(root, pointer, pointer_record(label, name, version, sequence, raw), key)
         finally:
             stage.close()
     except OSError as e:
         where = f" ({e.filename})" if e.filename else ""
         raise StoreError(f"cannot publish {name} to store {root}: {e.strerror or e}{where}") from e
-    return Bundle(name, version, target, json.loads(raw), dict(artifacts))
+    return Bundle(name, version, manifest, written, target)
+
+
+def point(
+    store: Path | str,
+    name: str,
+    version: str,
+    reason: str,
+    *,
+    signing_key: keys.SigningKey | Literal["env"] | None = FROM_ENV,
+    lock_timeout: float = LOCK_TIMEOUT_S,
+) -> dict[str, Any]:
+    """Point ``name``'s latest (and the store's, if it names ``name``) at an existing
+    ``version``: a deliberate rollback, recorded as such with ``reason`` and the next
+    sequence, so that verifying loaders accept it and log it. Returns the new record."""
+    _check_token(name, "bundle name")
+    _check_token(version, "bundle version")
+    key = _signing_key(signing_key)
+    root = Path(store)
+    with _store_lock(root, lock_timeout):
+        raw = read_regular(root / name / version / MANIFEST, MANIFEST_MAX, f"bundle {name}/{version}: {MANIFEST}")
+        if raw is None:
+            raise BundleNotFound(f"bundle {name}/{version} does not exist in the store")
+        Manifest.from_bytes(raw, f"{name}/{version}")
+        current = read_pointer(root, root / name / LATEST)
+        was = None if current is None else current["record"]["version"]
+        sequence = next_sequence(root, name)
+        rollback = {"from": was, "reason": " ".join(reason.split())}
+        record = pointer_record(f"{name}/{LATEST}", name, version, sequence, raw, rollback=rollback)
+        write_pointer(root, root / name / LATEST, record, key)
+        default = read_pointer(root, root / LATEST)
+        if default is not None and default["record"]["name"] == name:
+            write_pointer(root, root / LATEST, {**record, "pointer": LATEST}, key)
+    return record
 
 
 # --- resolve, list, load ---------------------------------------------------------------
 
 
+def _follow(root: Path, label: str, path: Path) -> dict[str, Any]:
+    doc = read_pointer(root, path)
+    if doc is None:
+        raise BundleNotFound(
+            "the store has no default bundle (publish one first)" if label == LATEST else f"bundle {label.split('/')[0]} has no latest pointer"
+        )
+    record: dict[str, Any] = doc["record"]
+    _check_token(record.get("name"), f"bundle name in pointer {label}")
+    _check_token(record.get("version"), f"bundle version in pointer {label}")
+    return doc
+
+
 def resolve(store: Path | str, name: str | None = None, version: str | None = None) -> tuple[str, str]:
-    """The (name, version) that ``load`` would open, following latest pointers.
+    """The (name, version) that ``load`` would open, following latest pointers (unverified).
 
     ``name=None`` means the store's default bundle (``<store>/latest``); a ``version``
     given with ``name=None`` is taken as a version of the default bundle's name.
     ``version=None`` means ``<store>/<name>/latest``.
     """
+    name, version, _ = _resolve(Path(store), name, version)
+    return name, version
+
+
+def _resolve(root: Path, name: str | None, version: str | None) -> tuple[str, str, dict[str, Any] | None]:
     if name is not None:
         _check_token(name, "bundle name")
     if version is not None:
         _check_token(version, "bundle version")
-    root = Path(store)
     if not root.is_dir():
-        raise BundleNotFound(f"store {root} does not exist or is not a directory")
+        raise BundleNotFound("the store does not exist or is not a directory")
+    pointer = None
     if name is None:
-        pointer = root / LATEST
-        text = _read_pointer(pointer)
-        if text is None:
-            raise BundleNotFound(
-                f"store {root} has no default bundle: {pointer} is missing (publish one first)"
-            )
-        parts = text.split("/")
-        if len(parts) != 2:
-            raise InvalidName(f"pointer {pointer} should hold 'name/version', found {text[:80]!r}")
-        name = _check_token(parts[0], f"bundle name in pointer {pointer}")
-        if version is None:
-            version = _check_token(parts[1], f"bundle version in pointer {pointer}")
+        pointer = _follow(root, LATEST, root / LATEST)
+        name = str(pointer["record"]["name"])
+        if version is not None:
+            pointer = None  # an explicit version of the default's name
+        else:
+            version = str(pointer["record"]["version"])
     name_dir = root / name
     if not name_dir.is_dir():
-        raise BundleNotFound(f"store {root} has no bundle named {name!r}")
+        raise BundleNotFound(f"the store has no bundle named {name!r}")
     _check_inside(root, name_dir, f"bundle {name}")
     if version is None:
-        pointer = name_dir / LATEST
-        text = _read_pointer(pointer)
-        if text is None:
-            raise BundleNotFound(f"bundle {name} has no latest pointer: {pointer} is missing")
-        version = _check_token(text, f"bundle version in pointer {pointer}")
+        pointer = _follow(root, f"{name}/{LATEST}", name_dir / LATEST)
+        version = str(pointer["record"]["version"])
+        if pointer["record"]["name"] != name:
+            raise InvalidName(f"pointer {name}/{LATEST} names bundle {pointer['record']['name']!r}")
     path = name_dir / version
     _check_inside(root, path, f"bundle {name}/{version}")
     if not path.is_dir():
-        raise BundleNotFound(f"bundle {name}/{version} does not exist in store {root}")
-    return name, version
+        raise BundleNotFound(f"bundle {name}/{version} does not exist in the store")
+    return name, version, pointer
 
 
 def list_bundles(store: Path | str) -> list[tuple[str, str]]:
     """Sorted (name, version) of every published bundle; a missing store lists nothing.
 
     Only directories under valid names holding a ``manifest.json`` count; ``.staging`` and
-    pointers never do. Contents are not verified here (``load(..., artifacts=False)`` does).
+    pointers never do. Contents are not verified here (:func:`load` does).
     """
     root = Path(store)
     if not root.is_dir():
@@ -476,164 +445,25 @@ def list_bundles(store: Path | str) -> list[tuple[str, str]]:
     return sorted(found)
 
 
-def _parse_manifest(raw: bytes, bid: str, name: str, version: str) -> dict[str, Any]:
-    try:
-        doc = json.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError as e:
-        raise BundleInvalid(f"bundle {bid}: {MANIFEST} is not UTF-8 ({e.reason} at byte {e.start})") from e
-    except json.JSONDecodeError as e:
-        raise BundleInvalid(
-            f"bundle {bid}: {MANIFEST} is not valid JSON ({e.msg} at line {e.lineno} column {e.colno})"
-        ) from e
-    if not isinstance(doc, dict):
-        raise BundleInvalid(f"bundle {bid}: {MANIFEST}: expected a JSON object, found {type(doc).__name__}")
-    missing = [k for k in _REQUIRED if k not in doc]
-    if missing:
-        raise BundleInvalid(f"bundle {bid}: {MANIFEST} lacks required field(s) {missing}")
-    if (doc["name"], doc["version"]) != (name, version):
-        # A signed manifest copied to another path would otherwise pass as that bundle.
-        raise BundleInvalid(
-            f"bundle {bid}: {MANIFEST} says it is {doc['name']}/{doc['version']}, expected {name}/{version}"
-        )
-    return doc
+def verify_files(name: str, version: str, files: Mapping[str, bytes], key: Key = FROM_ENV) -> Bundle:
+    """The bundle that ``files`` (file name -> bytes, as :attr:`Bundle.files`, e.g. shipped
+    to a Dask worker) make, checked as :func:`load` checks one on disk."""
+    return verify(name, version, files, _verify_key(key))
 
 
-def _check_libraries(bid: str, recorded: object) -> None:
-    if not isinstance(recorded, dict):
-        raise BundleInvalid(
-            f"bundle {bid}: {MANIFEST}: 'libraries' must be an object, found {type(recorded).__name__}"
-        )
-    ours = library_versions()
-    for lib in (*_EXACT, *_MINOR):
-        theirs = recorded.get(lib)
-        if not isinstance(theirs, str):
-            raise LibraryMismatch(
-                f"bundle {bid}: {MANIFEST} records no {lib} version (found {theirs!r}); "
-                f"this process has {lib} {ours[lib]}"
-            )
-        if lib in _EXACT:
-            ok, rule = theirs == ours[lib], "exactly"
-        else:
-            mm = _major_minor(theirs)
-            ok, rule = mm is not None and mm == _major_minor(ours[lib]), "in major.minor"
-        if not ok:
-            raise LibraryMismatch(
-                f"bundle {bid}: {MANIFEST}: written with {lib} {theirs}, this process has {lib} {ours[lib]}; "
-                f"{lib} must match {rule} to load the bundle's pickles safely"
-            )
+def load(store: Path | str, name: str | None = None, version: str | None = None, *, key: Key = FROM_ENV) -> Bundle:
+    """Open a bundle and verify it in full; its files are then the verified bytes.
 
-
-def _artifact_entries(bid: str, listed: object) -> list[tuple[str, str, str, int]]:
-    if not isinstance(listed, dict):
-        raise BundleInvalid(
-            f"bundle {bid}: {MANIFEST}: 'artifacts' must be an object, found {type(listed).__name__}"
-        )
-    entries = []
-    for key, entry in listed.items():
-        where = f"bundle {bid}: {MANIFEST}: artifacts[{key!r}]"
-        if not _is_token(key):
-            raise BundleInvalid(f"{where}: the key is not a plain safe token")
-        if not isinstance(entry, dict):
-            raise BundleInvalid(
-                f"{where}: expected an object with file, sha256, bytes, found {type(entry).__name__}"
-            )
-        file, sha, size = entry.get("file"), entry.get("sha256"), entry.get("bytes")
-        if not _is_token(file):
-            raise BundleInvalid(f"{where}: 'file' must be a plain file name in the bundle, found {file!r}")
-        if not (isinstance(sha, str) and _SHA256.fullmatch(sha)):
-            raise BundleInvalid(f"{where}: 'sha256' must be 64 lowercase hex digits, found {sha!r}")
-        if not (isinstance(size, int) and not isinstance(size, bool) and size >= 0):
-            raise BundleInvalid(f"{where}: 'bytes' must be a non-negative integer, found {size!r}")
-        assert isinstance(file, str)
-        entries.append((key, file, sha, size))
-    return entries
-
-
-def _verified_bytes(path: Path, bid: str, key: str, file: str, sha: str, size: int, keep: bool) -> bytes:
-    """Check one artifact's size and SHA-256; return its bytes if ``keep``."""
-    digest = hashlib.sha256()
-    chunks: list[bytes] = []
-    try:
-        with open(path / file, "rb") as f:
-            found = os.fstat(f.fileno()).st_size
-            if found != size:
-                how = "truncated" if found < size else "longer than recorded"
-                raise BundleInvalid(f"bundle {bid}: {file}: expected {size} bytes, found {found} ({how})")
-            while chunk := f.read(_CHUNK):
-                digest.update(chunk)
-                if keep:
-                    chunks.append(chunk)
-    except FileNotFoundError:
-        raise BundleInvalid(
-            f"bundle {bid}: {file}: artifact {key!r} is listed in {MANIFEST} but the file is missing"
-        ) from None
-    except OSError as e:
-        raise BundleInvalid(f"bundle {bid}: {file}: cannot be read ({e.strerror})") from e
-    if digest.hexdigest() != sha:
-        raise BundleInvalid(
-            f"bundle {bid}: {file}: sha256 mismatch: expected {sha}, found {digest.hexdigest()}"
-        )
-    return b"".join(chunks)
-
-
-def load(
-    store: Path | str,
-    name: str | None = None,
-    version: str | None = None,
-    *,
-    artifacts: bool = True,
-    signing_key: bytes | None = None,
-) -> Bundle:
-    """Open a bundle, verify it in full, and (unless ``artifacts=False``) unpickle it.
-
-    Order: names and pointers; ``manifest.json`` read; its signature when a key is given
-    or ``$ATGP_SIGNING_KEY`` is set; its fields; library versions (scikit-learn and joblib
-    equal, numpy and scipy equal in major.minor); size and SHA-256 of every artifact; and
-    only then ``joblib.load`` of the verified bytes. ``artifacts=False`` does all of the
-    checks and skips the unpickling.
+    Order: names and pointers; ``manifest.json`` read (never through a symlink); its
+    signature when a verify key is given or ``$ATGP_VERIFY_KEY_FILE`` is set, and the
+    pointer's (signed, naming this manifest, not older than a signed bundle of the name);
+    its fields; the size and SHA-256 of every artifact.
     """
-    key = _signing_key(signing_key)
-    name, version = resolve(store, name, version)
-    bid = f"{name}/{version}"
-    path = Path(store) / name / version
-    try:
-        raw = (path / MANIFEST).read_bytes()
-    except FileNotFoundError:
-        raise BundleInvalid(f"bundle {bid}: {MANIFEST} is missing (expected {path / MANIFEST})") from None
-    except OSError as e:
-        raise BundleInvalid(f"bundle {bid}: {MANIFEST} cannot be read ({e.strerror})") from e
-    if key is not None:
-        try:
-            found = (path / SIGNATURE).read_bytes()[:_POINTER_MAX].strip()
-        except FileNotFoundError:
-            raise SignatureError(
-                f"bundle {bid}: {SIGNATURE} is missing and a signing key is configured; "
-                "unsigned bundles are refused"
-            ) from None
-        except OSError as e:
-            raise SignatureError(f"bundle {bid}: {SIGNATURE} cannot be read ({e.strerror})") from e
-        # Constant-time comparison; the expected value is never echoed, since that would
-        # hand whoever edited the manifest a valid signature for it.
-        if not hmac.compare_digest(_sign(raw, key).encode("ascii"), found):
-            raise SignatureError(
-                f"bundle {bid}: {SIGNATURE} does not match the HMAC-SHA256 of {MANIFEST} under the "
-                "configured key (wrong key, or the manifest or signature was altered)"
-            )
-    manifest = _parse_manifest(raw, bid, name, version)
-    _check_libraries(bid, manifest["libraries"])
-    entries = _artifact_entries(bid, manifest["artifacts"])
-    # Every file is verified before the first joblib.load: unpickling runs code.
-    payloads = {
-        k: _verified_bytes(path, bid, k, file, sha, size, artifacts) for k, file, sha, size in entries
-    }
-    loaded: dict[str, Any] = {}
-    if artifacts:
-        files = {k: file for k, file, _, _ in entries}
-        for k, data in payloads.items():
-            try:
-                loaded[k] = joblib.load(io.BytesIO(data))
-            except Exception as e:  # anything an unpickler raises
-                raise BundleInvalid(
-                    f"bundle {bid}: {files[k]}: artifact {k!r} failed to load ({type(e).__name__}: {e})"
-                ) from e
-    return Bundle(name, version, path, manifest, loaded)
+    vkey = _verify_key(key)
+    root = Path(store)
+    name, version, pointer = _resolve(root, name, version)
+    path = root / name / version
+    bundle = verify(name, version, read_files(path, f"{name}/{version}"), vkey)
+    if pointer is not None:
+        check_pointer(root, bundle, pointer, vkey)
+    return Bundle(name, version, bundle.manifest, bundle.files, path, None if pointer is None else pointer["record"])

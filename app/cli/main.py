@@ -92,11 +92,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         labels=labels,
     )
     bar.close()  # the loop may stop before its label budget
-    t = bundle.manifest["training"]
+    t = bundle.manifest.training
     measured = f"; measured {t['labels']['measured']} trajectories in {len(t['labels']['calls'])} calls" if labels else ""
     if not args.quiet:
         print(
-            f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
+            f"published {bundle.name}/{bundle.version} in {_store(args)}: "
             f"{t['target_labels']} target labels, {t['source_samples']} source samples, "
             f"stopped on {t['stopped']}, {t['seconds']:.1f} s"
             + measured
@@ -423,10 +423,10 @@ def cmd_campaign_publish(args: argparse.Namespace) -> int:
     campaign = Campaign.open(Path(args.dir))
     with _replaying(campaign.config, args.quiet) as progress:
         bundle = campaign.publish(_store(args), args.name, progress)
-    t = bundle.manifest["training"]
+    t = bundle.manifest.training
     if not args.quiet:
         print(
-            f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
+            f"published {bundle.name}/{bundle.version} in {_store(args)}: "
             f"{t['labels']['measured']} measured trajectories, stopped on {t['stopped']}"
         )
     return 0

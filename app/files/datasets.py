@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from app.domain.study import SPEC_STUDY, InputError, Study
 from app.errors import BadFile
-from app.files.npzfile import read_npy_header
+from app.files.npzfile import check_npy, check_npz, read_npy_header
 
 __all__ = [
     "MEASURED_COLUMNS",
@@ -73,10 +73,20 @@ def _open(path: Path, mmap: bool) -> object:
             zipped = head.read(4) in (b"PK\x03\x04", b"PK\x05\x06")
         if zipped and not zipfile.is_zipfile(path):
             raise zipfile.BadZipFile("File is not a zip file")
-        return np.load(path, allow_pickle=False, mmap_mode="r" if mmap else None)
+        if not zipped:
+            check_npy(path)  # before numpy allocates what the header declares
+        loaded = np.load(path, allow_pickle=False, mmap_mode="r" if mmap else None)
+        if isinstance(loaded, np.lib.npyio.NpzFile):
+            assert loaded.zip is not None
+            try:
+                check_npz(loaded.zip)
+            except ValueError:
+                loaded.close()
+                raise
+        return loaded
     except FileNotFoundError:
         raise DataError(f"{path}: no such file") from None
-    except (ValueError, TypeError) as exc:  # object arrays (pickles), malformed headers, a shape of (True, …)
+    except (ValueError, TypeError, SyntaxError) as exc:  # pickles, malformed or lying headers, a bomb
         raise DataError(f"{path}: not a plain numeric NPY/NPZ file ({exc})") from None
     except (OSError, zipfile.BadZipFile, EOFError) as exc:
         raise DataError(f"{path}: cannot be read as NPY/NPZ ({exc})") from None
@@ -132,12 +142,13 @@ def load_measured(path: Path, k: int, study: Study, what: str) -> NDArray[np.flo
         with open(path, "rb") as f:
             if f.read(6) != b"\x93NUMPY":
                 raise DataError(f"{what}: not an NPY file")
+        check_npy(path)
         loaded = np.load(path, allow_pickle=False)
     except DataError:
         raise
     except FileNotFoundError:
         raise DataError(f"{what}: no such file") from None
-    except ValueError as exc:  # a pickle (object array), a malformed header
+    except (ValueError, SyntaxError) as exc:  # a pickle (object array), a malformed or lying header
         raise DataError(f"{what}: not a plain numeric NPY file ({exc})") from None
     except (OSError, EOFError) as exc:
         raise DataError(f"{what}: cannot be read as NPY ({exc})") from None

@@ -11,14 +11,20 @@ adds the members known only at the end, the CRCs and the central directory.
 data only; ``numpy.load`` and ``zipfile`` read it as they read savez's. Kept because it
 beats ``savez`` in time and memory (``bench/bench_npz.py``, docs/benchmarks.md "NPZ
 writer"). :func:`read_npy_header` is the one reader of an NPY header for the service's
-bodies and the command line's files. This module imports nothing of the project.
+bodies and the command line's files, and :func:`check_npy` and :func:`check_npz` check a
+file's headers against what it holds before anything is allocated: a member that would
+inflate beyond :data:`MAX_INFLATION` (a "zip bomb"), or a header declaring a shape larger
+than its data, is refused. :func:`read_npz` reads a whole checked NPZ from bytes (a
+bundle's arrays). This module imports nothing of the project.
 """
 
 from __future__ import annotations
 
 import io
+import math
 import os
 import struct
+import zipfile
 import zlib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -27,7 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["NpzWriter", "npz_bytes", "read_npy_header"]
+__all__ = ["MAX_INFLATION", "NpzWriter", "check_npy", "check_npz", "npz_bytes", "read_npy_header", "read_npz"]
 
 # ZIP records (PKWARE APPNOTE 4.3.7, 4.3.12, 4.3.14-16, 4.5.3), little-endian, stored members.
 _LOCAL = struct.Struct("<IHHHHHIIIHH")
@@ -43,6 +49,11 @@ _DOS_DATE = (0 << 9) | (1 << 5) | 1  # 1980-01-01, 00:00:00
 _FILE_MODE = 0o600 << 16
 _FULL = 0xFFFFFFFF
 _CRC_OFFSET = 14  # of the CRC-32 field in a local header
+# A compressed member may inflate to at most this many times its stored size, once it is
+# larger than _SMALL_MEMBER: DEFLATE tops out near 1,032:1, numeric data compresses a few
+# times at most (a simulated DH set 5-10×, positions barely), a bomb sits near the top.
+MAX_INFLATION = 100
+_SMALL_MEMBER = 64 << 20
 
 
 def read_npy_header(stream: Any) -> tuple[tuple[int, ...], bool, np.dtype[Any]]:
@@ -206,3 +217,78 @@ def npz_bytes(arrays: Mapping[str, NDArray[Any]]) -> memoryview:
         writer.finish({})
     assert writer.buffer is not None
     return writer.buffer.data
+
+
+def _declared_bytes(shape: tuple[int, ...], dtype: np.dtype[Any]) -> int:
+    return math.prod(shape) * dtype.itemsize  # Python integers: no overflow
+
+
+def check_npy(path: Path) -> tuple[tuple[int, ...], bool, np.dtype[Any]]:
+    """(shape, Fortran order, dtype) of the NPY file ``path`` if its data is exactly what its
+    header declares; ValueError (one phrase) otherwise, or for object arrays."""
+    with open(path, "rb") as f:
+        shape, fortran, dtype = read_npy_header(f)
+        held = os.fstat(f.fileno()).st_size - f.tell()
+    _check_declared("the file", shape, dtype, held)
+    return shape, fortran, dtype
+
+
+def _check_declared(what: str, shape: tuple[int, ...], dtype: np.dtype[Any], held: int) -> None:
+    if dtype.hasobject:
+        raise ValueError(f"{what} holds Python objects (a pickle), which are never loaded")
+    need = _declared_bytes(shape, dtype)
+    if need != held:
+        raise ValueError(
+            f"{what} declares shape {shape} of {dtype} ({need:,} bytes) but holds {held:,} bytes of data"
+            + (" (truncated)" if need > held else "")
+        )
+
+
+def check_npz(archive: zipfile.ZipFile) -> dict[str, tuple[tuple[int, ...], bool, np.dtype[Any]]]:
+    """Member name (without ``.npy``) -> (shape, Fortran order, dtype) of every member of an
+    NPZ archive, each checked against its size and inflation before any data is read;
+    ValueError naming the member otherwise."""
+    found = {}
+    for info in archive.infolist():
+        what = f"member {info.filename!r}"
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise ValueError(f"{what} uses compression method {info.compress_type}: only stored or deflated members are read")
+        if (
+            info.compress_type == zipfile.ZIP_DEFLATED
+            and info.file_size > _SMALL_MEMBER
+            and info.file_size > MAX_INFLATION * max(info.compress_size, 1)
+        ):
+            raise ValueError(
+                f"{what} would inflate {info.compress_size:,} bytes to {info.file_size:,}, "
+                f"more than {MAX_INFLATION}× (a zip bomb?)"
+            )
+        try:
+            with archive.open(info) as f:
+                shape, fortran, dtype = read_npy_header(f)
+                header = f.tell()
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
+            raise ValueError(f"{what} cannot be read ({exc})") from None
+        except (ValueError, SyntaxError, TypeError) as exc:
+            raise ValueError(f"{what} is not an NPY array ({exc})") from None
+        _check_declared(what, shape, dtype, info.file_size - header)
+        found[info.filename.removesuffix(".npy")] = (shape, fortran, dtype)
+    return found
+
+
+def read_npz(data: bytes) -> dict[str, NDArray[Any]]:
+    """Every member of the NPZ ``data``, checked (:func:`check_npz`) and then read without
+    pickles; ValueError naming the member for anything else."""
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(data))
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise ValueError(f"not an NPZ archive ({exc})") from None
+    with archive:
+        members = check_npz(archive)
+        out = {}
+        for key in members:
+            try:
+                with archive.open(f"{key}.npy") as f:
+                    out[key] = np.lib.format.read_array(f, allow_pickle=False)
+            except (ValueError, OSError, zipfile.BadZipFile, zlib.error, EOFError) as exc:
+                raise ValueError(f"member {key + '.npy'!r} cannot be read ({exc})") from None
+    return out

@@ -430,4 +430,4 @@ class Campaign:
                 f"({len(labels.measured)} measured): see atgp campaign next"
             ) from None
         self._check_used(labels)
-        return store.publish(store_dir, name, trained.artifacts, trained.manifest)
+        return store.publish(store_dir, name, trained.files, trained.manifest)

@@ -11,8 +11,8 @@ process and on any cluster; :meth:`Runner.map_reduce` is that loop with progress
 ``local:N``, a ``distributed.LocalCluster`` of N single-threaded worker processes started
 for the run; ``tcp://HOST:PORT`` (or ``tls://``), a running scheduler. On a cluster the
 bundle's files are sent once to every worker (:class:`Shipment`, broadcast) and loaded
-there once per worker process, before the first chunk, by :func:`app.bundles.load.load_served_model`,
-which verifies signature, library versions, sizes and hashes; a worker that cannot fails
+there once per worker process, before the first chunk, by :func:`app.bundles.load.served_model`
+after the store's checks of signature (with the public key alone), sizes and hashes; a worker that cannot fails
 the run with the store's one-line error before anything is written. A worker that dies is replaced (the nanny restarts it) and its
 chunks are run again elsewhere; since a chunk's result depends on the chunk alone, the run's
 result is the same. At most :data:`IN_FLIGHT_PER_WORKER` chunks per worker are submitted at
@@ -31,7 +31,6 @@ import importlib
 import logging
 import os
 import re
-import tempfile
 import threading
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
@@ -102,24 +101,24 @@ def check_cluster(text: str) -> str:
 # -- the model on the workers -----------------------------------------------------------
 @dataclass(frozen=True)
 class Shipment:
-    """A bundle's files, as bytes: what every worker receives once and loads from."""
+    """A verified bundle's files, as bytes, and the public key that verified them: what
+    every worker receives once and loads from (never from a path of its own)."""
 
     name: str
     version: str
     files: dict[str, bytes]
     manifest_sha256: str
+    verify_key_pem: bytes | None = None
 
     @classmethod
     def from_store(cls, store_dir: Path, name: str, version: str) -> Shipment:
-        from app.bundles import store
+        from app.bundles import keys, store
 
-        directory = Path(store_dir) / name / version
-        try:
-            files = {p.name: p.read_bytes() for p in sorted(directory.iterdir()) if p.is_file()}
-        except OSError as exc:
-            raise store.BundleInvalid(f"bundle {name}/{version}: cannot be read ({exc})") from None
-        manifest = files.get(store.MANIFEST, b"")
-        return cls(name, version, files, hashlib.sha256(manifest).hexdigest())
+        key = keys.verify_key()
+        bundle = store.load(store_dir, name, version, key=key)
+        files = dict(bundle.files)
+        pem = None if key is None else key.pem()
+        return cls(name, version, files, hashlib.sha256(files[store.MANIFEST]).hexdigest(), pem)
 
 
 _MODELS: dict[str, ServedModel] = {}  # in a worker process: manifest sha256 -> loaded model
@@ -127,19 +126,19 @@ _MODELS_LOCK = threading.Lock()
 
 
 def _worker_model(shipment: Shipment) -> ServedModel:
-    """The shipped model, loaded and verified once per process (from a private copy of its
-    files, by the same code as every other load)."""
-    from app.bundles.load import load_served_model
+    """The shipped model, verified and loaded once per process by the same code as every
+    other load: with the worker's own ``$ATGP_VERIFY_KEY_FILE`` if it has one, else the
+    public key the client verified with. Only data is read; nothing is unpickled."""
+    from app.bundles import keys, store
+    from app.bundles.load import served_model
 
     with _MODELS_LOCK:
         model = _MODELS.get(shipment.manifest_sha256)
         if model is None:
-            with tempfile.TemporaryDirectory(prefix="atgp-bundle-") as tmp:
-                directory = Path(tmp) / shipment.name / shipment.version
-                directory.mkdir(parents=True)
-                for file, data in shipment.files.items():
-                    (directory / file).write_bytes(data)
-                model = load_served_model(tmp, shipment.name, shipment.version)
+            key = keys.verify_key()
+            if key is None and shipment.verify_key_pem is not None:
+                key = keys.verify_key_from_pem(shipment.verify_key_pem, "the shipped verify key")
+            model = served_model(store.verify_files(shipment.name, shipment.version, shipment.files, key))
             _MODELS[shipment.manifest_sha256] = model
         return model
 

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.bundles import store
+from app.bundles.load import model_files
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import sample_dh
 from app.files.datasets import DataError, check_measured, load_labelled
@@ -30,11 +31,12 @@ __all__ = ["Trained", "run_training", "train"]
 
 @dataclass(frozen=True)
 class Trained:
-    """A trained model before publishing: the loop's result, the manifest and the artifacts."""
+    """A trained model before publishing: the loop's result, the manifest's fields (all but
+    the identity the store sets) and the bundle's files (:func:`app.bundles.load.model_files`)."""
 
     result: LoopResult
     manifest: dict[str, Any]
-    artifacts: dict[str, Any]
+    files: dict[str, bytes]
 
 
 def train(
@@ -51,7 +53,7 @@ def train(
     name = name or config.name
     store.check_name(name)  # refuse a name publish would refuse before training, not after
     trained = run_training(config, study, target_data, labels, progress)
-    return store.publish(store_dir, name, trained.artifacts, trained.manifest)
+    return store.publish(store_dir, name, trained.files, trained.manifest)
 
 
 def run_training(
@@ -75,13 +77,14 @@ def run_training(
             "only what the loop picks: choose selection max_std or u"
         )
     start = time.perf_counter()
+    provenance: dict[str, Any] = {}  # what only the trainer's machine knows: for admin, never public
     if target_data is not None:
         pool_dh, pool_mm = load_labelled(target_data, study)
         if len(pool_dh) < config.max_labels:
             raise ValueError(
                 f"{target_data}: {len(pool_dh)} trajectories, fewer than max_labels={config.max_labels}"
             )
-        source = str(target_data)
+        source, provenance["target_data"] = "file", str(target_data)
     else:
         pool_dh = sample_dh(config.pool_size, config.seed, study)
         pool_mm = None
@@ -115,8 +118,10 @@ def run_training(
     }
     if model.features != "pca":
         summary["structure"] = model.structure_.describe()
-    if labels is not None:
-        summary["labels"] = labels.describe() | {"measured": sum(calls), "calls": calls}
+    if labels is not None:  # how many in public; what measured them (a command line, a path) for admin
+        described = labels.describe()
+        summary["labels"] = {"source": described.get("source"), "measured": sum(calls), "calls": calls}
+        provenance["labels"] = described
     manifest = {
         "config": config.model_dump(),
         "seed": config.seed,
@@ -127,6 +132,6 @@ def run_training(
         "tolerance_mm": study.tolerance_mm,
         "fallback_std_mm": model.fallback_std_mm_.tolist(),
         "training": summary,
+        "provenance": provenance,
     }
-    artifacts = {"preprocessing": chain, "regressors": model.regressors_}
-    return Trained(result, manifest, artifacts)
+    return Trained(result, manifest, model_files(*model.to_state()))

@@ -143,8 +143,8 @@ def test_pickles_are_refused_never_run(tmp_path: Path) -> None:
     raw = tmp_path / "raw.npy"
     raw.write_bytes(pickle.dumps(_Bomb(marker)))
     _refused(load_dh, npy, match="not a plain numeric NPY/NPZ file")
-    _refused(load_dh, npz, match="key 'dh' is not a plain numeric array")
-    _refused(load_labelled, npz, match="key 'dh' is not a plain numeric array")
+    _refused(load_dh, npz, match="member 'dh.npy' holds Python objects")
+    _refused(load_labelled, npz, match="member 'dh.npy' holds Python objects")
     _refused(load_dh, raw, match="not a plain numeric NPY/NPZ file")
     _refused(load_labelled, raw, match="not a plain numeric NPY/NPZ file")
     assert not marker.exists()
