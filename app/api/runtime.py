@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 
 from app.api.metrics import Metrics
 from app.api.settings import Settings
+from app.bundles.manifest import Manifest
 from app.scoring import Scores, ServedModel, score
 
 __all__ = [
@@ -66,7 +67,8 @@ class Source(Protocol):
 
 class StoreSource:
     """The bundles of ``settings.store``: the names ``settings.models`` lists, else every name
-    in the store, each at its latest version.
+    in the store, each at its latest version, verified with ``$ATGP_VERIFY_KEY_FILE``'s
+    public key when it is set (the first plan logs, in one line, which it is).
 
     The default is ``settings.model`` (at ``settings.model_version``), else the store's
     latest bundle (``<store>/latest``: that name and version, or that name at
@@ -75,9 +77,14 @@ class StoreSource:
     cannot be followed serves nothing: its default is unknown, and the reason says why.
     """
 
+    announced = False
+
     def plan(self, settings: Settings) -> Plan:
         from app.bundles import store  # lazy: the store is optional until serving
 
+        if not self.announced:
+            self.announced = True
+            _announce_verification()
         root = settings.store
         names = list(settings.models or dict.fromkeys(name for name, _ in store.list_bundles(root)))
         default, version = settings.model, settings.model_version
@@ -103,14 +110,34 @@ class StoreSource:
         return served
 
 
+def _announce_verification() -> None:
+    import os
+
+    from app.bundles import keys
+
+    path = os.environ.get(keys.VERIFY_KEY_FILE_ENV)
+    if path:
+        _log.info("bundles are verified", extra={"verify_key_file": path})
+    else:
+        _log.warning(
+            f"bundles are NOT verified: {keys.VERIFY_KEY_FILE_ENV} is not set, so any bundle written to the store "
+            "is served; set it to the trainer's public key (docs/bundles.md)"
+        )
+
+
 @dataclass(frozen=True)
 class Loaded:
-    """A served model plus what every response reuses, computed once per load."""
+    """A served model plus what every response reuses, computed once per load.
+
+    ``manifest_json`` is the public manifest (:meth:`app.bundles.manifest.Manifest.public`:
+    no local paths, no command lines); ``admin_manifest_json`` the whole one, for ``admin``.
+    """
 
     model: ServedModel
     ref: dict[str, str]  # {"name", "version"}
     nominal_mm: list[list[float]]
     manifest_json: bytes
+    admin_manifest_json: bytes
 
     @property
     def name(self) -> str:
@@ -249,13 +276,13 @@ class Runtime:
             raise ValueError(f"tolerance_mm must be finite and > 0, got {model.tolerance_mm}")
         score(model, study.nominal_dh()[None])  # a model that cannot score its nominal trajectory is not ready
         ref = {"name": str(model.name), "version": str(model.version)}
-        manifest = {**_jsonable(model.manifest), **ref, "tolerance_mm": model.tolerance_mm}
-        manifest.setdefault("nominal_mm", nominal.tolist())
+        manifest = Manifest.from_dict(_jsonable(model.manifest), f"{model.name}/{model.version}")
+        served = {**ref, "tolerance_mm": model.tolerance_mm}
         try:
-            manifest_json = json.dumps(manifest, allow_nan=False).encode()
+            public, full = (json.dumps(doc | served, allow_nan=False).encode() for doc in (manifest.public(), manifest.to_dict()))
         except ValueError as exc:  # NaN or infinity
             raise ValueError(f"the manifest is not strict JSON: {exc}") from None
-        return Loaded(model=model, ref=ref, nominal_mm=nominal.tolist(), manifest_json=manifest_json)
+        return Loaded(model=model, ref=ref, nominal_mm=nominal.tolist(), manifest_json=public, admin_manifest_json=full)
 
 
 def _jsonable(value: Any) -> Any:

@@ -18,6 +18,7 @@ from typing import Annotated, Any, Literal, cast
 from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, Strict, create_model
 from pydantic.types import FailFast
 
+from app.bundles.manifest import Artifact, Manifest
 from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study
 from app.scoring import OUTPUTS
 
@@ -150,51 +151,37 @@ class Problem(BaseModel):
     errors: list[ProblemField]
 
 
-# What app.runs.train writes (store.publish adds name, version, created, libraries, artifacts);
-# tests/api/test_schemas.py holds it to a trained bundle's manifest.
-_MANIFEST_EXAMPLE: dict[str, Any] = {
+# The public manifest of a default-preset bundle, made by the one manifest model (so it
+# cannot drift from what the store writes); tests/api/test_openapi.py holds the schema to it.
+_MANIFEST_EXAMPLE: dict[str, Any] = Manifest(
+    format=2,
     **_MODEL_EXAMPLE,
-    "created": "2026-01-01T00:00:00.000000Z",
-    "libraries": {"numpy": "2.4.6", "scikit-learn": "1.9.1", "python": "3.11.7"},
-    "artifacts": {
-        "preprocessing": {"file": "preprocessing.joblib", "sha256": "5e98…", "bytes": 33667},
-        "regressors": {"file": "regressors.joblib", "sha256": "d65a…", "bytes": 4710177},
+    created="2026-01-01T00:00:00.000000Z",
+    sequence=1,
+    libraries={"python": "3.11.7", "numpy": "2.4.6", "scikit-learn": "1.9.1"},
+    artifacts={
+        "surrogate.json": Artifact(file="surrogate.json", sha256="5e98" + "0" * 60, bytes=7638),
+        "surrogate.npz": Artifact(file="surrogate.npz", sha256="d65a" + "0" * 60, bytes=4748294),
     },
-    "config": {"preset": "default", "seed": 0, "pool_size": 20000, "max_labels": 30},
-    "seed": 0,
-    "study": SPEC_STUDY.to_dict(),
-    "model": {"features": "kinematic", "kernel": "linear", "angle_squares": "largest"},
-    "schema": SPEC_STUDY.io_schema(),
-    "nominal_mm": [[109.4, 601.997, 350.181], ["…"]],
-    "tolerance_mm": 1.35,
-    "training": {
-        "target_labels": 26,
-        "source_samples": 100,
-        "stopped": "target",
-        "seconds": 2.75,
-        "structure": {"kind": "kinematic", "inputs": ["a2", "a3", "d1", "…"], "features": ["a2", "…"]},
-    },
-}
+    study=SPEC_STUDY.to_dict(),
+    config={"preset": "default", "seed": 0, "pool_size": 20000, "max_labels": 30},
+    seed=0,
+    model={"features": "kinematic", "kernel": "linear", "angle_squares": "largest", "prior": "none"},
+    schema_=SPEC_STUDY.io_schema(),
+    nominal_mm=SPEC_STUDY.nominal_trajectory_mm()[:1].tolist(),
+    tolerance_mm=1.35,
+    fallback_std_mm=[0.0026, 0.0027, 0.0011],
+    training={"target_labels": 26, "source_samples": 100, "stopped": "target", "seconds": 2.75},
+).public()
 
-
-class ModelManifest(BaseModel):
-    """The bundle's manifest as the trainer wrote it (keys not listed here pass through)."""
-
-    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [_MANIFEST_EXAMPLE]})
-
-    name: str
-    version: str
-    created: str | None = None
-    study: dict[str, Any] = Field(description="The study file the bundle was trained on (STUDY.md).")
-    config: dict[str, Any] = Field(default_factory=dict, description="The full training config.")
-    schema_: dict[str, Any] = Field(default_factory=dict, alias="schema")
-    nominal_mm: list[list[float]]
-    tolerance_mm: float = Field(
-        description="The served default tolerance (ATGP_TOLERANCE_MM overrides the bundle's)."
-    )
-    training: dict[str, Any] = Field(
-        default_factory=dict, description="Labels used, FK calls, the loop's history, the model's structure."
-    )
+# The manifest as anyone with ``read`` sees it: every field of the manifest but
+# ``provenance`` (local paths and command lines: admin only).
+ModelManifest = create_model(
+    "ModelManifest",
+    __config__=ConfigDict(populate_by_name=True, json_schema_extra={"examples": [_MANIFEST_EXAMPLE]}),
+    __doc__="The bundle's public manifest: identity, format, study, config, schema and the training summary.",
+    **{k: (f.annotation, f) for k, f in Manifest.model_fields.items() if k != "provenance"},  # type: ignore[call-overload]
+)
 
 
 class ColumnSpec(BaseModel):

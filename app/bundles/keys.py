@@ -18,7 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from app.errors import BadFile, BadInput, BundleRefused
+from app.bundles.errors import StoreError
+from app.errors import BadFile, BadInput
 
 __all__ = [
     "RETIRED_KEY_ENV",
@@ -47,7 +48,7 @@ class KeyFileError(BadFile):
 def check_retired_key() -> None:
     """Refuse the HMAC key of earlier versions, saying what replaced it."""
     if os.environ.get(RETIRED_KEY_ENV):
-        raise BundleRefused(
+        raise StoreError(
             f"{RETIRED_KEY_ENV} (a shared HMAC secret) is no longer read: bundles are signed with Ed25519; "
             f"make a pair with `atgp keys new --out DIR`, give the trainer {SIGNING_KEY_FILE_ENV}=DIR/NAME.key "
             f"and loaders {VERIFY_KEY_FILE_ENV}=DIR/NAME.pub, and unset {RETIRED_KEY_ENV}"

@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from app.errors import BundleRefused
+from app.bundles.errors import BundleInvalid
 
 __all__ = ["FORMAT", "IDENTITY", "Artifact", "Manifest", "ManifestError", "manifest_bytes"]
 
@@ -25,7 +25,7 @@ IDENTITY = ("format", "name", "version", "created", "sequence", "libraries", "ar
 _TOKEN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 
 
-class ManifestError(BundleRefused):
+class ManifestError(BundleInvalid):
     """A manifest that cannot be read as this version's: the message names the bundle and field."""
 
 

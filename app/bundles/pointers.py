@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
@@ -37,6 +38,11 @@ LATEST = "latest"
 STAGING = ".staging"
 _POINTER_MAX = 4096
 _log = logging.getLogger("atgp.bundles")
+# The highest sequence this process has accepted per (store, pointer): a running service
+# refuses a pointer put back. Across restarts only the signed bundles' own sequences can
+# tell (check_pointer), so a store only the trainer can write is what keeps that honest.
+_ACCEPTED: dict[tuple[str, str], int] = {}
+_ACCEPTED_LOCK = threading.Lock()
 
 
 # --- pointers ---------------------------------------------------------------------------
@@ -130,6 +136,15 @@ def check_pointer(root: Path, bundle: Bundle, doc: Mapping[str, Any], key: keys.
             f"{bundle.name}/{newest[1]} (sequence {newest[0]}): a pointer put back, or an interrupted publish; "
             f"to serve {bid} on purpose run `atgp rollback --model {bundle.name} --to {bundle.version}`"
         )
+    where = (str(root.resolve()), label)
+    with _ACCEPTED_LOCK:
+        seen = _ACCEPTED.get(where, 0)
+        if record["sequence"] < seen:
+            raise SignatureError(
+                f"pointer {label} went back from sequence {seen} to {record['sequence']} ({bid}) while this "
+                "process ran: an older pointer put back; a deliberate rollback is `atgp rollback`, which moves it forward"
+            )
+        _ACCEPTED[where] = record["sequence"]
     if record.get("rollback"):
         rollback = record["rollback"]
         _log.warning(

@@ -84,21 +84,26 @@ from app.bundles.verify import (
 from app.files.atomic import fsync_dir, locked, write_new
 
 __all__ = [
+    "FROM_ENV",
+    "LATEST",
     "MANIFEST",
     "SIGNATURE",
     "Bundle",
     "BundleInvalid",
     "BundleNotFound",
     "InvalidName",
+    "Key",
     "SignatureError",
     "StoreBusy",
     "StoreError",
     "check_name",
+    "is_token",
     "library_versions",
     "list_bundles",
     "load",
     "point",
     "publish",
+    "read_regular",
     "resolve",
     "verify_files",
 ]
@@ -118,7 +123,8 @@ Key = keys.VerifyKey | None | Literal["env"]
 # --- small helpers ---------------------------------------------------------------------
 
 
-def _is_token(value: object) -> bool:
+def is_token(value: object) -> bool:
+    """Whether ``value`` is a plain safe path component: 1-64 of [A-Za-z0-9._-], no ``..``."""
     return isinstance(value, str) and _TOKEN.fullmatch(value) is not None and ".." not in value
 
 
@@ -127,7 +133,7 @@ def _check_token(value: object, what: str, *, pointer_name: bool = True) -> str:
 
     ``latest`` is refused as a name or version because it would collide with a pointer file.
     """
-    if not _is_token(value) or (pointer_name and value == LATEST):
+    if not is_token(value) or (pointer_name and value == LATEST):
         shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
         raise InvalidName(
             f"{what} {shown} is not a plain safe token: expected 1-64 characters of [A-Za-z0-9._-], "
@@ -282,6 +288,10 @@ def publish(
     artifacts = {f: {"file": f, "sha256": sha256(data), "bytes": len(data)} for f, data in sorted(files.items())}
     identity = {"format": 2, "name": name, "version": "0", "created": "-", "sequence": 1,
                 "libraries": library_versions(), "artifacts": artifacts}  # fmt: skip
+    try:  # strict JSON (no NaN, no numpy scalars): the manifest is served over HTTP as is
+        json.dumps(dict(fields), allow_nan=False)
+    except (TypeError, ValueError) as e:
+        raise StoreError(f"cannot publish {name}: the manifest's fields are not strict JSON ({e})") from None
     Manifest.from_dict({**fields, **identity}, f"{name} (new)")  # refuse bad fields before writing anything
     root = Path(store)
     staging_root = root / STAGING
@@ -432,11 +442,11 @@ def list_bundles(store: Path | str) -> list[tuple[str, str]]:
         return []
     found = []
     for name_dir in root.iterdir():
-        if not (_is_token(name_dir.name) and name_dir.name != LATEST and name_dir.is_dir()):
+        if not (is_token(name_dir.name) and name_dir.name != LATEST and name_dir.is_dir()):
             continue
         for path in name_dir.iterdir():
             if (
-                _is_token(path.name)
+                is_token(path.name)
                 and path.name != LATEST
                 and (path / MANIFEST).is_file()
                 and path.resolve().is_relative_to(root.resolve())

@@ -1,10 +1,10 @@
-"""The bundle store: round trip, tamper detection, path safety, signing, crashes, concurrency."""
+"""The bundle store: round trip, tamper detection, path safety, signing, pointers and
+rollback, crashes, concurrency."""
 
 from __future__ import annotations
 
 import fcntl
 import hashlib
-import hmac
 import json
 import multiprocessing as mp
 import os
@@ -14,40 +14,56 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pytest
 
+from app.bundles import keys, pointers
+from app.bundles.manifest import ManifestError
 from app.bundles.store import (
     LATEST,
     MANIFEST,
     SIGNATURE,
-    SIGNING_KEY_ENV,
     STAGING,
     Bundle,
     BundleInvalid,
     BundleNotFound,
     InvalidName,
-    LibraryMismatch,
     SignatureError,
     StoreBusy,
     StoreError,
     library_versions,
     list_bundles,
     load,
+    point,
     publish,
     resolve,
+    verify_files,
 )
+from app.domain.study import SPEC_STUDY
 
 ROOT = Path(__file__).resolve().parents[2]
 BAD_TOKENS = ["../x", "a/b", "..", ".", "", "/abs", "/tmp", "a\x00b", "x" * 65, ".hidden", "latest", "a..b"]
+FIELDS: dict[str, Any] = {
+    "study": SPEC_STUDY.to_dict(),
+    "config": {"preset": "test"},
+    "seed": 0,
+    "model": {},
+    "schema": {},
+    "nominal_mm": SPEC_STUDY.nominal_trajectory_mm().tolist(),
+    "tolerance_mm": 1.35,
+    "fallback_std_mm": [1e-6, 1e-6, 1e-6],
+    "training": {"kind": "test"},
+}
+DATA = {"x.bin": bytes(range(256)) * 40, "meta.json": b'{"k": [1, 2]}'}
 
 
 @pytest.fixture(autouse=True)
-def _no_env_key(monkeypatch: pytest.MonkeyPatch) -> None:
+def _no_env_keys(monkeypatch: pytest.MonkeyPatch) -> None:
     # A key in the developer's environment would change what every test means.
-    monkeypatch.delenv(SIGNING_KEY_ENV, raising=False)
+    for name in (keys.SIGNING_KEY_FILE_ENV, keys.VERIFY_KEY_FILE_ENV, keys.RETIRED_KEY_ENV):
+        monkeypatch.delenv(name, raising=False)
 
 
 @pytest.fixture
@@ -55,17 +71,15 @@ def store(tmp_path: Path) -> Path:
     return tmp_path / "store"
 
 
-class _Trap:
-    """Unpickling this runs ``os.mkdir(marker)``: the marker shows whether load unpickled it."""
-
-    def __init__(self, marker: Path) -> None:
-        self.marker = str(marker)
-
-    def __reduce__(self) -> tuple[Any, tuple[str]]:
-        return (os.mkdir, (self.marker,))
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[keys.SigningKey, keys.VerifyKey, Path]:
+    private, public, _ = keys.new_key_pair(tmp_path_factory.mktemp("keys"))
+    signing, verify = keys.signing_key(private), keys.verify_key(public)
+    assert signing is not None and verify is not None
+    return signing, verify, public
 
 
-def _one_line(exc: pytest.ExceptionInfo[StoreError], *needles: str) -> str:
+def _one_line(exc: pytest.ExceptionInfo[Any], *needles: str) -> str:
     msg = str(exc.value)
     assert "\n" not in msg
     for needle in needles:
@@ -73,11 +87,12 @@ def _one_line(exc: pytest.ExceptionInfo[StoreError], *needles: str) -> str:
     return msg
 
 
-def _small(store: Path, name: str = "m", **fields: Any) -> Bundle:
-    return publish(store, name, {"x": np.arange(10.0), "meta": {"k": [1, 2]}}, {"kind": "test", **fields})
+def _small(store: Path, name: str = "m", key: keys.SigningKey | None | Literal["env"] = "env", **training: Any) -> Bundle:
+    return publish(store, name, DATA, FIELDS | {"training": {"kind": "test", **training}}, signing_key=key)
 
 
 def _edit_manifest(bundle: Bundle, edit: Any) -> None:
+    assert bundle.path is not None
     path = bundle.path / MANIFEST
     doc = json.loads(path.read_text())
     edit(doc)
@@ -94,51 +109,43 @@ def _flip_byte(path: Path, where: int = -1) -> None:
 
 
 def test_round_trip_pointers_and_listing(store: Path) -> None:
-    model = {"w": np.linspace(0.0, 1.0, 7), "label": "gp"}
-    first = publish(store, "atgp", {"model": model, "scale": 2.5}, {"kind": "atgp", "metrics": {"rmse": 0.1}})
+    first = _small(store, "atgp", metrics={"rmse": 0.1})
     got = load(store)
     assert (got.name, got.version) == ("atgp", first.version)
-    np.testing.assert_array_equal(got.artifacts["model"]["w"], model["w"])
-    assert got.artifacts["model"]["label"] == "gp" and got.artifacts["scale"] == 2.5
+    assert got.artifact("x.bin") == DATA["x.bin"] and got.artifact("meta.json") == DATA["meta.json"]
     assert got.manifest == first.manifest
     m = got.manifest
-    assert m["kind"] == "atgp" and m["metrics"] == {"rmse": 0.1}
-    assert (m["name"], m["version"]) == ("atgp", first.version)
-    assert m["created"].endswith("Z") and m["created"][:4] == first.version[:4]
-    assert m["libraries"] == library_versions()
-    assert set(m["libraries"]) == {"python", "numpy", "scipy", "scikit-learn", "joblib"}
-    for key, entry in m["artifacts"].items():
-        data = (got.path / entry["file"]).read_bytes()
-        assert entry["file"] == f"{key}.joblib"
-        assert entry["sha256"] == hashlib.sha256(data).hexdigest() and entry["bytes"] == len(data)
-    assert (store / "atgp" / LATEST).read_text() == first.version
-    assert (store / LATEST).read_text() == f"atgp/{first.version}"
-    assert not (got.path / SIGNATURE).exists()
+    assert m.format == 2 and m.training == {"kind": "test", "metrics": {"rmse": 0.1}}
+    assert (m.name, m.version, m.sequence) == ("atgp", first.version, 1)
+    assert m.created.endswith("Z") and m.created[:4] == first.version[:4]
+    assert m.libraries == library_versions() and {"python", "numpy"} <= set(m.libraries)
+    for file, entry in m.artifacts.items():
+        assert got.path is not None
+        data = (got.path / file).read_bytes()
+        assert entry.file == file and entry.sha256 == hashlib.sha256(data).hexdigest() and entry.bytes == len(data)
+    record = json.loads((store / "atgp" / LATEST).read_text())
+    assert record["signature"] is None and record["record"]["version"] == first.version
+    assert record["record"]["manifest_sha256"] == hashlib.sha256(got.files[MANIFEST]).hexdigest()
+    assert json.loads((store / LATEST).read_text())["record"]["pointer"] == LATEST
+    assert got.path is not None and not (got.path / SIGNATURE).exists()
 
-    second = publish(store, "atgp", {"model": model}, {"kind": "atgp"})
-    assert second.version > first.version
+    second = _small(store, "atgp")
+    assert second.version > first.version and second.manifest.sequence == 2
     assert resolve(store) == resolve(store, "atgp") == ("atgp", second.version)
     assert load(store, "atgp", first.version).version == first.version
     other = _small(store, "other")
     assert resolve(store) == ("other", other.version)  # the store default follows the last publish
     assert resolve(store, "atgp") == ("atgp", second.version)
-    assert list_bundles(store) == [
-        ("atgp", first.version),
-        ("atgp", second.version),
-        ("other", other.version),
-    ]
+    assert list_bundles(store) == [("atgp", first.version), ("atgp", second.version), ("other", other.version)]
     assert list(os.scandir(store / STAGING)) == []
 
 
-def test_library_versions_are_this_process() -> None:
-    import joblib
-    import scipy
-    import sklearn
-
+def test_library_versions_are_recorded_not_enforced(store: Path) -> None:
     versions = library_versions()
-    assert versions["python"] == ".".join(map(str, sys.version_info[:3]))
-    assert versions["numpy"] == np.__version__ and versions["scipy"] == scipy.__version__
-    assert versions["scikit-learn"] == sklearn.__version__ and versions["joblib"] == joblib.__version__
+    assert versions["python"] == ".".join(map(str, sys.version_info[:3])) and versions["numpy"] == np.__version__
+    b = _small(store)
+    _edit_manifest(b, lambda d: d["libraries"].update(numpy="0.1.0"))
+    assert load(store, "m", b.version).manifest.libraries["numpy"] == "0.1.0"  # arrays read the same with any numpy
 
 
 def test_versions_are_unique_sortable_timestamps(store: Path) -> None:
@@ -154,21 +161,12 @@ def test_version_stays_ahead_of_a_clock_that_went_back(store: Path) -> None:
     assert _small(store).version == "29990101T000000000001Z"
 
 
-def test_load_without_artifacts_still_verifies(store: Path) -> None:
-    b = _small(store)
-    meta = load(store, artifacts=False)
-    assert meta.artifacts == {} and meta.manifest == b.manifest
-    _flip_byte(b.path / "x.joblib")
-    with pytest.raises(BundleInvalid) as e:
-        load(store, artifacts=False)
-    _one_line(e, "sha256", "x.joblib", f"m/{b.version}")
-
-
 def test_empty_and_missing_store(store: Path) -> None:
     assert list_bundles(store) == []
     with pytest.raises(BundleNotFound) as e:
         load(store)
-    _one_line(e, str(store))
+    msg = _one_line(e, "store does not exist")
+    assert str(store) not in msg  # load errors name the bundle, not the filesystem
     store.mkdir()
     with pytest.raises(BundleNotFound) as e:
         load(store)
@@ -192,124 +190,108 @@ def test_empty_and_missing_store(store: Path) -> None:
 
 def test_tampered_artifact_byte(store: Path) -> None:
     b = _small(store)
-    _flip_byte(b.path / "x.joblib", where=len((b.path / "x.joblib").read_bytes()) // 2)
+    assert b.path is not None
+    _flip_byte(b.path / "x.bin", where=len(DATA["x.bin"]) // 2)
     with pytest.raises(BundleInvalid) as e:
         load(store)
-    msg = _one_line(e, "sha256", "x.joblib", f"m/{b.version}", b.manifest["artifacts"]["x"]["sha256"])
-    assert "expected" in msg and "found" in msg
+    msg = _one_line(e, "sha256", "x.bin", f"m/{b.version}", b.manifest.artifacts["x.bin"].sha256)
+    assert "expected" in msg and "found" in msg and str(store) not in msg
 
 
 def test_truncated_artifact(store: Path) -> None:
     b = _small(store)
-    path = b.path / "x.joblib"
-    size = path.stat().st_size
-    os.truncate(path, size - 5)
+    assert b.path is not None
+    size = len(DATA["x.bin"])
+    os.truncate(b.path / "x.bin", size - 5)
     with pytest.raises(BundleInvalid) as e:
-        load(store, artifacts=False)
-    _one_line(e, "x.joblib", f"expected {size} bytes, found {size - 5}", "truncated")
+        load(store)
+    _one_line(e, "x.bin", f"expected {size} bytes, found {size - 5}", "truncated")
 
 
 def test_missing_manifest(store: Path) -> None:
     b = _small(store)
+    assert b.path is not None
     (b.path / MANIFEST).unlink()
     with pytest.raises(BundleInvalid) as e:
-        load(store)
+        load(store, "m", b.version)
     _one_line(e, MANIFEST, "missing", f"m/{b.version}")
 
 
 @pytest.mark.parametrize("text", ["{not json", "[1, 2]", "\xff\xfe"])
 def test_unparseable_manifest(store: Path, text: str) -> None:
     b = _small(store)
+    assert b.path is not None
     (b.path / MANIFEST).write_bytes(text.encode("latin-1"))
     with pytest.raises(BundleInvalid) as e:
-        load(store)
+        load(store, "m", b.version)
     _one_line(e, MANIFEST, f"m/{b.version}")
 
 
-def test_manifest_missing_fields_or_wrong_identity(store: Path) -> None:
+def test_manifest_missing_fields_unknown_format_or_wrong_identity(store: Path) -> None:
     b = _small(store)
     _edit_manifest(b, lambda d: d.pop("libraries"))
+    with pytest.raises(ManifestError) as e:
+        load(store, "m", b.version)
+    _one_line(e, "field 'libraries'", f"m/{b.version}")
+    _edit_manifest(b, lambda d: d.update(libraries={}, format=3))
+    with pytest.raises(ManifestError) as e:
+        load(store, "m", b.version)
+    _one_line(e, "unknown format 3", "reads format 2")
+    _edit_manifest(b, lambda d: d.update(format=2, surprise=1))
+    with pytest.raises(ManifestError) as e:
+        load(store, "m", b.version)
+    _one_line(e, "field 'surprise'")
+    _edit_manifest(b, lambda d: (d.pop("surprise"), d.update(version="20000101T000000000000Z")))
     with pytest.raises(BundleInvalid) as e:
-        load(store)
-    _one_line(e, "lacks required", "libraries")
-    _edit_manifest(b, lambda d: d.update(libraries=library_versions(), version="20000101T000000000000Z"))
-    with pytest.raises(BundleInvalid) as e:
-        load(store)
-    _one_line(e, f"expected m/{b.version}")
+        load(store, "m", b.version)
+    _one_line(e, f"m/{b.version}", "says it is m/20000101T000000000000Z")
+
+
+def test_pickled_bundle_of_an_earlier_version_is_refused_with_how_to_convert(store: Path) -> None:
+    b = _small(store)
+    _edit_manifest(b, lambda d: (d.pop("format"), d.update(artifacts={"regressors": {"file": "regressors.joblib"}})))
+    with pytest.raises(ManifestError) as e:
+        load(store, "m", b.version)
+    _one_line(e, "pickled bundle", "atgp migrate", "retrain")
 
 
 def test_manifest_names_missing_file(store: Path) -> None:
     b = _small(store)
-    entry = {"file": "ghost.joblib", "sha256": "0" * 64, "bytes": 3}
-    _edit_manifest(b, lambda d: d["artifacts"].update(ghost=entry))
+    entry = {"file": "ghost.bin", "sha256": "0" * 64, "bytes": 3}
+    _edit_manifest(b, lambda d: d["artifacts"].update({"ghost.bin": entry}))
     with pytest.raises(BundleInvalid) as e:
-        load(store, artifacts=False)
-    _one_line(e, "ghost.joblib", "missing", f"m/{b.version}")
+        load(store, "m", b.version)
+    _one_line(e, "ghost.bin", "missing", f"m/{b.version}")
 
 
-@pytest.mark.parametrize("file", ["../m/latest", "/etc/passwd", "sub/x.joblib"])
+@pytest.mark.parametrize("file", ["../m/latest", "/etc/passwd", "sub/x.bin"])
 def test_manifest_file_outside_bundle_refused(store: Path, file: str) -> None:
     b = _small(store)
-    _edit_manifest(b, lambda d: d["artifacts"]["x"].update(file=file))
+    _edit_manifest(b, lambda d: d["artifacts"]["x.bin"].update(file=file))
+    with pytest.raises(BundleInvalid) as e:
+        load(store, "m", b.version)
+    _one_line(e, "not a plain file name")
+
+
+def test_symlinked_artifact_or_manifest_refused(store: Path, tmp_path: Path) -> None:
+    b = _small(store)
+    assert b.path is not None
+    elsewhere = tmp_path / "x.bin"
+    elsewhere.write_bytes(DATA["x.bin"])  # the same bytes: only the link itself is wrong
+    (b.path / "x.bin").unlink()
+    (b.path / "x.bin").symlink_to(elsewhere)
     with pytest.raises(BundleInvalid) as e:
         load(store)
-    _one_line(e, "'file' must be a plain file name")
-
-
-def test_artifact_that_fails_to_unpickle(store: Path) -> None:
-    b = _small(store)
-    path = b.path / "x.joblib"
-    path.write_bytes(b"not a pickle at all")
-    data = path.read_bytes()
-    _edit_manifest(
-        b, lambda d: d["artifacts"]["x"].update(sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
-    )
+    _one_line(e, "x.bin", "symlink", f"m/{b.version}")
+    c = _small(store)
+    assert c.path is not None
+    copy = tmp_path / "manifest.json"
+    copy.write_bytes((c.path / MANIFEST).read_bytes())
+    (c.path / MANIFEST).unlink()
+    (c.path / MANIFEST).symlink_to(copy)
     with pytest.raises(BundleInvalid) as e:
-        load(store)
-    _one_line(e, "x.joblib", "failed to load")
-    assert load(store, artifacts=False).artifacts == {}  # bytes verify; only unpickling fails
-
-
-def _bump_minor(v: str) -> str:
-    major, minor, *_ = v.split(".")
-    return f"{major}.{int(minor) + 1}.0"
-
-
-def _bump_patch(v: str) -> str:
-    major, minor, *_ = v.split(".")
-    return f"{major}.{minor}.999"
-
-
-@pytest.mark.parametrize(
-    ("lib", "change", "refused"),
-    [
-        ("scikit-learn", _bump_patch, True),
-        ("joblib", _bump_patch, True),
-        ("numpy", _bump_minor, True),
-        ("scipy", _bump_minor, True),
-        ("numpy", _bump_patch, False),
-        ("scipy", _bump_patch, False),
-        ("python", _bump_minor, False),
-    ],
-)
-def test_library_versions_rule(store: Path, lib: str, change: Any, refused: bool) -> None:
-    b = _small(store)
-    theirs = change(library_versions()[lib])
-    _edit_manifest(b, lambda d: d["libraries"].update({lib: theirs}))
-    if not refused:
-        assert load(store).artifacts["meta"] == {"k": [1, 2]}
-        return
-    with pytest.raises(LibraryMismatch) as e:
-        load(store)
-    _one_line(e, lib, theirs, library_versions()[lib], f"m/{b.version}")
-
-
-def test_library_missing_from_manifest(store: Path) -> None:
-    _small(store)
-    _edit_manifest(load(store), lambda d: d["libraries"].pop("scikit-learn"))
-    with pytest.raises(LibraryMismatch) as e:
-        load(store)
-    _one_line(e, "records no scikit-learn version")
+        load(store, "m", c.version)
+    _one_line(e, MANIFEST, "symlink")
 
 
 # --- names and pointers ----------------------------------------------------------------
@@ -318,11 +300,11 @@ def test_library_missing_from_manifest(store: Path) -> None:
 @pytest.mark.parametrize("bad", BAD_TOKENS)
 def test_invalid_names_refused_before_touching_disk(store: Path, bad: str) -> None:
     with pytest.raises(InvalidName) as e:
-        publish(store, bad, {"x": 1}, {})
+        publish(store, bad, DATA, FIELDS)
     _one_line(e, "not a plain safe token")
-    if bad != "latest":  # 'latest' is a fine artifact key: the file is latest.joblib
+    if bad != "latest":
         with pytest.raises(InvalidName):
-            publish(store, "m", {bad: 1}, {})
+            publish(store, "m", {bad: b"1"}, FIELDS)
     assert not store.exists()
     for args in [(bad,), ("m", bad), (None, bad)]:
         with pytest.raises(InvalidName):
@@ -331,131 +313,192 @@ def test_invalid_names_refused_before_touching_disk(store: Path, bad: str) -> No
             resolve(store, *args)
 
 
-@pytest.mark.parametrize("pointer", ["../../etc/passwd", "..", "/etc", "a/b/c", "m/../../x", "m/.."])
+@pytest.mark.parametrize("pointer", ["../../etc/passwd", "m/20260101T000000000000Z", '{"record": 1}', "x" * 5000])
 def test_tampered_store_pointer_refused(store: Path, pointer: str) -> None:
     _small(store)
     (store / LATEST).write_text(pointer)
     with pytest.raises(InvalidName) as e:
         load(store)
-    _one_line(e, str(store / LATEST))
+    msg = _one_line(e, "pointer latest")
+    assert str(store) not in msg
 
 
-@pytest.mark.parametrize("pointer", ["../../..", "../m", "/etc/passwd", "x" * 300, "v\x00"])
-def test_tampered_name_pointer_refused(store: Path, pointer: str) -> None:
+@pytest.mark.parametrize("version", ["../../..", "../m", "/etc/passwd", "v\x00"])
+def test_pointer_naming_an_unsafe_version_refused(store: Path, version: str) -> None:
     _small(store)
-    (store / "m" / LATEST).write_text(pointer)
+    path = store / "m" / LATEST
+    doc = json.loads(path.read_text())
+    doc["record"]["version"] = version
+    path.write_text(json.dumps(doc))
     with pytest.raises(InvalidName) as e:
         load(store, "m")
-    _one_line(e, str(store / "m" / LATEST))
+    _one_line(e, "pointer m/latest")
+
+
+def test_pointer_moved_to_another_name_refused(store: Path) -> None:
+    _small(store, "a")
+    _small(store, "b")
+    (store / "b" / LATEST).write_bytes((store / "a" / LATEST).read_bytes())
+    with pytest.raises(InvalidName) as e:
+        load(store, "b")
+    _one_line(e, "pointer b/latest")
 
 
 def test_symlink_out_of_store_refused(store: Path, tmp_path: Path) -> None:
     outside = tmp_path / "outside"
-    b = publish(outside, "evil", {"x": 1}, {})
+    b = publish(outside, "evil", DATA, FIELDS)
     store.mkdir()
     (store / "evil").symlink_to(outside / "evil")
     with pytest.raises(InvalidName) as e:
         load(store, "evil", b.version)
-    _one_line(e, "outside the store")
+    msg = _one_line(e, "outside the store")
+    assert str(outside) not in msg
     assert list_bundles(store) == []
 
 
 # --- signing ---------------------------------------------------------------------------
 
 
-def test_signed_bundle_round_trip(store: Path) -> None:
-    b = publish(store, "m", {"x": 1}, {}, signing_key=b"k1")
-    sig = (b.path / SIGNATURE).read_text()
-    assert sig == hmac.new(b"k1", (b.path / MANIFEST).read_bytes(), hashlib.sha256).hexdigest()
-    assert load(store, signing_key=b"k1").artifacts == {"x": 1}
-    assert load(store).artifacts == {"x": 1}  # no key configured: signatures are not required
+def test_signed_bundle_round_trip(store: Path, pair: tuple[keys.SigningKey, keys.VerifyKey, Path]) -> None:
+    signing, verify, _ = pair
+    b = _small(store, key=signing)
+    assert b.signed and json.loads(b.files[SIGNATURE])["key_id"] == verify.key_id
+    assert load(store, key=verify).artifact("x.bin") == DATA["x.bin"]
+    assert load(store, key=None).version == b.version  # no key configured: signatures are not required
+    record = json.loads((store / LATEST).read_text())
+    assert record["signature"]["key_id"] == verify.key_id
 
 
-def test_signing_key_from_environment(store: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv(SIGNING_KEY_ENV, "env-key")
+def test_keys_from_the_environment(
+    store: Path, pair: tuple[keys.SigningKey, keys.VerifyKey, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    private, public, _ = keys.new_key_pair(tmp_path / "env")
+    monkeypatch.setenv(keys.SIGNING_KEY_FILE_ENV, str(private))
     b = _small(store)
-    assert (b.path / SIGNATURE).exists()
+    assert b.signed
+    monkeypatch.delenv(keys.SIGNING_KEY_FILE_ENV)
+    monkeypatch.setenv(keys.VERIFY_KEY_FILE_ENV, str(public))
     assert load(store).version == b.version
-    with pytest.raises(SignatureError):
-        load(store, signing_key=b"another")
-    monkeypatch.setenv(SIGNING_KEY_ENV, "changed")
-    with pytest.raises(SignatureError):
+    monkeypatch.setenv(keys.VERIFY_KEY_FILE_ENV, str(pair[2]))  # another trainer's key
+    with pytest.raises(SignatureError) as e:
         load(store)
+    _one_line(e, SIGNATURE, "made with key", pair[1].key_id)
 
 
-def _trap_bundle(store: Path, tmp_path: Path, key: bytes | None = None) -> tuple[Bundle, Path]:
-    marker = tmp_path / "unpickled"
-    # Keys load in sorted order: the trap comes first, so only verify-all-then-load keeps it shut.
-    b = publish(store, "m", {"a_trap": _Trap(marker), "b_data": np.arange(100.0)}, {}, signing_key=key)
-    return b, marker
+def test_retired_hmac_key_is_refused_saying_what_replaced_it(store: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(keys.RETIRED_KEY_ENV, "old-shared-secret")
+    for call in (lambda: _small(store), lambda: load(store)):
+        with pytest.raises(StoreError) as e:
+            call()
+        _one_line(e, "ATGP_SIGNING_KEY", "no longer read", "atgp keys new", keys.VERIFY_KEY_FILE_ENV)
+    assert list_bundles(store) == []
 
 
-def test_trap_fires_when_bundle_is_intact(store: Path, tmp_path: Path) -> None:
-    _, marker = _trap_bundle(store, tmp_path)
-    load(store, artifacts=False)
-    assert not marker.exists()
-    load(store)
-    assert marker.is_dir()  # the control: unpickling really has a visible side effect
-
-
-@pytest.mark.parametrize("damage", ["later_file_hash", "own_file_size", "unsigned", "wrong_sig", "edited"])
-def test_nothing_is_unpickled_before_all_checks_pass(store: Path, tmp_path: Path, damage: str) -> None:
-    key = b"secret"
-    b, marker = _trap_bundle(store, tmp_path, key=key)
-    expected: type[BundleInvalid] = SignatureError
-    if damage == "later_file_hash":
-        _flip_byte(b.path / "b_data.joblib")
-        expected = BundleInvalid
-    elif damage == "own_file_size":
-        with open(b.path / "a_trap.joblib", "ab") as f:
-            f.write(b"\0")  # pickle ignores trailing bytes: only the size check stops this
-        expected = BundleInvalid
-    elif damage == "unsigned":
+@pytest.mark.parametrize("damage", ["unsigned", "wrong_sig", "edited", "other_key", "pointer_edited", "pointer_unsigned"])
+def test_signature_damage_is_refused(
+    store: Path, pair: tuple[keys.SigningKey, keys.VerifyKey, Path], tmp_path: Path, damage: str
+) -> None:
+    signing, verify, _ = pair
+    b = _small(store, key=signing)
+    assert b.path is not None
+    pointer = store / "m" / LATEST
+    if damage == "unsigned":
         (b.path / SIGNATURE).unlink()
     elif damage == "wrong_sig":
-        _flip_byte(b.path / SIGNATURE, where=0)
+        doc = json.loads((b.path / SIGNATURE).read_text())
+        doc["signature"] = "A" + doc["signature"][1:]
+        (b.path / SIGNATURE).write_text(json.dumps(doc))
+    elif damage == "edited":  # the artifacts' hashes rewritten to match a swapped file: the signature says no
+        _edit_manifest(b, lambda d: d["training"].update(kind="forged"))
+    elif damage == "other_key":
+        other_private, _, _ = keys.new_key_pair(tmp_path / "other")
+        other = keys.signing_key(other_private)
+        assert other is not None
+        (b.path / SIGNATURE).write_text(json.dumps(other.sign("manifest", (b.path / MANIFEST).read_bytes())))
+    elif damage == "pointer_edited":
+        doc = json.loads(pointer.read_text())
+        doc["record"]["written"] = "2000-01-01T00:00:00Z"
+        pointer.write_text(json.dumps(doc))
     else:
-        _edit_manifest(b, lambda d: d.update(kind="forged"))
-    with pytest.raises(expected) as e:
-        load(store, signing_key=key)
-    _one_line(e, f"m/{b.version}")
-    assert not marker.exists()
-
-
-def test_wrong_key_refused(store: Path) -> None:
-    b = publish(store, "m", {"x": 1}, {}, signing_key=b"right")
+        doc = json.loads(pointer.read_text())
+        doc["signature"] = None
+        pointer.write_text(json.dumps(doc))
     with pytest.raises(SignatureError) as e:
-        load(store, signing_key=b"wrong")
-    msg = _one_line(e, SIGNATURE, f"m/{b.version}")
-    expected = hmac.new(b"wrong", (b.path / MANIFEST).read_bytes(), hashlib.sha256).hexdigest()
-    assert expected not in msg  # never hand out a valid signature
+        load(store, "m", key=verify)
+    _one_line(e, "m/" if "pointer" not in damage else "pointer m/latest")
 
 
-def test_unsigned_bundle_refused_with_key(store: Path) -> None:
+def test_verify_files_checks_shipped_bytes(store: Path, pair: tuple[keys.SigningKey, keys.VerifyKey, Path]) -> None:
+    signing, verify, _ = pair
+    b = _small(store, key=signing)
+    assert verify_files("m", b.version, b.files, verify).files == b.files
+    forged = {**b.files, "x.bin": b"forged"}
+    with pytest.raises(BundleInvalid):
+        verify_files("m", b.version, forged, verify)
+    with pytest.raises(SignatureError):
+        verify_files("m", b.version, {k: v for k, v in b.files.items() if k != SIGNATURE}, verify)
+
+
+# --- sequences and rollback ------------------------------------------------------------
+
+
+def test_rollback_is_a_new_signed_record_and_a_replayed_pointer_is_refused(
+    store: Path, pair: tuple[keys.SigningKey, keys.VerifyKey, Path], caplog: pytest.LogCaptureFixture
+) -> None:
+    signing, verify, _ = pair
+    v1 = _small(store, key=signing)
+    old_pointer = (store / "m" / LATEST).read_bytes()  # names v1, sequence 1
+    v2 = _small(store, key=signing)
+    v2_pointer = (store / "m" / LATEST).read_bytes()
+    assert load(store, key=verify).version == v2.version
+    (store / "m" / LATEST).write_bytes(old_pointer)  # put back: a replay of a signed record
+    with pytest.raises(SignatureError) as e:
+        load(store, "m", key=verify)
+    _one_line(e, "older than the signed bundle", v2.version, "atgp rollback")
+    assert load(store, "m", key=None).version == v1.version  # without a key there is no such promise
+
+    record = point(store, "m", v1.version, "v2 drifts", signing_key=signing)
+    assert record["sequence"] == 3 and record["rollback"] == {"from": v1.version, "reason": "v2 drifts"}
+    with caplog.at_level("WARNING", logger="atgp.bundles"):
+        assert load(store, key=verify).version == v1.version  # the store default followed
+        assert load(store, "m", key=verify).version == v1.version
+    assert "signed rollback" in caplog.text and "v2 drifts" in caplog.text
+    # Putting the pre-rollback pointer back is refused by a process that saw the rollback.
+    (store / "m" / LATEST).write_bytes(v2_pointer)
+    with pytest.raises(SignatureError) as e:
+        load(store, "m", key=verify)
+    _one_line(e, "went back from sequence 3")
+
+
+def test_rollback_refuses_a_missing_version(store: Path) -> None:
     _small(store)
-    with pytest.raises(SignatureError) as e:
-        load(store, signing_key=b"k")
-    _one_line(e, SIGNATURE, "missing")
+    with pytest.raises(BundleNotFound):
+        point(store, "m", "20000101T000000000000Z", "typo", signing_key=None)
+
+
+def test_process_memory_of_sequences_is_per_store(store: Path, tmp_path: Path, pair: tuple[keys.SigningKey, keys.VerifyKey, Path]) -> None:
+    signing, verify, _ = pair
+    for _ in range(3):
+        _small(store, key=signing)
+    load(store, key=verify)
+    other = tmp_path / "other"
+    _small(other, key=signing)
+    assert load(other, key=verify).manifest.sequence == 1  # another store's sequence 1 is not "back"
+    assert max(seq for (_, label), seq in pointers._ACCEPTED.items() if label == LATEST) >= 3
 
 
 # --- publish input checks, lock, staging -----------------------------------------------
 
 
 @pytest.mark.parametrize(
-    "manifest", [{"version": "1"}, {"artifacts": {}}, {"x": float("nan")}, {"x": object()}]
+    "fields",
+    [{"version": "1"}, {"artifacts": {}}, {"training": {"x": float("nan")}}, {"tolerance_mm": -1}, {"unknown": 1}],
 )
-def test_bad_manifest_fields_refused(store: Path, manifest: dict[str, Any]) -> None:
+def test_bad_manifest_fields_refused(store: Path, fields: dict[str, Any]) -> None:
     with pytest.raises(StoreError) as e:
-        publish(store, "m", {"x": 1}, manifest)
+        publish(store, "m", DATA, FIELDS | fields)
     _one_line(e, "m")
     assert list_bundles(store) == []
-
-
-def test_unpicklable_artifact_leaves_nothing(store: Path) -> None:
-    with pytest.raises(StoreError) as e:
-        publish(store, "m", {"f": lambda: 1}, {})
-    _one_line(e, "'f'", "cannot be serialised")
-    assert list_bundles(store) == [] and list(os.scandir(store / STAGING)) == []
 
 
 def test_store_busy(store: Path) -> None:
@@ -464,18 +507,17 @@ def test_store_busy(store: Path) -> None:
         fcntl.flock(f, fcntl.LOCK_EX)
         t0 = time.monotonic()
         with pytest.raises(StoreBusy) as e:
-            publish(store, "m", {"x": 1}, {}, lock_timeout=0.2)
+            publish(store, "m", DATA, FIELDS, lock_timeout=0.2)
         assert 0.2 <= time.monotonic() - t0 < 5
         _one_line(e, ".lock")
     assert len(list_bundles(store)) == 1
-    _small(store)  # and the lock is free again
 
 
 def test_stale_staging_removed_live_staging_kept(store: Path) -> None:
     _small(store)
     dead = store / STAGING / "123-dead"
     dead.mkdir()
-    (dead / "x.joblib").write_bytes(b"partial")
+    (dead / "x.bin").write_bytes(b"partial")
     (store / STAGING / "pointer-1-ab").write_text("v")
     live = store / STAGING / "456-live"
     live.mkdir()
@@ -499,15 +541,15 @@ def test_crash_between_rename_and_pointers(
     import app.bundles.store as store_mod
 
     before = _small(store)
-    real, calls = store_mod._write_pointer, []
+    real, calls = store_mod.write_pointer, []
 
-    def dying(root: Path, target: Path, text: str) -> None:
+    def dying(root: Path, target: Path, record: dict[str, Any], key: Any) -> None:
         calls.append(target)
         if len(calls) == fail_at:
             raise KeyboardInterrupt  # like a kill: not an error publish would handle
-        real(root, target, text)
+        real(root, target, record, key)
 
-    monkeypatch.setattr(store_mod, "_write_pointer", dying)
+    monkeypatch.setattr(store_mod, "write_pointer", dying)
     with pytest.raises(KeyboardInterrupt):
         _small(store)
     monkeypatch.undo()
@@ -526,7 +568,8 @@ def _publish_worker(store: str, name: str, barrier: Any, results: Any) -> None:
     # Two rounds, each released by the barrier at once: distinct names, then the same name.
     for target in (name, "shared"):
         barrier.wait(timeout=30)
-        b = publish(store, target, {"x": np.full(200_000, float(len(name)))}, {"who": name})
+        data = np.full(200_000, float(len(name))).tobytes()
+        b = publish(store, target, {"x.bin": data}, FIELDS | {"training": {"who": name}})
         results.put((target, b.version, name))
 
 
@@ -545,22 +588,24 @@ def test_concurrent_publishes_from_two_processes(store: Path) -> None:
     assert len(published) == 4 and len({v for _, v in published}) == 4
     assert set(list_bundles(store)) == published | {("m", resolve(store, "m")[1])}
     for name, version in published:
-        load(store, name, version, artifacts=False)
+        load(store, name, version)
     # The later lock holder picks the later version and moves the pointers last.
     shared = sorted(v for t, v, _ in got if t == "shared")
     assert resolve(store, "shared") == ("shared", shared[1])
     b = load(store)
     assert (b.name, b.version) in published
-    assert b.artifacts["x"][0] == len(b.manifest["who"])
+    assert np.frombuffer(b.artifact("x.bin"))[0] == len(b.manifest.training["who"])
 
 
 _CHILD = """
 import sys
 import numpy as np
 from app.bundles.store import publish
-big = np.arange(3_000_000, dtype=np.float64)  # 24 MB: publishing takes long enough to interrupt
+sys.path.insert(0, sys.argv[2])
+from bundles.test_store import FIELDS
+big = np.arange(3_000_000, dtype=np.float64).tobytes()  # 24 MB: publishing takes long enough to interrupt
 print("ready", flush=True)
-publish(sys.argv[1], "big", {"x": big, "y": [1, 2, 3]}, {"kind": "kill-test"})
+publish(sys.argv[1], "big", {"x.bin": big, "y.json": b"[1, 2, 3]"}, FIELDS)
 print("done", flush=True)
 """
 
@@ -568,7 +613,7 @@ print("done", flush=True)
 def _spawn_publisher(store: Path) -> subprocess.Popen[str]:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.Popen(
-        [sys.executable, "-c", _CHILD, str(store)], stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT
+        [sys.executable, "-c", _CHILD, str(store), str(ROOT / "tests")], stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT
     )
     assert proc.stdout is not None and proc.stdout.readline() == "ready\n"
     return proc
@@ -596,10 +641,10 @@ def test_publisher_killed_at_random_points(store: Path) -> None:
         listed = list_bundles(store)
         assert complete <= set(listed)
         for name, version in listed:
-            load(store, name, version, artifacts=False)
+            load(store, name, version)
         complete = set(listed)
         current = load(store)
         assert (current.name, current.version) in complete
-        assert load(store, "base", previous.version).artifacts["meta"] == {"k": [1, 2]}
+        assert load(store, "base", previous.version).artifact("meta.json") == DATA["meta.json"]
     _small(store, "base")  # the next publish sweeps what the killed ones left in .staging
     assert list(os.scandir(store / STAGING)) == []
