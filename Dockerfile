@@ -1,3 +1,4 @@
+# syntax=docker/dockerfile:1
 # The ATGP prediction service: the README's install, train and serve steps, in two stages.
 # The build stage installs from the lock (every package pinned, with hashes) and trains the
 # default bundle; the runtime stage holds the virtual environment and the store, owned by
@@ -20,8 +21,16 @@ COPY pyproject.toml README.md ./
 COPY app ./app
 RUN /opt/atgp/bin/pip install --no-cache-dir --no-deps --no-build-isolation . \
     && /opt/atgp/bin/pip check
-# train: the default bundle, at build time, so that the image serves at once
-RUN ATGP_STORE=/srv/model_store /opt/atgp/bin/atgp train --preset default
+# train: the default bundle, at build time, so that the image serves at once. Signed when the
+# build is given the trainer's private key as a secret, which never enters a layer:
+#   docker build --secret id=atgp_signing_key,src=keys/atgp.key -t ur5-atgp .
+# Without it the bundle is unsigned (the build says so, and so does the service at startup).
+# The service verifies with the public half only: mount it and set ATGP_VERIFY_KEY_FILE
+# (docs/bundles.md, "The image").
+RUN --mount=type=secret,id=atgp_signing_key,required=false \
+    if [ -f /run/secrets/atgp_signing_key ]; then export ATGP_SIGNING_KEY_FILE=/run/secrets/atgp_signing_key; \
+    else echo "no atgp_signing_key build secret: the bundle is unsigned"; fi \
+    && ATGP_STORE=/srv/model_store /opt/atgp/bin/atgp train --preset default
 
 FROM ${PYTHON_IMAGE}
 ENV PYTHONDONTWRITEBYTECODE=1 \

@@ -43,7 +43,10 @@ def test_dockerfile_installs_trains_and_serves_as_the_readme_does() -> None:
     assert lock in run and lock in docker
     assert "pip install --no-deps --no-build-isolation ." in run
     assert re.search(r"pip install --no-cache-dir --no-deps --no-build-isolation \.", docker)
-    assert re.search(r"^RUN ATGP_STORE=\S+ /opt/atgp/bin/atgp train --preset default$", docker, re.M)
+    assert re.search(r"&& ATGP_STORE=\S+ /opt/atgp/bin/atgp train --preset default$", docker, re.M)
+    # signed with a build secret when one is given, never a key baked into a layer
+    assert "RUN --mount=type=secret,id=atgp_signing_key,required=false" in docker
+    assert "ATGP_SIGNING_KEY_FILE=/run/secrets/atgp_signing_key" in docker and "COPY keys" not in docker
     assert "atgp train --preset default" in (ROOT / "README.md").read_text(encoding="utf-8")
     assert re.search(r'^CMD \["atgp", "serve"\]$', docker, re.M)
     assert re.search(r"atgp serve\s*$", run.strip(), re.M)

@@ -16,8 +16,8 @@ import pytest
 from numpy.typing import NDArray
 
 from app.analysis.report import RELIABILITY_MD, REPORT_HTML, REPORT_JSON, Z95, evaluate, write_report
+from app.bundles.keys import SIGNING_KEY_FILE_ENV, VERIFY_KEY_FILE_ENV
 from app.bundles.load import load_served_model
-from app.bundles.store import SIGNING_KEY_ENV
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS, forward_kinematics
 from app.domain.uncertainty import sample_dh
@@ -49,7 +49,8 @@ class Direct:
 def model(tmp_path_factory: pytest.TempPathFactory) -> ServedModel:
     store_dir = tmp_path_factory.mktemp("store")
     with pytest.MonkeyPatch.context() as mp:
-        mp.delenv(SIGNING_KEY_ENV, raising=False)
+        mp.delenv(SIGNING_KEY_FILE_ENV, raising=False)
+        mp.delenv(VERIFY_KEY_FILE_ENV, raising=False)
         train(load_config("default", pool_size=2000), store_dir)
         return load_served_model(store_dir)
 

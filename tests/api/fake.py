@@ -69,11 +69,14 @@ class SlowSurrogate(FakeSurrogate):
 
 
 def manifest(name: str, version: str, study: Study) -> dict[str, Any]:
-    """Shaped like the trainer's manifest (store.publish adds libraries and artifacts)."""
+    """Shaped like a published manifest (format 2, app.bundles.manifest), with a local path
+    in its provenance, which the public view must never show."""
     return {
+        "format": 2,
         "name": name,
         "version": version,
         "created": "2026-01-01T00:00:00.000000Z",
+        "sequence": 1,
         "config": {"preset": "fake", "seed": 0},
         "seed": 0,
         "study": study.to_dict(),
@@ -81,7 +84,9 @@ def manifest(name: str, version: str, study: Study) -> dict[str, Any]:
         "schema": study.io_schema(),
         "nominal_mm": study.nominal_trajectory_mm(),  # an array, as a careless trainer might leave it
         "tolerance_mm": study.tolerance_mm,
+        "fallback_std_mm": [FALLBACK_STD_MM] * 3,
         "training": {"target_labels": 0, "seconds": 0.0, "pf_mcs": 0.0135},
+        "provenance": {"labels": {"source": "command", "command": "/home/cell/measure --arm 3"}},
         "libraries": {"numpy": np.__version__},
         "artifacts": {},
     }

@@ -1,7 +1,11 @@
-"""From a published bundle to a ServedModel, and scoring with it."""
+"""A data bundle served: the same numbers as the fitted estimator, bit for bit (linear
+kernel, every study) or as close as numpy allows (rbf); every way its files can disagree
+refused in one line naming the bundle, the file and the field."""
 
 from __future__ import annotations
 
+import io
+import json
 from pathlib import Path
 from typing import Any
 
@@ -9,88 +13,159 @@ import numpy as np
 import pytest
 
 from app.bundles import store
-from app.bundles.load import load_served_model
-from app.domain.failure import p_fail
-from app.domain.study import SPEC_STUDY
-from app.domain.uncertainty import sample_dh, simulate
+from app.bundles.load import STATE_JSON, STATE_NPZ, load_served_model, model_files, served_model
+from app.domain.study import SPEC_STUDY, Study, load_study
+from app.domain.uncertainty import sample_dh
+from app.learning.config import load_config
 from app.learning.model import ATGPRegressor
-from app.scoring import score
+from app.runs.train import run_training
+from app.scoring import OUTPUTS, ServedModel, score
+
+ROOT = Path(__file__).resolve().parents[2]
+STUDIES = [None, ROOT / "tests/fixtures/ur10e-place.study.json", ROOT / "docs/studies/puma-weld.json",
+           ROOT / "docs/studies/ur3-bench.json"]  # fmt: skip
 
 
-def _in_memory(bundle: store.Bundle) -> ATGPRegressor:
-    return ATGPRegressor.from_parts(
-        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
-    )
+def _trained(study: Study, preset: str = "default", **overrides: Any) -> tuple[ATGPRegressor, dict[str, Any], dict[str, bytes]]:
+    trained = run_training(load_config(preset, **overrides), study)
+    return trained.result.model, trained.manifest, trained.files
 
 
-def test_loaded_model_predicts_what_the_trained_one_does(
-    default_bundle: store.Bundle, default_store: Path
+def _published(tmp_path: Path, manifest: dict[str, Any], files: dict[str, bytes]) -> ServedModel:
+    store.publish(tmp_path, "m", files, manifest, signing_key=None)
+    return load_served_model(tmp_path, key=None)
+
+
+def _inputs(study: Study, n: int = 5000) -> np.ndarray:
+    dh = sample_dh(n, 404, study)
+    dh[:2, :, study.columns.index("theta2")] += 4.0  # two trajectories out of domain
+    return dh
+
+
+@pytest.mark.parametrize("study_file", STUDIES, ids=lambda p: "spec" if p is None else p.stem)
+def test_a_linear_kernel_data_bundle_predicts_what_the_fitted_estimator_does_bit_for_bit(
+    tmp_path: Path, study_file: Path | None
 ) -> None:
-    served = load_served_model(default_store)
-    assert (served.name, served.version) == (default_bundle.name, default_bundle.version)
-    assert served.tolerance_mm == 1.35
-    np.testing.assert_array_equal(served.nominal_mm, SPEC_STUDY.nominal_trajectory_mm())
-    assert served.manifest == default_bundle.manifest
-    dh = sample_dh(3000, 99)
+    study = SPEC_STUDY if study_file is None else load_study(study_file)
+    model, manifest, files = _trained(study, pool_size=1500)
+    served = _published(tmp_path, manifest, files)
+    dh = _inputs(study)
     mean, std = served.surrogate.predict(dh, return_std=True)
-    ref_mean, ref_std = _in_memory(default_bundle).predict(dh, return_std=True)
-    np.testing.assert_array_equal(mean, ref_mean)
-    np.testing.assert_array_equal(std, ref_std)
-    explicit = load_served_model(default_store, default_bundle.name, default_bundle.version)
-    np.testing.assert_array_equal(explicit.surrogate.predict(dh), mean)
+    ref_mean, ref_std = model.predict(dh, return_std=True)
+    assert np.array_equal(mean, ref_mean) and np.array_equal(std, ref_std)
+    assert np.array_equal(served.surrogate.out_of_domain(dh), model.out_of_domain(dh))
+    assert served.surrogate.out_of_domain(dh)[:2].all()
+    for got, want in zip(served.surrogate.predict_one(dh[5:6]), model.predict_one(dh[5:6]), strict=True):  # type: ignore[attr-defined]
+        assert np.array_equal(got, want)
+    reference = ServedModel("m", "v", model, served.nominal_mm, served.tolerance_mm, {}, study)
+    for a, b in ((score(served, dh), score(reference, dh)), (score(served, dh[7:8]), score(reference, dh[7:8]))):
+        for output in OUTPUTS:
+            assert np.array_equal(getattr(a, output.name), getattr(b, output.name)), output.name
 
 
-def test_score_agrees_with_its_definitions(default_store: Path) -> None:
-    served = load_served_model(default_store)
-    dh, truth = simulate(4000, 2024)
-    s = score(served, dh)
+def test_the_paper_s_rbf_preset_as_data_matches_scikit_learn(tmp_path: Path) -> None:
+    """Measured: 0.0 mm apart in mean and std on 4,000 trajectories (numpy's product with
+    the Cholesky factor's inverse rounds away below these stds of ~0.3 mm)."""
+    model, manifest, files = _trained(SPEC_STUDY, "paper", pool_size=1500)
+    served = _published(tmp_path, manifest, files)
+    dh = sample_dh(4000, 405)
     mean, std = served.surrogate.predict(dh, return_std=True)
-    np.testing.assert_array_equal(s.mean_mm, mean)
-    np.testing.assert_array_equal(s.std_mm, std)
-    dev = np.linalg.norm(mean - SPEC_STUDY.nominal_trajectory_mm(), axis=-1)
-    np.testing.assert_allclose(s.deviation_mm, dev, rtol=1e-15)
-    np.testing.assert_array_equal(s.step_pass, s.deviation_mm <= 1.35)
-    np.testing.assert_array_equal(s.trajectory_pass, s.step_pass.all(axis=1))
-    np.testing.assert_array_equal(s.p_fail, p_fail(mean, std, SPEC_STUDY.nominal_trajectory_mm(), 1.35))
-    assert not s.out_of_domain.any()
-    true_pass = (np.linalg.norm(truth - SPEC_STUDY.nominal_trajectory_mm(), axis=-1) <= 1.35).all(axis=1)
-    assert s.summary.failures == int((~s.trajectory_pass).sum()) == int((~true_pass).sum())
-    assert s.summary.n == 4000
-    # A request's tolerance overrides the bundle's.
-    loose = score(served, dh, tolerance_mm=5.0)
-    assert loose.tolerance_mm == 5.0 and loose.trajectory_pass.all()
-    with pytest.raises(ValueError, match="tolerance_mm must be > 0"):
-        score(served, dh, tolerance_mm=0.0)
-    with pytest.raises(ValueError, match="shape"):
-        score(served, dh[:, :, :14])
+    ref_mean, ref_std = model.predict(dh, return_std=True)
+    assert float(np.abs(mean - ref_mean).max()) == 0.0
+    assert float(np.abs(std - ref_std).max()) == 0.0
 
 
-def _republish(root: Path, bundle: store.Bundle, artifacts: dict[str, Any], **manifest: Any) -> None:
-    reserved = {"name", "version", "created", "libraries", "artifacts"}
-    fields = {k: v for k, v in bundle.manifest.items() if k not in reserved} | manifest
-    store.publish(root, "broken", artifacts, {k: v for k, v in fields.items() if v is not None})
+@pytest.fixture(scope="module")
+def default_files() -> tuple[ATGPRegressor, dict[str, Any], dict[str, bytes]]:
+    return _trained(SPEC_STUDY, pool_size=1500)
 
 
-@pytest.mark.parametrize(
-    ("change", "match"),
-    [
-        ({"regressors": 29}, "do not describe an ATGP model"),
-        ({"nominal_mm": None}, "do not describe an ATGP model"),
-        ({"model": {"kernel": "linear", "bogus": 1}}, "do not describe an ATGP model"),
-    ],
-    ids=["29 regressors", "no nominal", "unknown model parameter"],
-)
-def test_bundles_that_are_not_atgp_models_are_invalid(
-    tmp_path: Path, default_bundle: store.Bundle, change: dict[str, Any], match: str
-) -> None:
-    artifacts = dict(default_bundle.artifacts)
-    manifest = {k: v for k, v in change.items() if k != "regressors"}
-    if "regressors" in change:
-        artifacts["regressors"] = artifacts["regressors"][: change["regressors"]]
-    _republish(tmp_path, default_bundle, artifacts, **manifest)
-    with pytest.raises(store.BundleInvalid, match=match) as info:
-        load_served_model(tmp_path, "broken")
-    assert "\n" not in str(info.value)
+def _npz(files: dict[str, bytes]) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(files[STATE_NPZ]), allow_pickle=False) as npz:
+        return {k: npz[k] for k in npz.files}
+
+
+def _refused(tmp_path: Path, manifest: dict[str, Any], files: dict[str, bytes], *needles: str) -> str:
+    """Published as given (the hashes then match: a broken trainer, or one who rewrote them)."""
+    store.publish(tmp_path, "m", files, manifest, signing_key=None)
+    with pytest.raises(store.BundleInvalid) as info:
+        load_served_model(tmp_path, key=None)
+    msg = str(info.value)
+    assert "\n" not in msg and "bundle m/" in msg and str(tmp_path) not in msg
+    for needle in needles:
+        assert needle in msg, (needle, msg)
+    return msg
+
+
+def test_arrays_that_do_not_match_their_json_are_refused(tmp_path: Path, default_files: Any) -> None:
+    model, manifest, files = default_files
+    doc, arrays = model.to_state()
+    arrays = dict(arrays)
+    arrays["plan.w"] = arrays["plan.w"][:, :, :-1]
+    _refused(tmp_path / "a", manifest, model_files(doc, arrays), STATE_NPZ, "'plan.w'", "shape", STATE_JSON)
+    arrays = dict(model.to_state()[1])
+    del arrays["chain.center"]
+    _refused(tmp_path / "b", manifest, model_files(doc, arrays), STATE_NPZ, "'chain.center'", "missing")
+    arrays = dict(model.to_state()[1])
+    arrays["structure.index"] = arrays["structure.index"].astype(np.float64)
+    _refused(tmp_path / "c", manifest, model_files(doc, arrays), "'structure.index'", "dtype")
+    bad = json.loads(json.dumps(doc))
+    bad["plan"]["p"] += 1
+    _refused(tmp_path / "d", manifest, model_files(bad, model.to_state()[1]), STATE_JSON, "'plan.p'")
+    bad = json.loads(json.dumps(doc))
+    bad["format"] = 9
+    _refused(tmp_path / "e", manifest, model_files(bad, model.to_state()[1]), STATE_JSON, "'format'")
+    other = load_study(STUDIES[1])  # type: ignore[arg-type]
+    _refused(tmp_path / "f", manifest | {"study": other.to_dict()}, files, STATE_JSON, "study")
+
+
+def test_a_truncated_npy_inside_the_bundle_is_refused(tmp_path: Path, default_files: Any) -> None:
+    _, manifest, files = default_files
+    raw = bytearray(files[STATE_NPZ])
+    # Shorten the data of the first member in the archive and patch its sizes, so the zip
+    # itself stays readable: the member's NPY header then declares more than it holds.
+    import zipfile
+
+    with zipfile.ZipFile(io.BytesIO(bytes(raw))) as z:
+        first = z.infolist()[0]
+        members = {i.filename: z.read(i.filename) for i in z.infolist()}
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED) as z:
+        for name, data in members.items():
+            z.writestr(name, data[:-16] if name == first.filename else data)
+    msg = _refused(tmp_path, manifest, {**files, STATE_NPZ: out.getvalue()}, STATE_NPZ, first.filename, "truncated")
+    assert "declares shape" in msg
+
+
+def test_a_pickle_inside_the_npz_is_refused_and_never_run(tmp_path: Path, default_files: Any) -> None:
+    model, manifest, files = default_files
+    marker = tmp_path / "ran"
+    arrays = model.to_state()[1]
+    trap = np.empty(1, dtype=object)
+    trap[0] = _Trap(marker)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays, **{"chain.center": trap})
+    _refused(tmp_path / "s", manifest, {**files, STATE_NPZ: buf.getvalue()}, STATE_NPZ, "Python objects")
+    assert not marker.exists()
+
+
+class _Trap:
+    def __init__(self, marker: Path) -> None:
+        self.marker = str(marker)
+
+    def __reduce__(self) -> tuple[Any, tuple[str]]:
+        import os
+
+        return (os.mkdir, (self.marker,))
+
+
+def test_a_bundle_served_from_shipped_bytes_is_the_same(tmp_path: Path, default_files: Any) -> None:
+    _, manifest, files = default_files
+    b = store.publish(tmp_path, "m", files, manifest, signing_key=None)
+    shipped = served_model(store.verify_files("m", b.version, b.files, None))
+    on_disk = load_served_model(tmp_path, key=None)
+    dh = sample_dh(100, 3)
+    assert np.array_equal(shipped.surrogate.predict(dh), on_disk.surrogate.predict(dh))
 
 
 def test_missing_bundles_are_one_line_errors(tmp_path: Path, default_store: Path) -> None:

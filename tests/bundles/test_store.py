@@ -87,7 +87,7 @@ def _one_line(exc: pytest.ExceptionInfo[Any], *needles: str) -> str:
     return msg
 
 
-def _small(store: Path, name: str = "m", key: keys.SigningKey | None | Literal["env"] = "env", **training: Any) -> Bundle:
+def _small(store: Path, name: str = "m", key: keys.SigningKey | Literal["env"] | None = "env", **training: Any) -> Bundle:
     return publish(store, name, DATA, FIELDS | {"training": {"kind": "test", **training}}, signing_key=key)
 
 

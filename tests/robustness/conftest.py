@@ -8,8 +8,6 @@ from collections.abc import Iterator
 
 import pytest
 
-from app.bundles.store import SIGNING_KEY_ENV
-
 from . import support
 
 
@@ -25,4 +23,3 @@ def _no_atgp_env(monkeypatch: pytest.MonkeyPatch) -> None:
     for key in list(os.environ):
         if key.startswith("ATGP_") and key not in (support.COUNTS_ENV, support.EXTENDED_ENV):
             monkeypatch.delenv(key)
-    monkeypatch.delenv(SIGNING_KEY_ENV, raising=False)

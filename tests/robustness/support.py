@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -19,6 +20,7 @@ from typing import Any
 import httpx
 
 from app.bundles import store
+from app.bundles.manifest import IDENTITY
 
 with warnings.catch_warnings():
     # Starlette deprecates its TestClient on plain httpx in favour of httpx2 (as tests/api/helpers.py).
@@ -177,9 +179,27 @@ def copy_store(source: Path, target: Path) -> Path:
 def republish(store_dir: Path, name: str | None = None) -> store.Bundle:
     """Publish the store's latest bundle again: the same model under a new version."""
     bundle = store.load(store_dir, name)
-    reserved = ("name", "version", "created", "libraries", "artifacts")
-    fields = {k: v for k, v in bundle.manifest.items() if k not in reserved}
-    return store.publish(store_dir, bundle.name, bundle.artifacts, fields)
+    fields = {k: v for k, v in bundle.manifest.to_dict().items() if k not in IDENTITY}
+    return store.publish(store_dir, bundle.name, {f: bundle.files[f] for f in bundle.manifest.artifacts}, fields)
+
+
+def rehash(bundle_dir: Path) -> None:
+    """Rewrite a bundle's manifest so that every artifact's size and SHA-256 match the files
+    as they now are, and the unsigned pointers naming it so that they match the manifest:
+    what someone who can write the store would do after swapping a file."""
+    path = bundle_dir / store.MANIFEST
+    doc = json.loads(path.read_text())
+    for entry in doc["artifacts"].values():
+        data = (bundle_dir / entry["file"]).read_bytes()
+        entry.update(sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
+    raw = json.dumps(doc, indent=2).encode()
+    path.write_bytes(raw)
+    root = bundle_dir.parent.parent
+    for pointer in (root / store.LATEST, bundle_dir.parent / store.LATEST):
+        record = json.loads(pointer.read_text())
+        if record["record"]["version"] == bundle_dir.name:
+            record["record"]["manifest_sha256"] = hashlib.sha256(raw).hexdigest()
+            pointer.write_text(json.dumps(record))
 
 
 def metric(text: str, sample: str, /, **labels: str) -> float | None:

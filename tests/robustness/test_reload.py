@@ -108,7 +108,7 @@ def test_reloads_under_load_drop_nothing(default_store: Path, tmp_path: Path) ->
             _until(lambda: load.latest() == {v3} and load.total > n + 50, what=f"{v3} after /admin/reload")
             # 3. A damaged one: SIGHUP and the admin route both fail, and v3 keeps serving.
             v4 = republish(store_dir)
-            flip_byte(v4.path / "regressors.joblib")
+            flip_byte(v4.path / "surrogate.npz")
             before = load.total
             os.kill(srv.pid, signal.SIGHUP)
             _until(

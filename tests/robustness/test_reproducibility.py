@@ -43,7 +43,7 @@ def _predictions(model: ServedModel) -> tuple[np.ndarray[Any, Any], np.ndarray[A
 
 @pytest.mark.slow
 def test_retraining_from_the_manifest_is_bit_identical(default_bundle: store.Bundle, tmp_path: Path) -> None:
-    manifest = default_bundle.manifest
+    manifest = default_bundle.manifest.to_dict()
     # Everything that decides the model is in the manifest: the whole config, the seed, the pool.
     assert set(manifest["config"]) == set(TrainConfig.model_fields)
     config = TrainConfig(**manifest["config"])
@@ -86,7 +86,7 @@ def test_retraining_from_the_manifest_is_bit_identical(default_bundle: store.Bun
         np.testing.assert_array_equal(mean, want_mean)  # bit for bit
         np.testing.assert_array_equal(std, want_std)
         assert _timeless(retrained.manifest) == _timeless(manifest)  # same config, history, choices
-        # Even the pickled artifacts are byte-identical.
+        # Even the artifacts (the arrays and their JSON) are byte-identical.
         hashes = {k: v["sha256"] for k, v in retrained.manifest["artifacts"].items()}
         assert hashes == {k: v["sha256"] for k, v in manifest["artifacts"].items()}
         record(

@@ -5,13 +5,13 @@ faults are injected into a real trained bundle and observed where users meet the
 service (not ready, with the store's one-line reason; a failed reload keeps the old model),
 ``atgp score`` (exit 1, one line naming the file), real ``atgp train`` processes run twice at
 once or SIGKILLed at random moments (the previous latest still loads, nothing half-written is
-ever listed or served), and signing end to end (``ATGP_SIGNING_KEY``).
+ever listed or served), and signing end to end (Ed25519: ``ATGP_SIGNING_KEY_FILE`` for the
+trainer, ``ATGP_VERIFY_KEY_FILE`` for the service).
 """
 
 from __future__ import annotations
 
-import hashlib
-import hmac
+import base64
 import json
 import os
 import random
@@ -30,7 +30,7 @@ from pydantic import SecretStr
 
 from app.api.main import create_app
 from app.api.settings import Settings
-from app.bundles import store
+from app.bundles import keys, store
 from app.bundles.load import load_served_model
 from app.cli import main as cli
 from app.domain.study import SPEC_STUDY
@@ -46,6 +46,7 @@ from .support import (
     flip_byte,
     metric,
     record,
+    rehash,
     republish,
 )
 
@@ -57,12 +58,12 @@ SMALL_CONFIG = {"pool_size": 2000}
 
 # -- faults: each damages the store's latest bundle and names what the reason must say ----------------
 def _truncate(bundle: Path) -> None:
-    path = bundle / "regressors.joblib"
+    path = bundle / "surrogate.npz"
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
 
 def _flip(bundle: Path) -> None:
-    flip_byte(bundle / "regressors.joblib")
+    flip_byte(bundle / "surrogate.npz")
 
 
 def _drop_manifest(bundle: Path) -> None:
@@ -74,29 +75,40 @@ def _garble_manifest(bundle: Path) -> None:
 
 
 def _missing_file(bundle: Path) -> None:
-    (bundle / "preprocessing.joblib").unlink()
+    (bundle / "surrogate.json").unlink()
 
 
 def _ghost_entry(bundle: Path) -> None:
-    entry = {"file": "ghost.joblib", "sha256": "0" * 64, "bytes": 10}
-    edit_manifest(bundle, lambda doc: doc["artifacts"].update(ghost=entry))
+    entry = {"file": "ghost.bin", "sha256": "0" * 64, "bytes": 10}
+    edit_manifest(bundle, lambda doc: doc["artifacts"].update({"ghost.bin": entry}))
 
 
-def _sklearn_mismatch(bundle: Path) -> None:
-    edit_manifest(bundle, lambda doc: doc["libraries"].update({"scikit-learn": "0.0.1"}))
+def _pickled_format(bundle: Path) -> None:
+    entry = {"file": "regressors.joblib", "sha256": "0" * 64, "bytes": 10}
+    edit_manifest(bundle, lambda doc: (doc.pop("format"), doc.update(artifacts={"regressors": entry})))
 
 
-def _numpy_minor_mismatch(bundle: Path) -> None:
-    major = np.__version__.split(".")[0]
-    edit_manifest(bundle, lambda doc: doc["libraries"].update(numpy=f"{major}.999.0"))
+def _unknown_format(bundle: Path) -> None:
+    edit_manifest(bundle, lambda doc: doc.update(format=3))
+
+
+def _pointer_record(bundle: Path, **fields: str) -> None:
+    path = bundle.parent.parent / store.LATEST  # the store's default
+    doc = json.loads(path.read_text())
+    doc["record"].update(fields)
+    path.write_text(json.dumps(doc))
 
 
 def _escaping_pointer(bundle: Path) -> None:
-    (bundle.parent.parent / store.LATEST).write_text("../outside")  # the store's default: name/version
+    _pointer_record(bundle, name="..", version="outside")
 
 
 def _dangling_pointer(bundle: Path) -> None:
-    (bundle.parent.parent / store.LATEST).write_text("default/20000101T000000000000Z")
+    _pointer_record(bundle, version="20000101T000000000000Z")
+
+
+def _plain_pointer(bundle: Path) -> None:
+    (bundle.parent.parent / store.LATEST).write_text(f"default/{bundle.name}")  # the pickled format's
 
 
 def _symlink_out(bundle: Path) -> None:
@@ -105,24 +117,63 @@ def _symlink_out(bundle: Path) -> None:
     bundle.symlink_to(outside, target_is_directory=True)
 
 
+def _symlinked_artifact(bundle: Path) -> None:
+    elsewhere = bundle.parent.parent.parent / "surrogate.json"
+    (bundle / "surrogate.json").rename(elsewhere)  # the very same bytes, behind a link
+    (bundle / "surrogate.json").symlink_to(elsewhere)
+
+
 def _not_a_model(bundle: Path) -> None:
     edit_manifest(bundle, lambda doc: doc.pop("nominal_mm"))
 
 
+def _arrays_disagree(bundle: Path) -> None:
+    doc = json.loads((bundle / "surrogate.json").read_text())
+    doc["plan"]["p"] += 1
+    (bundle / "surrogate.json").write_text(json.dumps(doc))
+    rehash(bundle)
+
+
+def _truncated_npy_member(bundle: Path) -> None:
+    import io
+    import zipfile
+
+    with zipfile.ZipFile(bundle / "surrogate.npz") as z:
+        members = {i.filename: z.read(i.filename) for i in z.infolist()}
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as z:
+        for name, data in members.items():
+            z.writestr(name, data[:-8] if name == "plan.w.npy" else data)
+    (bundle / "surrogate.npz").write_bytes(out.getvalue())
+    rehash(bundle)
+
+
+def _pickle_for_arrays(bundle: Path) -> None:
+    import pickle
+
+    (bundle / "surrogate.npz").write_bytes(pickle.dumps({"weights": [1.0, 2.0]}))
+    rehash(bundle)
+
+
 FAULTS: dict[str, tuple[Callable[[Path], None], str, list[str]]] = {
     # name: (damage, error class, what the one-line reason must contain)
-    "truncated artifact": (_truncate, "BundleInvalid", ["regressors.joblib", "truncated"]),
-    "tampered artifact (one byte)": (_flip, "BundleInvalid", ["regressors.joblib", "sha256 mismatch"]),
+    "truncated artifact": (_truncate, "BundleInvalid", ["surrogate.npz", "truncated"]),
+    "tampered artifact (one byte)": (_flip, "BundleInvalid", ["surrogate.npz", "sha256 mismatch"]),
     "missing manifest": (_drop_manifest, "BundleInvalid", ["manifest.json is missing"]),
-    "manifest not JSON": (_garble_manifest, "BundleInvalid", ["manifest.json is not valid JSON"]),
-    "manifest names a file that is not there": (_ghost_entry, "BundleInvalid", ["ghost.joblib", "the file is missing"]),
-    "artifact file deleted": (_missing_file, "BundleInvalid", ["preprocessing.joblib", "the file is missing"]),
-    "scikit-learn version mismatch": (_sklearn_mismatch, "LibraryMismatch", ["scikit-learn 0.0.1", "must match exactly"]),
-    "numpy minor version mismatch": (_numpy_minor_mismatch, "LibraryMismatch", ["numpy", "major.minor"]),
+    "manifest not JSON": (_garble_manifest, "ManifestError", ["manifest.json is not valid JSON"]),
+    "manifest names a file that is not there": (_ghost_entry, "BundleInvalid", ["ghost.bin", "the file is missing"]),
+    "artifact file deleted": (_missing_file, "BundleInvalid", ["surrogate.json", "the file is missing"]),
+    "a pickled bundle (earlier format)": (_pickled_format, "ManifestError", ["pickled bundle", "atgp migrate"]),
+    "unknown manifest format": (_unknown_format, "ManifestError", ["unknown format 3"]),
     "latest pointer leaves the store": (_escaping_pointer, "InvalidName", ["not a plain safe token"]),
     "latest pointer names no bundle": (_dangling_pointer, "BundleNotFound", ["20000101T000000000000Z", "does not exist"]),
+    "latest pointer in the pickled format": (_plain_pointer, "InvalidName", ["not a pointer record", "atgp migrate"]),
     "bundle directory symlinked out of the store": (_symlink_out, "InvalidName", ["outside the store"]),
-    "manifest lacks the model's fields": (_not_a_model, "BundleInvalid", ["do not describe an ATGP model"]),
+    "symlinked artifact": (_symlinked_artifact, "BundleInvalid", ["surrogate.json", "symlink"]),
+    "manifest lacks the model's fields": (_not_a_model, "ManifestError", ["field 'nominal_mm'"]),
+    "arrays that do not match their JSON (hashes rewritten)": (_arrays_disagree, "BundleInvalid", ["surrogate.json", "'plan.p'"]),
+    "truncated NPY inside the bundle (hashes rewritten)": (_truncated_npy_member, "BundleInvalid", ["surrogate.npz", "'plan.w.npy'", "truncated"]),
+    "a pickle for the arrays (hashes rewritten)": (_pickle_for_arrays, "BundleInvalid", ["surrogate.npz", "not an NPZ archive"]),
 }  # fmt: skip
 
 
@@ -205,7 +256,7 @@ RELOAD_FAULTS = [
     "truncated artifact",
     "tampered artifact (one byte)",
     "missing manifest",
-    "scikit-learn version mismatch",
+    "a pickled bundle (earlier format)",
 ]
 
 
@@ -259,54 +310,59 @@ def _small_config(tmp_path: Path, **fields: Any) -> Path:
 
 @pytest.mark.slow
 def test_signing_end_to_end(default_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A key-holding trainer signs; a key-holding service serves only what that key signed."""
+    """The trainer signs with the private key; the service holds only the public one and
+    serves only what it signed; a swapped artifact with rewritten hashes never loads."""
+    private, public, key_id = keys.new_key_pair(tmp_path / "keys", "trainer")
     signed = tmp_path / "signed"
-    proc = _train_cli(signed, _small_config(tmp_path), ATGP_SIGNING_KEY="key-1")
+    proc = _train_cli(signed, _small_config(tmp_path), ATGP_SIGNING_KEY_FILE=str(private))
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     bundle = _latest_dir(signed)
-    signature = (bundle / store.SIGNATURE).read_text().strip()
-    manifest = (bundle / store.MANIFEST).read_bytes()
-    assert signature == hmac.new(b"key-1", manifest, hashlib.sha256).hexdigest()  # checked independently
-    # The real server with the right key serves it.
-    with Server(tmp_path, signed, ATGP_SIGNING_KEY="key-1") as srv:
+    signature = json.loads((bundle / store.SIGNATURE).read_text())
+    assert signature["key_id"] == key_id
+    # Checked independently of app.bundles.keys: the context line, then the manifest's bytes.
+    from cryptography.hazmat.primitives.serialization import load_pem_public_key
+
+    load_pem_public_key(public.read_bytes()).verify(  # type: ignore[union-attr, call-arg]
+        base64.b64decode(signature["signature"]), b"atgp manifest\n" + (bundle / store.MANIFEST).read_bytes()
+    )
+    with Server(tmp_path, signed, ATGP_VERIFY_KEY_FILE=str(public)) as srv:
         srv.wait_ready()
         assert httpx.post(srv.base + "/v1/predict", json=GOOD).status_code == 200
-    record("signing (ATGP_SIGNING_KEY)", "signed + right key: served")
+    record("signing (Ed25519)", "signed + its public key: served")
+    other_private, other_public, _ = keys.new_key_pair(tmp_path / "keys", "other")
     cases = [
-        (signed, "key-2", "does not match the HMAC-SHA256"),  # wrong key
-        (default_store, "key-1", "is missing and a signing key is configured"),  # unsigned bundle
+        (signed, other_public, "made with key"),  # another trainer's key
+        (default_store, public, "is missing and a verify key is configured"),  # unsigned bundle
     ]
     for store_dir, key, needle in cases:
-        monkeypatch.setenv(store.SIGNING_KEY_ENV, key)
+        monkeypatch.setenv(keys.VERIFY_KEY_FILE_ENV, str(key))
         with TestClient(create_app(Settings(store=store_dir))) as client:
             _assert_not_serving(client, "SignatureError", [needle])
-        record("signing (ATGP_SIGNING_KEY)", f"refused: {needle[:30]}")
-    # A signed manifest edited afterwards (its artifact hash swapped for a forged file's) is refused
-    # before anything is unpickled.
+        record("signing (Ed25519)", f"refused: {needle[:30]}")
+    # A signed bundle whose artifact is swapped and whose manifest's hashes are rewritten to
+    # match: the signature no longer covers the manifest.
     forged = copy_store(signed, tmp_path / "forged")
     target = _latest_dir(forged)
-    (target / "regressors.joblib").write_bytes(b"forged")
-    edit_manifest(
-        target,
-        lambda doc: doc["artifacts"]["regressors"].update(
-            sha256=hashlib.sha256(b"forged").hexdigest(), bytes=6
-        ),
-    )
-    monkeypatch.setenv(store.SIGNING_KEY_ENV, "key-1")
+    (target / "surrogate.npz").write_bytes(b"forged")
+    rehash(target)
+    monkeypatch.setenv(keys.VERIFY_KEY_FILE_ENV, str(public))
     with TestClient(create_app(Settings(store=forged))) as client:
-        _assert_not_serving(client, "SignatureError", ["does not match"])
-    record("signing (ATGP_SIGNING_KEY)", "refused: manifest edited after signing")
+        _assert_not_serving(client, "SignatureError", ["does not verify"])
+    record("signing (Ed25519)", "refused: manifest edited after signing")
     # Reload: with the key configured, a new unsigned bundle is refused and the signed one keeps serving.
     with TestClient(create_app(Settings(store=signed, admin_token=SecretStr(TOKEN)))) as client:
         old = client.get("/v1/model").json()["version"]
-        monkeypatch.delenv(store.SIGNING_KEY_ENV)
         republish(signed)  # published without a key: unsigned
-        monkeypatch.setenv(store.SIGNING_KEY_ENV, "key-1")
         response = client.post("/admin/reload", headers=AUTH)
         assert response.status_code == 503 and "SignatureError" in response.json()["detail"]
         assert client.post("/v1/predict", json=GOOD).json()["model"]["version"] == old
-    record("signing (ATGP_SIGNING_KEY)", "reload onto unsigned: old model kept")
+    record("signing (Ed25519)", "reload onto unsigned: old model kept")
+    # A public key file that is not an Ed25519 public key: not ready, the variable and file named.
+    monkeypatch.setenv(keys.VERIFY_KEY_FILE_ENV, str(other_private))
+    with TestClient(create_app(Settings(store=signed))) as client:
+        _assert_not_serving(client, "KeyFileError", [keys.VERIFY_KEY_FILE_ENV, str(other_private), "not a PEM public key"])
+    record("signing (Ed25519)", "a verify key that is not a public key: not ready")
 
 
 # -- the real server on a tampered store; fixed by a publish and SIGHUP --------------------------------
@@ -329,8 +385,7 @@ def test_a_real_server_on_a_tampered_store_never_serves_until_fixed(
                     assert "sha256 mismatch" in ready.json()["reason"]
                     assert client.post("/v1/predict", json=GOOD).status_code == 503
             # The operator points latest back at the good bundle and sends SIGHUP.
-            (store_dir / "default" / store.LATEST).write_text(good)
-            (store_dir / store.LATEST).write_text(f"default/{good}")
+            store.point(store_dir, "default", good, "the latest was tampered with", signing_key=None)
             os.kill(srv.pid, signal.SIGHUP)
             srv.wait_ready(timeout=30)
             response = client.post("/v1/predict", json=GOOD)
@@ -342,7 +397,7 @@ def test_a_real_server_on_a_tampered_store_never_serves_until_fixed(
 def _verify_every_bundle(store_dir: Path) -> set[tuple[str, str]]:
     listed = set(store.list_bundles(store_dir))
     for name, version in listed:
-        store.load(store_dir, name, version, artifacts=False)  # complete and verified
+        store.load(store_dir, name, version)  # complete and verified
     return listed
 
 
