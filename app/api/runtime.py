@@ -276,12 +276,14 @@ class Runtime:
             raise ValueError(f"tolerance_mm must be finite and > 0, got {model.tolerance_mm}")
         score(model, study.nominal_dh()[None])  # a model that cannot score its nominal trajectory is not ready
         ref = {"name": str(model.name), "version": str(model.version)}
-        manifest = Manifest.from_dict(_jsonable(model.manifest), f"{model.name}/{model.version}")
-        served = {**ref, "tolerance_mm": model.tolerance_mm}
+        doc = _jsonable(model.manifest)
         try:
-            public, full = (json.dumps(doc | served, allow_nan=False).encode() for doc in (manifest.public(), manifest.to_dict()))
+            json.dumps(doc, allow_nan=False)
         except ValueError as exc:  # NaN or infinity
             raise ValueError(f"the manifest is not strict JSON: {exc}") from None
+        manifest = Manifest.from_dict(doc, f"{model.name}/{model.version}")
+        served = {**ref, "tolerance_mm": model.tolerance_mm}
+        public, full = (json.dumps(view | served).encode() for view in (manifest.public(), manifest.to_dict()))
         return Loaded(model=model, ref=ref, nominal_mm=nominal.tolist(), manifest_json=public, admin_manifest_json=full)
 
 

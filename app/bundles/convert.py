@@ -21,14 +21,17 @@ import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from app.bundles import store
 from app.bundles.load import model_files, read_state
 from app.domain.study import Study, StudyError
 from app.files.atomic import replacing
 
-__all__ = ["Migrated", "export", "migrate"]
+if TYPE_CHECKING:  # scikit-learn only where it is used
+    from app.learning.model import ATGPRegressor
+
+__all__ = ["Migrated", "estimator", "export", "migrate"]
 
 _PUBLIC_TRAINING = ("labels", "pool")
 
@@ -42,19 +45,25 @@ class Migrated:
     new_version: str
 
 
+def estimator(bundle: store.Bundle) -> ATGPRegressor:
+    """The fitted :class:`~app.learning.model.ATGPRegressor` of a verified bundle, its
+    scikit-learn objects rebuilt from the arrays (no refit)."""
+    from app.learning.model import ATGPRegressor
+
+    doc, arrays = read_state(bundle)
+    m = bundle.manifest
+    try:
+        return ATGPRegressor.from_state(dict(m.model), doc, arrays, Study.from_dict(m.study), m.fallback_std_mm)
+    except (ValueError, StudyError) as exc:
+        raise store.BundleInvalid(f"bundle {bundle.name}/{bundle.version}: cannot be rebuilt ({exc})") from None
+
+
 def export(store_dir: Path, name: str | None, version: str | None, out: Path) -> store.Bundle:
     """Write the fitted estimator of a verified bundle to ``out`` with joblib; returns the bundle."""
     import joblib
 
-    from app.learning.model import ATGPRegressor
-
     bundle = store.load(store_dir, name, version)
-    doc, arrays = read_state(bundle)
-    m = bundle.manifest
-    try:
-        model = ATGPRegressor.from_state(dict(m.model), doc, arrays, Study.from_dict(m.study), m.fallback_std_mm)
-    except (ValueError, StudyError) as exc:
-        raise store.BundleInvalid(f"bundle {bundle.name}/{bundle.version}: cannot be rebuilt ({exc})") from None
+    model = estimator(bundle)
     with replacing(out) as tmp:
         joblib.dump(model, tmp)
     return bundle

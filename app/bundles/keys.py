@@ -57,8 +57,9 @@ def check_retired_key() -> None:
 
 def _kind(key: object) -> str:
     name = type(key).__name__.removeprefix("_")
-    for kind in ("RSA", "EllipticCurve", "DSA", "Ed448", "X25519", "X448"):
-        if name.startswith(kind):
+    for prefix, kind in (("RSA", "RSA"), ("EC", "elliptic-curve (ECDSA)"), ("Elliptic", "elliptic-curve (ECDSA)"),
+                         ("DSA", "DSA"), ("Ed448", "Ed448"), ("X25519", "X25519"), ("X448", "X448")):  # fmt: skip
+        if name.startswith(prefix):
             return kind
     return name
 
@@ -153,7 +154,7 @@ def verify_key_from_pem(data: bytes, where: str) -> VerifyKey:
         reason = str(exc).split(".")[0] or type(exc).__name__
         raise KeyFileError(f"{where}: not a PEM public key ({reason}); expected an Ed25519 .pub file") from None
     if not isinstance(key, Ed25519PublicKey):
-        raise KeyFileError(f"{where}: a {_kind(key)} key, not Ed25519 (make one with atgp keys new)")
+        raise KeyFileError(f"{where}: an {_kind(key)} key, not Ed25519 (make one with atgp keys new)")
     raw = key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
     return VerifyKey(key, _key_id(raw), where)
 
@@ -174,7 +175,7 @@ def signing_key(path: Path | str | None = None) -> SigningKey | None:
         reason = str(exc).split(".")[0] or type(exc).__name__
         raise KeyFileError(f"{what}={path}: not an unencrypted PEM private key ({reason})") from None
     if not isinstance(key, Ed25519PrivateKey):
-        raise KeyFileError(f"{what}={path}: a {_kind(key)} key, not Ed25519 (make one with atgp keys new)")
+        raise KeyFileError(f"{what}={path}: an {_kind(key)} key, not Ed25519 (make one with atgp keys new)")
     raw = key.public_key().public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
     return SigningKey(key, _key_id(raw))
 

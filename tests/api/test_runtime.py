@@ -117,26 +117,45 @@ def test_the_default_s_version_is_pinned_and_the_others_are_latest(
 
 
 def test_the_manifest_becomes_plain_json(served_model: ServedModel) -> None:
-    manifest = {
-        **served_model.manifest,
+    training = {
+        **served_model.manifest["training"],
         "path": Path("/models/x"),
         "counts": np.arange(3),
         "scalar": np.float32(0.5),
         "odd": {1: object()},
     }
+    manifest = {**served_model.manifest, "training": training}
     rt = runtime(fake.serving(dataclasses.replace(served_model, manifest=manifest)))
     rt.reload_sync("startup")
     assert rt.current is not None
-    doc = json.loads(rt.current.manifest_json)
+    doc = json.loads(rt.current.manifest_json)["training"]
     assert doc["path"] == "/models/x" and doc["counts"] == [0, 1, 2] and doc["scalar"] == 0.5
     assert doc["odd"]["1"].startswith("<object")
-    assert np.shape(doc["nominal_mm"]) == (10, 3)
+    assert np.shape(json.loads(rt.current.manifest_json)["nominal_mm"]) == (10, 3)
+
+
+def test_the_public_manifest_has_no_provenance_and_the_admin_one_has_it(served_model: ServedModel) -> None:
+    rt = runtime(fake.serving(served_model))
+    rt.reload_sync("startup")
+    assert rt.current is not None
+    public, full = json.loads(rt.current.manifest_json), json.loads(rt.current.admin_manifest_json)
+    assert "provenance" not in public and "/home/cell" not in rt.current.manifest_json.decode()
+    assert full["provenance"]["labels"]["command"].startswith("/home/cell")
+    assert {k: v for k, v in full.items() if k != "provenance"} == public
+
+
+def test_a_manifest_of_another_format_is_not_served(served_model: ServedModel) -> None:
+    rt = runtime(fake.serving(dataclasses.replace(served_model, manifest={**served_model.manifest, "format": 7})))
+    outcome = rt.reload_sync("startup")
+    assert not outcome.ok and rt.current is None and outcome.error is not None
+    assert "ManifestError" in outcome.error and "unknown format 7" in outcome.error
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
 def test_a_manifest_that_is_not_strict_json_fails_the_load(served_model: ServedModel, bad: float) -> None:
     """The store refuses such a manifest at publish; from any other loader it is not served."""
-    manifest = {**served_model.manifest, "evaluation": {"pf_mcs": bad}}
+    training = {**served_model.manifest["training"], "pf_mcs": bad}
+    manifest = {**served_model.manifest, "training": training}
     rt = runtime(fake.serving(dataclasses.replace(served_model, manifest=manifest)))
     outcome = rt.reload_sync("startup")
     assert not outcome.ok and rt.current is None

@@ -49,7 +49,7 @@ def test_a_pickled_store_is_refused_until_migrated(tmp_path: Path) -> None:
     write_pickled_store(tmp_path)
     with pytest.raises(store.StoreError, match="atgp migrate"):
         load_served_model(tmp_path, key=None)
-    with pytest.raises(store.StoreError, match=r"pickled bundle .* atgp migrate"):
+    with pytest.raises(store.StoreError, match=r"pickled bundle.*atgp migrate"):
         load_served_model(tmp_path, "default", "20250101T000000000000Z", key=None)
 
 

@@ -44,8 +44,8 @@ def _pem_public(key: object) -> bytes:
     ("content", "needle"),
     [
         (b"not a key at all", "not a PEM public key"),
-        (_pem_public(rsa.generate_private_key(public_exponent=65537, key_size=2048)), "a RSA key, not Ed25519"),
-        (_pem_public(ec.generate_private_key(ec.SECP256R1())), "a EllipticCurve key, not Ed25519"),
+        (_pem_public(rsa.generate_private_key(public_exponent=65537, key_size=2048)), "an RSA key, not Ed25519"),
+        (_pem_public(ec.generate_private_key(ec.SECP256R1())), "an elliptic-curve (ECDSA) key, not Ed25519"),
     ],
     ids=["garbage", "rsa", "ecdsa"],
 )

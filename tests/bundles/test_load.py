@@ -64,15 +64,18 @@ def test_a_linear_kernel_data_bundle_predicts_what_the_fitted_estimator_does_bit
 
 
 def test_the_paper_s_rbf_preset_as_data_matches_scikit_learn(tmp_path: Path) -> None:
-    """Measured: 0.0 mm apart in mean and std on 4,000 trajectories (numpy's product with
-    the Cholesky factor's inverse rounds away below these stds of ~0.3 mm)."""
+    """The kernel, distances and PCA are scikit-learn's arithmetic to the bit; the std's
+    triangular solve is a product with the inverse factor. Measured on these 4,000
+    trajectories (pool 1,500): at most 1.2e-13 mm apart in the mean (one ulp of a position,
+    where BLAS rounds the same product differently) and 5.5e-12 mm in the std (~0.3 mm)."""
     model, manifest, files = _trained(SPEC_STUDY, "paper", pool_size=1500)
     served = _published(tmp_path, manifest, files)
     dh = sample_dh(4000, 405)
     mean, std = served.surrogate.predict(dh, return_std=True)
     ref_mean, ref_std = model.predict(dh, return_std=True)
-    assert float(np.abs(mean - ref_mean).max()) == 0.0
-    assert float(np.abs(std - ref_std).max()) == 0.0
+    assert float(np.abs(mean - ref_mean).max()) <= 1e-12
+    assert float(np.abs(std - ref_std).max()) <= 1e-10
+    assert np.array_equal(served.surrogate.out_of_domain(dh), model.out_of_domain(dh))
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +147,7 @@ def test_a_pickle_inside_the_npz_is_refused_and_never_run(tmp_path: Path, defaul
     trap = np.empty(1, dtype=object)
     trap[0] = _Trap(marker)
     buf = io.BytesIO()
-    np.savez(buf, **arrays, **{"chain.center": trap})
+    np.savez(buf, **(dict(arrays) | {"chain.center": trap}))
     _refused(tmp_path / "s", manifest, {**files, STATE_NPZ: buf.getvalue()}, STATE_NPZ, "Python objects")
     assert not marker.exists()
 

@@ -282,7 +282,7 @@ def test_atgp_store_env_is_honoured(
     monkeypatch.setenv("ATGP_STORE", str(tmp_path / "empty"))
     code, _, err = run(capsys, "score", "--input", str(data), "--out", str(tmp_path / "u.npz"))
     assert code == 1 and not (tmp_path / "u.npz").exists()
-    assert_one_line_error(err, "score", "empty")
+    assert_one_line_error(err, "score", "the store does not exist")
 
 
 # -- bad inputs: exit 1 (2 from argparse), one line, no output ----------------------------------
@@ -461,14 +461,10 @@ def test_train_with_a_label_command(capsys: pytest.CaptureFixture[str], tmp_path
     code, out, err = run(capsys, *argv, "--label-command", shlex.join(ARM), "--label-timeout", "120")
     assert code == 0, err
     assert "measured 12 trajectories in 3 calls" in out
-    labels = load_served_model(store).manifest["training"]["labels"]
-    assert labels == {
-        "source": "command",
-        "command": shlex.join(ARM),
-        "timeout_s": 120.0,
-        "measured": 12,
-        "calls": [10, 1, 1],
-    }
+    manifest = load_served_model(store).manifest
+    assert manifest["training"]["labels"] == {"source": "command", "measured": 12, "calls": [10, 1, 1]}
+    # the command line is the trainer's local detail: admin only (Manifest.public drops it)
+    assert manifest["provenance"]["labels"] == {"source": "command", "command": shlex.join(ARM), "timeout_s": 120.0}
 
 
 @pytest.mark.parametrize(

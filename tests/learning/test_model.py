@@ -189,9 +189,10 @@ def test_from_parts_refuses_wrong_regressors(tiny: dict[str, Any]) -> None:
 
 # -- the trained default model ------------------------------------------------------------------
 def _served(bundle: Bundle) -> ATGPRegressor:
-    return ATGPRegressor.from_parts(
-        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
-    )
+    """The bundle's estimator, its scikit-learn regressors rebuilt from its arrays."""
+    from app.bundles.convert import estimator
+
+    return estimator(bundle)
 
 
 @pytest.fixture(scope="module")

@@ -165,8 +165,8 @@ def test_status_mid_campaign_uses_the_current_model(tmp_path: Path, finished: di
     current = Campaign.open(directory).current(Campaign.open(directory).replay())
     assert current is not None and current.result.model.n_target_labels_ == 11
     final = load_served_model(finished["tmp"] / "reference").surrogate
-    for mid, last in zip(current.result.model.regressors_, final.regressors_, strict=True):  # type: ignore[attr-defined]
-        np.testing.assert_array_equal(mid.X_train_[:11], last.X_train_[:11])  # the same first 11 trajectories
+    for mid, last in zip(current.result.model.regressors_, final.regressors, strict=True):  # type: ignore[attr-defined]
+        np.testing.assert_array_equal(mid.X_train_[:11], last.x_train[:11])  # the same first 11 trajectories
     estimate = Campaign.open(directory).failure_estimate(current, 3000, 5)
     assert estimate["model"]["n"] == 3000 and 0 < estimate["model"]["pf"] < 1
     with pytest.raises(CampaignError, match="training seed"):

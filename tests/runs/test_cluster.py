@@ -189,17 +189,39 @@ def test_a_worker_that_cannot_verify_fails_the_run(
     model = load_served_model(default_store)
     shipment = Shipment.from_store(default_store, model.name, model.version)
     files = dict(shipment.files)
-    files["regressors.joblib"] = files["regressors.joblib"][:-1] + bytes([files["regressors.joblib"][-1] ^ 1])
-    with pytest.raises(store.BundleInvalid, match=r"regressors\.joblib") as info:
+    files["surrogate.npz"] = files["surrogate.npz"][:-1] + bytes([files["surrogate.npz"][-1] ^ 1])
+    with pytest.raises(store.BundleInvalid, match=r"surrogate\.npz") as info:
         OnCluster(on_cluster.client, replace(shipment, files=files, manifest_sha256="tampered"), "test")
     assert "\n" not in str(info.value) and "sha256 mismatch" in str(info.value)
     np.save(tmp_path / "dh.npy", sample_dh(600, 3))
     source = open_dh(tmp_path / "dh.npy", model.study)
     monkeypatch.setattr(OnCluster, "_load_on", lambda self, addresses: None)  # as workers that join later
     late = OnCluster(on_cluster.client, replace(shipment, files=files, manifest_sha256="tampered-late"), "test")
-    with pytest.raises(store.BundleInvalid, match=r"regressors\.joblib"):
+    with pytest.raises(store.BundleInvalid, match=r"surrogate\.npz"):
         score_file(model, source, tmp_path / "out.zarr", chunk=100, runner=late)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dh.npy"]
+
+
+@pytest.mark.slow
+def test_a_shipped_pickle_never_runs_on_a_worker(on_cluster: OnCluster, default_store: Path, tmp_path: Path) -> None:
+    """The artifact swapped for a pickle that creates a file, the manifest's hashes rewritten
+    to match: the worker reads it as data and refuses it; the file is never created."""
+    import hashlib
+    import json
+    import pickle
+
+    from bundles.traps import Trap
+
+    marker = tmp_path / "pwned"
+    model = load_served_model(default_store)
+    shipment = Shipment.from_store(default_store, model.name, model.version)
+    payload = pickle.dumps(Trap(marker))
+    manifest = json.loads(shipment.files[store.MANIFEST])
+    manifest["artifacts"]["surrogate.npz"].update(sha256=hashlib.sha256(payload).hexdigest(), bytes=len(payload))
+    files = dict(shipment.files) | {"surrogate.npz": payload, store.MANIFEST: json.dumps(manifest).encode()}
+    with pytest.raises(store.BundleInvalid, match=r"surrogate\.npz: not an NPZ archive"):
+        OnCluster(on_cluster.client, replace(shipment, files=files, manifest_sha256="trap"), "test")
+    assert not marker.exists()
 
 
 @pytest.mark.slow

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from app.bundles import store
+from app.bundles.convert import estimator
 from app.cli import main
 from app.domain.kinematics import forward_kinematics
 from app.domain.study import SPEC_STUDY
@@ -28,16 +29,15 @@ SPEC_COLUMNS = [
 
 
 def _model(bundle: store.Bundle) -> ATGPRegressor:
-    return ATGPRegressor.from_parts(
-        dict(bundle.manifest["model"]), bundle.artifacts["preprocessing"], bundle.artifacts["regressors"]
-    )
+    return estimator(bundle)
 
 
 def test_manifest(default_bundle: store.Bundle, default_config: TrainConfig, default_store: Path) -> None:
     m = default_bundle.manifest
-    assert store.load(default_store, artifacts=False).manifest == m  # what is on disk
-    assert m["name"] == "default" == default_bundle.name
-    assert re.fullmatch(r"\d{8}T\d{12}Z", m["version"]) and m["version"] == default_bundle.version
+    assert store.load(default_store).manifest == m  # what is on disk
+    assert m.name == "default" == default_bundle.name
+    assert re.fullmatch(r"\d{8}T\d{12}Z", m.version) and m.version == default_bundle.version
+    m = m.to_dict()
     assert m["created"].endswith("Z") and datetime.fromisoformat(m["created"]).tzinfo is not None
     for lib in ("numpy", "scipy", "scikit-learn", "joblib"):
         assert m["libraries"][lib] == importlib.metadata.version(lib)
@@ -110,9 +110,8 @@ def test_same_seed_and_config_give_identical_models(tmp_path: Path, small: Train
     (ma, sa), (mb, sb) = _fresh_predictions(a), _fresh_predictions(b)
     np.testing.assert_array_equal(ma, mb)  # bit for bit
     np.testing.assert_array_equal(sa, sb)
-    assert _without_timings(a.manifest["training"]) == _without_timings(b.manifest["training"])
-    for ga, gb in zip(a.artifacts["regressors"], b.artifacts["regressors"], strict=True):
-        np.testing.assert_array_equal(ga.X_train_, gb.X_train_)
+    assert _without_timings(a.manifest.training) == _without_timings(b.manifest.training)
+    assert a.files["surrogate.npz"] == b.files["surrogate.npz"]  # the arrays, byte for byte
     # ...and a different seed gives a different model (the comparison can fail).
     c = train(small.model_copy(update={"seed": 1}), tmp_path / "c")
     assert not np.array_equal(_fresh_predictions(c)[0], ma)
@@ -124,13 +123,14 @@ def test_training_from_target_data_picks_only_from_that_pool(tmp_path: Path, sma
     with np.load(path) as f:
         pool_dh = f["dh"]
     bundle = train(small, tmp_path / "store", target_data=path)
-    t = bundle.manifest["training"]
-    assert t["pool"] == {"size": 250, "source": str(path)}
+    t = bundle.manifest.training
+    assert t["pool"] == {"size": 250, "source": "file"}
+    assert bundle.manifest.provenance == {"target_data": str(path)}  # admin only: a local path
     model = _model(bundle)
     # Inputs the regressors were trained on: every target row is a row of the file's pool.
     features = model.regressor_inputs(pool_dh)
     simulated = model.regressor_inputs(sample_dh(small.pool_size, small.seed))
-    for j, gpr in enumerate(bundle.artifacts["regressors"]):
+    for j, gpr in enumerate(model.regressors_):
         if j % 3:
             continue
         step = j // 3
@@ -170,10 +170,11 @@ def test_a_label_source_measures_the_simulated_candidates_the_loop_picks(
 ) -> None:
     labels = _Offset(0.4)
     bundle = train(small, tmp_path / "store", labels=labels)
-    t = bundle.manifest["training"]
+    t = bundle.manifest.training
     calls = [len(a) for a in labels.asked]
     assert calls == [small.initial_samples] + [1] * (len(calls) - 1)
-    assert t["labels"] == {"source": "offset", "offset_mm": 0.4, "measured": sum(calls), "calls": calls}
+    assert t["labels"] == {"source": "offset", "measured": sum(calls), "calls": calls}
+    assert bundle.manifest.provenance["labels"] == {"source": "offset", "offset_mm": 0.4}
     assert t["target_labels"] == sum(calls)  # every measured trajectory is trained on
     assert t["pool"] == {"size": small.pool_size, "source": "simulated, seed 0"}
     # every measured matrix is a candidate of the seed's pool, and the model learned the offset
@@ -185,7 +186,7 @@ def test_a_label_source_measures_the_simulated_candidates_the_loop_picks(
 
 
 def test_without_a_label_source_the_manifest_is_as_before(default_bundle: store.Bundle) -> None:
-    assert "labels" not in default_bundle.manifest["training"]
+    assert "labels" not in default_bundle.manifest.training and default_bundle.manifest.provenance == {}
 
 
 def test_label_source_conflicts_are_refused_before_any_call(tmp_path: Path, small: TrainConfig) -> None:
