@@ -415,7 +415,7 @@ def test_two_trainers_at_once(default_store: Path, tmp_path: Path) -> None:
     assert len(new) == 2 and before <= after  # both published, under distinct versions
     name, version = store.resolve(store_dir)
     assert (name, version) == max(new)  # latest is the later of the two publishes
-    seeds = {store.load(store_dir, n, v, artifacts=False).manifest["seed"] for n, v in new}
+    seeds = {store.load(store_dir, n, v).manifest.seed for n, v in new}
     assert seeds == {11, 12}
     assert load_served_model(store_dir).version == version
     assert list((store_dir / store.STAGING).iterdir()) == []
