@@ -71,7 +71,7 @@ def arm_case(number: int, noise_mm: float, dh: Any, store: Path) -> dict[str, An
     truth = true_positions(dh, Arm.draw(number))
     error = ((truth - SPEC_STUDY.forward_kinematics(dh)) ** 2).sum(axis=-1) ** 0.5
     report = evaluate_measured(model, dh, truth, source=f"arm {number}, noiseless")
-    t = bundle.manifest["training"]
+    t = bundle.manifest.training
     return {
         "arm": number,
         "noise_mm": noise_mm,
@@ -80,8 +80,8 @@ def arm_case(number: int, noise_mm: float, dh: Any, store: Path) -> dict[str, An
         "calls": len(t["labels"]["calls"]),
         "stopped": t["stopped"],
         "criterion_mm": t["history"][-1]["criterion"],
-        "prior": bundle.manifest["model"].get("prior"),
-        "features": bundle.manifest["model"]["features"],
+        "prior": bundle.manifest.model.get("prior"),
+        "features": bundle.manifest.model["features"],
         "train_s": seconds,
         "report": report,
     }
@@ -93,8 +93,8 @@ def synthetic_case(samples: int, store: Path) -> dict[str, Any]:
     report = evaluate(model, samples, EVAL_SEED)
     return {
         "report": report,
-        "prior": bundle.manifest["model"].get("prior"),
-        "labels": bundle.manifest["training"]["target_labels"],
+        "prior": bundle.manifest.model.get("prior"),
+        "labels": bundle.manifest.training["target_labels"],
     }
 
 

@@ -38,8 +38,19 @@ from app.bundles.load import load_served_model
 model = load_served_model(sys.argv[1])
 seconds = time.perf_counter() - t
 heavy = sorted({m.split(".")[0] for m in sys.modules} & {"sklearn", "scipy", "joblib"})
-print(seconds, ",".join(heavy) or "none")
+print(seconds, ",".join(heavy) or "none", __import__("app").__file__)
 """
+
+
+def _child(argv: list[str], env: dict[str, str], cwd: Path) -> tuple[float, float, str]:
+    """:func:`timed_child` run from ``cwd``: not the checkout, whose ``app/`` would come
+    before PYTHONPATH's for ``python -c`` and ``-m``."""
+    here = os.getcwd()
+    os.chdir(cwd)
+    try:
+        return timed_child(argv, env)
+    finally:
+        os.chdir(here)
 
 
 def main() -> None:
@@ -62,7 +73,7 @@ def main() -> None:
     for name, tree in trees.items():
         if not stores[name].exists():
             subprocess.run([sys.executable, "-m", "app.cli", "train", "--store", str(stores[name]), "--quiet"],
-                           env=env | {"PYTHONPATH": str(tree)}, check=True)  # fmt: skip
+                           env=env | {"PYTHONPATH": str(tree)}, check=True, cwd=work)  # fmt: skip
     data = work / f"dh-{args.samples}.npy"
     if not data.exists():
         np.save(data, sample_dh(args.samples, 5))
@@ -75,12 +86,13 @@ def main() -> None:
     for _ in range(args.repeats):
         for name, tree in trees.items():
             child = env | {"PYTHONPATH": str(tree)}
-            seconds, modules = timed_child([sys.executable, "-c", LOAD, str(stores[name])], child)[2].split()
+            seconds, modules, where = _child([sys.executable, "-c", LOAD, str(stores[name])], child, work)[2].split()
+            assert where.startswith(str(tree)), (name, where)  # the tree meant, not another
             loads[name].append(float(seconds))
             heavy[name] = modules
             argv = [sys.executable, "-m", "app.cli", "score", "--store", str(stores[name]), "--input", str(data),
                     "--out", str(outs[name]), "--quiet"]  # fmt: skip
-            wall, peak, _ = timed_child(argv, child)
+            wall, peak, _ = _child(argv, child, work)
             scores[name].append(wall)
             peaks[name] = max(peaks[name], peak)
     load_end = load_average()

@@ -90,7 +90,7 @@ def _run(
             seconds.append(time.perf_counter() - t0)
             served = load_served_model(store)
     assert bundle is not None
-    t = bundle.manifest["training"]
+    t = bundle.manifest.training
     row = {
         "name": name,
         "study": scored_on or study,

@@ -78,7 +78,7 @@ history = []
 t0 = time.perf_counter()
 bundle = T.train(load_config(preset), Path(tempfile.mkdtemp()), progress=history.append)
 total = time.perf_counter() - t0
-training = bundle.manifest["training"]
+training = getattr(bundle.manifest, "training", None) or bundle.manifest["training"]  # a dict in the baseline
 loop = history[-1].seconds if history else 0.0
 print(json.dumps({
     "app": app.__file__, "total": total, "loop": loop, "spent": spent, "calls": calls,

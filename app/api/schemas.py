@@ -152,7 +152,8 @@ class Problem(BaseModel):
 
 
 # The public manifest of a default-preset bundle, made by the one manifest model (so it
-# cannot drift from what the store writes); tests/api/test_openapi.py holds the schema to it.
+# cannot drift from what the store writes); tests/bundles/test_manifest.py holds a trained
+# bundle's public manifest to ModelManifest.
 _MANIFEST_EXAMPLE: dict[str, Any] = Manifest(
     format=2,
     **_MODEL_EXAMPLE,

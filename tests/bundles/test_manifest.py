@@ -55,3 +55,13 @@ def test_the_public_view_has_no_local_paths_or_command_lines(default_bundle: Bun
     assert "provenance" not in m.public() and "/opt/cell" not in public and "/data/x.npz" not in public
     assert m.to_dict()["provenance"]["target_data"] == "/data/x.npz"  # admin sees it
     assert m.public()["training"]["labels"]["measured"] == 3
+
+
+def test_the_service_s_manifest_schema_is_the_public_manifest(default_bundle: Bundle) -> None:
+    from app.api.schemas import _MANIFEST_EXAMPLE, ModelManifest
+
+    public = default_bundle.manifest.public()
+    assert set(ModelManifest.model_fields) == {k if k != "schema" else "schema_" for k in public}
+    ModelManifest.model_validate(public)
+    ModelManifest.model_validate(_MANIFEST_EXAMPLE)
+    assert set(_MANIFEST_EXAMPLE) == set(public)

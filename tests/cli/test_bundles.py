@@ -80,6 +80,26 @@ def test_score_starts_without_scikit_learn_scipy_or_joblib(default_store: Path, 
     assert json.loads(done.stdout.splitlines()[0])["n"] == 3000
 
 
+def test_the_service_starts_and_serves_without_scikit_learn_scipy_or_joblib(default_store: Path, tmp_path: Path) -> None:
+    script = (
+        "import sys\n"
+        "from starlette.testclient import TestClient\n"
+        "from app.api.main import create_app\n"
+        "from app.api.settings import Settings\n"
+        "from app.domain.study import SPEC_STUDY\n"
+        f"with TestClient(create_app(Settings(store={str(default_store)!r}))) as client:\n"
+        "    ready = client.get('/v2/health/ready').status_code\n"
+        "    one = client.post('/v1/predict', json={'dh': SPEC_STUDY.nominal_dh().tolist()}).status_code\n"
+        "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'sklearn', 'scipy', 'joblib'})\n"
+        "print('HEAVY', heavy, ready, one)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ATGP_")} | {"PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "HEAVY [] 200 200", done.stdout
+    assert "bundles are NOT verified" in done.stderr  # no verify key: said at startup, in one line
+
+
 def test_keys_rollback_and_a_signed_score(capsys: pytest.CaptureFixture[str], tmp_path: Path, dh_file: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     code, out, _ = run(capsys, "keys", "new", "--out", str(tmp_path / "k"), "--name", "cell")
     assert code == 0 and "cell.key" in out and "cell.pub" in out
