@@ -52,18 +52,18 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import t as student_t
 from sklearn.base import BaseEstimator, clone
-from sklearn.decomposition import PCA
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
-from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Kernel, WhiteKernel
+from sklearn.gaussian_process.kernels import ConstantKernel, DotProduct, Kernel, WhiteKernel
 from sklearn.utils.validation import check_is_fitted
 
 from app.domain.study import SPEC_STUDY, Study
 from app.learning.blas import single_threaded_blas
 from app.learning.features import AngleSquares, derive_structure, flatten
-from app.learning.preprocessing import ModifiedZScoreFilter, PreprocessingChain, RobustScaler
+from app.learning.preprocessing import PreprocessingChain
 from app.learning.residual_gp import ResidualGPR
-from app.learning.served import CHUNK, FAST_CHUNK, FittedChain, KernelGP, LinearPlan, ServedSurrogate, chunks
+from app.learning.served import CHUNK, FAST_CHUNK, LinearPlan, ServedSurrogate, chunks
+from app.learning.sklearn_state import fitted_chain, kernel_gp, rbf_kernel, sklearn_chain, sklearn_gpr
 from app.learning.source_domain import simplified_forward_kinematics
 from app.learning.state import from_state, to_state
 
@@ -280,7 +280,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
     def _kernel(self, X: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[Kernel, bool]:
         """The kernel of one regressor, and whether the target samples determine it (n > rank)."""
         if self.kernel == "rbf":  # learns its noise by marginal likelihood
-            return _rbf_kernel(1.0, 1.0, 1e-4), True
+            return rbf_kernel(1.0, 1.0, 1e-4), True
         # Restricted maximum likelihood of the noise on the target samples, then the
         # Student-t correction folded into one scale of the whole kernel.
         design = np.column_stack([np.ones(len(X)), X])
@@ -339,10 +339,10 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             features=self.features,
             kernel=self.kernel,
             prior=self.prior,
-            chain=_fitted_chain(self.chain_),
+            chain=fitted_chain(self.chain_),
             structure=None if self.features == "pca" else self.structure_,
             plan=self.plan_,
-            regressors=[_kernel_gp(g) for g in self.regressors_],
+            regressors=[kernel_gp(g) for g in self.regressors_],
             fallback_std_mm=self.fallback_std_mm_,
         )
 
@@ -463,7 +463,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         predicts through the same :class:`ServedSurrogate`, and the rbf kernel's through
         scikit-learn's regressors rebuilt from the same arrays)."""
         served = from_state(doc, arrays, study, fallback_std_mm)
-        chain = _sklearn_chain(served.chain, study)
+        chain = sklearn_chain(served.chain, study)
         model = cls(chain=chain, study=study, **params)
         if (model.features, model.kernel, model.prior) != (served.features, served.kernel, served.prior):
             raise ValueError("the manifest's model parameters are not those of the state")
@@ -471,7 +471,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         if served.structure is not None:
             model.structure_ = served.structure
         assert served.regressors is not None
-        model.regressors_ = [_sklearn_gpr(gp) for gp in served.regressors]
+        model.regressors_ = [sklearn_gpr(gp) for gp in served.regressors]
         model.fallback_std_mm_ = served.fallback_std_mm
         model.plan_, model.served_ = served.plan, served
         return model
@@ -527,104 +527,3 @@ class Prepared:
     parts: list[slice]
     chunks: list[NDArray[np.float64]]
     prior_mm: list[NDArray[np.float64]] | None = None  # prior dh: the DH model's positions per part
-
-
-# -- scikit-learn objects <-> arrays ------------------------------------------------------
-
-
-def _rbf_kernel(constant: float, length_scale: Any, noise: float) -> Kernel:
-    """The rbf regressors' kernel (``constant · RBF + white``) with its optimiser's bounds."""
-    return ConstantKernel(constant, (1e-3, 1e5)) * RBF(length_scale, (1e-2, 1e4)) + WhiteKernel(noise, (1e-10, 1.0))
-
-
-def _linear_kernel(constant: float, sigma0: float, noise: float) -> Kernel:
-    return ConstantKernel(constant, "fixed") * DotProduct(sigma0, "fixed") + WhiteKernel(noise, "fixed")
-
-
-def _fitted_chain(chain: PreprocessingChain) -> FittedChain:
-    out = chain.output_filter_
-    return FittedChain(
-        input_median=chain.input_filter_.median_,
-        input_mad=chain.input_filter_.mad_,
-        output_median=None if out is None else out.median_,
-        output_mad=None if out is None else out.mad_,
-        center=chain.scaler_.center_,
-        scale=chain.scaler_.scale_,
-        components=chain.pca_.components_,
-        mean=chain.pca_.mean_,
-        explained_variance=chain.pca_.explained_variance_,
-        whiten=bool(chain.pca_.whiten),
-        cumulative_variance=np.asarray(chain.cumulative_variance_, dtype=np.float64),
-        pca_min=chain.pca_min_,
-        pca_max=chain.pca_max_,
-        z_threshold=float(chain.z_threshold),
-        variance_share=float(chain.variance_share),
-        n_fitted=int(chain.n_fitted_),
-        n_removed=int(chain.n_removed_),
-    )
-
-
-def _sklearn_chain(fitted: FittedChain, study: Study) -> PreprocessingChain:
-    """A fitted :class:`PreprocessingChain` holding ``fitted``'s numbers."""
-    chain = PreprocessingChain(fitted.z_threshold, fitted.variance_share)
-    chain.input_shape_ = (study.n_steps, study.n_columns)
-    chain.input_filter_ = ModifiedZScoreFilter(fitted.z_threshold)
-    chain.input_filter_.median_, chain.input_filter_.mad_ = fitted.input_median, fitted.input_mad
-    chain.output_filter_ = None
-    if fitted.output_median is not None and fitted.output_mad is not None:
-        out = ModifiedZScoreFilter(fitted.z_threshold)
-        out.median_, out.mad_ = fitted.output_median, fitted.output_mad
-        chain.output_filter_ = out
-    chain.n_fitted_, chain.n_removed_ = fitted.n_fitted, fitted.n_removed
-    chain.scaler_ = RobustScaler()
-    chain.scaler_.center_, chain.scaler_.scale_ = fitted.center, fitted.scale
-    pca = PCA(n_components=fitted.n_components, svd_solver="full", whiten=fitted.whiten)
-    pca.components_, pca.mean_, pca.explained_variance_ = fitted.components, fitted.mean, fitted.explained_variance
-    pca.n_components_, pca.n_features_in_ = fitted.n_components, fitted.components.shape[1]
-    chain.pca_, chain.n_components_ = pca, fitted.n_components
-    chain.cumulative_variance_ = fitted.cumulative_variance
-    chain.pca_min_, chain.pca_max_ = fitted.pca_min, fitted.pca_max
-    return chain
-
-
-def _kernel_gp(gpr: GaussianProcessRegressor) -> KernelGP:
-    params = gpr.kernel_.get_params()
-    rbf = "k1__k2__length_scale" in params
-    residual = isinstance(gpr, ResidualGPR)
-    return KernelGP(
-        kernel="rbf" if rbf else "linear",
-        x_train=gpr.X_train_,
-        alpha=gpr.alpha_,
-        chol=gpr.L_,
-        y_train=gpr.y_train_,
-        noise_alpha=np.asarray(gpr.alpha, dtype=np.float64),
-        constant=float(params["k1__k1__constant_value"]),
-        length_scale=np.asarray(params["k1__k2__length_scale"] if rbf else 0.0, dtype=np.float64),
-        sigma0=0.0 if rbf else float(params["k1__k2__sigma_0"]),
-        noise=float(params["k2__noise_level"]),
-        y_mean=float(np.ravel(gpr._y_train_mean)[0]),
-        y_std=float(np.ravel(gpr._y_train_std)[0]),
-        mean_coef=np.asarray(gpr.mean_coef, dtype=np.float64) if residual else None,
-        residual_scale=float(gpr.scale) if residual else 1.0,
-    )
-
-
-def _sklearn_gpr(gp: KernelGP) -> GaussianProcessRegressor:
-    """A fitted regressor holding ``gp``'s numbers, as :meth:`ATGPRegressor.fit` leaves it."""
-    if gp.kernel == "rbf":
-        kernel, fitted = _rbf_kernel(1.0, 1.0, 1e-4), _rbf_kernel(gp.constant, gp.length_scale.tolist(), gp.noise)
-    else:
-        kernel = fitted = _linear_kernel(gp.constant, gp.sigma0, gp.noise)
-    alpha = gp.noise_alpha if gp.noise_alpha.ndim else float(gp.noise_alpha)
-    optimizer = "fmin_l_bfgs_b" if gp.kernel == "rbf" else None
-    gpr: GaussianProcessRegressor
-    if gp.mean_coef is not None:
-        gpr = ResidualGPR(kernel=kernel, mean_coef=gp.mean_coef, scale=gp.residual_scale, alpha=alpha, optimizer=optimizer)
-        gpr._y_train_mean, gpr._y_train_std = np.zeros(1), np.ones(1)
-    else:
-        gpr = GaussianProcessRegressor(kernel=kernel, alpha=alpha, normalize_y=True, optimizer=optimizer)
-        gpr._y_train_mean, gpr._y_train_std = np.float64(gp.y_mean), np.float64(gp.y_std)
-    gpr.kernel_ = clone(fitted)
-    gpr.X_train_, gpr.y_train_, gpr.alpha_, gpr.L_ = gp.x_train, gp.y_train, gp.alpha, gp.chol
-    gpr.n_features_in_ = gp.x_train.shape[1]
-    return gpr
