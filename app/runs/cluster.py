@@ -271,7 +271,7 @@ def _local_cluster(workers: int | None) -> Any:
             n_workers=workers or os.cpu_count() or 1,
             threads_per_worker=1,  # a chunk's NumPy work is one core's; the nanny sets BLAS threads to 1
             processes=True,
-            dashboard_address=None,
+            dashboard_address=":0",  # None still means 8787, which warns when another cluster holds it
             # a restarted worker, or a heartbeat racing the shutdown, is the scheduler's business:
             # the run's own errors reach the user as the chunk's exception
             silence_logs=logging.CRITICAL,

@@ -96,7 +96,7 @@ def _model_identity(model: ServedModel, chunk: Chunk) -> tuple[int, int]:
 @pytest.fixture(scope="module")
 def client() -> Iterator[Any]:
     with (
-        LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster,
         Client(cluster) as c,
     ):
         c.wait_for_workers(2, timeout=120)
