@@ -73,7 +73,7 @@ def arm_case(
     model = load_served_model(store, bundle.name, bundle.version)
     truth = true_positions(dh, Arm.draw(number, scale=scale))
     error = ((truth - SPEC_STUDY.forward_kinematics(dh)) ** 2).sum(axis=-1) ** 0.5
-    t = bundle.manifest["training"]
+    t = bundle.manifest.training
     return {
         "arm": number,
         "scale": scale,
@@ -176,9 +176,9 @@ def verdicts(cases: list[dict[str, Any]]) -> list[str]:
 def synthetic_lines(store: Path, samples: list[int]) -> list[str]:
     bundle = train(load_config("default"), store, name="synthetic", study=SPEC_STUDY)
     model = load_served_model(store, bundle.name, bundle.version)
-    t = bundle.manifest["training"]
+    t = bundle.manifest.training
     rows = [
-        f"Synthetic case (labels: the study's own FK, prior `{bundle.manifest['model']['prior']}`): "
+        f"Synthetic case (labels: the study's own FK, prior `{bundle.manifest.model['prior']}`): "
         f"{t['target_labels']} target labels, stopped on {t['stop']['reason']} ({t['stop']['rule']}: largest "
         f"std {t['stop']['criterion']['max_std_mm']:.3g} mm, below {t['stop']['threshold']['max_std_mm']:g} mm), "
         "as before the rule for measured labels.",

@@ -28,6 +28,7 @@ import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
+from app.bundles.keys import new_key_pair
 from app.domain.study import SPEC_STUDY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,15 +175,18 @@ def test_the_dockerfiles_train_step_cmd_and_healthcheck_work(tmp_path: Path) -> 
     env = {k: v for k, v in os.environ.items() if not k.startswith("ATGP_")}
     env |= {k: v for k, v in image_env.items() if k.startswith("ATGP_")}
     env |= {"ATGP_STORE": str(store), "ATGP_HOST": "127.0.0.1", "ATGP_PORT": str(_free_port())}
-    # the build stage's train step, with its variables (the store is the image's ATGP_STORE)
+    # the build stage's train step as its shell runs it, the image's paths swapped for this
+    # environment's; given the signing-key secret, so the bundle it publishes is signed
     (train,) = [rest for keyword, rest in build if keyword == "RUN" and " train " in f" {rest} "]
-    words = shlex.split(train)
-    assignments = {w.split("=", 1)[0] for w in words if re.fullmatch(r"[A-Z_]+=\S+", w)}
-    assert assignments == {"ATGP_STORE"}
-    argv = _local([w for w in words if w.split("=", 1)[0] not in assignments])
-    done = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=600, check=False)
+    mounts = re.findall(r"--mount=\S+", train)
+    assert mounts == ["--mount=type=secret,id=atgp_signing_key,required=false"]  # never a key in a layer
+    secret, _public, _ = new_key_pair(tmp_path / "keys", "build")
+    script = train.split(mounts[-1], 1)[1].replace("/run/secrets/atgp_signing_key", str(secret))
+    script = script.replace("ATGP_STORE=/srv/model_store", f"ATGP_STORE={store}").replace("/opt/atgp/bin/atgp", str(ATGP))
+    done = subprocess.run(["sh", "-c", script], env=env, capture_output=True, text=True, timeout=600, check=False)
     assert done.returncode == 0, done.stderr
     assert (store / "latest").read_text().strip().startswith("default/")
+    assert list(store.glob("default/*/manifest.sig")), "the build's bundle is signed"
     # the runtime stage's CMD on that store, then its HEALTHCHECK command against it
     (cmd,) = [json.loads(rest) for keyword, rest in runtime if keyword == "CMD"]
     (health,) = [rest for keyword, rest in runtime if keyword == "HEALTHCHECK"]

@@ -28,6 +28,7 @@ import tritonclient.http as httpclient
 from tritonclient.utils import InferenceServerException
 
 from app.bundles import store
+from app.bundles.manifest import IDENTITY
 from app.domain.study import SPEC_STUDY, load_study
 from app.domain.uncertainty import sample_dh
 from app.scoring import OUTPUTS
@@ -327,8 +328,8 @@ def test_load_and_unload_with_both_clients(server: Server) -> None:
 def _republish(store_dir: Path, name: str) -> str:
     """A new version of ``name``: the same model, published again."""
     bundle = store.load(store_dir, name)
-    manifest = {k: v for k, v in bundle.manifest.items() if k not in ("name", "version", "created", "libraries", "artifacts")}
-    return store.publish(store_dir, name, bundle.artifacts, manifest).version
+    fields = {k: v for k, v in bundle.manifest.to_dict().items() if k not in IDENTITY}
+    return store.publish(store_dir, name, {f: bundle.files[f] for f in bundle.manifest.artifacts}, fields).version
 
 
 @dataclass

@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from app.api.metrics import Metrics
 from app.api.settings import Settings
+from app.bundles.manifest import Manifest
 from app.scoring import Scores, ServedModel, score
 
 __all__ = [
@@ -73,7 +74,8 @@ class Source(Protocol):
 
 class StoreSource:
     """The bundles of ``settings.store``: the names ``settings.models`` lists, else every name
-    in the store, each at its latest version.
+    in the store, each at its latest version, verified with ``$ATGP_VERIFY_KEY_FILE``'s
+    public key when it is set (the first plan logs, in one line, which it is).
 
     The default is ``settings.model`` (at ``settings.model_version``), else the store's
     latest bundle (``<store>/latest``: that name and version, or that name at
@@ -82,9 +84,14 @@ class StoreSource:
     cannot be followed serves nothing: its default is unknown, and the reason says why.
     """
 
+    announced = False
+
     def plan(self, settings: Settings) -> Plan:
         from app.bundles import store  # lazy: the store is optional until serving
 
+        if not self.announced:
+            self.announced = True
+            _announce_verification()
         root = settings.store
         names = list(settings.models or dict.fromkeys(name for name, _ in store.list_bundles(root)))
         default, version = settings.model, settings.model_version
@@ -115,15 +122,34 @@ class StoreSource:
         return list(dict.fromkeys(name for name, _ in store.list_bundles(settings.store)))
 
 
+def _announce_verification() -> None:
+    import os
+
+    from app.bundles import keys
+
+    path = os.environ.get(keys.VERIFY_KEY_FILE_ENV)
+    if path:
+        _log.info("bundles are verified", extra={"verify_key_file": path})
+    else:
+        _log.warning(
+            f"bundles are NOT verified: {keys.VERIFY_KEY_FILE_ENV} is not set, so any bundle written to the store "
+            "is served; set it to the trainer's public key (docs/bundles.md)"
+        )
+
+
 @dataclass(frozen=True)
 class Loaded:
-    """A served model plus what every response reuses, computed once per load."""
+    """A served model plus what every response reuses, computed once per load.
+
+    ``manifest_json`` is the public manifest (:meth:`app.bundles.manifest.Manifest.public`:
+    no local paths, no command lines); ``admin_manifest_json`` the whole one, for ``admin``.
+    """
 
     model: ServedModel
     ref: dict[str, str]  # {"name", "version"}
     nominal_mm: list[list[float]]
-    manifest_json: bytes  # the whole manifest (the admin scope)
-    public_manifest_json: bytes  # what any reader sees (:func:`public_manifest`)
+    manifest_json: bytes
+    admin_manifest_json: bytes
 
     @property
     def name(self) -> str:
@@ -286,50 +312,15 @@ class Runtime:
             raise ValueError(f"tolerance_mm must be finite and > 0, got {model.tolerance_mm}")
         score(model, study.nominal_dh()[None])  # a model that cannot score its nominal trajectory is not ready
         ref = {"name": str(model.name), "version": str(model.version)}
-        manifest = {**_jsonable(model.manifest), **ref, "tolerance_mm": model.tolerance_mm}
-        manifest.setdefault("nominal_mm", nominal.tolist())
+        doc = _jsonable(model.manifest)
         try:
-            manifest_json = json.dumps(manifest, allow_nan=False).encode()
+            json.dumps(doc, allow_nan=False)
         except ValueError as exc:  # NaN or infinity
             raise ValueError(f"the manifest is not strict JSON: {exc}") from None
-        return Loaded(
-            model=model,
-            ref=ref,
-            nominal_mm=nominal.tolist(),
-            manifest_json=manifest_json,
-            public_manifest_json=json.dumps(public_manifest(manifest)).encode(),
-        )
-
-
-# What a manifest may show to any reader, by key: an allowlist, so that a field the trainer
-# adds later (a path, a command) stays private until it is listed here.
-_PUBLIC = (
-    "name", "version", "created", "study", "config", "seed", "model", "schema", "nominal_mm",
-    "tolerance_mm", "fallback_std_mm", "training",
-)  # fmt: skip
-_PUBLIC_TRAINING = (
-    "preset", "target_labels", "source_samples", "stopped", "oracle", "candidates", "history",
-    "pca_components", "pca_cumulative_variance", "outliers_removed", "seconds", "structure",
-)  # fmt: skip
-
-
-def public_manifest(manifest: Mapping[str, Any]) -> dict[str, Any]:
-    """The manifest without what a stranger should not learn: label command lines and
-    campaign directories (``training.labels``), local paths of training data
-    (``training.pool.source`` unless simulated), library versions and artifact files."""
-    public = {key: manifest[key] for key in _PUBLIC if key in manifest}
-    training = manifest.get("training")
-    if isinstance(training, Mapping):
-        shown = {key: training[key] for key in _PUBLIC_TRAINING if key in training}
-        pool = training.get("pool")
-        if isinstance(pool, Mapping):
-            source = pool.get("source")
-            simulated = isinstance(source, str) and source.startswith("simulated")
-            shown["pool"] = {"size": pool.get("size"), "source": source if simulated else "data file"}
-        if isinstance(training.get("labels"), Mapping):
-            shown["labels"] = {"source": training["labels"].get("source"), "measured": training["labels"].get("measured")}
-        public["training"] = shown
-    return public
+        manifest = Manifest.from_dict(doc, f"{model.name}/{model.version}")
+        served = {**ref, "tolerance_mm": model.tolerance_mm}
+        public, full = (json.dumps(view | served).encode() for view in (manifest.public(), manifest.to_dict()))
+        return Loaded(model=model, ref=ref, nominal_mm=nominal.tolist(), manifest_json=public, admin_manifest_json=full)
 
 
 def _jsonable(value: Any) -> Any:

@@ -120,10 +120,10 @@ def cmd_campaign_publish(args: argparse.Namespace) -> int:
     campaign = _open(args)
     with _replaying(campaign.config, args.quiet) as progress:
         bundle = campaign.publish(store_dir(args), args.name, progress)
-    t = bundle.manifest["training"]
+    t = bundle.manifest.training
     if not args.quiet:
         print(
-            f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
+            f"published {bundle.name}/{bundle.version} in {store_dir(args)}: "
             f"{t['labels']['measured']} measured trajectories, stopped on {t['stop']['reason']}"
         )
     return 0

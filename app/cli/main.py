@@ -1,4 +1,4 @@
-"""`atgp`: simulate, train, evaluate, reliability, score, campaign and serve (thin: parse, call, print).
+"""`atgp`: simulate, train, evaluate, reliability, score, campaign, keys, rollback, migrate, export and serve (thin: parse, call, print).
 
 An error the user can fix (any :class:`app.errors.AtgpError`) prints one line to stderr
 and exits 1 (2 for bad arguments, from argparse); nothing half-written is left behind.
@@ -15,7 +15,7 @@ import sys
 import traceback
 from collections.abc import Callable, Sequence
 
-from app.cli import campaign, data, evaluate, reliability, score, serve, train
+from app.cli import bundles, campaign, data, evaluate, reliability, score, serve, train
 from app.errors import AtgpError
 
 __all__ = ["EXIT_BUG", "build_parser", "main"]
@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="atgp", description="UR5 ATGP surrogate: simulate data, train, evaluate, score files, serve."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for family in (data, train, evaluate, reliability, score, campaign, serve):
+    for family in (data, train, evaluate, reliability, score, campaign, bundles, serve):
         family.register(sub)
     return parser
 

@@ -42,11 +42,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         labels=labels,
     )
     bar.close()  # the loop may stop before its label budget
-    t = bundle.manifest["training"]
+    t = bundle.manifest.training
     measured = f"; measured {t['labels']['measured']} trajectories in {len(t['labels']['calls'])} calls" if labels else ""
     if not args.quiet:
         print(
-            f"published {bundle.name}/{bundle.version} in {bundle.path.parent.parent}: "
+            f"published {bundle.name}/{bundle.version} in {store_dir(args)}: "
             f"{t['target_labels']} target labels, {t['source_samples']} source samples, "
             f"stopped on {t['stop']['reason']}, {t['seconds']:.1f} s"
             + measured

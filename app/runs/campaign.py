@@ -271,7 +271,7 @@ class Campaign:
                 f"campaign {self.directory}: the loop still asks for {len(state.asked_ids)} trajectories "
                 f"({state.measured} measured): see atgp campaign next"
             )
-        return store.publish(store_dir, name, state.trained.artifacts, state.trained.manifest)
+        return store.publish(store_dir, name, state.trained.files, state.trained.manifest)
 
 
 @dataclass(frozen=True)

@@ -186,16 +186,15 @@ def test_status_mid_campaign_uses_the_current_model(
     assert current is not None and current.n_target_labels_ == 11 and not state.done
     assert status.pf is not None and status.pf["model"]["n"] == 2000 and status.check == state.history[-1].check
     final = load_served_model(finished["tmp"] / "reference").surrogate
-    for mid, last in zip(current.regressors_, final.regressors_, strict=True):  # type: ignore[attr-defined]
-        np.testing.assert_array_equal(mid.X_train_[:11], last.X_train_[:11])  # the same first 11 trajectories
+    for mid, last in zip(current.regressors_, final.regressors, strict=True):  # type: ignore[attr-defined]
+        np.testing.assert_array_equal(mid.X_train_[:11], last.x_train[:11])  # the same first 11 trajectories
     # ...and it is the model the loop fitted on those 11: the label command's run with a budget of 11
-    alone = train(load_config("default", **(FIELDS | {"max_labels": 11})), tmp_path / "s11",
-                  labels=CommandLabels(ARM, SPEC_STUDY), study=SPEC_STUDY).artifacts["regressors"]  # fmt: skip
+    train(load_config("default", **(FIELDS | {"max_labels": 11})), tmp_path / "s11",
+          labels=CommandLabels(ARM, SPEC_STUDY), study=SPEC_STUDY)  # fmt: skip
+    alone = load_served_model(tmp_path / "s11").surrogate
     fresh = sample_dh(500, 778, study=SPEC_STUDY)
-    np.testing.assert_array_equal(
-        current.predict(fresh), load_served_model(tmp_path / "s11").surrogate.predict(fresh)
-    )
-    assert len(alone) == len(current.regressors_)
+    np.testing.assert_array_equal(current.predict(fresh), alone.predict(fresh))
+    assert len(alone.regressors) == len(current.regressors_)  # type: ignore[attr-defined]
     estimate = Campaign.open(directory).failure_estimate(current, 3000, 5)
     assert estimate["model"]["n"] == 3000 and 0 < estimate["model"]["pf"] < 1
     with pytest.raises(CampaignError, match="training seed"):

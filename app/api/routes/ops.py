@@ -13,8 +13,9 @@ from app.api.deps import ModelDep, Requires, RuntimeDep
 from app.api.errors import ApiProblem
 from app.api.openapi import problems
 from app.api.runtime import Catalog
-from app.api.schemas import ModelManifest, ReloadResult
+from app.api.schemas import ReloadResult
 from app.api.workers import Change, Report, Workers
+from app.bundles.manifest import Manifest
 
 __all__ = ["admin_router", "reload_failed", "router", "workers_of"]
 
@@ -78,11 +79,11 @@ def reload_failed(report: Report, catalog: Catalog) -> ApiProblem:
     operation_id="admin_manifest",
     response_class=Response,
     responses={
-        200: {"model": ModelManifest, "description": "The bundle's manifest as the trainer wrote it."},
+        200: {"model": Manifest, "description": "The bundle's manifest as the trainer wrote it."},
         **problems(404, 503),
     },
 )
 async def full_manifest(serving: ModelDep) -> Response:
     """The manifest as the trainer wrote it, with what the public one (``GET /v1/models/{name}``)
-    leaves out: label command lines, local paths of training data, library versions, artifacts."""
-    return Response(serving.loaded.manifest_json, media_type=JSON)
+    leaves out: its ``provenance`` (label command lines, local paths of training data)."""
+    return Response(serving.loaded.admin_manifest_json, media_type=JSON)

@@ -133,7 +133,7 @@ async def manifest(serving: Serving) -> Response:
     """The bundle's public manifest: name, version, creation time, the study, the training
     config, schema, nominal trajectory, default tolerance and training summary (no command
     lines, local paths or library versions: the full manifest needs the admin scope)."""
-    return Response(serving.loaded.public_manifest_json, media_type=JSON)
+    return Response(serving.loaded.manifest_json, media_type=JSON)
 
 
 async def schema(serving: Serving) -> dict[str, Any]:

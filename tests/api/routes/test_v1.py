@@ -479,10 +479,11 @@ def test_model_returns_the_manifest(client: TestClient, served_model: ServedMode
     assert body["training"] == {
         "target_labels": 0,
         "seconds": 0.0,
-        "pool": {"size": 40, "source": "data file"},
+        "pf_mcs": 0.0135,
+        "pool": {"size": 40, "source": "file"},
         "labels": {"source": "command", "measured": 12},
-    }  # no command line, no path, nothing unlisted (pf_mcs)
-    assert "libraries" not in body and "artifacts" not in body
+    }  # how many were measured, never by what command or from which file
+    assert "provenance" not in body
     text = response.text
     assert "/home/cell" not in text and "/opt/cell" not in text and "10.0.3.7" not in text
 
