@@ -28,7 +28,8 @@ import pytest
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
-from app.bundles.keys import new_key_pair
+from app.bundles import store as bundle_store
+from app.bundles.keys import new_key_pair, verify_key
 from app.domain.study import SPEC_STUDY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -180,13 +181,12 @@ def test_the_dockerfiles_train_step_cmd_and_healthcheck_work(tmp_path: Path) -> 
     (train,) = [rest for keyword, rest in build if keyword == "RUN" and " train " in f" {rest} "]
     mounts = re.findall(r"--mount=\S+", train)
     assert mounts == ["--mount=type=secret,id=atgp_signing_key,required=false"]  # never a key in a layer
-    secret, _public, _ = new_key_pair(tmp_path / "keys", "build")
+    secret, public, _ = new_key_pair(tmp_path / "keys", "build")
     script = train.split(mounts[-1], 1)[1].replace("/run/secrets/atgp_signing_key", str(secret))
     script = script.replace("ATGP_STORE=/srv/model_store", f"ATGP_STORE={store}").replace("/opt/atgp/bin/atgp", str(ATGP))
     done = subprocess.run(["sh", "-c", script], env=env, capture_output=True, text=True, timeout=600, check=False)
     assert done.returncode == 0, done.stderr
-    assert (store / "latest").read_text().strip().startswith("default/")
-    assert list(store.glob("default/*/manifest.sig")), "the build's bundle is signed"
+    assert bundle_store.load(store, key=verify_key(public)).name == "default"  # signed by the secret's key
     # the runtime stage's CMD on that store, then its HEALTHCHECK command against it
     (cmd,) = [json.loads(rest) for keyword, rest in runtime if keyword == "CMD"]
     (health,) = [rest for keyword, rest in runtime if keyword == "HEALTHCHECK"]

@@ -152,7 +152,7 @@ class Problem(BaseModel):
 # The public manifest of a default-preset bundle, made by the one manifest model (so it
 # cannot drift from what the store writes); tests/bundles/test_manifest.py holds a trained
 # bundle's public manifest to ModelManifest.
-_MANIFEST_EXAMPLE: dict[str, Any] = Manifest(
+_FULL_MANIFEST = Manifest(
     format=2,
     **_MODEL_EXAMPLE,
     created="2026-01-01T00:00:00.000000Z",
@@ -171,7 +171,10 @@ _MANIFEST_EXAMPLE: dict[str, Any] = Manifest(
     tolerance_mm=1.35,
     fallback_std_mm=[0.0026, 0.0027, 0.0011],
     training={"target_labels": 26, "source_samples": 100, "stopped": "target", "seconds": 2.75},
-).public()
+    provenance={"labels": {"source": "command", "command": "/opt/cell/bin/measure --arm 3"}},
+)
+_MANIFEST_EXAMPLE: dict[str, Any] = _FULL_MANIFEST.public()
+FULL_MANIFEST_EXAMPLE: dict[str, Any] = _FULL_MANIFEST.to_dict()  # what admin sees: the provenance too
 
 # The manifest as anyone with ``read`` sees it: every field of the manifest but
 # ``provenance`` (local paths and command lines: admin only).

@@ -125,7 +125,7 @@ def test_the_campaign_publishes_the_label_command_model(finished: dict[str, Any]
 
 def test_it_asks_the_initial_design_then_one_trajectory_at_a_time(finished: dict[str, Any]) -> None:
     sizes = [len(dh) for dh in finished["asked"]]
-    n = finished["reference"].manifest["training"]["target_labels"]
+    n = finished["reference"].manifest.training["target_labels"]
     assert sizes == [10] + [1] * (n - 10)
     pool = {trajectory_id(m): m for m in sample_dh(FIELDS["pool_size"], 0, study=SPEC_STUDY)}
     for dh, state in zip(finished["asked"], finished["statuses"], strict=True):
@@ -369,7 +369,7 @@ def test_the_loop_order_is_enforced_at_both_ends(
     assert code == 1
     assert_one_line_error(err, "campaign", "the loop is done")
     code, out, _ = run(capsys, "campaign", "next", "--dir", str(finished["dir"]))
-    n = finished["reference"].manifest["training"]["target_labels"]
+    n = finished["reference"].manifest.training["target_labels"]
     assert code == 0 and f"the loop is done after {n} measured trajectories (its stop rule is met)" in out
     directory = _start(tmp_path)
     code, _, err = run(

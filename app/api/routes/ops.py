@@ -13,7 +13,7 @@ from app.api.deps import ModelDep, Requires, RuntimeDep
 from app.api.errors import ApiProblem
 from app.api.openapi import problems
 from app.api.runtime import Catalog
-from app.api.schemas import ReloadResult
+from app.api.schemas import FULL_MANIFEST_EXAMPLE, ReloadResult
 from app.api.workers import Change, Report, Workers
 from app.bundles.manifest import Manifest
 
@@ -79,7 +79,11 @@ def reload_failed(report: Report, catalog: Catalog) -> ApiProblem:
     operation_id="admin_manifest",
     response_class=Response,
     responses={
-        200: {"model": Manifest, "description": "The bundle's manifest as the trainer wrote it."},
+        200: {
+            "model": Manifest,
+            "description": "The bundle's manifest as the trainer wrote it.",
+            "content": {JSON: {"example": FULL_MANIFEST_EXAMPLE}},
+        },
         **problems(404, 503),
     },
 )

@@ -193,3 +193,16 @@ def test_a_model_that_never_loaded_is_unavailable_and_the_rest_serve(make_client
         assert [e["name"] for e in client.post("/v2/repository/index", json={"ready": True}).json()] == [
             fake.NAME
         ]
+
+
+def test_the_admin_manifest_is_the_whole_one(client: TestClient) -> None:
+    """``GET /admin/models/{name}/manifest`` gives what ``GET /v1/model`` leaves out: the
+    provenance (local paths, label command lines), and every public field as well."""
+    public = client.get("/v1/model").json()
+    full = client.get(f"/admin/models/{fake.NAME}/manifest")
+    assert full.status_code == 200
+    body = full.json()
+    assert body["provenance"]["target_data"] == "/home/cell/data/ur5-measured.npz"
+    assert body["provenance"]["labels"]["command"].startswith("/home/cell/bin/measure")
+    assert {k: v for k, v in body.items() if k != "provenance"} == public
+    assert_problem(client.get("/admin/models/nope/manifest"), 404)
