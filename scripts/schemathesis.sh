@@ -43,13 +43,13 @@ trap cleanup EXIT
 echo "schemathesis: training two tiny bundles of different studies into $work/store"
 OPENBLAS_NUM_THREADS=1 "$PYTHON" -c '
 import sys
-from app.domain.study import load_study
+from app.domain.study import SPEC_STUDY, load_study
 from app.learning.config import load_config
 from app.runs.train import train
 study = load_study("tests/fixtures/ur10e-place.study.json")
 for bundle in (
     train(load_config("default", pool_size=300), sys.argv[1], study=study, name=study.name),
-    train(load_config("default", pool_size=2000), sys.argv[1]),  # the store latest: the default model
+    train(load_config("default", pool_size=2000), sys.argv[1], study=SPEC_STUDY),  # the store latest: the default model
 ):
     print(f"published {bundle.name}/{bundle.version}")
 ' "$work/store" | tee "$work/published"
