@@ -1,9 +1,7 @@
-"""The HTTP service: the app factory and its settings (``app.api.server.serve`` runs it).
+"""The HTTP service: the app factory (``app.api.main.create_app``), its settings
+(``app.api.settings.Settings``), and the server that runs them (``app.api.server.serve``).
 
-``app.api.server`` is not imported here, so that ``python -m app.api.server`` runs it fresh.
+Nothing is imported here, so that the command line can read the settings (``atgp serve
+--help`` is built from them) without importing FastAPI, gRPC and the routes, and so that
+``python -m app.api.server`` runs the server fresh.
 """
-
-from app.api.main import create_app
-from app.api.settings import Settings
-
-__all__ = ["Settings", "create_app"]
