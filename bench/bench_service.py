@@ -410,11 +410,18 @@ def report(
     total = med([r.server_cpu_us for r in instr])
     for key, label in PIECES.items():
         lines.append(f"| {label} | {parts[key]:.0f} | {parts[key] / total:.0%} |")
-    app_rest = parts["app"] - sum(parts[k] for k in PIECES)
     http = total - parts["app"]
+    # the nested counters (each counts all it wraps): app ⊃ request_mw ⊃ guard_mw ⊃ handler ⊃ PIECES
+    rest = {
+        "the handler's own (content type, body read, the response object)": parts["handler"] - sum(parts[k] for k in PIECES),
+        "routing, FastAPI's dependencies (the API key's scope, the model), the exception middleware, "
+        "the guard's drain and hang-up check": parts["guard_mw"] - parts["handler"],
+        "the request middleware (request id, access log line, metrics) and trusted hosts": parts["request_mw"]
+        - parts["guard_mw"],
+        "Starlette's error middleware (outside ours)": parts["app"] - parts["request_mw"],
+    }
+    lines += [f"| {label} | {us:.0f} | {us / total:.0%} |" for label, us in rest.items()]
     lines += [
-        f"| rest of the app: middleware, routing, request id, metrics, body read, response | {app_rest:.0f} | "
-        f"{app_rest / total:.0%} |",
         f"| *the app, total (ASGI call)* | *{parts['app']:.0f}* | *{parts['app'] / total:.0%}* |",
         f"| uvicorn, httptools, event loop (server CPU − app) | {http:.0f} | {http / total:.0%} |",
         f"| **server CPU per request** | **{total:.0f}** | 100% |",

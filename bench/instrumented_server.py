@@ -7,8 +7,11 @@ the names the ``/v1`` handlers (:mod:`app.api.routes.v1`) call: ``read_body`` (t
 read, in the event loop), ``dh_from_json`` (JSON parsing and validation into the array),
 ``dh_from_npy`` (NPY decoding and bounds), ``check_dh`` (the study's bounds),
 ``Runtime.score`` (``app.scoring.score()``, counted), ``result_body``, ``batch_body`` and
-``json_bytes`` (JSON response), ``npz_body`` (NPZ response), and the whole ASGI app for
-``/v1/predict`` (middleware, routing, the route). Each counter adds up the CPU time of the
+``json_bytes`` (JSON response), ``npz_body`` (NPZ response), the ``/v1/predict`` handler
+(``predict_one``: the route's work once FastAPI has solved its dependencies), the two
+middlewares of the app (``RequestMiddleware``: request id, access log, metrics;
+``GuardMiddleware``: drain and hang-up, each counted with all it wraps), and the whole ASGI
+app for ``/v1/predict`` (Starlette's error middleware, the middlewares, routing, the route). Each counter adds up the CPU time of the
 thread that runs the piece (``time.thread_time_ns()``: other processes do not count), the
 wall time (``time.perf_counter_ns()``) and the calls. On SIGUSR1 it writes
 ``{"seq": n, "counters": {piece: [cpu_ns, wall_ns, calls]}}`` to ``$BENCH_COUNTERS``
@@ -33,7 +36,7 @@ from typing import Any, TypeVar
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 import app.api.main as api_main
-from app.api import runtime, server
+from app.api import guard, logs, runtime, server
 from app.api.routes import v1
 from app.files.atomic import write_atomic
 
@@ -109,6 +112,9 @@ def main() -> None:
     ]:
         setattr(v1, attr, timed(name, getattr(v1, attr)))
     runtime.Runtime.score = timed("score", runtime.Runtime.score)  # type: ignore[method-assign]
+    v1.predict_one = timed_async("handler", v1.predict_one)  # type: ignore[assignment]
+    logs.RequestMiddleware.__call__ = timed_async("request_mw", logs.RequestMiddleware.__call__)  # type: ignore[method-assign]
+    guard.GuardMiddleware.__call__ = timed_async("guard_mw", guard.GuardMiddleware.__call__)  # type: ignore[method-assign]
     create_app = api_main.create_app
     api_main.create_app = lambda *a, **k: TimedApp(create_app(*a, **k))  # type: ignore[assignment]
     seq = [0]
