@@ -4,6 +4,7 @@ one trajectory costs little and gives the same numbers; the outputs table is the
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -72,3 +73,28 @@ def test_one_trajectory_is_scored_as_the_general_path_scores_it(
     for a, b in zip(cheap, general, strict=True):
         for output in OUTPUTS:
             np.testing.assert_array_equal(getattr(a, output.name), getattr(b, output.name))
+
+
+# SHA-256 of the default bundle's scores (the session's default_bundle: the default preset on a
+# 3,000-trajectory pool, seed 0) on 300 + 20 fixed trajectories, every output in OUTPUTS order
+# as native float64/bool bytes, and of one trajectory's mean and std; computed before studies
+# could have a tool, an orientation or a URDF (commit fb1365f). They must not move.
+PINNED_DEFAULT_SCORES = "0097d32e0138f3a9730e252826e3421d20a688049f64764003c9315125a3d482"
+PINNED_DEFAULT_SINGLE = "d7f411895a316b0964fb3bd2734d2b3acfe96a9484e5441bc00743cbf1997acf"
+
+
+def test_the_default_bundles_scores_are_pinned_bit_for_bit(default_store: Path) -> None:
+    import hashlib
+
+    from app.bundles.load import load_served_model
+
+    model = load_served_model(default_store)
+    dh = np.concatenate([sample_dh(300, 99), sample_dh(20, 100) * 1.001])  # in and a little out of domain
+    s = score(model, dh)
+    digest = hashlib.sha256()
+    for name in ("mean_mm", "std_mm", "deviation_mm", "p_fail", "step_pass", "trajectory_pass", "out_of_domain"):
+        digest.update(np.ascontiguousarray(getattr(s, name)).tobytes())
+    assert digest.hexdigest() == PINNED_DEFAULT_SCORES
+    one = score(model, dh[:1])
+    single = np.ascontiguousarray(one.mean_mm).tobytes() + np.ascontiguousarray(one.std_mm).tobytes()
+    assert hashlib.sha256(single).hexdigest() == PINNED_DEFAULT_SINGLE

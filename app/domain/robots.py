@@ -1,15 +1,18 @@
-"""Robot presets: standard (distal) DH tables as their makers publish them, in mm and deg.
+"""Robot presets: DH tables as their makers publish them, in mm and deg.
 
-Each row is one revolute joint, base to tool: ``(d_mm, a_mm, alpha_deg)``. Sources are
+Each row is one revolute joint, base to tool: ``(d_mm, a_mm, alpha_deg)`` of the preset's
+convention, standard (distal) DH or, for the Panda, Craig's modified DH, whose row i holds
+``d_i``, ``a_(i-1)``, ``alpha_(i-1)`` (STUDY.md). A preset may carry a fixed flange after its
+last joint (``flange_mm`` along the last z axis), as its maker publishes it. Sources are
 cited in ``docs/design.md`` ("Robot presets"). Universal Robots publish ``a2`` and ``a3``
 as negative numbers; they are kept so, and the sign rule of STUDY.md keeps them negative.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
-__all__ = ["ROBOTS", "Joint", "RobotPreset"]
+__all__ = ["ROBOTS", "Convention", "Joint", "RobotPreset"]
 
 
 class Joint(NamedTuple):
@@ -20,9 +23,14 @@ class Joint(NamedTuple):
     alpha: float  # deg
 
 
+Convention = Literal["standard", "modified"]
+
+
 class RobotPreset(NamedTuple):
     joints: tuple[Joint, ...]
     source: str
+    convention: Convention = "standard"
+    flange_mm: float = 0.0  # a fixed translation along the last joint's z axis
 
 
 _UR_ALPHA = (90.0, 0.0, 0.0, 90.0, -90.0, 0.0)
@@ -68,5 +76,22 @@ ROBOTS: dict[str, RobotPreset] = {
         "P. Corke, Robotics Toolbox for Python, roboticstoolbox/models/DH/Puma560.py "
         "(Armstrong, Khatib & Burdick, 'The explicit dynamic model and inertial parameters "
         "of the PUMA 560 arm', ICRA 1986)",
+    ),
+    # Franka Emika's published table (modified DH; frankaemika.github.io/docs/control_parameters.html),
+    # row i = (d_i, a_(i-1), alpha_(i-1)), and its flange 107 mm along the last z axis.
+    "Panda": RobotPreset(
+        (
+            Joint(333.0, 0.0, 0.0),
+            Joint(0.0, 0.0, -90.0),
+            Joint(316.0, 0.0, 90.0),
+            Joint(0.0, 82.5, 90.0),
+            Joint(384.0, -82.5, -90.0),
+            Joint(0.0, 0.0, 90.0),
+            Joint(0.0, 88.0, 90.0),
+        ),
+        "Franka Emika, 'Robot and interface specifications: Denavit-Hartenberg parameters' "
+        "(frankaemika.github.io/docs/control_parameters.html), modified DH after Craig, flange d = 107 mm",
+        convention="modified",
+        flange_mm=107.0,
     ),
 }

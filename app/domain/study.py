@@ -1,64 +1,72 @@
-"""Studies (STUDY.md): the user's arm, path, uncertainty and tolerance, read and checked.
+"""Studies (STUDY.md): the user's arm, path, uncertainty and tolerances, read and checked.
 
 A study file is parsed by :func:`load_study` (or :meth:`Study.from_dict`) into a frozen
 :class:`Study`, which then answers everything the rest of the product asks of "the
-problem": its DH columns and their units, the nominal matrix and trajectory, the spreads
-of its uncertain columns, the bounds a DH matrix must keep (:meth:`Study.check_dh`), and a
-canonical JSON form for manifests (:meth:`Study.to_dict`). :data:`SPEC_STUDY` is SPEC's
-problem as a study, the built-in default.
+problem": its columns and their units, the nominal matrix, trajectory and orientations,
+the exact kinematics of its arm (a DH table in either convention or a URDF chain, and a
+tool), the spreads of its uncertain columns, the bounds a DH matrix must keep
+(:meth:`Study.check_dh`), and a canonical JSON form for manifests (:meth:`Study.to_dict`),
+which holds a URDF robot's text so that a bundle never needs the file. :data:`SPEC_STUDY`
+is SPEC's problem as a study, the built-in default.
 
 Every problem with a file is a :class:`StudyError` whose message is one line naming the key.
-
-One module (~500 lines) because the file's rules and the study they define are one
-contract, STUDY.md's: the columns rule, the sign rule and the bounds are read by the parser
-and by :meth:`Study.check_dh` alike.
+The file's keys and types are :mod:`app.domain.studyfile`'s; the columns and the chain they
+drive, :mod:`app.domain.columns`'.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
+from app.domain.chain import Chain, rotvec_deg
+from app.domain.columns import FIELDS, Column, Tool, build_chain, dh_columns, urdf_columns
 from app.domain.kinematics import DHLayout, forward_kinematics
-from app.domain.robots import ROBOTS, Joint
+from app.domain.robots import ROBOTS, Convention, Joint
+from app.domain.studyfile import (
+    ANGLE_LIMIT_DEG,
+    LENGTH_MAX_MM,
+    ORIENTATION_MAX_DEG,
+    TOLERANCE_MAX_MM,
+    DHRobotFile,
+    SpreadFile,
+    StudyError,
+    StudyFile,
+    UrdfRobot,
+    UrdfRobotFile,
+    parse_path,
+    validate,
+)
 from app.errors import BadInput
 
 __all__ = [
     "ANGLE_LIMIT_DEG",
     "LENGTH_MAX_MM",
+    "ORIENTATION_MAX_DEG",
     "SPEC_STUDY",
     "TOLERANCE_MAX_MM",
+    "Column",
     "InputError",
     "Spread",
     "Study",
     "StudyError",
+    "Tool",
+    "UrdfRobot",
     "load_study",
 ]
 
-ANGLE_LIMIT_DEG = 360.0  # |angle| ≤ 360 deg, every theta and alpha
-LENGTH_MAX_MM = 10_000.0  # |length| ≤ 10 m
-TOLERANCE_MAX_MM = 1e6  # p_fail squares the tolerance; beyond this nothing is meaningful
 # A normal length spread must keep this many standard deviations between the nominal and
 # zero, so that the sign rule holds for every draw (P(beyond 6 std) ≈ 2e-9).
 _SIGN_MARGIN_STD = 6.0
-
-_KINDS = ("theta", "d", "a", "alpha")
-# The order in which the sampler draws a group's columns: SPEC's lengths were first drawn
-# as a2 a3 d1 d4 d5 d6, then theta1 theta5 (the data of every seed depend on it).
-_DRAW_ORDER = {"a": 0, "d": 1, "alpha": 2, "theta": 3}
-
-
-class StudyError(BadInput):
-    """A study file or dict that cannot be used; the message is one line naming the key."""
+Target = Literal["position_mm", "rotvec_deg"]
 
 
 class InputError(BadInput):
@@ -70,74 +78,6 @@ class InputError(BadInput):
     def __init__(self, message: str, errors: list[dict[str, Any]]) -> None:
         super().__init__(message)
         self.errors = errors
-
-
-# --- the file, as written ----------------------------------------------------------------
-
-_Finite = Annotated[float, Field(allow_inf_nan=False)]
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-
-
-class _JointFile(_Strict):
-    d: _Finite
-    a: _Finite
-    alpha: _Finite
-
-
-class _RobotFile(_Strict):
-    dh: list[_JointFile] = Field(min_length=1)
-
-
-class _LineFile(_Strict):
-    from_: list[_Finite] = Field(alias="from", min_length=1)
-    to: list[_Finite] = Field(min_length=1)
-    steps: int = Field(ge=2)
-
-
-class _SpreadFile(_Strict):
-    dist: Literal["normal", "uniform"]
-    std: _Finite | None = Field(None, ge=0)
-    rel_std: _Finite | None = Field(None, ge=0)
-    per: Literal["trajectory", "step"] | None = None
-
-    @model_validator(mode="after")
-    def _one_spread(self) -> _SpreadFile:
-        if (self.std is None) == (self.rel_std is None):
-            raise ValueError("give exactly one of std and rel_std")
-        return self
-
-
-class _StudyFile(_Strict):
-    name: str = Field(pattern=r"^[a-z0-9][a-z0-9._-]{0,63}$")
-    robot: str | dict[str, Any]  # a preset name, or checked as _RobotFile
-    path: list[Any] | dict[str, Any]  # rows, checked as _ROWS, or checked as _LineFile
-    uncertainty: dict[str, _SpreadFile]
-    tolerance_mm: _Finite = Field(gt=0, le=TOLERANCE_MAX_MM)
-
-
-_TYPE_NAMES = {"str", "int", "float", "bool", "dict", "list"}
-_ROWS: TypeAdapter[list[list[float]]] = TypeAdapter(list[list[_Finite]])
-
-
-def _validate(check: Callable[[Any], Any], value: Any, where: str) -> Any:
-    """``check(value)``, its first error as one StudyError line naming the key under ``where``."""
-    try:
-        return check(value)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        # a union's branches appear in loc as type names ("str", "list[any]"): not keys
-        keys = [str(p) for p in first["loc"] if not (isinstance(p, str) and (p in _TYPE_NAMES or "[" in p))]
-        loc = ".".join([where, *keys] if where else keys)
-        msg = str(first["msg"]).removeprefix("Value error, ")
-        if first["type"] == "model_type":
-            msg = "expected a JSON object"
-        raise StudyError(f"{loc or 'study'}: {msg}") from None
-
-
-# --- the resolved study ------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -156,129 +96,191 @@ class Spread:
         return self.std * math.sqrt(3.0)
 
 
-def _column_name(kind: str, joint: int) -> str:
-    return f"{kind}{joint}"
-
-
 @dataclass(frozen=True, eq=False)
 class Study:
     """A checked study. Build it with :meth:`from_dict` or :func:`load_study`."""
 
     name: str
-    robot: str | None  # preset name, or None for a table given in the file
-    joints: tuple[Joint, ...]
+    robot: str | None  # preset name, or None for a table or URDF given in the file
+    joints: tuple[Joint, ...]  # the DH table's rows; empty for a URDF robot
     path_deg: tuple[tuple[float, ...], ...]  # (T, n) commanded joint angles
     spreads: tuple[Spread, ...]  # in column order
     tolerance_mm: float
+    convention: Convention = "standard"
+    flange_mm: float = 0.0
+    urdf: UrdfRobot | None = None
+    tool: Tool | None = None
+    orientation_tolerance_deg: float | None = None
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
-    def from_dict(cls, doc: Any) -> Study:
-        """Check a study document (the parsed JSON of a study file); raises StudyError."""
-        raw = _validate(_StudyFile.model_validate, doc, "")
+    def from_dict(cls, doc: Any, base_dir: Path | None = None) -> Study:
+        """Check a study document (the parsed JSON of a study file); raises StudyError.
+
+        A URDF robot's file is read relative to ``base_dir`` (the study file's directory;
+        default the working directory) unless the document holds its text.
+        """
+        raw = validate(StudyFile.model_validate, doc, "")
+        robot: str | None = None
+        joints: tuple[Joint, ...] = ()
+        convention: Convention = "standard"
+        flange, urdf = 0.0, None
         if isinstance(raw.robot, str):
             if raw.robot not in ROBOTS:
                 raise StudyError(f"robot: unknown preset {raw.robot!r}; choose one of {', '.join(ROBOTS)}")
-            robot: str | None = raw.robot
-            joints = ROBOTS[raw.robot].joints
+            preset = ROBOTS[raw.robot]
+            robot, joints, convention, flange = raw.robot, preset.joints, preset.convention, preset.flange_mm
+        elif "urdf" in raw.robot:
+            urdf = UrdfRobot.from_file(validate(UrdfRobotFile.model_validate, raw.robot, "robot"), base_dir)
         else:
-            robot = None
-            table = _validate(_RobotFile.model_validate, raw.robot, "robot")
-            joints = tuple(Joint(j.d, j.a, j.alpha) for j in table.dh)
-        n = len(joints)
+            table = validate(DHRobotFile.model_validate, raw.robot, "robot")
+            joints, convention = tuple(Joint(j.d, j.a, j.alpha) for j in table.dh), table.convention
         for i, joint in enumerate(joints):
             for key, value, limit in (("d", joint.d, LENGTH_MAX_MM), ("a", joint.a, LENGTH_MAX_MM),
                                       ("alpha", joint.alpha, ANGLE_LIMIT_DEG)):  # fmt: skip
                 if abs(value) > limit:
                     raise StudyError(f"robot.dh.{i}.{key}: {value:g} is beyond ±{limit:g}")
-        path = _path(raw.path, n)
-        spreads = _spreads(raw.uncertainty, joints)
-        study = cls(raw.name, robot, tuple(joints), path, spreads, float(raw.tolerance_mm))
-        nominal = study.nominal_dh()
+        tool = None if raw.tool is None else Tool(tuple(raw.tool.xyz), tuple(raw.tool.rpy))
+        n = len(joints) if urdf is None else len(urdf.moving)
+        if n == 0:
+            raise StudyError(f"robot.tip: the chain {urdf.base} → {urdf.tip} has no moving joint" if urdf else "robot.dh: no joint")
+        path = parse_path(raw.path, n)
+        if urdf is not None:
+            _check_limits(urdf, path)
+        columns = _columns(joints, urdf, tool, set(raw.uncertainty))
+        spreads = _spreads(raw.uncertainty, columns, urdf)
+        orientation = None if raw.orientation_tolerance_deg is None else float(raw.orientation_tolerance_deg)
+        study = cls(raw.name, robot, joints, path, spreads, float(raw.tolerance_mm), convention, float(flange),
+                    urdf, tool, orientation)  # fmt: skip
         for s in spreads:
-            if s.column.startswith(("d", "a")) and not s.column.startswith("alpha"):
-                value = float(nominal[0, study.columns.index(s.column)])
-                reach = s.half_width if s.dist == "uniform" else _SIGN_MARGIN_STD * s.std
-                if value != 0.0 and reach >= abs(value):
-                    raise StudyError(
-                        f"uncertainty.{s.column}: a spread of {s.std:g} mm would cross zero from the nominal "
-                        f"{value:g} mm; a length keeps its nominal's sign"
-                    )
+            column = study.column_info[study.columns.index(s.column)]
+            reach = s.half_width if s.dist == "uniform" else _SIGN_MARGIN_STD * s.std
+            if column.dh_length and column.nominal != 0.0 and reach >= abs(column.nominal):
+                raise StudyError(
+                    f"uncertainty.{s.column}: a spread of {s.std:g} mm would cross zero from the nominal "
+                    f"{column.nominal:g} mm; a length keeps its nominal's sign"
+                )
         return study
 
     # -- what the study fixes -------------------------------------------------------------
     @property
     def n_joints(self) -> int:
-        return len(self.joints)
+        """Moving joints: the path's angles per step."""
+        return len(self.path_deg[0])
 
     @property
     def n_steps(self) -> int:
         return len(self.path_deg)
 
     @cached_property
+    def column_info(self) -> tuple[Column, ...]:
+        return _columns(self.joints, self.urdf, self.tool, {s.column for s in self.spreads})
+
+    @cached_property
     def columns(self) -> tuple[str, ...]:
-        """theta1 … thetan, then the d, a and alpha that are non-zero or uncertain (STUDY.md)."""
-        listed = {s.column for s in self.spreads}
-        cols = [_column_name("theta", i + 1) for i in range(self.n_joints)]
-        for kind in ("d", "a", "alpha"):
-            for i, joint in enumerate(self.joints):
-                name = _column_name(kind, i + 1)
-                if getattr(joint, kind) != 0.0 or name in listed:
-                    cols.append(name)
-        return tuple(cols)
+        """theta1 … thetan, then the DH d, a and alpha that are non-zero or uncertain (a URDF
+        robot: the uncertain origin numbers), then the tool's (STUDY.md)."""
+        return tuple(c.name for c in self.column_info)
 
     @property
     def n_columns(self) -> int:
         return len(self.columns)
 
     @cached_property
-    def layout(self) -> DHLayout:
-        return DHLayout.from_columns(self.columns)
-
-    @cached_property
     def units(self) -> tuple[str, ...]:
-        return tuple("deg" if c.startswith(("theta", "alpha")) else "mm" for c in self.columns)
+        return tuple(c.unit for c in self.column_info)
+
+    @property
+    def orientation(self) -> bool:
+        """Whether the study has an orientation tolerance (and so orientation outputs)."""
+        return self.orientation_tolerance_deg is not None
 
     def nominal_dh(self) -> NDArray[np.float64]:
         """The nominal (T, C) matrix: the table's values and the path's angles."""
         out = np.empty((self.n_steps, self.n_columns))
         path = np.array(self.path_deg, dtype=np.float64)
-        for j, name in enumerate(self.columns):
-            kind, joint = _split(name)
-            out[:, j] = path[:, joint - 1] if kind == "theta" else getattr(self.joints[joint - 1], kind)
+        for j, column in enumerate(self.column_info):
+            out[:, j] = path[:, column.joint - 1] if column.kind == "theta" else column.nominal
         return out
 
+    # -- kinematics -----------------------------------------------------------------------
     @cached_property
-    def _nominal_mm(self) -> NDArray[np.float64]:
-        trajectory = forward_kinematics(self.nominal_dh(), self.layout)
-        trajectory.setflags(write=False)
-        return trajectory
+    def layout(self) -> DHLayout | None:
+        """The standard-DH position-only layout, where the arm is such a table without a
+        flange or tool (SPEC's kind: its specialised FK); else None."""
+        plain = self.urdf is None and self.convention == "standard" and self.flange_mm == 0.0 and self.tool is None
+        return DHLayout.from_columns(self.columns) if plain else None
+
+    @cached_property
+    def chain(self) -> Chain:
+        """The arm base to tool centre point as elementary motions (:mod:`app.domain.chain`)."""
+        return build_chain(
+            self.column_info,
+            joints=self.joints,
+            convention=self.convention,
+            flange_mm=self.flange_mm,
+            urdf=self.urdf.joints if self.urdf is not None else (),
+            tool=self.tool,
+        )
+
+    def forward_kinematics(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
+        """Exact positions (..., T, 3) of the tool centre point for DH matrices (..., T, C)."""
+        if self.layout is not None:
+            return forward_kinematics(dh, self.layout)
+        return self.chain.position(dh)
+
+    @cached_property
+    def _nominal_pose(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        nominal = self.nominal_dh()
+        position = forward_kinematics(nominal, self.layout) if self.layout is not None else self.chain.position(nominal)
+        rotation = self.chain.pose(nominal)[1]
+        for a in (position, rotation):
+            a.setflags(write=False)
+        return position, rotation
 
     def nominal_trajectory_mm(self) -> NDArray[np.float64]:
         """FK of the nominal matrix, (T, 3): the reference for deviations."""
-        return self._nominal_mm.copy()
+        return self._nominal_pose[0].copy()
 
-    def forward_kinematics(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
-        """Exact positions (..., T, 3) of DH matrices (..., T, C) of this study."""
-        return forward_kinematics(dh, self.layout)
+    def nominal_rotation(self) -> NDArray[np.float64]:
+        """The nominal orientations (T, 3, 3): the reference for rotation vectors."""
+        return self._nominal_pose[1].copy()
+
+    def rotvec_deg(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
+        """Exact rotation vectors (..., T, 3) of ``R_nominalᵀ · R`` (deg, nominal TCP frame)."""
+        return rotvec_deg(self._nominal_pose[1], self.chain.pose(dh)[1])
+
+    def exact(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """Positions (..., T, 3) and, with an orientation tolerance, rotation vectors
+        (..., T, 3) of DH matrices, from one pass of the chain where it gives both."""
+        if not self.orientation:
+            return self.forward_kinematics(dh), None
+        position, rotation = self.chain.pose(dh)
+        if self.layout is not None:
+            position = forward_kinematics(dh, self.layout)
+        return position, rotvec_deg(self._nominal_pose[1], rotation)
+
+    def target(self, name: Target, dh: NDArray[np.floating]) -> NDArray[np.float64]:
+        """The exact values of output ``name`` (what a surrogate of that target learns)."""
+        return self.forward_kinematics(dh) if name == "position_mm" else self.rotvec_deg(dh)
 
     # -- bounds ---------------------------------------------------------------------------
     @cached_property
     def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
         """Per column ``(low, high, low_exclusive, high_exclusive)``.
 
-        Angles within ±360 deg; a length keeps its nominal's sign (STUDY.md): positive
-        nominal (0, 10,000] mm, negative [−10,000, 0), zero [−10,000, 10,000].
+        Angles within ±360 deg; a DH length keeps its nominal's sign (STUDY.md): positive
+        nominal (0, 10,000] mm, negative [−10,000, 0), zero [−10,000, 10,000]; other
+        lengths (origins, the tool) within ±10,000 mm.
         """
-        nominal = self.nominal_dh()[0]
         low, high = np.empty(self.n_columns), np.empty(self.n_columns)
         low_x, high_x = np.zeros(self.n_columns, bool), np.zeros(self.n_columns, bool)
-        for j, name in enumerate(self.columns):
-            if name.startswith(("theta", "alpha")):
+        for j, column in enumerate(self.column_info):
+            if column.angle:
                 low[j], high[j] = -ANGLE_LIMIT_DEG, ANGLE_LIMIT_DEG
-            elif nominal[j] > 0:
+            elif column.dh_length and column.nominal > 0:
                 low[j], high[j], low_x[j] = 0.0, LENGTH_MAX_MM, True
-            elif nominal[j] < 0:
+            elif column.dh_length and column.nominal < 0:
                 low[j], high[j], high_x[j] = -LENGTH_MAX_MM, 0.0, True
             else:
                 low[j], high[j] = -LENGTH_MAX_MM, LENGTH_MAX_MM
@@ -351,12 +353,13 @@ class Study:
     # -- uncertainty ----------------------------------------------------------------------
     def draw_groups(self) -> list[tuple[str, str, list[Spread]]]:
         """The sampler's draw groups in draw order: (per, dist, spreads) with spreads in
-        draw order (a, d, alpha, theta, each by joint); empty groups left out."""
+        draw order (a, d, alpha, theta, origins, tool, each by joint); empty groups left out."""
+        info = {c.name: c for c in self.column_info}
         groups = []
         for per in ("trajectory", "step"):
             for dist in ("normal", "uniform"):
                 members = [s for s in self.spreads if s.per == per and s.dist == dist and s.std > 0]
-                members.sort(key=lambda s: (_DRAW_ORDER[_split(s.column)[0]], _split(s.column)[1]))
+                members.sort(key=lambda s: info[s.column].draw_key)
                 if members:
                     groups.append((per, dist, members))
         return groups
@@ -368,41 +371,74 @@ class Study:
 
     def io_schema(self) -> dict[str, Any]:
         """The input and output of a surrogate of this study: names, units, shapes."""
-        return {
+        if self.urdf is not None:
+            convention = (
+                f"URDF chain {self.urdf.base} → {self.urdf.tip} of {self.urdf.file}: theta_i turns joint i "
+                "about its axis from the URDF's zero; origins T(xyz) Rz(yaw) Ry(pitch) Rx(roll)"
+            )
+        elif self.convention == "modified":
+            convention = "modified DH, T_i = Rx(alpha_i) Tx(a_i) Rz(theta_i) Tz(d_i) (row i holds a_(i-1), alpha_(i-1))"
+        else:
+            convention = "standard DH, T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)"
+        frame = "base at the origin, " + ("the tool centre point" if self.tool is not None else "no tool offset")
+        if self.flange_mm:
+            frame += f" (after the {self.flange_mm:g} mm flange)"
+        schema: dict[str, Any] = {
             "input": {
                 "name": "dh",
                 "shape": [self.n_steps, self.n_columns],
                 "columns": list(self.columns),
                 "units": dict(zip(self.columns, self.units, strict=True)),
                 "bounds": {c: self.describe_bounds(j) for j, c in enumerate(self.columns)},
-                "convention": "standard DH, T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i); row t = time step t",
+                "convention": convention + "; row t = time step t",
             },
             "output": {
                 "name": "position_mm",
                 "shape": [self.n_steps, 3],
                 "columns": ["x", "y", "z"],
                 "units": "mm",
-                "frame": "base at the origin, no tool offset",
+                "frame": frame,
             },
         }
+        if self.orientation:
+            schema["orientation"] = {
+                "name": "rotvec_deg",
+                "shape": [self.n_steps, 3],
+                "units": "deg",
+                "frame": "rotation vector of R_nominal^T R, in the nominal tool frame",
+                "tolerance_deg": self.orientation_tolerance_deg,
+            }
+        return schema
 
     # -- serialisation --------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """The study file that :meth:`from_dict` turns back into this study."""
+        """The study file that :meth:`from_dict` turns back into this study (a URDF robot's
+        text included)."""
         uncertainty: dict[str, Any] = {}
         for s in self.spreads:
             entry: dict[str, Any] = {"dist": s.dist}
             entry["rel_std" if s.rel_std is not None else "std"] = s.rel_std if s.rel_std is not None else s.std
             entry["per"] = s.per
             uncertainty[s.column] = entry
-        robot: Any = self.robot or {"dh": [{"d": j.d, "a": j.a, "alpha": j.alpha} for j in self.joints]}
-        return {
+        robot: Any = self.robot
+        if self.urdf is not None:
+            robot = self.urdf.to_dict()
+        elif robot is None:
+            robot = {"dh": [{"d": j.d, "a": j.a, "alpha": j.alpha} for j in self.joints]}
+            if self.convention != "standard":
+                robot["convention"] = self.convention
+        doc: dict[str, Any] = {
             "name": self.name,
             "robot": robot,
             "path": [list(row) for row in self.path_deg],
             "uncertainty": uncertainty,
             "tolerance_mm": self.tolerance_mm,
         }
+        if self.tool is not None:
+            doc["tool"] = {"xyz": list(self.tool.xyz_mm), "rpy": list(self.tool.rpy_deg)}
+        if self.orientation_tolerance_deg is not None:
+            doc["orientation_tolerance_deg"] = self.orientation_tolerance_deg
+        return doc
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Study) and self.to_dict() == other.to_dict()
@@ -415,69 +451,72 @@ def _err(loc: list[Any], msg: str, kind: str) -> dict[str, Any]:
     return {"loc": loc, "msg": msg, "type": kind}
 
 
-def _split(column: str) -> tuple[str, int]:
-    for kind in ("theta", "alpha", "d", "a"):
-        rest = column[len(kind) :]
-        if column.startswith(kind) and rest.isdigit():
-            return kind, int(rest)
-    raise ValueError(f"not a DH column name: {column!r}")
+def _columns(
+    joints: tuple[Joint, ...], urdf: UrdfRobot | None, tool: Tool | None, listed: set[str]
+) -> tuple[Column, ...]:
+    return dh_columns(joints, listed, tool) if urdf is None else urdf_columns(urdf.joints, listed, tool)
 
 
-def _path(value: list[Any] | dict[str, Any], n: int) -> tuple[tuple[float, ...], ...]:
-    if isinstance(value, dict):
-        line = _validate(_LineFile.model_validate, value, "path")
-        for key, row in (("from", line.from_), ("to", line.to)):
-            if len(row) != n:
-                raise StudyError(f"path.{key}: expected {n} joint angles, got {len(row)}")
-        rows = np.linspace(line.from_, line.to, line.steps).tolist()
-    else:
-        raw = _validate(_ROWS.validate_python, value, "path")
-        if not raw:
-            raise StudyError("path: expected at least one row")
-        for t, row in enumerate(raw):
-            if len(row) != n:
-                raise StudyError(f"path.{t}: expected {n} joint angles (one per joint), got {len(row)}")
-        rows = raw
-    for t, row in enumerate(rows):
-        for i, angle in enumerate(row):
-            if abs(angle) > ANGLE_LIMIT_DEG:
-                raise StudyError(f"path.{t}.{i}: {angle:g} deg is beyond ±{ANGLE_LIMIT_DEG:g}")
-    return tuple(tuple(float(v) for v in row) for row in rows)
+def _unknown_column(name: str, urdf: UrdfRobot | None, n: int) -> StudyError:
+    tools = "tool.x … tool.yaw"
+    if urdf is None:
+        if name[-1:].isdigit() and name.rstrip("0123456789") in ("theta", "d", "a", "alpha"):
+            return StudyError(f"uncertainty.{name}: unknown column; this arm has {n} joints")
+        return StudyError(
+            f"uncertainty.{name}: unknown column; columns are theta1…theta{n}, d1…d{n}, a1…a{n}, alpha1…alpha{n}, {tools}"
+        )
+    joint, _, field = name.rpartition(".")
+    names = [j.name for j in urdf.joints]
+    if joint and joint != "tool" and joint not in names:
+        return StudyError(
+            f"uncertainty.{name}: the chain {urdf.base} → {urdf.tip} has no joint {joint!r} (its joints: {', '.join(names)})"
+        )
+    if joint and field not in FIELDS:
+        return StudyError(f"uncertainty.{name}: unknown column; an origin's columns are <joint>.{'|'.join(FIELDS)}")
+    return StudyError(f"uncertainty.{name}: unknown column; columns are theta1…theta{n}, <joint>.<x|y|…|yaw>, {tools}")
 
 
-def _spreads(raw: Mapping[str, _SpreadFile], joints: tuple[Joint, ...]) -> tuple[Spread, ...]:
-    n = len(joints)
+def _spreads(raw: Mapping[str, SpreadFile], columns: tuple[Column, ...], urdf: UrdfRobot | None) -> tuple[Spread, ...]:
+    info = {c.name: (j, c) for j, c in enumerate(columns)}
+    n = sum(1 for c in columns if c.kind == "theta")
     out = []
-    for column, spec in raw.items():
-        try:
-            kind, joint = _split(column)
-        except ValueError:
-            raise StudyError(
-                f"uncertainty.{column}: unknown column; columns are theta1…theta{n}, d1…d{n}, a1…a{n}, alpha1…alpha{n}"
-            ) from None
-        if not 1 <= joint <= n:
-            raise StudyError(f"uncertainty.{column}: unknown column; this arm has {n} joints")
-        per = spec.per or ("step" if kind == "theta" else "trajectory")
+    for name, spec in raw.items():
+        if name not in info:
+            raise _unknown_column(name, urdf, n)
+        column = info[name][1]
+        per = spec.per or ("step" if column.kind == "theta" else "trajectory")
         if spec.rel_std is not None:
-            if kind == "theta":
+            if column.kind == "theta":
                 raise StudyError(
-                    f"uncertainty.{column}.rel_std: a joint angle's nominal changes along the path; give std (deg)"
+                    f"uncertainty.{name}.rel_std: a joint angle's nominal changes along the path; give std (deg)"
                 )
-            nominal = getattr(joints[joint - 1], kind)
-            if nominal == 0.0:
-                raise StudyError(f"uncertainty.{column}.rel_std: the nominal is 0; give std instead")
-            std = spec.rel_std * abs(nominal)
+            if column.nominal == 0.0:
+                raise StudyError(f"uncertainty.{name}.rel_std: the nominal is 0; give std instead")
+            std = spec.rel_std * abs(column.nominal)
         else:
             assert spec.std is not None
             std = spec.std
-        out.append(Spread(column, spec.dist, float(std), per, spec.rel_std))
-    order = {(k, i + 1): r for r, (k, i) in enumerate((k, i) for k in _KINDS for i in range(n))}
-    out.sort(key=lambda s: order[_split(s.column)])
+        out.append(Spread(name, spec.dist, float(std), per, spec.rel_std))
+    out.sort(key=lambda s: info[s.column][0])
     return tuple(out)
 
 
+def _check_limits(urdf: UrdfRobot, path: tuple[tuple[float, ...], ...]) -> None:
+    """Every path angle within its joint's limit (a URDF's revolute joints)."""
+    for i, joint in enumerate(urdf.moving):
+        if joint.limit_rad is None:
+            continue
+        low, high = (math.degrees(v) for v in joint.limit_rad)
+        for t, row in enumerate(path):
+            if not low <= row[i] <= high:
+                raise StudyError(
+                    f"path.{t}.{i}: {row[i]:g} deg is beyond joint {joint.name}'s limit [{low:.6g}, {high:.6g}] deg"
+                )
+
+
 def load_study(path: Path | str) -> Study:
-    """Read and check a study file; StudyError names the file and the key."""
+    """Read and check a study file; StudyError names the file and the key. A URDF robot's
+    file is read relative to the study file."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -490,7 +529,7 @@ def load_study(path: Path | str) -> Study:
     except json.JSONDecodeError as exc:
         raise StudyError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
     try:
-        return Study.from_dict(doc)
+        return Study.from_dict(doc, base_dir=path.parent)
     except StudyError as exc:
         raise StudyError(f"{path}: {exc}") from None
 

@@ -47,14 +47,6 @@ StructureKind = Literal["kinematic", "taylor", "linear"]
 # An input "moves" an output when one IQR of it moves the position, to first or second
 # order, by more than this (mm): far below any tolerance, far above FK rounding (~1e-13).
 _MOVES_MM = 1e-9
-_DRAW_ORDER = ("a", "d", "alpha", "theta")
-
-
-def _kind_and_joint(column: str) -> tuple[str, int]:
-    for kind in ("theta", "alpha", "d", "a"):
-        if column.startswith(kind) and column[len(kind) :].isdigit():
-            return kind, int(column[len(kind) :])
-    raise ValueError(f"not a DH column name: {column!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -209,12 +201,11 @@ def _derivatives(
 
 
 def _candidate_inputs(chain: PreprocessingChain, study: Study) -> list[int]:
-    """Columns that vary in the pool, lengths first then angles, each in a, d, alpha, theta order."""
+    """Columns that vary in the pool, lengths first then angles, each in the sampler's draw
+    order (a, d, alpha, theta, origins, tool, by joint)."""
     varying = np.asarray((chain.input_filter_.mad_ > 0).reshape(study.n_steps, study.n_columns).any(axis=0), dtype=bool)
-    names = [c for c, v in zip(study.columns, varying, strict=True) if v]
-    key = {c: (_DRAW_ORDER.index(_kind_and_joint(c)[0]) >= 2, _DRAW_ORDER.index(_kind_and_joint(c)[0]),
-               _kind_and_joint(c)[1]) for c in names}  # fmt: skip
-    return [study.columns.index(c) for c in sorted(names, key=lambda c: key[c])]
+    picked = [j for j, v in enumerate(varying) if v]
+    return sorted(picked, key=lambda j: (study.column_info[j].angle, study.column_info[j].draw_key))
 
 
 def derive_structure(
@@ -231,7 +222,7 @@ def derive_structure(
     index = [candidates[k] for k in keep]
     jac, hess = jac[:, :, keep], hess[:, :, keep][:, :, :, keep]
     names = tuple(study.columns[i] for i in index)
-    n_lengths = sum(1 for c in names if not c.startswith(("theta", "alpha")))
+    n_lengths = sum(1 for i in index if not study.column_info[i].angle)
     center, scale = median[:, index], iqr[:, index]
     if kind == "taylor":
         m = len(index)

@@ -259,11 +259,12 @@ def _wide_study(robot: Any, n: int, rng: np.random.Generator) -> Study:
     return Study.from_dict(doc)
 
 
-@pytest.mark.parametrize("preset", sorted(ROBOTS))
-def test_every_preset_matches_roboticstoolbox(preset: str) -> None:
+@pytest.mark.parametrize("preset", sorted(p for p in ROBOTS if ROBOTS[p].convention == "standard"))
+def test_every_standard_preset_matches_roboticstoolbox(preset: str) -> None:
     rng = np.random.default_rng(sum(map(ord, preset)))
     study = _wide_study(preset, len(ROBOTS[preset].joints), rng)
     dh = _sample(8, 1, study)
+    assert study.layout is not None
     np.testing.assert_allclose(forward_kinematics(dh, study.layout), _rtb_positions(study.layout, dh), rtol=0, atol=1e-9)
 
 
@@ -277,6 +278,7 @@ def test_random_tables_match_roboticstoolbox(n_joints: int) -> None:
     ]  # fmt: skip
     study = _wide_study({"dh": joints}, n_joints, rng)
     dh = _sample(6, 2, study)
+    assert study.layout is not None
     np.testing.assert_allclose(forward_kinematics(dh, study.layout), _rtb_positions(study.layout, dh), rtol=0, atol=1e-9)
     # the last joint's shortcut (no rotation of an on-axis origin) must hold with and without a_n
     assert study.forward_kinematics(dh).shape == (6, 3, 3)

@@ -113,6 +113,16 @@ def test_round_trip_through_json() -> None:
         ({"tolerance_mm": math.inf}, "tolerance_mm: Input should be a finite number"),
         ({"name": "Has Spaces"}, "name: String should match pattern"),
         ({"colour": "red"}, "colour: Extra inputs are not permitted"),
+        ({"tool": {"xyz": [1, 2]}}, "tool.xyz: List should have at least 3 items"),
+        ({"tool": {"xyz": [1, 2, 3], "rpy": [0, 0, 0, 0]}}, "tool.rpy: List should have at most 3 items"),
+        ({"tool": {"xyz": [1, 2, 3], "offset": 4}}, "tool.offset: Extra inputs"),
+        ({"robot": {"dh": [{"d": 1, "a": 2, "alpha": 0}], "convention": "craig"}},
+         "robot.convention: Input should be 'standard' or 'modified'"),
+        ({"orientation_tolerance_deg": 0}, "orientation_tolerance_deg: Input should be greater than 0"),
+        ({"orientation_tolerance_deg": -0.5}, "orientation_tolerance_deg: Input should be greater than 0"),
+        ({"orientation_tolerance_deg": 200}, "orientation_tolerance_deg: Input should be less than or equal to 180"),
+        ({"uncertainty": {"tool.w": {"dist": "normal", "std": 1}}}, "uncertainty.tool.w: unknown column"),
+        ({"uncertainty": {"tool.z": {"dist": "normal", "rel_std": 0.1}}}, "uncertainty.tool.z.rel_std: the nominal is 0"),
     ],
 )
 def test_bad_studies_are_refused_naming_the_key(changes: dict[str, Any], message: str) -> None:
@@ -195,3 +205,23 @@ def test_the_open_bounds_accept_exactly_the_closed_ones() -> None:
                 assert (bad is None) is bool(lo_ok and hi_ok), (study.columns[j], value)
                 if bad is not None:
                     assert bad[0, 0, j] and bad.sum() == 1
+
+
+def test_a_tool_and_an_orientation_tolerance_are_part_of_the_study() -> None:
+    study = Study.from_dict(
+        _study(tool={"xyz": [0, 0, 150]}, orientation_tolerance_deg=0.05,
+               uncertainty={"tool.z": {"dist": "normal", "std": 0.2}, "theta1": {"dist": "normal", "std": 0.01}})
+    )  # fmt: skip
+    assert study.columns == (*UR_COLUMNS, "tool.z") and study.units[-1] == "mm"
+    assert study.layout is None and study.orientation and study.spreads[-1].per == "trajectory"
+    assert study.describe_bounds(study.n_columns - 1) == "[-10000, 10000] mm"  # no sign rule beyond DH lengths
+    # the tool's 150 mm along the flange's z axis
+    flange = SPEC_STUDY.chain.pose(SPEC_STUDY.nominal_dh())
+    np.testing.assert_allclose(study.nominal_trajectory_mm(), flange[0] + 150.0 * flange[1][..., :, 2], atol=1e-9)
+    doc = study.to_dict()
+    assert doc["tool"] == {"xyz": [0.0, 0.0, 150.0], "rpy": [0.0, 0.0, 0.0]} and doc["orientation_tolerance_deg"] == 0.05
+    assert Study.from_dict(json.loads(json.dumps(doc))) == study
+    assert "tool" not in SPEC_STUDY.to_dict() and "orientation_tolerance_deg" not in SPEC_STUDY.to_dict()
+    position, rotvec = study.exact(study.nominal_dh()[None])
+    assert rotvec is not None and np.array_equal(rotvec, np.zeros_like(rotvec))
+    np.testing.assert_array_equal(position[0], study.nominal_trajectory_mm())

@@ -1,0 +1,185 @@
+"""The study file as written (STUDY.md): its keys and their types, checked by pydantic.
+
+:class:`app.domain.study.Study` is built from what these models accept; every problem is a
+:class:`StudyError` whose message is one line naming the key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+
+from app.domain.urdf import UrdfError, UrdfJoint, read_chain
+from app.errors import BadInput
+
+__all__ = [
+    "ANGLE_LIMIT_DEG",
+    "LENGTH_MAX_MM",
+    "ORIENTATION_MAX_DEG",
+    "TOLERANCE_MAX_MM",
+    "StudyError",
+    "UrdfRobot",
+    "parse_path",
+    "validate",
+]
+
+ANGLE_LIMIT_DEG = 360.0  # |angle| ≤ 360 deg, every theta and alpha
+LENGTH_MAX_MM = 10_000.0  # |length| ≤ 10 m
+TOLERANCE_MAX_MM = 1e6  # p_fail squares the tolerance; beyond this nothing is meaningful
+ORIENTATION_MAX_DEG = 180.0  # no rotation is further than this from another
+
+
+class StudyError(BadInput):
+    """A study file or dict that cannot be used; the message is one line naming the key."""
+
+
+_Finite = Annotated[float, Field(allow_inf_nan=False)]
+_Triple = Annotated[list[_Finite], Field(min_length=3, max_length=3)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class JointFile(_Strict):
+    d: _Finite
+    a: _Finite
+    alpha: _Finite
+
+
+class DHRobotFile(_Strict):
+    dh: list[JointFile] = Field(min_length=1)
+    convention: Literal["standard", "modified"] = "standard"
+
+
+class UrdfRobotFile(_Strict):
+    urdf: str = Field(min_length=1)
+    base: str = Field(min_length=1)
+    tip: str = Field(min_length=1)
+    # what a bundle or campaign writes, so that the study travels with its URDF
+    urdf_sha256: str | None = Field(None, pattern=r"^[0-9a-f]{64}$")
+    urdf_text: str | None = None
+
+
+class ToolFile(_Strict):
+    xyz: _Triple = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    rpy: _Triple = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+class LineFile(_Strict):
+    from_: list[_Finite] = Field(alias="from", min_length=1)
+    to: list[_Finite] = Field(min_length=1)
+    steps: int = Field(ge=2)
+
+
+class SpreadFile(_Strict):
+    dist: Literal["normal", "uniform"]
+    std: _Finite | None = Field(None, ge=0)
+    rel_std: _Finite | None = Field(None, ge=0)
+    per: Literal["trajectory", "step"] | None = None
+
+    @model_validator(mode="after")
+    def _one_spread(self) -> SpreadFile:
+        if (self.std is None) == (self.rel_std is None):
+            raise ValueError("give exactly one of std and rel_std")
+        return self
+
+
+class StudyFile(_Strict):
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9._-]{0,63}$")
+    robot: str | dict[str, Any]  # a preset name, or checked as DHRobotFile or UrdfRobotFile
+    path: list[Any] | dict[str, Any]  # rows, checked as _ROWS, or checked as LineFile
+    uncertainty: dict[str, SpreadFile]
+    tolerance_mm: _Finite = Field(gt=0, le=TOLERANCE_MAX_MM)
+    tool: ToolFile | None = None
+    orientation_tolerance_deg: _Finite | None = Field(None, gt=0, le=ORIENTATION_MAX_DEG)
+
+
+_TYPE_NAMES = {"str", "int", "float", "bool", "dict", "list"}
+_ROWS: TypeAdapter[list[list[float]]] = TypeAdapter(list[list[_Finite]])
+
+
+def validate(check: Callable[[Any], Any], value: Any, where: str) -> Any:
+    """``check(value)``, its first error as one StudyError line naming the key under ``where``."""
+    try:
+        return check(value)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        # a union's branches appear in loc as type names ("str", "list[any]"): not keys
+        keys = [str(p) for p in first["loc"] if not (isinstance(p, str) and (p in _TYPE_NAMES or "[" in p))]
+        loc = ".".join([where, *keys] if where else keys)
+        msg = str(first["msg"]).removeprefix("Value error, ")
+        if first["type"] == "model_type":
+            msg = "expected a JSON object"
+        raise StudyError(f"{loc or 'study'}: {msg}") from None
+
+
+def parse_path(value: list[Any] | dict[str, Any], n: int) -> tuple[tuple[float, ...], ...]:
+    """The path's rows of ``n`` joint angles (deg), each within ±360 deg."""
+    if isinstance(value, dict):
+        line = validate(LineFile.model_validate, value, "path")
+        for key, row in (("from", line.from_), ("to", line.to)):
+            if len(row) != n:
+                raise StudyError(f"path.{key}: expected {n} joint angles, got {len(row)}")
+        rows = np.linspace(line.from_, line.to, line.steps).tolist()
+    else:
+        raw = validate(_ROWS.validate_python, value, "path")
+        if not raw:
+            raise StudyError("path: expected at least one row")
+        for t, row in enumerate(raw):
+            if len(row) != n:
+                raise StudyError(f"path.{t}: expected {n} joint angles (one per joint), got {len(row)}")
+        rows = raw
+    for t, row in enumerate(rows):
+        for i, angle in enumerate(row):
+            if abs(angle) > ANGLE_LIMIT_DEG:
+                raise StudyError(f"path.{t}.{i}: {angle:g} deg is beyond ±{ANGLE_LIMIT_DEG:g}")
+    return tuple(tuple(float(v) for v in row) for row in rows)
+
+
+class UrdfRobot:
+    """A URDF robot: the file's name, its text (kept whole: a bundle never needs the file),
+    the SHA-256 of its bytes, and the chain from ``base`` to ``tip``."""
+
+    def __init__(self, file: str, base: str, tip: str, text: str) -> None:
+        self.file, self.base, self.tip, self.text = file, base, tip, text
+        data = text.encode("utf-8")
+        self.sha256 = hashlib.sha256(data).hexdigest()
+        try:
+            self.joints: tuple[UrdfJoint, ...] = read_chain(data, base, tip)
+        except UrdfError as exc:
+            raise StudyError(f"robot.urdf: {file}: {exc}") from None
+
+    @classmethod
+    def from_file(cls, raw: UrdfRobotFile, base_dir: Path | None) -> UrdfRobot:
+        """The robot of a study's ``robot`` object: its text as given, else the file, relative
+        to ``base_dir`` (the study file's directory)."""
+        text = raw.urdf_text
+        if text is None:
+            path = (base_dir or Path()) / raw.urdf
+            try:
+                data = path.read_bytes()
+            except FileNotFoundError:
+                raise StudyError(f"robot.urdf: {path}: no such file") from None
+            except OSError as exc:
+                raise StudyError(f"robot.urdf: {path}: cannot be read ({exc.strerror})") from None
+            try:
+                text = data.decode("utf-8")
+            except UnicodeDecodeError:
+                raise StudyError(f"robot.urdf: {path}: not UTF-8 text") from None
+        robot = cls(raw.urdf, raw.base, raw.tip, text)
+        if raw.urdf_sha256 is not None and raw.urdf_sha256 != robot.sha256:
+            raise StudyError(f"robot.urdf_sha256: {raw.urdf_sha256} is not the SHA-256 of urdf_text ({robot.sha256})")
+        return robot
+
+    @property
+    def moving(self) -> tuple[UrdfJoint, ...]:
+        return tuple(j for j in self.joints if j.moving)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"urdf": self.file, "base": self.base, "tip": self.tip, "urdf_sha256": self.sha256, "urdf_text": self.text}
