@@ -5,7 +5,16 @@ A :class:`ServedModel` is what every consumer holds: a fitted surrogate (a
 and the default tolerance. :func:`score` turns a batch of DH matrices into every per-step and per-trajectory figure the
 product promises; :data:`OUTPUTS` is the one table of those figures (name, dtype, shape,
 meaning), from which the JSON and NPZ encoders, the Open Inference Protocol tensors, the
-OpenAPI response schemas and ``atgp score``'s file are all derived.
+OpenAPI response schemas and ``atgp score``'s file are all derived. The orientation
+outputs (``rotvec_deg``, ``rotvec_std_deg``, ``rotation_deg``) belong to studies with an
+orientation tolerance only: :func:`outputs_of` is the table of one study.
+
+With an orientation tolerance a step fails when its position **or** its orientation is out
+of tolerance. ``p_fail`` is then ``1 − (1 − p_position)(1 − p_rotation)``: the surrogate's
+regressors are independent, so under its predictive distribution the position and the
+rotation vector are independent Gaussians, and a step passes only when both stay inside
+(``p_rotation`` is the same 3-D Gaussian integral as the position's, about a nominal of 0,
+:func:`app.domain.failure.p_fail`).
 """
 
 from __future__ import annotations
@@ -19,7 +28,7 @@ from numpy.typing import NDArray
 from app.domain.failure import FailureEstimate, deviation_mm, failure_probability, p_fail
 from app.domain.study import SPEC_STUDY, Study
 
-__all__ = ["OUTPUTS", "Output", "Scores", "ServedModel", "Surrogate", "score"]
+__all__ = ["OUTPUTS", "Output", "Scores", "ServedModel", "Surrogate", "outputs_of", "score"]
 
 
 class Surrogate(Protocol):
@@ -40,6 +49,11 @@ class Surrogate(Protocol):
         self, dh: NDArray[np.floating]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]: ...  # physics mean and std where out of domain
 
+    # A study with an orientation tolerance: the rotation vectors' mean and std (deg), (n, T, 3).
+    def predict_rotation(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]: ...
+
+    def fallback_rotation(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]: ...
+
 
 @dataclass(frozen=True)
 class Output:
@@ -56,6 +70,7 @@ class Output:
     meaning: str
     minimum: float | None = None
     maximum: float | None = None
+    orientation: bool = False  # only for a study with an orientation tolerance
 
     def shape(self, n: int, n_steps: int) -> tuple[int, ...]:
         """The shape for n trajectories of T steps."""
@@ -71,14 +86,32 @@ OUTPUTS: tuple[Output, ...] = (
     Output("std_mm", "float64", ("n", "T", 3), "Predictive standard deviation per step and axis, mm.", 0.0),
     Output("deviation_mm", "float64", ("n", "T"), "‖mean − nominal‖ per step, mm.", 0.0),
     Output(
+        "rotvec_deg",
+        "float64",
+        ("n", "T", 3),
+        "Predicted rotation vector of R_nominalᵀ · R per step (axis × angle, deg, in the nominal tool frame).",
+        orientation=True,
+    ),
+    Output("rotvec_std_deg", "float64", ("n", "T", 3), "Its predictive standard deviation, deg.", 0.0, orientation=True),
+    Output(
+        "rotation_deg", "float64", ("n", "T"), "‖rotvec_deg‖: the predicted orientation deviation, deg.", 0.0,
+        orientation=True,
+    ),
+    Output(
         "p_fail",
         "float64",
         ("n", "T"),
-        "P(true deviation > tolerance) per step under the predictive distribution.",
+        "P(true deviation > tolerance) per step under the predictive distribution (with an orientation "
+        "tolerance: P(position or orientation out of tolerance)).",
         0.0,
         1.0,
     ),
-    Output("step_pass", "bool", ("n", "T"), "deviation_mm ≤ tolerance_mm at this step."),
+    Output(
+        "step_pass",
+        "bool",
+        ("n", "T"),
+        "deviation_mm ≤ tolerance_mm at this step (and rotation_deg ≤ orientation_tolerance_deg, when the study has one).",
+    ),
     Output("trajectory_pass", "bool", ("n",), "Every step passes."),
     Output(
         "out_of_domain",
@@ -87,6 +120,12 @@ OUTPUTS: tuple[Output, ...] = (
         "An input lies outside the model's training domain: its figures cannot be trusted.",
     ),
 )
+
+
+def outputs_of(study: Study) -> tuple[Output, ...]:
+    """The outputs of a study's scores: :data:`OUTPUTS`, less the orientation ones without an
+    orientation tolerance."""
+    return tuple(o for o in OUTPUTS if study.orientation or not o.orientation)
 
 
 @dataclass(frozen=True)
@@ -115,6 +154,11 @@ class Scores:
     step_pass: NDArray[np.bool_]  # (n, T): deviation ≤ tolerance
     trajectory_pass: NDArray[np.bool_]  # (n,)
     out_of_domain: NDArray[np.bool_]  # (n,)
+    # with an orientation tolerance (else None)
+    rotvec_deg: NDArray[np.float64] | None = None  # (n, T, 3)
+    rotvec_std_deg: NDArray[np.float64] | None = None  # (n, T, 3)
+    rotation_deg: NDArray[np.float64] | None = None  # (n, T)
+    orientation_tolerance_deg: float | None = None
 
     @property
     def summary(self) -> FailureEstimate:
@@ -146,13 +190,27 @@ def score(model: ServedModel, dh: NDArray[np.floating], tolerance_mm: float | No
         mean[far], std[far] = model.surrogate.fallback(dh[far])
     dev = deviation_mm(mean, model.nominal_mm)
     passed = dev <= tol
+    fail = p_fail(mean, std, model.nominal_mm, tol)
+    rotation: dict[str, Any] = {}
+    if model.study.orientation:
+        angle_tol = float(model.study.orientation_tolerance_deg or 0.0)
+        rot_mean, rot_std = model.surrogate.predict_rotation(dh)
+        if far.any():
+            rot_mean[far], rot_std[far] = model.surrogate.fallback_rotation(dh[far])
+        angle = deviation_mm(rot_mean, np.zeros(3))  # the norm, in deg
+        passed &= angle <= angle_tol
+        rot_fail = p_fail(rot_mean, rot_std, np.zeros((model.study.n_steps, 3)), angle_tol)
+        fail = 1.0 - (1.0 - fail) * (1.0 - rot_fail)
+        rotation = {"rotvec_deg": rot_mean, "rotvec_std_deg": rot_std, "rotation_deg": angle,
+                    "orientation_tolerance_deg": angle_tol}  # fmt: skip
     return Scores(
         tolerance_mm=tol,
         mean_mm=mean,
         std_mm=std,
         deviation_mm=dev,
-        p_fail=p_fail(mean, std, model.nominal_mm, tol),
+        p_fail=fail,
         step_pass=passed,
         trajectory_pass=np.asarray(passed.all(axis=1)),
         out_of_domain=far,
+        **rotation,
     )

@@ -80,3 +80,37 @@ def two_study_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     train(load_config("default", pool_size=300), store_dir, study=study, name=study.name)
     train(load_config("default", pool_size=300), store_dir)
     return store_dir
+
+
+ORIENTATION_STUDY = {  # SPEC's UR5 with a 150 mm tool and an orientation tolerance
+    "name": "ur5-drill",
+    "robot": {"dh": [{"d": 89.2, "a": 0, "alpha": 90}, {"d": 0, "a": 425, "alpha": 0},
+                     {"d": 0, "a": 392, "alpha": 0}, {"d": 109.4, "a": 0, "alpha": 90},
+                     {"d": 94.75, "a": 0, "alpha": -90}, {"d": 82.5, "a": 0, "alpha": 0}]},
+    "path": [[90, -28.4, 89.82, 58.67, theta5, -179.99] for theta5 in range(-90, 91, 30)],
+    "uncertainty": {
+        "theta1": {"dist": "uniform", "std": 0.0183}, "theta5": {"dist": "uniform", "std": 0.0183},
+        "theta4": {"dist": "uniform", "std": 0.0183},
+        "a2": {"dist": "normal", "rel_std": 0.001}, "a3": {"dist": "normal", "rel_std": 0.001},
+        "tool.z": {"dist": "normal", "std": 0.2},
+    },
+    "tolerance_mm": 1.35,
+    "tool": {"xyz": [0, 0, 150], "rpy": [0, 0, 0]},
+    "orientation_tolerance_deg": 0.056,
+}  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def orientation_bundle(tmp_path_factory: pytest.TempPathFactory) -> Bundle:
+    """The default preset on a study with a tool and an orientation tolerance (7 steps, a
+    1,000-trajectory pool), published alone to a session store."""
+    from app.domain.study import Study
+    from app.runs.train import train
+
+    study = Study.from_dict(ORIENTATION_STUDY)
+    return train(load_config("default", pool_size=1000), tmp_path_factory.mktemp("orientation"), study=study, name=study.name)
+
+
+@pytest.fixture(scope="session")
+def orientation_store(orientation_bundle: Bundle) -> Path:
+    return orientation_bundle.path.parent.parent

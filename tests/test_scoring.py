@@ -14,7 +14,7 @@ from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh, simulate
 from app.learning.model import ATGPRegressor
 from app.learning.preprocessing import PreprocessingChain
-from app.scoring import OUTPUTS, Scores, ServedModel, score
+from app.scoring import OUTPUTS, Scores, ServedModel, outputs_of, score
 
 
 @pytest.fixture(scope="module")
@@ -47,13 +47,17 @@ def test_shape_is_the_studys(served: ServedModel) -> None:
 
 
 def test_the_outputs_table_is_the_scores(served: ServedModel) -> None:
-    """Every output of the table is a Scores attribute of its dtype and shape, and the other way round."""
-    fields = {f.name for f in dataclasses.fields(Scores)} - {"tolerance_mm"}
-    assert [o.name for o in OUTPUTS] == [f.name for f in dataclasses.fields(Scores) if f.name in fields]
+    """Every output of the table is a Scores attribute of its dtype and shape, and the other way
+    round; a study without an orientation tolerance has none of the orientation outputs."""
+    fields = {f.name for f in dataclasses.fields(Scores)} - {"tolerance_mm", "orientation_tolerance_deg"}
+    assert {o.name for o in OUTPUTS} == fields
+    assert [o.name for o in outputs_of(SPEC_STUDY)] == [o.name for o in OUTPUTS if not o.orientation]
+    assert [o.name for o in OUTPUTS if o.orientation] == ["rotvec_deg", "rotvec_std_deg", "rotation_deg"]
     s = score(served, sample_dh(4, 1))
-    for output in OUTPUTS:
+    for output in outputs_of(SPEC_STUDY):
         value = getattr(s, output.name)
         assert value.dtype == output.numpy_dtype and value.shape == output.shape(4, SPEC_STUDY.n_steps)
+    assert s.rotvec_deg is None and s.rotation_deg is None and s.orientation_tolerance_deg is None
 
 
 def test_one_trajectory_is_scored_as_the_general_path_scores_it(
@@ -98,3 +102,87 @@ def test_the_default_bundles_scores_are_pinned_bit_for_bit(default_store: Path) 
     one = score(model, dh[:1])
     single = np.ascontiguousarray(one.mean_mm).tobytes() + np.ascontiguousarray(one.std_mm).tobytes()
     assert hashlib.sha256(single).hexdigest() == PINNED_DEFAULT_SINGLE
+
+
+# --- orientation ----------------------------------------------------------------------------------
+
+
+def test_an_orientation_study_scores_its_rotations(orientation_store: Path) -> None:
+    from app.bundles.load import load_served_model
+
+    model = load_served_model(orientation_store)
+    study = model.study
+    dh = sample_dh(3000, 11, study)
+    position, rotvec = study.exact(dh)
+    assert rotvec is not None
+    s = score(model, dh)
+    for output in outputs_of(study):
+        value = getattr(s, output.name)
+        assert value.dtype == output.numpy_dtype and value.shape == output.shape(3000, study.n_steps)
+    assert s.rotvec_deg is not None and s.rotvec_std_deg is not None and s.rotation_deg is not None
+    assert np.abs(s.rotvec_deg - rotvec).max() < 1e-4 and np.abs(s.mean_mm - position).max() < 1e-3
+    np.testing.assert_array_equal(s.rotation_deg, np.linalg.norm(s.rotvec_deg, axis=-1))
+    assert s.orientation_tolerance_deg == study.orientation_tolerance_deg
+    # a step passes when its position and its orientation do
+    by_position = s.deviation_mm <= s.tolerance_mm
+    by_angle = s.rotation_deg <= study.orientation_tolerance_deg
+    np.testing.assert_array_equal(s.step_pass, by_position & by_angle)
+    assert (~by_angle).any() and (~by_position).any() and (by_position & ~by_angle).any()
+    truth = (np.linalg.norm(position - study.nominal_trajectory_mm(), axis=-1) <= study.tolerance_mm) & (
+        np.linalg.norm(rotvec, axis=-1) <= study.orientation_tolerance_deg
+    )
+    assert np.count_nonzero(truth.all(axis=1) != s.trajectory_pass) <= 3
+    one = score(model, dh[:1])  # the single path gives the batch's numbers (to BLAS's rounding)
+    for output in outputs_of(study):
+        np.testing.assert_allclose(getattr(one, output.name)[0], getattr(s, output.name)[0], rtol=1e-12, atol=0)
+
+
+class _Fixed:
+    """A surrogate that predicts given Gaussians (positions and rotation vectors)."""
+
+    def __init__(self, mean: np.ndarray, std: np.ndarray, rot_mean: np.ndarray, rot_std: np.ndarray) -> None:
+        self.values = mean, std, rot_mean, rot_std
+
+    def predict(self, dh: np.ndarray, return_std: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        return self.values[0].copy(), self.values[1].copy()
+
+    def predict_rotation(self, dh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.values[2].copy(), self.values[3].copy()
+
+    def out_of_domain(self, dh: np.ndarray) -> np.ndarray:
+        return np.zeros(len(dh), dtype=bool)
+
+    def fallback(self, dh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise AssertionError("nothing is out of domain")
+
+    fallback_rotation = fallback
+
+
+def test_p_fail_of_position_or_orientation_is_crude_monte_carlos() -> None:
+    """p_fail = P(position out or orientation out) for independent Gaussian predictions,
+    against crude Monte Carlo of those Gaussians (1e6 draws a step), at steps where either,
+    both or neither is likely to fail."""
+    from conftest import ORIENTATION_STUDY
+
+    from app.domain.study import Study
+
+    study = Study.from_dict(ORIENTATION_STUDY)
+    steps, tol, angle = study.n_steps, study.tolerance_mm, float(study.orientation_tolerance_deg or 0)
+    rng = np.random.default_rng(3)
+    nominal = study.nominal_trajectory_mm()
+    offset = rng.normal(0.0, 1.0, (1, steps, 3))
+    offset *= np.linspace(0.3, 1.2, steps)[None, :, None] * tol / np.linalg.norm(offset, axis=-1, keepdims=True)
+    std = np.full((1, steps, 3), 0.25 * tol)
+    rot = rng.normal(0.0, 1.0, (1, steps, 3))
+    rot *= np.linspace(1.2, 0.3, steps)[None, :, None] * angle / np.linalg.norm(rot, axis=-1, keepdims=True)
+    rot_std = np.full((1, steps, 3), 0.2 * angle)
+    model = ServedModel("m", "v", _Fixed(nominal + offset, std, rot, rot_std), nominal, tol, {}, study)  # type: ignore[arg-type]
+    s = score(model, study.nominal_dh()[None])
+    draws = 1_000_000
+    for t in range(steps):
+        p = nominal[t] + offset[0, t] + std[0, t] * rng.standard_normal((draws, 3))
+        r = rot[0, t] + rot_std[0, t] * rng.standard_normal((draws, 3))
+        out = (np.linalg.norm(p - nominal[t], axis=1) > tol) | (np.linalg.norm(r, axis=1) > angle)
+        mc = out.mean()
+        assert abs(s.p_fail[0, t] - mc) <= 4 * np.sqrt(mc * (1 - mc) / draws) + 2e-4, (t, s.p_fail[0, t], mc)
+    assert s.p_fail[0].min() > 0.05 and s.p_fail[0].max() < 0.999  # no step decided by one side alone

@@ -1,7 +1,7 @@
 """What one served model accepts and returns, as JSON Schema: the OpenAPI components of its study.
 
 Everything here is derived from the model's study (its columns, their units and
-:attr:`app.domain.study.Study.bounds`) and from :data:`app.scoring.OUTPUTS`, so that the
+:attr:`app.domain.study.Study.bounds`) and from :func:`app.scoring.outputs_of` it, so that the
 document says exactly what the service accepts: per-column bounds and the sign rule are
 ``minimum`` / ``exclusiveMinimum`` / ``maximum`` / ``exclusiveMaximum`` keywords on
 ``prefixItems``, shapes are ``minItems`` / ``maxItems``. :func:`components` gives one model's
@@ -22,7 +22,7 @@ import numpy as np
 
 from app.api.runtime import Loaded
 from app.domain.study import TOLERANCE_MAX_MM, Study
-from app.scoring import OUTPUTS, Output, score
+from app.scoring import Output, outputs_of, score
 
 __all__ = ["KINDS", "components", "generic_components", "result_fields"]
 
@@ -134,7 +134,7 @@ def result_fields(loaded: Loaded, single: bool) -> dict[str, Any]:
         "model": _MODEL_REF,
         "tolerance_mm": {"type": "number", "description": "The tolerance the steps were judged against, mm."},
         "nominal_mm": _nominal(study),
-        **{output.name: _output(output, study, single) for output in OUTPUTS},
+        **{output.name: _output(output, study, single) for output in outputs_of(study)},
     }
 
 
@@ -162,7 +162,7 @@ def _tensor(study: Study, datatype: str) -> dict[str, Any]:
 def _infer_request(study: Study, nominal: list[Any]) -> dict[str, Any]:
     outputs = {
         "type": "object",
-        "properties": {"name": {"enum": [o.name for o in OUTPUTS]}, "parameters": _nullable({"type": "object"})},
+        "properties": {"name": {"enum": [o.name for o in outputs_of(study)]}, "parameters": _nullable({"type": "object"})},
         "required": ["name"],
         "additionalProperties": False,
     }

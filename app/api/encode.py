@@ -1,4 +1,5 @@
-"""Scores to response bodies: JSON fields and NPZ files, every output from :data:`app.scoring.OUTPUTS`."""
+"""Scores to response bodies: JSON fields and NPZ files, every output of the model's study from
+:func:`app.scoring.outputs_of`."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pydantic_core
 from app.api.gcpause import gc_paused
 from app.api.runtime import Loaded
 from app.files.npzfile import npz_bytes
-from app.scoring import OUTPUTS, Scores
+from app.scoring import Scores, outputs_of
 
 __all__ = ["batch_body", "json_bytes", "npz_body", "result_body", "summary_body"]
 
@@ -28,7 +29,7 @@ def result_body(loaded: Loaded, scores: Scores, *, single: bool) -> dict[str, An
         "nominal_mm": loaded.nominal_mm,
     }
     with gc_paused(len(scores.trajectory_pass) > _GC_PAUSE_TRAJECTORIES):
-        for output in OUTPUTS:
+        for output in outputs_of(loaded.model.study):
             array = getattr(scores, output.name)
             out[output.name] = (array[0] if single else array).tolist()
     return out
@@ -46,7 +47,7 @@ def npz_body(loaded: Loaded, scores: Scores) -> memoryview:
     """The batch response as NPZ: one member per output and ``nominal_mm``, plus ``header``,
     the rest as UTF-8 JSON in a uint8 array (``json.loads(npz["header"].tobytes())``)."""
     header = {"model": loaded.ref, "tolerance_mm": scores.tolerance_mm, "summary": scores.summary.as_dict()}
-    arrays = {output.name: np.asarray(getattr(scores, output.name)) for output in OUTPUTS}
+    arrays = {output.name: np.asarray(getattr(scores, output.name)) for output in outputs_of(loaded.model.study)}
     arrays["nominal_mm"] = np.asarray(loaded.model.nominal_mm, dtype=np.float64)
     arrays["header"] = np.frombuffer(json_bytes(header), dtype=np.uint8)
     return npz_bytes(arrays)

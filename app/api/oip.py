@@ -3,7 +3,7 @@ conversion between OIP tensors and the service's arrays.
 
 The one input is ``dh``, datatype FP32 or FP64, shape [N, T, C] of the model's study,
 ``data`` either flat (row-major) or nested to the declared shape. The outputs are
-:data:`app.scoring.OUTPUTS` (FP64 or BOOL, shape [N, ...]); a request may ask for a subset
+:func:`app.scoring.outputs_of` the model's study (FP64 or BOOL, shape [N, ...]); a request may ask for a subset
 in ``outputs``. ``parameters.tolerance_mm`` overrides the model's default tolerance.
 """
 
@@ -23,7 +23,8 @@ from app.api.decode import check_batch_size, check_dh, wrong_shape
 from app.api.errors import ApiProblem, from_validation_error, invalid_input
 from app.api.runtime import Catalog, Loaded
 from app.api.schemas import Number, Tolerance, trajectory_type
-from app.scoring import OUTPUTS, Scores
+from app.domain.study import SPEC_STUDY, Study
+from app.scoring import OUTPUTS, Scores, outputs_of
 
 __all__ = [
     "DATATYPES",
@@ -41,7 +42,6 @@ __all__ = [
 INPUT_NAME = "dh"
 INPUT_DATATYPES = {"FP32": np.float32, "FP64": np.float64}
 DATATYPES = {"float64": "FP64", "bool": "BOOL"}  # an output's dtype (app.scoring.Output) → OIP datatype
-_OUTPUT_NAMES = [output.name for output in OUTPUTS]
 _FLAT = TypeAdapter(Annotated[list[Number], FailFast()])
 _TOLERANCE = TypeAdapter(Tolerance)
 _DATA_LOC = ("body", "inputs", 0, "data")
@@ -67,7 +67,10 @@ class InferInput(_Strict):
 
 
 class RequestedOutput(_Strict):
-    name: str = Field(description=f"One of {', '.join(_OUTPUT_NAMES)}.")
+    name: str = Field(
+        description=f"One of {', '.join(o.name for o in OUTPUTS)} (the orientation ones for a study with an "
+        "orientation tolerance)."
+    )
     parameters: dict[str, Any] | None = None
 
 
@@ -118,7 +121,8 @@ class TensorMetadata(BaseModel):
     shape: list[int]
 
 
-def _metadata(name: str, version: str, n_steps: int, n_columns: int) -> dict[str, Any]:
+def _metadata(name: str, version: str, study: Study) -> dict[str, Any]:
+    n_steps, n_columns = study.n_steps, study.n_columns
     return {
         "name": name,
         "versions": [version],
@@ -126,13 +130,13 @@ def _metadata(name: str, version: str, n_steps: int, n_columns: int) -> dict[str
         "inputs": [{"name": INPUT_NAME, "datatype": "FP64", "shape": [-1, n_steps, n_columns]}],
         "outputs": [
             {"name": output.name, "datatype": DATATYPES[output.dtype], "shape": [-1, *output.shape(1, n_steps)[1:]]}
-            for output in OUTPUTS
+            for output in outputs_of(study)
         ],
     }
 
 
 class ModelMetadata(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [_metadata("default", "20260101T000000000000Z", 10, 15)]})
+    model_config = ConfigDict(json_schema_extra={"examples": [_metadata("default", "20260101T000000000000Z", SPEC_STUDY)]})
 
     name: str
     versions: list[str]
@@ -159,8 +163,7 @@ class ModelReady(BaseModel):
 
 
 def model_metadata(loaded: Loaded) -> dict[str, Any]:
-    study = loaded.model.study
-    return _metadata(loaded.ref["name"], loaded.ref["version"], study.n_steps, study.n_columns)
+    return _metadata(loaded.ref["name"], loaded.ref["version"], loaded.model.study)
 
 
 def _bad(msg: str, *loc: str | int) -> ApiProblem:
@@ -181,7 +184,7 @@ def parse_infer(request: InferRequest, loaded: Loaded, catalog: Catalog, limit: 
     if names != [INPUT_NAME]:
         raise _bad(f"expected exactly one input, {INPUT_NAME!r}; got {names}", "inputs")
     dh = _dh(request.inputs[0], loaded, catalog, limit)
-    return Inference(dh, _tolerance(request.parameters), _outputs(request.outputs))
+    return Inference(dh, _tolerance(request.parameters), _outputs(request.outputs, loaded.model.study))
 
 
 def _dh(tensor: InferInput, loaded: Loaded, catalog: Catalog, limit: int) -> NDArray[np.float64]:
@@ -221,20 +224,21 @@ def _tolerance(parameters: dict[str, Any] | None) -> float | None:
         raise from_validation_error(exc, ("body", "parameters", "tolerance_mm")) from None
 
 
-def _outputs(requested: list[RequestedOutput] | None) -> list[str]:
+def _outputs(requested: list[RequestedOutput] | None, study: Study) -> list[str]:
+    names = [output.name for output in outputs_of(study)]
     if not requested:
-        return list(_OUTPUT_NAMES)
+        return names
     wanted = list(dict.fromkeys(output.name for output in requested))
-    unknown = [name for name in wanted if name not in _OUTPUT_NAMES]
+    unknown = [name for name in wanted if name not in names]
     if unknown:
-        raise _bad(f"unknown outputs {unknown}; this model has {_OUTPUT_NAMES}", "outputs")
+        raise _bad(f"unknown outputs {unknown}; this model has {names}", "outputs")
     return wanted
 
 
 def infer_response(inference: Inference, request_id: str | None, loaded: Loaded, scores: Scores) -> dict[str, Any]:
     """The OIP response: the requested outputs, flat, row-major."""
     n = len(inference.dh)
-    by_name = {output.name: output for output in OUTPUTS}
+    by_name = {output.name: output for output in outputs_of(loaded.model.study)}
     outputs = []
     for name in inference.outputs:
         output = by_name[name]

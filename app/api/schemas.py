@@ -6,7 +6,7 @@ element stops validation so a huge bad batch costs one error, not millions). The
 the study's, so they are built per (T, C) by :func:`request_models`; bounds are the study's
 own check (:meth:`app.domain.study.Study.check_dh`), applied after parsing. The response
 models here only document routes whose shape does not depend on a study; what does
-(predictions, OIP tensors) is written from the study and :data:`app.scoring.OUTPUTS` by
+(predictions, OIP tensors) is written from the study and :func:`app.scoring.outputs_of` by
 :mod:`app.api.contract`.
 """
 
@@ -19,7 +19,7 @@ from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, Strict, create_m
 from pydantic.types import FailFast
 
 from app.domain.study import SPEC_STUDY, TOLERANCE_MAX_MM, Study
-from app.scoring import OUTPUTS
+from app.scoring import outputs_of
 
 __all__ = [
     "ApiSchema",
@@ -252,7 +252,7 @@ def model_schema(ref: dict[str, str], study: Study) -> dict[str, Any]:
                 "shape": ["N" if d == "n" else steps if d == "T" else d for d in output.dims],
                 "meaning": output.meaning,
             }
-            for output in OUTPUTS
+            for output in outputs_of(study)
         ],
     }
 

@@ -30,12 +30,22 @@ def load_served_model(
     except StudyError as exc:
         raise store.BundleInvalid(f"{where}: manifest's study is not valid: {exc}") from None
     try:
+        rotation = None
+        if study.orientation:  # the rotation model: its own regressors on the same chain
+            rotation = ATGPRegressor.from_parts(
+                dict(bundle.manifest["rotation_model"]),
+                bundle.artifacts["preprocessing"],
+                bundle.artifacts["rotation_regressors"],
+                study,
+                bundle.manifest["fallback_std_deg"],
+            )
         surrogate = ATGPRegressor.from_parts(
             dict(bundle.manifest["model"]),
             bundle.artifacts["preprocessing"],
             bundle.artifacts["regressors"],
             study,
             bundle.manifest.get("fallback_std_mm"),
+            rotation,
         )
         nominal = np.asarray(bundle.manifest["nominal_mm"], dtype=np.float64).reshape(study.n_steps, 3)
         tolerance = float(bundle.manifest["tolerance_mm"])

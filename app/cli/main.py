@@ -56,15 +56,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmpdir:
         dh_mm = np.lib.format.open_memmap(Path(tmpdir) / "dh.npy", "w+", np.float64, shape)
         pos_mm = np.lib.format.open_memmap(Path(tmpdir) / "pos.npy", "w+", np.float64, (*shape[:2], 3))
+        arrays = {"dh": dh_mm, "position_mm": pos_mm}
+        if study.orientation:  # the true rotation vectors too (STUDY.md)
+            arrays["rotvec_deg"] = np.lib.format.open_memmap(Path(tmpdir) / "rot.npy", "w+", np.float64, (*shape[:2], 3))
         bar = Progress("simulate", args.samples, args.quiet, unit="trajectories")
         done = 0
         for chunk in iter_dh(args.samples, args.seed, study=study):
-            dh_mm[done : done + len(chunk)] = chunk
-            pos_mm[done : done + len(chunk)] = study.forward_kinematics(chunk)
+            rows = slice(done, done + len(chunk))
+            dh_mm[rows] = chunk
+            pos_mm[rows], rotvec = study.exact(chunk)
+            if rotvec is not None:
+                arrays["rotvec_deg"][rows] = rotvec
             done += len(chunk)
             bar.update(done)
         with replacing(out) as tmp:
-            np.savez(tmp, dh=dh_mm, position_mm=pos_mm)
+            np.savez(tmp, **arrays)  # type: ignore[arg-type]
     if not args.quiet:
         print(f"wrote {out}: {args.samples} trajectories of study {study.name}, seed {args.seed}")
     return 0
@@ -504,7 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="write a seeded data set of DH matrices and exact positions")
     p.add_argument("--samples", type=_positive_int, required=True, help="number of trajectories")
     p.add_argument("--seed", type=_nonneg_int, required=True)
-    p.add_argument("--out", required=True, help="output .npz (keys dh, position_mm)")
+    p.add_argument("--out", required=True, help="output .npz (keys dh, position_mm, and rotvec_deg for a study with an orientation tolerance)")
     p.add_argument("--study", help="study file (STUDY.md); default: SPEC's UR5 problem")
     common(p, store=False)
     p.set_defaults(func=cmd_simulate)

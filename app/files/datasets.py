@@ -42,6 +42,7 @@ __all__ = [
     "load_labelled",
     "load_measured",
     "load_measured_positions",
+    "load_rotations",
     "open_dh",
     "zarr_module",
 ]
@@ -153,6 +154,22 @@ def load_labelled(path: Path, study: Study = SPEC_STUDY) -> tuple[NDArray[np.flo
         dh = check_dh(_member(npz, "dh", path), f"{path}: dh", study)
         pos = _member(npz, "position_mm", path)
     return dh, check_positions(pos, len(dh), f"{path}: position_mm", study)
+
+
+def load_rotations(path: Path, n: int, study: Study) -> NDArray[np.float64]:
+    """``rotvec_deg`` (n, T, 3) of an NPZ written by ``atgp simulate`` for a study with an
+    orientation tolerance: the labels' rotation vectors."""
+    npz = _open(path, mmap=False)
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        raise DataError(f"{path}: expected an NPZ file with keys 'dh', 'position_mm' and 'rotvec_deg'")
+    with npz:
+        if "rotvec_deg" not in npz.files:
+            raise DataError(
+                f"{path}: missing key 'rotvec_deg': study {study.name} has an orientation tolerance, so its "
+                "labels need their rotation vectors (atgp simulate writes them)"
+            )
+        rot = _member(npz, "rotvec_deg", path)
+    return check_positions(rot, n, f"{path}: rotvec_deg", study)
 
 
 def load_dh(path: Path, study: Study = SPEC_STUDY) -> NDArray[np.generic]:

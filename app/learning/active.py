@@ -130,6 +130,7 @@ def run_active_loop(
     pool_truth_mm: NDArray[np.float64] | None = None,
     progress: Callable[[Iteration], None] | None = None,
     study: Study = SPEC_STUDY,
+    label_rotation: Labeller | None = None,
 ) -> LoopResult:
     """Train an :class:`ATGPRegressor` by active enrichment from a candidate pool.
 
@@ -143,9 +144,42 @@ def run_active_loop(
     ones masked out: the same picks as scoring ``setdiff1d(candidates, labelled)`` (the
     first maximum in candidate order) without rebuilding inputs or index sets. BLAS runs
     single-threaded throughout (see :mod:`app.learning.blas`).
+
+    A study with an orientation tolerance also needs ``label_rotation(indices)``, the true
+    rotation vectors (n, T, 3) of pool samples: the rotation model
+    (:meth:`ATGPRegressor.fit_rotation`) is fitted on the labelled trajectories once the
+    position model would stop, and the loop stops only when the targets determine both.
+    Selection reads the positions alone: the rotation depends on the angles, a subset of
+    the positions' inputs, so a design that determines the positions determines it too.
     """
+    if study.orientation and label_rotation is None:
+        raise ValueError(f"study {study.name} has an orientation tolerance: the loop needs the labels' rotation vectors")
     with single_threaded_blas():
-        return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study)
+        return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study, label_rotation)
+
+
+class _RotationLabels:
+    """The rotation vectors of the labelled trajectories, asked once each, and the rotation
+    model's features (``auto`` resolved for the rotation vectors as for the positions)."""
+
+    def __init__(
+        self, config: TrainConfig, chain: PreprocessingChain, study: Study, prior: Prior, label: Labeller | None
+    ) -> None:
+        self.label = label
+        self.known = np.empty(0, dtype=np.intp)
+        self.values = np.empty((0, study.n_steps, 3))
+        self.features: Features = config.features if config.features != "auto" else (
+            "linear" if prior == "dh" else choose_features(chain, study, config.angle_squares, config.max_labels, "rotvec_deg")
+        )  # fmt: skip
+
+    def fit(self, model: ATGPRegressor, pool_dh: NDArray[np.float64], labelled: NDArray[np.intp]) -> bool:
+        """Fit ``model``'s rotation model on ``labelled``; True when the targets determine it."""
+        assert self.label is not None
+        new = labelled[len(self.known) :]
+        if len(new):
+            self.values = np.concatenate([self.values, self.label(new)])
+            self.known = labelled.copy()
+        return bool(model.fit_rotation(pool_dh[labelled], self.values, self.features).determined_.all())
 
 
 def _run_active_loop(
@@ -155,6 +189,7 @@ def _run_active_loop(
     pool_truth_mm: NDArray[np.float64] | None,
     progress: Callable[[Iteration], None] | None,
     study: Study,
+    label_rotation: Labeller | None,
 ) -> LoopResult:
     start = time.perf_counter()
     chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(pool_dh, pool_truth_mm)
@@ -175,6 +210,7 @@ def _run_active_loop(
         features = "linear"
     else:
         features = choose_features(chain, study, config.angle_squares, config.max_labels)
+    rotation = _RotationLabels(config, chain, study, prior, label_rotation)
     result = LoopResult(
         model=ATGPRegressor(chain=chain, study=study),
         labelled=labelled,
@@ -212,6 +248,8 @@ def _run_active_loop(
             (config.selection == "max_std" and config.stop_std_mm is not None and criterion < config.stop_std_mm)
             or (config.selection == "u" and config.stop_u is not None and criterion > config.stop_u)
         )
+        if study.orientation and (met or len(labelled) >= config.max_labels or n_remaining == 0):
+            met = rotation.fit(model, pool_dh, labelled) and met
         done = met or len(labelled) >= config.max_labels or n_remaining == 0
         chosen = None if done else int(candidates[best])
         iteration = Iteration(len(labelled), criterion, chosen, time.perf_counter() - start)

@@ -36,7 +36,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.study import Study
+from app.domain.study import Study, Target
 from app.learning.preprocessing import PreprocessingChain
 
 __all__ = ["MIN_DOF", "AngleSquares", "Structure", "choose_features", "derive_structure"]
@@ -155,7 +155,8 @@ class Structure:
         lengths, angles = base[:, :n_len], base[:, n_len:]
         row = 1 + m
         width = n_len * self.n_angles
-        np.multiply(lengths[:, :, None], angles[:, None], out=psi[:, row : row + width].reshape(self.n_steps, n_len, -1, k))
+        if width:  # none where no length moves the output (the rotation vectors)
+            np.multiply(lengths[:, :, None], angles[:, None], out=psi[:, row : row + width].reshape(self.n_steps, n_len, -1, k))
         row += width
         for i, j in self.pairs:
             np.multiply(angles[:, i], angles[:, j], out=psi[:, row])
@@ -167,7 +168,7 @@ class Structure:
 
 
 def _derivatives(
-    study: Study, center: NDArray[np.float64], scale: NDArray[np.float64], index: list[int]
+    study: Study, center: NDArray[np.float64], scale: NDArray[np.float64], index: list[int], target: Target
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Jacobian (T, 3, m) and Hessian (T, 3, m, m) of the DH model in scaled units at ``center``.
 
@@ -187,7 +188,7 @@ def _derivatives(
             rows[r, :, index[i]] += a * scale[:, i]
             rows[r, :, index[j]] += b * scale[:, j]
             r += 1
-    f = study.forward_kinematics(rows)  # (R, T, 3)
+    f = study.target(target, rows)  # (R, T, 3)
     f0, single, double = f[0], f[1 : 1 + 2 * m].reshape(m, 2, steps, 3), f[1 + 2 * m :].reshape(-1, 4, steps, 3)
     jac = ((single[:, 0] - single[:, 1]) / 2).transpose(1, 2, 0)  # (T, 3, m)
     hess = np.empty((steps, 3, m, m))
@@ -209,14 +210,20 @@ def _candidate_inputs(chain: PreprocessingChain, study: Study) -> list[int]:
 
 
 def derive_structure(
-    kind: StructureKind, chain: PreprocessingChain, study: Study, angle_squares: AngleSquares = "none"
+    kind: StructureKind,
+    chain: PreprocessingChain,
+    study: Study,
+    angle_squares: AngleSquares = "none",
+    target: Target = "position_mm",
 ) -> Structure:
-    """The structure of ``kind`` for a chain fitted on a pool of ``study``'s DH matrices."""
+    """The structure of ``kind`` for a chain fitted on a pool of ``study``'s DH matrices,
+    for the outputs ``target`` (the positions, or the rotation vectors: the inputs that move
+    the orientation are the angles)."""
     steps, width = study.n_steps, study.n_columns
     candidates = _candidate_inputs(chain, study)
     median = chain.scaler_.center_.reshape(steps, width)
     iqr = chain.scaler_.scale_.reshape(steps, width)
-    jac, hess = _derivatives(study, median, iqr[:, candidates], candidates)
+    jac, hess = _derivatives(study, median, iqr[:, candidates], candidates, target)
     moves = (np.abs(jac).max(axis=(0, 1)) > _MOVES_MM) | (np.abs(hess).max(axis=(0, 1, 2)) > _MOVES_MM)
     keep = [k for k, m in enumerate(moves) if m or kind == "linear"]
     index = [candidates[k] for k in keep]
@@ -254,8 +261,12 @@ MIN_DOF = 8
 
 
 def choose_features(
-    chain: PreprocessingChain, study: Study, angle_squares: AngleSquares, max_labels: int
+    chain: PreprocessingChain,
+    study: Study,
+    angle_squares: AngleSquares,
+    max_labels: int,
+    target: Target = "position_mm",
 ) -> StructureKind:
     """``auto``: kinematic if its coefficients (bias included) fit ``max_labels − 8``, else taylor."""
-    size = 1 + derive_structure("kinematic", chain, study, angle_squares).n_features
+    size = 1 + derive_structure("kinematic", chain, study, angle_squares, target).n_features
     return "kinematic" if size <= max_labels - MIN_DOF else "taylor"

@@ -22,6 +22,15 @@ learnt applies; :meth:`ATGPRegressor.fallback` gives the DH model's FK there, wi
 of twice the largest discrepancy the labels showed between the arm and that model
 (``fallback_std_mm_``), never below 1e-6 mm.
 
+``target``
+    ``position_mm`` (the tool centre point's position, mm) or ``rotvec_deg`` (the rotation
+    vector of its orientation from the nominal one, deg): what the 3T outputs are. A study
+    with an orientation tolerance has a second estimator of the same kind, on the same
+    chain and labelled trajectories, for ``rotvec_deg``: the position model's
+    ``rotation_`` (:meth:`ATGPRegressor.fit_rotation`). Its state is that of any
+    ``ATGPRegressor`` (the chain, ``structure_``, ``plan_``, ``fallback_std_mm_``, in the
+    target's unit); ``predict_rotation`` and ``fallback_rotation`` read it.
+
 With the ``linear`` kernel (``C · DotProduct + White``) each regressor is Bayesian linear
 regression on its features; its noise is the restricted-maximum-likelihood estimate
 ``RSS / (n − p)`` on the target samples, and kernel and noise are scaled together by
@@ -58,12 +67,12 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, DotProduct, Kernel, WhiteKernel
 from sklearn.utils.validation import check_is_fitted
 
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import SPEC_STUDY, Study, Target
 from app.learning.blas import single_threaded_blas
 from app.learning.features import AngleSquares, derive_structure
 from app.learning.preprocessing import PreprocessingChain, flatten
 from app.learning.residual_gp import ResidualGPR
-from app.learning.source_domain import simplified_forward_kinematics
+from app.learning.source_domain import simplified_target
 
 __all__ = ["ATGPRegressor", "Prepared"]
 
@@ -122,6 +131,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
     random_state : int
     prior : {"none", "dh"}
         ``dh``: learn the discrepancy from the study's DH model (see the module docstring).
+    target : {"position_mm", "rotvec_deg"}
+        What the outputs are (see the module docstring).
     """
 
     def __init__(
@@ -135,6 +146,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         weight_source: bool = True,
         random_state: int = 0,
         prior: Prior = "none",
+        target: Target = "position_mm",
     ) -> None:
         self.chain = chain
         self.study = study
@@ -145,6 +157,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         self.weight_source = weight_source
         self.random_state = random_state
         self.prior = prior
+        self.target = target
 
     @property
     def n_outputs(self) -> int:
@@ -207,22 +220,23 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             chain = clone(chain).fit(dh)
         self.chain_ = chain
         if self.features != "pca":
-            self.structure_ = derive_structure(self.features, chain, self.study, self.angle_squares)
+            self.structure_ = derive_structure(self.features, chain, self.study, self.angle_squares, self.target)
         dh = np.asarray(dh, dtype=np.float64)
+        self.rotation_: ATGPRegressor | None = None  # fit_rotation's, for these labels
         y_target = flatten(position_mm)
         n_target = len(dh)
-        physics = flatten(self.study.forward_kinematics(dh))
+        physics = flatten(self._exact(dh))
         discrepancy = np.abs(y_target - physics).reshape(n_target, -1, 3).max(axis=(0, 1), initial=0.0)
         self.fallback_std_mm_ = np.maximum(_FALLBACK_FACTOR * discrepancy, _FALLBACK_FLOOR_MM)
         if source_dh is not None and source_position_mm is not None and len(source_dh):
             all_dh = np.concatenate([dh, source_dh])
             y_all = np.concatenate([y_target, flatten(source_position_mm)])
-            misfit = flatten(simplified_forward_kinematics(dh, self.study)) - y_target
+            misfit = flatten(simplified_target(dh, self.study, self.target)) - y_target
             source_misfit = np.mean(misfit**2, axis=0)
         else:
             all_dh, y_all, source_misfit = dh, y_target, np.zeros(y_target.shape[1])
         if self.prior == "dh":  # learn what the DH model misses
-            y_all = y_all - flatten(self.study.forward_kinematics(all_dh))
+            y_all = y_all - flatten(self._exact(all_dh))
         inputs = self.regressor_inputs(all_dh)
         self.n_target_labels_, self.n_source_ = n_target, len(all_dh) - n_target
         self.regressors_: list[GaussianProcessRegressor] = []
@@ -315,24 +329,61 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         regressors: list[GaussianProcessRegressor],
         study: Study = SPEC_STUDY,
         fallback_std_mm: Any = None,
+        rotation: ATGPRegressor | None = None,
     ) -> ATGPRegressor:
         """Rebuild a fitted estimator from its saved chain and regressors (a bundle's
-        artifacts) and its fallback std (the manifest's; default the floor)."""
+        artifacts), its fallback std (the manifest's; default the floor) and, for a study with
+        an orientation tolerance, its rotation model (rebuilt the same way)."""
         n = 3 * study.n_steps
         if len(regressors) != n or not all(isinstance(g, GaussianProcessRegressor) for g in regressors):
             raise ValueError(f"expected {n} fitted GaussianProcessRegressor objects")
         model = cls(chain=chain, study=study, **params)
         model.chain_ = chain
         if model.features != "pca":
-            model.structure_ = derive_structure(model.features, chain, study, model.angle_squares)
+            model.structure_ = derive_structure(model.features, chain, study, model.angle_squares, model.target)
         model.regressors_ = list(regressors)
         fallback = np.full(3, _FALLBACK_FLOOR_MM) if fallback_std_mm is None else np.asarray(fallback_std_mm, float)
         if fallback.shape != (3,) or not np.all(np.isfinite(fallback)) or not np.all(fallback > 0):
             raise ValueError(f"fallback_std_mm must be 3 positive numbers, got {fallback_std_mm!r}")
         model.fallback_std_mm_ = fallback
+        model.rotation_ = rotation
         with single_threaded_blas():
             model._compile()
         return model
+
+    def fit_rotation(self, dh: NDArray[np.floating], rotvec_deg: NDArray[np.floating], features: Features) -> ATGPRegressor:
+        """Fit :attr:`rotation_`, this model's settings with ``features`` for the study's
+        rotation vectors (n, T, 3) of the same trajectories, and return it.
+
+        No synthetic source: the rotation depends on the angles alone, whose few inputs the
+        target labels determine sooner than the positions'.
+        """
+        params: dict[str, Any] = self.get_model_params() | {"features": features, "target": "rotvec_deg"}
+        rotation = ATGPRegressor(chain=self.chain_, study=self.study, **params).fit(dh, rotvec_deg)
+        self.rotation_ = rotation
+        return rotation
+
+    def _rotation_model(self) -> ATGPRegressor:
+        rotation: ATGPRegressor | None = getattr(self, "rotation_", None)
+        if rotation is None:
+            raise ValueError(f"study {self.study.name} has no orientation tolerance: the model predicts no rotation")
+        return rotation
+
+    def predict_rotation(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Predictive mean and std of the rotation vectors, deg, each (n, T, 3)."""
+        rotation = self._rotation_model()
+        if len(dh) == 1:
+            return rotation.predict_one(dh)
+        mean_std: tuple[NDArray[np.float64], NDArray[np.float64]] = rotation.predict(dh, return_std=True)
+        return mean_std
+
+    def fallback_rotation(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The DH model's rotation vectors and the rotation model's fallback std (deg)."""
+        return self._rotation_model().fallback(dh)
+
+    def _exact(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
+        """The DH model's value of the target: the study's exact FK (positions or rotation vectors)."""
+        return self.study.target(self.target, dh)
 
     def get_model_params(self) -> dict[str, Any]:
         """The constructor parameters other than the chain and the study (what a manifest records)."""
@@ -390,20 +441,20 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
                 for part in _chunks(n, _FAST_CHUNK):
                     self.predict_design(self.design(dh[part]), mean[part], None if std is None else std[part])
                     if self.prior == "dh":
-                        mean[part] += self.study.forward_kinematics(dh[part])
+                        mean[part] += self._exact(dh[part])
             else:
                 for part in _chunks(n, _CHUNK):
                     self._predict_inputs(
                         self.regressor_inputs(dh[part]), mean[part], None if std is None else std[part]
                     )
                     if self.prior == "dh":
-                        mean[part] += self.study.forward_kinematics(dh[part])
+                        mean[part] += self._exact(dh[part])
         return (mean, std) if return_std else mean
 
     def fallback(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The DH model's positions (n, T, 3) and the fallback std, for trajectories out of domain."""
         check_is_fitted(self, "fallback_std_mm_")
-        mean = self.study.forward_kinematics(dh)
+        mean = self._exact(dh)
         return mean, np.broadcast_to(self.fallback_std_mm_, mean.shape).copy()
 
     def predict_one(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -433,7 +484,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         np.multiply(var, plan.y_std, out=var)
         mean = v.reshape(1, steps, 3)
         if self.prior == "dh":
-            mean += self.study.forward_kinematics(dh)
+            mean += self._exact(dh)
         return mean, var.reshape(1, steps, 3)
 
     def _predict_inputs(
@@ -502,7 +553,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         parts = list(_chunks(len(dh), _FAST_CHUNK if linear else _CHUNK))
         with single_threaded_blas():
             chunks = [self.design(dh[part]) if linear else self.regressor_inputs(dh[part]) for part in parts]
-        prior = [self.study.forward_kinematics(dh[part]) for part in parts] if self.prior == "dh" else None
+        prior = [self._exact(dh[part]) for part in parts] if self.prior == "dh" else None
         return Prepared(self._input_key(), len(dh), parts, chunks, prior)
 
     def predict_prepared(

@@ -13,18 +13,24 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import SPEC_STUDY, Study, Target
 from app.learning.preprocessing import PreprocessingChain
 
-__all__ = ["simplified_forward_kinematics", "synthetic_source"]
+__all__ = ["simplified_forward_kinematics", "simplified_target", "synthetic_source"]
+
+
+def simplified_target(dh: NDArray[np.floating], study: Study, target: Target) -> NDArray[np.float64]:
+    """The target (positions or rotation vectors) with every parameter nominal except
+    theta1: (n, T, C) → (n, T, 3)."""
+    theta1 = study.columns.index("theta1")
+    simple = np.broadcast_to(study.nominal_dh(), np.shape(dh)).copy()
+    simple[..., theta1] = np.asarray(dh)[..., theta1]
+    return study.target(target, simple)
 
 
 def simplified_forward_kinematics(dh: NDArray[np.floating], study: Study = SPEC_STUDY) -> NDArray[np.float64]:
     """FK with every parameter nominal except theta1: (n, T, C) → (n, T, 3)."""
-    theta1 = study.columns.index("theta1")
-    simple = np.broadcast_to(study.nominal_dh(), np.shape(dh)).copy()
-    simple[..., theta1] = np.asarray(dh)[..., theta1]
-    return study.forward_kinematics(simple)
+    return simplified_target(dh, study, "position_mm")
 
 
 def synthetic_source(

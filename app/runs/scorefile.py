@@ -2,7 +2,7 @@
 
 ``atgp score`` reads a :class:`app.files.datasets.DhSource` in chunks, checks each with the
 study's one check (trajectories numbered across chunks), scores it with
-:func:`app.scoring.score` and writes one array per :data:`OUTPUTS` entry, plus the Pf
+:func:`app.scoring.score` and writes one array per output of the study (:func:`app.scoring.outputs_of`), plus the Pf
 summary reduced from per-chunk counts (:class:`Counts`, integers, so the order of the
 reduction cannot change them):
 
@@ -37,11 +37,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.failure import FailureEstimate
+from app.domain.study import Study
 from app.files.atomic import creating_dir, replacing
 from app.files.datasets import DataError, DhSource, check_dh, zarr_module
 from app.files.npzfile import NpzWriter
 from app.runs.cluster import Chunk, InProcess, Runner, chunks
-from app.scoring import OUTPUTS, Scores, ServedModel, score
+from app.scoring import Output, Scores, ServedModel, outputs_of, score
 
 __all__ = ["Counts", "ZarrSink", "score_chunk", "score_file"]
 
@@ -86,11 +87,12 @@ class ZarrSink:
     """A Zarr group made by :func:`_create_zarr`, written a chunk at a time by any process."""
 
     path: str
+    outputs: tuple[Output, ...]  # the study's (app.scoring.outputs_of)
 
     def write(self, chunk: Chunk, s: Scores) -> None:
         # mode r+: a group removed after a failed run is never re-created by a late chunk
         group = zarr_module().open_group(self.path, mode="r+")
-        for o in OUTPUTS:
+        for o in self.outputs:
             group[o.name][chunk.start : chunk.stop] = getattr(s, o.name)
 
 
@@ -109,13 +111,13 @@ def score_chunk(
 
 
 # -- the runs ---------------------------------------------------------------------------
-def _create_zarr(path: Path, n: int, n_steps: int, chunk: int) -> None:
+def _create_zarr(path: Path, n: int, study: Study, chunk: int) -> None:
     zarr = zarr_module()
     from zarr.codecs import BloscCodec
 
     group = zarr.open_group(str(path), mode="w")
-    for o in OUTPUTS:
-        shape = o.shape(n, n_steps)
+    for o in outputs_of(study):
+        shape = o.shape(n, study.n_steps)
         group.create_array(
             o.name,
             shape=shape,
@@ -139,7 +141,7 @@ def _score_npz(
     thread writes the finished ones in order (NumPy, the surrogate's single-threaded BLAS,
     the CRC and ``pwrite`` release the GIL)."""
     n, steps = source.n, model.study.n_steps
-    members = [(o.name, np.dtype(o.dtype), o.shape(n, steps)) for o in OUTPUTS]
+    members = [(o.name, np.dtype(o.dtype), o.shape(n, steps)) for o in outputs_of(model.study)]
 
     def scored(chunk: Chunk) -> Scores:
         return score(model, _read(source, chunk, what, model), tolerance_mm)
@@ -152,7 +154,7 @@ def _score_npz(
                 s = ahead.popleft().result()
                 if i + THREADS + 1 < len(parts):
                     ahead.append(pool.submit(scored, parts[i + THREADS + 1]))
-                for o in OUTPUTS:
+                for o in outputs_of(model.study):
                     writer.append(o.name, getattr(s, o.name))
                 counts = counts + Counts.of(s)
                 if progress is not None:
@@ -202,8 +204,8 @@ def score_file(
     if kind == ".npz":
         return _score_npz(model, source, what, out, tol, parts, progress)
     with creating_dir(out) as tmp:
-        _create_zarr(tmp, source.n, model.study.n_steps, chunk)
-        sink = ZarrSink(str(tmp))
+        _create_zarr(tmp, source.n, model.study, chunk)
+        sink = ZarrSink(str(tmp), outputs_of(model.study))
         counts = runner.map_reduce(score_chunk, parts, _add, Counts(), source, what, sink, tol, progress=progress)
         doc = summary(counts, model, tol)
         group = zarr_module().open_group(str(tmp), mode="r+")

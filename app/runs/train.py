@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from app.bundles import store
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import sample_dh
-from app.files.datasets import DataError, check_measured, load_labelled
+from app.files.datasets import DataError, check_measured, load_labelled, load_rotations
 from app.learning.active import Iteration, LoopResult, run_active_loop
 from app.learning.config import TrainConfig
 from app.runs.labels import LabelError, LabelSource
@@ -69,14 +69,21 @@ def run_training(
     """
     if target_data is not None and labels is not None:
         raise ValueError("give either target data or a label source, not both")
+    if labels is not None and study.orientation:
+        raise ValueError(
+            f"study {study.name} has an orientation tolerance, and a label source measures positions only: "
+            "train it on simulated labels or --target-data with rotvec_deg"
+        )
     if labels is not None and config.selection == "max_error":
         raise ValueError(
             "selection max_error needs every candidate's true position, and a label source measures "
             "only what the loop picks: choose selection max_std or u"
         )
     start = time.perf_counter()
+    pool_rot = None
     if target_data is not None:
         pool_dh, pool_mm = load_labelled(target_data, study)
+        pool_rot = load_rotations(target_data, len(pool_dh), study) if study.orientation else None
         if len(pool_dh) < config.max_labels:
             raise ValueError(
                 f"{target_data}: {len(pool_dh)} trajectories, fewer than max_labels={config.max_labels}"
@@ -98,10 +105,15 @@ def run_training(
                 raise LabelError(str(exc)) from None
         return pool_mm[indices] if pool_mm is not None else study.forward_kinematics(pool_dh[indices])
 
+    def label_rotation(indices: NDArray[np.intp]) -> NDArray[np.float64]:
+        return pool_rot[indices] if pool_rot is not None else study.rotvec_deg(pool_dh[indices])
+
     truth = None
     if config.selection == "max_error":  # the paper's oracle needs every candidate's truth
         truth = pool_mm if pool_mm is not None else study.forward_kinematics(pool_dh)
-    result = run_active_loop(config, pool_dh, label, truth, progress, study)
+    result = run_active_loop(
+        config, pool_dh, label, truth, progress, study, label_rotation if study.orientation else None
+    )
     model = result.model
     chain = model.chain_
     summary = result.summary() | {
@@ -129,4 +141,11 @@ def run_training(
         "training": summary,
     }
     artifacts = {"preprocessing": chain, "regressors": model.regressors_}
+    if model.rotation_ is not None:
+        rotation = model.rotation_
+        manifest["rotation_model"] = rotation.get_model_params()
+        manifest["fallback_std_deg"] = rotation.fallback_std_mm_.tolist()  # its fallback, in its unit
+        summary["rotation_structure"] = rotation.structure_.describe() if rotation.features != "pca" else None
+        summary["rotation_determined"] = bool(rotation.determined_.all())
+        artifacts["rotation_regressors"] = rotation.regressors_
     return Trained(result, manifest, artifacts)

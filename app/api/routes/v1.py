@@ -34,7 +34,10 @@ __all__ = ["HOT_ROUTES", "OPENAPI_PATHS", "HotRoute", "router"]
 router = APIRouter(prefix="/v1", tags=["v1 (the default model)"])
 
 BINARY = {"schema": {"type": "string", "format": "binary"}}
-_NPZ_MEMBERS = ", ".join(f"`{o.name}` ({', '.join(map(str, o.dims)).replace('n', 'N')})" for o in OUTPUTS)
+_NPZ_MEMBERS = ", ".join(
+    f"`{o.name}` ({', '.join(map(str, o.dims)).replace('n', 'N')}{'; with an orientation tolerance' if o.orientation else ''})"
+    for o in OUTPUTS
+)
 
 BATCH_DOC = f"""Score N trajectories.
 
