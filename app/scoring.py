@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from app.domain.failure import FailureEstimate, deviation_mm, failure_probability, p_fail
 from app.domain.study import SPEC_STUDY, Study
 
-__all__ = ["OUTPUTS", "Output", "Scores", "ServedModel", "Surrogate", "outputs_of", "score"]
+__all__ = ["OUTPUTS", "Output", "Scores", "ServedModel", "Surrogate", "numbers_per_step", "outputs_of", "score"]
 
 
 class Surrogate(Protocol):
@@ -120,6 +120,12 @@ OUTPUTS: tuple[Output, ...] = (
         "An input lies outside the model's training domain: its figures cannot be trusted.",
     ),
 )
+
+
+def numbers_per_step(study: Study) -> int:
+    """How many numbers a study's scores hold per trajectory and step (9 for SPEC's; 16
+    with an orientation tolerance): what a trajectory's answer grows by with T."""
+    return sum(3 if 3 in o.dims else 1 for o in outputs_of(study) if "T" in o.dims)
 
 
 def outputs_of(study: Study) -> tuple[Output, ...]:

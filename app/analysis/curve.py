@@ -92,11 +92,19 @@ class _Exceedances:
 
 
 def mc_chunk(
-    model: ServedModel, chunk: Chunk, seed: int, tolerances: NDArray[np.float64], exact: bool, size: int
+    model: ServedModel,
+    chunk: Chunk,
+    seed: int,
+    tolerances: NDArray[np.float64],
+    exact: bool,
+    size: int,
+    output: str = "deviation",
+    given: float | None = None,
 ) -> _Exceedances:
     """The per-chunk job of :func:`mc_curve`: trajectories ``chunk`` of ``seed``, their largest
-    deviations and how many exceed each of the sorted ``tolerances``."""
-    response = MaxDeviation(model, exact=exact, chunk=size)
+    deviations (or rotations: ``output``, ``given`` as :class:`MaxDeviation`'s) and how many
+    exceed each of the sorted ``tolerances``."""
+    response = MaxDeviation(model, exact=exact, chunk=size, output=output, given=given)
     y = np.sort(response.of_dh(sample_dh_range(chunk.start, chunk.stop, seed, model.study)))
     counts = len(y) - np.searchsorted(y, tolerances, side="right")
     return _Exceedances(len(y), counts, response.worst_mm, response.worst_dh)
@@ -133,6 +141,8 @@ def mc_curve(
         tol[order],
         response.exact,
         response.chunk,
+        response.output,
+        response.given,
     )
     failures = np.empty_like(sorted_failures)
     failures[order] = sorted_failures

@@ -102,15 +102,17 @@ def _model_section(model: ServedModel) -> str:
 
 
 def _study_section(study: Study) -> str:
-    rows = [
-        (s.column, s.dist, f"{s.std:.4g}", "deg" if s.column.startswith(("theta", "alpha")) else "mm", s.per)
-        for s in study.spreads
-    ]
-    robot = study.robot or "DH table given in the study"
+    units = dict(zip(study.columns, study.units, strict=True))
+    rows = [(s.column, s.dist, f"{s.std:.4g}", units[s.column], s.per) for s in study.spreads]
+    robot = study.robot or (f"URDF {study.urdf.file} ({study.urdf.base} → {study.urdf.tip})" if study.urdf else "DH table given in the study")
+    tool = "" if study.tool is None else f", a tool at {list(study.tool.xyz_mm)} mm, {list(study.tool.rpy_deg)} deg"
+    angle = study.orientation_tolerance_deg
+    rule = "A trajectory fails when any step's deviation from the nominal trajectory exceeds the tolerance"
+    rule += "." if angle is None else f", or its orientation deviates from the nominal one by more than {angle:g} deg."
     return (
-        f"<h2>Study</h2><p>Study <b>{escape(study.name)}</b>: robot {escape(robot)}, {study.n_joints} joints, "
-        f"{study.n_steps} steps, {study.n_columns} DH columns, default tolerance {study.tolerance_mm:g} mm. "
-        "A trajectory fails when any step's deviation from the nominal trajectory exceeds the tolerance.</p>"
+        f"<h2>Study</h2><p>Study <b>{escape(study.name)}</b>: robot {escape(robot)}{escape(tool)}, {study.n_joints} joints, "
+        f"{study.n_steps} steps, {study.n_columns} columns, default tolerance {study.tolerance_mm:g} mm. "
+        f"{escape(rule)}</p>"
         + _table(("uncertain column", "law", "std", "unit", "drawn per"), rows, "study", text_cols=5)
     )
 
@@ -146,10 +148,10 @@ def _table4(
     )
 
 
-def _curve_table(curve: Sequence[dict[str, Any]], ident: str) -> str:
+def _curve_table(curve: Sequence[dict[str, Any]], ident: str, unit: str = "mm") -> str:
     rows = [
         (
-            fmt(p["tolerance_mm"]),
+            fmt(p[f"tolerance_{unit}"]),
             fmt(p["pf"]),
             fmt(p["pf_ci95"][0]),
             fmt(p["pf_ci95"][1]),
@@ -159,11 +161,11 @@ def _curve_table(curve: Sequence[dict[str, Any]], ident: str) -> str:
         )
         for p in curve
     ]
-    head = ("tolerance (mm)", "Pf", "95 % low", "95 % high", "CoV", "method", "evaluations")
+    head = (f"tolerance ({unit})", "Pf", "95 % low", "95 % high", "CoV", "method", "evaluations")
     return _table(head, rows, ident, text_cols=0)
 
 
-def _sensitivity_section(sens: dict[str, Any]) -> str:
+def _sensitivity_section(sens: dict[str, Any], of: str = "the largest deviation") -> str:
     rows = [
         (
             f,
@@ -175,9 +177,9 @@ def _sensitivity_section(sens: dict[str, Any]) -> str:
         for f in sens["first_order"]
     ]
     return (
-        "<h2>Sensitivity: Sobol indices of the largest deviation</h2>"
+        f"<h2>Sensitivity: Sobol indices of {escape(of)}</h2>"
         + _figure(
-            sensitivity_svg(sens),
+            sensitivity_svg(sens, of),
             "First-order and total Sobol indices with their 95 % intervals; one factor "
             "per uncertain column (a column drawn at every step is one factor).",
             "sensitivity-figure",
@@ -189,25 +191,27 @@ def _sensitivity_section(sens: dict[str, Any]) -> str:
 # -- figures ---------------------------------------------------------------------------------------
 
 
-def curve_svg(curves: Sequence[tuple[str, Sequence[dict[str, Any]]]], study_tolerance_mm: float) -> str:
-    """Pf against tolerance on a log scale: per named curve and method, a line and its 95 % band."""
+def curve_svg(
+    curves: Sequence[tuple[str, Sequence[dict[str, Any]]]], study_tolerance_mm: float, unit: str = "mm"
+) -> str:
+    """Pf against tolerance (``unit`` mm, or deg for an orientation's) on a log scale: per
+    named curve and method, a line and its 95 % band."""
     lines: list[Line] = []
     bands: list[Band] = []
     for name, curve in curves:
         for method in dict.fromkeys(p["method"] for p in curve):
             part = [p for p in curve if p["method"] == method]
             colour = COLOURS[len(lines) % len(COLOURS)]
-            x = [p["tolerance_mm"] for p in part]
+            x = [p[f"tolerance_{unit}"] for p in part]
             label = f"{name} ({_METHOD_NAMES.get(method, method)})"
             lines.append(Line(label, x, [p["pf"] for p in part], colour, dashed=len(lines) % 2 == 1))
             bands.append(Band(x, [p["pf_ci95"][0] for p in part], [p["pf_ci95"][1] for p in part], colour))
-    study = [(study_tolerance_mm, f"study's {study_tolerance_mm:g} mm", "#555")]
-    return line_chart(
-        "Pf against tolerance", "tolerance (mm)", "Pf (95 % band)", lines, bands, log_y=True, vlines=study
-    )
+    study = [(study_tolerance_mm, f"study's {study_tolerance_mm:g} {unit}", "#555")]
+    title = "Pf against tolerance" if unit == "mm" else "Pf against the orientation tolerance"
+    return line_chart(title, f"tolerance ({unit})", "Pf (95 % band)", lines, bands, log_y=True, vlines=study)
 
 
-def sensitivity_svg(sens: dict[str, Any]) -> str:
+def sensitivity_svg(sens: dict[str, Any], of: str = "the largest deviation") -> str:
     names = list(sens["first_order"])
     groups = [
         Bars(
@@ -219,7 +223,7 @@ def sensitivity_svg(sens: dict[str, Any]) -> str:
         )
         for i, (label, key) in enumerate((("first order", "first_order"), ("total", "total")))
     ]
-    return bar_chart("Sobol indices of the largest deviation", "index", names, groups)
+    return bar_chart(f"Sobol indices of {of}", "index", names, groups)
 
 
 def trajectory_svg(trajectories: Sequence[tuple[str, Sequence[float], bool]], tolerance_mm: float) -> str:
@@ -240,6 +244,24 @@ def trajectory_svg(trajectories: Sequence[tuple[str, Sequence[float], bool]], to
 
 
 # -- pages -----------------------------------------------------------------------------------------
+
+
+def _orientation_sections(section: dict[str, Any], curves: Sequence[tuple[str, Sequence[dict[str, Any]]]]) -> list[str]:
+    """The orientation's Pf against the angle at the study's distance, and the Sobol indices of
+    the largest rotation when computed."""
+    out = [
+        "<h2>Pf against the orientation tolerance</h2>",
+        _figure(
+            curve_svg(curves, section["tolerance_deg"], unit="deg"),
+            f"Pf against the orientation tolerance at the study's distance {section['distance_mm']:g} mm (a "
+            "trajectory fails when a step's position is beyond it or its rotation beyond the angle), with 95 % bands.",
+            "orientation-curve-figure",
+        ),
+        _curve_table(curves[-1][1], "orientation-curve", unit="deg"),
+    ]
+    if "sensitivity" in section:
+        out.append(_sensitivity_section(section["sensitivity"], "the largest rotation"))
+    return out
 
 
 def reliability_trajectories(doc: dict[str, Any]) -> list[tuple[str, Sequence[float], bool]]:
@@ -279,6 +301,8 @@ def reliability_page(doc: dict[str, Any], model: ServedModel) -> str:
     ]
     if "sensitivity" in doc:
         sections.append(_sensitivity_section(doc["sensitivity"]))
+    if "orientation" in doc:
+        sections += _orientation_sections(doc["orientation"], [("surrogate", doc["orientation"]["curve"])])
     sections += [
         "<h2>Trajectories</h2>",
         _figure(
@@ -322,6 +346,13 @@ def evaluation_page(report: dict[str, Any], model: ServedModel, pngs: Sequence[P
             ),
             _curve_table(report["curve"]["surrogate"], "curve"),
         ]
+    if "orientation" in report:
+        o = report["orientation"]
+        sections.append(
+            f'<p class="note">Orientation: rotation vectors MAE {o["errors_deg"]["mae"]:.3g} deg, max '
+            f'{o["errors_deg"]["max"]:.3g} deg, 95 % interval coverage {o["interval_coverage_95"]:.3f}.</p>'
+        )
+        sections += _orientation_sections(o, [("exact FK", o["curve"]["mcs"]), ("surrogate", o["curve"]["surrogate"])])
     nominal = report["nominal_mm"]
 
     def deviation(rows: Sequence[Sequence[float]]) -> list[float]:

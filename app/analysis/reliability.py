@@ -10,7 +10,18 @@ It returns the document of ``reliability.json``, whose keys are fixed for script
      "details": {...}}
 
 ``sensitivity`` only when asked; ``details`` holds what the run was (seed, samples, time,
-evaluations, out-of-domain share, the trajectories of the report's figure).
+evaluations, out-of-domain share, the trajectories of the report's figure). A study with an
+orientation tolerance θ also has::
+
+     "orientation": {"tolerance_deg": θ, "distance_mm": d,
+                     "curve": [{"tolerance_deg", "pf", "pf_ci95", "cov", "method", "evaluations"}],
+                     "sensitivity": {"output": "max_rotation_deg", ...}}
+
+its Pf against the angle at the study's distance d (a trajectory fails when a step's
+position is beyond d or its rotation beyond the angle), by the same method, and, when asked,
+the Sobol indices of its largest rotation. Its ``curve`` (against the distance) then counts a
+trajectory whose rotation exceeds θ as failed at every distance, so that both curves give the
+study's Pf at the study's tolerances.
 
 Methods (``method``): ``mc`` crude Monte Carlo, every tolerance from one pass of
 ``samples`` trajectories (:mod:`app.analysis.curve`); ``is`` and ``subset``: importance
@@ -54,11 +65,13 @@ __all__ = [
     "TARGET_COV",
     "check_options",
     "reliability",
+    "stages",
     "write_reliability",
 ]
 
 RELIABILITY_JSON = "reliability.json"
 CURVE_SVG, SENSITIVITY_SVG, TRAJECTORY_SVG = "pf_curve.svg", "sensitivity.svg", "trajectory.svg"
+ORIENTATION_CURVE_SVG, ROTATION_SENSITIVITY_SVG = "pf_orientation_curve.svg", "sensitivity_rotation.svg"
 
 METHODS = ("auto", "mc", "subset", "is")
 DEFAULT_SAMPLES = 1_000_000
@@ -146,6 +159,19 @@ def _trajectory(response: MaxDeviation, dh: np.ndarray[Any, Any], label: str) ->
     }
 
 
+def stages(method: str, sensitivity: bool, orientation: bool) -> int:
+    """The stages of ``samples`` evaluations a run takes at most (for a progress bar's total):
+    crude MC, importance sampling and subset simulation (auto), the Sobol design; twice with
+    an orientation tolerance (the angle's curve and the rotation's indices)."""
+    one = {"auto": 3, "mc": 1, "subset": 1, "is": 1}[method] + (1 if sensitivity else 0)
+    return one * (2 if orientation else 1)
+
+
+def _angle_points(points: list[CurvePoint]) -> list[dict[str, Any]]:
+    """Curve points of an angle: ``tolerance_deg`` where a distance's have ``tolerance_mm``."""
+    return [{("tolerance_deg" if k == "tolerance_mm" else k): v for k, v in p.as_dict().items()} for p in points]
+
+
 def reliability(
     model: ServedModel,
     tolerances_mm: list[float] | None = None,
@@ -214,10 +240,36 @@ def reliability(
         "curve": [p.as_dict() for p in curve],
     }
     base = 0
+    base = max(2, min(MAX_BASE, samples // (len(study.uncertain_columns) + 2)))
     if sensitivity:
         stage("Sobol indices")
-        base = max(2, min(MAX_BASE, samples // (len(study.uncertain_columns) + 2)))
         doc["sensitivity"] = sobol_indices(response, response.space, base, seed).as_dict()
+    evaluations, outside = response.evaluations, response.out_of_domain
+    if study.orientation_tolerance_deg is not None:
+        angle, distance = study.orientation_tolerance_deg, study.tolerance_mm
+        rotation = MaxDeviation(
+            model,
+            deadline=response.deadline,
+            progress=lambda k: report(evaluations + k),
+            output="rotation",
+            given=distance,
+        )
+        angles = default_tolerances(angle)
+        rotation.watch_mm = angles[-1]
+        section: dict[str, Any] = {"tolerance_deg": angle, "distance_mm": distance}
+        section["curve"] = _angle_points(
+            _curve(method, rotation, angles, samples, seed, lambda name: stage(f"{name}, orientation"), runner)
+        )
+        if sensitivity:
+            stage("Sobol indices, largest rotation")
+            largest = MaxDeviation(model, deadline=response.deadline, progress=lambda k: report(evaluations + rotation.evaluations + k),
+                                   output="rotation")  # fmt: skip
+            indices = sobol_indices(largest, largest.space, base, seed).as_dict()
+            section["sensitivity"] = indices | {"output": "max_rotation_deg"}
+            rotation.evaluations += largest.evaluations
+            rotation.out_of_domain += largest.out_of_domain
+        doc["orientation"] = section
+        evaluations, outside = evaluations + rotation.evaluations, outside + rotation.out_of_domain
     shown = [
         _trajectory(response, dh, f"sample #{i}")
         for i, dh in enumerate(sample_dh(FIGURE_SAMPLES, seed, study))
@@ -234,8 +286,8 @@ def reliability(
         "study_tolerance_mm": study.tolerance_mm,
         "factors": list(response.space.factors),
         "sensitivity_base_samples": base if sensitivity else None,
-        "evaluations": response.evaluations,
-        "out_of_domain": response.out_of_domain,
+        "evaluations": evaluations,
+        "out_of_domain": outside,
         "seconds": time.monotonic() - started,
         "nominal_mm": response.nominal.tolist(),
         "trajectories": shown,
@@ -253,6 +305,11 @@ def write_reliability(doc: dict[str, Any], out_dir: Path, model: ServedModel) ->
     files[CURVE_SVG] = html.curve_svg([("surrogate", doc["curve"])], study.tolerance_mm)
     if "sensitivity" in doc:
         files[SENSITIVITY_SVG] = html.sensitivity_svg(doc["sensitivity"])
+    if "orientation" in doc:
+        orientation = doc["orientation"]
+        files[ORIENTATION_CURVE_SVG] = html.curve_svg([("surrogate", orientation["curve"])], orientation["tolerance_deg"], "deg")
+        if "sensitivity" in orientation:
+            files[ROTATION_SENSITIVITY_SVG] = html.sensitivity_svg(orientation["sensitivity"], "the largest rotation")
     files[TRAJECTORY_SVG] = html.trajectory_svg(html.reliability_trajectories(doc), study.tolerance_mm)
     files[REPORT_HTML] = html.reliability_page(doc, model)
     written = []

@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.analysis import figures as fig
-from app.analysis import html
+from app.analysis import html, orientation
 from app.analysis.curve import default_tolerances, mc_point
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
@@ -197,18 +197,29 @@ class ChunkResult:
     first: list[dict[str, Any]]
     seconds: dict[str, float]
     exceed: dict[str, NDArray[np.int64]]  # per tolerance of the grid: trajectories beyond it
+    orientation: dict[str, Any] | None = None  # a study with an orientation tolerance: app.analysis.orientation's
 
 
 def evaluate_chunk(
-    model: ServedModel, chunk: Chunk, seed: int, tol: float, grid: NDArray[np.float64]
+    model: ServedModel,
+    chunk: Chunk,
+    seed: int,
+    tol: float,
+    grid: NDArray[np.float64],
+    angle_grid: NDArray[np.float64] | None = None,
 ) -> ChunkResult:
-    """Crude MC and the surrogate on trajectories ``chunk.start`` to ``chunk.stop`` of ``seed``."""
+    """Crude MC and the surrogate on trajectories ``chunk.start`` to ``chunk.stop`` of ``seed``
+    (with an orientation tolerance, also on ``angle_grid``, deg, at the distance ``tol``)."""
     study = model.study
     t0 = time.perf_counter()
     dh = sample_dh_range(chunk.start, chunk.stop, seed, study)
     t1 = time.perf_counter()
-    truth = study.forward_kinematics(dh)
-    truth_pass: NDArray[np.bool_] = np.asarray(step_pass(truth, model.nominal_mm, tol).all(axis=1))
+    truth, truth_rotvec = study.exact(dh)
+    truth_step = step_pass(truth, model.nominal_mm, tol)
+    angle = study.orientation_tolerance_deg
+    if truth_rotvec is not None and angle is not None:
+        truth_step &= np.linalg.norm(truth_rotvec, axis=-1) <= angle
+    truth_pass: NDArray[np.bool_] = np.asarray(truth_step.all(axis=1))
     t2 = time.perf_counter()
     scores = score(model, dh, tol)
     t3 = time.perf_counter()
@@ -229,6 +240,17 @@ def evaluate_chunk(
         )
 
     i = int(np.argmax(per_traj))
+    deviations = {"mcs": np.linalg.norm(truth - model.nominal_mm, axis=-1), "surrogate": scores.deviation_mm}
+    rotation_stats = None
+    if truth_rotvec is not None and angle is not None and angle_grid is not None:
+        assert scores.rotvec_deg is not None and scores.rotvec_std_deg is not None and scores.rotation_deg is not None
+        rotation_stats = orientation.chunk_stats(
+            deviations["mcs"], truth_rotvec, scores.deviation_mm, scores.rotvec_deg, scores.rotvec_std_deg, tol, angle_grid
+        )
+        angles = {"mcs": np.linalg.norm(truth_rotvec, axis=-1), "surrogate": scores.rotation_deg}
+        largest = {k: orientation.largest(dev, angles[k], angle) for k, dev in deviations.items()}
+    else:
+        largest = {k: dev.max(axis=1) for k, dev in deviations.items()}
     return ChunkResult(
         n=len(dh),
         mcs_failures=int(np.count_nonzero(~truth_pass)),
@@ -242,13 +264,8 @@ def evaluate_chunk(
         worst=shown(i, "largest error"),
         first=[shown(k, "sample") for k in range(max(0, min(FIGURE_SAMPLES - chunk.start, len(e))))],
         seconds={"sampling": t1 - t0, "mcs": t2 - t1, "surrogate": t3 - t2},
-        exceed={
-            key: len(dev) - np.searchsorted(np.sort(dev.max(axis=1)), grid, side="right")
-            for key, dev in (
-                ("mcs", np.linalg.norm(truth - model.nominal_mm, axis=-1)),
-                ("surrogate", scores.deviation_mm),
-            )
-        },
+        exceed={key: len(y) - np.searchsorted(np.sort(y), grid, side="right") for key, y in largest.items()},
+        orientation=rotation_stats,
     )
 
 
@@ -280,6 +297,7 @@ class _Totals:
         self.first: list[dict[str, Any]] = []
         self.pending: list[NDArray[np.float64]] = []  # pieces of the block being joined
         self.pending_rows = 0
+        self.orientation: dict[str, Any] | None = None
 
     def add(self, r: ChunkResult) -> _Totals:
         for key in self.counts:
@@ -300,6 +318,8 @@ class _Totals:
         if r.max_abs > self.max_abs:
             self.max_abs, self.worst = r.max_abs, r.worst
         self.first += r.first[: FIGURE_SAMPLES - len(self.first)]
+        if r.orientation is not None:
+            self.orientation = orientation.merge(self.orientation, r.orientation)
         return self
 
 
@@ -363,6 +383,8 @@ def evaluate(
     study = model.study
     runner = runner or InProcess(model)
     grid = np.array(default_tolerances(tol))
+    angle = study.orientation_tolerance_deg
+    angle_grid = None if angle is None else np.array(default_tolerances(angle))
     start_all = time.perf_counter()
     totals = runner.map_reduce(
         evaluate_chunk,
@@ -372,6 +394,7 @@ def evaluate(
         int(seed),
         tol,
         grid,
+        angle_grid,
         progress=None if progress is None else lambda done: progress(done, samples),
     )
     totals.finish()
@@ -382,7 +405,7 @@ def evaluate(
     training = model.manifest.get("training", {})
     outputs = 3 * study.n_steps * samples
     trajectories = first + ([worst] if worst is not None and worst["index"] >= len(first) else [])
-    return {
+    report: dict[str, Any] = {
         "samples": samples,
         "tolerance_mm": tol,
         "seed": int(seed),
@@ -417,6 +440,9 @@ def evaluate(
             for key, counts in exceed.items()
         },
     }
+    if totals.orientation is not None and angle is not None and angle_grid is not None:
+        report["orientation"] = orientation.summary(totals.orientation, samples, study.n_steps, angle, tol, angle_grid)
+    return report
 
 
 # -- writing ----------------------------------------------------------------------------

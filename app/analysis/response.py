@@ -2,7 +2,12 @@
 
 ``Y = max_t ‖p_t − p_nominal,t‖`` over the T steps, so a trajectory fails at tolerance τ
 exactly when ``Y > τ`` (any step beyond it: the union over steps; a step *at* the tolerance
-passes, as in :func:`app.domain.failure.step_pass`). :class:`MaxDeviation` computes it from
+passes, as in :func:`app.domain.failure.step_pass`). With an orientation tolerance θ a
+trajectory also fails when its largest rotation ``A = max_t |rotvec_t|`` exceeds θ, so
+``Y`` is taken as :data:`FAILED` where ``A > θ`` (failed at every tolerance); and the
+orientation's curve at the study's distance d looks at ``A``, taken as :data:`FAILED` where
+``Y > d`` (``output="rotation"``, ``given=d``). Sobol indices of the largest rotation look
+at ``A`` alone (``given=None``). :class:`MaxDeviation` computes it from
 DH matrices or from standard factor draws (:class:`app.domain.uncertainty.FactorSpace`),
 through the surrogate's predictive mean (``surrogate.predict``, the mean that
 :func:`app.scoring.score` classifies with) or, for the benchmarks' and tests' references,
@@ -24,9 +29,10 @@ from app.domain.uncertainty import FactorSpace
 from app.errors import WorkTimeout
 from app.scoring import ServedModel
 
-__all__ = ["CHUNK", "MaxDeviation", "WorkLimitExceeded"]
+__all__ = ["CHUNK", "FAILED", "MaxDeviation", "WorkLimitExceeded"]
 
 CHUNK = 32768  # trajectories per surrogate call (a few tens of MB of DH matrices)
+FAILED = 1e9  # Y of a trajectory that the other tolerance already fails: beyond every tolerance (mm or deg)
 
 
 class WorkLimitExceeded(WorkTimeout):
@@ -38,7 +44,9 @@ class MaxDeviation:
 
     ``deadline`` is a :func:`time.monotonic` instant; past it, the next chunk raises
     :class:`WorkLimitExceeded`. ``progress`` is called with the evaluations so far after
-    every chunk.
+    every chunk. ``output`` is ``"deviation"`` (Y, mm) or ``"rotation"`` (A, deg); ``given``
+    the other one's tolerance that fails a trajectory outright (default: the study's
+    orientation tolerance for Y, none for A).
     """
 
     def __init__(
@@ -48,8 +56,14 @@ class MaxDeviation:
         deadline: float | None = None,
         progress: Callable[[int], None] | None = None,
         chunk: int = CHUNK,
+        output: str = "deviation",
+        given: float | None = None,
     ) -> None:
+        if output not in ("deviation", "rotation"):
+            raise ValueError(f"output must be deviation or rotation, got {output!r}")
         self.model = model
+        self.output = output
+        self.given = model.study.orientation_tolerance_deg if output == "deviation" and given is None else given
         self.study = model.study
         self.exact = exact
         self.space = FactorSpace(model.study)
@@ -83,13 +97,33 @@ class MaxDeviation:
         squared = np.einsum("ntk,ntk->nt", delta, delta)
         return np.sqrt(squared.max(axis=1)) if squared.shape[1] else np.zeros(len(squared))
 
+    def _of_part(self, dh: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Y (or A) of one chunk, :data:`FAILED` where the other tolerance fails it."""
+        if self.given is None and self.output == "deviation":
+            return self.of_positions(self.positions(dh))
+        if self.exact:
+            position, rotvec = self.study.exact(dh)
+            if rotvec is None:
+                rotvec = self.study.rotvec_deg(dh)
+        else:
+            rotvec = self.model.surrogate.predict_rotation(dh)[0]
+            needs_position = self.output == "rotation" and self.given is not None
+            position = self.positions(dh) if self.output == "deviation" or needs_position else rotvec
+        angle = np.sqrt(np.einsum("ntk,ntk->nt", rotvec, rotvec).max(axis=1, initial=0.0))
+        if self.output == "deviation":
+            assert self.given is not None
+            return np.where(angle > self.given, FAILED, self.of_positions(position))
+        if self.given is None:
+            return np.asarray(angle)
+        return np.where(self.of_positions(position) > self.given, FAILED, angle)
+
     def of_dh(self, dh: NDArray[np.float64]) -> NDArray[np.float64]:
         """Y of DH matrices (n, T, C), evaluated in chunks."""
         out = np.empty(len(dh))
         for start in range(0, len(dh), self.chunk):
             self.check_deadline()
             part = dh[start : start + self.chunk]
-            y = self.of_positions(self.positions(part))
+            y = self._of_part(part)
             out[start : start + len(part)] = y
             i = int(np.argmax(y)) if len(y) else 0
             if len(y) and y[i] > self.worst_mm:

@@ -61,6 +61,7 @@ from app.api.errors import ApiProblem
 from app.api.metrics import Metrics
 from app.domain.study import SPEC_STUDY
 from app.files.npzfile import read_npy_header
+from app.scoring import numbers_per_step
 
 __all__ = [
     "SMALL_BODY",
@@ -105,8 +106,10 @@ SMALL_BODY = 64 * 1024
 _FIXED = 16 * _MiB  # per request: buffers, the model's chunked temporaries, allocator slack
 # Calibrated on SPEC's study, T × C = 10 × 15. A model of another study declares its shape
 # (declare_output): a trajectory's array is then T·C float64s, and the per-step terms (the
-# scores, the fallback, the answer) are T/10 of these.
+# scores, the fallback, the answer) are T/10 of these, times the study's numbers per step
+# over SPEC's 9 (16 with an orientation tolerance's rotation vectors and their std).
 SPEC_SHAPE = (SPEC_STUDY.n_steps, SPEC_STUDY.n_columns)
+SPEC_NUMBERS_PER_STEP = numbers_per_step(SPEC_STUDY)
 _SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), flags
 # Scoring's out-of-domain fallback (app.scoring.score): a copy of each such trajectory and its
 # physics positions. Costed as if every trajectory were out of domain: a body cannot say.
@@ -125,6 +128,7 @@ def estimate(
     numbers: int | None = None,
     max_json_trajectories: int | None = None,
     shape: tuple[int, int] = SPEC_SHAPE,
+    per_step_numbers: int = SPEC_NUMBERS_PER_STEP,
 ) -> int:
     """The bytes a request with a body of ``body_bytes`` will hold at its peak.
 
@@ -137,9 +141,10 @@ def estimate(
     The body is held throughout, and twice while it is read (its chunks and the joined
     bytes); then comes the largest of the decoding (JSON: Python floats in lists), the
     scoring (the array, the scores, the out-of-domain fallback) and the answer. ``shape`` is
-    the (T, C) of the route's model.
+    the (T, C) of the route's model, ``per_step_numbers`` its outputs' numbers per step.
     """
-    values, per_step = shape[0] * shape[1], shape[0] / SPEC_STUDY.n_steps
+    values = shape[0] * shape[1]
+    per_step = shape[0] / SPEC_STUDY.n_steps * per_step_numbers / SPEC_NUMBERS_PER_STEP
     scores = math.ceil(per_step * _SCORES)
     if npy is not None:
         n, converted = npy
@@ -201,6 +206,7 @@ def body_cost(
     max_body_bytes: int,
     max_json_trajectories: int,
     shape: tuple[int, int] = SPEC_SHAPE,
+    per_step_numbers: int = SPEC_NUMBERS_PER_STEP,
 ) -> BodyCost:
     """The estimate for a body of ``media`` type and ``declared`` length (None: chunked, of
     unknown length), whose first bytes are ``prefix`` (what has arrived of it, at least its
@@ -209,7 +215,8 @@ def body_cost(
     and its numbers have been counted. ``prefix`` None: nothing has been read
     yet (the client waits for "100 Continue"), and an NPY body is taken to be what
     ``numpy.save`` writes, C-order native float64, until its header says otherwise.
-    ``shape`` is the (T, C) of the model the route serves."""
+    ``shape`` is the (T, C) of the model the route serves, ``per_step_numbers`` its outputs'
+    numbers per step."""
     size = declared if declared is not None else max_body_bytes
     values = shape[0] * shape[1]
     if media == NPY:
@@ -225,11 +232,17 @@ def body_cost(
             n = min(_npy_trajectories(array_shape, dtype, shape), data)
             converted = fortran or dtype != np.float64  # np.float64 is the native byte order
         what = f"{n:,} {dtype.name} trajectories from NPY, answered as {output}"
-        return BodyCost(estimate(size, output=output, npy=(n, converted), shape=shape), what, body_limit=limit)
+        cost = estimate(size, output=output, npy=(n, converted), shape=shape, per_step_numbers=per_step_numbers)
+        return BodyCost(cost, what, body_limit=limit)
 
     def json_cost(size: int, numbers: int | None = None) -> int:
         return estimate(
-            size, output=output, numbers=numbers, max_json_trajectories=max_json_trajectories, shape=shape
+            size,
+            output=output,
+            numbers=numbers,
+            max_json_trajectories=max_json_trajectories,
+            shape=shape,
+            per_step_numbers=per_step_numbers,
         )
 
     what = f"a JSON body of {size:,} bytes, answered as {output}"
@@ -357,7 +370,7 @@ class Hold:
     """What one request holds of the budget. Released when the request ends, or, while a
     worker thread still runs for it (``pin``), when the last such thread ends."""
 
-    __slots__ = ("budget", "cost", "ended", "output", "pins", "reserved", "shape")
+    __slots__ = ("budget", "cost", "ended", "output", "per_step_numbers", "pins", "reserved", "shape")
 
     def __init__(self, budget: Budget) -> None:
         self.budget = budget
@@ -367,6 +380,7 @@ class Hold:
         self.reserved = False  # a route reserved its cost: the body needs no estimate
         self.output: Output = "json"
         self.shape: tuple[int, int] = SPEC_SHAPE  # the (T, C) of the route's model
+        self.per_step_numbers = SPEC_NUMBERS_PER_STEP  # its outputs' numbers per step
 
     def add(self, cost: int) -> None:
         self.cost += cost
@@ -400,15 +414,20 @@ def hold_of(request: Request) -> Hold | None:
     return hold if isinstance(hold, Hold) else None
 
 
-def declare_output(request: Request, output: Output, shape: tuple[int, int] | None = None) -> None:
+def declare_output(
+    request: Request, output: Output, shape: tuple[int, int] | None = None, per_step_numbers: int | None = None
+) -> None:
     """Tell the admission what the route will answer with, before it reads the body; the
     default is JSON, the dearest. (``/v1/predict/batch``: NPZ, or summary_only.) ``shape``
-    is the (T, C) of the model the route serves (default: SPEC's)."""
+    is the (T, C) of the model the route serves (default: SPEC's), ``per_step_numbers`` its
+    outputs' numbers per step (:func:`app.scoring.numbers_per_step`; default SPEC's)."""
     hold = hold_of(request)
     if hold is not None:
         hold.output = output
         if shape is not None:
             hold.shape = shape
+        if per_step_numbers is not None:
+            hold.per_step_numbers = per_step_numbers
 
 
 async def reserve(request: Request, cost: int, what: str) -> None:

@@ -233,6 +233,7 @@ class _Gate:
                 max_body_bytes=settings.max_body_bytes,
                 max_json_trajectories=settings.max_batch_json,
                 shape=hold.shape,
+                per_step_numbers=hold.per_step_numbers,
             )
 
         if expects and declared is not None:

@@ -142,6 +142,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"MAE {report['errors_mm']['mae']:.3g} mm, max {report['errors_mm']['max']:.3g} mm, "
             f"coverage {report['interval_coverage_95']:.3f}"
         )
+        if "orientation" in report:
+            o = report["orientation"]
+            print(
+                f"orientation within {o['tolerance_deg']:g} deg: rotvec MAE {o['errors_deg']['mae']:.3g} deg, "
+                f"max {o['errors_deg']['max']:.3g} deg, coverage {o['interval_coverage_95']:.3f}"
+            )
         print("wrote " + ", ".join(str(p) for p in paths))
         if not args.no_figures and not figures.available():
             print("figures skipped: matplotlib is not installed (pip install '.[report]')", file=sys.stderr)
@@ -149,15 +155,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_reliability(args: argparse.Namespace) -> int:
-    from app.analysis.reliability import check_options, reliability, write_reliability
+    from app.analysis.reliability import check_options, reliability, stages, write_reliability
     from app.bundles.load import load_served_model
     from app.runs.cluster import open_runner
 
     check_options(args.tolerance_mm, args.samples, args.method, None)  # before loading anything
     model = load_served_model(_store(args), args.model, args.model_version)
-    # at most: crude MC, importance sampling, subset simulation (auto), the Sobol design
-    stages = {"auto": 3, "mc": 1, "subset": 1, "is": 1}[args.method] + (1 if args.sensitivity else 0)
-    total = args.samples * stages
+    total = args.samples * stages(args.method, args.sensitivity, model.study.orientation)
     with open_runner(args.cluster, model, _store(args)) as runner:
         bar = _progress("reliability", total, args.quiet, runner, unit="evaluations")
         doc = reliability(
@@ -185,13 +189,26 @@ def cmd_reliability(args: argparse.Namespace) -> int:
                 f"  tolerance {p['tolerance_mm']:8.4g} mm  Pf {p['pf']:.4g}  [{lo:.4g}, {hi:.4g}]  "
                 f"CoV {cov}  {p['method']}"
             )
-        if "sensitivity" in doc:
-            sens = doc["sensitivity"]
-            print("  Sobol indices of the largest deviation (first order, total):")
-            for factor in sens["first_order"]:
-                print(f"    {factor:8s} {sens['first_order'][factor]:7.4f} {sens['total'][factor]:7.4f}")
+        _print_sobol(doc.get("sensitivity"), "deviation")
+        if "orientation" in doc:
+            o = doc["orientation"]
+            print(f"  orientation at the study's {o['distance_mm']:g} mm:")
+            for p in o["curve"]:
+                lo, hi = p["pf_ci95"]
+                cov = "–" if p["cov"] is None else f"{p['cov']:.3f}"
+                print(
+                    f"  angle {p['tolerance_deg']:12.4g} deg  Pf {p['pf']:.4g}  [{lo:.4g}, {hi:.4g}]  CoV {cov}  {p['method']}"
+                )
+            _print_sobol(o.get("sensitivity"), "rotation")
         print("wrote " + ", ".join(str(p) for p in paths))
     return 0
+
+
+def _print_sobol(sens: dict[str, Any] | None, of: str) -> None:
+    if sens is not None:
+        print(f"  Sobol indices of the largest {of} (first order, total):")
+        for factor in sens["first_order"]:
+            print(f"    {factor:8s} {sens['first_order'][factor]:7.4f} {sens['total'][factor]:7.4f}")
 
 
 def _pct(share: float | None) -> str:

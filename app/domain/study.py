@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal
@@ -189,6 +189,10 @@ class Study:
     @cached_property
     def units(self) -> tuple[str, ...]:
         return tuple(c.unit for c in self.column_info)
+
+    def at_steps(self, steps: NDArray[np.intp]) -> Study:
+        """The same study on the path's rows ``steps`` only (a long path's active loop)."""
+        return replace(self, path_deg=tuple(self.path_deg[int(t)] for t in steps))
 
     @property
     def orientation(self) -> bool:

@@ -32,6 +32,7 @@ from app.domain.study import SPEC_STUDY, Study
 from app.learning.blas import single_threaded_blas
 from app.learning.config import TrainConfig
 from app.learning.features import choose_features
+from app.learning.long_paths import LOOP_STEPS, fit_every_step, loop_steps
 from app.learning.model import ATGPRegressor, Features, Prepared, Prior
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.source_domain import synthetic_source
@@ -151,11 +152,66 @@ def run_active_loop(
     position model would stop, and the loop stops only when the targets determine both.
     Selection reads the positions alone: the rotation depends on the angles, a subset of
     the positions' inputs, so a design that determines the positions determines it too.
+
+    A study of more than :data:`app.learning.long_paths.LOOP_STEPS` steps runs the loop on
+    that many of them and fits the labelled trajectories on every step at the end
+    (:mod:`app.learning.long_paths`).
     """
     if study.orientation and label_rotation is None:
         raise ValueError(f"study {study.name} has an orientation tolerance: the loop needs the labels' rotation vectors")
     with single_threaded_blas():
-        return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study, label_rotation)
+        if study.n_steps <= LOOP_STEPS:
+            return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study, label_rotation)
+        return _run_on_loop_steps(config, pool_dh, label, pool_truth_mm, progress, study, label_rotation)
+
+
+class _Asked:
+    """A labeller whose answers are kept: each pool index is asked once, all T steps."""
+
+    def __init__(self, label: Labeller) -> None:
+        self.label = label
+        self.known: dict[int, NDArray[np.float64]] = {}
+
+    def __call__(self, indices: NDArray[np.intp]) -> NDArray[np.float64]:
+        new = [int(i) for i in indices if int(i) not in self.known]
+        if new:
+            self.known.update(zip(new, self.label(np.array(new, dtype=np.intp)), strict=True))
+        return np.stack([self.known[int(i)] for i in indices])
+
+    def at(self, steps: NDArray[np.intp]) -> Labeller:
+        return lambda indices: self(indices)[:, steps]
+
+
+def _run_on_loop_steps(
+    config: TrainConfig,
+    pool_dh: NDArray[np.float64],
+    label: Labeller,
+    pool_truth_mm: NDArray[np.float64] | None,
+    progress: Callable[[Iteration], None] | None,
+    study: Study,
+    label_rotation: Labeller | None,
+) -> LoopResult:
+    """The loop on :func:`loop_steps`' rows of a long path, then its labelled trajectories
+    fitted on every step (:func:`fit_every_step`)."""
+    steps = loop_steps(study.n_steps)
+    asked, asked_rotation = _Asked(label), None if label_rotation is None else _Asked(label_rotation)
+    result = _run_active_loop(
+        config,
+        pool_dh[:, steps],
+        asked.at(steps),
+        None if pool_truth_mm is None else pool_truth_mm[:, steps],
+        progress,
+        study.at_steps(steps),
+        None if asked_rotation is None else asked_rotation.at(steps),
+    )
+    loop_model = result.model
+    rotation = None
+    if asked_rotation is not None and loop_model.rotation_ is not None:
+        rotation = (asked_rotation(result.labelled), loop_model.rotation_.features)
+    result.model = fit_every_step(
+        config, loop_model, pool_dh, pool_truth_mm, pool_dh[result.labelled], asked(result.labelled), study, rotation
+    )
+    return result
 
 
 class _RotationLabels:

@@ -63,6 +63,7 @@ from app.files.datasets import MEASURED_COLUMNS, load_measured_positions
 from app.learning.active import Iteration, resolve_prior
 from app.learning.config import TrainConfig
 from app.learning.features import choose_features
+from app.learning.long_paths import candidate_pool_size
 from app.learning.preprocessing import PreprocessingChain
 from app.runs.labels import LabelError
 from app.runs.train import Trained, run_training
@@ -317,7 +318,7 @@ class Campaign:
             and resolve_prior(config.prior, positions, self.study.forward_kinematics(dh)) == "none"
         ):
             chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(
-                sample_dh(config.pool_size, config.seed, self.study)
+                sample_dh(candidate_pool_size(config, self.study), config.seed, self.study)
             )
             update["features"] = choose_features(chain, self.study, config.angle_squares, config.max_labels)
         now = self.replay(progress, config.model_copy(update=update))

@@ -23,6 +23,7 @@ from app.domain.uncertainty import sample_dh
 from app.files.datasets import DataError, check_measured, load_labelled, load_rotations
 from app.learning.active import Iteration, LoopResult, run_active_loop
 from app.learning.config import TrainConfig
+from app.learning.long_paths import candidate_pool_size
 from app.runs.labels import LabelError, LabelSource
 
 __all__ = ["Trained", "run_training", "train"]
@@ -90,7 +91,7 @@ def run_training(
             )
         source = str(target_data)
     else:
-        pool_dh = sample_dh(config.pool_size, config.seed, study)
+        pool_dh = sample_dh(candidate_pool_size(config, study), config.seed, study)
         pool_mm = None
         source = f"simulated, seed {config.seed}"
     calls: list[int] = []

@@ -73,6 +73,27 @@ def test_an_npy_estimate_grows_with_the_trajectories_and_the_answer() -> None:
         assert cost(converted) > cost(body)
 
 
+def test_an_estimate_scales_with_t_times_c_and_the_orientations_outputs() -> None:
+    """A long path's trajectory costs as its T·C values and T steps of answers: the variable
+    part of the estimate (less the fixed part and the body) grows with T·C, and an orientation
+    tolerance's outputs (16 numbers a step instead of 9) make the per-step part dearer."""
+    from conftest import ORIENTATION_STUDY
+
+    from app.domain.study import Study
+    from app.scoring import numbers_per_step
+
+    def variable(steps: int, columns: int, numbers: int = 9, n: int = 100) -> int:
+        body = 128 + n * steps * columns * 8
+        total = admission.estimate(body, output="json", npy=(n, False), shape=(steps, columns), per_step_numbers=numbers)
+        return total - admission.estimate(0, output="json", npy=(0, False), shape=(steps, columns)) - body
+
+    small, long = variable(10, 15), variable(1000, 15)
+    assert 95 * small < long < 105 * small  # 100 × the steps, 100 × the cost
+    assert 1.9 * variable(100, 15) < variable(200, 15) < 2.1 * variable(100, 15)
+    assert numbers_per_step(Study.from_dict(ORIENTATION_STUDY)) == 16 and numbers_per_step(admission.SPEC_STUDY) == 9
+    assert variable(100, 15, numbers=16) > 1.5 * variable(100, 15, numbers=9)
+
+
 def test_an_npy_header_is_read_from_the_start_of_the_body() -> None:
     body = npy(3, ">f4", fortran=True)
     header = npy_header(body[:200])

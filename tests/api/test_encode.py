@@ -9,10 +9,13 @@ import numpy as np
 import pytest
 
 from app.api import encode
-from app.scoring import OUTPUTS, score
+from app.domain.study import SPEC_STUDY
+from app.scoring import outputs_of, score
 
 from . import fake
 from .helpers import catalog, perturbed
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 CATALOG = catalog(fake.served_model(), fake.other_model())
 

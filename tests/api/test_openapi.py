@@ -11,11 +11,14 @@ import numpy as np
 import pytest
 
 from app.domain.kinematics import COLUMNS
-from app.scoring import OUTPUTS
+from app.domain.study import SPEC_STUDY
+from app.scoring import outputs_of
 
 from . import fake
 from .conftest import MakeClient
 from .helpers import ADMIN_TOKEN, TestClient
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 VERSION = "fake-1"
 

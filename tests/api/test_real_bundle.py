@@ -12,10 +12,13 @@ import pytest
 from app.api.main import create_app
 from app.api.settings import Settings
 from app.bundles.load import load_served_model
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
-from app.scoring import OUTPUTS, score
+from app.scoring import outputs_of, score
 
 from .helpers import TestClient
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 
 @pytest.mark.parametrize(("name", "prefix"), [("default", "/v1"), ("default", "/v1/models/default"), ("ur10e-place", "/v1/models/ur10e-place")])

@@ -20,10 +20,12 @@ from app.cli import main
 from app.domain.kinematics import forward_kinematics
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import simulate
-from app.scoring import OUTPUTS, score
+from app.scoring import outputs_of, score
 
 from analysis.helpers import exact_model  # tests/ is on sys.path (the rootdir conftest)
 from cli.helpers import assert_one_line_error, run
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 
 @pytest.fixture(scope="module")

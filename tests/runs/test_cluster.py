@@ -20,6 +20,7 @@ from distributed import Client, LocalCluster
 from app.analysis.report import evaluate
 from app.bundles import store
 from app.bundles.load import load_served_model
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.files.datasets import DataError, open_dh
 from app.runs.cluster import (
@@ -33,7 +34,9 @@ from app.runs.cluster import (
     open_runner,
 )
 from app.runs.scorefile import score_file
-from app.scoring import OUTPUTS, ServedModel
+from app.scoring import ServedModel, outputs_of
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the jobs below, on the workers
 

@@ -12,10 +12,13 @@ import zarr
 
 from app.bundles.load import load_served_model
 from app.domain.failure import failure_probability
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.files.datasets import DataError, open_dh
 from app.runs.scorefile import score_file
-from app.scoring import OUTPUTS, ServedModel, score
+from app.scoring import ServedModel, outputs_of, score
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 N = 3000
 CHUNK = 700  # outputs are compared with scoring the same chunks: BLAS may round a chunk's last rows apart

@@ -52,7 +52,9 @@ def test_manifest(default_bundle: store.Bundle, default_config: TrainConfig, def
         "weight_source": c.weight_source,
         "random_state": c.seed,
         "prior": "none" if c.prior == "auto" else c.prior,  # auto: the study's own FK labels → none
+        "target": "position_mm",
     }
+    assert "rotation_model" not in m and "rotation_regressors" not in m["artifacts"]  # no orientation tolerance
     assert m["fallback_std_mm"] == [1e-6] * 3  # exact labels: the floor
     assert (m["model"]["features"], m["model"]["kernel"], m["model"]["angle_squares"]) == (
         "kinematic",  # what auto derives for SPEC's study: today's 8 inputs, 12 products, theta1²

@@ -27,7 +27,7 @@ from app.api.limits import run_blocking
 from app.api.openapi import kind, problems, request_body
 from app.api.schemas import ApiSchema, ModelList, ModelManifest, model_schema
 from app.domain.study import TOLERANCE_MAX_MM
-from app.scoring import OUTPUTS
+from app.scoring import OUTPUTS, numbers_per_step
 
 __all__ = ["HOT_ROUTES", "OPENAPI_PATHS", "HotRoute", "router"]
 
@@ -87,7 +87,7 @@ async def predict_batch(
     npz = wants_npz(request.headers.get("accept")) and not summary_only
     study = serving.loaded.model.study
     output: admission.Output = "summary" if summary_only else "npz" if npz else "json"
-    admission.declare_output(request, output, (study.n_steps, study.n_columns))
+    admission.declare_output(request, output, (study.n_steps, study.n_columns), numbers_per_step(study))
     body = await read_body(request, serving.runtime.settings.max_body_bytes)
     return await run_blocking(request, _score_batch, serving, kind_, body, tolerance_mm, summary_only, npz)
 

@@ -32,6 +32,7 @@ from app.api.oip import (
 )
 from app.api.openapi import kind, oip_errors, request_body
 from app.api.schemas import Liveness, Readiness, RepositoryIndexEntry, RepositoryIndexRequest
+from app.scoring import numbers_per_step
 
 router = APIRouter(prefix="/v2", tags=["Open Inference Protocol (v2)"])
 
@@ -139,7 +140,7 @@ async def infer(request: Request, serving: ModelDep) -> Response:
     # KServe and Triton clients do not always label their JSON.
     require_media(request, (JSON, _OCTET), missing=JSON)
     study = serving.loaded.model.study
-    admission.declare_output(request, "json", (study.n_steps, study.n_columns))
+    admission.declare_output(request, "json", (study.n_steps, study.n_columns), numbers_per_step(study))
     body = await read_body(request, serving.runtime.settings.max_body_bytes)
     request_id = request.scope.get("atgp.request_id")
     return await run_blocking(request, _infer, serving, body, request_id)

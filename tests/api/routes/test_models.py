@@ -11,11 +11,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.scoring import OUTPUTS, ServedModel, score
+from app.domain.study import SPEC_STUDY
+from app.scoring import ServedModel, outputs_of, score
 
 from .. import fake
 from ..conftest import MakeClient
 from ..helpers import TestClient, assert_problem
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 
 def npy(array: np.ndarray[Any, Any]) -> bytes:

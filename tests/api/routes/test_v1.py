@@ -11,11 +11,13 @@ import pytest
 
 from app.domain.kinematics import ANGLE_COLUMNS, COLUMNS, LENGTH_COLUMNS
 from app.domain.study import SPEC_STUDY
-from app.scoring import OUTPUTS, ServedModel, score
+from app.scoring import ServedModel, outputs_of, score
 
 from .. import fake
 from ..conftest import MakeClient
 from ..helpers import TestClient, assert_problem, nominal, perturbed
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 ARRAYS = [output.name for output in OUTPUTS]  # response field = Scores attribute = NPZ member
 RESULT_FIELDS = {"model", "tolerance_mm", "nominal_mm", *ARRAYS}

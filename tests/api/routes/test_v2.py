@@ -7,12 +7,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.scoring import OUTPUTS, ServedModel, score
+from app.domain.study import SPEC_STUDY
+from app.scoring import ServedModel, outputs_of, score
 
 from .. import fake
 from ..conftest import MakeClient
 from ..fake import NAME
 from ..helpers import TestClient, nominal, perturbed
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 INFER = f"/v2/models/{NAME}/infer"
 
