@@ -3,9 +3,12 @@ classification, Pf, coverage and training time, each against exact FK on fresh t
 
 Rows: every study file in docs/studies/ (other UR arms and a Puma-type table, paths of
 8-12 steps that move every joint, encoder noise on all six joints, length spreads, a twist
-with a spread; two with coarser uncertainty), the all-joints UR5 pool of issue 8 trained
-with ``--target-data`` (SPEC's study, encoder noise 0.0183 deg on all six joints), and
-SPEC's study itself (550,000 trajectories, as the README's Results).
+with a spread; two with coarser uncertainty; a Panda with a tool in modified DH; URDF arms
+with uncertain joint origins and tools, a 7-joint one, and one with an orientation
+tolerance), the all-joints UR5 pool of issue 8 trained with ``--target-data`` (SPEC's study,
+encoder noise 0.0183 deg on all six joints), and SPEC's study itself (550,000 trajectories,
+as the README's Results). A study with an orientation tolerance is judged on position or
+orientation, and its rotation vectors' MAE and coverage are given.
 
     python bench/bench_studies.py [--samples 100000] [--repeats 3] [--write]
 """
@@ -46,14 +49,21 @@ def _all_joints_ur5() -> Study:
 
 def _evaluate(served: Any, study: Study, samples: int) -> dict[str, Any]:
     """Streamed: errors, misclassification, Pf and coverage against exact FK."""
-    nominal, tol = study.nominal_trajectory_mm(), study.tolerance_mm
-    n = abs_sum = covered = true_fail = sur_fail = wrong = ood = 0
-    worst = 0.0
-    for dh in iter_dh(samples, EVAL_SEED, 50_000, study):
-        truth = study.forward_kinematics(dh)
+    nominal, tol, angle = study.nominal_trajectory_mm(), study.tolerance_mm, study.orientation_tolerance_deg
+    n = abs_sum = covered = true_fail = sur_fail = wrong = ood = rot_sum = rot_covered = 0
+    worst = rot_worst = 0.0
+    for dh in iter_dh(samples, EVAL_SEED, study.chunk(50_000), study):
+        truth, rotvec = study.exact(dh)
         s = score(served, dh, tol)
         err = np.abs(s.mean_mm - truth)
-        truth_pass = (deviation_mm(truth, nominal) <= tol).all(axis=1)
+        step = deviation_mm(truth, nominal) <= tol
+        if rotvec is not None and s.rotvec_deg is not None and s.rotvec_std_deg is not None:
+            step &= np.linalg.norm(rotvec, axis=-1) <= angle
+            rot_err = np.abs(s.rotvec_deg - rotvec)
+            rot_sum += float(rot_err.sum())
+            rot_worst = max(rot_worst, float(rot_err.max()))
+            rot_covered += int(np.count_nonzero(rot_err <= 1.959963984540054 * s.rotvec_std_deg))
+        truth_pass = step.all(axis=1)
         n += len(dh)
         abs_sum += float(err.sum())
         worst = max(worst, float(err.max()))
@@ -73,6 +83,9 @@ def _evaluate(served: Any, study: Study, samples: int) -> dict[str, Any]:
         "pf_rel": abs(sur_fail - true_fail) / true_fail if true_fail else float("nan"),
         "coverage": covered / outputs,
         "ood": ood,
+        "rot_mae": rot_sum / outputs if angle is not None else None,
+        "rot_max": rot_worst if angle is not None else None,
+        "rot_coverage": rot_covered / outputs if angle is not None else None,
     }
 
 
@@ -110,18 +123,21 @@ def _run(
 def _table(rows: list[dict[str, Any]]) -> str:
     head = (
         "| study | robot, T × C | uncertain columns | labels (stop) | structure, coefficients | MAE mm | max mm "
-        "| misclassified | Pf exact FK | Pf surrogate | Pf rel. error | 95 % coverage | training s (median) |\n"
-        "|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        "| misclassified | Pf exact FK | Pf surrogate | Pf rel. error | 95 % coverage | rotvec MAE deg (max), coverage "
+        "| training s (median) |\n"
+        "|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---|---:|\n"
     )
     lines = []
     for r in rows:
         s: Study = r["study"]
         mis = f"{r['misclassified']:,} of {r['n']:,} ({r['misclassified'] / r['n']:.4%})"
+        rot = "–" if r["rot_mae"] is None else f"{r['rot_mae']:.2e} ({r['rot_max']:.1e}), {r['rot_coverage']:.3f}"
+        robot = (s.robot or (f"URDF {s.urdf.file}" if s.urdf else "table")) + (" + tool" if s.tool else "")
         lines.append(
-            f"| {r['name']} | {s.robot or 'table'}, {s.n_steps} × {s.n_columns} | {len(s.uncertain_columns)} "
+            f"| {r['name']} | {robot}, {s.n_steps} × {s.n_columns} | {len(s.uncertain_columns)} "
             f"| {r['labels']} ({r['stopped']}) | {r['structure']}, {r['coefficients']} | {r['mae']:.2e} | {r['max']:.2e} "
             f"| {mis} | {r['pf_true']:.4%} | {r['pf_surrogate']:.4%} | {r['pf_rel']:.3%} | {r['coverage']:.3f} "
-            f"| {r['train_s']:.2f} |"
+            f"| {rot} | {r['train_s']:.2f} |"
         )
     return head + "\n".join(lines)
 

@@ -115,11 +115,17 @@ def evaluate_measured(
         raise ValueError(f"expected n ≥ 1 trajectories and positions of shape (n, {model.study.n_steps}, 3)")
     tol = model.tolerance_mm if tolerance_mm is None else float(tolerance_mm)
     study = model.study
+    if study.orientation:
+        raise ValueError(
+            f"study {study.name} has an orientation tolerance and a measured set holds positions only: "
+            "evaluate its model on simulated trajectories (atgp evaluate --samples N --seed S)"
+        )
     surrogate, physics = _Tally(study.n_steps), _Tally(study.n_steps)
     measured_failures = out_of_domain = 0
     covered = np.zeros(3, dtype=np.int64)
-    for start in range(0, n, CHUNK):
-        part = slice(start, min(start + CHUNK, n))
+    step = study.chunk(CHUNK)
+    for start in range(0, n, step):
+        part = slice(start, min(start + step, n))
         truth = position_mm[part]
         truth_pass = np.asarray(step_pass(truth, model.nominal_mm, tol).all(axis=1))
         measured_failures += int(np.count_nonzero(~truth_pass))

@@ -243,7 +243,14 @@ def reliability(
     base = max(2, min(MAX_BASE, samples // (len(study.uncertain_columns) + 2)))
     if sensitivity:
         stage("Sobol indices")
-        doc["sensitivity"] = sobol_indices(response, response.space, base, seed).as_dict()
+        # of the largest deviation itself: not of the orientation's failures (given=inf)
+        largest_deviation = response if not study.orientation else MaxDeviation(
+            model, deadline=response.deadline, progress=lambda k: report(response.evaluations + k), given=math.inf
+        )  # fmt: skip
+        doc["sensitivity"] = sobol_indices(largest_deviation, largest_deviation.space, base, seed).as_dict()
+        if largest_deviation is not response:
+            response.evaluations += largest_deviation.evaluations
+            response.out_of_domain += largest_deviation.out_of_domain
     evaluations, outside = response.evaluations, response.out_of_domain
     if study.orientation_tolerance_deg is not None:
         angle, distance = study.orientation_tolerance_deg, study.tolerance_mm

@@ -339,7 +339,7 @@ def evaluate(
     samples: int,
     seed: int,
     tolerance_mm: float | None = None,
-    chunk: int = 65536,
+    chunk: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     runner: Runner | None = None,
 ) -> dict[str, Any]:
@@ -354,8 +354,9 @@ def evaluate(
         Seed of the evaluation set; must differ from the bundle's training seed.
     tolerance_mm : float, optional
         Failure tolerance; the model's default when omitted. Must be > 0.
-    chunk : int
-        Trajectories per chunk; changes memory and timings only.
+    chunk : int, optional
+        Trajectories per chunk (default 65536, fewer for a long path: :meth:`Study.chunk`);
+        changes memory and timings only.
     progress : callable, optional
         Called with ``(done, total)`` after every chunk.
     runner : app.runs.cluster.Runner, optional
@@ -368,6 +369,7 @@ def evaluate(
     """
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
+    chunk = chunk or model.study.chunk(65536)
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     training_seed = model.manifest.get("seed")

@@ -46,7 +46,7 @@ class MaxDeviation:
     :class:`WorkLimitExceeded`. ``progress`` is called with the evaluations so far after
     every chunk. ``output`` is ``"deviation"`` (Y, mm) or ``"rotation"`` (A, deg); ``given``
     the other one's tolerance that fails a trajectory outright (default: the study's
-    orientation tolerance for Y, none for A).
+    orientation tolerance for Y, none for A; ``math.inf``: Y alone).
     """
 
     def __init__(
@@ -55,7 +55,7 @@ class MaxDeviation:
         exact: bool = False,
         deadline: float | None = None,
         progress: Callable[[int], None] | None = None,
-        chunk: int = CHUNK,
+        chunk: int | None = None,
         output: str = "deviation",
         given: float | None = None,
     ) -> None:
@@ -69,7 +69,7 @@ class MaxDeviation:
         self.space = FactorSpace(model.study)
         self.deadline = deadline
         self.progress = progress
-        self.chunk = chunk
+        self.chunk = chunk or model.study.chunk(CHUNK)
         self.nominal = np.asarray(model.nominal_mm, dtype=np.float64)
         self.evaluations = 0
         self.out_of_domain = 0

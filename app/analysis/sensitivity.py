@@ -95,8 +95,9 @@ def sobol_indices(response: Response, space: FactorSpace, base_samples: int, see
     n = base_samples
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x534F]))
     f_a, f_b, f_ab = np.empty(n), np.empty(n), np.empty((n, k))
-    for start in range(0, n, CHUNK):  # rows in chunks: only the outputs are kept
-        rows = slice(start, min(start + CHUNK, n))
+    step = space.study.chunk(CHUNK)  # fewer rows for a long path
+    for start in range(0, n, step):  # rows in chunks: only the outputs are kept
+        rows = slice(start, min(start + step, n))
         a = rng.standard_normal((rows.stop - start, space.dim))
         b = rng.standard_normal(a.shape)
         f_a[rows], f_b[rows] = response(a), response(b)

@@ -61,7 +61,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             arrays["rotvec_deg"] = np.lib.format.open_memmap(Path(tmpdir) / "rot.npy", "w+", np.float64, (*shape[:2], 3))
         bar = Progress("simulate", args.samples, args.quiet, unit="trajectories")
         done = 0
-        for chunk in iter_dh(args.samples, args.seed, study=study):
+        for chunk in iter_dh(args.samples, args.seed, study.chunk(65536), study):
             rows = slice(done, done + len(chunk))
             dh_mm[rows] = chunk
             pos_mm[rows], rotvec = study.exact(chunk)
@@ -208,7 +208,7 @@ def _print_sobol(sens: dict[str, Any] | None, of: str) -> None:
     if sens is not None:
         print(f"  Sobol indices of the largest {of} (first order, total):")
         for factor in sens["first_order"]:
-            print(f"    {factor:8s} {sens['first_order'][factor]:7.4f} {sens['total'][factor]:7.4f}")
+            print(f"    {factor:16s} {sens['first_order'][factor]:7.4f} {sens['total'][factor]:7.4f}")
 
 
 def _pct(share: float | None) -> str:
@@ -638,7 +638,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="bundle name (default: the store's latest)")
     p.add_argument("--model-version", help="bundle version (default: the name's latest)")
     p.add_argument(
-        "--chunk", type=_positive_int, default=65536, help="trajectories per chunk (and per Zarr chunk)"
+        "--chunk",
+        type=_positive_int,
+        help="trajectories per chunk (and per Zarr chunk); default 65536, fewer for a long path (at most 2^24 "
+        "DH values a chunk)",
     )
     cluster_option(p)
     common(p)

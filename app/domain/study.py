@@ -63,6 +63,9 @@ __all__ = [
     "load_study",
 ]
 
+# The DH values one chunk of work may hold (128 MiB of float64): a long path's chunks hold
+# fewer trajectories (Study.chunk); every study of today's sizes keeps its chunks.
+MAX_CHUNK_VALUES = 1 << 24
 # A normal length spread must keep this many standard deviations between the nominal and
 # zero, so that the sign rule holds for every draw (P(beyond 6 std) ≈ 2e-9).
 _SIGN_MARGIN_STD = 6.0
@@ -189,6 +192,12 @@ class Study:
     @cached_property
     def units(self) -> tuple[str, ...]:
         return tuple(c.unit for c in self.column_info)
+
+    def chunk(self, trajectories: int) -> int:
+        """``trajectories``, or fewer so that a chunk of them holds at most
+        :data:`MAX_CHUNK_VALUES` DH values (a long path's); at least 1."""
+        width = self.n_steps * self.n_columns
+        return trajectories if trajectories * width <= MAX_CHUNK_VALUES else max(1, MAX_CHUNK_VALUES // width)
 
     def at_steps(self, steps: NDArray[np.intp]) -> Study:
         """The same study on the path's rows ``steps`` only (a long path's active loop)."""

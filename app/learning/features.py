@@ -47,6 +47,7 @@ StructureKind = Literal["kinematic", "taylor", "linear"]
 # An input "moves" an output when one IQR of it moves the position, to first or second
 # order, by more than this (mm): far below any tolerance, far above FK rounding (~1e-13).
 _MOVES_MM = 1e-9
+_STACKED = 8  # up to this many trajectories, a design's taylor forms are one stacked product
 
 
 @dataclass(frozen=True, eq=False)
@@ -131,32 +132,43 @@ class Structure:
         h = self.hessian.reshape(self.n_steps, 3, m, m)
         return np.asarray(np.einsum("nti,tkij,ntj->ntk", scaled, h, scaled))
 
-    def design(self, flat: NDArray[np.float64], sigma0: float) -> NDArray[np.float64]:
-        """Feature-major designs Ψᵀ = [σ0; features] of shape (T, 1 + n_features, k).
+    def design(self, flat: NDArray[np.float64], sigma0: float, steps: slice | None = None) -> NDArray[np.float64]:
+        """Feature-major designs Ψᵀ = [σ0; features] of shape (S, 1 + n_features, k), of the
+        ``steps`` (default all T).
 
         The same element-wise arithmetic as :meth:`row_features`, laid out so that every
-        feature is one contiguous vector of the k trajectories.
+        feature is one contiguous vector of the k trajectories. A few trajectories' taylor
+        forms (k ≤ :data:`_STACKED`, the single request) are one stacked product over the
+        steps instead of a Python loop over them, whatever T is.
         """
+        steps = steps or slice(0, self.n_steps)
         k, m, n_len = len(flat), self.n_inputs, self.n_lengths
-        psi = np.empty((self.n_steps, 1 + self.n_features, k))
+        index, center, scale = self.flat_index[steps], self.center[steps], self.scale[steps]
+        n_steps = len(index)
+        psi = np.empty((n_steps, 1 + self.n_features, k))
         psi[:, 0] = sigma0
         base = psi[:, 1 : 1 + m]
-        np.subtract(flat[:, self.flat_index.ravel()].T.reshape(self.n_steps, m, k), self.center[..., None], out=base)
-        np.divide(base, self.scale[..., None], out=base)
+        np.subtract(flat[:, index.ravel()].T.reshape(n_steps, m, k), center[..., None], out=base)
+        np.divide(base, scale[..., None], out=base)
         if self.kind == "linear":
             return psi
         if self.kind == "taylor":
             assert self.hessian is not None
+            hessian = self.hessian[steps]
+            if k <= _STACKED:
+                forms_all = np.matmul(hessian, base).reshape(n_steps, 3, m, k)
+                np.einsum("takj,tkj->taj", forms_all, base, out=psi[:, 1 + m :])
+                return psi
             forms = np.empty((3 * m, k))
-            for t in range(self.n_steps):
-                np.matmul(self.hessian[t], base[t], out=forms)
+            for t in range(n_steps):
+                np.matmul(hessian[t], base[t], out=forms)
                 np.einsum("akj,kj->aj", forms.reshape(3, m, k), base[t], out=psi[t, 1 + m :])
             return psi
         lengths, angles = base[:, :n_len], base[:, n_len:]
         row = 1 + m
         width = n_len * self.n_angles
         if width:  # none where no length moves the output (the rotation vectors)
-            np.multiply(lengths[:, :, None], angles[:, None], out=psi[:, row : row + width].reshape(self.n_steps, n_len, -1, k))
+            np.multiply(lengths[:, :, None], angles[:, None], out=psi[:, row : row + width].reshape(n_steps, n_len, -1, k))
         row += width
         for i, j in self.pairs:
             np.multiply(angles[:, i], angles[:, j], out=psi[:, row])

@@ -85,7 +85,8 @@ _CHUNK = 16384  # rows per scikit-learn predict call (non-linear kernels)
 # Trajectories per chunk of the weight-space path: the (3p, k) projections of one step
 # (~1.1 MB at p = 22) and the (T, p, k) design (~3.6 MB at T = 10) stay in a 4 MiB L2.
 _FAST_CHUNK = 2048
-_OOD_CHUNK = 4096
+_DESIGN_VALUES = 1 << 20  # numbers of a chunk's designs built at once (8 MiB): all T steps up to T·p·k of that
+_OOD_CHUNK = 4096 * 150  # values a chunk of the domain test compares: 4,096 of SPEC's trajectories
 # Smallest noise variance (normalised units) a kernel-space Cholesky of ~30 points stays
 # positive definite with in float64; it bounds the std below at ~1e-6 of the output
 # spread. Also the noise while the target samples cannot estimate it (n ≤ p).
@@ -439,7 +440,13 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         with single_threaded_blas():
             if self.plan_ is not None:
                 for part in _chunks(n, _FAST_CHUNK):
-                    self.predict_design(self.design(dh[part]), mean[part], None if std is None else std[part])
+                    for steps in self._step_blocks(part.stop - part.start):
+                        self.predict_design(
+                            self.design(dh[part], steps),
+                            mean[part],
+                            None if std is None else std[part],
+                            steps.start,
+                        )
                     if self.prior == "dh":
                         mean[part] += self._exact(dh[part])
             else:
@@ -498,8 +505,20 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             else:
                 mean[:, j // 3, j % 3] = gpr.predict(X)
 
-    def design(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
-        """Feature-major designs Ψᵀ = [σ0; features]: (T, p, k), or (1, p, k) for PCA."""
+    def _step_blocks(self, k: int) -> list[slice]:
+        """The steps a chunk of k trajectories' designs are built for at a time: all of them,
+        or for a long path blocks of at least 16 steps holding about :data:`_DESIGN_VALUES`
+        numbers, so that each block's design is still in cache when it is multiplied."""
+        steps = self.study.n_steps
+        assert self.plan_ is not None
+        if self.features == "pca" or steps * self.plan_.p * k <= _DESIGN_VALUES:
+            return [slice(0, steps)]
+        size = max(16, _DESIGN_VALUES // (self.plan_.p * max(k, 1)))
+        return [slice(start, min(start + size, steps)) for start in range(0, steps, size)]
+
+    def design(self, dh: NDArray[np.floating], steps: slice | None = None) -> NDArray[np.float64]:
+        """Feature-major designs Ψᵀ = [σ0; features]: (S, p, k) of the ``steps`` (default all
+        T), or (1, p, k) for PCA."""
         plan = self.plan_
         assert plan is not None
         if self.features == "pca":
@@ -507,17 +526,19 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             psi[0, 0] = plan.sigma0
             psi[0, 1:] = self.chain_.transform(dh).T
             return psi
-        return self.structure_.design(self._flat(dh), plan.sigma0)
+        return self.structure_.design(self._flat(dh), plan.sigma0, steps)
 
     def predict_design(
         self,
         psi: NDArray[np.float64],
         mean: NDArray[np.float64] | None,
         std: NDArray[np.float64] | None,
+        first: int = 0,
     ) -> None:
         """Weight-space mean and/or std of k trajectories from their designs (S, p, k).
 
         ``mean`` and ``std`` are (k, T, 3) views to fill; either may be None (not computed).
+        The designs are those of steps ``first`` … ``first + S − 1`` (PCA's: of every step).
         """
         plan = self.plan_
         assert plan is not None
@@ -528,8 +549,9 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             raise ValueError("designs were built for a different bias term")
         v, proj = np.empty((3, k)), np.empty((3 * plan.p, k))
         blocks = proj.reshape(3, plan.p, k)
-        for t in range(self.study.n_steps):
-            step = psi[min(t, psi.shape[0] - 1)]  # PCA designs are shared by every step
+        pca = self.features == "pca"
+        for t in range(0, self.study.n_steps) if pca else range(first, first + psi.shape[0]):
+            step = psi[0 if pca else t - first]  # PCA designs are shared by every step
             if mean is not None:
                 np.matmul(plan.w[t], step, out=v)
                 np.multiply(v, plan.y_std[t], out=v)
@@ -601,9 +623,10 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         if n == 1:  # one trajectory (the service's single request): the same test, no buffers
             return np.array([bool((np.abs(X[0] - scaler.center_) > limit).any())])
         far = np.empty(n, dtype=bool)
-        buf = np.empty((min(n, _OOD_CHUNK), *X.shape[1:]))
+        rows = max(16, _OOD_CHUNK // X.shape[1])
+        buf = np.empty((min(n, rows), *X.shape[1:]))
         flags = np.empty(buf.shape, dtype=bool)
-        for part in _chunks(n, _OOD_CHUNK):
+        for part in _chunks(n, rows):
             k = part.stop - part.start
             delta = np.subtract(X[part], scaler.center_, out=buf[:k])
             np.abs(delta, out=delta)

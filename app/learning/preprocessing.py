@@ -18,7 +18,7 @@ from sklearn.base import BaseEstimator, TransformerMixin
 from sklearn.decomposition import PCA
 from sklearn.utils.validation import check_is_fitted
 
-__all__ = ["ModifiedZScoreFilter", "PreprocessingChain", "RobustScaler", "flatten"]
+__all__ = ["ModifiedZScoreFilter", "PreprocessingChain", "RobustScaler", "flatten", "truncated_pca"]
 
 _MAD_TO_Z = 0.6745  # the paper's constant: MAD of a standard normal ≈ 0.6745
 
@@ -28,6 +28,28 @@ def flatten(x: NDArray[np.floating]) -> NDArray[np.float64]:
     arr: NDArray[np.float64] = np.asarray(x, dtype=np.float64)
     flat: NDArray[np.float64] = arr.reshape(len(arr), math.prod(arr.shape[1:]))  # also for n = 0
     return flat
+
+
+def truncated_pca(full: PCA, k: int) -> PCA:
+    """``PCA(n_components=k, svd_solver="full").fit(X)`` from ``full``, the same PCA of all
+    components fitted on the same X: its first k, without a second SVD (what a long path's
+    pool of thousands of columns costs most). scikit-learn's full solver truncates one SVD in
+    exactly this way (``_fit_full``); ``tests/learning/test_preprocessing.py`` holds every
+    fitted attribute equal to a second fit's."""
+    out = PCA(n_components=k, svd_solver="full")
+    out.n_features_in_ = full.n_features_in_
+    out._fit_svd_solver = "full"
+    out.mean_ = np.asarray(full.mean_, copy=True)
+    ranks = len(full.explained_variance_)
+    out.noise_variance_ = np.mean(full.explained_variance_[k:]) if k < ranks else 0.0
+    out.n_samples_ = full.n_samples_
+    out.n_components_ = k
+    # asarray(copy=True) keeps each array's memory order, as scikit-learn's truncation does
+    out.components_ = np.asarray(full.components_[:k], copy=True)
+    out.explained_variance_ = np.asarray(full.explained_variance_[:k], copy=True)
+    out.explained_variance_ratio_ = np.asarray(full.explained_variance_ratio_[:k], copy=True)
+    out.singular_values_ = np.asarray(full.singular_values_[:k], copy=True)
+    return out
 
 
 class ModifiedZScoreFilter(BaseEstimator):  # type: ignore[misc]
@@ -116,7 +138,7 @@ class PreprocessingChain(TransformerMixin, BaseEstimator):  # type: ignore[misc]
         full = PCA(svd_solver="full").fit(scaled)
         self.cumulative_variance_ = np.cumsum(full.explained_variance_ratio_)
         k = int(np.searchsorted(self.cumulative_variance_, self.variance_share - 1e-12) + 1)
-        self.pca_ = PCA(n_components=min(k, scaled.shape[1], scaled.shape[0]), svd_solver="full").fit(scaled)
+        self.pca_ = truncated_pca(full, min(k, scaled.shape[1], scaled.shape[0]))
         self.n_components_ = int(self.pca_.n_components_)
         components = self.pca_.transform(scaled)
         self.pca_min_, self.pca_max_ = components.min(axis=0), components.max(axis=0)

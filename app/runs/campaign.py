@@ -400,7 +400,7 @@ class Campaign:
                             self.study.tolerance_mm, trained.manifest, self.study)  # fmt: skip
         nominal, tol = self.study.nominal_trajectory_mm(), self.study.tolerance_mm
         model_fail = dh_fail = done = 0
-        for dh in iter_dh(samples, seed, _SCORE_CHUNK, self.study):
+        for dh in iter_dh(samples, seed, self.study.chunk(_SCORE_CHUNK), self.study):
             model_fail += int(np.count_nonzero(~score(model, dh).trajectory_pass))
             dh_fail += int(
                 np.count_nonzero(~step_pass(self.study.forward_kinematics(dh), nominal, tol).all(axis=1))

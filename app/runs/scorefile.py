@@ -174,7 +174,7 @@ def score_file(
     *,
     what: str | None = None,
     tolerance_mm: float | None = None,
-    chunk: int = 65536,
+    chunk: int | None = None,
     runner: Runner | None = None,
     progress: Any = None,
 ) -> dict[str, Any]:
@@ -185,6 +185,7 @@ def score_file(
     anything is read or written."""
     runner = runner or InProcess(model)
     what = what or source.path
+    chunk = chunk or model.study.chunk(65536)
     tol = model.tolerance_mm if tolerance_mm is None else float(tolerance_mm)
     parts = chunks(source.n, chunk)
     kind = None if out is None else out.suffix

@@ -59,6 +59,8 @@ def test_reliability_has_the_angles_curve_and_the_rotations_sobol_indices(model:
     # the orientation does not depend on lengths: a2, a3 and the tool's length have no share in it
     for length in ("a2", "a3", "tool.z"):
         assert abs(sens["total"][length]) < 0.01
+    # the largest deviation's own indices (not its orientation failures'): the lengths move it
+    assert doc["sensitivity"]["output"] == "max_deviation_mm" and doc["sensitivity"]["total"]["a2"] > 0.02
     assert max(sens["total"][c] for c in ("theta1", "theta4", "theta5")) > 0.2
     assert doc["details"]["evaluations"] >= 2 * 20_000
     written = {p.name for p in write_reliability(doc, tmp_path, model)}

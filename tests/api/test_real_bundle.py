@@ -62,3 +62,52 @@ def test_served_values_equal_score_on_trained_bundles(two_study_store: Path, nam
             },
         ).json()
         np.testing.assert_array_equal(np.reshape(infer["outputs"][0]["data"], dh.shape[:2]), expected.p_fail)
+
+
+def test_an_orientation_model_serves_its_rotations_on_every_route(orientation_store: Path) -> None:
+    """The orientation outputs reach the JSON bodies, the NPZ members, OIP's tensors, the
+    schema and the OpenAPI document of that model only; a bad body is a 422 problem."""
+    from .helpers import assert_problem
+
+    model = load_served_model(orientation_store)
+    study = model.study
+    names = [o.name for o in outputs_of(study)]
+    assert {"rotvec_deg", "rotvec_std_deg", "rotation_deg"} < set(names)
+    dh = sample_dh(16, 4, study)
+    expected = score(model, dh)
+    with TestClient(create_app(Settings(store=orientation_store))) as client:
+        single = client.post("/v1/predict", json={"dh": dh[0].tolist()}).json()
+        one = score(model, dh[:1])
+        for name in names:
+            np.testing.assert_array_equal(np.asarray(single[name]), getattr(one, name)[0])
+        batch = client.post("/v1/predict/batch", json={"dh": dh.tolist()}).json()
+        for name in names:
+            np.testing.assert_array_equal(np.asarray(batch[name]), getattr(expected, name))
+        buffer = io.BytesIO()
+        np.save(buffer, dh)
+        npz = client.post(
+            "/v1/predict/batch", content=buffer.getvalue(),
+            headers={"Content-Type": "application/x-npy", "Accept": "application/x-npz"},
+        )  # fmt: skip
+        with np.load(io.BytesIO(npz.content)) as arrays:
+            assert [n for n in arrays.files if n in names] == names
+            np.testing.assert_array_equal(arrays["rotvec_deg"], expected.rotvec_deg)
+        infer = client.post(
+            f"/v2/models/{model.name}/infer",
+            json={"inputs": [{"name": "dh", "shape": list(dh.shape), "datatype": "FP64", "data": dh.ravel().tolist()}],
+                  "outputs": [{"name": "rotation_deg"}]},
+        ).json()  # fmt: skip
+        np.testing.assert_array_equal(np.reshape(infer["outputs"][0]["data"], dh.shape[:2]), expected.rotation_deg)
+        metadata = client.get(f"/v2/models/{model.name}").json()
+        assert [o["name"] for o in metadata["outputs"]] == names
+        schema = client.get("/v1/schema").json()
+        assert [o["name"] for o in schema["outputs"]] == names
+        doc = client.get("/openapi.json").json()
+        fields = doc["components"]["schemas"][f"PredictResponse_{model.name}"]["properties"]
+        assert {"rotvec_deg", "rotvec_std_deg", "rotation_deg"} <= set(fields)
+        bad = dh[0].copy()
+        column = study.columns.index("tool.z")
+        bad[2, column] = 2e4  # beyond ±10 m
+        body = assert_problem(client.post("/v1/predict", json={"dh": bad.tolist()}), 422, ["body", "dh", 2, column])
+        assert "tool.z = 20000 mm is outside [-10000, 10000] mm" in body["detail"]
+        assert_problem(client.post("/v1/predict", json={"dh": [[0.0] * study.n_columns] * study.n_steps + [[1.0]]}), 422)

@@ -170,3 +170,24 @@ def test_spec_data_keep_about_twenty_components() -> None:
     # SPEC: the six lengths (repeated over ten rows) carry ~83 % of the scaled variance.
     assert 0.75 <= chain.cumulative_variance_[5] <= 0.9
     assert chain.transform(dh).shape == (2000, k)
+
+
+@pytest.mark.parametrize("shape", [(400, 30), (40, 300)])
+def test_a_truncated_pca_is_a_second_fits(shape: tuple[int, int]) -> None:
+    """The chain fits one full SVD and keeps its first k components: every fitted attribute
+    equals that of PCA(n_components=k).fit on the same data, and so do its transforms."""
+    from sklearn.decomposition import PCA
+
+    from app.learning.preprocessing import truncated_pca
+
+    X = np.random.default_rng(shape[0]).normal(size=shape) @ np.diag(np.linspace(1, 3, shape[1]))
+    full = PCA(svd_solver="full").fit(X)
+    for k in (1, 7, min(shape)):
+        ours, fitted = truncated_pca(full, k), PCA(n_components=k, svd_solver="full").fit(X)
+        assert set(vars(ours)) == set(vars(fitted))
+        for name, value in vars(fitted).items():
+            np.testing.assert_array_equal(np.asarray(getattr(ours, name)), np.asarray(value), err_msg=name)
+            if isinstance(value, np.ndarray):  # the same memory order: the same BLAS path in transform
+                assert getattr(ours, name).flags["F_CONTIGUOUS"] == value.flags["F_CONTIGUOUS"], name
+        np.testing.assert_array_equal(ours.transform(X), fitted.transform(X))
+        np.testing.assert_array_equal(ours.inverse_transform(X[:, :k]), fitted.inverse_transform(X[:, :k]))
