@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import subprocess
 import sys
@@ -41,8 +40,17 @@ def study_of(steps: int) -> Any:
     return Study.from_dict(doc)
 
 
+def _status_kib(field: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise RuntimeError(f"no {field} in /proc/self/status")
+
+
 def _peak_child(store: str, steps: int) -> None:
-    """In a fresh process: the MiB that scoring 10^4 trajectories adds to the loaded model's."""
+    """In a fresh process: the MiB that scoring 10^4 trajectories (drawn in the study's chunks)
+    adds to the loaded model's resident set (the peak reset once the model is loaded: Linux's
+    clear_refs 5)."""
     from threadpoolctl import threadpool_limits
 
     from app.bundles.load import load_served_model
@@ -51,11 +59,12 @@ def _peak_child(store: str, steps: int) -> None:
 
     study = study_of(steps)
     model = load_served_model(store)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    Path("/proc/self/clear_refs").write_text("5")
+    before = _status_kib("VmRSS")
     with threadpool_limits(1):
         for dh in iter_dh(10_000, EVAL_SEED, study.chunk(65536), study):
             score(model, dh)
-    print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024)
+    print((_status_kib("VmHWM") - before) / 1024)
 
 
 def _run(steps: int, samples: int) -> dict[str, Any]:
@@ -70,19 +79,20 @@ def _run(steps: int, samples: int) -> dict[str, Any]:
 
     study = study_of(steps)
     with tempfile.TemporaryDirectory() as store, threadpool_limits(1):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         bundle = train(load_config("default"), Path(store), study=study, name=study.name)
-        train_s = time.perf_counter() - t0
+        train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
         size = sum(f.stat().st_size for f in bundle.path.iterdir()) / 2**20
         model = load_served_model(store)
         nominal, tol = study.nominal_trajectory_mm(), study.tolerance_mm
         n = abs_sum = covered = wrong = true_fail = sur_fail = 0
-        worst, scoring_s = 0.0, 0.0
+        worst, scoring_s, scoring_cpu = 0.0, 0.0, 0.0
         for dh in iter_dh(samples, EVAL_SEED, study.chunk(65536), study):
             truth = study.forward_kinematics(dh)
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             s = score(model, dh)
             scoring_s += time.perf_counter() - t1
+            scoring_cpu += time.process_time() - c1
             err = np.abs(s.mean_mm - truth)
             truth_pass = (deviation_mm(truth, nominal) <= tol).all(axis=1)
             n += len(dh)
@@ -110,6 +120,7 @@ def _run(steps: int, samples: int) -> dict[str, Any]:
         "stopped": t["stopped"],
         "pool": t["pool"]["size"],
         "train_s": train_s,
+        "train_cpu": train_cpu,
         "bundle_mib": size,
         "mae": abs_sum / outputs,
         "max": worst,
@@ -119,6 +130,7 @@ def _run(steps: int, samples: int) -> dict[str, Any]:
         "pf_rel": abs(sur_fail - true_fail) / true_fail if true_fail else float("nan"),
         "coverage": covered / outputs,
         "per_s": n / scoring_s,
+        "per_cpu_s": n / scoring_cpu,
         "single_ms": statistics.median(single) * 1e3,
         "peak_mib": float(peak),
     }
@@ -128,14 +140,17 @@ def _run(steps: int, samples: int) -> dict[str, Any]:
 
 def _table(rows: list[dict[str, Any]]) -> str:
     head = (
-        "| T × C | pool | labels (stop) | training s | bundle MiB | MAE mm | max mm | misclassified | Pf exact FK "
-        "| Pf rel. error | 95 % coverage | trajectories/s (one core) | one trajectory, ms | peak MiB per 10^4 trajectories |\n"
+        "| T × C | pool | labels (stop) | training s (CPU s) | bundle MiB | MAE mm | max mm | misclassified | Pf exact FK "
+        "| Pf rel. error | 95 % coverage | trajectories/s, one core (per CPU s) | one trajectory, ms "
+        "| peak MiB per 10^4 trajectories |\n"
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     return head + "\n".join(
         f"| {r['steps']} × {r['columns']} | {r['pool']:,} | {r['labels']} ({r['stopped']}) | {r['train_s']:.1f} "
+        f"({r['train_cpu']:.1f}) "
         f"| {r['bundle_mib']:.2f} | {r['mae']:.2e} | {r['max']:.2e} | {r['misclassified']:,} of {r['n']:,} "
-        f"| {r['pf_true']:.3%} | {r['pf_rel']:.3%} | {r['coverage']:.3f} | {r['per_s']:,.0f} | {r['single_ms']:.2f} "
+        f"| {r['pf_true']:.3%} | {r['pf_rel']:.3%} | {r['coverage']:.3f} | {r['per_s']:,.0f} ({r['per_cpu_s']:,.0f}) "
+        f"| {r['single_ms']:.2f} "
         f"| {r['peak_mib']:.0f} |"
         for r in rows
     )
@@ -160,7 +175,8 @@ def main() -> None:
         "points; default preset, training seed 0, one training each; accuracy against exact FK on "
         f"{args.samples:,} fresh trajectories (seed {EVAL_SEED}). The loop runs on 32 of the steps for T > 32 "
         "(`app/learning/long_paths.py`) and the pool of a long path holds at most 2^23 DH values. Throughput: "
-        "`score()` alone on one core, in the study's chunks; one trajectory: `score()` on one, median of 50; peak: "
+        "`score()` alone on one core, in the study's chunks, by the wall clock and (in brackets) per CPU second of the "
+        "process, which the machine's other load affects less; one trajectory: `score()` on one, median of 50; peak: "
         "what scoring 10^4 trajectories adds to a fresh process's resident set once the model is loaded.\n\n"
         + _table(rows)
         + "\n"

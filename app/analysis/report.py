@@ -369,7 +369,7 @@ def evaluate(
     """
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
-    chunk = chunk or model.study.chunk(65536)
+    chunk = model.study.chunk(65536) if chunk is None else chunk
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     training_seed = model.manifest.get("seed")

@@ -69,7 +69,7 @@ class MaxDeviation:
         self.space = FactorSpace(model.study)
         self.deadline = deadline
         self.progress = progress
-        self.chunk = chunk or model.study.chunk(CHUNK)
+        self.chunk = model.study.chunk(CHUNK) if chunk is None else chunk
         self.nominal = np.asarray(model.nominal_mm, dtype=np.float64)
         self.evaluations = 0
         self.out_of_domain = 0

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
@@ -28,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.chain import Chain, rotvec_deg
-from app.domain.columns import FIELDS, Column, Tool, build_chain, dh_columns, urdf_columns
+from app.domain.columns import Column, Tool, build_chain, dh_columns, urdf_columns
 from app.domain.kinematics import DHLayout, forward_kinematics
 from app.domain.robots import ROBOTS, Convention, Joint
 from app.domain.studyfile import (
@@ -37,12 +36,14 @@ from app.domain.studyfile import (
     ORIENTATION_MAX_DEG,
     TOLERANCE_MAX_MM,
     DHRobotFile,
-    SpreadFile,
+    Spread,
     StudyError,
     StudyFile,
     UrdfRobot,
     UrdfRobotFile,
+    check_limits,
     parse_path,
+    spreads_of,
     validate,
 )
 from app.errors import BadInput
@@ -81,22 +82,6 @@ class InputError(BadInput):
     def __init__(self, message: str, errors: list[dict[str, Any]]) -> None:
         super().__init__(message)
         self.errors = errors
-
-
-@dataclass(frozen=True)
-class Spread:
-    """The spread of one uncertain column, resolved to an absolute standard deviation."""
-
-    column: str
-    dist: Literal["normal", "uniform"]
-    std: float  # mm or deg
-    per: Literal["trajectory", "step"]
-    rel_std: float | None = None  # as written, when the file gave a relative spread
-
-    @property
-    def half_width(self) -> float:
-        """A uniform's half-width, ``std · √3``."""
-        return self.std * math.sqrt(3.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,9 +134,9 @@ class Study:
             raise StudyError(f"robot.tip: the chain {urdf.base} → {urdf.tip} has no moving joint" if urdf else "robot.dh: no joint")
         path = parse_path(raw.path, n)
         if urdf is not None:
-            _check_limits(urdf, path)
+            check_limits(urdf, path)
         columns = _columns(joints, urdf, tool, set(raw.uncertainty))
-        spreads = _spreads(raw.uncertainty, columns, urdf)
+        spreads = spreads_of(raw.uncertainty, columns, urdf)
         orientation = None if raw.orientation_tolerance_deg is None else float(raw.orientation_tolerance_deg)
         study = cls(raw.name, robot, joints, path, spreads, float(raw.tolerance_mm), convention, float(flange),
                     urdf, tool, orientation)  # fmt: skip
@@ -468,63 +453,6 @@ def _columns(
     joints: tuple[Joint, ...], urdf: UrdfRobot | None, tool: Tool | None, listed: set[str]
 ) -> tuple[Column, ...]:
     return dh_columns(joints, listed, tool) if urdf is None else urdf_columns(urdf.joints, listed, tool)
-
-
-def _unknown_column(name: str, urdf: UrdfRobot | None, n: int) -> StudyError:
-    tools = "tool.x … tool.yaw"
-    if urdf is None:
-        if name[-1:].isdigit() and name.rstrip("0123456789") in ("theta", "d", "a", "alpha"):
-            return StudyError(f"uncertainty.{name}: unknown column; this arm has {n} joints")
-        return StudyError(
-            f"uncertainty.{name}: unknown column; columns are theta1…theta{n}, d1…d{n}, a1…a{n}, alpha1…alpha{n}, {tools}"
-        )
-    joint, _, field = name.rpartition(".")
-    names = [j.name for j in urdf.joints]
-    if joint and joint != "tool" and joint not in names:
-        return StudyError(
-            f"uncertainty.{name}: the chain {urdf.base} → {urdf.tip} has no joint {joint!r} (its joints: {', '.join(names)})"
-        )
-    if joint and field not in FIELDS:
-        return StudyError(f"uncertainty.{name}: unknown column; an origin's columns are <joint>.{'|'.join(FIELDS)}")
-    return StudyError(f"uncertainty.{name}: unknown column; columns are theta1…theta{n}, <joint>.<x|y|…|yaw>, {tools}")
-
-
-def _spreads(raw: Mapping[str, SpreadFile], columns: tuple[Column, ...], urdf: UrdfRobot | None) -> tuple[Spread, ...]:
-    info = {c.name: (j, c) for j, c in enumerate(columns)}
-    n = sum(1 for c in columns if c.kind == "theta")
-    out = []
-    for name, spec in raw.items():
-        if name not in info:
-            raise _unknown_column(name, urdf, n)
-        column = info[name][1]
-        per = spec.per or ("step" if column.kind == "theta" else "trajectory")
-        if spec.rel_std is not None:
-            if column.kind == "theta":
-                raise StudyError(
-                    f"uncertainty.{name}.rel_std: a joint angle's nominal changes along the path; give std (deg)"
-                )
-            if column.nominal == 0.0:
-                raise StudyError(f"uncertainty.{name}.rel_std: the nominal is 0; give std instead")
-            std = spec.rel_std * abs(column.nominal)
-        else:
-            assert spec.std is not None
-            std = spec.std
-        out.append(Spread(name, spec.dist, float(std), per, spec.rel_std))
-    out.sort(key=lambda s: info[s.column][0])
-    return tuple(out)
-
-
-def _check_limits(urdf: UrdfRobot, path: tuple[tuple[float, ...], ...]) -> None:
-    """Every path angle within its joint's limit (a URDF's revolute joints)."""
-    for i, joint in enumerate(urdf.moving):
-        if joint.limit_rad is None:
-            continue
-        low, high = (math.degrees(v) for v in joint.limit_rad)
-        for t, row in enumerate(path):
-            if not low <= row[i] <= high:
-                raise StudyError(
-                    f"path.{t}.{i}: {row[i]:g} deg is beyond joint {joint.name}'s limit [{low:.6g}, {high:.6g}] deg"
-                )
 
 
 def load_study(path: Path | str) -> Study:

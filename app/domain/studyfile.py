@@ -7,13 +7,16 @@
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
+from app.domain.columns import FIELDS, Column
 from app.domain.urdf import UrdfError, UrdfJoint, read_chain
 from app.errors import BadInput
 
@@ -22,9 +25,12 @@ __all__ = [
     "LENGTH_MAX_MM",
     "ORIENTATION_MAX_DEG",
     "TOLERANCE_MAX_MM",
+    "Spread",
     "StudyError",
     "UrdfRobot",
+    "check_limits",
     "parse_path",
+    "spreads_of",
     "validate",
 ]
 
@@ -183,3 +189,76 @@ class UrdfRobot:
 
     def to_dict(self) -> dict[str, Any]:
         return {"urdf": self.file, "base": self.base, "tip": self.tip, "urdf_sha256": self.sha256, "urdf_text": self.text}
+
+
+@dataclass(frozen=True)
+class Spread:
+    """The spread of one uncertain column, resolved to an absolute standard deviation."""
+
+    column: str
+    dist: Literal["normal", "uniform"]
+    std: float  # mm or deg
+    per: Literal["trajectory", "step"]
+    rel_std: float | None = None  # as written, when the file gave a relative spread
+
+    @property
+    def half_width(self) -> float:
+        """A uniform's half-width, ``std · √3``."""
+        return self.std * math.sqrt(3.0)
+
+
+def _unknown_column(name: str, urdf: UrdfRobot | None, n: int) -> StudyError:
+    tools = "tool.x … tool.yaw"
+    if urdf is None:
+        if name[-1:].isdigit() and name.rstrip("0123456789") in ("theta", "d", "a", "alpha"):
+            return StudyError(f"uncertainty.{name}: unknown column; this arm has {n} joints")
+        return StudyError(
+            f"uncertainty.{name}: unknown column; columns are theta1…theta{n}, d1…d{n}, a1…a{n}, alpha1…alpha{n}, {tools}"
+        )
+    joint, _, field = name.rpartition(".")
+    names = [j.name for j in urdf.joints]
+    if joint and joint != "tool" and joint not in names:
+        return StudyError(
+            f"uncertainty.{name}: the chain {urdf.base} → {urdf.tip} has no joint {joint!r} (its joints: {', '.join(names)})"
+        )
+    if joint and field not in FIELDS:
+        return StudyError(f"uncertainty.{name}: unknown column; an origin's columns are <joint>.{'|'.join(FIELDS)}")
+    return StudyError(f"uncertainty.{name}: unknown column; columns are theta1…theta{n}, <joint>.<x|y|…|yaw>, {tools}")
+
+
+def spreads_of(raw: Mapping[str, SpreadFile], columns: tuple[Column, ...], urdf: UrdfRobot | None) -> tuple[Spread, ...]:
+    info = {c.name: (j, c) for j, c in enumerate(columns)}
+    n = sum(1 for c in columns if c.kind == "theta")
+    out = []
+    for name, spec in raw.items():
+        if name not in info:
+            raise _unknown_column(name, urdf, n)
+        column = info[name][1]
+        per = spec.per or ("step" if column.kind == "theta" else "trajectory")
+        if spec.rel_std is not None:
+            if column.kind == "theta":
+                raise StudyError(
+                    f"uncertainty.{name}.rel_std: a joint angle's nominal changes along the path; give std (deg)"
+                )
+            if column.nominal == 0.0:
+                raise StudyError(f"uncertainty.{name}.rel_std: the nominal is 0; give std instead")
+            std = spec.rel_std * abs(column.nominal)
+        else:
+            assert spec.std is not None
+            std = spec.std
+        out.append(Spread(name, spec.dist, float(std), per, spec.rel_std))
+    out.sort(key=lambda s: info[s.column][0])
+    return tuple(out)
+
+
+def check_limits(urdf: UrdfRobot, path: tuple[tuple[float, ...], ...]) -> None:
+    """Every path angle within its joint's limit (a URDF's revolute joints)."""
+    for i, joint in enumerate(urdf.moving):
+        if joint.limit_rad is None:
+            continue
+        low, high = (math.degrees(v) for v in joint.limit_rad)
+        for t, row in enumerate(path):
+            if not low <= row[i] <= high:
+                raise StudyError(
+                    f"path.{t}.{i}: {row[i]:g} deg is beyond joint {joint.name}'s limit [{low:.6g}, {high:.6g}] deg"
+                )

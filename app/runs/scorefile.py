@@ -185,7 +185,7 @@ def score_file(
     anything is read or written."""
     runner = runner or InProcess(model)
     what = what or source.path
-    chunk = chunk or model.study.chunk(65536)
+    chunk = model.study.chunk(65536) if chunk is None else chunk
     tol = model.tolerance_mm if tolerance_mm is None else float(tolerance_mm)
     parts = chunks(source.n, chunk)
     kind = None if out is None else out.suffix
