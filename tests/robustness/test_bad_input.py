@@ -734,7 +734,9 @@ def npy_header_files(draw: st.DrawFn) -> tuple[bytes, bool]:
         text = f"{{'descr': {descr}, 'fortran_order': {order}, 'shape': {shape}, }}"
         valid = (
             descr in ("'<f8'", "'>f8'", "'<f4'", "'f8'")
-            and shape in (good_shape, "(2, 10, 15)", "(True, 10, 15)")
+            # (True, 10, 15): numpy's header parser accepts it, numpy.load then fails; the service
+            # refuses it (400 malformed-npy, tests/api/test_decode.py), so it is no valid file
+            and shape in (good_shape, "(2, 10, 15)")
             and order in ("False", "True")
         )
         n = 2 if shape == "(2, 10, 15)" else 1
