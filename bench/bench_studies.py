@@ -11,6 +11,11 @@ as the README's Results). A study with an orientation tolerance is judged on pos
 orientation, and its rotation vectors' MAE and coverage are given.
 
     python bench/bench_studies.py [--samples 100000] [--repeats 3] [--write]
+    python bench/bench_studies.py --cpu STUDY ... [--repeats 2] [--write]
+
+``--cpu`` times the training alone of the named studies (docs/studies/STUDY.json) by the
+wall clock and by the process's CPU seconds, which a loaded machine inflates far less, the
+first study named being the baseline the others are compared with in the same run.
 """
 
 from __future__ import annotations
@@ -142,13 +147,48 @@ def _table(rows: list[dict[str, Any]]) -> str:
     return head + "\n".join(lines)
 
 
+def _cpu_section(names: list[str], repeats: int) -> str:
+    from threadpoolctl import threadpool_limits
+
+    from app.runs.train import run_training
+
+    rows = []
+    with threadpool_limits(1):
+        for name in names:
+            study = load_study(ROOT / "docs" / "studies" / f"{name}.json")
+            runs = []
+            for _ in range(repeats):
+                c0, t0 = time.process_time(), time.perf_counter()
+                trained = run_training(load_config("default"), study)
+                runs.append((time.process_time() - c0, time.perf_counter() - t0))
+            cpu = statistics.median(r[0] for r in runs)
+            rows.append((name, trained.manifest["training"]["target_labels"], cpu, statistics.median(r[1] for r in runs)))
+            print(rows[-1], file=sys.stderr)
+    base = rows[0][2]
+    lines = [
+        f"| {n} | {labels} | {cpu:.2f} | {cpu / base:.2f} | {wall:.1f} |" for n, labels, cpu, wall in rows
+    ]
+    return (
+        "## Studies: training CPU time\n\n"
+        f"`python bench/bench_studies.py --cpu {' '.join(names)} --repeats {repeats} --write` on {machine_note()}; "
+        f"load average {load_average()} at the end (other agents shared the machine: the wall clock counts their "
+        f"time too). Default preset, training seed 0, BLAS on one thread, medians of {repeats} trainings; the ratio "
+        f"is to {names[0]}'s CPU seconds in the same run.\n\n"
+        "| study | labels | training CPU s | ratio | wall s |\n|---|---:|---:|---:|---:|\n" + "\n".join(lines) + "\n"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=100_000, help="fresh trajectories per study")
     parser.add_argument("--spec-samples", type=int, default=550_000)
     parser.add_argument("--repeats", type=int, default=3, help="trainings per study (median time)")
     parser.add_argument("--write", action="store_true", help=f"write the section into {DOC}")
+    parser.add_argument("--cpu", nargs="+", metavar="STUDY", help="time these studies' training only (CPU seconds)")
     args = parser.parse_args()
+    if args.cpu:
+        publish(_cpu_section(args.cpu, args.repeats), DOC, args.write)
+        return
     load_before = load_average()
     rows = [
         _run(p.stem, load_study(p), args.samples, args.repeats)
