@@ -77,6 +77,14 @@ def test_a_urdf_arm_with_a_tool_and_an_orientation_tolerance_end_to_end(
     assert code == 0, err
     with np.load(tmp_path / "o.npz") as f:
         assert {o.name for o in outputs_of(study)} <= set(f.files) and f["rotvec_deg"].shape == (60, 6, 3)
+        npz_rotation = f["rotation_deg"]
+    code, _, err = run(capsys, "score", "--store", str(st), "--input", str(data), "--out", str(tmp_path / "o.zarr"), "--quiet")
+    assert code == 0, err
+    import zarr
+
+    group = zarr.open_group(str(tmp_path / "o.zarr"), mode="r")
+    assert {o.name for o in outputs_of(study)} <= set(group.array_keys())
+    np.testing.assert_array_equal(group["rotation_deg"][:], npz_rotation)
 
 
 BAD = [
