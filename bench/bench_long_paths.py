@@ -62,7 +62,7 @@ def _peak_child(store: str, steps: int) -> None:
     Path("/proc/self/clear_refs").write_text("5")
     before = _status_kib("VmRSS")
     with threadpool_limits(1):
-        for dh in iter_dh(10_000, EVAL_SEED, study.chunk(65536), study):
+        for dh in iter_dh(10_000, EVAL_SEED, study.chunk(65536), study=study):
             score(model, dh)
     print((_status_kib("VmHWM") - before) / 1024)
 
@@ -87,7 +87,7 @@ def _run(steps: int, samples: int) -> dict[str, Any]:
         nominal, tol = study.nominal_trajectory_mm(), study.tolerance_mm
         n = abs_sum = covered = wrong = true_fail = sur_fail = 0
         worst, scoring_s, scoring_cpu = 0.0, 0.0, 0.0
-        for dh in iter_dh(samples, EVAL_SEED, study.chunk(65536), study):
+        for dh in iter_dh(samples, EVAL_SEED, study.chunk(65536), study=study):
             truth = study.forward_kinematics(dh)
             t1, c1 = time.perf_counter(), time.process_time()
             s = score(model, dh)
@@ -102,7 +102,7 @@ def _run(steps: int, samples: int) -> dict[str, Any]:
             wrong += int(np.count_nonzero(truth_pass != s.trajectory_pass))
             true_fail += int(np.count_nonzero(~truth_pass))
             sur_fail += int(np.count_nonzero(~s.trajectory_pass))
-        one = next(iter_dh(1, 7, 1, study))
+        one = next(iter_dh(1, 7, 1, study=study))
         single = []
         for _ in range(50):
             t1 = time.perf_counter()

@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from common import DOC, load_average, machine_note, publish  # noqa: E402
 
 from app.bundles.load import load_served_model  # noqa: E402
-from app.domain.failure import deviation_mm  # noqa: E402
+from app.domain.failure import Z95, deviation_mm  # noqa: E402
 from app.domain.study import SPEC_STUDY, Study, load_study  # noqa: E402
 from app.domain.uncertainty import iter_dh, simulate  # noqa: E402
 from app.learning.config import load_config  # noqa: E402
@@ -57,7 +57,7 @@ def _evaluate(served: Any, study: Study, samples: int) -> dict[str, Any]:
     nominal, tol, angle = study.nominal_trajectory_mm(), study.tolerance_mm, study.orientation_tolerance_deg
     n = abs_sum = covered = true_fail = sur_fail = wrong = ood = rot_sum = rot_covered = 0
     worst = rot_worst = 0.0
-    for dh in iter_dh(samples, EVAL_SEED, study.chunk(50_000), study):
+    for dh in iter_dh(samples, EVAL_SEED, study.chunk(50_000), study=study):
         truth, rotvec = study.exact(dh)
         s = score(served, dh, tol)
         err = np.abs(s.mean_mm - truth)
@@ -72,7 +72,7 @@ def _evaluate(served: Any, study: Study, samples: int) -> dict[str, Any]:
         n += len(dh)
         abs_sum += float(err.sum())
         worst = max(worst, float(err.max()))
-        covered += int(np.count_nonzero(err <= 1.959963984540054 * s.std_mm))
+        covered += int(np.count_nonzero(err <= Z95 * s.std_mm))
         true_fail += int(np.count_nonzero(~truth_pass))
         sur_fail += int(np.count_nonzero(~s.trajectory_pass))
         wrong += int(np.count_nonzero(truth_pass != s.trajectory_pass))
@@ -159,7 +159,7 @@ def _cpu_section(names: list[str], repeats: int) -> str:
             runs = []
             for _ in range(repeats):
                 c0, t0 = time.process_time(), time.perf_counter()
-                trained = run_training(load_config("default"), study)
+                trained = run_training(load_config("default"), study=study)
                 runs.append((time.process_time() - c0, time.perf_counter() - t0))
             cpu = statistics.median(r[0] for r in runs)
             rows.append((name, trained.manifest["training"]["target_labels"], cpu, statistics.median(r[1] for r in runs)))
@@ -197,7 +197,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         pool = Path(tmp) / "pool.npz"
         allj = _all_joints_ur5()
-        dh, pos = simulate(20_000, 0, allj)
+        dh, pos = simulate(20_000, 0, study=allj)
         np.savez(pool, dh=dh, position_mm=pos)
         rows.append(_run("ur5-all-joints pool (--target-data)", SPEC_STUDY, args.samples, args.repeats, pool, allj))
     rows.append(_run("ur5-paper (SPEC)", SPEC_STUDY, args.spec_samples, args.repeats))

@@ -19,9 +19,9 @@ from app.scoring import OUTPUTS, Scores, ServedModel, outputs_of, score
 
 @pytest.fixture(scope="module")
 def served() -> ServedModel:
-    dh, pos = simulate(300, 3)
-    model = ATGPRegressor(chain=PreprocessingChain().fit(dh), angle_squares="largest").fit(dh[:25], pos[:25])
-    return ServedModel("m", "v", model, SPEC_STUDY.nominal_trajectory_mm(), 1.35, {}, SPEC_STUDY)
+    dh, pos = simulate(300, 3, study=SPEC_STUDY)
+    model = ATGPRegressor(chain=PreprocessingChain().fit(dh), angle_squares="largest", study=SPEC_STUDY).fit(dh[:25], pos[:25])
+    return ServedModel("m", "v", model, SPEC_STUDY.nominal_trajectory_mm(), 1.35, {}, study=SPEC_STUDY)
 
 
 def test_out_of_domain_falls_back_to_the_dh_model(served: ServedModel) -> None:
@@ -53,7 +53,7 @@ def test_the_outputs_table_is_the_scores(served: ServedModel) -> None:
     assert {o.name for o in OUTPUTS} == fields
     assert [o.name for o in outputs_of(SPEC_STUDY)] == [o.name for o in OUTPUTS if not o.orientation]
     assert [o.name for o in OUTPUTS if o.orientation] == ["rotvec_deg", "rotvec_std_deg", "rotation_deg"]
-    s = score(served, sample_dh(4, 1))
+    s = score(served, sample_dh(4, 1, study=SPEC_STUDY))
     for output in outputs_of(SPEC_STUDY):
         value = getattr(s, output.name)
         assert value.dtype == output.numpy_dtype and value.shape == output.shape(4, SPEC_STUDY.n_steps)
@@ -67,7 +67,7 @@ def test_one_trajectory_is_scored_as_the_general_path_scores_it(
     same numbers, bit for bit, as with both switched off."""
     from app.domain import failure
 
-    dh = sample_dh(200, 7)
+    dh = sample_dh(200, 7, study=SPEC_STUDY)
     dh[3, :, COLUMNS.index("theta2")] += 5.0  # one out of domain: the fallback
     cheap = [score(served, dh[i : i + 1], tol) for i in range(len(dh)) for tol in (None, 0.4)]
     with monkeypatch.context() as patch:
@@ -93,7 +93,7 @@ def test_the_default_bundles_scores_are_pinned_bit_for_bit(default_store: Path) 
     from app.bundles.load import load_served_model
 
     model = load_served_model(default_store)
-    dh = np.concatenate([sample_dh(300, 99), sample_dh(20, 100) * 1.001])  # in and a little out of domain
+    dh = np.concatenate([sample_dh(300, 99, study=SPEC_STUDY), sample_dh(20, 100, study=SPEC_STUDY) * 1.001])  # in and a little out of domain
     s = score(model, dh)
     digest = hashlib.sha256()
     for name in ("mean_mm", "std_mm", "deviation_mm", "p_fail", "step_pass", "trajectory_pass", "out_of_domain"):
@@ -112,7 +112,7 @@ def test_an_orientation_study_scores_its_rotations(orientation_store: Path) -> N
 
     model = load_served_model(orientation_store)
     study = model.study
-    dh = sample_dh(3000, 11, study)
+    dh = sample_dh(3000, 11, study=study)
     position, rotvec = study.exact(dh)
     assert rotvec is not None
     s = score(model, dh)
@@ -176,7 +176,7 @@ def test_p_fail_of_position_or_orientation_is_crude_monte_carlos() -> None:
     rot = rng.normal(0.0, 1.0, (1, steps, 3))
     rot *= np.linspace(1.2, 0.3, steps)[None, :, None] * angle / np.linalg.norm(rot, axis=-1, keepdims=True)
     rot_std = np.full((1, steps, 3), 0.2 * angle)
-    model = ServedModel("m", "v", _Fixed(nominal + offset, std, rot, rot_std), nominal, tol, {}, study)  # type: ignore[arg-type]
+    model = ServedModel("m", "v", _Fixed(nominal + offset, std, rot, rot_std), nominal, tol, {}, study=study)  # type: ignore[arg-type]
     s = score(model, study.nominal_dh()[None])
     draws = 1_000_000
     for t in range(steps):

@@ -24,8 +24,7 @@ bit for bit, apart from the timings, which are then the sums of the workers' sec
 :func:`write_report` writes ``report.json``, ``reliability.md`` and ``report.html``
 (:mod:`app.analysis.html`) atomically and, when matplotlib is installed, the PNG figures of
 :mod:`app.analysis.figures`, which the page embeds. The report also holds crude-MC Pf
-against tolerance on the same set, exact FK and surrogate (``curve``). (~530 lines: the
-evaluator's chunk job and its reduction, its report and the report's writers belong together.)
+against tolerance on the same set, exact FK and surrogate (``curve``).
 """
 
 from __future__ import annotations
@@ -43,9 +42,10 @@ from numpy.typing import NDArray
 from app.analysis import figures as fig
 from app.analysis import html, orientation
 from app.analysis.curve import default_tolerances, mc_point
-from app.domain.failure import FailureEstimate, step_pass
+from app.domain.failure import Z95, FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
 from app.domain.uncertainty import sample_dh_range
+from app.errors import BadInput
 from app.files.atomic import write_atomic
 from app.runs.cluster import Chunk, InProcess, Runner, chunks
 from app.scoring import ServedModel, score
@@ -56,7 +56,6 @@ __all__ = [
     "RELIABILITY_MD",
     "REPORT_HTML",
     "REPORT_JSON",
-    "Z95",
     "ChunkResult",
     "evaluate",
     "evaluate_chunk",
@@ -68,7 +67,6 @@ REPORT_HTML = "report.html"
 RELIABILITY_MD = "reliability.md"
 BLOCK = 8192  # trajectories per accumulation block (fixed: keeps the sums chunk-independent)
 FIGURE_SAMPLES = 3  # the first trajectories of the set kept for the trajectory figure
-Z95 = 1.959963984540054  # two-sided 95 % normal quantile ("1.96")
 
 # Paper Table 4 (550,000 trajectories; its tolerance is not stated).
 PAPER: dict[str, Any] = {
@@ -212,7 +210,7 @@ def evaluate_chunk(
     (with an orientation tolerance, also on ``angle_grid``, deg, at the distance ``tol``)."""
     study = model.study
     t0 = time.perf_counter()
-    dh = sample_dh_range(chunk.start, chunk.stop, seed, study)
+    dh = sample_dh_range(chunk.start, chunk.stop, seed, study=study)
     t1 = time.perf_counter()
     truth, truth_rotvec = study.exact(dh)
     truth_step = step_pass(truth, model.nominal_mm, tol)
@@ -365,22 +363,22 @@ def evaluate(
     Returns
     -------
     report : dict
-        JSON-serialisable (plain ints, floats, lists): see the module docs and the README.
+        JSON-serialisable (plain ints, floats, lists): see the module docs and docs/cli.md.
     """
     if samples < 1:
-        raise ValueError(f"samples must be >= 1, got {samples}")
+        raise BadInput(f"samples must be >= 1, got {samples}")
     chunk = model.study.chunk(65536) if chunk is None else chunk
     if chunk < 1:
-        raise ValueError(f"chunk must be >= 1, got {chunk}")
+        raise BadInput(f"chunk must be >= 1, got {chunk}")
     training_seed = model.manifest.get("seed")
     if training_seed is not None and int(seed) == int(training_seed):
-        raise ValueError(
+        raise BadInput(
             f"evaluation seed {seed} is the training seed of {model.name}/{model.version}; "
             "choose another seed so the evaluation set is independent of the training pool"
         )
     tol = model.tolerance_mm if tolerance_mm is None else float(tolerance_mm)
     if not tol > 0:
-        raise ValueError(f"tolerance_mm must be > 0, got {tolerance_mm}")
+        raise BadInput(f"tolerance_mm must be > 0, got {tolerance_mm}")
 
     study = model.study
     runner = runner or InProcess(model)

@@ -11,7 +11,9 @@ queued request holds no body: uvicorn stops reading a connection whose request b
 app is not reading, so what waits is in the kernel's socket buffers, not in this process.
 
 The admission itself happens in :mod:`app.api.guard`, the first time a route reads the body;
-routes only say what they will answer with (:func:`declare_output`), and a route whose work
+routes only say what they will answer with (:func:`declare_output`), or that their body
+starts with a header of its own that says what it holds (:func:`declare_body`: an OIP binary
+request's JSON, read first and costed by :mod:`app.api.binary`), and a route whose work
 the body does not show (an analysis asked for in a small JSON body) reserves its own cost
 (:func:`reserve`). A reservation is held until the response has been sent, and past it while
 a worker thread abandoned at its deadline still runs (:mod:`app.api.limits`).
@@ -38,8 +40,8 @@ bound (as many numbers as its bytes allow at 4 bytes a number, at most the whole
 once it is in, :mod:`app.api.guard` counts its commas (at memory speed) and the hold is set
 to what that many numbers cost, which is judged against the budget like any estimate.
 
-One module (~430 lines) because the cost model, the budget and the per-request hold are
-one accounting: splitting them would put the same bytes in three places.
+The cost model, the budget and the per-request hold are one accounting of the same bytes:
+what a request is estimated at is what it holds and what the budget counts.
 """
 
 from __future__ import annotations
@@ -69,7 +71,9 @@ __all__ = [
     "Budget",
     "Hold",
     "Output",
+    "answer_bytes",
     "body_cost",
+    "declare_body",
     "declare_output",
     "estimate",
     "hold_of",
@@ -78,7 +82,7 @@ __all__ = [
     "retry_after",
 ]
 
-Output = Literal["json", "npz", "summary"]
+Output = Literal["json", "npz", "binary", "summary"]
 
 _MiB = 2**20
 # A request that held this much hands its freed memory back to the system when it ends
@@ -114,7 +118,8 @@ _SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), f
 # Scoring's out-of-domain fallback (app.scoring.score): a copy of each such trajectory and its
 # physics positions. Costed as if every trajectory were out of domain: a body cannot say.
 _FALLBACK = 1_450
-_OUTPUT = {"json": 9_000, "npz": 700, "summary": 0}  # per trajectory
+# per trajectory; binary: the OIP binary tensors, one copy of each output as NPZ writes it
+_OUTPUT = {"json": 9_000, "npz": 700, "binary": 700, "summary": 0}
 _PER_NUMBER = 56  # a JSON number parsed: a Python float in a list, and its float64 copy
 _MIN_BYTES_PER_NUMBER = 4  # "1.0," the shortest a client writes numbers (json.dumps: "1.0, ")
 _NPY_HEADER = 128  # what numpy.save writes before the data of an (N, 10, 15) array
@@ -144,7 +149,7 @@ def estimate(
     the (T, C) of the route's model, ``per_step_numbers`` its outputs' numbers per step.
     """
     values = shape[0] * shape[1]
-    per_step = shape[0] / SPEC_STUDY.n_steps * per_step_numbers / SPEC_NUMBERS_PER_STEP
+    per_step = _per_step(shape, per_step_numbers)
     scores = math.ceil(per_step * _SCORES)
     if npy is not None:
         n, converted = npy
@@ -158,8 +163,19 @@ def estimate(
             n = min(n, max_json_trajectories)
         array, decoding = values * 8, numbers * _PER_NUMBER
     scoring = n * (array + scores + math.ceil(per_step * _FALLBACK))
-    answering = n * (array + scores + math.ceil(per_step * _OUTPUT[output]))
+    answering = n * (array + scores + answer_bytes(output, shape, per_step_numbers))
     return _FIXED + body_bytes + max(body_bytes, decoding, scoring, answering)
+
+
+def answer_bytes(output: Output, shape: tuple[int, int] = SPEC_SHAPE, per_step_numbers: int = SPEC_NUMBERS_PER_STEP) -> int:
+    """One trajectory's answer as ``output``, for a model of ``shape`` (T, C) whose outputs
+    have ``per_step_numbers`` numbers a step."""
+    return math.ceil(_per_step(shape, per_step_numbers) * _OUTPUT[output])
+
+
+def _per_step(shape: tuple[int, int], per_step_numbers: int) -> float:
+    """The per-step terms of a model of ``shape`` against SPEC's, which they are calibrated on."""
+    return shape[0] / SPEC_STUDY.n_steps * per_step_numbers / SPEC_NUMBERS_PER_STEP
 
 
 def npy_header(prefix: bytes) -> tuple[int, tuple[int, ...], np.dtype[Any], bool] | None:
@@ -247,6 +263,10 @@ def body_cost(
 
     what = f"a JSON body of {size:,} bytes, answered as {output}"
     return BodyCost(json_cost(size), what, recost=json_cost)
+
+
+# (the body's first bytes, None before any has arrived; its Content-Length) → its estimate
+BodyCoster = Callable[[bytes | None, int | None], BodyCost]
 
 
 def retry_after(seconds: float) -> dict[str, str]:
@@ -370,7 +390,9 @@ class Hold:
     """What one request holds of the budget. Released when the request ends, or, while a
     worker thread still runs for it (``pin``), when the last such thread ends."""
 
-    __slots__ = ("budget", "cost", "ended", "output", "per_step_numbers", "pins", "reserved", "shape")
+    __slots__ = (
+        "budget", "cost", "coster", "ended", "header_bytes", "output", "per_step_numbers", "pins", "reserved", "shape"
+    )
 
     def __init__(self, budget: Budget) -> None:
         self.budget = budget
@@ -381,6 +403,9 @@ class Hold:
         self.output: Output = "json"
         self.shape: tuple[int, int] = SPEC_SHAPE  # the (T, C) of the route's model
         self.per_step_numbers = SPEC_NUMBERS_PER_STEP  # its outputs' numbers per step
+        # A body that starts with a header of its own (declare_body): its length, and its coster.
+        self.header_bytes: int | None = None
+        self.coster: BodyCoster | None = None
 
     def add(self, cost: int) -> None:
         self.cost += cost
@@ -428,6 +453,17 @@ def declare_output(
             hold.shape = shape
         if per_step_numbers is not None:
             hold.per_step_numbers = per_step_numbers
+
+
+def declare_body(request: Request, header_bytes: int, coster: BodyCoster) -> None:
+    """Tell the admission that the body starts with a header of ``header_bytes`` saying what
+    the rest holds (an OIP binary request's JSON), and how to cost it: the header is read
+    first (at most SMALL_BODY bytes of it), as an NPY header is, and ``coster(prefix,
+    declared length)`` is the estimate."""
+    hold = hold_of(request)
+    if hold is not None:
+        hold.header_bytes = header_bytes
+        hold.coster = coster
 
 
 async def reserve(request: Request, cost: int, what: str) -> None:

@@ -36,16 +36,16 @@ def load_served_model(
                 dict(bundle.manifest["rotation_model"]),
                 bundle.artifacts["preprocessing"],
                 bundle.artifacts["rotation_regressors"],
-                study,
-                bundle.manifest["fallback_std_deg"],
+                study=study,
+                fallback_std_mm=bundle.manifest["fallback_std_deg"],
             )
         surrogate = ATGPRegressor.from_parts(
             dict(bundle.manifest["model"]),
             bundle.artifacts["preprocessing"],
             bundle.artifacts["regressors"],
-            study,
-            bundle.manifest.get("fallback_std_mm"),
-            rotation,
+            study=study,
+            fallback_std_mm=bundle.manifest.get("fallback_std_mm"),
+            rotation=rotation,
         )
         nominal = np.asarray(bundle.manifest["nominal_mm"], dtype=np.float64).reshape(study.n_steps, 3)
         tolerance = float(bundle.manifest["tolerance_mm"])
@@ -53,4 +53,4 @@ def load_served_model(
         raise store.BundleInvalid(
             f"{where}: manifest or artifacts do not describe an ATGP model ({exc})"
         ) from None
-    return ServedModel(bundle.name, bundle.version, surrogate, nominal, tolerance, bundle.manifest, study)
+    return ServedModel(bundle.name, bundle.version, surrogate, nominal, tolerance, bundle.manifest, study=study)

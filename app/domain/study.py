@@ -1,4 +1,4 @@
-"""Studies (STUDY.md): the user's arm, path, uncertainty and tolerances, read and checked.
+"""Studies (docs/study-format.md): the user's arm, path, uncertainty and tolerances, read and checked.
 
 A study file is parsed by :func:`load_study` (or :meth:`Study.from_dict`) into a frozen
 :class:`Study`, which then answers everything the rest of the product asks of "the
@@ -7,7 +7,8 @@ the exact kinematics of its arm (a DH table in either convention or a URDF chain
 tool), the spreads of its uncertain columns, the bounds a DH matrix must keep
 (:meth:`Study.check_dh`), and a canonical JSON form for manifests (:meth:`Study.to_dict`),
 which holds a URDF robot's text so that a bundle never needs the file. :data:`SPEC_STUDY`
-is SPEC's problem as a study, the built-in default.
+is SPEC's problem as a study: the command line's default. Below the command line every
+function takes its study as a required argument, so that none silently means the UR5.
 
 Every problem with a file is a :class:`StudyError` whose message is one line naming the key.
 The file's keys and types are :mod:`app.domain.studyfile`'s; the columns and the chain they
@@ -39,6 +40,7 @@ from app.domain.studyfile import (
     Spread,
     StudyError,
     StudyFile,
+    Tolerance,
     UrdfRobot,
     UrdfRobotFile,
     check_limits,
@@ -59,6 +61,7 @@ __all__ = [
     "Spread",
     "Study",
     "StudyError",
+    "Tolerance",
     "Tool",
     "UrdfRobot",
     "load_study",

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from app.domain.columns import FIELDS, Column
 from app.domain.urdf import UrdfError, UrdfJoint, read_chain
@@ -27,6 +27,7 @@ __all__ = [
     "TOLERANCE_MAX_MM",
     "Spread",
     "StudyError",
+    "Tolerance",
     "UrdfRobot",
     "check_limits",
     "parse_path",
@@ -37,6 +38,8 @@ __all__ = [
 ANGLE_LIMIT_DEG = 360.0  # |angle| ≤ 360 deg, every theta and alpha
 LENGTH_MAX_MM = 10_000.0  # |length| ≤ 10 m
 TOLERANCE_MAX_MM = 1e6  # p_fail squares the tolerance; beyond this nothing is meaningful
+# A step tolerance in mm, wherever one is given: a study, a request, a setting, a flag.
+Tolerance = Annotated[float, AllowInfNan(False), Field(gt=0, le=TOLERANCE_MAX_MM)]
 ORIENTATION_MAX_DEG = 180.0  # no rotation is further than this from another
 
 
@@ -101,7 +104,7 @@ class StudyFile(_Strict):
     robot: str | dict[str, Any]  # a preset name, or checked as DHRobotFile or UrdfRobotFile
     path: list[Any] | dict[str, Any]  # rows, checked as _ROWS, or checked as LineFile
     uncertainty: dict[str, SpreadFile]
-    tolerance_mm: _Finite = Field(gt=0, le=TOLERANCE_MAX_MM)
+    tolerance_mm: Tolerance
     tool: ToolFile | None = None
     orientation_tolerance_deg: _Finite | None = Field(None, gt=0, le=ORIENTATION_MAX_DEG)
 

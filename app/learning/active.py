@@ -15,6 +15,11 @@ target is met. Rules:
     AK-MCS's learning function on the failure margin: ``U = |tolerance − deviation| / σ``
     per step (σ: predictive std of the deviation, to first order), the smallest over the
     steps per trajectory; label the smallest U; stop when every U is above ``stop_u``.
+
+Those targets are for labels from the study's own FK. With measured labels (``prior: dh``)
+the loop stops on :mod:`app.learning.stopping`'s ``settled`` rule instead, whatever the
+selection. Either way it never stops by its rule below ``min_labels`` and always at
+``max_labels``; :attr:`LoopResult.stop` records why it stopped and at what figures.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.failure import deviation_mm
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import Study
 from app.learning.blas import single_threaded_blas
 from app.learning.config import TrainConfig
 from app.learning.features import choose_features
@@ -36,6 +41,7 @@ from app.learning.long_paths import LOOP_STEPS, fit_every_step, loop_steps
 from app.learning.model import ATGPRegressor, Features, Prepared, Prior
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.source_domain import synthetic_source
+from app.learning.stopping import StopCheck, check_selection_target, check_settled, stop_rule
 
 __all__ = ["Iteration", "LoopResult", "resolve_prior", "run_active_loop", "selection_scores"]
 
@@ -45,9 +51,17 @@ Labeller = Callable[[NDArray[np.intp]], NDArray[np.float64]]
 @dataclass(frozen=True)
 class Iteration:
     labels: int  # target samples in the training set at this fit
-    criterion: float  # the rule's figure over the remaining candidates (mm, or U)
+    criterion: float  # the stop rule's figure (mm, U, or for settled its largest figure/threshold)
     chosen: int | None  # pool index labelled next (None: stopped)
     seconds: float  # since the loop started
+    check: StopCheck | None = None  # the stop rule's figures and thresholds at this fit
+
+    def as_dict(self) -> dict[str, Any]:
+        """The manifest's history entry; the settled rule's figures where it applies."""
+        out = {k: v for k, v in asdict(self).items() if k != "check"}
+        if self.check is not None and self.check.rule == "settled":
+            out["figures"] = dict(self.check.figures)
+        return out
 
 
 @dataclass
@@ -55,9 +69,22 @@ class LoopResult:
     model: ATGPRegressor
     labelled: NDArray[np.intp]
     history: list[Iteration] = field(default_factory=list)
-    stopped: str = "budget"
+    stopped: str = "budget"  # "target" (the rule) or "budget" (the ceiling or an exhausted pool)
     source_samples: int = 0
     candidates: int = 0
+    reason: str = "budget"  # why it stopped: "target" (the rule is met), "budget", "pool" (all labelled)
+
+    @property
+    def stop(self) -> dict[str, Any]:
+        """Why the loop stopped, after how many labels, and the rule's figures and thresholds there."""
+        check = self.history[-1].check if self.history else None
+        return {
+            "reason": self.reason,
+            "labels": len(self.labelled),
+            "rule": None if check is None else check.rule,
+            "criterion": {} if check is None else dict(check.figures),
+            "threshold": {} if check is None else dict(check.thresholds),
+        }
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -65,7 +92,8 @@ class LoopResult:
             "source_samples": self.source_samples,
             "candidates": self.candidates,
             "stopped": self.stopped,
-            "history": [asdict(it) for it in self.history],
+            "stop": self.stop,
+            "history": [it.as_dict() for it in self.history],
             "seconds": self.history[-1].seconds if self.history else 0.0,
         }
 
@@ -130,7 +158,9 @@ def run_active_loop(
     label: Labeller,
     pool_truth_mm: NDArray[np.float64] | None = None,
     progress: Callable[[Iteration], None] | None = None,
-    study: Study = SPEC_STUDY,
+    *,
+    study: Study,
+    fitted: Callable[[ATGPRegressor], None] | None = None,
     label_rotation: Labeller | None = None,
 ) -> LoopResult:
     """Train an :class:`ATGPRegressor` by active enrichment from a candidate pool.
@@ -139,6 +169,9 @@ def run_active_loop(
     it is called once for the initial design, then once per labelled sample.
     ``pool_truth_mm`` is needed by the ``max_error`` rule only. ``features: auto`` is
     resolved here, once the chain is fitted (:func:`app.learning.features.choose_features`).
+    ``fitted`` sees every fitted model, before its iteration reaches ``progress``: the model
+    of the labels so far, when ``label`` then fails (a campaign asking for what it has not
+    measured).
 
     The chain is fitted once and fixed, so the candidates' model inputs are built once
     (:meth:`ATGPRegressor.prepare`) and every iteration scores all candidates, the labelled
@@ -155,14 +188,15 @@ def run_active_loop(
 
     A study of more than :data:`app.learning.long_paths.LOOP_STEPS` steps runs the loop on
     that many of them and fits the labelled trajectories on every step at the end
-    (:mod:`app.learning.long_paths`).
+    (:mod:`app.learning.long_paths`); ``fitted`` then sees models of every step only: the
+    final one, or the one of the labels so far when ``label`` fails.
     """
     if study.orientation and label_rotation is None:
         raise ValueError(f"study {study.name} has an orientation tolerance: the loop needs the labels' rotation vectors")
     with single_threaded_blas():
         if study.n_steps <= LOOP_STEPS:
-            return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study, label_rotation)
-        return _run_on_loop_steps(config, pool_dh, label, pool_truth_mm, progress, study, label_rotation)
+            return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study, fitted, label_rotation)
+        return _run_on_loop_steps(config, pool_dh, label, pool_truth_mm, progress, study, fitted, label_rotation)
 
 
 class _Asked:
@@ -189,28 +223,47 @@ def _run_on_loop_steps(
     pool_truth_mm: NDArray[np.float64] | None,
     progress: Callable[[Iteration], None] | None,
     study: Study,
+    fitted: Callable[[ATGPRegressor], None] | None,
     label_rotation: Labeller | None,
 ) -> LoopResult:
     """The loop on :func:`loop_steps`' rows of a long path, then its labelled trajectories
-    fitted on every step (:func:`fit_every_step`)."""
+    fitted on every step (:func:`fit_every_step`).
+
+    The loop's own models are of those rows only, so ``fitted`` sees models of every step:
+    the final one, or, when ``label`` fails, the one of the labels so far."""
     steps = loop_steps(study.n_steps)
     asked, asked_rotation = _Asked(label), None if label_rotation is None else _Asked(label_rotation)
-    result = _run_active_loop(
-        config,
-        pool_dh[:, steps],
-        asked.at(steps),
-        None if pool_truth_mm is None else pool_truth_mm[:, steps],
-        progress,
-        study.at_steps(steps),
-        None if asked_rotation is None else asked_rotation.at(steps),
-    )
+    last: list[ATGPRegressor] = []  # the loop's latest model, when ``fitted`` wants one
+
+    def keep(model: ATGPRegressor) -> None:
+        last[:] = [model]
+
+    try:
+        result = _run_active_loop(
+            config,
+            pool_dh[:, steps],
+            asked.at(steps),
+            None if pool_truth_mm is None else pool_truth_mm[:, steps],
+            progress,
+            study.at_steps(steps),
+            None if fitted is None else keep,
+            None if asked_rotation is None else asked_rotation.at(steps),
+        )
+    except Exception:
+        if fitted is not None and last:  # the labels asked so far, answered: those of the latest fit
+            labelled = np.array(list(asked.known), dtype=np.intp)
+            fitted(fit_every_step(config, last[-1], pool_dh, pool_truth_mm, pool_dh[labelled], asked(labelled), study=study))
+        raise
     loop_model = result.model
     rotation = None
     if asked_rotation is not None and loop_model.rotation_ is not None:
         rotation = (asked_rotation(result.labelled), loop_model.rotation_.features)
     result.model = fit_every_step(
-        config, loop_model, pool_dh, pool_truth_mm, pool_dh[result.labelled], asked(result.labelled), study, rotation
-    )
+        config, loop_model, pool_dh, pool_truth_mm, pool_dh[result.labelled], asked(result.labelled),
+        study=study, rotation=rotation,
+    )  # fmt: skip
+    if fitted is not None:
+        fitted(result.model)
     return result
 
 
@@ -245,6 +298,7 @@ def _run_active_loop(
     pool_truth_mm: NDArray[np.float64] | None,
     progress: Callable[[Iteration], None] | None,
     study: Study,
+    fitted: Callable[[ATGPRegressor], None] | None,
     label_rotation: Labeller | None,
 ) -> LoopResult:
     start = time.perf_counter()
@@ -257,7 +311,7 @@ def _run_active_loop(
     source_dh, source_mm = (None, None)
     if config.source_samples and prior == "none":  # with the DH model as prior, it is the source
         source_dh, source_mm = synthetic_source(
-            chain, config.source_samples, config.source_noise_std_mm, config.seed, study
+            chain, config.source_samples, config.source_noise_std_mm, config.seed, study=study
         )
     features: Features
     if config.features != "auto":
@@ -290,6 +344,8 @@ def _run_active_loop(
         ).fit(pool_dh[labelled], labels, source_dh, source_mm)
         if prepared is None:
             prepared = model.prepare(pool_dh[candidates])
+        if fitted is not None:
+            fitted(model)
         n_remaining = len(candidates) - len(labelled)
         scores = _prepared_scores(model, prepared, config.selection, study.tolerance_mm, truth)
         scores[is_labelled] = -np.inf
@@ -298,23 +354,26 @@ def _run_active_loop(
             criterion = float("nan")
         else:
             criterion = float(-scores[best]) if config.selection == "u" else float(scores[best])
-        # A std target is met only by a model the targets determine: an undetermined
+        # A target is met only by a model the targets determine: an undetermined
         # regressor's std is a prior's (or, for taylor's, the float64 floor), not an estimate.
-        met = bool(model.determined_.all()) and (
-            (config.selection == "max_std" and config.stop_std_mm is not None and criterion < config.stop_std_mm)
-            or (config.selection == "u" and config.stop_u is not None and criterion > config.stop_u)
-        )
+        determined = bool(model.determined_.all())
+        if stop_rule(config, model) == "settled":
+            check = check_settled(config, model, prepared, study, best if n_remaining else None, determined)
+        else:
+            check = check_selection_target(config, criterion, determined)
+        met = check.met and len(labelled) >= (config.min_labels or 0)
         if study.orientation and (met or len(labelled) >= config.max_labels or n_remaining == 0):
-            met = rotation.fit(model, pool_dh, labelled) and met
+            met = rotation.fit(model, pool_dh, labelled) and met  # and the rotation model, determined
         done = met or len(labelled) >= config.max_labels or n_remaining == 0
         chosen = None if done else int(candidates[best])
-        iteration = Iteration(len(labelled), criterion, chosen, time.perf_counter() - start)
+        iteration = Iteration(len(labelled), check.criterion, chosen, time.perf_counter() - start, check)
         result.history.append(iteration)
         if progress is not None:
             progress(iteration)
         if done:
             result.model, result.labelled = model, labelled
             result.stopped = "target" if met else "budget"
+            result.reason = "target" if met else ("budget" if len(labelled) >= config.max_labels else "pool")
             return result
         assert chosen is not None
         is_labelled[best] = True

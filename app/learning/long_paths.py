@@ -56,6 +56,7 @@ def fit_every_step(
     pool_truth_mm: NDArray[np.float64] | None,
     labelled_dh: NDArray[np.float64],
     labels: NDArray[np.float64],
+    *,
     study: Study,
     rotation: tuple[NDArray[np.float64], Features] | None = None,
 ) -> ATGPRegressor:
@@ -65,7 +66,7 @@ def fit_every_step(
     chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(pool_dh, pool_truth_mm)
     source_dh = source_mm = None
     if config.source_samples and loop_model.prior == "none":
-        source_dh, source_mm = synthetic_source(chain, config.source_samples, config.source_noise_std_mm, config.seed, study)
+        source_dh, source_mm = synthetic_source(chain, config.source_samples, config.source_noise_std_mm, config.seed, study=study)
     model = ATGPRegressor(chain=chain, study=study, **loop_model.get_model_params())
     model.fit(labelled_dh, labels, source_dh, source_mm)
     if rotation is not None:

@@ -18,12 +18,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.bundles import store
-from app.domain.study import SPEC_STUDY, Study
+from app.domain.study import Study
 from app.domain.uncertainty import sample_dh
+from app.errors import BadInput
 from app.files.datasets import DataError, check_measured, load_labelled, load_rotations
 from app.learning.active import Iteration, LoopResult, run_active_loop
 from app.learning.config import TrainConfig
 from app.learning.long_paths import candidate_pool_size
+from app.learning.model import ATGPRegressor
 from app.runs.labels import LabelError, LabelSource
 
 __all__ = ["Trained", "run_training", "train"]
@@ -43,7 +45,8 @@ def train(
     store_dir: Path,
     target_data: Path | None = None,
     progress: Callable[[Iteration], None] | None = None,
-    study: Study = SPEC_STUDY,
+    *,
+    study: Study,
     name: str | None = None,
     labels: LabelSource | None = None,
 ) -> store.Bundle:
@@ -51,47 +54,55 @@ def train(
     the config's); returns it. See :func:`run_training` for ``target_data`` and ``labels``."""
     name = name or config.name
     store.check_name(name)  # refuse a name publish would refuse before training, not after
-    trained = run_training(config, study, target_data, labels, progress)
+    trained = run_training(config, study=study, target_data=target_data, labels=labels, progress=progress)
     return store.publish(store_dir, name, trained.artifacts, trained.manifest)
 
 
 def run_training(
     config: TrainConfig,
-    study: Study = SPEC_STUDY,
+    *,
+    study: Study,
     target_data: Path | None = None,
     labels: LabelSource | None = None,
     progress: Callable[[Iteration], None] | None = None,
+    fitted: Callable[[ATGPRegressor], None] | None = None,
 ) -> Trained:
     """The active loop on ``study`` and the manifest of its model, nothing written.
 
     ``target_data``: an NPZ of ``dh`` and ``position_mm`` to pick from instead of simulated
     candidates. ``labels``: measures the simulated candidates the loop picks instead of
     the study's FK; its failures (:class:`~app.runs.labels.LabelError`) propagate.
+    ``fitted`` sees every model the loop fits (:func:`~app.learning.active.run_active_loop`).
+    The manifest's ``training.stop`` says why the loop stopped (``reason``: ``target``,
+    ``budget`` or ``pool``), after how many ``labels``, and the rule's figures
+    (``criterion``) against their ``threshold``.
     """
     if target_data is not None and labels is not None:
-        raise ValueError("give either target data or a label source, not both")
+        raise BadInput("give either target data or a label source, not both")
     if labels is not None and study.orientation:
-        raise ValueError(
+        raise BadInput(
             f"study {study.name} has an orientation tolerance, and a label source measures positions only: "
             "train it on simulated labels or --target-data with rotvec_deg"
         )
     if labels is not None and config.selection == "max_error":
-        raise ValueError(
+        raise BadInput(
             "selection max_error needs every candidate's true position, and a label source measures "
             "only what the loop picks: choose selection max_std or u"
         )
+    if not study.uncertain_columns:
+        raise BadInput(f"study {study.name} has no uncertain column: there is nothing to learn")
     start = time.perf_counter()
     pool_rot = None
     if target_data is not None:
-        pool_dh, pool_mm = load_labelled(target_data, study)
-        pool_rot = load_rotations(target_data, len(pool_dh), study) if study.orientation else None
+        pool_dh, pool_mm = load_labelled(target_data, study=study)
+        pool_rot = load_rotations(target_data, len(pool_dh), study=study) if study.orientation else None
         if len(pool_dh) < config.max_labels:
-            raise ValueError(
+            raise DataError(
                 f"{target_data}: {len(pool_dh)} trajectories, fewer than max_labels={config.max_labels}"
             )
         source = str(target_data)
     else:
-        pool_dh = sample_dh(candidate_pool_size(config, study), config.seed, study)
+        pool_dh = sample_dh(candidate_pool_size(config, study), config.seed, study=study)
         pool_mm = None
         source = f"simulated, seed {config.seed}"
     calls: list[int] = []
@@ -113,8 +124,9 @@ def run_training(
     if config.selection == "max_error":  # the paper's oracle needs every candidate's truth
         truth = pool_mm if pool_mm is not None else study.forward_kinematics(pool_dh)
     result = run_active_loop(
-        config, pool_dh, label, truth, progress, study, label_rotation if study.orientation else None
-    )
+        config, pool_dh, label, truth, progress, study=study, fitted=fitted,
+        label_rotation=label_rotation if study.orientation else None,
+    )  # fmt: skip
     model = result.model
     chain = model.chain_
     summary = result.summary() | {

@@ -24,7 +24,7 @@ OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientatio
 @pytest.mark.parametrize(("name", "prefix"), [("default", "/v1"), ("default", "/v1/models/default"), ("ur10e-place", "/v1/models/ur10e-place")])
 def test_served_values_equal_score_on_trained_bundles(two_study_store: Path, name: str, prefix: str) -> None:
     model = load_served_model(two_study_store, name)
-    dh = sample_dh(64, 11, model.study)
+    dh = sample_dh(64, 11, study=model.study)
     expected = score(model, dh, 1.0)
     with TestClient(create_app(Settings(store=two_study_store))) as client:
         manifest = client.get(f"{prefix}/model" if prefix == "/v1" else prefix).json()
@@ -73,7 +73,7 @@ def test_an_orientation_model_serves_its_rotations_on_every_route(orientation_st
     study = model.study
     names = [o.name for o in outputs_of(study)]
     assert {"rotvec_deg", "rotvec_std_deg", "rotation_deg"} < set(names)
-    dh = sample_dh(16, 4, study)
+    dh = sample_dh(16, 4, study=study)
     expected = score(model, dh)
     with TestClient(create_app(Settings(store=orientation_store))) as client:
         single = client.post("/v1/predict", json={"dh": dh[0].tolist()}).json()

@@ -53,7 +53,7 @@ def test_a_urdf_arm_with_a_tool_and_an_orientation_tolerance_end_to_end(
     assert code == 0
     with np.load(data) as f:
         assert f["rotvec_deg"].shape == (60, 6, 3)
-        np.testing.assert_array_equal(f["rotvec_deg"], study.rotvec_deg(sample_dh(60, 3, study)))
+        np.testing.assert_array_equal(f["rotvec_deg"], study.rotvec_deg(sample_dh(60, 3, study=study)))
     config = tmp_path / "small.json"
     config.write_text(json.dumps({"pool_size": 600}))
     code, out, err = run(capsys, "train", "--study", str(study_file), "--config", str(config), "--store", str(st))

@@ -71,7 +71,7 @@ def _random_path(study: Study, rng: np.random.Generator, rows: int) -> list[list
 
 
 def test_the_chain_of_a_standard_table_equals_the_specialised_fk() -> None:
-    dh = sample_dh(500, 3)
+    dh = sample_dh(500, 3, study=SPEC_STUDY)
     dh[:100] += np.random.default_rng(0).normal(0.0, 5.0, dh[:100].shape) * (np.arange(15) < 6)  # far from nominal too
     np.testing.assert_allclose(SPEC_STUDY.chain.position(dh), forward_kinematics(dh), rtol=0, atol=FK_TOL_MM)
     assert SPEC_STUDY.layout is not None  # SPEC's study keeps the specialised path
@@ -145,7 +145,7 @@ def test_a_tool_with_uncertain_columns_matches_roboticstoolbox(robot: str) -> No
          "uncertainty": spreads, "tolerance_mm": 1.0, "tool": TOOL}
     )  # fmt: skip
     assert study.columns[-6:] == ("tool.x", "tool.y", "tool.z", "tool.roll", "tool.pitch", "tool.yaw")
-    _compare_with_rtb_dh(study, sample_dh(3, 4, study))
+    _compare_with_rtb_dh(study, sample_dh(3, 4, study=study))
 
 
 def test_a_standard_table_with_a_modified_convention_is_another_arm() -> None:

@@ -9,18 +9,19 @@ from typing import Any
 import numpy as np
 import pytest
 
+from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import simulate
 from app.files.datasets import DataError, check_dh, load_dh, load_labelled
 
 
 @pytest.fixture(scope="module")
 def data() -> tuple[np.ndarray, np.ndarray]:
-    return simulate(6, 2)
+    return simulate(6, 2, study=SPEC_STUDY)
 
 
 def _refused(call: Any, *args: Any, match: str) -> str:
     with pytest.raises(DataError, match=match) as info:
-        call(*args)
+        call(*args, study=SPEC_STUDY)
     message = str(info.value)
     assert "\n" not in message
     return message
@@ -29,24 +30,24 @@ def _refused(call: Any, *args: Any, match: str) -> str:
 def test_good_npz_loads(tmp_path: Path, data: tuple[np.ndarray, np.ndarray]) -> None:
     path = tmp_path / "good.npz"
     np.savez(path, dh=data[0], position_mm=data[1])
-    dh, pos = load_labelled(path)
+    dh, pos = load_labelled(path, study=SPEC_STUDY)
     assert dh.dtype == pos.dtype == np.float64
     np.testing.assert_array_equal(dh, data[0])
     np.testing.assert_array_equal(pos, data[1])
-    np.testing.assert_array_equal(load_dh(path), data[0])
+    np.testing.assert_array_equal(load_dh(path, study=SPEC_STUDY), data[0])
 
 
 def test_npy_is_memory_mapped(tmp_path: Path, data: tuple[np.ndarray, np.ndarray]) -> None:
     path = tmp_path / "dh.npy"
     np.save(path, data[0])
-    loaded = load_dh(path)
+    loaded = load_dh(path, study=SPEC_STUDY)
     assert isinstance(loaded, np.memmap)
     np.testing.assert_array_equal(loaded, data[0])
 
 
 def test_integer_dh_is_accepted_as_float() -> None:
     dh = np.zeros((2, 10, 15), dtype=np.int32) + 7
-    out = check_dh(dh)
+    out = check_dh(dh, study=SPEC_STUDY)
     assert out.dtype == np.float64 and np.all(out == 7.0)
 
 
@@ -94,8 +95,8 @@ def test_labelled_refuses_bad_arrays(tmp_path: Path, data: tuple[np.ndarray, np.
         ({"dh": dh, "position_mm": pos[:5]}, r"\(6, 10, 3\)"),
         ({"dh": dh, "position_mm": pos[..., :2]}, r"\(6, 10, 3\)"),
         ({"dh": dh.astype(np.complex64), "position_mm": pos}, "complex"),
-        ({"dh": dh, "position_mm": pos.astype(np.complex128)}, "position_mm must be a float array"),
-        ({"dh": dh, "position_mm": np.full(pos.shape, "x")}, "position_mm must be a float array"),
+        ({"dh": dh, "position_mm": pos.astype(np.complex128)}, "position_mm: expected dtype float64"),
+        ({"dh": dh, "position_mm": np.full(pos.shape, "x")}, "position_mm: expected dtype float64"),
         ({"dh": dh[:0], "position_mm": pos[:0]}, "no trajectories"),
     ]
     for arrays, match in cases:
@@ -103,7 +104,7 @@ def test_labelled_refuses_bad_arrays(tmp_path: Path, data: tuple[np.ndarray, np.
     bad_dh, bad_pos = dh.copy(), pos.copy()
     bad_dh[5, 9, 0], bad_pos[2, 1, 2] = np.nan, np.inf
     _refused(load_labelled, _npz(tmp_path, dh=bad_dh, position_mm=pos), match="dh: trajectory 5, step 9: theta1 must be a finite number, got nan")
-    _refused(load_labelled, _npz(tmp_path, dh=dh, position_mm=bad_pos), match="position_mm contains NaN")
+    _refused(load_labelled, _npz(tmp_path, dh=dh, position_mm=bad_pos), match=r"position_mm: trajectory 2, step 1: not a finite number \(\[.*, inf\]\)")
 
 
 @pytest.mark.parametrize(

@@ -31,12 +31,12 @@ def test_the_loop_steps_and_the_pool_cap() -> None:
 
 def test_a_long_path_is_learnt_on_every_step_from_the_loops_labels() -> None:
     study = _long(80)
-    trained = run_training(load_config("default", pool_size=600), study)
+    trained = run_training(load_config("default", pool_size=600), study=study)
     model, t = trained.result.model, trained.manifest["training"]
     assert len(model.regressors_) == 3 * 80 and model.study == study
     assert t["target_labels"] <= 30 and t["stopped"] == "target"
     assert all(len(it) for it in t["history"])
-    dh = sample_dh(400, 9, study)
+    dh = sample_dh(400, 9, study=study)
     mean, std = model.predict(dh, return_std=True)
     error = np.abs(mean - study.forward_kinematics(dh))
     assert error.max() < 1e-3 and 0.85 < np.mean(error <= 1.96 * std) <= 1.0

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import sys
 import time
 from collections.abc import Iterator
@@ -99,11 +100,29 @@ def _model_identity(model: ServedModel, chunk: Chunk) -> tuple[int, int]:
 @pytest.fixture(scope="module")
 def client() -> Iterator[Any]:
     with (
-        LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+            scheduler_kwargs={"dashboard_address": ":0"},  # 8787 may be another cluster's
+        ) as cluster,
         Client(cluster) as c,
     ):
         c.wait_for_workers(2, timeout=120)
         yield c
+
+
+@pytest.mark.slow
+def test_a_local_cluster_starts_while_another_holds_the_default_http_port(default_store: Path) -> None:
+    """Dask's default scheduler port for HTTP, 8787, taken (by us, or by another cluster):
+    ``--cluster local`` takes a free one, without the warning (an error under pytest)."""
+    model = load_served_model(default_store)
+    with socket.socket() as sock:
+        try:
+            sock.bind(("0.0.0.0", 8787))
+            sock.listen()
+        except OSError:
+            pass  # another process has it: the same case
+        with open_runner("local:1", model, default_store) as runner:
+            assert len(set(runner.map(_model_identity, chunks(4, 2)))) == 1
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +134,7 @@ def on_cluster(client: Any, default_store: Path) -> OnCluster:
 @pytest.fixture(scope="module")
 def dh_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("cluster") / "dh.npy"
-    np.save(path, sample_dh(5000, 21))
+    np.save(path, sample_dh(5000, 21, study=SPEC_STUDY))
     return path
 
 
@@ -141,12 +160,12 @@ def test_zarr_and_summary_on_the_cluster_equal_one_process(
     import zarr
 
     model = load_served_model(default_store)
-    source = open_dh(dh_file, model.study)
+    source = open_dh(dh_file, study=model.study)
     reference = tmp_path / "one.npz"
     one = score_file(model, source, reference, chunk=1024)
     many = score_file(model, source, tmp_path / "many.zarr", chunk=1024, runner=on_cluster)
     zarr.create_array(str(tmp_path / "in.zarr"), data=np.load(dh_file), chunks=(1024, 10, 15))
-    from_zarr = open_dh(tmp_path / "in.zarr", model.study)
+    from_zarr = open_dh(tmp_path / "in.zarr", study=model.study)
     summary_only = score_file(model, from_zarr, None, chunk=1024, runner=on_cluster)  # read by the workers
     assert one == many == summary_only
     group = zarr.open_group(str(tmp_path / "many.zarr"), mode="r")
@@ -174,11 +193,11 @@ def test_evaluate_on_the_cluster_equals_one_process(on_cluster: OnCluster, defau
 def test_a_bad_value_in_a_later_chunk_names_its_trajectory(
     on_cluster: OnCluster, default_store: Path, tmp_path: Path
 ) -> None:
-    dh = sample_dh(3000, 5)
+    dh = sample_dh(3000, 5, study=SPEC_STUDY)
     dh[2345, 4, 1] = np.nan
     np.save(tmp_path / "bad.npy", dh)
     model = load_served_model(default_store)
-    source = open_dh(tmp_path / "bad.npy", model.study)
+    source = open_dh(tmp_path / "bad.npy", study=model.study)
     with pytest.raises(DataError, match=r"trajectory 2345, step 4: .* must be a finite number") as info:
         score_file(model, source, tmp_path / "out.zarr", chunk=500, runner=on_cluster)
     assert "\n" not in str(info.value)
@@ -196,8 +215,8 @@ def test_a_worker_that_cannot_verify_fails_the_run(
     with pytest.raises(store.BundleInvalid, match=r"regressors\.joblib") as info:
         OnCluster(on_cluster.client, replace(shipment, files=files, manifest_sha256="tampered"), "test")
     assert "\n" not in str(info.value) and "sha256 mismatch" in str(info.value)
-    np.save(tmp_path / "dh.npy", sample_dh(600, 3))
-    source = open_dh(tmp_path / "dh.npy", model.study)
+    np.save(tmp_path / "dh.npy", sample_dh(600, 3, study=SPEC_STUDY))
+    source = open_dh(tmp_path / "dh.npy", study=model.study)
     monkeypatch.setattr(OnCluster, "_load_on", lambda self, addresses: None)  # as workers that join later
     late = OnCluster(on_cluster.client, replace(shipment, files=files, manifest_sha256="tampered-late"), "test")
     with pytest.raises(store.BundleInvalid, match=r"regressors\.joblib"):
@@ -212,7 +231,7 @@ def test_a_killed_worker_is_replaced_and_the_result_is_the_same(
     import zarr
 
     model = load_served_model(default_store)
-    source = open_dh(dh_file, model.study)
+    source = open_dh(dh_file, study=model.study)
     undisturbed = score_file(model, source, tmp_path / "calm.zarr", chunk=250, runner=on_cluster)
     before = set(client.run(os.getpid).values())
     killed: list[int] = []

@@ -60,7 +60,7 @@ def test_not_ready_is_live_but_503(make_client: MakeClient) -> None:
 
 
 def test_server_metadata(client: TestClient) -> None:
-    assert client.get("/v2").json() == {"name": "ur5-atgp", "version": "0.1.0", "extensions": []}
+    assert client.get("/v2").json() == {"name": "ur5-atgp", "version": "0.1.0", "extensions": ["binary_tensor_data", "model_repository"]}
 
 
 def test_model_metadata_and_readiness(client: TestClient, served_model: ServedModel) -> None:
@@ -203,8 +203,8 @@ def test_infer_malformed_and_unsupported(client: TestClient) -> None:
     assert_oip_error(
         client.post(INFER, content=b"x", headers={"Content-Type": "text/plain"}), 415, "Content-Type"
     )
-    binary = client.post(INFER, content=b"{}", headers={"Inference-Header-Content-Length": "2"})
-    assert_oip_error(binary, 400, "binary tensor data extension")
+    binary = client.post(INFER, content=b"{}", headers={"Inference-Header-Content-Length": "3"})
+    assert_oip_error(binary, 400, "Inference-Header-Content-Length is 3 bytes, beyond the body's 2")
     assert_oip_error(
         client.post("/v2/models/other/infer", json={"inputs": [tensor(perturbed(1))]}), 404, "unknown model"
     )
