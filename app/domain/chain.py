@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 __all__ = ["CHUNK_POSES", "Chain", "Motion", "rotvec_deg"]
 
@@ -184,5 +183,9 @@ def rotvec_deg(nominal: NDArray[np.float64], rotation: NDArray[np.float64]) -> N
     flat = delta.reshape(-1, 3, 3)
     if not len(flat):
         return np.empty((*shape, 3))
+    # Imported here: only exact rotations need it (training, evaluation, simulate, the
+    # out-of-domain fallback), so that reading a study or starting the CLI imports no scipy.
+    from scipy.spatial.transform import Rotation
+
     out = Rotation.from_matrix(flat).as_rotvec(degrees=True)
     return np.asarray(out, dtype=np.float64).reshape(*shape, 3)

@@ -66,13 +66,26 @@ class DHRobotFile(_Strict):
     convention: Literal["standard", "modified"] = "standard"
 
 
+class UrdfJointFile(_Strict):
+    """One joint of a parsed chain, as :meth:`UrdfRobot.to_dict` writes it (metres, radians)."""
+
+    name: str = Field(min_length=1)
+    type: Literal["revolute", "continuous", "fixed"]
+    xyz_m: _Triple
+    rpy_rad: _Triple
+    axis: _Triple
+    limit_rad: Annotated[list[_Finite], Field(min_length=2, max_length=2)] | None = None
+
+
 class UrdfRobotFile(_Strict):
     urdf: str = Field(min_length=1)
     base: str = Field(min_length=1)
     tip: str = Field(min_length=1)
-    # what a bundle or campaign writes, so that the study travels with its URDF
+    # what a bundle or campaign writes, so that the study travels with its URDF: the text
+    # and its hash, and the chain parsed from it, which is used without parsing the text again
     urdf_sha256: str | None = Field(None, pattern=r"^[0-9a-f]{64}$")
     urdf_text: str | None = None
+    chain: list[UrdfJointFile] | None = Field(None, min_length=1)
 
 
 class ToolFile(_Strict):
@@ -153,21 +166,37 @@ def parse_path(value: list[Any] | dict[str, Any], n: int) -> tuple[tuple[float, 
 
 class UrdfRobot:
     """A URDF robot: the file's name, its text (kept whole: a bundle never needs the file),
-    the SHA-256 of its bytes, and the chain from ``base`` to ``tip``."""
+    the SHA-256 of its bytes, and the chain from ``base`` to ``tip``: parsed from the text
+    (:func:`app.domain.urdf.read_chain`), or given as parsed before (``joints``)."""
 
-    def __init__(self, file: str, base: str, tip: str, text: str) -> None:
+    def __init__(self, file: str, base: str, tip: str, text: str, joints: tuple[UrdfJoint, ...] | None = None) -> None:
         self.file, self.base, self.tip, self.text = file, base, tip, text
         data = text.encode("utf-8")
         self.sha256 = hashlib.sha256(data).hexdigest()
-        try:
-            self.joints: tuple[UrdfJoint, ...] = read_chain(data, base, tip)
-        except UrdfError as exc:
-            raise StudyError(f"robot.urdf: {file}: {exc}") from None
+        if joints is None:
+            try:
+                joints = read_chain(data, base, tip)
+            except UrdfError as exc:
+                raise StudyError(f"robot.urdf: {file}: {exc}") from None
+        self.joints: tuple[UrdfJoint, ...] = joints
 
     @classmethod
     def from_file(cls, raw: UrdfRobotFile, base_dir: Path | None) -> UrdfRobot:
         """The robot of a study's ``robot`` object: its text as given, else the file, relative
-        to ``base_dir`` (the study file's directory)."""
+        to ``base_dir`` (the study file's directory).
+
+        With the ``chain`` that :meth:`to_dict` writes (a bundle's manifest, a campaign's
+        study), beside the text and its hash, the chain is taken as written and the text is
+        not parsed again: loading a bundle needs no URDF parser. The text stays for provenance;
+        ``urdf_sha256`` must still be its hash.
+        """
+        if raw.chain is not None:
+            if raw.urdf_text is None or raw.urdf_sha256 is None:
+                raise StudyError("robot.chain: only with the urdf_text and urdf_sha256 it was parsed from")
+            robot = cls(raw.urdf, raw.base, raw.tip, raw.urdf_text, _joints_of(raw.chain))
+            if raw.urdf_sha256 != robot.sha256:
+                raise StudyError(f"robot.urdf_sha256: {raw.urdf_sha256} is not the SHA-256 of urdf_text ({robot.sha256})")
+            return robot
         text = raw.urdf_text
         if text is None:
             path = (base_dir or Path()) / raw.urdf
@@ -191,7 +220,40 @@ class UrdfRobot:
         return tuple(j for j in self.joints if j.moving)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"urdf": self.file, "base": self.base, "tip": self.tip, "urdf_sha256": self.sha256, "urdf_text": self.text}
+        chain = [
+            {"name": j.name, "type": j.type, "xyz_m": list(j.xyz_m), "rpy_rad": list(j.rpy_rad), "axis": list(j.axis),
+             "limit_rad": None if j.limit_rad is None else list(j.limit_rad)}
+            for j in self.joints
+        ]  # fmt: skip
+        return {
+            "urdf": self.file,
+            "base": self.base,
+            "tip": self.tip,
+            "urdf_sha256": self.sha256,
+            "urdf_text": self.text,
+            "chain": chain,
+        }
+
+
+_UNIT_AXIS_TOL = 1e-12  # read_chain writes unit axes; JSON keeps their float64s exactly
+
+
+def _joints_of(chain: list[UrdfJointFile]) -> tuple[UrdfJoint, ...]:
+    """The chain as :meth:`UrdfRobot.to_dict` wrote it: the joints in order, each moving one's
+    axis a unit vector and its limit ordered."""
+    def three(v: list[float]) -> tuple[float, float, float]:
+        return v[0], v[1], v[2]
+
+    joints = []
+    for i, j in enumerate(chain):
+        axis = three(j.axis)
+        if j.type != "fixed" and abs(math.sqrt(sum(a * a for a in axis)) - 1.0) > _UNIT_AXIS_TOL:
+            raise StudyError(f"robot.chain.{i}.axis: {list(axis)} is not a unit vector")
+        limit = None if j.limit_rad is None else (j.limit_rad[0], j.limit_rad[1])
+        if limit is not None and not limit[0] <= limit[1]:
+            raise StudyError(f"robot.chain.{i}.limit_rad: {list(limit)} is not [lower, upper]")
+        joints.append(UrdfJoint(j.name, j.type, three(j.xyz_m), three(j.rpy_rad), axis, limit))
+    return tuple(joints)
 
 
 @dataclass(frozen=True)

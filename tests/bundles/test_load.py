@@ -99,3 +99,45 @@ def test_missing_bundles_are_one_line_errors(tmp_path: Path, default_store: Path
     assert "\n" not in str(info.value)
     with pytest.raises(store.BundleNotFound):
         load_served_model(default_store, "default", "20000101T000000000000Z")
+
+
+def test_a_urdf_bundle_loads_and_scores_without_a_urdf_parser_in_a_fresh_process(tmp_path: Path) -> None:
+    """The manifest's study holds the parsed chain: loading and scoring a URDF bundle (the
+    service's and ``atgp score``'s path) imports neither yourdfpy nor trimesh nor lxml."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    from app.domain.study import load_study
+    from app.learning.config import load_config
+    from app.runs.train import train
+
+    fixtures = Path(__file__).resolve().parents[1] / "fixtures"
+    shutil.copy(fixtures / "arm3.urdf", tmp_path / "arm3.urdf")
+    doc = {
+        "name": "arm3", "robot": {"urdf": "arm3.urdf", "base": "base_link", "tip": "tool0"},
+        "path": [[0, 10, 20], [10, 20, 30], [20, 30, 40]], "tolerance_mm": 0.5,
+        "uncertainty": {"theta1": {"dist": "normal", "std": 0.01}, "elbow.x": {"dist": "normal", "std": 0.1}},
+    }  # fmt: skip
+    (tmp_path / "arm3.study.json").write_text(json.dumps(doc))
+    study = load_study(tmp_path / "arm3.study.json")
+    bundle = train(load_config("default", pool_size=300), tmp_path / "store", study=study, name=study.name)
+    (tmp_path / "arm3.urdf").unlink()
+    code = f"""
+import json, sys
+import numpy as np
+from app.bundles.load import load_served_model
+from app.scoring import score
+served = load_served_model({str(tmp_path / "store")!r})
+print(json.dumps({{
+    "modules": sorted(m for m in ("yourdfpy", "trimesh", "lxml") if m in sys.modules),
+    "mean": score(served, served.study.nominal_dh()[None]).mean_mm.tolist(),
+}}))
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = json.loads(done.stdout)
+    assert out["modules"] == []
+    served = load_served_model(tmp_path / "store")
+    assert served.version == bundle.version
+    np.testing.assert_array_equal(out["mean"], score(served, study.nominal_dh()[None]).mean_mm)

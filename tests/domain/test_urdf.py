@@ -117,3 +117,71 @@ def test_bad_urdf_studies_are_refused_naming_the_key(study_dir: Path, changes: d
 def test_a_continuous_joint_has_no_limit(study_dir: Path) -> None:
     study = load_study(_write(study_dir, _doc(path=[[0, 10, 359]])))
     assert study.urdf is not None and study.urdf.moving[2].limit_rad is None
+
+
+def test_a_manifest_study_rebuilds_its_chain_without_parsing_the_urdf(
+    study_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    study = load_study(_write(study_dir, _doc()))
+    assert study.urdf is not None
+    doc = json.loads(json.dumps(study.to_dict()))  # as a manifest stores it
+    chain = doc["robot"]["chain"]
+    assert [j["name"] for j in chain] == ["shoulder", "elbow", "wrist", "flange"]
+    assert chain[1] == {"name": "elbow", "type": "revolute", "xyz_m": [0.05, 0.0, 0.1], "rpy_rad": [0.0, 0.1, 0.0],
+                        "axis": [0.0, -1.0, 0.0], "limit_rad": [-1.5, 1.5]}  # fmt: skip
+
+    def refuse(*args: Any) -> None:
+        raise AssertionError("the URDF was parsed")
+
+    monkeypatch.setattr("app.domain.studyfile.read_chain", refuse)
+    again = Study.from_dict(doc)
+    assert again == study and again.urdf is not None and again.urdf.joints == study.urdf.joints
+    dh = study.nominal_dh()[None] + np.random.default_rng(3).normal(0.0, 0.5, (40, *study.nominal_dh().shape))
+    np.testing.assert_array_equal(again.forward_kinematics(dh), study.forward_kinematics(dh))
+    with pytest.raises(AssertionError, match="the URDF was parsed"):  # a study file without the chain is parsed
+        load_study(_write(study_dir, _doc()))
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda r: r.pop("urdf_text"), r"^robot.chain: only with the urdf_text and urdf_sha256"),
+        (lambda r: r.pop("urdf_sha256"), r"^robot.chain: only with the urdf_text and urdf_sha256"),
+        (lambda r: r["chain"][0].update(axis=[0, 0, 2]), r"^robot.chain.0.axis: \[0.0, 0.0, 2.0\] is not a unit vector"),
+        (lambda r: r["chain"][1].update(limit_rad=[1.5, -1.5]), r"^robot.chain.1.limit_rad: .* is not \[lower, upper\]"),
+        (lambda r: r["chain"][2].update(type="prismatic"), r"^robot.chain.2.type: "),
+        (lambda r: r.update(urdf_text=r["urdf_text"] + " "), r"^robot.urdf_sha256: .* is not the SHA-256 of urdf_text"),
+    ],
+)
+def test_a_chain_that_does_not_fit_its_text_is_refused(study_dir: Path, change: Any, message: str) -> None:
+    doc = load_study(_write(study_dir, _doc())).to_dict()
+    change(doc["robot"])
+    with pytest.raises(StudyError, match=message):
+        Study.from_dict(doc)
+
+
+_MODULES = """
+import json, sys
+from app.domain.study import Study, load_study
+study = {read}
+study.forward_kinematics(study.nominal_dh()[None])
+print(json.dumps(sorted(m for m in ("yourdfpy", "trimesh", "lxml", "scipy", "sklearn", "joblib") if m in sys.modules)))
+"""
+
+
+def _fresh_modules(read: str) -> list[str]:
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _MODULES.format(read=read)], capture_output=True, text=True, check=True)
+    modules: list[str] = json.loads(done.stdout)
+    return modules
+
+
+def test_a_manifest_study_imports_no_urdf_parser_nor_scipy_in_a_fresh_process(study_dir: Path) -> None:
+    file = _write(study_dir, _doc())
+    manifest_study = study_dir / "manifest-study.json"
+    manifest_study.write_text(json.dumps(load_study(file).to_dict()))
+    assert _fresh_modules(f"Study.from_dict(json.loads(open({str(manifest_study)!r}).read()))") == []
+    # the same check sees the parser where the study file is read
+    assert {"lxml", "yourdfpy", "trimesh"} <= set(_fresh_modules(f"load_study({str(file)!r})"))
