@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import sample_dh
 from app.learning.config import load_config
 from app.learning.long_paths import LOOP_STEPS, POOL_MAX_VALUES, candidate_pool_size, loop_steps
+from app.learning.model import ATGPRegressor
 from app.runs.train import run_training
 
 
@@ -41,3 +43,38 @@ def test_a_long_path_is_learnt_on_every_step_from_the_loops_labels() -> None:
     error = np.abs(mean - study.forward_kinematics(dh))
     assert error.max() < 1e-3 and 0.85 < np.mean(error <= 1.96 * std) <= 1.0
     assert bool(model.determined_.all())
+
+
+def test_fitted_sees_models_of_every_step_of_a_long_path() -> None:
+    """What a campaign keeps (``fitted``): the final model, and, when a label is not to be had,
+    the model of the labels so far, both on all T steps (never the loop's 32-step ones)."""
+    from app.learning.active import run_active_loop
+
+    study, config = _long(40), load_config("default", pool_size=400)
+    pool = sample_dh(400, 3, study=study)
+    seen: list[ATGPRegressor] = []
+
+    def label(indices: np.ndarray) -> np.ndarray:
+        return study.forward_kinematics(pool[indices])
+
+    result = run_active_loop(config, pool, label, study=study, fitted=seen.append)
+    assert seen == [result.model] and result.model.study == study
+
+    class Unmeasured(Exception):
+        pass
+
+    asked: list[int] = []
+
+    def label_some(indices: np.ndarray) -> np.ndarray:
+        if len(asked) + len(indices) > config.initial_samples + 2:
+            raise Unmeasured
+        asked.extend(int(i) for i in indices)
+        return label(indices)
+
+    seen.clear()
+    with pytest.raises(Unmeasured):
+        run_active_loop(config, pool, label_some, study=study, fitted=seen.append)
+    (model,) = seen
+    assert model.study == study and len(model.regressors_) == 3 * 40
+    assert model.n_target_labels_ == len(asked) == config.initial_samples + 2
+    assert model.predict(pool[:5]).shape == (5, 40, 3)
