@@ -1,7 +1,8 @@
 """The Open Inference Protocol as its clients use it: Triton's own clients (tritonclient.http
 with its defaults, that is binary tensors, and with JSON tensors; tritonclient.grpc) against
 ``atgp serve --grpc-port`` in a process of its own, on a store of two bundles of different
-studies; and one version across ``--workers 2``, reloaded by every trigger under load."""
+studies, and on one of a study with an orientation tolerance (its rotation outputs); and one
+version across ``--workers 2``, reloaded by every trigger under load."""
 
 from __future__ import annotations
 
@@ -26,9 +27,10 @@ import tritonclient.http as httpclient
 from tritonclient.utils import InferenceServerException
 
 from app.bundles import store
-from app.domain.study import SPEC_STUDY, load_study
+from app.bundles.store import Bundle
+from app.domain.study import SPEC_STUDY, Study, load_study
 from app.domain.uncertainty import sample_dh
-from app.scoring import outputs_of
+from app.scoring import Output, outputs_of
 
 OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
@@ -112,12 +114,14 @@ def _dh(name: str, n: int, dtype: Any) -> np.ndarray[Any, Any]:
     return np.asarray(dh, dtype=dtype)
 
 
-def _v1(server: Server, name: str, dh: np.ndarray[Any, Any]) -> dict[str, np.ndarray[Any, Any]]:
+def _v1(
+    server: Server, name: str, dh: np.ndarray[Any, Any], outputs: tuple[Output, ...] = OUTPUTS
+) -> dict[str, np.ndarray[Any, Any]]:
     """The outputs of /v1's JSON route for the same numbers (as float64, as they arrive)."""
     body = httpx.post(
         f"http://{server.url}/v1/models/{name}/predict/batch", json={"dh": dh.astype(np.float64).tolist()}, timeout=30
     ).json()
-    return {o.name: np.asarray(body[o.name], dtype=o.numpy_dtype) for o in OUTPUTS}
+    return {o.name: np.asarray(body[o.name], dtype=o.numpy_dtype) for o in outputs}
 
 
 def _same_bits(result: Any, want: dict[str, np.ndarray[Any, Any]]) -> None:
@@ -189,6 +193,9 @@ def test_http_client_bad_requests(server: Server) -> None:
     other = httpclient.InferInput("dh", [2, 10, 15], "FP32")
     other.set_data_from_numpy(dh)
     refused(lambda: client.infer(OTHER, [other]), "400", "10 × 15 matrices", "model ur10e-place expects 8 steps")
+    rotation = [httpclient.InferRequestedOutput("rotvec_deg")]  # the default model has no orientation tolerance
+    refused(lambda: client.infer("default", [other], outputs=rotation), "400", "unknown outputs ['rotvec_deg']",
+            "rotvec_deg: only a study with orientation_tolerance_deg has it")  # fmt: skip
     refused(lambda: client.infer("nope", [other]), "404", "unknown model 'nope'")
     refused(lambda: client.load_model("nope", headers=HTTP_ADMIN), "400", "the store has no bundle 'nope'")
     refused(lambda: client.unload_model(OTHER), "401", "Authorization")
@@ -252,11 +259,72 @@ def test_grpc_client_bad_requests(server: Server) -> None:
     big.set_data_from_numpy(huge)
     refused(lambda: client.infer("default", [big]), "StatusCode.RESOURCE_EXHAUSTED", "larger than max")
     refused(lambda: client.infer("nope", [shape]), "StatusCode.NOT_FOUND", "unknown model 'nope'")
-    refused(lambda: client.load_model("nope", headers=GRPC_ADMIN), "StatusCode.INVALID_ARGUMENT", "no bundle 'nope'")
-    refused(lambda: client.unload_model(OTHER), "StatusCode.UNAUTHENTICATED")
+    rotation = [grpcclient.InferRequestedOutput("rotvec_deg")]  # the default model has no orientation tolerance
     good = grpcclient.InferInput("dh", [2, 10, 15], "FP32")
     good.set_data_from_numpy(dh)
+    refused(lambda: client.infer("default", [good], outputs=rotation), "StatusCode.INVALID_ARGUMENT",
+            "unknown outputs ['rotvec_deg']", "rotvec_deg: only a study with orientation_tolerance_deg has it")  # fmt: skip
+    refused(lambda: client.load_model("nope", headers=GRPC_ADMIN), "StatusCode.INVALID_ARGUMENT", "no bundle 'nope'")
+    refused(lambda: client.unload_model(OTHER), "StatusCode.UNAUTHENTICATED")
     assert client.infer("default", [good]).as_numpy("mean_mm").shape == (2, 10, 3)  # it goes on
+
+
+# -- an orientation study's model, with both clients ----------------------------------------------
+ROTATIONS = ("rotvec_deg", "rotvec_std_deg", "rotation_deg")
+
+
+@pytest.fixture(scope="module")
+def orientation_server(orientation_bundle: Bundle, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """``atgp serve`` on a store of the one orientation bundle (tests/conftest.py's ``ur5-drill``)."""
+    work = tmp_path_factory.mktemp("oip-orientation")
+    shutil.copytree(orientation_bundle.path.parent.parent, work / "store")
+    running = _start(work / "store", work / "serve.log")
+    try:
+        yield running
+    finally:
+        _stop(running)
+
+
+@pytest.mark.parametrize("datatype", ["FP32", "FP64"])
+def test_both_clients_infer_an_orientation_models_rotations_as_v1_answers_them(
+    orientation_server: Server, orientation_bundle: Bundle, datatype: str
+) -> None:
+    server, name = orientation_server, orientation_bundle.name
+    study = Study.from_dict(orientation_bundle.manifest["study"])
+    outputs = outputs_of(study)
+    names = [o.name for o in outputs]
+    assert set(ROTATIONS) < set(names)
+    dh = sample_dh(25, 13, study=study).astype(np.float32 if datatype == "FP32" else np.float64)
+    want = _v1(server, name, dh, outputs)
+    rotations = {n: want[n] for n in ROTATIONS}
+    assert rotations["rotation_deg"].shape == (25, study.n_steps) and rotations["rotation_deg"].max() > 0
+
+    http = httpclient.InferenceServerClient(server.url)
+    metadata = http.get_model_metadata(name)
+    assert [o["name"] for o in metadata["outputs"]] == names
+    assert {o["name"]: o["shape"] for o in metadata["outputs"] if o["name"] in ROTATIONS} == {
+        "rotvec_deg": [-1, study.n_steps, 3], "rotvec_std_deg": [-1, study.n_steps, 3], "rotation_deg": [-1, study.n_steps]
+    }  # fmt: skip
+    tensor = httpclient.InferInput("dh", list(dh.shape), datatype)
+    tensor.set_data_from_numpy(dh)  # binary data in, and every output as binary data
+    result = http.infer(name, [tensor])
+    assert all("data" not in o for o in result.get_response()["outputs"])
+    _same_bits(result, want)
+    tensor.set_data_from_numpy(dh, binary_data=False)  # JSON tensors, the rotations alone
+    asked = [httpclient.InferRequestedOutput(n, binary_data=False) for n in ROTATIONS]
+    result = http.infer(name, [tensor], outputs=asked, model_version=server.versions[name])
+    assert [o["name"] for o in result.get_response()["outputs"]] == list(ROTATIONS)
+    assert all("data" in o for o in result.get_response()["outputs"])
+    _same_bits(result, rotations)
+
+    grpc = grpcclient.InferenceServerClient(server.grpc_url)
+    assert [o.name for o in grpc.get_model_metadata(name).outputs] == names
+    tensor = grpcclient.InferInput("dh", list(dh.shape), datatype)
+    tensor.set_data_from_numpy(dh)
+    _same_bits(grpc.infer(name, [tensor]), want)
+    some = grpc.infer(name, [tensor], outputs=[grpcclient.InferRequestedOutput(n) for n in ("rotation_deg", "rotvec_deg")])
+    assert [o.name for o in some.get_response().outputs] == ["rotation_deg", "rotvec_deg"]
+    _same_bits(some, {n: want[n] for n in ("rotation_deg", "rotvec_deg")})
 
 
 # -- the repository, with both clients ------------------------------------------------------------

@@ -335,7 +335,9 @@ def select_outputs(
     wanted = list(dict.fromkeys(name for name, _ in requested))
     unknown = [name for name in wanted if name not in names]
     if unknown:
-        raise _bad(f"unknown outputs {unknown}; this model has {names}", "body", "outputs")
+        needs = [o.name for o in OUTPUTS if o.orientation and o.name in unknown]
+        why = f"; {', '.join(needs)}: only a study with orientation_tolerance_deg has {'it' if len(needs) == 1 else 'them'}" if needs else ""
+        raise _bad(f"unknown outputs {unknown}; this model has {names}{why}", "body", "outputs")
     binary = set()
     for i, (name, parameters) in enumerate(requested):
         _refuse_unsupported(parameters, ("body", "outputs", i, "parameters"))

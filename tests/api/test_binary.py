@@ -168,12 +168,21 @@ def test_binary_tensors_count_against_the_npy_batch_limit(make_client: MakeClien
         assert response.status_code == 413 and "ATGP_MAX_BATCH_NPY" in response.json()["error"]
 
 
-def _with_header(body: bytes, headers: dict[str, str], change: dict[str, Any]) -> tuple[bytes, dict[str, str]]:
+def _with_header(
+    body: bytes, headers: dict[str, str], change: dict[str, Any], request_change: dict[str, Any] | None = None
+) -> tuple[bytes, dict[str, str]]:
+    """The binary request with its JSON header changed: ``change`` in ``inputs[0]``,
+    ``request_change`` at the top level."""
     length = int(headers[binary.HEADER])
     request = json.loads(body[:length])
     request["inputs"][0].update(change)
+    request.update(request_change or {})
     text = json.dumps(request).encode()
     return text + body[length:], {binary.HEADER: str(len(text))}
+
+
+def _binary_outputs(*names: str) -> dict[str, Any]:
+    return {"outputs": [{"name": name, "parameters": {"binary_data": True}} for name in names]}
 
 
 @pytest.mark.parametrize(
@@ -206,6 +215,15 @@ def _with_header(body: bytes, headers: dict[str, str], change: dict[str, Any]) -
         (
             lambda b, h: _with_header(b, h, {"parameters": {"binary_data_size": 600, "shared_memory_region": "r"}}),
             ["shared_memory_region is not supported"],
+        ),
+        # the orientation outputs, as binary data, of a model without an orientation tolerance
+        (
+            lambda b, h: _with_header(b, h, {}, _binary_outputs("rotvec_deg", "mean_mm")),
+            ["unknown outputs ['rotvec_deg']", "rotvec_deg: only a study with orientation_tolerance_deg"],
+        ),
+        (
+            lambda b, h: _with_header(b, h, {}, _binary_outputs("rotation_deg", "rotvec_std_deg")),
+            ["unknown outputs ['rotation_deg', 'rotvec_std_deg']", "rotvec_std_deg, rotation_deg: only a study with"],
         ),
     ],
 )

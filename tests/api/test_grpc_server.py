@@ -171,6 +171,16 @@ def _with(request: pb.ModelInferRequest, change: Any) -> pb.ModelInferRequest:
         ),
         (lambda: _with(infer_request(perturbed(1)), lambda r: r.inputs[0].__setattr__("name", "x")), ["exactly one input"]),
         (lambda: _with(infer_request(perturbed(1)), lambda r: r.outputs.add(name="nope")), ["unknown outputs"]),
+        (  # an orientation output of a model without an orientation tolerance
+            lambda: _with(infer_request(perturbed(1)), lambda r: r.outputs.add(name="rotvec_deg")),
+            ["unknown outputs ['rotvec_deg']", "rotvec_deg: only a study with orientation_tolerance_deg"],
+        ),
+        (
+            lambda: _with(
+                infer_request(perturbed(1)), lambda r: [r.outputs.add(name=n) for n in ("rotation_deg", "rotvec_std_deg")]
+            ),
+            ["unknown outputs ['rotation_deg', 'rotvec_std_deg']", "rotvec_std_deg, rotation_deg: only a study with"],
+        ),
         (
             lambda: infer_request(perturbed(1), parameters={"tolerance_mm": pb.InferParameter(double_param=-1)}),
             ["parameters.tolerance_mm", "greater than 0"],

@@ -111,3 +111,58 @@ def test_an_orientation_model_serves_its_rotations_on_every_route(orientation_st
         body = assert_problem(client.post("/v1/predict", json={"dh": bad.tolist()}), 422, ["body", "dh", 2, column])
         assert "tool.z = 20000 mm is outside [-10000, 10000] mm" in body["detail"]
         assert_problem(client.post("/v1/predict", json={"dh": [[0.0] * study.n_columns] * study.n_steps + [[1.0]]}), 422)
+
+
+def test_an_orientation_model_serves_its_rotations_as_binary_tensors_and_over_grpc(orientation_store: Path) -> None:
+    """OIP's binary REST answers and gRPC's raw contents carry the study's outputs, the
+    rotations among them, bit for bit those of :func:`app.scoring.score` and of the JSON
+    paths (OIP's JSON tensors, /v1's batch); a subset of them can be asked for by name on
+    either transport."""
+    import grpc
+
+    from app.api.proto import grpc_service_pb2 as pb
+    from app.api.proto.grpc_service_pb2_grpc import GRPCInferenceServiceStub
+
+    from .test_binary import binary_request, read_outputs
+    from .test_grpc_server import free_port, infer_request, outputs
+
+    model = load_served_model(orientation_store)
+    study = model.study
+    names = [o.name for o in outputs_of(study)]
+    assert {"rotvec_deg", "rotvec_std_deg", "rotation_deg"} < set(names)
+    dh = sample_dh(12, 5, study=study)
+    expected = {o.name: np.asarray(getattr(score(model, dh), o.name), dtype=o.numpy_dtype) for o in outputs_of(study)}
+
+    def assert_bitwise(got: dict[str, np.ndarray], want: list[str]) -> None:
+        assert list(got) == want
+        for name in want:
+            g, e = got[name], expected[name]
+            assert g.dtype == e.dtype and g.shape == e.shape and g.tobytes() == e.tobytes(), name
+
+    port = free_port()
+    infer = f"/v2/models/{model.name}/infer"
+    with TestClient(create_app(Settings(store=orientation_store, grpc_port=port))) as client:
+        body, headers = binary_request(dh, "FP64")  # every output as binary data
+        response = client.post(infer, content=body, headers=headers)
+        assert response.headers["content-type"] == "application/octet-stream"
+        assert_bitwise(read_outputs(response), names)
+        # the JSON paths give the same bits: OIP's JSON tensors and /v1's batch
+        as_json = {"inputs": [{"name": "dh", "shape": list(dh.shape), "datatype": "FP64", "data": dh.ravel().tolist()}]}
+        response = client.post(infer, json=as_json)
+        assert response.headers["content-type"] == "application/json"
+        assert_bitwise(read_outputs(response), names)
+        v1 = client.post(f"/v1/models/{model.name}/predict/batch", json={"dh": dh.tolist()}).json()
+        assert_bitwise({o.name: np.asarray(v1[o.name], dtype=o.numpy_dtype) for o in outputs_of(study)}, names)
+        body, headers = binary_request(dh, "FP64", outputs=[("rotvec_deg", True), ("rotation_deg", False)])
+        response = client.post(infer, content=body, headers=headers)
+        assert_bitwise(read_outputs(response), ["rotvec_deg", "rotation_deg"])
+        with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
+            stub = GRPCInferenceServiceStub(channel)
+            metadata = stub.ModelMetadata(pb.ModelMetadataRequest(name=model.name))
+            assert [t.name for t in metadata.outputs] == names
+            assert [list(t.shape) for t in metadata.outputs if t.name == "rotvec_std_deg"] == [[-1, study.n_steps, 3]]
+            assert_bitwise(outputs(stub.ModelInfer(infer_request(dh, "FP64", model_name=model.name))), names)
+            request = infer_request(dh, "FP64", model_name=model.name)
+            request.outputs.add(name="rotvec_std_deg")
+            request.outputs.add(name="trajectory_pass")
+            assert_bitwise(outputs(stub.ModelInfer(request)), ["rotvec_std_deg", "trajectory_pass"])

@@ -177,6 +177,15 @@ def test_infer_echoes_the_id_and_outputs_in_the_requested_order(client: TestClie
         ({"parameters": {"tolerance_mm": -1}}, ["parameters.tolerance_mm", "greater than 0"]),
         ({"parameters": {"tolerance_mm": "1"}}, ["parameters.tolerance_mm"]),
         ({"outputs": [{"name": "nope"}]}, ["unknown outputs", "nope"]),
+        # the orientation outputs of a model without an orientation tolerance
+        (
+            {"outputs": [{"name": "rotvec_deg"}, {"name": "p_fail"}]},
+            ["unknown outputs ['rotvec_deg']", "rotvec_deg: only a study with orientation_tolerance_deg"],
+        ),
+        (
+            {"outputs": [{"name": "rotvec_std_deg"}, {"name": "rotation_deg"}]},
+            ["unknown outputs ['rotvec_std_deg', 'rotation_deg']", "rotvec_std_deg, rotation_deg: only a study with"],
+        ),
         ({"extra": 1}, ["extra", "not permitted"]),
     ],
 )
