@@ -3,7 +3,7 @@
     python bench/bench_npz.py                       # 1,000 / 10,000 / 100,000 trajectories, 9 repeats
     python bench/bench_npz.py --sizes 100000 --repeats 5 --no-write
 
-The arrays are those of a batch response (``npz_body``: the seven score arrays of OUTPUTS,
+The arrays are those of a batch response (``npz_body``: the seven score arrays of outputs_of(SPEC_STUDY),
 ``nominal_mm`` and a JSON ``header``) for ``n`` trajectories, random but of the real dtypes
 and shapes (a stored ZIP costs the same whatever the values). In one run, interleaved,
 median of ``--repeats``: ours; ``np.savez`` into a BytesIO and ``getvalue()`` (the bytes a
@@ -29,8 +29,9 @@ from common import DOC, fmt_s, load_average, machine_note, publish, timed
 from numpy.typing import NDArray
 
 from app.api.encode import json_bytes
+from app.domain.study import SPEC_STUDY
 from app.files.npzfile import npz_bytes
-from app.scoring import OUTPUTS
+from app.scoring import outputs_of
 
 SECTION = "## NPZ writer"
 Writer = Callable[[dict[str, NDArray[Any]]], Any]
@@ -47,7 +48,7 @@ def response_arrays(n: int, seed: int = 0) -> dict[str, NDArray[Any]]:
         "trajectory_pass": ((n,), np.bool_),
         "out_of_domain": ((n,), np.bool_),
     }
-    assert list(shapes) == [output.name for output in OUTPUTS]
+    assert list(shapes) == [output.name for output in outputs_of(SPEC_STUDY)]
     arrays = {
         k: (rng.random(s) < 0.9 if dtype is np.bool_ else rng.random(s) * 1e3) for k, (s, dtype) in shapes.items()
     }

@@ -37,8 +37,20 @@ import numpy as np
 from app.api.body import NPY
 from app.domain.study import SPEC_STUDY
 from app.files.npzfile import read_npy_header
+from app.scoring import numbers_per_step
 
-__all__ = ["SMALL_BODY", "SPEC_SHAPE", "BodyCost", "BodyCoster", "Output", "body_cost", "estimate", "npy_header"]
+__all__ = [
+    "SMALL_BODY",
+    "SPEC_NUMBERS_PER_STEP",
+    "SPEC_SHAPE",
+    "BodyCost",
+    "BodyCoster",
+    "Output",
+    "answer_bytes",
+    "body_cost",
+    "estimate",
+    "npy_header",
+]
 
 Output = Literal["json", "npz", "binary", "summary"]
 
@@ -51,8 +63,10 @@ SMALL_BODY = 64 * 1024
 _FIXED = 16 * _MiB  # per request: buffers, the model's chunked temporaries, allocator slack
 # Calibrated on SPEC's study, T × C = 10 × 15. A model of another study declares its shape
 # (declare_output): a trajectory's array is then T·C float64s, and the per-step terms (the
-# scores, the fallback, the answer) are T/10 of these.
+# scores, the fallback, the answer) are T/10 of these, times the study's numbers per step
+# over SPEC's 9 (16 with an orientation tolerance's rotation vectors and their std).
 SPEC_SHAPE = (SPEC_STUDY.n_steps, SPEC_STUDY.n_columns)
+SPEC_NUMBERS_PER_STEP = numbers_per_step(SPEC_STUDY)
 _SCORES = 800  # mean, std (10 x 3 float64 each), deviation, p_fail (10 each), flags
 # Scoring's out-of-domain fallback (app.scoring.score): a copy of each such trajectory and its
 # physics positions. Costed as if every trajectory were out of domain: a body cannot say.
@@ -72,6 +86,7 @@ def estimate(
     numbers: int | None = None,
     max_json_trajectories: int | None = None,
     shape: tuple[int, int] = SPEC_SHAPE,
+    per_step_numbers: int = SPEC_NUMBERS_PER_STEP,
 ) -> int:
     """The bytes a request with a body of ``body_bytes`` will hold at its peak.
 
@@ -84,9 +99,10 @@ def estimate(
     The body is held throughout, and twice while it is read (its chunks and the joined
     bytes); then comes the largest of the decoding (JSON: Python floats in lists), the
     scoring (the array, the scores, the out-of-domain fallback) and the answer. ``shape`` is
-    the (T, C) of the route's model.
+    the (T, C) of the route's model, ``per_step_numbers`` its outputs' numbers per step.
     """
-    values, per_step = shape[0] * shape[1], shape[0] / SPEC_STUDY.n_steps
+    values = shape[0] * shape[1]
+    per_step = _per_step(shape, per_step_numbers)
     scores = math.ceil(per_step * _SCORES)
     if npy is not None:
         n, converted = npy
@@ -100,8 +116,19 @@ def estimate(
             n = min(n, max_json_trajectories)
         array, decoding = values * 8, numbers * _PER_NUMBER
     scoring = n * (array + scores + math.ceil(per_step * _FALLBACK))
-    answering = n * (array + scores + math.ceil(per_step * _OUTPUT[output]))
+    answering = n * (array + scores + answer_bytes(output, shape, per_step_numbers))
     return _FIXED + body_bytes + max(body_bytes, decoding, scoring, answering)
+
+
+def answer_bytes(output: Output, shape: tuple[int, int] = SPEC_SHAPE, per_step_numbers: int = SPEC_NUMBERS_PER_STEP) -> int:
+    """One trajectory's answer as ``output``, for a model of ``shape`` (T, C) whose outputs
+    have ``per_step_numbers`` numbers a step."""
+    return math.ceil(_per_step(shape, per_step_numbers) * _OUTPUT[output])
+
+
+def _per_step(shape: tuple[int, int], per_step_numbers: int) -> float:
+    """The per-step terms of a model of ``shape`` against SPEC's, which they are calibrated on."""
+    return shape[0] / SPEC_STUDY.n_steps * per_step_numbers / SPEC_NUMBERS_PER_STEP
 
 
 def npy_header(prefix: bytes) -> tuple[int, tuple[int, ...], np.dtype[Any], bool] | None:
@@ -148,6 +175,7 @@ def body_cost(
     max_body_bytes: int,
     max_json_trajectories: int,
     shape: tuple[int, int] = SPEC_SHAPE,
+    per_step_numbers: int = SPEC_NUMBERS_PER_STEP,
 ) -> BodyCost:
     """The estimate for a body of ``media`` type and ``declared`` length (None: chunked, of
     unknown length), whose first bytes are ``prefix`` (what has arrived of it, at least its
@@ -156,7 +184,8 @@ def body_cost(
     and its numbers have been counted. ``prefix`` None: nothing has been read
     yet (the client waits for "100 Continue"), and an NPY body is taken to be what
     ``numpy.save`` writes, C-order native float64, until its header says otherwise.
-    ``shape`` is the (T, C) of the model the route serves."""
+    ``shape`` is the (T, C) of the model the route serves, ``per_step_numbers`` its outputs'
+    numbers per step."""
     size = declared if declared is not None else max_body_bytes
     values = shape[0] * shape[1]
     if media == NPY:
@@ -172,11 +201,17 @@ def body_cost(
             n = min(_npy_trajectories(array_shape, dtype, shape), data)
             converted = fortran or dtype != np.float64  # np.float64 is the native byte order
         what = f"{n:,} {dtype.name} trajectories from NPY, answered as {output}"
-        return BodyCost(estimate(size, output=output, npy=(n, converted), shape=shape), what, body_limit=limit)
+        cost = estimate(size, output=output, npy=(n, converted), shape=shape, per_step_numbers=per_step_numbers)
+        return BodyCost(cost, what, body_limit=limit)
 
     def json_cost(size: int, numbers: int | None = None) -> int:
         return estimate(
-            size, output=output, numbers=numbers, max_json_trajectories=max_json_trajectories, shape=shape
+            size,
+            output=output,
+            numbers=numbers,
+            max_json_trajectories=max_json_trajectories,
+            shape=shape,
+            per_step_numbers=per_step_numbers,
         )
 
     what = f"a JSON body of {size:,} bytes, answered as {output}"

@@ -43,7 +43,7 @@ from grpc import aio
 
 from app.api import auth
 from app.api.admission import Hold, client_of
-from app.api.cost import SMALL_BODY, estimate
+from app.api.cost import SMALL_BODY, answer_bytes, estimate
 from app.api.deps import check_key, serving_of
 from app.api.errors import ApiProblem, oip_message
 from app.api.guard import Guard
@@ -64,6 +64,8 @@ from app.api.routes.ops import reload_failed
 from app.api.routes.v2 import SERVER_NAME, extensions
 from app.api.runtime import Runtime
 from app.api.workers import Report, Workers
+from app.domain.study import Study
+from app.scoring import numbers_per_step
 
 __all__ = ["CODES", "Service", "start_grpc"]
 
@@ -193,8 +195,8 @@ class Service:
         try:
             size = request.ByteSize()
             if size > SMALL_BODY:
-                await self._admit(hold, request, size, (study.n_steps, study.n_columns))
-            inference = _parse(request, lambda t: dh_from_tensor(t, loaded, serving.catalog, settings))
+                await self._admit(hold, request, size, (study.n_steps, study.n_columns), numbers_per_step(study))
+            inference = _parse(request, study, lambda t: dh_from_tensor(t, loaded, serving.catalog, settings))
             scores = await run_held(
                 hold, runtime, settings.work_timeout_s, None, runtime.score, loaded, inference.dh, inference.tolerance_mm
             )
@@ -216,16 +218,20 @@ class Service:
         finally:
             hold.end()
 
-    async def _admit(self, hold: Hold, request: pb.ModelInferRequest, size: int, shape: tuple[int, int]) -> None:
+    async def _admit(
+        self, hold: Hold, request: pb.ModelInferRequest, size: int, shape: tuple[int, int], per_step_numbers: int
+    ) -> None:
         """Hold the call's estimate of the budget (413 beyond the whole of it, 503 after the
-        queue), costed as an NPY body of the trajectories its tensor declares."""
+        queue), costed as an NPY body of the trajectories its tensor declares, for a model of
+        ``shape`` (T, C) whose outputs have ``per_step_numbers`` numbers a step."""
         tensor = request.inputs[0] if request.inputs else None
         itemsize = INPUT_DATATYPES[tensor.datatype].itemsize if tensor and tensor.datatype in INPUT_DATATYPES else 8
         declared = list(tensor.shape) if tensor is not None else []
         values = shape[0] * shape[1]
         n = declared[0] if len(declared) == 3 and tuple(declared[1:]) == shape and declared[0] >= 0 else 0
         n = min(n, size // (values * itemsize))
-        cost = estimate(size, output="binary", npy=(n, True), shape=shape) + n * 700 * (_OUTPUT_COPIES - 1)
+        cost = estimate(size, output="binary", npy=(n, True), shape=shape, per_step_numbers=per_step_numbers)
+        cost += n * answer_bytes("binary", shape, per_step_numbers) * (_OUTPUT_COPIES - 1)
         budget = hold.budget
         budget.check(cost, f"{n:,} trajectories over gRPC", hold.client)
         if not budget.try_take(cost, hold.client):
@@ -233,7 +239,7 @@ class Service:
         hold.add(cost)
 
 
-def _parse(request: pb.ModelInferRequest, decode: Callable[[Tensor], Any]) -> Inference:
+def _parse(request: pb.ModelInferRequest, study: Study, decode: Callable[[Tensor], Any]) -> Inference:
     names = [tensor.name for tensor in request.inputs]
     if names != [INPUT_NAME]:
         raise _bad(f"expected exactly one input, {INPUT_NAME!r}; got {names}", "inputs")
@@ -267,7 +273,7 @@ def _parse(request: pb.ModelInferRequest, decode: Callable[[Tensor], Any]) -> In
     value = None
     if tolerance is not None:
         value = getattr(tolerance, tolerance.WhichOneof("parameter_choice") or "double_param")
-    outputs, _ = select_outputs([(o.name, {}) for o in request.outputs])
+    outputs, _ = select_outputs([(o.name, {}) for o in request.outputs], study)
     return Inference(dh, parse_tolerance(value, ("parameters",)), outputs)
 
 

@@ -242,6 +242,7 @@ class _Gate:
                 max_body_bytes=settings.max_body_bytes,
                 max_json_trajectories=settings.max_batch_json,
                 shape=hold.shape,
+                per_step_numbers=hold.per_step_numbers,
             )
 
         # A body whose first bytes say what it holds (an NPY header, a route's declared

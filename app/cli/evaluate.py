@@ -56,6 +56,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"MAE {report['errors_mm']['mae']:.3g} mm, max {report['errors_mm']['max']:.3g} mm, "
             f"coverage {report['interval_coverage_95']:.3f}"
         )
+        if "orientation" in report:
+            o = report["orientation"]
+            print(
+                f"orientation within {o['tolerance_deg']:g} deg: rotvec MAE {o['errors_deg']['mae']:.3g} deg, "
+                f"max {o['errors_deg']['max']:.3g} deg, coverage {o['interval_coverage_95']:.3f}"
+            )
         print("wrote " + ", ".join(str(p) for p in paths))
         if not args.no_figures and not figures.available():
             print("figures skipped: matplotlib is not installed (pip install '.[report]')", file=sys.stderr)

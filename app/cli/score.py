@@ -81,7 +81,10 @@ def register(sub: Any) -> None:
     add_tolerance(p)
     add_model(p)
     p.add_argument(
-        "--chunk", type=positive_int, default=65536, help="trajectories per chunk (and per Zarr chunk)"
+        "--chunk",
+        type=positive_int,
+        help="trajectories per chunk (and per Zarr chunk); default 65536, fewer for a long path (at most 2^24 "
+        "DH values a chunk)",
     )
     add_cluster(p)
     add_common(p)

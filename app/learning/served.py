@@ -29,7 +29,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.study import Study
+from app.domain.study import Study, Target
 from app.learning.blas import single_threaded_blas
 from app.learning.features import Structure, flatten
 
@@ -43,7 +43,8 @@ CHUNK = 16384  # rows per kernel-space predict (non-linear kernels)
 # Trajectories per chunk of the weight-space path: the (3p, k) projections of one step
 # (~1.1 MB at p = 22) and the (T, p, k) design (~3.6 MB at T = 10) stay in a 4 MiB L2.
 FAST_CHUNK = 2048
-_OOD_CHUNK = 4096
+_DESIGN_VALUES = 1 << 20  # numbers of a chunk's designs built at once (8 MiB): all T steps up to T·p·k of that
+_OOD_CHUNK = 4096 * 150  # values a chunk of the domain test compares: 4,096 of SPEC's trajectories
 _DISTANCE_BLOCK = 1 << 15  # entries of one block of squared distances (256 kB)
 # Out of domain: a varying input further than this many IQRs from the training median
 # (≈ 8.1 standard deviations of a Gaussian length, 6 half-widths of a uniform angle), or a
@@ -180,11 +181,16 @@ def _squared_distances(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArra
 
 
 class ServedSurrogate:
-    """3T regressors over (n, T, C) DH matrices → (n, T, 3) positions, from arrays alone.
+    """3T regressors over (n, T, C) DH matrices → (n, T, 3) values of ``target``, from arrays alone.
 
     Satisfies :class:`app.scoring.Surrogate` (``predict``, ``predict_one``,
-    ``out_of_domain``, ``fallback``). Build it with :meth:`from_state` (a bundle) or from a
-    fitted :class:`~app.learning.model.ATGPRegressor`.
+    ``out_of_domain``, ``fallback``, and for a study with an orientation tolerance
+    ``predict_rotation`` and ``fallback_rotation``). ``target`` is ``position_mm`` (the
+    positions, mm) or ``rotvec_deg`` (the rotation vectors, deg: ``fallback_std_mm`` is then
+    in deg); a position surrogate of a study with an orientation tolerance holds its
+    ``rotation`` surrogate, on the same chain. Build it with
+    :func:`app.learning.state.from_state` (a bundle) or from a fitted
+    :class:`~app.learning.model.ATGPRegressor`.
     """
 
     def __init__(
@@ -199,10 +205,12 @@ class ServedSurrogate:
         plan: LinearPlan | None,
         regressors: list[KernelGP] | None,
         fallback_std_mm: NDArray[np.float64],
+        target: Target = "position_mm",
+        rotation: ServedSurrogate | None = None,
     ) -> None:
         self.study, self.features, self.kernel, self.prior = study, features, kernel, prior
         self.chain, self.structure, self.plan, self.regressors = chain, structure, plan, regressors
-        self.fallback_std_mm = fallback_std_mm
+        self.fallback_std_mm, self.target, self.rotation = fallback_std_mm, target, rotation
         varying = chain.input_mad > 0
         # |x − median| > limit per column, limit = 6 IQR (varying) or the fixed tolerance
         self._domain_limit = np.where(varying, _DOMAIN_IQRS * chain.scale, _FIXED_ATOL + _FIXED_RTOL * np.abs(chain.center))
@@ -223,8 +231,9 @@ class ServedSurrogate:
             return np.asarray(self.chain.transform(dh)[:, None, :])
         return self.structure.row_features(self.flat(dh))
 
-    def design(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
-        """Feature-major designs Ψᵀ = [σ0; features]: (T, p, k), or (1, p, k) for PCA."""
+    def design(self, dh: NDArray[np.floating], steps: slice | None = None) -> NDArray[np.float64]:
+        """Feature-major designs Ψᵀ = [σ0; features]: (S, p, k) of the ``steps`` (default all
+        T), or (1, p, k) for PCA."""
         plan = self.plan
         assert plan is not None
         if self.structure is None:
@@ -232,11 +241,27 @@ class ServedSurrogate:
             psi[0, 0] = plan.sigma0
             psi[0, 1:] = self.chain.transform(dh).T
             return psi
-        return self.structure.design(self.flat(dh), plan.sigma0)
+        return self.structure.design(self.flat(dh), plan.sigma0, steps)
+
+    def step_blocks(self, k: int) -> list[slice]:
+        """The steps a chunk of k trajectories' designs are built for at a time: all of them,
+        or for a long path blocks of at least 16 steps holding about :data:`_DESIGN_VALUES`
+        numbers, so that each block's design is still in cache when it is multiplied."""
+        steps = self.study.n_steps
+        assert self.plan is not None
+        if self.structure is None or steps * self.plan.p * k <= _DESIGN_VALUES:
+            return [slice(0, steps)]
+        size = max(16, _DESIGN_VALUES // (self.plan.p * max(k, 1)))
+        return [slice(start, min(start + size, steps)) for start in range(0, steps, size)]
+
+    def exact(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
+        """The DH model's value of the target (the study's exact FK, or its rotation vectors):
+        the prior mean of ``prior="dh"`` and the fallback out of domain."""
+        return self.study.target(self.target, dh)
 
     # -- predictions ------------------------------------------------------------------
     def predict(self, dh: NDArray[np.floating], return_std: bool = False) -> Any:
-        """Predictive mean (and std) in mm, each of shape (n, T, 3)."""
+        """Predictive mean (and std) in the target's unit, each of shape (n, T, 3)."""
         dh = np.asarray(dh, dtype=np.float64)
         n = len(dh)
         mean = np.empty((n, self.study.n_steps, 3))
@@ -245,11 +270,12 @@ class ServedSurrogate:
             for part in chunks(n, FAST_CHUNK if self.plan is not None else CHUNK):
                 s = None if std is None else std[part]
                 if self.plan is not None:
-                    self.predict_design(self.design(dh[part]), mean[part], s)
+                    for steps in self.step_blocks(part.stop - part.start):
+                        self.predict_design(self.design(dh[part], steps), mean[part], s, steps.start)
                 else:
                     self.predict_inputs(self.regressor_inputs(dh[part]), mean[part], s)
                 if self.prior == "dh":
-                    mean[part] += self.study.forward_kinematics(dh[part])
+                    mean[part] += self.exact(dh[part])
         return (mean, std) if return_std else mean
 
     def predict_one(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -279,7 +305,7 @@ class ServedSurrogate:
         np.multiply(var, plan.y_std, out=var)
         mean = v.reshape(1, steps, 3)
         if self.prior == "dh":
-            mean += self.study.forward_kinematics(dh)
+            mean += self.exact(dh)
         return mean, var.reshape(1, steps, 3)
 
     def predict_design(
@@ -287,10 +313,12 @@ class ServedSurrogate:
         psi: NDArray[np.float64],
         mean: NDArray[np.float64] | None,
         std: NDArray[np.float64] | None,
+        first: int = 0,
     ) -> None:
         """Weight-space mean and/or std of k trajectories from their designs (S, p, k).
 
         ``mean`` and ``std`` are (k, T, 3) views to fill; either may be None (not computed).
+        The designs are those of steps ``first`` … ``first + S − 1`` (PCA's: of every step).
         """
         plan = self.plan
         assert plan is not None
@@ -301,8 +329,9 @@ class ServedSurrogate:
             raise ValueError("designs were built for a different bias term")
         v, proj = np.empty((3, k)), np.empty((3 * plan.p, k))
         blocks = proj.reshape(3, plan.p, k)
-        for t in range(self.study.n_steps):
-            step = psi[min(t, psi.shape[0] - 1)]  # PCA designs are shared by every step
+        pca = self.structure is None
+        for t in range(0, self.study.n_steps) if pca else range(first, first + psi.shape[0]):
+            step = psi[0 if pca else t - first]  # PCA designs are shared by every step
             if mean is not None:
                 np.matmul(plan.w[t], step, out=v)
                 np.multiply(v, plan.y_std[t], out=v)
@@ -339,9 +368,10 @@ class ServedSurrogate:
         if n == 1:  # one trajectory (the service's single request): the same test, no buffers
             return np.array([bool((np.abs(X[0] - center) > limit).any())])
         far = np.empty(n, dtype=bool)
-        buf = np.empty((min(n, _OOD_CHUNK), *X.shape[1:]))
+        rows = max(16, _OOD_CHUNK // X.shape[1])
+        buf = np.empty((min(n, rows), *X.shape[1:]))
         flags = np.empty(buf.shape, dtype=bool)
-        for part in chunks(n, _OOD_CHUNK):
+        for part in chunks(n, rows):
             k = part.stop - part.start
             delta = np.subtract(X[part], center, out=buf[:k])
             np.abs(delta, out=delta)
@@ -350,9 +380,27 @@ class ServedSurrogate:
         return far
 
     def fallback(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """The DH model's positions (n, T, 3) and the fallback std, for trajectories out of domain."""
-        mean = self.study.forward_kinematics(dh)
+        """The DH model's values (n, T, 3) and the fallback std, for trajectories out of domain."""
+        mean = self.exact(dh)
         return mean, np.broadcast_to(self.fallback_std_mm, mean.shape).copy()
+
+    # -- the orientation ----------------------------------------------------------------
+    def _rotation(self) -> ServedSurrogate:
+        if self.rotation is None:
+            raise ValueError(f"study {self.study.name} has no orientation tolerance: the model predicts no rotation")
+        return self.rotation
+
+    def predict_rotation(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Predictive mean and std of the rotation vectors, deg, each (n, T, 3)."""
+        rotation = self._rotation()
+        if len(dh) == 1:
+            return rotation.predict_one(dh)
+        mean_std: tuple[NDArray[np.float64], NDArray[np.float64]] = rotation.predict(dh, return_std=True)
+        return mean_std
+
+    def fallback_rotation(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The DH model's rotation vectors and the rotation model's fallback std (deg)."""
+        return self._rotation().fallback(dh)
 
 
 def chunks(n: int, size: int) -> Iterator[slice]:

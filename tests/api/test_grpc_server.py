@@ -16,12 +16,15 @@ import pytest
 from app.api.grpc_server import SCOPES
 from app.api.proto import grpc_service_pb2 as pb
 from app.api.proto.grpc_service_pb2_grpc import GRPCInferenceServiceStub
-from app.scoring import OUTPUTS, ServedModel, score
+from app.domain.study import SPEC_STUDY
+from app.scoring import ServedModel, outputs_of, score
 
 from . import fake
 from .conftest import MakeClient
 from .fake import NAME, OTHER
 from .helpers import TestClient, perturbed, write_keys
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 
 def metadata(key: str) -> tuple[tuple[str, str], ...]:
@@ -172,6 +175,16 @@ def _with(request: pb.ModelInferRequest, change: Any) -> pb.ModelInferRequest:
         ),
         (lambda: _with(infer_request(perturbed(1)), lambda r: r.inputs[0].__setattr__("name", "x")), ["exactly one input"]),
         (lambda: _with(infer_request(perturbed(1)), lambda r: r.outputs.add(name="nope")), ["unknown outputs"]),
+        (  # an orientation output of a model without an orientation tolerance
+            lambda: _with(infer_request(perturbed(1)), lambda r: r.outputs.add(name="rotvec_deg")),
+            ["unknown outputs ['rotvec_deg']", "rotvec_deg: only a study with orientation_tolerance_deg"],
+        ),
+        (
+            lambda: _with(
+                infer_request(perturbed(1)), lambda r: [r.outputs.add(name=n) for n in ("rotation_deg", "rotvec_std_deg")]
+            ),
+            ["unknown outputs ['rotation_deg', 'rotvec_std_deg']", "rotvec_std_deg, rotation_deg: only a study with"],
+        ),
         (
             lambda: infer_request(perturbed(1), parameters={"tolerance_mm": pb.InferParameter(double_param=-1)}),
             ["parameters.tolerance_mm", "greater than 0"],

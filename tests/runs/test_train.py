@@ -13,6 +13,7 @@ import pytest
 
 from app.bundles import store
 from app.bundles.convert import estimator
+from app.bundles.load import read_state
 from app.cli import main
 from app.domain.kinematics import forward_kinematics
 from app.domain.study import SPEC_STUDY, Study
@@ -53,7 +54,11 @@ def test_manifest(default_bundle: store.Bundle, default_config: TrainConfig, def
         "weight_source": c.weight_source,
         "random_state": c.seed,
         "prior": "none" if c.prior == "auto" else c.prior,  # auto: the study's own FK labels → none
+        "target": "position_mm",
     }
+    assert set(m["artifacts"]) == {"surrogate.json", "surrogate.npz"}
+    assert "rotation" not in read_state(default_bundle)[0]  # no orientation tolerance: no rotation model
+    assert "rotation_structure" not in m["training"]
     assert m["fallback_std_mm"] == [1e-6] * 3  # exact labels: the floor
     assert (m["model"]["features"], m["model"]["kernel"], m["model"]["angle_squares"]) == (
         "kinematic",  # what auto derives for SPEC's study: today's 8 inputs, 12 products, theta1²

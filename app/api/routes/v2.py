@@ -40,6 +40,7 @@ from app.api.oip import (
 )
 from app.api.openapi import kind, oip_errors, request_body
 from app.api.schemas import Liveness, Readiness, RepositoryIndexEntry, RepositoryIndexRequest
+from app.scoring import numbers_per_step
 
 router = APIRouter(prefix="/v2", tags=["Open Inference Protocol (v2)"])
 
@@ -167,7 +168,8 @@ async def infer(request: Request, serving: ModelDep) -> Response:
     settings = serving.runtime.settings
     study = serving.loaded.model.study
     shape = (study.n_steps, study.n_columns)
-    admission.declare_output(request, "json", shape)
+    per_step_numbers = numbers_per_step(study)
+    admission.declare_output(request, "json", shape, per_step_numbers)
     if header_bytes is not None:
         coster = functools.partial(
             binary.body_cost,
@@ -175,6 +177,7 @@ async def infer(request: Request, serving: ModelDep) -> Response:
             max_body_bytes=settings.max_body_bytes,
             max_json_trajectories=settings.max_batch_json,
             shape=shape,
+            per_step_numbers=per_step_numbers,
         )
         admission.declare_body(request, header_bytes, coster)
     body = await read_body(request, settings.max_body_bytes)
