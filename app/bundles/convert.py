@@ -4,7 +4,9 @@
 the one place that still unpickles: run it only on a store you trust (its artifacts'
 hashes are checked, but whoever could write the store could also have rewritten them).
 For each name it takes the version its ``latest`` pointer names, rebuilds the estimator
-exactly as the old loader did (:meth:`ATGPRegressor.from_parts`), and publishes its state
+exactly as the old loader did (:meth:`ATGPRegressor.from_parts`; with an orientation
+tolerance, its rotation model from ``rotation_model``, ``rotation_regressors`` and
+``fallback_std_deg`` too, which the new state holds), and publishes its state
 as a new version of that name, signed when ``$ATGP_SIGNING_KEY_FILE`` is set; the old
 directories stay (loaders refuse them) until you delete them.
 
@@ -137,9 +139,15 @@ def _convert(root: Path, name: str, version: str, out: Path) -> Migrated:
     parts = _unpickled(path, bid, old)
     try:
         study = Study.from_dict(old["study"])
+        rotation = None
+        if study.orientation:  # its rotation model: its own regressors on the same chain
+            rotation = ATGPRegressor.from_parts(dict(old["rotation_model"]), parts["preprocessing"],
+                                                parts["rotation_regressors"], study=study,
+                                                fallback_std_mm=old["fallback_std_deg"])  # fmt: skip
         model = ATGPRegressor.from_parts(
-            dict(old["model"]), parts["preprocessing"], parts["regressors"], study=study, fallback_std_mm=old.get("fallback_std_mm")
-        )
+            dict(old["model"]), parts["preprocessing"], parts["regressors"], study=study,
+            fallback_std_mm=old.get("fallback_std_mm"), rotation=rotation,
+        )  # fmt: skip
     except (KeyError, TypeError, ValueError, StudyError) as exc:
         raise store.BundleInvalid(f"bundle {bid}: does not describe an ATGP model ({exc})") from None
     fields = _fields(old, bid)
