@@ -10,7 +10,7 @@ import hashlib
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -226,7 +226,7 @@ class UrdfRobot:
             for j in self.joints
         ]  # fmt: skip
         return {
-            "urdf": self.file,
+            "urdf": PurePath(self.file).name,  # its name, never a local path: a bundle's manifest is public
             "base": self.base,
             "tip": self.tip,
             "urdf_sha256": self.sha256,

@@ -56,6 +56,16 @@ def test_the_chain_its_columns_and_the_text_kept_with_the_study(study_dir: Path)
     np.testing.assert_array_equal(again.nominal_trajectory_mm(), study.nominal_trajectory_mm())
 
 
+def test_the_study_names_its_urdf_by_file_name_never_by_a_local_path(study_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> None:
+    """What a bundle's public manifest shows of the robot: the file's name and text, not where
+    the trainer kept it."""
+    elsewhere = tmp_path_factory.mktemp("studies")
+    study = load_study(_write(elsewhere, _doc(robot={"urdf": str(study_dir / "arm3.urdf"), "base": "base_link", "tip": "tool0"})))
+    doc = study.to_dict()
+    assert doc["robot"]["urdf"] == "arm3.urdf" and str(study_dir) not in json.dumps(doc)
+    assert Study.from_dict(json.loads(json.dumps(doc))) == study == load_study(_write(study_dir, _doc()))
+
+
 def test_meshes_are_never_loaded(study_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import trimesh
 
