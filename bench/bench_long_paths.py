@@ -111,7 +111,7 @@ def _run(steps: int, samples: int) -> dict[str, Any]:
         peak = subprocess.run(
             [sys.executable, __file__, "--peak-child", store, str(steps)], capture_output=True, text=True, check=True
         ).stdout.strip()
-    t = bundle.manifest["training"]
+    t = bundle.manifest.training
     outputs = 3 * steps * n
     row = {
         "steps": steps,
