@@ -148,11 +148,12 @@ def prepare(work: Path, n: int) -> tuple[Path, Path]:
 def same_outputs(a: Path, b: Path) -> bool:
     import zarr
 
-    from app.runs.scorefile import OUTPUTS
+    from app.domain.study import SPEC_STUDY
+    from app.scoring import outputs_of
 
     ga, gb = zarr.open_group(str(a), mode="r"), zarr.open_group(str(b), mode="r")
-    for o in OUTPUTS:
-        x, y = ga[o.key], gb[o.key]
+    for o in outputs_of(SPEC_STUDY):  # the bench scores the default bundle, SPEC's study
+        x, y = ga[o.name], gb[o.name]
         if x.shape != y.shape or x.dtype != y.dtype:
             return False
         step = x.chunks[0] * 8

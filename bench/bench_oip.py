@@ -39,8 +39,9 @@ import tritonclient.http as httpclient  # noqa: E402
 
 from app.domain.study import SPEC_STUDY  # noqa: E402
 from app.domain.uncertainty import sample_dh  # noqa: E402
-from app.scoring import OUTPUTS  # noqa: E402
+from app.scoring import outputs_of  # noqa: E402
 
+OUTPUTS = outputs_of(SPEC_STUDY)  # the default bundle's: no orientation tolerance
 SECTION = "## Open Inference Protocol: JSON, binary and gRPC"
 TRANSPORTS = ("JSON tensors", "binary REST", "gRPC")
 # The same two REST requests with their bodies built once, posted with httpx: the service's

@@ -37,7 +37,7 @@ from typing import Any
 
 from fastapi import Request
 
-from app.api.cost import SPEC_SHAPE, BodyCoster, Output
+from app.api.cost import SPEC_NUMBERS_PER_STEP, SPEC_SHAPE, BodyCoster, Output
 from app.api.errors import ApiProblem
 from app.api.metrics import Metrics
 
@@ -250,7 +250,10 @@ class Hold:
     worker thread still runs for it (``pin``), when the last such thread ends. ``client`` is
     the API key's name whose share it counts against (None: none)."""
 
-    __slots__ = ("budget", "client", "cost", "coster", "ended", "header_bytes", "output", "pins", "reserved", "shape")
+    __slots__ = (
+        "budget", "client", "cost", "coster", "ended", "header_bytes", "output", "per_step_numbers", "pins", "reserved",
+        "shape",
+    )  # fmt: skip
 
     def __init__(self, budget: Budget) -> None:
         self.budget = budget
@@ -261,6 +264,7 @@ class Hold:
         self.reserved = False  # a route reserved its cost: the body needs no estimate
         self.output: Output = "json"
         self.shape: tuple[int, int] = SPEC_SHAPE  # the (T, C) of the route's model
+        self.per_step_numbers = SPEC_NUMBERS_PER_STEP  # its outputs' numbers per step
         # A body that starts with a header of its own (declare_body): its length, and its coster.
         self.header_bytes: int | None = None
         self.coster: BodyCoster | None = None
@@ -297,15 +301,20 @@ def hold_of(request: Request) -> Hold | None:
     return hold if isinstance(hold, Hold) else None
 
 
-def declare_output(request: Request, output: Output, shape: tuple[int, int] | None = None) -> None:
+def declare_output(
+    request: Request, output: Output, shape: tuple[int, int] | None = None, per_step_numbers: int | None = None
+) -> None:
     """Tell the admission what the route will answer with, before it reads the body; the
     default is JSON, the dearest. (``/v1/predict/batch``: NPZ, or summary_only.) ``shape``
-    is the (T, C) of the model the route serves (default: SPEC's)."""
+    is the (T, C) of the model the route serves (default: SPEC's), ``per_step_numbers`` its
+    outputs' numbers per step (:func:`app.scoring.numbers_per_step`; default SPEC's)."""
     hold = hold_of(request)
     if hold is not None:
         hold.output = output
         if shape is not None:
             hold.shape = shape
+        if per_step_numbers is not None:
+            hold.per_step_numbers = per_step_numbers
 
 
 def declare_body(request: Request, header_bytes: int, coster: BodyCoster) -> None:

@@ -25,7 +25,7 @@ import pydantic_core
 from numpy.typing import NDArray
 
 from app.api.body import JSON
-from app.api.cost import SPEC_SHAPE, BodyCost, Output, estimate
+from app.api.cost import SPEC_NUMBERS_PER_STEP, SPEC_SHAPE, BodyCost, Output, estimate
 from app.api.cost import body_cost as json_body_cost
 from app.api.encode import json_bytes
 from app.api.errors import ApiProblem, invalid_input
@@ -108,9 +108,11 @@ def body_cost(
     max_body_bytes: int,
     max_json_trajectories: int,
     shape: tuple[int, int] = SPEC_SHAPE,
+    per_step_numbers: int = SPEC_NUMBERS_PER_STEP,
 ) -> BodyCost:
     """The admission's estimate for a body whose first ``header_bytes`` are its JSON header
-    (``prefix``: what has arrived of the body, None before anything has).
+    (``prefix``: what has arrived of the body, None before anything has), for a model of
+    ``shape`` (T, C) whose outputs have ``per_step_numbers`` numbers a step.
 
     From the header: the trajectories its binary input declares (exact; 0 for one the route
     will refuse before decoding it) and whether any output is asked for as JSON (the dearest
@@ -122,10 +124,10 @@ def body_cost(
     size = declared if declared is not None else max_body_bytes
     values = shape[0] * shape[1]
     if prefix is not None and len(prefix) < header_bytes:  # only a header this long holds its numbers
-        return _as_json(prefix, declared, max_body_bytes, max_json_trajectories, shape)
+        return _as_json(prefix, declared, max_body_bytes, max_json_trajectories, shape, per_step_numbers)
     request = _header(prefix, header_bytes)
     if request is not None and _json_input(request):
-        return _as_json(prefix, declared, max_body_bytes, max_json_trajectories, shape)
+        return _as_json(prefix, declared, max_body_bytes, max_json_trajectories, shape, per_step_numbers)
     limit = None
     output: Output = "binary"
     if prefix is None:
@@ -140,15 +142,21 @@ def body_cost(
             size = limit = header_bytes + data_bytes
     what = f"{n:,} {datatype} trajectories as binary tensors, answered as {output}"
     # converted: FP32 to float64, or FP64 copied to an aligned array (the header ends anywhere)
-    return BodyCost(estimate(size, output=output, npy=(n, True), shape=shape), what, body_limit=limit)
+    cost = estimate(size, output=output, npy=(n, True), shape=shape, per_step_numbers=per_step_numbers)
+    return BodyCost(cost, what, body_limit=limit)
 
 
 def _as_json(
-    prefix: bytes | None, declared: int | None, max_body_bytes: int, max_json_trajectories: int, shape: tuple[int, int]
+    prefix: bytes | None,
+    declared: int | None,
+    max_body_bytes: int,
+    max_json_trajectories: int,
+    shape: tuple[int, int],
+    per_step_numbers: int,
 ) -> BodyCost:
     return json_body_cost(
         JSON, declared, prefix, output="json", max_body_bytes=max_body_bytes,
-        max_json_trajectories=max_json_trajectories, shape=shape,
+        max_json_trajectories=max_json_trajectories, shape=shape, per_step_numbers=per_step_numbers,
     )  # fmt: skip
 
 

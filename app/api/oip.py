@@ -9,9 +9,9 @@ extension: :mod:`app.api.binary`); over gRPC as ``raw_input_contents`` or typed 
 array through :func:`dh_from_tensor`, the one path, so every transport gives the same
 numbers and the same errors. JSON values and typed contents count against
 ``ATGP_MAX_BATCH_JSON``; bytes (binary data, raw contents) against ``ATGP_MAX_BATCH_NPY``,
-as NPY bodies do. The outputs are :data:`app.scoring.OUTPUTS` (FP64 or BOOL, shape
-[N, ...]); a request may ask for a subset in ``outputs``, each as JSON or binary data.
-``parameters.tolerance_mm`` overrides the model's default tolerance.
+as NPY bodies do. The outputs are :func:`app.scoring.outputs_of` the model's study (FP64 or
+BOOL, shape [N, ...]); a request may ask for a subset in ``outputs``, each as JSON or binary
+data. ``parameters.tolerance_mm`` overrides the model's default tolerance.
 """
 
 from __future__ import annotations
@@ -34,7 +34,8 @@ from app.api.errors import ApiProblem, from_validation_error, invalid_input
 from app.api.runtime import Catalog, Loaded
 from app.api.schemas import Number, Tolerance, trajectory_type
 from app.api.settings import Settings
-from app.scoring import OUTPUTS, Scores
+from app.domain.study import SPEC_STUDY, Study
+from app.scoring import OUTPUTS, Scores, outputs_of
 
 __all__ = [
     "DATATYPES",
@@ -60,7 +61,6 @@ INPUT_NAME = "dh"
 # The protocol's binary data and raw contents are little-endian, row-major.
 INPUT_DATATYPES: dict[str, np.dtype[Any]] = {"FP32": np.dtype("<f4"), "FP64": np.dtype("<f8")}
 DATATYPES = {"float64": "FP64", "bool": "BOOL"}  # an output's dtype (app.scoring.Output) → OIP datatype
-_OUTPUT_NAMES = [output.name for output in OUTPUTS]
 _FLAT = TypeAdapter(Annotated[list[Number], FailFast()])
 _TOLERANCE = TypeAdapter(Tolerance)
 _INPUT_LOC = ("body", "inputs", 0)
@@ -95,7 +95,10 @@ class InferInput(_Strict):
 
 
 class RequestedOutput(_Strict):
-    name: str = Field(description=f"One of {', '.join(_OUTPUT_NAMES)}.")
+    name: str = Field(
+        description=f"One of {', '.join(o.name for o in OUTPUTS)} (the orientation ones for a study with an "
+        "orientation tolerance)."
+    )
     parameters: dict[str, Any] | None = None
 
 
@@ -149,7 +152,8 @@ class TensorMetadata(BaseModel):
     shape: list[int]
 
 
-def _metadata(name: str, version: str, n_steps: int, n_columns: int) -> dict[str, Any]:
+def _metadata(name: str, version: str, study: Study) -> dict[str, Any]:
+    n_steps, n_columns = study.n_steps, study.n_columns
     return {
         "name": name,
         "versions": [version],
@@ -157,13 +161,13 @@ def _metadata(name: str, version: str, n_steps: int, n_columns: int) -> dict[str
         "inputs": [{"name": INPUT_NAME, "datatype": "FP64", "shape": [-1, n_steps, n_columns]}],
         "outputs": [
             {"name": output.name, "datatype": DATATYPES[output.dtype], "shape": [-1, *output.shape(1, n_steps)[1:]]}
-            for output in OUTPUTS
+            for output in outputs_of(study)
         ],
     }
 
 
 class ModelMetadata(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [_metadata("default", "20260101T000000000000Z", 10, 15)]})
+    model_config = ConfigDict(json_schema_extra={"examples": [_metadata("default", "20260101T000000000000Z", SPEC_STUDY)]})
 
     name: str
     versions: list[str]
@@ -190,8 +194,7 @@ class ModelReady(BaseModel):
 
 
 def model_metadata(loaded: Loaded) -> dict[str, Any]:
-    study = loaded.model.study
-    return _metadata(loaded.ref["name"], loaded.ref["version"], study.n_steps, study.n_columns)
+    return _metadata(loaded.ref["name"], loaded.ref["version"], loaded.model.study)
 
 
 def _bad(msg: str, *loc: str | int) -> ApiProblem:
@@ -246,7 +249,9 @@ def parse_infer(
     dh = dh_from_tensor(tensor, loaded, catalog, settings)
     parameters = request.parameters or {}
     outputs, as_binary = select_outputs(
-        [(o.name, o.parameters or {}) for o in request.outputs or ()], parameters.get("binary_data_output")
+        [(o.name, o.parameters or {}) for o in request.outputs or ()],
+        loaded.model.study,
+        parameters.get("binary_data_output"),
     )
     return Inference(dh, parse_tolerance(parameters.get("tolerance_mm"), ("body", "parameters")), outputs, as_binary)
 
@@ -316,20 +321,23 @@ def parse_tolerance(value: Any, loc: Loc) -> float | None:
 
 
 def select_outputs(
-    requested: Sequence[tuple[str, dict[str, Any]]], binary_data_output: Any = None
+    requested: Sequence[tuple[str, dict[str, Any]]], study: Study, binary_data_output: Any = None
 ) -> tuple[list[str], frozenset[str]]:
-    """The outputs to return, in the requested order (all, when none is named), and those to
-    send as binary data: an output's ``binary_data`` parameter, else the request's
-    ``binary_data_output`` (as Triton's clients set them)."""
+    """The outputs to return, in the requested order (all of the study's, when none is
+    named), and those to send as binary data: an output's ``binary_data`` parameter, else the
+    request's ``binary_data_output`` (as Triton's clients set them)."""
     if binary_data_output is not None and not isinstance(binary_data_output, bool):
         raise _bad("binary_data_output must be true or false", "body", "parameters", "binary_data_output")
     everything = bool(binary_data_output)
+    names = [output.name for output in outputs_of(study)]
     if not requested:
-        return list(_OUTPUT_NAMES), frozenset(_OUTPUT_NAMES if everything else ())
+        return names, frozenset(names if everything else ())
     wanted = list(dict.fromkeys(name for name, _ in requested))
-    unknown = [name for name in wanted if name not in _OUTPUT_NAMES]
+    unknown = [name for name in wanted if name not in names]
     if unknown:
-        raise _bad(f"unknown outputs {unknown}; this model has {_OUTPUT_NAMES}", "body", "outputs")
+        needs = [o.name for o in OUTPUTS if o.orientation and o.name in unknown]
+        why = f"; {', '.join(needs)}: only a study with orientation_tolerance_deg has {'it' if len(needs) == 1 else 'them'}" if needs else ""
+        raise _bad(f"unknown outputs {unknown}; this model has {names}{why}", "body", "outputs")
     binary = set()
     for i, (name, parameters) in enumerate(requested):
         _refuse_unsupported(parameters, ("body", "outputs", i, "parameters"))
@@ -342,7 +350,8 @@ def select_outputs(
 
 
 def output_arrays(inference: Inference, scores: Scores) -> dict[str, NDArray[Any]]:
-    """The requested outputs as arrays of their table dtype, in the requested order."""
+    """The requested outputs (checked against the model's study by :func:`select_outputs`) as
+    arrays of their table dtype, in the requested order."""
     by_name = {output.name: output for output in OUTPUTS}
     return {name: np.asarray(getattr(scores, name), dtype=by_name[name].numpy_dtype) for name in inference.outputs}
 

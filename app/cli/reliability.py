@@ -23,14 +23,12 @@ __all__ = ["cmd_reliability", "register"]
 
 
 def cmd_reliability(args: argparse.Namespace) -> int:
-    from app.analysis.reliability import check_options, reliability, write_reliability
+    from app.analysis.reliability import check_options, reliability, stages, write_reliability
     from app.runs.cluster import open_runner
 
     check_options(args.tolerance_mm, args.samples, args.method, None)  # before loading anything
     model = load_model(args)
-    # at most: crude MC, importance sampling, subset simulation (auto), the Sobol design
-    stages = {"auto": 3, "mc": 1, "subset": 1, "is": 1}[args.method] + (1 if args.sensitivity else 0)
-    total = args.samples * stages
+    total = args.samples * stages(args.method, args.sensitivity, model.study.orientation)
     with open_runner(args.cluster, model, store_dir(args)) as runner:
         bar = run_progress("reliability", total, args.quiet, runner, unit="evaluations")
         doc = reliability(
@@ -59,13 +57,26 @@ def cmd_reliability(args: argparse.Namespace) -> int:
                 f"  tolerance {p['tolerance_mm']:8.4g} mm  Pf {p['pf']:.4g}  [{lo:.4g}, {hi:.4g}]  "
                 f"CoV {cov}  {p['method']}"
             )
-        if "sensitivity" in doc:
-            sens = doc["sensitivity"]
-            print("  Sobol indices of the largest deviation (first order, total):")
-            for factor in sens["first_order"]:
-                print(f"    {factor:8s} {sens['first_order'][factor]:7.4f} {sens['total'][factor]:7.4f}")
+        _print_sobol(doc.get("sensitivity"), "deviation")
+        if "orientation" in doc:
+            o = doc["orientation"]
+            print(f"  orientation at the study's {o['distance_mm']:g} mm:")
+            for p in o["curve"]:
+                lo, hi = p["pf_ci95"]
+                cov = "–" if p["cov"] is None else f"{p['cov']:.3f}"
+                print(
+                    f"  angle {p['tolerance_deg']:12.4g} deg  Pf {p['pf']:.4g}  [{lo:.4g}, {hi:.4g}]  CoV {cov}  {p['method']}"
+                )
+            _print_sobol(o.get("sensitivity"), "rotation")
         print("wrote " + ", ".join(str(p) for p in paths))
     return 0
+
+
+def _print_sobol(sens: dict[str, Any] | None, of: str) -> None:
+    if sens is not None:
+        print(f"  Sobol indices of the largest {of} (first order, total):")
+        for factor in sens["first_order"]:
+            print(f"    {factor:16s} {sens['first_order'][factor]:7.4f} {sens['total'][factor]:7.4f}")
 
 
 def register(sub: Any) -> None:

@@ -208,7 +208,7 @@ def sample_dh(n_samples: int, seed: int, *, study: Study) -> NDArray[np.float64]
 
 
 def sample_dh_range(start: int, stop: int, seed: int, *, study: Study) -> NDArray[np.float64]:
-    """Trajectories ``start`` to ``stop`` (excluded) of ``seed``: rows of ``sample_dh(stop, seed)``,
+    """Trajectories ``start`` to ``stop`` (excluded) of ``seed``: rows of ``sample_dh(stop, seed, study=study)``,
     drawn alone (a chunk of a population, for a worker that holds no other)."""
     if not 0 <= start <= stop:
         raise ValueError(f"need 0 <= start <= stop, got {start}, {stop}")

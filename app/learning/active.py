@@ -37,6 +37,7 @@ from app.domain.study import Study
 from app.learning.blas import single_threaded_blas
 from app.learning.config import TrainConfig
 from app.learning.features import choose_features
+from app.learning.long_paths import LOOP_STEPS, fit_every_step, loop_steps
 from app.learning.model import ATGPRegressor, Features, Prepared, Prior
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.source_domain import synthetic_source
@@ -160,6 +161,7 @@ def run_active_loop(
     *,
     study: Study,
     fitted: Callable[[ATGPRegressor], None] | None = None,
+    label_rotation: Labeller | None = None,
 ) -> LoopResult:
     """Train an :class:`ATGPRegressor` by active enrichment from a candidate pool.
 
@@ -176,9 +178,117 @@ def run_active_loop(
     ones masked out: the same picks as scoring ``setdiff1d(candidates, labelled)`` (the
     first maximum in candidate order) without rebuilding inputs or index sets. BLAS runs
     single-threaded throughout (see :mod:`app.learning.blas`).
+
+    A study with an orientation tolerance also needs ``label_rotation(indices)``, the true
+    rotation vectors (n, T, 3) of pool samples: the rotation model
+    (:meth:`ATGPRegressor.fit_rotation`) is fitted on the labelled trajectories once the
+    position model would stop, and the loop stops only when the targets determine both.
+    Selection reads the positions alone: the rotation depends on the angles, a subset of
+    the positions' inputs, so a design that determines the positions determines it too.
+
+    A study of more than :data:`app.learning.long_paths.LOOP_STEPS` steps runs the loop on
+    that many of them and fits the labelled trajectories on every step at the end
+    (:mod:`app.learning.long_paths`); ``fitted`` then sees models of every step only: the
+    final one, or the one of the labels so far when ``label`` fails.
     """
+    if study.orientation and label_rotation is None:
+        raise ValueError(f"study {study.name} has an orientation tolerance: the loop needs the labels' rotation vectors")
     with single_threaded_blas():
-        return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study, fitted)
+        if study.n_steps <= LOOP_STEPS:
+            return _run_active_loop(config, pool_dh, label, pool_truth_mm, progress, study, fitted, label_rotation)
+        return _run_on_loop_steps(config, pool_dh, label, pool_truth_mm, progress, study, fitted, label_rotation)
+
+
+class _Asked:
+    """A labeller whose answers are kept: each pool index is asked once, all T steps."""
+
+    def __init__(self, label: Labeller) -> None:
+        self.label = label
+        self.known: dict[int, NDArray[np.float64]] = {}
+
+    def __call__(self, indices: NDArray[np.intp]) -> NDArray[np.float64]:
+        new = [int(i) for i in indices if int(i) not in self.known]
+        if new:
+            self.known.update(zip(new, self.label(np.array(new, dtype=np.intp)), strict=True))
+        return np.stack([self.known[int(i)] for i in indices])
+
+    def at(self, steps: NDArray[np.intp]) -> Labeller:
+        return lambda indices: self(indices)[:, steps]
+
+
+def _run_on_loop_steps(
+    config: TrainConfig,
+    pool_dh: NDArray[np.float64],
+    label: Labeller,
+    pool_truth_mm: NDArray[np.float64] | None,
+    progress: Callable[[Iteration], None] | None,
+    study: Study,
+    fitted: Callable[[ATGPRegressor], None] | None,
+    label_rotation: Labeller | None,
+) -> LoopResult:
+    """The loop on :func:`loop_steps`' rows of a long path, then its labelled trajectories
+    fitted on every step (:func:`fit_every_step`).
+
+    The loop's own models are of those rows only, so ``fitted`` sees models of every step:
+    the final one, or, when ``label`` fails, the one of the labels so far."""
+    steps = loop_steps(study.n_steps)
+    asked, asked_rotation = _Asked(label), None if label_rotation is None else _Asked(label_rotation)
+    last: list[ATGPRegressor] = []  # the loop's latest model, when ``fitted`` wants one
+
+    def keep(model: ATGPRegressor) -> None:
+        last[:] = [model]
+
+    try:
+        result = _run_active_loop(
+            config,
+            pool_dh[:, steps],
+            asked.at(steps),
+            None if pool_truth_mm is None else pool_truth_mm[:, steps],
+            progress,
+            study.at_steps(steps),
+            None if fitted is None else keep,
+            None if asked_rotation is None else asked_rotation.at(steps),
+        )
+    except Exception:
+        if fitted is not None and last:  # the labels asked so far, answered: those of the latest fit
+            labelled = np.array(list(asked.known), dtype=np.intp)
+            fitted(fit_every_step(config, last[-1], pool_dh, pool_truth_mm, pool_dh[labelled], asked(labelled), study=study))
+        raise
+    loop_model = result.model
+    rotation = None
+    if asked_rotation is not None and loop_model.rotation_ is not None:
+        rotation = (asked_rotation(result.labelled), loop_model.rotation_.features)
+    result.model = fit_every_step(
+        config, loop_model, pool_dh, pool_truth_mm, pool_dh[result.labelled], asked(result.labelled),
+        study=study, rotation=rotation,
+    )  # fmt: skip
+    if fitted is not None:
+        fitted(result.model)
+    return result
+
+
+class _RotationLabels:
+    """The rotation vectors of the labelled trajectories, asked once each, and the rotation
+    model's features (``auto`` resolved for the rotation vectors as for the positions)."""
+
+    def __init__(
+        self, config: TrainConfig, chain: PreprocessingChain, study: Study, prior: Prior, label: Labeller | None
+    ) -> None:
+        self.label = label
+        self.known = np.empty(0, dtype=np.intp)
+        self.values = np.empty((0, study.n_steps, 3))
+        self.features: Features = config.features if config.features != "auto" else (
+            "linear" if prior == "dh" else choose_features(chain, study, config.angle_squares, config.max_labels, "rotvec_deg")
+        )  # fmt: skip
+
+    def fit(self, model: ATGPRegressor, pool_dh: NDArray[np.float64], labelled: NDArray[np.intp]) -> bool:
+        """Fit ``model``'s rotation model on ``labelled``; True when the targets determine it."""
+        assert self.label is not None
+        new = labelled[len(self.known) :]
+        if len(new):
+            self.values = np.concatenate([self.values, self.label(new)])
+            self.known = labelled.copy()
+        return bool(model.fit_rotation(pool_dh[labelled], self.values, self.features).determined_.all())
 
 
 def _run_active_loop(
@@ -189,6 +299,7 @@ def _run_active_loop(
     progress: Callable[[Iteration], None] | None,
     study: Study,
     fitted: Callable[[ATGPRegressor], None] | None,
+    label_rotation: Labeller | None,
 ) -> LoopResult:
     start = time.perf_counter()
     chain = PreprocessingChain(config.z_threshold, config.variance_share).fit(pool_dh, pool_truth_mm)
@@ -209,6 +320,7 @@ def _run_active_loop(
         features = "linear"
     else:
         features = choose_features(chain, study, config.angle_squares, config.max_labels)
+    rotation = _RotationLabels(config, chain, study, prior, label_rotation)
     result = LoopResult(
         model=ATGPRegressor(chain=chain, study=study),
         labelled=labelled,
@@ -250,6 +362,8 @@ def _run_active_loop(
         else:
             check = check_selection_target(config, criterion, determined)
         met = check.met and len(labelled) >= (config.min_labels or 0)
+        if study.orientation and (met or len(labelled) >= config.max_labels or n_remaining == 0):
+            met = rotation.fit(model, pool_dh, labelled) and met  # and the rotation model, determined
         done = met or len(labelled) >= config.max_labels or n_remaining == 0
         chosen = None if done else int(candidates[best])
         iteration = Iteration(len(labelled), check.criterion, chosen, time.perf_counter() - start, check)

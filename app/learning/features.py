@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.study import Study
+from app.domain.study import Study, Target
 
 if TYPE_CHECKING:  # the chain is scikit-learn's; a served surrogate imports this module without it
     from app.learning.preprocessing import PreprocessingChain
@@ -50,7 +50,7 @@ StructureKind = Literal["kinematic", "taylor", "linear"]
 # An input "moves" an output when one IQR of it moves the position, to first or second
 # order, by more than this (mm): far below any tolerance, far above FK rounding (~1e-13).
 _MOVES_MM = 1e-9
-_DRAW_ORDER = ("a", "d", "alpha", "theta")
+_STACKED = 8  # up to this many trajectories, a design's taylor forms are one stacked product
 
 
 def flatten(x: NDArray[np.floating]) -> NDArray[np.float64]:
@@ -58,13 +58,6 @@ def flatten(x: NDArray[np.floating]) -> NDArray[np.float64]:
     arr: NDArray[np.float64] = np.asarray(x, dtype=np.float64)
     flat: NDArray[np.float64] = arr.reshape(len(arr), math.prod(arr.shape[1:]))  # also for n = 0
     return flat
-
-
-def _kind_and_joint(column: str) -> tuple[str, int]:
-    for kind in ("theta", "alpha", "d", "a"):
-        if column.startswith(kind) and column[len(kind) :].isdigit():
-            return kind, int(column[len(kind) :])
-    raise ValueError(f"not a DH column name: {column!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,31 +142,43 @@ class Structure:
         h = self.hessian.reshape(self.n_steps, 3, m, m)
         return np.asarray(np.einsum("nti,tkij,ntj->ntk", scaled, h, scaled))
 
-    def design(self, flat: NDArray[np.float64], sigma0: float) -> NDArray[np.float64]:
-        """Feature-major designs Ψᵀ = [σ0; features] of shape (T, 1 + n_features, k).
+    def design(self, flat: NDArray[np.float64], sigma0: float, steps: slice | None = None) -> NDArray[np.float64]:
+        """Feature-major designs Ψᵀ = [σ0; features] of shape (S, 1 + n_features, k), of the
+        ``steps`` (default all T).
 
         The same element-wise arithmetic as :meth:`row_features`, laid out so that every
-        feature is one contiguous vector of the k trajectories.
+        feature is one contiguous vector of the k trajectories. A few trajectories' taylor
+        forms (k ≤ :data:`_STACKED`, the single request) are one stacked product over the
+        steps instead of a Python loop over them, whatever T is.
         """
+        steps = steps or slice(0, self.n_steps)
         k, m, n_len = len(flat), self.n_inputs, self.n_lengths
-        psi = np.empty((self.n_steps, 1 + self.n_features, k))
+        index, center, scale = self.flat_index[steps], self.center[steps], self.scale[steps]
+        n_steps = len(index)
+        psi = np.empty((n_steps, 1 + self.n_features, k))
         psi[:, 0] = sigma0
         base = psi[:, 1 : 1 + m]
-        np.subtract(flat[:, self.flat_index.ravel()].T.reshape(self.n_steps, m, k), self.center[..., None], out=base)
-        np.divide(base, self.scale[..., None], out=base)
+        np.subtract(flat[:, index.ravel()].T.reshape(n_steps, m, k), center[..., None], out=base)
+        np.divide(base, scale[..., None], out=base)
         if self.kind == "linear":
             return psi
         if self.kind == "taylor":
             assert self.hessian is not None
+            hessian = self.hessian[steps]
+            if k <= _STACKED:
+                forms_all = np.matmul(hessian, base).reshape(n_steps, 3, m, k)
+                np.einsum("takj,tkj->taj", forms_all, base, out=psi[:, 1 + m :])
+                return psi
             forms = np.empty((3 * m, k))
-            for t in range(self.n_steps):
-                np.matmul(self.hessian[t], base[t], out=forms)
+            for t in range(n_steps):
+                np.matmul(hessian[t], base[t], out=forms)
                 np.einsum("akj,kj->aj", forms.reshape(3, m, k), base[t], out=psi[t, 1 + m :])
             return psi
         lengths, angles = base[:, :n_len], base[:, n_len:]
         row = 1 + m
         width = n_len * self.n_angles
-        np.multiply(lengths[:, :, None], angles[:, None], out=psi[:, row : row + width].reshape(self.n_steps, n_len, -1, k))
+        if width:  # none where no length moves the output (the rotation vectors)
+            np.multiply(lengths[:, :, None], angles[:, None], out=psi[:, row : row + width].reshape(n_steps, n_len, -1, k))
         row += width
         for i, j in self.pairs:
             np.multiply(angles[:, i], angles[:, j], out=psi[:, row])
@@ -185,7 +190,7 @@ class Structure:
 
 
 def _derivatives(
-    study: Study, center: NDArray[np.float64], scale: NDArray[np.float64], index: list[int]
+    study: Study, center: NDArray[np.float64], scale: NDArray[np.float64], index: list[int], target: Target
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Jacobian (T, 3, m) and Hessian (T, 3, m, m) of the DH model in scaled units at ``center``.
 
@@ -205,7 +210,7 @@ def _derivatives(
             rows[r, :, index[i]] += a * scale[:, i]
             rows[r, :, index[j]] += b * scale[:, j]
             r += 1
-    f = study.forward_kinematics(rows)  # (R, T, 3)
+    f = study.target(target, rows)  # (R, T, 3)
     f0, single, double = f[0], f[1 : 1 + 2 * m].reshape(m, 2, steps, 3), f[1 + 2 * m :].reshape(-1, 4, steps, 3)
     jac = ((single[:, 0] - single[:, 1]) / 2).transpose(1, 2, 0)  # (T, 3, m)
     hess = np.empty((steps, 3, m, m))
@@ -219,29 +224,34 @@ def _derivatives(
 
 
 def _candidate_inputs(chain: PreprocessingChain, study: Study) -> list[int]:
-    """Columns that vary in the pool, lengths first then angles, each in a, d, alpha, theta order."""
+    """Columns that vary in the pool, lengths first then angles, each in the sampler's draw
+    order (a, d, alpha, theta, origins, tool, by joint)."""
     varying = np.asarray((chain.input_filter_.mad_ > 0).reshape(study.n_steps, study.n_columns).any(axis=0), dtype=bool)
-    names = [c for c, v in zip(study.columns, varying, strict=True) if v]
-    key = {c: (_DRAW_ORDER.index(_kind_and_joint(c)[0]) >= 2, _DRAW_ORDER.index(_kind_and_joint(c)[0]),
-               _kind_and_joint(c)[1]) for c in names}  # fmt: skip
-    return [study.columns.index(c) for c in sorted(names, key=lambda c: key[c])]
+    picked = [j for j, v in enumerate(varying) if v]
+    return sorted(picked, key=lambda j: (study.column_info[j].angle, study.column_info[j].draw_key))
 
 
 def derive_structure(
-    kind: StructureKind, chain: PreprocessingChain, study: Study, angle_squares: AngleSquares = "none"
+    kind: StructureKind,
+    chain: PreprocessingChain,
+    study: Study,
+    angle_squares: AngleSquares = "none",
+    target: Target = "position_mm",
 ) -> Structure:
-    """The structure of ``kind`` for a chain fitted on a pool of ``study``'s DH matrices."""
+    """The structure of ``kind`` for a chain fitted on a pool of ``study``'s DH matrices,
+    for the outputs ``target`` (the positions, or the rotation vectors: the inputs that move
+    the orientation are the angles)."""
     steps, width = study.n_steps, study.n_columns
     candidates = _candidate_inputs(chain, study)
     median = chain.scaler_.center_.reshape(steps, width)
     iqr = chain.scaler_.scale_.reshape(steps, width)
-    jac, hess = _derivatives(study, median, iqr[:, candidates], candidates)
+    jac, hess = _derivatives(study, median, iqr[:, candidates], candidates, target)
     moves = (np.abs(jac).max(axis=(0, 1)) > _MOVES_MM) | (np.abs(hess).max(axis=(0, 1, 2)) > _MOVES_MM)
     keep = [k for k, m in enumerate(moves) if m or kind == "linear"]
     index = [candidates[k] for k in keep]
     jac, hess = jac[:, :, keep], hess[:, :, keep][:, :, :, keep]
     names = tuple(study.columns[i] for i in index)
-    n_lengths = sum(1 for c in names if not c.startswith(("theta", "alpha")))
+    n_lengths = sum(1 for i in index if not study.column_info[i].angle)
     center, scale = median[:, index], iqr[:, index]
     if kind == "taylor":
         m = len(index)
@@ -273,8 +283,12 @@ MIN_DOF = 8
 
 
 def choose_features(
-    chain: PreprocessingChain, study: Study, angle_squares: AngleSquares, max_labels: int
+    chain: PreprocessingChain,
+    study: Study,
+    angle_squares: AngleSquares,
+    max_labels: int,
+    target: Target = "position_mm",
 ) -> StructureKind:
     """``auto``: kinematic if its coefficients (bias included) fit ``max_labels − 8``, else taylor."""
-    size = 1 + derive_structure("kinematic", chain, study, angle_squares).n_features
+    size = 1 + derive_structure("kinematic", chain, study, angle_squares, target).n_features
     return "kinematic" if size <= max_labels - MIN_DOF else "taylor"

@@ -22,6 +22,15 @@ learnt applies; :meth:`ATGPRegressor.fallback` gives the DH model's FK there, wi
 of twice the largest discrepancy the labels showed between the arm and that model
 (``fallback_std_mm_``), never below 1e-6 mm.
 
+``target``
+    ``position_mm`` (the tool centre point's position, mm) or ``rotvec_deg`` (the rotation
+    vector of its orientation from the nominal one, deg): what the 3T outputs are. A study
+    with an orientation tolerance has a second estimator of the same kind, on the same
+    chain and labelled trajectories, for ``rotvec_deg``: the position model's
+    ``rotation_`` (:meth:`ATGPRegressor.fit_rotation`). Its state is that of any
+    ``ATGPRegressor`` (the chain, ``structure_``, ``plan_``, ``fallback_std_mm_``, in the
+    target's unit); ``predict_rotation`` and ``fallback_rotation`` read it.
+
 With the ``linear`` kernel (``C · DotProduct + White``) each regressor is Bayesian linear
 regression on its features; its noise is the restricted-maximum-likelihood estimate
 ``RSS / (n − p)`` on the target samples, and kernel and noise are scaled together by
@@ -58,14 +67,14 @@ from sklearn.gaussian_process.kernels import ConstantKernel, DotProduct, Kernel,
 from sklearn.utils.validation import check_is_fitted
 
 from app.domain.failure import Z95
-from app.domain.study import Study
+from app.domain.study import Study, Target
 from app.learning.blas import single_threaded_blas
 from app.learning.features import AngleSquares, derive_structure, flatten
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.residual_gp import ResidualGPR
 from app.learning.served import CHUNK, FAST_CHUNK, LinearPlan, ServedSurrogate, chunks
 from app.learning.sklearn_state import fitted_chain, kernel_gp, rbf_kernel, sklearn_chain, sklearn_gpr
-from app.learning.source_domain import simplified_forward_kinematics
+from app.learning.source_domain import simplified_target
 from app.learning.state import from_state, to_state
 
 __all__ = ["ATGPRegressor", "Prepared"]
@@ -113,6 +122,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
     random_state : int
     prior : {"none", "dh"}
         ``dh``: learn the discrepancy from the study's DH model (see the module docstring).
+    target : {"position_mm", "rotvec_deg"}
+        What the outputs are (see the module docstring).
     """
 
     def __init__(
@@ -127,6 +138,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         weight_source: bool = True,
         random_state: int = 0,
         prior: Prior = "none",
+        target: Target = "position_mm",
     ) -> None:
         self.chain = chain
         self.study = study
@@ -137,6 +149,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         self.weight_source = weight_source
         self.random_state = random_state
         self.prior = prior
+        self.target = target
 
     @property
     def n_outputs(self) -> int:
@@ -199,22 +212,23 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             chain = clone(chain).fit(dh)
         self.chain_ = chain
         if self.features != "pca":
-            self.structure_ = derive_structure(self.features, chain, self.study, self.angle_squares)
+            self.structure_ = derive_structure(self.features, chain, self.study, self.angle_squares, self.target)
         dh = np.asarray(dh, dtype=np.float64)
+        self.rotation_: ATGPRegressor | None = None  # fit_rotation's, for these labels
         y_target = flatten(position_mm)
         n_target = len(dh)
-        physics = flatten(self.study.forward_kinematics(dh))
+        physics = flatten(self._exact(dh))
         discrepancy = np.abs(y_target - physics).reshape(n_target, -1, 3).max(axis=(0, 1), initial=0.0)
         self.fallback_std_mm_ = np.maximum(_FALLBACK_FACTOR * discrepancy, _FALLBACK_FLOOR_MM)
         if source_dh is not None and source_position_mm is not None and len(source_dh):
             all_dh = np.concatenate([dh, source_dh])
             y_all = np.concatenate([y_target, flatten(source_position_mm)])
-            misfit = flatten(simplified_forward_kinematics(dh, study=self.study)) - y_target
+            misfit = flatten(simplified_target(dh, study=self.study, target=self.target)) - y_target
             source_misfit = np.mean(misfit**2, axis=0)
         else:
             all_dh, y_all, source_misfit = dh, y_target, np.zeros(y_target.shape[1])
         if self.prior == "dh":  # learn what the DH model misses
-            y_all = y_all - flatten(self.study.forward_kinematics(all_dh))
+            y_all = y_all - flatten(self._exact(all_dh))
         inputs = self.regressor_inputs(all_dh)
         self.n_target_labels_, self.n_source_ = n_target, len(all_dh) - n_target
         self.regressors_: list[GaussianProcessRegressor] = []
@@ -308,24 +322,62 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         *,
         study: Study,
         fallback_std_mm: Any = None,
+        rotation: ATGPRegressor | None = None,
     ) -> ATGPRegressor:
         """Rebuild a fitted estimator from its saved chain and regressors (a bundle's
-        artifacts) and its fallback std (the manifest's; default the floor)."""
+        artifacts), its fallback std (the manifest's; default the floor) and, for a study with
+        an orientation tolerance, its rotation model (rebuilt the same way)."""
         n = 3 * study.n_steps
         if len(regressors) != n or not all(isinstance(g, GaussianProcessRegressor) for g in regressors):
             raise ValueError(f"expected {n} fitted GaussianProcessRegressor objects")
         model = cls(chain=chain, study=study, **params)
         model.chain_ = chain
         if model.features != "pca":
-            model.structure_ = derive_structure(model.features, chain, study, model.angle_squares)
+            model.structure_ = derive_structure(model.features, chain, study, model.angle_squares, model.target)
         model.regressors_ = list(regressors)
         fallback = np.full(3, _FALLBACK_FLOOR_MM) if fallback_std_mm is None else np.asarray(fallback_std_mm, float)
         if fallback.shape != (3,) or not np.all(np.isfinite(fallback)) or not np.all(fallback > 0):
             raise ValueError(f"fallback_std_mm must be 3 positive numbers, got {fallback_std_mm!r}")
         model.fallback_std_mm_ = fallback
+        model.rotation_ = rotation
         with single_threaded_blas():
             model._compile()
         return model
+
+    def fit_rotation(self, dh: NDArray[np.floating], rotvec_deg: NDArray[np.floating], features: Features) -> ATGPRegressor:
+        """Fit :attr:`rotation_`, this model's settings with ``features`` for the study's
+        rotation vectors (n, T, 3) of the same trajectories, and return it.
+
+        No synthetic source: the rotation depends on the angles alone, whose few inputs the
+        target labels determine sooner than the positions'.
+        """
+        params: dict[str, Any] = self.get_model_params() | {"features": features, "target": "rotvec_deg"}
+        rotation = ATGPRegressor(chain=self.chain_, study=self.study, **params).fit(dh, rotvec_deg)
+        self.rotation_ = rotation
+        self._serve()
+        return rotation
+
+    def _rotation_model(self) -> ATGPRegressor:
+        rotation: ATGPRegressor | None = getattr(self, "rotation_", None)
+        if rotation is None:
+            raise ValueError(f"study {self.study.name} has no orientation tolerance: the model predicts no rotation")
+        return rotation
+
+    def predict_rotation(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Predictive mean and std of the rotation vectors, deg, each (n, T, 3)."""
+        rotation = self._rotation_model()
+        if len(dh) == 1:
+            return rotation.predict_one(dh)
+        mean_std: tuple[NDArray[np.float64], NDArray[np.float64]] = rotation.predict(dh, return_std=True)
+        return mean_std
+
+    def fallback_rotation(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The DH model's rotation vectors and the rotation model's fallback std (deg)."""
+        return self._rotation_model().fallback(dh)
+
+    def _exact(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
+        """The DH model's value of the target: the study's exact FK (positions or rotation vectors)."""
+        return self.study.target(self.target, dh)
 
     def get_model_params(self) -> dict[str, Any]:
         """The constructor parameters other than the chain and the study (what a manifest records)."""
@@ -337,7 +389,13 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         self.plan_: LinearPlan | None = None
         if self.kernel == "linear":
             self.plan_ = self._linear_plan()
-        self.served_ = ServedSurrogate(
+        self._serve()
+
+    def _serve(self) -> None:
+        """The arrays-only surrogate of the fitted state (and of the rotation model's, when
+        there is one): what predicts, and what a bundle holds."""
+        rotation: ATGPRegressor | None = getattr(self, "rotation_", None)
+        self.served_: ServedSurrogate = ServedSurrogate(
             study=self.study,
             features=self.features,
             kernel=self.kernel,
@@ -347,6 +405,8 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             plan=self.plan_,
             regressors=[kernel_gp(g) for g in self.regressors_],
             fallback_std_mm=self.fallback_std_mm_,
+            target=self.target,
+            rotation=None if rotation is None else rotation.served_,
         )
 
     def _linear_plan(self) -> LinearPlan:
@@ -398,7 +458,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             for part in chunks(n, CHUNK):
                 self._predict_inputs(self.regressor_inputs(dh[part]), mean[part], None if std is None else std[part])
                 if self.prior == "dh":
-                    mean[part] += self.study.forward_kinematics(dh[part])
+                    mean[part] += self._exact(dh[part])
         return (mean, std) if return_std else mean
 
     def fallback(self, dh: NDArray[np.floating]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -425,19 +485,22 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
             else:
                 mean[:, j // 3, j % 3] = gpr.predict(X)
 
-    def design(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
-        """Feature-major designs Ψᵀ = [σ0; features]: (T, p, k), or (1, p, k) for PCA."""
-        return self.served_.design(dh)
+    def design(self, dh: NDArray[np.floating], steps: slice | None = None) -> NDArray[np.float64]:
+        """Feature-major designs Ψᵀ = [σ0; features]: (S, p, k) of the ``steps`` (default all
+        T), or (1, p, k) for PCA."""
+        return self.served_.design(dh, steps)
 
     def predict_design(
         self,
         psi: NDArray[np.float64],
         mean: NDArray[np.float64] | None,
         std: NDArray[np.float64] | None,
+        first: int = 0,
     ) -> None:
-        """Weight-space mean and/or std of k trajectories from their designs (S, p, k), into
-        the (k, T, 3) views ``mean`` and ``std`` (either may be None: not computed)."""
-        self.served_.predict_design(psi, mean, std)
+        """Weight-space mean and/or std of k trajectories from their designs (S, p, k) of
+        steps ``first`` … ``first + S − 1``, into the (k, T, 3) views ``mean`` and ``std``
+        (either may be None: not computed)."""
+        self.served_.predict_design(psi, mean, std, first)
 
     def out_of_domain(self, dh: NDArray[np.floating]) -> NDArray[np.bool_]:
         """True per trajectory where any input lies outside the training domain
@@ -466,9 +529,14 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         predicts through the same :class:`ServedSurrogate`, and the rbf kernel's through
         scikit-learn's regressors rebuilt from the same arrays)."""
         served = from_state(doc, arrays, study, fallback_std_mm)
-        chain = sklearn_chain(served.chain, study)
-        model = cls(chain=chain, study=study, **params)
-        if (model.features, model.kernel, model.prior) != (served.features, served.kernel, served.prior):
+        return cls._from_served(params, served, sklearn_chain(served.chain, study))
+
+    @classmethod
+    def _from_served(cls, params: dict[str, Any], served: ServedSurrogate, chain: PreprocessingChain) -> ATGPRegressor:
+        """The estimator of ``served`` with ``params``, and its rotation model on the same chain."""
+        model = cls(chain=chain, study=served.study, **params)
+        kinds = (model.features, model.kernel, model.prior, model.target)
+        if kinds != (served.features, served.kernel, served.prior, served.target):
             raise ValueError("the manifest's model parameters are not those of the state")
         model.chain_ = chain
         if served.structure is not None:
@@ -476,6 +544,10 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         assert served.regressors is not None
         model.regressors_ = [sklearn_gpr(gp) for gp in served.regressors]
         model.fallback_std_mm_ = served.fallback_std_mm
+        model.rotation_ = None
+        if served.rotation is not None:  # as fit_rotation made it: these settings, its features and target
+            rotation = params | {"features": served.rotation.features, "target": served.rotation.target}
+            model.rotation_ = cls._from_served(rotation, served.rotation, chain)
         model.plan_, model.served_ = served.plan, served
         return model
 
@@ -491,7 +563,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         parts = list(chunks(len(dh), FAST_CHUNK if linear else CHUNK))
         with single_threaded_blas():
             built = [self.design(dh[part]) if linear else self.regressor_inputs(dh[part]) for part in parts]
-        prior = [self.study.forward_kinematics(dh[part]) for part in parts] if self.prior == "dh" else None
+        prior = [self._exact(dh[part]) for part in parts] if self.prior == "dh" else None
         return Prepared(self._input_key(), len(dh), parts, built, prior)
 
     def predict_prepared(
@@ -567,15 +639,16 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         scale = np.array([p["k1__k1__constant_value"] for p in params])
         return self.plan_, np.stack([white, white / scale], axis=-1).reshape(self.study.n_steps, 3, 2)
 
-    def _input_key(self) -> tuple[int, int, str, str, str, bool]:
-        return (id(self.chain_), id(self.study), self.features, self.angle_squares, self.prior, self.plan_ is not None)
+    def _input_key(self) -> tuple[int, int, str, str, str, str, bool]:
+        return (id(self.chain_), id(self.study), self.features, self.angle_squares, self.prior, self.target,
+                self.plan_ is not None)  # fmt: skip
 
 
 @dataclass(frozen=True)
 class Prepared:
     """Inputs of a fixed set of trajectories, built once (:meth:`ATGPRegressor.prepare`)."""
 
-    key: tuple[int, int, str, str, str, bool]
+    key: tuple[int, int, str, str, str, str, bool]
     n: int
     parts: list[slice]
     chunks: list[NDArray[np.float64]]

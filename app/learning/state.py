@@ -21,6 +21,13 @@ naming the member or field; nothing is built from a state that does not pass.
 
 Linear-kernel surrogates are served from ``plan.*``; ``gp.*`` is what scikit-learn's
 regressors hold: the rbf kernel's predict, and ``atgp export --sklearn`` for every kernel.
+
+A study with an orientation tolerance has a second surrogate, of its rotation vectors, on
+the same chain: the JSON's ``rotation`` object (``target``, ``features``, ``kernel``,
+``prior``, ``fallback_std_deg``, ``structure``, ``plan``, ``regressors``) and the members
+``rotation.structure.*``, ``rotation.plan.*`` and ``rotation.gp.<j>.*``, named and shaped
+as above. It is there exactly when the study has an orientation tolerance; a state without
+it is the same document as before there were rotations.
 """
 
 from __future__ import annotations
@@ -31,7 +38,7 @@ from typing import Any, cast
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.study import Study
+from app.domain.study import Study, Target
 from app.errors import BadFile
 from app.learning.features import Structure
 from app.learning.served import FittedChain, KernelGP, LinearPlan, ServedSurrogate
@@ -56,9 +63,6 @@ def to_state(model: ServedSurrogate) -> tuple[dict[str, Any], dict[str, NDArray[
         arrays |= {"chain.output_median": c.output_median, "chain.output_mad": c.output_mad}
     doc: dict[str, Any] = {
         "format": STATE_FORMAT,
-        "features": model.features,
-        "kernel": model.kernel,
-        "prior": model.prior,
         "n_steps": model.study.n_steps,
         "columns": list(model.study.columns),
         "chain": {
@@ -69,53 +73,76 @@ def to_state(model: ServedSurrogate) -> tuple[dict[str, Any], dict[str, NDArray[
             "n_removed": c.n_removed,
             "output_filter": c.output_median is not None,
         },
-        "structure": None,
-        "plan": None,
-        "regressors": [],
     }
+    doc |= _regressors_state(model, "", arrays)
+    if (rotation := model.rotation) is not None:
+        if any(not np.array_equal(getattr(rotation.chain, k), getattr(c, k)) for k in (*_CHAIN_VECTORS, "components")):
+            raise ValueError("the rotation surrogate is on another chain than the positions'")
+        doc["rotation"] = {"target": rotation.target, "fallback_std_deg": rotation.fallback_std_mm.tolist()}
+        doc["rotation"] |= _regressors_state(rotation, "rotation.", arrays)
+    return doc, {k: np.asarray(v) for k, v in arrays.items()}
+
+
+def _regressors_state(model: ServedSurrogate, prefix: str, arrays: dict[str, NDArray[Any]]) -> dict[str, Any]:
+    """The JSON fields of ``model``'s kinds, structure, plan and regressors; their arrays
+    go into ``arrays``, each name starting with ``prefix``."""
+    doc: dict[str, Any] = {"features": model.features, "kernel": model.kernel, "prior": model.prior,
+                           "structure": None, "plan": None, "regressors": []}  # fmt: skip
     if (s := model.structure) is not None:
         doc["structure"] = {"kind": s.kind, "inputs": list(s.inputs), "n_lengths": s.n_lengths,
                             "pairs": [list(p) for p in s.pairs], "hessian": s.hessian is not None}  # fmt: skip
-        arrays |= {"structure.index": s.index.astype(np.int64), "structure.center": s.center, "structure.scale": s.scale}
+        arrays |= {f"{prefix}structure.index": s.index.astype(np.int64), f"{prefix}structure.center": s.center,
+                   f"{prefix}structure.scale": s.scale}  # fmt: skip
         if s.hessian is not None:
-            arrays["structure.hessian"] = s.hessian
+            arrays[f"{prefix}structure.hessian"] = s.hessian
     if (p := model.plan) is not None:
         doc["plan"] = {"p": p.p, "sigma0": p.sigma0}
-        arrays |= {f"plan.{k}": getattr(p, k) for k in ("w", "r", "noise", "y_mean", "y_std")}
+        arrays |= {f"{prefix}plan.{k}": getattr(p, k) for k in ("w", "r", "noise", "y_mean", "y_std")}
     for j, gp in enumerate(model.regressors or []):
         scalars = {k: getattr(gp, k) for k in ("kernel", "constant", "sigma0", "noise", "y_mean", "y_std", "residual_scale")}
         doc["regressors"].append(scalars | {"residual": gp.mean_coef is not None})
         for k in ("x_train", "alpha", "chol", "y_train", "noise_alpha", "length_scale"):
-            arrays[f"gp.{j}.{k}"] = getattr(gp, k)
+            arrays[f"{prefix}gp.{j}.{k}"] = getattr(gp, k)
         if gp.mean_coef is not None:
-            arrays[f"gp.{j}.mean_coef"] = gp.mean_coef
-    return doc, {k: np.asarray(v) for k, v in arrays.items()}
+            arrays[f"{prefix}gp.{j}.mean_coef"] = gp.mean_coef
+    return doc
 
 
 class _Reader:
     """Typed access to the state's fields and members, each failure a StateError naming it."""
 
-    def __init__(self, doc: Mapping[str, Any], arrays: Mapping[str, NDArray[Any]], json_name: str, npz_name: str) -> None:
+    def __init__(
+        self, doc: Mapping[str, Any], arrays: Mapping[str, NDArray[Any]], json_name: str, npz_name: str, prefix: str = ""
+    ) -> None:
         self.doc, self.arrays, self.json_name, self.npz_name = doc, arrays, json_name, npz_name
+        self.prefix = prefix  # of the nested surrogate's fields and members ("rotation.")
+
+    def nested(self, name: str) -> _Reader:
+        """The reader of the object field ``name`` and of the members named after it."""
+        return _Reader(self.field(name, dict), self.arrays, self.json_name, self.npz_name, f"{self.prefix}{name}.")
 
     def field(self, path: str, kind: type | tuple[type, ...], within: Mapping[str, Any] | None = None) -> Any:
         node: Any = self.doc if within is None else within
         for part in path.split("."):
             if not isinstance(node, Mapping) or part not in node:
-                raise StateError(f"{self.json_name}: field {path!r} is missing")
+                raise StateError(f"{self.json_name}: field {self.prefix + path!r} is missing")
             node = node[part]
         kinds = kind if isinstance(kind, tuple) else (kind,)
         if not isinstance(node, kinds) or (isinstance(node, bool) and bool not in kinds):
-            raise StateError(f"{self.json_name}: field {path!r} has the wrong type ({type(node).__name__})")
+            raise StateError(f"{self.json_name}: field {self.prefix + path!r} has the wrong type ({type(node).__name__})")
         return node
 
     def number(self, path: str, within: Mapping[str, Any] | None = None) -> float:
         value = float(self.field(path, (int, float), within))
         if not np.isfinite(value):
-            raise StateError(f"{self.json_name}: field {path!r} is not finite")
+            raise StateError(f"{self.json_name}: field {self.prefix + path!r} is not finite")
         return value
 
+    def member(self, key: str) -> NDArray[Any] | None:
+        return self.arrays.get(self.prefix + key)
+
     def array(self, key: str, shape: tuple[int | None, ...], integer: bool = False) -> NDArray[Any]:
+        key = self.prefix + key
         if key not in self.arrays:
             raise StateError(f"{self.npz_name}: member {key!r} is missing")
         arr = self.arrays[key]
@@ -145,19 +172,49 @@ def from_state(
     steps, width = study.n_steps, study.n_columns
     if r.field("n_steps", int) != steps or r.field("columns", list) != list(study.columns):
         raise StateError(f"{json_name}: fields 'n_steps' and 'columns' are not those of study {study.name}")
+    chain = _chain(r, steps * width, 3 * steps)
+    if study.orientation and "rotation" not in doc:
+        raise StateError(f"{json_name}: field 'rotation' is missing: study {study.name} has an orientation tolerance")
+    if "rotation" in doc and not study.orientation:
+        raise StateError(f"{json_name}: field 'rotation' is there, but study {study.name} has no orientation tolerance")
+    rotation = None
+    if study.orientation:
+        nested = r.nested("rotation")
+        if nested.field("target", str) != "rotvec_deg":
+            raise StateError(f"{json_name}: field 'rotation.target' must be 'rotvec_deg'")
+        fallback = nested.field("fallback_std_deg", list)
+        rotation = _surrogate(nested, study, chain, "rotvec_deg", fallback, "rotation.fallback_std_deg")
+    return _surrogate(r, study, chain, "position_mm", fallback_std_mm, "fallback_std_mm", rotation)
+
+
+def _surrogate(
+    r: _Reader,
+    study: Study,
+    chain: FittedChain,
+    target: Target,
+    fallback_std: Any,
+    fallback_name: str,
+    rotation: ServedSurrogate | None = None,
+) -> ServedSurrogate:
+    """The surrogate of ``target`` that ``r``'s fields and members describe, on ``chain``."""
+    steps = study.n_steps
     features = r.field("features", str)
     kernel, prior = r.field("kernel", str), r.field("prior", str)
     if features not in _FEATURES or kernel not in ("linear", "rbf") or prior not in ("none", "dh"):
-        raise StateError(f"{json_name}: fields 'features', 'kernel', 'prior' hold {features!r}, {kernel!r}, {prior!r}")
-    chain = _chain(r, steps * width, 3 * steps)
+        names = ", ".join(repr(r.prefix + f) for f in ("features", "kernel", "prior"))
+        raise StateError(f"{r.json_name}: fields {names} hold {features!r}, {kernel!r}, {prior!r}")
     structure = None if features == "pca" else _structure(r, study, features)
     plan = _plan(r, steps, chain, structure) if kernel == "linear" else None
     regressors = _regressors(r, 3 * steps, chain, structure, kernel)
-    fallback = np.asarray(fallback_std_mm, dtype=np.float64)
-    if fallback.shape != (3,) or not np.all(np.isfinite(fallback)) or not np.all(fallback > 0):
-        raise StateError(f"fallback_std_mm must be 3 positive numbers, got {fallback_std_mm!r}")
-    return ServedSurrogate(study=study, features=features, kernel=kernel, prior=prior, chain=chain,
-                           structure=structure, plan=plan, regressors=regressors, fallback_std_mm=fallback)  # fmt: skip
+    numbers = list(fallback_std) if isinstance(fallback_std, list | tuple | np.ndarray) else []
+    if len(numbers) != 3 or not all(isinstance(v, int | float | np.floating) and not isinstance(v, bool) for v in numbers):
+        raise StateError(f"{fallback_name} must be 3 positive numbers, got {fallback_std!r}")
+    fallback = np.asarray(numbers, dtype=np.float64)
+    if not np.all(np.isfinite(fallback)) or not np.all(fallback > 0):
+        raise StateError(f"{fallback_name} must be 3 positive numbers, got {fallback_std!r}")
+    return ServedSurrogate(study=study, features=features, kernel=kernel, prior=prior, chain=chain, structure=structure,
+                           plan=plan, regressors=regressors, fallback_std_mm=fallback, target=target,
+                           rotation=rotation)  # fmt: skip
 
 
 def _chain(r: _Reader, width: int, outputs: int) -> FittedChain:
@@ -185,21 +242,21 @@ def _structure(r: _Reader, study: Study, features: str) -> Structure:
     kind = r.field("structure.kind", str)
     inputs = r.field("structure.inputs", list)
     if kind != features or not all(isinstance(c, str) and c in study.columns for c in inputs):
-        raise StateError(f"{r.json_name}: field 'structure' does not describe {features} features of study {study.name}")
+        raise StateError(f"{r.json_name}: field '{r.prefix}structure' does not describe {features} features of study {study.name}")
     m, steps = len(inputs), study.n_steps
     index = r.array("structure.index", (m,), integer=True)
     if [study.columns[i] if 0 <= i < study.n_columns else None for i in index.tolist()] != inputs:
-        raise StateError(f"{r.npz_name}: member 'structure.index' does not name the inputs of {r.json_name}")
+        raise StateError(f"{r.npz_name}: member '{r.prefix}structure.index' does not name the inputs of {r.json_name}")
     n_lengths = r.field("structure.n_lengths", int)
     n_angles = m - n_lengths
     pairs = r.field("structure.pairs", list)
     if not 0 <= n_lengths <= m or not all(
         isinstance(p, list) and len(p) == 2 and all(isinstance(i, int) and 0 <= i < n_angles for i in p) for p in pairs
     ):
-        raise StateError(f"{r.json_name}: fields 'structure.n_lengths' and 'structure.pairs' do not fit its inputs")
+        raise StateError(f"{r.json_name}: fields '{r.prefix}structure.n_lengths' and '{r.prefix}structure.pairs' do not fit its inputs")
     hessian = r.array("structure.hessian", (steps, 3 * m, m)) if r.field("structure.hessian", bool) else None
     if (hessian is None) == (kind == "taylor"):
-        raise StateError(f"{r.json_name}: field 'structure.hessian' must be true exactly for taylor features")
+        raise StateError(f"{r.json_name}: field '{r.prefix}structure.hessian' must be true exactly for taylor features")
     return Structure(kind, study.columns, steps, tuple(inputs), np.asarray(index, dtype=np.intp), n_lengths,
                      r.array("structure.center", (steps, m)), r.array("structure.scale", (steps, m)),
                      tuple((int(i), int(j)) for i, j in pairs), hessian)  # fmt: skip
@@ -209,7 +266,7 @@ def _plan(r: _Reader, steps: int, chain: FittedChain, structure: Structure | Non
     p = r.field("plan.p", int)
     expected = 1 + (chain.n_components if structure is None else structure.n_features)
     if p != expected:
-        raise StateError(f"{r.json_name}: field 'plan.p' is {p}, the features give {expected}")
+        raise StateError(f"{r.json_name}: field '{r.prefix}plan.p' is {p}, the features give {expected}")
     return LinearPlan(
         p=p,
         sigma0=r.number("plan.sigma0"),
@@ -226,21 +283,21 @@ def _regressors(
 ) -> list[KernelGP]:
     listed = r.field("regressors", list)
     if len(listed) != n_outputs:
-        raise StateError(f"{r.json_name}: field 'regressors' lists {len(listed)} regressors, the study has {n_outputs} outputs")
+        raise StateError(f"{r.json_name}: field '{r.prefix}regressors' lists {len(listed)} regressors, the study has {n_outputs} outputs")
     d = chain.n_components if structure is None else structure.n_features
     return [_regressor(r, j, cast(Mapping[str, Any], entry), d, kernel) for j, entry in enumerate(listed)]
 
 
 def _regressor(r: _Reader, j: int, entry: Mapping[str, Any], d: int, kernel: str) -> KernelGP:
     if not isinstance(entry, Mapping) or entry.get("kernel") != kernel:
-        raise StateError(f"{r.json_name}: field 'regressors[{j}]' is not an object of kernel {kernel!r}")
+        raise StateError(f"{r.json_name}: field '{r.prefix}regressors[{j}]' is not an object of kernel {kernel!r}")
     key = f"gp.{j}"
     x_train = r.array(f"{key}.x_train", (None, d))
     n = x_train.shape[0]
     residual = r.field("residual", bool, entry)
-    length_scale = r.arrays.get(f"{key}.length_scale")
+    length_scale = r.member(f"{key}.length_scale")
     scale_shape: tuple[int | None, ...] = () if length_scale is None or length_scale.ndim == 0 else (d,)
-    noise_alpha = r.arrays.get(f"{key}.noise_alpha")
+    noise_alpha = r.member(f"{key}.noise_alpha")
     return KernelGP(
         kernel=r.field("kernel", str, entry),
         x_train=x_train,

@@ -243,7 +243,7 @@ class Campaign:
         nominal, tol = self.study.nominal_trajectory_mm(), self.study.tolerance_mm
         served = ServedModel("campaign", "current", model, nominal, tol, {}, study=self.study)
         model_fail = dh_fail = done = 0
-        for dh in iter_dh(samples, seed, _SCORE_CHUNK, study=self.study):
+        for dh in iter_dh(samples, seed, self.study.chunk(_SCORE_CHUNK), study=self.study):
             model_fail += int(np.count_nonzero(~score(served, dh).trajectory_pass))
             dh_fail += int(
                 np.count_nonzero(~step_pass(self.study.forward_kinematics(dh), nominal, tol).all(axis=1))

@@ -22,9 +22,10 @@ from app.bundles.load import model_files
 from app.domain.study import Study
 from app.domain.uncertainty import sample_dh
 from app.errors import BadInput
-from app.files.datasets import DataError, check_measured, load_labelled
+from app.files.datasets import DataError, check_measured, load_labelled, load_rotations
 from app.learning.active import Iteration, LoopResult, run_active_loop
 from app.learning.config import TrainConfig
+from app.learning.long_paths import candidate_pool_size
 from app.learning.model import ATGPRegressor
 from app.runs.labels import LabelError, LabelSource
 
@@ -80,6 +81,11 @@ def run_training(
     """
     if target_data is not None and labels is not None:
         raise BadInput("give either target data or a label source, not both")
+    if labels is not None and study.orientation:
+        raise BadInput(
+            f"study {study.name} has an orientation tolerance, and a label source measures positions only: "
+            "train it on simulated labels or --target-data with rotvec_deg"
+        )
     if labels is not None and config.selection == "max_error":
         raise BadInput(
             "selection max_error needs every candidate's true position, and a label source measures "
@@ -89,15 +95,17 @@ def run_training(
         raise BadInput(f"study {study.name} has no uncertain column: there is nothing to learn")
     start = time.perf_counter()
     provenance: dict[str, Any] = {}  # what only the trainer's machine knows: for admin, never public
+    pool_rot = None
     if target_data is not None:
         pool_dh, pool_mm = load_labelled(target_data, study=study)
+        pool_rot = load_rotations(target_data, len(pool_dh), study=study) if study.orientation else None
         if len(pool_dh) < config.max_labels:
             raise DataError(
                 f"{target_data}: {len(pool_dh)} trajectories, fewer than max_labels={config.max_labels}"
             )
         source, provenance["target_data"] = "file", str(target_data)
     else:
-        pool_dh = sample_dh(config.pool_size, config.seed, study=study)
+        pool_dh = sample_dh(candidate_pool_size(config, study), config.seed, study=study)
         pool_mm = None
         source = f"simulated, seed {config.seed}"
     calls: list[int] = []
@@ -112,10 +120,16 @@ def run_training(
                 raise LabelError(str(exc)) from None
         return pool_mm[indices] if pool_mm is not None else study.forward_kinematics(pool_dh[indices])
 
+    def label_rotation(indices: NDArray[np.intp]) -> NDArray[np.float64]:
+        return pool_rot[indices] if pool_rot is not None else study.rotvec_deg(pool_dh[indices])
+
     truth = None
     if config.selection == "max_error":  # the paper's oracle needs every candidate's truth
         truth = pool_mm if pool_mm is not None else study.forward_kinematics(pool_dh)
-    result = run_active_loop(config, pool_dh, label, truth, progress, study=study, fitted=fitted)
+    result = run_active_loop(
+        config, pool_dh, label, truth, progress, study=study, fitted=fitted,
+        label_rotation=label_rotation if study.orientation else None,
+    )  # fmt: skip
     model = result.model
     chain = model.chain_
     summary = result.summary() | {
@@ -145,4 +159,8 @@ def run_training(
         "training": summary,
         "provenance": provenance,
     }
+    if model.rotation_ is not None:  # its arrays are in the state (the surrogate's "rotation")
+        rotation = model.rotation_
+        summary["rotation_structure"] = rotation.structure_.describe() if rotation.features != "pca" else None
+        summary["rotation_determined"] = bool(rotation.determined_.all())
     return Trained(result, manifest, model_files(*model.to_state()))

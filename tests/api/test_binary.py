@@ -21,13 +21,16 @@ from app.api.body import read_body
 from app.api.cost import SMALL_BODY
 from app.api.main import create_app
 from app.api.settings import Settings
-from app.scoring import OUTPUTS
+from app.domain.study import SPEC_STUDY
+from app.scoring import outputs_of
 
 from . import fake
 from .conftest import MakeClient
 from .fake import NAME, OTHER
 from .helpers import TestClient, perturbed
 from .test_guard import exchange
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 INFER = f"/v2/models/{NAME}/infer"
 NUMPY = {"FP32": "<f4", "FP64": "<f8", "BOOL": "|b1"}
@@ -166,12 +169,21 @@ def test_binary_tensors_count_against_the_npy_batch_limit(make_client: MakeClien
         assert response.status_code == 413 and "ATGP_MAX_BATCH_NPY" in response.json()["error"]
 
 
-def _with_header(body: bytes, headers: dict[str, str], change: dict[str, Any]) -> tuple[bytes, dict[str, str]]:
+def _with_header(
+    body: bytes, headers: dict[str, str], change: dict[str, Any], request_change: dict[str, Any] | None = None
+) -> tuple[bytes, dict[str, str]]:
+    """The binary request with its JSON header changed: ``change`` in ``inputs[0]``,
+    ``request_change`` at the top level."""
     length = int(headers[binary.HEADER])
     request = json.loads(body[:length])
     request["inputs"][0].update(change)
+    request.update(request_change or {})
     text = json.dumps(request).encode()
     return text + body[length:], {binary.HEADER: str(len(text))}
+
+
+def _binary_outputs(*names: str) -> dict[str, Any]:
+    return {"outputs": [{"name": name, "parameters": {"binary_data": True}} for name in names]}
 
 
 @pytest.mark.parametrize(
@@ -204,6 +216,15 @@ def _with_header(body: bytes, headers: dict[str, str], change: dict[str, Any]) -
         (
             lambda b, h: _with_header(b, h, {"parameters": {"binary_data_size": 600, "shared_memory_region": "r"}}),
             ["shared_memory_region is not supported"],
+        ),
+        # the orientation outputs, as binary data, of a model without an orientation tolerance
+        (
+            lambda b, h: _with_header(b, h, {}, _binary_outputs("rotvec_deg", "mean_mm")),
+            ["unknown outputs ['rotvec_deg']", "rotvec_deg: only a study with orientation_tolerance_deg"],
+        ),
+        (
+            lambda b, h: _with_header(b, h, {}, _binary_outputs("rotation_deg", "rotvec_std_deg")),
+            ["unknown outputs ['rotation_deg', 'rotvec_std_deg']", "rotvec_std_deg, rotation_deg: only a study with"],
         ),
     ],
 )
@@ -314,3 +335,22 @@ def test_a_compressed_body_is_refused_by_its_encoding(client: TestClient) -> Non
     body, headers = binary_request(perturbed(1), "FP32")
     response = client.post(INFER, content=body, headers={**headers, "Content-Encoding": "gzip"})
     assert response.status_code == 415 and "Content-Encoding 'gzip'" in response.json()["error"]
+
+
+def test_a_binary_body_of_an_orientation_model_costs_its_outputs_numbers() -> None:
+    """The study's numbers per step (16 with an orientation tolerance, 9 without) reach a
+    binary body's estimate, its JSON answer's and a header costed as JSON alike."""
+    dh = perturbed(500)
+
+    def cost(request: tuple[bytes, dict[str, str]], numbers: int) -> int:
+        body, headers = request
+        return binary.body_cost(
+            body, len(body), header_bytes=int(headers[binary.HEADER]), max_body_bytes=2**30,
+            max_json_trajectories=10_000, per_step_numbers=numbers,
+        ).cost  # fmt: skip
+
+    for request in (binary_request(dh, "FP64"), binary_request(dh, "FP64", everything_binary=False)):
+        assert cost(request, 16) > cost(request, 9) == cost(request, admission.SPEC_NUMBERS_PER_STEP)
+    text = json.dumps({"inputs": [{"name": "dh", "shape": [500, 10, 15], "datatype": "FP64", "data": dh.ravel().tolist()}]})
+    as_json = (text.encode(), {binary.HEADER: str(len(text))})
+    assert cost(as_json, 16) > cost(as_json, 9)

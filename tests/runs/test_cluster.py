@@ -35,7 +35,9 @@ from app.runs.cluster import (
     open_runner,
 )
 from app.runs.scorefile import score_file
-from app.scoring import OUTPUTS, ServedModel
+from app.scoring import ServedModel, outputs_of
+
+OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
 cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the jobs below, on the workers
 

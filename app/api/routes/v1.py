@@ -36,12 +36,15 @@ from app.api.routes import reliability
 from app.api.schemas import ApiSchema, ModelList, ModelManifest, model_schema
 from app.api.workers import Workers
 from app.domain.study import TOLERANCE_MAX_MM
-from app.scoring import OUTPUTS
+from app.scoring import OUTPUTS, numbers_per_step
 
 __all__ = ["DEFAULT", "NAMED", "HotRoute", "Target", "model_routes", "routes"]
 
 BINARY = {"schema": {"type": "string", "format": "binary"}}
-_NPZ_MEMBERS = ", ".join(f"`{o.name}` ({', '.join(map(str, o.dims)).replace('n', 'N')})" for o in OUTPUTS)
+_NPZ_MEMBERS = ", ".join(
+    f"`{o.name}` ({', '.join(map(str, o.dims)).replace('n', 'N')}{'; with an orientation tolerance' if o.orientation else ''})"
+    for o in OUTPUTS
+)
 
 BATCH_DOC = f"""Score N trajectories.
 
@@ -102,7 +105,7 @@ async def predict_batch(
     npz = wants_npz(request.headers.get("accept")) and not summary_only
     study = serving.loaded.model.study
     output: Output = "summary" if summary_only else "npz" if npz else "json"
-    admission.declare_output(request, output, (study.n_steps, study.n_columns))
+    admission.declare_output(request, output, (study.n_steps, study.n_columns), numbers_per_step(study))
     body = await read_body(request, serving.runtime.settings.max_body_bytes)
     return await run_blocking(request, _score_batch, serving, kind_, body, tolerance_mm, summary_only, npz)
 
