@@ -141,9 +141,11 @@ def main() -> None:
             "",
             *notes,
             "",
-            "What changed: the command wrote every output to temporary NPY files and then copied them into the NPZ "
-            "(`np.savez`); it now lays the NPZ out once and writes each chunk's rows in place (`app/files/npzfile.py`) "
-            "while two threads read, check and score the next chunks (`app/runs/scorefile.py`).",
+            "How the command runs: it lays the NPZ out once and writes each chunk's rows in place "
+            "(`app/files/npzfile.py`) while two threads read, check and score the next chunks "
+            "(`app/runs/scorefile.py`); it imports no scikit-learn, scipy or joblib (the bundle is data), "
+            "and no FastAPI (`app/api/__init__.py` imports nothing). `--baseline` is the command at another "
+            "commit, on the same bundle.",
             "",
         ]
     )
