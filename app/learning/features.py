@@ -60,6 +60,15 @@ def flatten(x: NDArray[np.floating]) -> NDArray[np.float64]:
     return flat
 
 
+def study_rows(dh: NDArray[np.floating], study: Study) -> NDArray[np.float64]:
+    """``dh`` flattened to one row per trajectory, or ValueError if it is not the study's (T, C)."""
+    flat = flatten(dh)
+    width = study.n_steps * study.n_columns
+    if flat.shape[1:] != (width,):
+        raise ValueError(f"expected {study.n_steps} x {study.n_columns} DH matrices, got {flat.shape[1]} values each")
+    return flat
+
+
 @dataclass(frozen=True, eq=False)
 class Structure:
     """The inputs of every step's regressors and how their features are built.

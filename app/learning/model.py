@@ -69,7 +69,7 @@ from sklearn.utils.validation import check_is_fitted
 from app.domain.failure import Z95
 from app.domain.study import Study, Target
 from app.learning.blas import single_threaded_blas
-from app.learning.features import AngleSquares, derive_structure, flatten
+from app.learning.features import AngleSquares, derive_structure, flatten, study_rows
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.residual_gp import ResidualGPR
 from app.learning.served import CHUNK, FAST_CHUNK, LinearPlan, ServedSurrogate, chunks
@@ -161,16 +161,7 @@ class ATGPRegressor(BaseEstimator):  # type: ignore[misc]
         check_is_fitted(self, "chain_")
         if self.features == "pca":
             return np.asarray(self.chain_.transform(dh)[:, None, :])
-        return self.structure_.row_features(self._flat(dh))
-
-    def _flat(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
-        flat = flatten(dh)
-        width = self.study.n_steps * self.study.n_columns
-        if flat.shape[1:] != (width,):
-            raise ValueError(
-                f"expected {self.study.n_steps} x {self.study.n_columns} DH matrices, got {flat.shape[1]} values each"
-            )
-        return flat
+        return self.structure_.row_features(study_rows(dh, self.study))
 
     @staticmethod
     def step_inputs(inputs: NDArray[np.float64], output: int) -> NDArray[np.float64]:

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from app.domain.study import Study, Target
 from app.learning.blas import single_threaded_blas
-from app.learning.features import Structure, flatten
+from app.learning.features import Structure, flatten, study_rows
 
 __all__ = ["FAST_CHUNK", "FittedChain", "KernelGP", "LinearPlan", "ServedSurrogate", "chunks"]
 
@@ -217,13 +217,7 @@ class ServedSurrogate:
 
     # -- inputs -----------------------------------------------------------------------
     def flat(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
-        flat = flatten(dh)
-        width = self.study.n_steps * self.study.n_columns
-        if flat.shape[1:] != (width,):
-            raise ValueError(
-                f"expected {self.study.n_steps} x {self.study.n_columns} DH matrices, got {flat.shape[1]} values each"
-            )
-        return flat
+        return study_rows(dh, self.study)
 
     def regressor_inputs(self, dh: NDArray[np.floating]) -> NDArray[np.float64]:
         """Regressor inputs, (n, T, p) per step for kinematic and taylor features, (n, 1, k) for PCA."""
