@@ -68,10 +68,10 @@ def cmd_campaign_next(args: argparse.Namespace) -> int:
         paths = campaign.write_next(state)
     if state.asked_dh is None:
         if not args.quiet:
-            reason = state.stop["reason"] if state.stop else "budget"
-            why = "its stop rule is met" if reason == "target" else f"its {reason} is spent"
+            from app.runs.campaign import why_stopped
+
             print(
-                f"the loop is done after {state.measured} measured trajectories ({why}): "
+                f"the loop is done after {state.measured} measured trajectories ({why_stopped(state.stop)}): "
                 f"atgp campaign publish --dir {campaign.directory}"
             )
         return 0

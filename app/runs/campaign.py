@@ -51,6 +51,7 @@ __all__ = [
     "StoredLabels",
     "Unmeasured",
     "trajectory_id",
+    "why_stopped",
 ]
 
 _SCORE_CHUNK = 65536
@@ -274,6 +275,12 @@ class Campaign:
         return store.publish(store_dir, name, state.trained.files, state.trained.manifest)
 
 
+def why_stopped(stop: dict[str, Any] | None) -> str:
+    """Why the loop stopped, for a person: its rule met, or its budget (``training.stop``'s reason) spent."""
+    reason = stop["reason"] if stop else "budget"
+    return "its stop rule is met" if reason == "target" else f"its {reason} is spent"
+
+
 @dataclass(frozen=True)
 class CampaignStatus:
     """What ``atgp campaign status`` prints, as JSON (:meth:`as_dict`) or text (:meth:`lines`)."""
@@ -318,8 +325,7 @@ class CampaignStatus:
         c = self.config
         floor = f", at least {c.min_labels}" if c.min_labels and c.min_labels > c.initial_samples else ""
         if self.stop is not None:
-            why = "its stop rule is met" if self.stop["reason"] == "target" else f"its {self.stop['reason']} is spent"
-            where = f"; the loop is done ({why}): publish"
+            where = f"; the loop is done ({why_stopped(self.stop)}): publish"
         else:
             where = f"; asked next: {self.asked}"
         out = [
