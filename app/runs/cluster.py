@@ -9,11 +9,12 @@ process and on any cluster; :meth:`Runner.map_reduce` is that loop with progress
 
 :func:`open_runner` gives the runner of ``--cluster``: none, :class:`InProcess`; ``local`` or
 ``local:N``, a ``distributed.LocalCluster`` of N single-threaded worker processes started
-for the run; ``tcp://HOST:PORT`` (or ``tls://``), a running scheduler. On a cluster the
+for the run while this process scores the first chunks (:class:`OnLocalCluster`);
+``tcp://HOST:PORT`` (or ``tls://``), a running scheduler. On a cluster the
 bundle's files are sent once to every worker (:class:`Shipment`, broadcast) and loaded
 there once per worker process, before the first chunk, by :func:`app.bundles.load.served_model`
 after the store's checks of signature (with the public key alone), sizes and hashes; a worker that cannot fails
-the run with the store's one-line error before anything is written. A worker that dies is replaced (the nanny restarts it) and its
+the run with the store's one-line error (and an output being written is removed). A worker that dies is replaced (the nanny restarts it) and its
 chunks are run again elsewhere; since a chunk's result depends on the chunk alone, the run's
 result is the same. At most :data:`IN_FLIGHT_PER_WORKER` chunks per worker are submitted at
 once, so the scheduler holds a bounded graph however many chunks there are. When a chunk
@@ -34,6 +35,7 @@ import re
 import threading
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +53,7 @@ __all__ = [
     "ClusterError",
     "InProcess",
     "OnCluster",
+    "OnLocalCluster",
     "Runner",
     "Shipment",
     "check_cluster",
@@ -259,17 +262,22 @@ def _distributed() -> Any:
 # Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 so that idle workers hand memory back;
 # it also turns off glibc's adaptive mmap threshold, so every chunk's large temporaries
 # are fresh pages: a chunk then took ~1.3-1.6x the time it takes in one process. A chunk's
-# memory is bounded and reused, so the local workers keep glibc's default.
-_WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+# memory is bounded and reused, so the local workers keep glibc's default. Their statistical
+# profiler (a stack sample every 10 ms) feeds only the dashboard, which a local cluster does
+# not serve: it cost each worker ~3 % of a core and the GIL it takes from the chunk.
+_WORKER_CONFIG = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+}
 
 
-def _local_cluster(workers: int | None) -> Any:
+def _local_cluster(workers: int) -> Any:
     import dask
 
     try:
         with dask.config.set(_WORKER_CONFIG):
             return _distributed().LocalCluster(
-                n_workers=workers or os.cpu_count() or 1,
+                n_workers=workers,
                 threads_per_worker=1,  # a chunk's NumPy work is one core's; the nanny sets BLAS threads to 1
                 processes=True,
                 dashboard_address=None,
@@ -284,6 +292,47 @@ def _local_cluster(workers: int | None) -> Any:
         raise ClusterError(f"cannot start a local Dask cluster: {exc}") from None
 
 
+class OnLocalCluster(Runner):
+    """A local cluster started in a thread while this process scores the first chunks.
+
+    Starting ``local:N`` takes seconds (N fresh interpreters importing ``distributed`` and
+    this package, the bundle verified on each), as long as several chunks. Meanwhile this
+    process runs chunks from the front, one at a time, until the cluster is up; the rest
+    go to the cluster, and always the last ``N`` chunks at least, so every run uses the
+    workers it was asked for (and a worker that refuses the bundle fails it). A chunk's
+    result does not depend on where it ran, so the results are those of any runner.
+    """
+
+    def __init__(self, model: ServedModel, shipment: Shipment, workers: int) -> None:
+        self.model, self.workers = model, workers
+        self.where = f"{workers} local worker processes"
+        self._started: list[Any] = []  # what _start opened, closed in reverse order
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="atgp-cluster-start")
+        self._cluster = self._pool.submit(self._start, shipment)
+
+    def _start(self, shipment: Shipment) -> OnCluster:
+        lc = _local_cluster(self.workers)
+        self._started.append(lc)
+        client = _distributed().Client(lc)
+        self._started.append(client)
+        return OnCluster(client, shipment, self.where)
+
+    def map(self, job: Callable[..., R], chunks: Sequence[Chunk], *args: Any) -> Iterator[R]:
+        here = 0
+        while here < len(chunks) - self.workers and not self._cluster.done():
+            yield job(self.model, chunks[here], *args)
+            here += 1
+        if here < len(chunks):
+            yield from self._cluster.result().map(job, chunks[here:], *args)
+
+    def close(self) -> None:
+        """Wait for the start (it cannot be interrupted) and stop what it started; an error
+        of a start whose cluster no chunk needed stays unraised."""
+        self._pool.shutdown(wait=True)
+        while self._started:
+            self._started.pop().close()
+
+
 @contextmanager
 def open_runner(cluster: str | None, model: ServedModel, store_dir: Path) -> Iterator[Runner]:
     """The runner of ``--cluster`` (see the module docs), closed (a local cluster stopped)
@@ -296,8 +345,11 @@ def open_runner(cluster: str | None, model: ServedModel, store_dir: Path) -> Ite
     shipment = Shipment.from_store(store_dir, model.name, model.version)
     local = _LOCAL.fullmatch(cluster)
     if local:
-        with _local_cluster(int(local.group(1)) if local.group(1) else None) as lc, client_class(lc) as client:
-            yield OnCluster(client, shipment, f"{len(lc.workers)} local worker processes")
+        runner = OnLocalCluster(model, shipment, int(local.group(1) or os.cpu_count() or 1))
+        try:
+            yield runner
+        finally:
+            runner.close()
         return
     try:
         client = client_class(cluster, timeout=CONNECT_TIMEOUT_S, set_as_default=False)

@@ -29,6 +29,7 @@ from app.runs.cluster import (
     ClusterError,
     InProcess,
     OnCluster,
+    OnLocalCluster,
     Shipment,
     check_cluster,
     chunks,
@@ -122,7 +123,50 @@ def test_a_local_cluster_starts_while_another_holds_the_default_http_port(defaul
         except OSError:
             pass  # another process has it: the same case
         with open_runner("local:1", model, default_store) as runner:
-            assert len(set(runner.map(_model_identity, chunks(4, 2)))) == 1
+            assert list(runner.map(_identity, chunks(4, 2))) == [(0, model.version), (1, model.version)]
+
+
+@pytest.mark.slow
+def test_a_local_cluster_starts_while_this_process_scores_the_first_chunks(
+    default_store: Path, dh_file: Path, tmp_path: Path
+) -> None:
+    """``local:N``: the first chunks here while the workers start, the last N always on
+    them; the outputs and the summary those of one process, bit for bit."""
+    import dask
+    import zarr
+
+    model = load_served_model(default_store)
+    source = open_dh(dh_file, study=model.study)
+    one = score_file(model, source, tmp_path / "one.npz", chunk=100)
+    with open_runner("local:2", model, default_store) as runner:
+        assert isinstance(runner, OnLocalCluster) and runner.where == "2 local worker processes"
+        where = list(runner.map(_slow_first, chunks(400, 100)))
+        many = score_file(model, source, tmp_path / "many.zarr", chunk=100, runner=runner)
+        cluster = runner._cluster.result()
+        profiling = cluster.client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
+    assert [index for index, _, _ in where] == [0, 1, 2, 3]
+    assert where[0][1] == os.getpid()  # the workers were not up yet: this process scored it
+    assert os.getpid() not in {pid for _, pid, _ in where[2:]}  # the last two: always the workers'
+    assert set(profiling.values()) == {False}  # no statistical profiler on a local worker
+    assert many == one
+    group = zarr.open_group(str(tmp_path / "many.zarr"), mode="r")
+    with np.load(tmp_path / "one.npz") as ref:
+        for o in OUTPUTS:
+            np.testing.assert_array_equal(group[o.name][:], ref[o.name], strict=True)
+
+
+@pytest.mark.slow
+def test_a_local_cluster_that_cannot_start_fails_the_run_in_one_line(
+    default_store: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def refuse(workers: int) -> None:
+        raise ClusterError("cannot start a local Dask cluster: no ports")
+
+    monkeypatch.setattr("app.runs.cluster._local_cluster", refuse)
+    model = load_served_model(default_store)
+    with pytest.raises(ClusterError, match="^cannot start a local Dask cluster: no ports$"):
+        with open_runner("local:1", model, default_store) as runner:
+            list(runner.map(_identity, chunks(50, 10)))
 
 
 @pytest.fixture(scope="module")
