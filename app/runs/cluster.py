@@ -274,9 +274,10 @@ _WORKER_CONFIG = {
 def _local_cluster(workers: int) -> Any:
     import dask
 
+    distributed = _distributed()  # before the set: leaving it would drop the defaults an import adds
     try:
         with dask.config.set(_WORKER_CONFIG):
-            return _distributed().LocalCluster(
+            return distributed.LocalCluster(
                 n_workers=workers,
                 threads_per_worker=1,  # a chunk's NumPy work is one core's; the nanny sets BLAS threads to 1
                 processes=True,
