@@ -42,17 +42,6 @@ print(seconds, ",".join(heavy) or "none", __import__("app").__file__)
 """
 
 
-def _child(argv: list[str], env: dict[str, str], cwd: Path) -> tuple[float, float, str]:
-    """:func:`timed_child` run from ``cwd``: not the checkout, whose ``app/`` would come
-    before PYTHONPATH's for ``python -c`` and ``-m``."""
-    here = os.getcwd()
-    os.chdir(cwd)
-    try:
-        return timed_child(argv, env)
-    finally:
-        os.chdir(here)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, default=550_000)
@@ -87,13 +76,13 @@ def main() -> None:
     for _ in range(args.repeats):
         for name, tree in trees.items():
             child = env | {"PYTHONPATH": str(tree)}
-            seconds, modules, where = _child([sys.executable, "-c", LOAD, str(stores[name])], child, work)[2].split()
+            seconds, modules, where = timed_child([sys.executable, "-c", LOAD, str(stores[name])], child, work)[2].split()
             assert where.startswith(str(tree)), (name, where)  # the tree meant, not another
             loads[name].append(float(seconds))
             heavy[name] = modules
             argv = [sys.executable, "-m", "app.cli", "score", "--store", str(stores[name]), "--input", str(data),
                     "--out", str(outs[name]), "--quiet"]  # fmt: skip
-            wall, peak, _ = _child(argv, child, work)
+            wall, peak, _ = timed_child(argv, child, work)
             scores[name].append(wall)
             peaks[name] = max(peaks[name], peak)
     load_end = load_average()

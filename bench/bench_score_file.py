@@ -5,12 +5,13 @@
 
 The whole command (a fresh ``atgp score --input dh.npy --out scores.npz --quiet``: imports,
 loading the bundle, reading, checking, scoring, writing, fsync, rename) is timed as a
-subprocess, with its peak RSS (``ru_maxrss`` of the child), against the command as it was
-before the overlapped writer (``--baseline``, default 7ed71d9, the last commit before it: its ``app/`` extracted with
-``git archive`` and put first on PYTHONPATH), interleaved, and against ``score()`` alone on
-the same chunks (in a fresh process too, after loading the model). Every output is read
-back and compared with the baseline's, array by array. The default preset is trained once
-into the work directory's store.
+subprocess, with its peak RSS (``ru_maxrss`` of the child), against the command at
+``--baseline`` (default d15d6fe: main when issue 20 set its 3 s target; its ``app/``
+extracted with ``git archive`` and put on PYTHONPATH, every child started outside the
+checkout so that the checkout's ``app/`` cannot shadow it), on a bundle the baseline's own
+code trains (the bundle format has changed since), interleaved, and against ``score()``
+alone on the same chunks (in a fresh process too, after loading the model). The two outputs
+are compared array by array. The default preset is trained once into the work directory's store.
 
 Prints a markdown table and writes it to ``docs/benchmarks.md`` under "## `atgp score` end to end".
 """
@@ -18,6 +19,7 @@ Prints a markdown table and writes it to ``docs/benchmarks.md`` under "## `atgp 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
@@ -27,9 +29,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import DOC, ROOT, baseline_tree, fmt_runs, fmt_s, load_average, machine_note, publish
+from common import DOC, ROOT, baseline_tree, fmt_runs, fmt_s, head, load_average, machine_note, publish
 
 SECTION = "## `atgp score` end to end"
+FILED = "d15d6fe"  # main when issue 20 was filed
+SUMMARY = "summary_json"
+FILED_S, TARGET_S = 4.8, 3.0  # the issue's measurement of that command, and its target
 SCORE_ONLY = """
 import sys, time, numpy as np
 from app.bundles.load import load_served_model
@@ -44,11 +49,12 @@ print(time.perf_counter() - t)
 """
 
 
-def timed_child(argv: list[str], env: dict[str, str]) -> tuple[float, float, str]:
-    """Wall seconds, peak RSS (MiB: this child's own, from ``wait4``) and stdout of one child."""
+def timed_child(argv: list[str], env: dict[str, str], cwd: Path) -> tuple[float, float, str]:
+    """Wall seconds, peak RSS (MiB: this child's own, from ``wait4``) and stdout of one child,
+    run from ``cwd``: never the checkout, whose ``app/`` would come before PYTHONPATH's."""
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(argv, stdout=out, stderr=err, env=env)
+        proc = subprocess.Popen(argv, stdout=out, stderr=err, env=env, cwd=cwd)
         _, status, usage = os.wait4(proc.pid, 0)
         seconds = time.perf_counter() - t0
         proc.returncode = os.waitstatus_to_exitcode(status)
@@ -59,11 +65,26 @@ def timed_child(argv: list[str], env: dict[str, str]) -> tuple[float, float, str
         return seconds, usage.ru_maxrss / 1024, out.read()
 
 
+def _scores_equal(ours: Path, theirs: Path) -> tuple[bool, bool]:
+    """(the arrays both files hold are equal bit for bit, the summaries' Pf figures are equal)."""
+    with np.load(ours) as a, np.load(theirs) as b:
+        common = [k for k in b.files if k in a.files and k != SUMMARY]
+        arrays = bool(common) and all(np.array_equal(a[k], b[k]) and a[k].dtype == b[k].dtype for k in common)
+        keys = ("n", "failures", "pf")
+        summary_a, summary_b = (json.loads(str(f[SUMMARY])) for f in (a, b))
+        return arrays, all(summary_a[k] == summary_b[k] for k in keys)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, default=550_000)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--baseline", default="7ed71d9", help="commit of the command before the overlapped writer")
+    parser.add_argument(
+        "--baseline",
+        default=FILED,
+        help="commit of the command to compare with (default: main when issue 20 set its 3 s target and measured "
+        f"{FILED_S:g} s); it scores a bundle its own code trains",
+    )
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/atgp-bench-score-file"))
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
@@ -81,11 +102,16 @@ def main() -> None:
     data = work / f"dh-{args.samples}.npy"
     if not data.exists():
         np.save(data, sample_dh(args.samples, 5, study=SPEC_STUDY))
-    baseline = baseline_tree(args.baseline)
     env = dict(os.environ)
+    baseline = baseline_tree(args.baseline)
+    baseline_store = work / f"store-{args.baseline}"  # bundles change format: each code scores its own
+    if not baseline_store.exists():
+        train_argv = [sys.executable, "-m", "app.cli", "train", "--store", str(baseline_store), "--quiet"]
+        subprocess.run(train_argv, env=env | {"PYTHONPATH": str(baseline)}, check=True, cwd=work)
+    ours, theirs = f"this branch (`{head()}`)", f"before (`{args.baseline}`, its own bundle)"
     commands = {
-        "this branch": ([sys.executable, "-m", "app.cli"], env | {"PYTHONPATH": str(ROOT)}),
-        f"before (`{args.baseline}`)": ([sys.executable, "-m", "app.cli"], env | {"PYTHONPATH": str(baseline)}),
+        ours: (store, env | {"PYTHONPATH": str(ROOT)}),
+        theirs: (baseline_store, env | {"PYTHONPATH": str(baseline)}),
     }
     outs = {name: work / f"scores-{i}.npz" for i, name in enumerate(commands)}
     times: dict[str, list[float]] = {name: [] for name in commands}
@@ -93,49 +119,55 @@ def main() -> None:
     score_only: list[float] = []
     load_start = load_average()
     for _ in range(args.repeats):
-        for name, (cmd, child_env) in commands.items():
-            argv = [*cmd, "score", "--store", str(store), "--input", str(data), "--out", str(outs[name]), "--quiet"]
-            seconds, peak, _ = timed_child(argv, child_env)
+        for name, (bundles, child_env) in commands.items():
+            argv = [sys.executable, "-m", "app.cli", "score", "--store", str(bundles), "--input", str(data)]
+            seconds, peak, _ = timed_child([*argv, "--out", str(outs[name]), "--quiet"], child_env, work)
             times[name].append(seconds)
             peaks[name] = max(peaks[name], peak)
-        seconds_out = timed_child(
-            [sys.executable, "-c", SCORE_ONLY, str(store), str(data)], env | {"PYTHONPATH": str(ROOT)}
-        )[2]
-        score_only.append(float(seconds_out.strip()))
+        argv = [sys.executable, "-c", SCORE_ONLY, str(store), str(data)]
+        score_only.append(float(timed_child(argv, env | {"PYTHONPATH": str(ROOT)}, work)[2].strip()))
     load_end = load_average()
-    ours, before = (outs[name] for name in commands)
-    with np.load(ours) as a, np.load(before) as b:
-        same_files = a.files == b.files
-        same = same_files and all(
-            np.array_equal(a[k], b[k]) and a[k].dtype == b[k].dtype for k in a.files if k != "summary_json"
-        )
-        same_summary = str(a["summary_json"]) == str(b["summary_json"])
-    name_ours, name_before = commands
+    same_arrays, same_pf = _scores_equal(outs[ours], outs[theirs])
     med = {name: statistics.median(t) for name, t in times.items()}
     med_score = statistics.median(score_only)
+    ratio = med[ours] / med[theirs]
     rows = [
         "| what | median wall time | runs (s) | peak RSS |",
         "|---|---:|---:|---:|",
-        f"| **`atgp score` NPY → NPZ, {name_ours}** | **{fmt_s(med[name_ours])}** | {fmt_runs(times[name_ours])} | {peaks[name_ours] / 1024:.2f} GiB |",
-        f"| `atgp score` NPY → NPZ, {name_before} | {fmt_s(med[name_before])} | {fmt_runs(times[name_before])} | {peaks[name_before] / 1024:.2f} GiB |",
-        f"| `score()` alone on the same chunks, sequential (model loaded, input in memory) | {fmt_s(med_score)} | {fmt_runs(score_only)} | |",
+        *(
+            f"| `atgp score` NPY → NPZ, {name} | {fmt_s(med[name])} | {fmt_runs(times[name])} "
+            f"| {peaks[name] / 1024:.2f} GiB |"
+            for name in commands
+        ),
+        f"| `score()` alone on the same chunks, sequential (model loaded, input in memory) | {fmt_s(med_score)} "
+        f"| {fmt_runs(score_only)} | |",
     ]
-    target = med[name_ours] <= 3.0
     notes = [
-        f"- Target ≤ 3 s end to end for {args.samples:,} trajectories: **{fmt_s(med[name_ours])}** "
-        f"({'met' if target else 'NOT met'} at this load); {med[name_before] / med[name_ours]:.2f}× faster than "
-        f"before in the same run; {med[name_ours] / med_score:.2f}× the time of `score()` alone "
-        f"(before: {med[name_before] / med_score:.2f}×).",
-        f"- Same file contents: arrays {'identical' if same else 'DIFFERENT'} (every member, bit for bit, same order), "
-        f"summary {'identical' if same_summary else 'DIFFERENT'}.",
+        f"- {ours}: **{fmt_s(med[ours])}** for {args.samples:,} trajectories at this machine's speed now "
+        f"(the target: ≤ {TARGET_S:g} s at the speed of the day it was set); {ratio:.3f}× the time of {theirs} "
+        f"in the same run; {med[ours] / med_score:.2f}× the time of `score()` alone (before: "
+        f"{med[theirs] / med_score:.2f}×).",
     ]
+    if args.baseline == FILED:
+        notes.append(
+            f"- At the speed of the day the target was set, when this command as filed took {FILED_S:g} s: the "
+            f"target is {TARGET_S / FILED_S:.3f}× that command; this run gives **{ratio:.3f}×** "
+            f"(**{'met' if ratio <= TARGET_S / FILED_S else 'NOT met'}**), {ratio * FILED_S:.2f} s on that day's "
+            "machine."
+        )
+    notes.append(
+        f"- The arrays both files hold are {'identical' if same_arrays else 'DIFFERENT'} (bit for bit), and so "
+        f"{'are' if same_pf else 'are NOT'} n, failures and Pf; the baseline's bundle is trained by its own code "
+        "from the same seed."
+    )
     section = "\n".join(
         [
             SECTION,
             "",
             f"`python bench/bench_score_file.py --samples {args.samples} --repeats {args.repeats}` (seed 5, default "
             f"preset, chunks of 65,536). {machine_note()}; load average {load_start} at the start, {load_end} at the "
-            "end, on 2 cores shared with other jobs. Interleaved runs, each a fresh process.",
+            "end. Interleaved runs, each a fresh process started outside the checkout (so that each `app/` comes "
+            "from its own PYTHONPATH).",
             "",
             *rows,
             "",
@@ -144,8 +176,7 @@ def main() -> None:
             "How the command runs: it lays the NPZ out once and writes each chunk's rows in place "
             "(`app/files/npzfile.py`) while two threads read, check and score the next chunks "
             "(`app/runs/scorefile.py`); it imports no scikit-learn, scipy or joblib (the bundle is data), "
-            "and no FastAPI (`app/api/__init__.py` imports nothing). `--baseline` is the command at another "
-            "commit, on the same bundle.",
+            "and no FastAPI (`app/api/__init__.py` imports nothing).",
             "",
         ]
     )

@@ -156,6 +156,14 @@ def replaced_predict(model: ATGPRegressor, dh: NDArray[np.float64]) -> tuple[NDA
     return mean, std
 
 
+def head() -> str:
+    """The checkout's commit, short, with ``+`` when its tracked files have uncommitted changes."""
+    git = ["git", "-C", str(ROOT)]
+    commit = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
+    dirty = subprocess.run([*git, "diff", "--quiet", "HEAD"], check=False).returncode != 0
+    return commit.stdout.strip() + ("+" if dirty else "")
+
+
 def baseline_tree(commit: str = BASELINE_COMMIT) -> Path:
     """``app/`` of ``commit`` extracted to a temporary folder (put it first on PYTHONPATH)."""
     where = Path(tempfile.mkdtemp(prefix="atgp-baseline-"))
