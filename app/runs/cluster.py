@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import importlib.util
 import logging
 import os
 import re
@@ -249,14 +250,22 @@ class OnCluster(Runner):
             raise
 
 
+_NO_DASK = "--cluster needs Dask: pip install 'ur5-atgp[cluster]' (dask[distributed] and zarr)"
+
+
 def _distributed() -> Any:
     """The ``distributed`` module (untyped, hence Any), or ClusterError if it is not installed."""
     try:
         return importlib.import_module("distributed")
     except ImportError:
-        raise ClusterError(
-            "--cluster needs Dask: pip install 'ur5-atgp[cluster]' (dask[distributed] and zarr)"
-        ) from None
+        raise ClusterError(_NO_DASK) from None
+
+
+def _check_dask() -> None:
+    """ClusterError now if Dask is not installed, without the import's 0.4 s (a local
+    cluster imports it while this process scores)."""
+    if importlib.util.find_spec("distributed") is None:
+        raise ClusterError(_NO_DASK)
 
 
 # Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 so that idle workers hand memory back;
@@ -342,7 +351,7 @@ def open_runner(cluster: str | None, model: ServedModel, store_dir: Path) -> Ite
         yield InProcess(model)
         return
     check_cluster(cluster)
-    client_class = _distributed().Client
+    _check_dask()
     shipment = Shipment.from_store(store_dir, model.name, model.version)
     local = _LOCAL.fullmatch(cluster)
     if local:
@@ -353,7 +362,7 @@ def open_runner(cluster: str | None, model: ServedModel, store_dir: Path) -> Ite
             runner.close()
         return
     try:
-        client = client_class(cluster, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
+        client = _distributed().Client(cluster, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
     except (OSError, TimeoutError) as exc:
         raise ClusterError(f"cannot reach the Dask scheduler at {cluster}: {exc}") from None
     with client:

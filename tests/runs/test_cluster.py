@@ -82,6 +82,22 @@ def test_an_unreachable_scheduler_is_one_line(default_store: Path, monkeypatch: 
     assert time.monotonic() - started < 30
 
 
+def test_without_dask_the_cluster_is_refused_in_one_line_before_anything(
+    default_store: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "distributed" else real(name, *a))
+    model = load_served_model(default_store)
+    for where in ("local:1", "tcp://127.0.0.1:9"):
+        with (
+            pytest.raises(ClusterError, match=r"^--cluster needs Dask: pip install 'ur5-atgp\[cluster\]'"),
+            open_runner(where, model, default_store),
+        ):
+            pytest.fail("a runner without Dask")
+
+
 # -- jobs run by the workers ------------------------------------------------------------
 def _identity(model: ServedModel, chunk: Chunk) -> tuple[int, str]:
     return chunk.index, model.version
@@ -164,9 +180,11 @@ def test_a_local_cluster_that_cannot_start_fails_the_run_in_one_line(
 
     monkeypatch.setattr("app.runs.cluster._local_cluster", refuse)
     model = load_served_model(default_store)
-    with pytest.raises(ClusterError, match="^cannot start a local Dask cluster: no ports$"):
-        with open_runner("local:1", model, default_store) as runner:
-            list(runner.map(_identity, chunks(50, 10)))
+    with (
+        pytest.raises(ClusterError, match=r"^cannot start a local Dask cluster: no ports$"),
+        open_runner("local:1", model, default_store) as runner,
+    ):
+        list(runner.map(_identity, chunks(50, 10)))
 
 
 @pytest.fixture(scope="module")
