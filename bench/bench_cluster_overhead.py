@@ -60,7 +60,8 @@ def phases(store: Path, source: Path, cluster: str | None) -> None:
         t4 = time.perf_counter()
     t5 = time.perf_counter()
     times = dict(zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True))
-    print(json.dumps({"phases": times, "failures": summary["failures"], "n": summary["n"]}))
+    here = getattr(runner, "chunks_here", None)  # a local cluster's: scored here while it started
+    print(json.dumps({"phases": times, "failures": summary["failures"], "n": summary["n"], "here": here}))
 
 
 def _env() -> dict[str, str]:
@@ -178,7 +179,12 @@ def _section(runs: dict[tuple[int, str], list[dict[str, Any]]], sizes: list[int]
                 med = {p: statistics.median(r["phases"][p] for r in rs) for p in PHASES}
                 inside = " / ".join(f"{med[p]:.2f}" for p in PHASES)
             runs_s = ", ".join(f"{r['wall']:.2f}" for r in rs)
-            rows.append(f"| {size:,} | {variant} | {wall:.2f} | {ratio} | {inside} | {runs_s} | {'yes' if same else 'NO'} |")
+            here = [r["here"] for r in rs if r.get("here") is not None]
+            here_s = f"{statistics.median(here):g} of {-(-size // 65536)}" if here else ""
+            rows.append(
+                f"| {size:,} | {variant} | {wall:.2f} | {ratio} | {inside} | {here_s} | {runs_s} "
+                f"| {'yes' if same else 'NO'} |"
+            )
     return "\n".join([
         SECTION,
         "",
@@ -188,14 +194,16 @@ def _section(runs: dict[tuple[int, str], list[dict[str, Any]]], sizes: list[int]
         f"{machine_note()}; load average before and after each repeat: {'; '.join(loads)}.",
         "",
         "| trajectories | run | wall s (median) | against one process | inside: imports / load / start / score / close s "
-        "(median) | runs s | failures equal |",
-        "|---|---|---|---|---|---|---|",
+        "(median) | chunks scored by the client while the workers started (median) | runs s | failures equal |",
+        "|---|---|---|---|---|---|---|---|",
         *rows,
         "",
         "*Efficiency* of local:2 is one process's time over twice local:2's; of the two plain processes, "
         "twice one process's time over twice their wall time (two jobs' work in that time): what two cores "
-        "give two independent jobs here. *Start* is the runner's: the local cluster's scheduler and workers "
-        "up, the bundle shipped and verified on each worker.",
+        "give two independent jobs here. *Start* is what the command waits for before scoring: the bundle "
+        "read for shipping and the start thread launched; the local cluster (its scheduler, the workers, the "
+        "bundle verified on each) comes up in that thread while the client scores the first chunks, so its "
+        "start is inside *score*. *Close* stops the workers and the scheduler.",
     ])
 
 

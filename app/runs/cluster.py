@@ -316,6 +316,7 @@ class OnLocalCluster(Runner):
     def __init__(self, model: ServedModel, shipment: Shipment, workers: int) -> None:
         self.model, self.workers = model, workers
         self.where = f"{workers} local worker processes"
+        self.chunks_here = 0  # scored in this process while the cluster started, over every map
         self._started: list[Any] = []  # what _start opened, closed in reverse order
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="atgp-cluster-start")
         self._cluster = self._pool.submit(self._start, shipment)
@@ -332,6 +333,7 @@ class OnLocalCluster(Runner):
         while here < len(chunks) - self.workers and not self._cluster.done():
             yield job(self.model, chunks[here], *args)
             here += 1
+            self.chunks_here += 1
         if here < len(chunks):
             yield from self._cluster.result().map(job, chunks[here:], *args)
 

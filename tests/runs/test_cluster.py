@@ -157,11 +157,13 @@ def test_a_local_cluster_starts_while_this_process_scores_the_first_chunks(
     with open_runner("local:2", model, default_store) as runner:
         assert isinstance(runner, OnLocalCluster) and runner.where == "2 local worker processes"
         where = list(runner.map(_slow_first, chunks(400, 100)))
+        counted = runner.chunks_here
         many = score_file(model, source, tmp_path / "many.zarr", chunk=100, runner=runner)
         cluster = runner._cluster.result()
         profiling = cluster.client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
     assert [index for index, _, _ in where] == [0, 1, 2, 3]
     assert where[0][1] == os.getpid()  # the workers were not up yet: this process scored it
+    assert counted == sum(pid == os.getpid() for _, pid, _ in where)
     assert os.getpid() not in {pid for _, pid, _ in where[2:]}  # the last two: always the workers'
     assert set(profiling.values()) == {False}  # no statistical profiler on a local worker
     assert many == one
