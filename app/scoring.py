@@ -14,7 +14,7 @@ of tolerance. ``p_fail`` is then ``1 − (1 − p_position)(1 − p_rotation)``:
 regressors are independent, so under its predictive distribution the position and the
 rotation vector are independent Gaussians, and a step passes only when both stay inside
 (``p_rotation`` is the same 3-D Gaussian integral as the position's, about a nominal of 0,
-:func:`app.domain.failure.p_fail`).
+:func:`app.domain.pfail.p_fail`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from app.domain.failure import FailureEstimate, deviation_mm, failure_probability, p_fail
+from app.domain.failure import FailureEstimate, deviation_mm, failure_probability
+from app.domain.pfail import p_fail
 from app.domain.study import Study
 
 __all__ = ["OUTPUTS", "Output", "Scores", "ServedModel", "Surrogate", "numbers_per_step", "outputs_of", "score"]

@@ -56,7 +56,8 @@ from common import (
 )
 
 from app.bundles.load import load_served_model
-from app.domain.failure import deviation_mm, p_fail
+from app.domain.failure import deviation_mm
+from app.domain.pfail import p_fail
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.blas import single_threaded_blas
@@ -335,7 +336,7 @@ def run(args: argparse.Namespace) -> str:
     for key, label in (
         ("predict", "… of the sequential run: fused `predict(return_std=True)`"),
         ("deviation", "… `deviation_mm` (app/domain/failure.py)"),
-        ("p_fail", "… `p_fail` (app/domain/failure.py)"),
+        ("p_fail", "… `p_fail` (app/domain/pfail.py)"),
         ("out_of_domain", "… `out_of_domain`"),
     ):
         row(label, n, spent[key], len(parts))
@@ -438,7 +439,7 @@ def run(args: argparse.Namespace) -> str:
         "Means are bit-identical to the replaced form and stds within ~4e-16 relative "
         "(tests/learning/test_model_speedpaths.py pins 1e-12). `out_of_domain` does the same comparisons on 4,096-row "
         f"chunks instead of four (n, 150) temporaries. Of the sequential `score()`, predict is "
-        f"{spent['predict'] / t_seq:.0%}, `p_fail` and `deviation_mm` (app/domain/failure.py, {RELIABILITY_AT_IMPORT}) "
+        f"{spent['predict'] / t_seq:.0%}, `p_fail` and `deviation_mm` (app/domain/pfail.py and failure.py, {RELIABILITY_AT_IMPORT}) "
         f"{(spent['p_fail'] + spent['deviation']) / t_seq:.0%}, `out_of_domain` {spent['out_of_domain'] / t_seq:.0%}. "
         f"The {args.workers}-thread figure calls `score()` on the chunks from a thread pool (numpy releases "
         "the GIL; BLAS stays at one thread)."
@@ -463,7 +464,7 @@ def conditioning(model: ATGPRegressor) -> dict[str, float]:
 
 
 def reliability_state() -> str:
-    """Which app/domain/failure.py this process imported: HEAD's blob or an uncommitted edit."""
+    """Which app/domain/failure.py and pfail.py this process imported: HEAD's blobs or uncommitted edits."""
     root = Path(__file__).resolve().parents[1]
 
     def git(*cmd: str) -> str:
@@ -471,7 +472,8 @@ def reliability_state() -> str:
 
     try:
         head = git("rev-parse", "--short", "HEAD")
-        same = git("hash-object", "app/domain/failure.py") == git("rev-parse", "HEAD:app/domain/failure.py")
+        files = ("app/domain/failure.py", "app/domain/pfail.py")
+        same = all(git("hash-object", f) == git("rev-parse", f"HEAD:{f}") for f in files)
     except (OSError, subprocess.CalledProcessError):
         return "version unknown"
     return f"as committed at {head}" if same else f"with uncommitted changes on top of {head}"

@@ -35,7 +35,7 @@ from app.api.metrics import Metrics
 from app.api.routes.v1 import _score_batch
 from app.api.runtime import Runtime, StoreSource
 from app.api.settings import Settings
-from app.domain.failure import p_fail
+from app.domain.pfail import p_fail
 from app.learning.blas import single_threaded_blas
 
 SECTION = "## p_fail at any tolerance"

@@ -65,14 +65,14 @@ def test_one_trajectory_is_scored_as_the_general_path_scores_it(
 ) -> None:
     """score() on one trajectory takes the cheap path (predict_one, p_fail's quick exit): the
     same numbers, bit for bit, as with both switched off."""
-    from app.domain import failure
+    from app.domain import pfail
 
     dh = sample_dh(200, 7, study=SPEC_STUDY)
     dh[3, :, COLUMNS.index("theta2")] += 5.0  # one out of domain: the fallback
     cheap = [score(served, dh[i : i + 1], tol) for i in range(len(dh)) for tol in (None, 0.4)]
     with monkeypatch.context() as patch:
         patch.setattr(type(served.surrogate), "predict_one", None)
-        patch.setattr(failure, "_QUICK_STEPS", 0)
+        patch.setattr(pfail, "_QUICK_STEPS", 0)
         general = [score(served, dh[i : i + 1], tol) for i in range(len(dh)) for tol in (None, 0.4)]
     for a, b in zip(cheap, general, strict=True):
         for output in OUTPUTS:

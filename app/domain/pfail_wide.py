@@ -1,5 +1,5 @@
 """p_fail where the std is not small against the tolerance: a tolerance of the std's order or
-far below it, where :mod:`app.domain.failure`'s quadrature would need its 4,096-direction
+far below it, where :mod:`app.domain.pfail`'s quadrature would need its 4,096-direction
 integral (about 150 µs a step) and these methods need a few microseconds.
 
 Notation as there: x = mean − nominal (3, m), s = std (3, m), t = ρ² = tolerance² (m,), zero-std

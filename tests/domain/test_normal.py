@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.special
 
-from app.domain import failure
+from app.domain import pfail
 from app.domain.normal import erf, ndtr
 
 
@@ -49,5 +49,5 @@ def test_nan_stays_nan_and_shapes_are_kept() -> None:
 
 
 def test_p_fail_constants_are_scipy_s_quantiles() -> None:
-    assert float(-scipy.special.ndtri(failure._EPS_SATURATED)) == failure._X_NORMAL
-    assert float(-scipy.special.ndtri(failure._EPS_SATURATED / 2)) == failure._X_NORMAL_HALF
+    assert float(-scipy.special.ndtri(pfail._EPS_SATURATED)) == pfail._X_NORMAL
+    assert float(-scipy.special.ndtri(pfail._EPS_SATURATED / 2)) == pfail._X_NORMAL_HALF
