@@ -133,7 +133,7 @@ def _table4(
     ]
     note = f"This run at tolerance {tolerance:g} mm."
     if study == SPEC_STUDY:
-        from app.analysis.report import PAPER  # report imports this module
+        from app.analysis.report_files import PAPER  # report_files imports this module
 
         for label, key in (("MCS (paper)", "mcs"), ("ATGP (paper)", "atgp")):
             paper = PAPER[key]

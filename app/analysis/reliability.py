@@ -48,7 +48,7 @@ from pydantic import TypeAdapter, ValidationError
 from app.analysis import html
 from app.analysis.curve import CurvePoint, default_tolerances, mc_curve
 from app.analysis.rare import importance_sampling, subset_simulation
-from app.analysis.report import REPORT_HTML
+from app.analysis.report_files import REPORT_HTML
 from app.analysis.response import MaxDeviation
 from app.analysis.sensitivity import MAX_BASE, sobol_indices
 from app.domain.study import TOLERANCE_MAX_MM, Tolerance

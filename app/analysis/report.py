@@ -7,11 +7,9 @@ tolerance (crude Monte Carlo, paper Table 4's "MCS"); the surrogate's comes from
 few trajectories for the figures: the first :data:`FIGURE_SAMPLES` of the set and the one
 with the largest error.
 
-Sums are taken over fixed blocks of :data:`BLOCK` trajectories aligned to the start of the
-set, in float64, and the blocks' sums are combined in order (the standard deviation by
-Chan's pairwise update of mean and M2, not from ``Σe²`` − ``(Σe)²``). The surrogate's
-output for a trajectory does not depend on the chunk it was scored in, so the report is
-the same, bit for bit, whatever ``chunk`` is, apart from the timings.
+The errors' statistics are taken over fixed blocks of the set (:mod:`app.analysis.moments`).
+The surrogate's output for a trajectory does not depend on the chunk it was scored in, so
+the report is the same, bit for bit, whatever ``chunk`` is, apart from the timings.
 
 The work of a chunk is :func:`evaluate_chunk`, which draws its own trajectories
 (:func:`app.domain.uncertainty.sample_dh_range`) and returns counts, the statistics of the
@@ -21,130 +19,33 @@ workers, and the results are reduced in chunk order, block by block, a shared bl
 pieces joined first. So a cluster gives the report of one process with the same ``chunk``,
 bit for bit, apart from the timings, which are then the sums of the workers' seconds.
 
-:func:`write_report` writes ``report.json``, ``reliability.md`` and ``report.html``
-(:mod:`app.analysis.html`) atomically and, when matplotlib is installed, the PNG figures of
-:mod:`app.analysis.figures`, which the page embeds. The report also holds crude-MC Pf
-against tolerance on the same set, exact FK and surrogate (``curve``).
+The report also holds crude-MC Pf against tolerance on the same set, exact FK and
+surrogate (``curve``); :mod:`app.analysis.report_files` writes it as files.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from app.analysis import figures as fig
-from app.analysis import html, orientation
+from app.analysis import orientation
 from app.analysis.curve import default_tolerances, mc_point
+from app.analysis.moments import BLOCK, BlockStats, Moments, block_stats, cut_blocks, error_summary
 from app.domain.failure import Z95, FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS
 from app.domain.uncertainty import sample_dh_range
 from app.errors import BadInput
-from app.files.atomic import write_atomic
 from app.runs.cluster import Chunk, InProcess, Runner, chunks
 from app.scoring import ServedModel, score
 
-__all__ = [
-    "BLOCK",
-    "FIGURE_SAMPLES",
-    "RELIABILITY_MD",
-    "REPORT_HTML",
-    "REPORT_JSON",
-    "ChunkResult",
-    "evaluate",
-    "evaluate_chunk",
-    "write_report",
-]
+__all__ = ["FIGURE_SAMPLES", "ChunkResult", "evaluate", "evaluate_chunk"]
 
-REPORT_JSON = "report.json"
-REPORT_HTML = "report.html"
-RELIABILITY_MD = "reliability.md"
-BLOCK = 8192  # trajectories per accumulation block (fixed: keeps the sums chunk-independent)
 FIGURE_SAMPLES = 3  # the first trajectories of the set kept for the trajectory figure
-
-# Paper Table 4 (550,000 trajectories; its tolerance is not stated).
-PAPER: dict[str, Any] = {
-    "samples": 550_000,
-    "mcs": {"failures": 7410, "pf": 0.0135, "reliability": 0.9865},
-    "atgp": {"failures": 11_175, "pf": 0.0204, "reliability": 0.9796, "prediction_seconds": 13 * 60},
-}
-
-
-BlockStats = tuple[int, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
-
-
-def _block_stats(e: NDArray[np.float64]) -> BlockStats:
-    """One block's count, Σ|e|, Σe², mean and M2, per (step, axis) cell."""
-    m = len(e)
-    block_mean = e.sum(axis=0) / m
-    return m, np.abs(e).sum(axis=0), np.square(e).sum(axis=0), block_mean, np.square(e - block_mean).sum(axis=0)
-
-
-class _Moments:
-    """Per (step, axis) cell: count, Σ|e|, Σe², and mean and M2 of e (Chan's update)."""
-
-    def __init__(self, steps: int) -> None:
-        self.n = 0
-        self.abs_sum = np.zeros((steps, 3))
-        self.sq_sum = np.zeros((steps, 3))
-        self.mean = np.zeros((steps, 3))
-        self.m2 = np.zeros((steps, 3))
-
-    def merge(self, stats: BlockStats) -> None:
-        """Add the next block's statistics (blocks are merged in the set's order)."""
-        m, abs_sum, sq_sum, block_mean, block_m2 = stats
-        self.abs_sum += abs_sum
-        self.sq_sum += sq_sum
-        n = self.n + m
-        delta = block_mean - self.mean
-        self.mean = self.mean + delta * (m / n)
-        self.m2 = self.m2 + block_m2 + np.square(delta) * (self.n * m / n)
-        self.n = n
-
-
-def _pooled(n: int, mean: NDArray[np.float64], m2: NDArray[np.float64]) -> float:
-    """Population std over cells that each hold ``n`` values with the given means and M2s."""
-    cells = mean.size
-    grand = float(mean.mean())
-    total_m2 = float(m2.sum() + n * np.square(mean - grand).sum())
-    return float(np.sqrt(total_m2 / (n * cells)))
-
-
-def _error_summary(mom: _Moments, max_abs: float) -> dict[str, Any]:
-    n, steps = mom.n, len(mom.mean)
-    per_axis = {
-        axis: {
-            "mae": float(mom.abs_sum[:, k].sum() / (n * steps)),
-            "rmse": float(np.sqrt(mom.sq_sum[:, k].sum() / (n * steps))),
-            "std": _pooled(n, mom.mean[:, k], mom.m2[:, k]),
-            "bias": float(mom.mean[:, k].mean()),
-        }
-        for k, axis in enumerate(OUTPUT_COLUMNS)
-    }
-    per_step = [
-        {
-            "step": t + 1,
-            "mae": float(mom.abs_sum[t].sum() / (3 * n)),
-            "rmse": float(np.sqrt(mom.sq_sum[t].sum() / (3 * n))),
-            "mae_per_axis": {axis: float(mom.abs_sum[t, k] / n) for k, axis in enumerate(OUTPUT_COLUMNS)},
-        }
-        for t in range(steps)
-    ]
-    return {
-        "mae": float(mom.abs_sum.sum() / (3 * steps * n)),
-        "rmse": float(np.sqrt(mom.sq_sum.sum() / (3 * steps * n))),
-        "max": max_abs,
-        "std": _pooled(n, mom.mean, mom.m2),
-        "bias": float(mom.mean.mean()),
-        "per_axis": per_axis,
-        "per_step": per_step,
-    }
 
 
 def _estimate(est: FailureEstimate, seconds: float) -> dict[str, Any]:
@@ -257,7 +158,7 @@ def evaluate_chunk(
         false_fail=int(np.count_nonzero(~surrogate_pass & truth_pass)),
         out_of_domain=int(np.count_nonzero(scores.out_of_domain)),
         covered=np.count_nonzero(abs_e <= Z95 * scores.std_mm, axis=(0, 1)).astype(np.int64),
-        blocks=_blocks(e, chunk.start),
+        blocks=cut_blocks(e, chunk.start),
         max_abs=float(per_traj[i]),
         worst=shown(i, "largest error"),
         first=[shown(k, "sample") for k in range(max(0, min(FIGURE_SAMPLES - chunk.start, len(e))))],
@@ -267,25 +168,13 @@ def evaluate_chunk(
     )
 
 
-def _blocks(e: NDArray[np.float64], start: int) -> list[BlockStats | NDArray[np.float64]]:
-    """The errors of trajectories ``start``… cut at the set's block boundaries: the statistics
-    of each whole block, the errors themselves of a piece of a block the next or previous
-    chunk also holds."""
-    out: list[BlockStats | NDArray[np.float64]] = []
-    pos, stop = start, start + len(e)
-    while pos < stop:
-        end = min((pos // BLOCK + 1) * BLOCK, stop)
-        part = e[pos - start : end - start]
-        out.append(_block_stats(part) if end - pos == BLOCK else np.array(part))
-        pos = end
-    return out
 
 
 class _Totals:
     """The chunks' results reduced in chunk order."""
 
     def __init__(self, steps: int, grid_points: int) -> None:
-        self.moments = _Moments(steps)
+        self.moments = Moments(steps)
         self.exceed = {key: np.zeros(grid_points, np.int64) for key in ("mcs", "surrogate")}
         self.counts = dict.fromkeys(("mcs_failures", "surrogate_failures", "false_pass", "false_fail", "out_of_domain"), 0)
         self.covered = np.zeros(3, dtype=np.int64)
@@ -324,7 +213,7 @@ class _Totals:
     def finish(self) -> None:
         """Merge the block being joined (the set's last may be short)."""
         if self.pending:
-            self.moments.merge(_block_stats(np.concatenate(self.pending)))
+            self.moments.merge(block_stats(np.concatenate(self.pending)))
             self.pending, self.pending_rows = [], 0
 
 
@@ -415,7 +304,7 @@ def evaluate(
         "misclassified": counts["false_pass"] + counts["false_fail"],
         "misclassified_breakdown": {"false_pass": counts["false_pass"], "false_fail": counts["false_fail"]},
         "pf_relative_error": abs(surrogate.pf - mcs.pf) / mcs.pf if mcs.failures else None,
-        "errors_mm": _error_summary(totals.moments, totals.max_abs),
+        "errors_mm": error_summary(totals.moments, totals.max_abs),
         "interval_coverage_95": float(covered.sum() / outputs),
         "interval_coverage_95_per_axis": {
             axis: float(covered[k] / (outputs // 3)) for k, axis in enumerate(OUTPUT_COLUMNS)
@@ -443,109 +332,3 @@ def evaluate(
     if totals.orientation is not None and angle is not None and angle_grid is not None:
         report["orientation"] = orientation.summary(totals.orientation, samples, study.n_steps, angle, tol, angle_grid)
     return report
-
-
-# -- writing ----------------------------------------------------------------------------
-
-
-def _pct(p: float | None, digits: int = 3) -> str:
-    return "n/a" if p is None else f"{100 * p:.{digits}f} %"
-
-
-def reliability_markdown(report: dict[str, Any]) -> str:
-    """Paper Table 4 with this evaluation's crude MC and surrogate beside the paper's figures."""
-    mcs, sur = report["mcs"], report["surrogate"]
-    paper_mcs, paper_atgp = PAPER["mcs"], PAPER["atgp"]
-    paper_rel = abs(paper_atgp["failures"] - paper_mcs["failures"]) / paper_mcs["failures"]
-    n = report["samples"]
-
-    def ci(est: dict[str, Any]) -> str:
-        lo, hi = est["pf_ci95"]
-        return f"[{_pct(lo)}, {_pct(hi)}]"
-
-    rows = [
-        ("method", "failures", "Pf", "Pf 95 % CI", "R", "relative error vs MCS", "seconds"),
-        (
-            "crude MCS (ours)",
-            f"{mcs['failures']:,}",
-            _pct(mcs["pf"]),
-            ci(mcs),
-            _pct(mcs["reliability"]),
-            "reference",
-            f"{mcs['seconds']:.2f}",
-        ),
-        (
-            "this surrogate (ours)",
-            f"{sur['failures']:,}",
-            _pct(sur["pf"]),
-            ci(sur),
-            _pct(sur["reliability"]),
-            _pct(report["pf_relative_error"], 2),
-            f"{sur['seconds']:.2f}",
-        ),
-        (
-            "MCS (paper)",
-            f"{paper_mcs['failures']:,}",
-            _pct(paper_mcs["pf"], 2),
-            "not reported",
-            _pct(paper_mcs["reliability"], 2),
-            "reference",
-            "not reported",
-        ),
-        (
-            "ATGP (paper)",
-            f"{paper_atgp['failures']:,}",
-            _pct(paper_atgp["pf"], 2),
-            "not reported",
-            _pct(paper_atgp["reliability"], 2),
-            f"{_pct(paper_rel, 1)} (printed as 0.51 %)",
-            f"~{paper_atgp['prediction_seconds']} (~13 min, prediction)",
-        ),
-    ]
-    table = [f"| {' | '.join(r)} |" for r in rows]
-    table.insert(1, "|" + "---|" * len(rows[0]))
-    br = report["misclassified_breakdown"]
-    model = report["model"]
-    lines = [
-        "# Reliability: crude Monte Carlo vs the surrogate (paper Table 4)",
-        "",
-        f"Tolerance {report['tolerance_mm']:g} mm; {n:,} trajectories of seed {report['seed']}; "
-        f"model {model['name']}/{model['version']}; misclassified trajectories "
-        f"{report['misclassified']:,} ({br['false_pass']:,} false pass, {br['false_fail']:,} false fail); "
-        f"out of domain {report['out_of_domain']:,}.",
-        "",
-        *table,
-        "",
-        "Ours: both rows classify the same trajectories (same population, same tolerance); the 95 % "
-        "interval is the Wilson score interval of crude Monte Carlo. Seconds: MCS = exact forward "
-        "kinematics + classification, surrogate = prediction + classification, sampling excluded.",
-        f"Paper: {PAPER['samples']:,} trajectories at an unstated tolerance, so its rows are not on "
-        "the same footing as ours. Its relative error is computed here from its failure counts; "
-        "its 11,175 failures equal the number of outliers it reports removing from the 550,000 samples.",
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def write_report(
-    report: dict[str, Any], out_dir: Path, model: ServedModel, figures: bool = True
-) -> list[Path]:
-    """Write ``report.json``, ``reliability.md``, (matplotlib permitting) the PNG figures
-    and ``report.html`` (:mod:`app.analysis.html`), which embeds them.
-
-    Every file is written atomically. Returns the written paths; the PNG figures are
-    skipped when ``figures`` is false or matplotlib is not installed (``figures.available()``).
-    """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(report, indent=2, allow_nan=False) + "\n"
-    written = [out_dir / REPORT_JSON, out_dir / RELIABILITY_MD]
-    write_atomic(written[0], text.encode("utf-8"))
-    write_atomic(written[1], reliability_markdown(report).encode("utf-8"))
-    pngs: list[Path] = []
-    if figures and fig.available():
-        pngs = fig.write_figures(report, out_dir, model)
-        written += pngs
-    page = html.evaluation_page(report, model, pngs)
-    write_atomic(out_dir / REPORT_HTML, page.encode("utf-8"))
-    return [*written, out_dir / REPORT_HTML]

@@ -26,7 +26,8 @@ __all__ = ["cmd_evaluate", "register"]
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from app.analysis import figures
-    from app.analysis.report import evaluate, write_report
+    from app.analysis.report import evaluate
+    from app.analysis.report_files import write_report
     from app.runs.cluster import open_runner
 
     model = load_model(args)

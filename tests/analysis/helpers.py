@@ -1,4 +1,5 @@
-"""A served model whose surrogate is the study's exact forward kinematics (no training)."""
+"""A served model whose surrogate is the study's exact forward kinematics (no training), and the
+population the evaluator's report is tested on (tests/analysis/conftest.py's ``report``)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,10 @@ from numpy.typing import NDArray
 
 from app.domain.study import Study
 from app.scoring import ServedModel
+
+N = 20_000
+SEED = 1  # the bundle is trained on seed 0
+CHUNK = 7_000  # not a multiple of the accumulation block, nor a divisor of N
 
 
 class ExactSurrogate:

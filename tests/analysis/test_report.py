@@ -1,35 +1,25 @@
-"""The evaluator against direct computation on the same population, and the written report."""
+"""The evaluator against direct computation on the same population."""
 
 from __future__ import annotations
 
 import json
 import math
-import os
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from app.analysis.report import RELIABILITY_MD, REPORT_HTML, REPORT_JSON, evaluate, write_report
-from app.bundles.keys import SIGNING_KEY_FILE_ENV, VERIFY_KEY_FILE_ENV
-from app.bundles.load import load_served_model
+from app.analysis.report import evaluate
 from app.domain.failure import Z95, FailureEstimate, step_pass
 from app.domain.kinematics import OUTPUT_COLUMNS, forward_kinematics
 from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
-from app.learning.config import load_config
-from app.runs.train import train
 from app.scoring import Scores, ServedModel, score
 
-N = 20_000
-SEED = 1  # the bundle is trained on seed 0
-CHUNK = 7_000  # not a multiple of the accumulation block, nor a divisor of N
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+from analysis.helpers import SEED, N
 
 
 @dataclass(frozen=True)
@@ -47,33 +37,11 @@ class Direct:
 
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory: pytest.TempPathFactory) -> ServedModel:
-    store_dir = tmp_path_factory.mktemp("store")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.delenv(SIGNING_KEY_FILE_ENV, raising=False)
-        mp.delenv(VERIFY_KEY_FILE_ENV, raising=False)
-        train(load_config("default", pool_size=2000), store_dir, study=SPEC_STUDY)
-        return load_served_model(store_dir)
-
-
-@pytest.fixture(scope="module")
 def direct(model: ServedModel) -> Direct:
     dh = sample_dh(N, SEED, study=SPEC_STUDY)
     truth = forward_kinematics(dh)
     truth_pass = np.asarray(step_pass(truth, model.nominal_mm, model.tolerance_mm).all(axis=1))
     return Direct(dh, truth, truth_pass, score(model, dh))
-
-
-@pytest.fixture(scope="module")
-def progress_calls() -> list[tuple[int, int]]:
-    return []
-
-
-@pytest.fixture(scope="module")
-def report(model: ServedModel, progress_calls: list[tuple[int, int]]) -> dict[str, Any]:
-    return evaluate(
-        model, N, SEED, chunk=CHUNK, progress=lambda done, total: progress_calls.append((done, total))
-    )
 
 
 def _without_seconds(value: Any) -> Any:
@@ -315,83 +283,3 @@ def test_no_mcs_failure_gives_null_relative_error(model: ServedModel) -> None:
     assert got["mcs"]["failures"] == 0 and got["surrogate"]["failures"] == 0
     assert got["pf_relative_error"] is None
     json.dumps(got, allow_nan=False)
-
-
-# -- writing ---------------------------------------------------------------------------------------
-
-
-def test_write_report_with_figures(report: dict[str, Any], model: ServedModel, tmp_path: Path) -> None:
-    pytest.importorskip("matplotlib")
-    out = tmp_path / "out"
-    paths = write_report(report, out, model)
-    names = ["report.json", "reliability.md", "pca_variance.png", "trajectory.png", "errors.png", "report.html"]
-    assert [p.name for p in paths] == names
-    assert sorted(p.name for p in out.iterdir()) == sorted(names)  # nothing temporary left behind
-    assert json.loads((out / REPORT_JSON).read_text(encoding="utf-8")) == report
-    page = (out / "report.html").read_text(encoding="utf-8")
-    assert page.count('src="data:image/png;base64,') == 3  # the PNGs embedded, not linked
-    for p in paths[2:5]:
-        data = p.read_bytes()
-        assert data.startswith(PNG_SIGNATURE) and len(data) > 20_000, p.name
-        width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-        assert width >= 600 and height >= 400, p.name
-
-
-def test_reliability_table(report: dict[str, Any], model: ServedModel, tmp_path: Path) -> None:
-    write_report(report, tmp_path, model, figures=False)
-    text = (tmp_path / RELIABILITY_MD).read_text(encoding="utf-8")
-    rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("| ")}
-    assert {"crude MCS (ours)", "this surrogate (ours)", "MCS (paper)", "ATGP (paper)"} <= set(rows)
-    mcs, sur = report["mcs"], report["surrogate"]
-    assert f"| {mcs['failures']:,} |" in rows["crude MCS (ours)"]
-    assert f"{100 * mcs['pf']:.3f} %" in rows["crude MCS (ours)"]
-    assert f"| {sur['failures']:,} |" in rows["this surrogate (ours)"]
-    assert "7,410" in rows["MCS (paper)"] and "1.35 %" in rows["MCS (paper)"]
-    assert "11,175" in rows["ATGP (paper)"] and "2.04 %" in rows["ATGP (paper)"]
-    assert "13 min" in rows["ATGP (paper)"]
-    header = rows["method"]
-    for column in ("failures", "Pf", "Pf 95 % CI", "R", "relative error vs MCS", "seconds"):
-        assert f"| {column} |" in header
-    for fact in (
-        f"Tolerance {report['tolerance_mm']:g} mm",
-        f"{N:,} trajectories",
-        f"seed {SEED}",
-        f"{model.name}/{model.version}",
-        f"misclassified trajectories {report['misclassified']:,}",
-    ):
-        assert fact in text
-
-
-def test_write_report_without_matplotlib(
-    report: dict[str, Any], model: ServedModel, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib → ImportError
-    paths = write_report(report, tmp_path, model)
-    assert [p.name for p in paths] == [REPORT_JSON, RELIABILITY_MD, REPORT_HTML]  # the page's charts are SVG
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([REPORT_JSON, RELIABILITY_MD, REPORT_HTML])
-    assert "<svg" in (tmp_path / REPORT_HTML).read_text(encoding="utf-8")
-
-
-def test_write_report_figures_off(report: dict[str, Any], model: ServedModel, tmp_path: Path) -> None:
-    paths = write_report(report, tmp_path, model, figures=False)
-    assert [p.name for p in paths] == [REPORT_JSON, RELIABILITY_MD, REPORT_HTML]
-
-
-def test_report_json_is_replaced_atomically(
-    report: dict[str, Any], model: ServedModel, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    target = tmp_path / REPORT_JSON
-    target.write_text("old", encoding="utf-8")
-
-    def fail(src: str, dst: str) -> None:
-        raise OSError("disk full")
-
-    monkeypatch.setattr(os, "replace", fail)
-    with pytest.raises(OSError, match="disk full"):
-        write_report(report, tmp_path, model, figures=False)
-    assert target.read_text(encoding="utf-8") == "old"  # the old report is intact
-    assert [p.name for p in tmp_path.iterdir()] == [REPORT_JSON]  # and no temporary file is left
-    monkeypatch.undo()
-    write_report(report, tmp_path, model, figures=False)
-    assert json.loads(target.read_text(encoding="utf-8")) == report
-    assert os.stat(target).st_mode & 0o777 == 0o644

@@ -13,7 +13,8 @@ import pytest
 
 from app.analysis.html import fmt
 from app.analysis.reliability import reliability, write_reliability
-from app.analysis.report import evaluate, write_report
+from app.analysis.report import evaluate
+from app.analysis.report_files import write_report
 from app.bundles.load import load_served_model
 from app.scoring import ServedModel
 
