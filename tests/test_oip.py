@@ -28,7 +28,7 @@ import tritonclient.grpc as grpcclient
 import tritonclient.http as httpclient
 from tritonclient.utils import InferenceServerException
 
-from app.bundles import store
+from app.bundles import publishing, store
 from app.bundles.manifest import IDENTITY
 from app.bundles.store import Bundle
 from app.domain.study import SPEC_STUDY, Study, load_study
@@ -399,7 +399,7 @@ def _republish(store_dir: Path, name: str) -> str:
     """A new version of ``name``: the same model, published again."""
     bundle = store.load(store_dir, name)
     fields = {k: v for k, v in bundle.manifest.to_dict().items() if k not in IDENTITY}
-    return store.publish(store_dir, name, {f: bundle.files[f] for f in bundle.manifest.artifacts}, fields).version
+    return publishing.publish(store_dir, name, {f: bundle.files[f] for f in bundle.manifest.artifacts}, fields).version
 
 
 @dataclass

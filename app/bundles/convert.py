@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from app.bundles import store
+from app.bundles import publishing, store
 from app.bundles.load import model_files, read_state
 from app.domain.study import Study, StudyError
 from app.files.atomic import replacing
@@ -153,7 +153,7 @@ def _convert(root: Path, name: str, version: str, out: Path) -> Migrated:
     fields = _fields(old, bid)
     if out == root:  # the old pointer goes as the new version takes its place
         (root / name / store.LATEST).unlink(missing_ok=True)
-    bundle = store.publish(out, name, model_files(*model.to_state()), fields)
+    bundle = publishing.publish(out, name, model_files(*model.to_state()), fields)
     return Migrated(name, version, bundle.version)
 
 

@@ -23,9 +23,9 @@ def cmd_keys_new(args: argparse.Namespace) -> int:
 
 
 def cmd_rollback(args: argparse.Namespace) -> int:
-    from app.bundles import store
+    from app.bundles import publishing
 
-    record = store.point(store_dir(args), args.model, args.to, args.reason)
+    record = publishing.point(store_dir(args), args.model, args.to, args.reason)
     if not args.quiet:
         print(f"{args.model}: latest is now {args.to} (was {record['rollback']['from']}), "
               f"pointer sequence {record['sequence']}, reason: {record['rollback']['reason']}")  # fmt: skip

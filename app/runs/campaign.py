@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.bundles import store
+from app.bundles import publishing, store
 from app.domain.failure import FailureEstimate, step_pass
 from app.domain.study import Study
 from app.domain.uncertainty import iter_dh
@@ -272,7 +272,7 @@ class Campaign:
                 f"campaign {self.directory}: the loop still asks for {len(state.asked_ids)} trajectories "
                 f"({state.measured} measured): see atgp campaign next"
             )
-        return store.publish(store_dir, name, state.trained.files, state.trained.manifest)
+        return publishing.publish(store_dir, name, state.trained.files, state.trained.manifest)
 
 
 def why_stopped(stop: dict[str, Any] | None) -> str:

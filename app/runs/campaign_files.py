@@ -12,7 +12,7 @@ Nothing but ``measured.npz`` changes after :meth:`CampaignFiles.start`; what is 
 derived from it by the loop (:mod:`app.runs.campaign`). A trajectory's identity is a hash
 of its DH matrix (:func:`trajectory_id`): the asked CSV carries it on every row.
 
-Crash safety, as in :mod:`app.bundles.store`, every file written through
+Crash safety, as in :mod:`app.bundles.publishing`, every file written through
 :mod:`app.files.atomic`: ``start`` writes and fsyncs ``campaign.json`` in a temporary
 directory beside the target and renames it into place, so a campaign directory is complete
 or absent. New measurements go to an fsynced temporary file in the directory that is
@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
-from app.bundles import store
+from app.bundles import publishing
 from app.domain.study import Study, StudyError
 from app.errors import BadFile
 from app.files.atomic import fsync_dir, locked, replacing, write_atomic
@@ -89,7 +89,7 @@ class CampaignFiles:
             "format": FORMAT,
             "version": VERSION,
             "created": datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z"),
-            "libraries": store.library_versions(),
+            "libraries": publishing.library_versions(),
             "study": study.to_dict(),
             "config": config.model_dump(),
         }

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.bundles import store
+from app.bundles import publishing, store
 from app.bundles.load import model_files
 from app.domain.study import Study
 from app.domain.uncertainty import sample_dh
@@ -57,7 +57,7 @@ def train(
     name = name or config.name
     store.check_name(name)  # refuse a name publish would refuse before training, not after
     trained = run_training(config, study=study, target_data=target_data, labels=labels, progress=progress)
-    return store.publish(store_dir, name, trained.files, trained.manifest)
+    return publishing.publish(store_dir, name, trained.files, trained.manifest)
 
 
 def run_training(

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from conftest import ORIENTATION_STUDY
 
-from app.bundles import store
+from app.bundles import publishing, store
 from app.bundles.load import STATE_JSON, STATE_NPZ, load_served_model, model_files, served_model
 from app.domain.study import SPEC_STUDY, Study, load_study
 from app.domain.uncertainty import sample_dh
@@ -60,7 +60,7 @@ def _trained(study: Study, preset: str = "default", **overrides: Any) -> tuple[A
 
 
 def _published(tmp_path: Path, manifest: dict[str, Any], files: dict[str, bytes]) -> ServedModel:
-    store.publish(tmp_path, "m", files, manifest, signing_key=None)
+    publishing.publish(tmp_path, "m", files, manifest, signing_key=None)
     return load_served_model(tmp_path, key=None)
 
 
@@ -127,7 +127,7 @@ def _npz(files: dict[str, bytes]) -> dict[str, np.ndarray]:
 
 def _refused(tmp_path: Path, manifest: dict[str, Any], files: dict[str, bytes], *needles: str) -> str:
     """Published as given (the hashes then match: a broken trainer, or one who rewrote them)."""
-    store.publish(tmp_path, "m", files, manifest, signing_key=None)
+    publishing.publish(tmp_path, "m", files, manifest, signing_key=None)
     with pytest.raises(store.BundleInvalid) as info:
         load_served_model(tmp_path, key=None)
     msg = str(info.value)
@@ -201,7 +201,7 @@ class _Trap:
 
 def test_a_bundle_served_from_shipped_bytes_is_the_same(tmp_path: Path, default_files: Any) -> None:
     _, manifest, files = default_files
-    b = store.publish(tmp_path, "m", files, manifest, signing_key=None)
+    b = publishing.publish(tmp_path, "m", files, manifest, signing_key=None)
     shipped = served_model(store.verify_files("m", b.version, b.files, None))
     on_disk = load_served_model(tmp_path, key=None)
     dh = sample_dh(100, 3, study=SPEC_STUDY)
@@ -251,7 +251,7 @@ def test_an_orientation_or_urdf_bundle_scores_as_its_estimator_in_a_fresh_proces
     else:
         study = _study(study_file)
     model, manifest, files = _trained(study, pool_size=1000)
-    store.publish(tmp_path / "store", study.name, files, manifest, signing_key=None)
+    publishing.publish(tmp_path / "store", study.name, files, manifest, signing_key=None)
     for urdf in tmp_path.glob("*.urdf"):
         urdf.unlink()
     dh = sample_dh(300, 405, study=study)

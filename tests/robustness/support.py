@@ -19,7 +19,7 @@ from typing import Any
 
 import httpx
 
-from app.bundles import store
+from app.bundles import publishing, store
 from app.bundles.manifest import IDENTITY
 
 with warnings.catch_warnings():
@@ -180,7 +180,7 @@ def republish(store_dir: Path, name: str | None = None) -> store.Bundle:
     """Publish the store's latest bundle again: the same model under a new version."""
     bundle = store.load(store_dir, name)
     fields = {k: v for k, v in bundle.manifest.to_dict().items() if k not in IDENTITY}
-    return store.publish(store_dir, bundle.name, {f: bundle.files[f] for f in bundle.manifest.artifacts}, fields)
+    return publishing.publish(store_dir, bundle.name, {f: bundle.files[f] for f in bundle.manifest.artifacts}, fields)
 
 
 def rehash(bundle_dir: Path) -> None:

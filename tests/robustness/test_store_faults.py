@@ -29,7 +29,7 @@ import pytest
 
 from app.api.main import create_app
 from app.api.settings import Settings
-from app.bundles import keys, store
+from app.bundles import keys, publishing, store
 from app.bundles.load import load_served_model
 from app.cli import main as cli
 from app.domain.study import SPEC_STUDY
@@ -382,7 +382,7 @@ def test_a_real_server_on_a_tampered_store_never_serves_until_fixed(
                     assert "sha256 mismatch" in ready.json()["reason"]
                     assert client.post("/v1/predict", json=GOOD).status_code == 503
             # The operator points latest back at the good bundle and sends SIGHUP.
-            store.point(store_dir, "default", good, "the latest was tampered with", signing_key=None)
+            publishing.point(store_dir, "default", good, "the latest was tampered with", signing_key=None)
             os.kill(srv.pid, signal.SIGHUP)
             srv.wait_ready(timeout=30)
             response = client.post("/v1/predict", json=GOOD)
@@ -415,7 +415,7 @@ def test_two_trainers_at_once(default_store: Path, tmp_path: Path) -> None:
     seeds = {store.load(store_dir, n, v).manifest.seed for n, v in new}
     assert seeds == {11, 12}
     assert load_served_model(store_dir).version == version
-    assert list((store_dir / store.STAGING).iterdir()) == []
+    assert list((store_dir / publishing.STAGING).iterdir()) == []
     record("two `atgp train` at once", "both published, store consistent")
 
 
@@ -424,7 +424,7 @@ _STAGED = "staged"
 
 def _wait_for_staging(store_dir: Path, proc: subprocess.Popen[str], timeout: float) -> bool:
     """True as soon as the trainer's staging directory exists (it has started publishing)."""
-    staging = store_dir / store.STAGING
+    staging = store_dir / publishing.STAGING
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and proc.poll() is None:
         if staging.is_dir() and any(p.name.startswith(f"{proc.pid}-") for p in staging.iterdir()):
@@ -475,5 +475,5 @@ def test_trainer_sigkilled_at_random_moments(default_store: Path, tmp_path: Path
         record("`atgp train` SIGKILLed", f"{when}: {'finished' if finished else 'killed'}, store consistent")
     # Whatever the kills left in .staging, the next publish sweeps it away.
     republish(store_dir)
-    assert list((store_dir / store.STAGING).iterdir()) == []
+    assert list((store_dir / publishing.STAGING).iterdir()) == []
     print(f"full run {duration:.2f} s; kills: {outcomes}", file=sys.stderr)
