@@ -72,7 +72,8 @@ wrap(T, "forward_kinematics", "fk")
 wrap(P.PreprocessingChain, "fit", "chain")
 wrap(A, "synthetic_source", "source")
 wrap(M.ATGPRegressor, "fit", "fit")
-wrap(M.ATGPRegressor, "prepare", "prepare")
+wrap(M.ATGPRegressor, "prepare", "prepare")  # a baseline's: a method then
+wrap(A, "prepare", "prepare")
 wrap(A, "_prepared_scores" if hasattr(A, "_prepared_scores") else "selection_scores", "select")
 wrap(S, "publish", "publish")
 history = []

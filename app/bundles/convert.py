@@ -4,7 +4,7 @@
 the one place that still unpickles: run it only on a store you trust (its artifacts'
 hashes are checked, but whoever could write the store could also have rewritten them).
 For each name it takes the version its ``latest`` pointer names, rebuilds the estimator
-exactly as the old loader did (:meth:`ATGPRegressor.from_parts`; with an orientation
+exactly as the old loader did (:func:`app.learning.rebuild.estimator_from_parts`; with an orientation
 tolerance, its rotation model from ``rotation_model``, ``rotation_regressors`` and
 ``fallback_std_deg`` too, which the new state holds), and publishes its state
 as a new version of that name, signed when ``$ATGP_SIGNING_KEY_FILE`` is set; the old
@@ -50,12 +50,12 @@ class Migrated:
 def estimator(bundle: store.Bundle) -> ATGPRegressor:
     """The fitted :class:`~app.learning.model.ATGPRegressor` of a verified bundle, its
     scikit-learn objects rebuilt from the arrays (no refit)."""
-    from app.learning.model import ATGPRegressor
+    from app.learning.rebuild import estimator_from_state
 
     doc, arrays = read_state(bundle)
     m = bundle.manifest
     try:
-        return ATGPRegressor.from_state(dict(m.model), doc, arrays, Study.from_dict(m.study), m.fallback_std_mm)
+        return estimator_from_state(dict(m.model), doc, arrays, Study.from_dict(m.study), m.fallback_std_mm)
     except (ValueError, StudyError) as exc:
         raise store.BundleInvalid(f"bundle {bundle.name}/{bundle.version}: cannot be rebuilt ({exc})") from None
 
@@ -127,7 +127,7 @@ def _fields(old: dict[str, Any], bid: str) -> dict[str, Any]:
 
 
 def _convert(root: Path, name: str, version: str, out: Path) -> Migrated:
-    from app.learning.model import ATGPRegressor
+    from app.learning.rebuild import estimator_from_parts
 
     bid = f"{name}/{version}"
     path = root / name / version
@@ -141,10 +141,10 @@ def _convert(root: Path, name: str, version: str, out: Path) -> Migrated:
         study = Study.from_dict(old["study"])
         rotation = None
         if study.orientation:  # its rotation model: its own regressors on the same chain
-            rotation = ATGPRegressor.from_parts(dict(old["rotation_model"]), parts["preprocessing"],
-                                                parts["rotation_regressors"], study=study,
-                                                fallback_std_mm=old["fallback_std_deg"])  # fmt: skip
-        model = ATGPRegressor.from_parts(
+            rotation = estimator_from_parts(dict(old["rotation_model"]), parts["preprocessing"],
+                                            parts["rotation_regressors"], study=study,
+                                            fallback_std_mm=old["fallback_std_deg"])  # fmt: skip
+        model = estimator_from_parts(
             dict(old["model"]), parts["preprocessing"], parts["regressors"], study=study,
             fallback_std_mm=old.get("fallback_std_mm"), rotation=rotation,
         )  # fmt: skip

@@ -38,7 +38,8 @@ from app.learning.blas import single_threaded_blas
 from app.learning.config import TrainConfig
 from app.learning.features import choose_features
 from app.learning.long_paths import LOOP_STEPS, fit_every_step, loop_steps
-from app.learning.model import ATGPRegressor, Features, Prepared, Prior
+from app.learning.model import ATGPRegressor, Features, Prior
+from app.learning.prepared import Prepared, predict_prepared, prepare
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.source_domain import synthetic_source
 from app.learning.stopping import StopCheck, check_selection_target, check_settled, stop_rule
@@ -108,7 +109,7 @@ def selection_scores(
     """Per-candidate score, larger = more worth labelling (U is negated)."""
     if rule == "max_error" and truth_mm is None:
         raise ValueError("max_error selection needs the candidates' true positions")
-    return _prepared_scores(model, model.prepare(dh), rule, tolerance_mm, truth_mm)
+    return _prepared_scores(model, prepare(model, dh), rule, tolerance_mm, truth_mm)
 
 
 def _prepared_scores(
@@ -123,14 +124,14 @@ def _prepared_scores(
     if rule == "max_error":
         if truth_mm is None:
             raise ValueError("max_error selection needs the candidates' true positions")
-        mean, _ = model.predict_prepared(prepared, mean=True, std=False)
+        mean, _ = predict_prepared(model, prepared, mean=True, std=False)
         assert mean is not None
         return np.asarray(np.linalg.norm((mean - truth_mm).reshape(n, -1), axis=1))
     if rule == "max_std":
-        _, std = model.predict_prepared(prepared, mean=False, std=True)
+        _, std = predict_prepared(model, prepared, mean=False, std=True)
         assert std is not None
         return np.asarray(std.reshape(n, -1).max(axis=1))
-    mean, std = model.predict_prepared(prepared, mean=True, std=True)
+    mean, std = predict_prepared(model, prepared, mean=True, std=True)
     assert mean is not None and std is not None
     nominal = model.study.nominal_trajectory_mm()
     offset = mean - nominal
@@ -174,10 +175,10 @@ def run_active_loop(
     measured).
 
     The chain is fitted once and fixed, so the candidates' model inputs are built once
-    (:meth:`ATGPRegressor.prepare`) and every iteration scores all candidates, the labelled
-    ones masked out: the same picks as scoring ``setdiff1d(candidates, labelled)`` (the
-    first maximum in candidate order) without rebuilding inputs or index sets. BLAS runs
-    single-threaded throughout (see :mod:`app.learning.blas`).
+    (:func:`app.learning.prepared.prepare`) and every iteration scores all candidates, the
+    labelled ones masked out: the same picks as scoring ``setdiff1d(candidates, labelled)``
+    (the first maximum in candidate order) without rebuilding inputs or index sets. BLAS
+    runs single-threaded throughout (see :mod:`app.learning.blas`).
 
     A study with an orientation tolerance also needs ``label_rotation(indices)``, the true
     rotation vectors (n, T, 3) of pool samples: the rotation model
@@ -343,7 +344,7 @@ def _run_active_loop(
             prior=prior,
         ).fit(pool_dh[labelled], labels, source_dh, source_mm)
         if prepared is None:
-            prepared = model.prepare(pool_dh[candidates])
+            prepared = prepare(model, pool_dh[candidates])
         if fitted is not None:
             fitted(model)
         n_remaining = len(candidates) - len(labelled)

@@ -17,7 +17,7 @@ expected to change what the user is told (docs/design.md, "When the loop stops")
     the expected share of the pool's pass/fail verdicts that measuring the trajectory the
     loop would pick next changes, at most ``stop_flips``. The next label moves every mean by
     a normal amount whose std is known before measuring
-    (:meth:`~app.learning.model.ATGPRegressor.one_more_label`); a trajectory's verdict
+    (:func:`app.learning.prepared.one_more_label`); a trajectory's verdict
     changes when its largest deviation crosses the tolerance (steps taken as independent).
 ``pf_shift``
     the most that label is expected to move Pf on the pool (every flip the same way:
@@ -36,7 +36,8 @@ from scipy.special import ndtr
 from app.domain.failure import FailureEstimate, deviation_mm
 from app.domain.study import Study
 from app.learning.config import TrainConfig
-from app.learning.model import ATGPRegressor, Prepared
+from app.learning.model import ATGPRegressor
+from app.learning.prepared import Prepared, noise_std_mm, one_more_label, predict_prepared
 
 __all__ = ["Rule", "StopCheck", "check_selection_target", "check_settled", "stop_rule"]
 
@@ -95,9 +96,9 @@ def check_settled(
     determined: bool,
 ) -> StopCheck:
     """The ``settled`` rule on the prepared pool; ``next_pick`` indexes it (None: nothing left)."""
-    mean, std = model.predict_prepared(prepared, mean=True, std=True)
+    mean, std = predict_prepared(model, prepared, mean=True, std=True)
     assert mean is not None and std is not None
-    ratio = std / model.noise_std_mm()
+    ratio = std / noise_std_mm(model)
     std_to_noise = float(np.sqrt(np.mean(np.square(ratio))))
     nominal, tolerance = study.nominal_trajectory_mm(), study.tolerance_mm
     deviation = deviation_mm(mean, nominal)
@@ -107,7 +108,7 @@ def check_settled(
     if next_pick is None:
         flips = float("nan")  # nothing left to measure: the pool decides, not the rule
     else:
-        move = model.one_more_label(prepared, next_pick)
+        move = one_more_label(model, prepared, next_pick)
         flips = float(np.mean(_flip_probability(mean - nominal, deviation, move, tolerance, passing)))
     figures = {"std_to_noise": std_to_noise, "flips": flips, "pf_shift": flips}
     thresholds = {

@@ -21,6 +21,7 @@ from app.domain.study import SPEC_STUDY, Study
 from app.domain.uncertainty import sample_dh
 from app.learning.config import load_config
 from app.learning.model import ATGPRegressor
+from app.learning.rebuild import estimator_from_parts
 from app.runs.train import run_training
 
 
@@ -65,7 +66,7 @@ def test_a_pickled_store_is_refused_until_migrated(tmp_path: Path) -> None:
 
 def test_migrate_keeps_the_predictions_and_moves_local_paths_to_provenance(tmp_path: Path) -> None:
     model = write_pickled_store(tmp_path)
-    old = ATGPRegressor.from_parts(model.get_model_params(), model.chain_, model.regressors_, study=SPEC_STUDY, fallback_std_mm=model.fallback_std_mm_)
+    old = estimator_from_parts(model.get_model_params(), model.chain_, model.regressors_, study=SPEC_STUDY, fallback_std_mm=model.fallback_std_mm_)
     (done,) = migrate(tmp_path)
     assert (done.name, done.old_version) == ("default", "20250101T000000000000Z")
     served = load_served_model(tmp_path, key=None)

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import io
 from typing import Any
 
-import joblib
 import numpy as np
 import pytest
 
@@ -16,27 +14,11 @@ from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import LENGTH_REL_STD, UNCERTAIN_LENGTHS, sample_dh, simulate
 from app.learning.features import derive_structure
 from app.learning.model import ATGPRegressor
-from app.learning.preprocessing import PreprocessingChain
+from app.learning.rebuild import estimator_from_parts
 from app.learning.reference import predict_one_by_one
-from app.learning.source_domain import synthetic_source
 
 EPS = np.finfo(np.float64).eps
 TOLERANCE_MM = 1.35
-
-
-@pytest.fixture(scope="module")
-def tiny() -> dict[str, Any]:
-    dh, pos = simulate(400, 3, study=SPEC_STUDY)
-    chain = PreprocessingChain().fit(dh, pos)
-    source_dh, source_mm = synthetic_source(chain, 30, 0.1, seed=0, study=SPEC_STUDY)
-    test_dh, test_mm = simulate(300, 9, study=SPEC_STUDY)
-    return {
-        "dh": dh,
-        "pos": pos,
-        "chain": chain,
-        "source": (source_dh, source_mm),
-        "test": (test_dh, test_mm),
-    }
 
 
 def _fit(tiny: dict[str, Any], n: int, **params: Any) -> ATGPRegressor:
@@ -158,35 +140,6 @@ def test_kinematic_features_layout(tiny: dict[str, Any]) -> None:
     np.testing.assert_array_equal(every[..., 20:], np.stack([t1 * t1, t5 * t5, t1 * t5], -1))
 
 
-# -- rebuilding ---------------------------------------------------------------------------------
-def test_from_parts_and_pickle_round_trips_are_exact(tiny: dict[str, Any]) -> None:
-    model = _fit(tiny, 25, angle_squares="largest")
-    params = model.get_model_params()
-    assert "chain" not in params and params["angle_squares"] == "largest" and params["kernel"] == "linear"
-    rebuilt = ATGPRegressor.from_parts(params, model.chain_, model.regressors_, study=SPEC_STUDY)
-    buffer = io.BytesIO()
-    joblib.dump({"chain": model.chain_, "regressors": model.regressors_}, buffer)
-    buffer.seek(0)
-    parts = joblib.load(buffer)
-    reloaded = ATGPRegressor.from_parts(params, parts["chain"], parts["regressors"], study=SPEC_STUDY)
-    dh = tiny["test"][0]
-    mean, std = model.predict(dh, return_std=True)
-    for other in (rebuilt, reloaded):
-        m2, s2 = other.predict(dh, return_std=True)
-        np.testing.assert_array_equal(m2, mean)
-        np.testing.assert_array_equal(s2, std)
-        np.testing.assert_array_equal(other.out_of_domain(dh), model.out_of_domain(dh))
-
-
-def test_from_parts_refuses_wrong_regressors(tiny: dict[str, Any]) -> None:
-    model = _fit(tiny, 12)
-    params = model.get_model_params()
-    with pytest.raises(ValueError, match="30"):
-        ATGPRegressor.from_parts(params, model.chain_, model.regressors_[:29], study=SPEC_STUDY)
-    with pytest.raises(ValueError, match="GaussianProcessRegressor"):
-        ATGPRegressor.from_parts(params, model.chain_, [*model.regressors_[:29], object()], study=SPEC_STUDY)  # type: ignore[list-item]
-
-
 # -- the trained default model ------------------------------------------------------------------
 def _served(bundle: Bundle) -> ATGPRegressor:
     """The bundle's estimator, its scikit-learn regressors rebuilt from its arrays."""
@@ -292,11 +245,11 @@ def test_fallback_is_the_dh_model_with_the_fitted_std(tiny: dict[str, Any]) -> N
     np.testing.assert_array_equal(mean, SPEC_STUDY.forward_kinematics(far))
     assert std.shape == mean.shape and np.all(std == 1e-6)
     params = model.get_model_params()
-    rebuilt = ATGPRegressor.from_parts(params, model.chain_, model.regressors_, study=SPEC_STUDY, fallback_std_mm=[0.1, 0.2, 0.3])
+    rebuilt = estimator_from_parts(params, model.chain_, model.regressors_, study=SPEC_STUDY, fallback_std_mm=[0.1, 0.2, 0.3])
     np.testing.assert_array_equal(rebuilt.fallback(far)[1][0, 0], [0.1, 0.2, 0.3])
     for bad in ([0.1, 0.2], [0.1, -1.0, 0.3], [np.nan, 1.0, 1.0]):
         with pytest.raises(ValueError, match="fallback_std_mm"):
-            ATGPRegressor.from_parts(params, model.chain_, model.regressors_, study=SPEC_STUDY, fallback_std_mm=bad)
+            estimator_from_parts(params, model.chain_, model.regressors_, study=SPEC_STUDY, fallback_std_mm=bad)
 
 
 def test_float32_inputs_stay_in_domain(tiny: dict[str, Any]) -> None:
@@ -308,42 +261,3 @@ def test_float32_inputs_stay_in_domain(tiny: dict[str, Any]) -> None:
     moved = dh.copy()
     moved[:, :, COLUMNS.index("theta2")] += 1e-3
     assert model.out_of_domain(moved).all()
-
-
-def test_one_more_label_is_the_posterior_covariance_over_the_labels_variance(tiny: dict[str, Any]) -> None:
-    """The std of a mean's move from one more label, |cov(x, x*)| / sqrt(var(y*)), against
-    scikit-learn's own posterior covariance of the same regressors (white noise on y* only)."""
-    dh = tiny["dh"][:14]
-    model = ATGPRegressor(chain=tiny["chain"], study=SPEC_STUDY, features="linear", prior="dh").fit(dh, _arm(dh, np.random.default_rng(3)))
-    pool = tiny["test"][0]
-    prepared = model.prepare(pool)
-    at = 17
-    move = model.one_more_label(prepared, at)
-    assert move.shape == (len(pool), 10, 3)
-    inputs = model.regressor_inputs(pool)
-    for j in (0, 7, 29):
-        X = model.step_inputs(inputs, j)
-        for i in (0, 5, 200, at):
-            _, cov = model.regressors_[j].predict(X[[i, at]], return_cov=True)
-            assert move[i, j // 3, j % 3] == pytest.approx(abs(cov[0, 1]) / np.sqrt(cov[1, 1]), rel=1e-9)
-    with pytest.raises(IndexError):
-        model.one_more_label(prepared, len(pool))
-    with pytest.raises(ValueError, match="prepared for a model with another chain"):
-        _fit(tiny, 25).one_more_label(prepared, 0)
-    rbf = ATGPRegressor(chain=tiny["chain"], study=SPEC_STUDY, features="linear", kernel="rbf", prior="dh").fit(dh, _arm(dh))
-    with pytest.raises(ValueError, match="no weight-space form"):
-        rbf.noise_std_mm()
-
-
-def test_the_learnt_noise_is_the_residuals_reml_estimate(tiny: dict[str, Any]) -> None:
-    dh = tiny["dh"][:40]
-    measured = _arm(dh, np.random.default_rng(11))  # 0.005 mm of noise on a discrepancy linear in the inputs
-    model = ATGPRegressor(chain=tiny["chain"], study=SPEC_STUDY, features="linear", prior="dh").fit(dh, measured)
-    noise = model.noise_std_mm()
-    inputs = model.regressor_inputs(dh)
-    discrepancy = (measured - SPEC_STUDY.forward_kinematics(dh)).reshape(len(dh), -1)
-    for j in range(30):
-        design = np.column_stack([np.ones(len(dh)), model.step_inputs(inputs, j)])
-        _, rss, rank, _ = np.linalg.lstsq(design, discrepancy[:, j], rcond=None)
-        assert noise[j // 3, j % 3] == pytest.approx(np.sqrt(rss[0] / (len(dh) - rank)), rel=1e-6)
-    assert 0.003 < float(np.median(noise)) < 0.007  # the tracker's 0.005 mm

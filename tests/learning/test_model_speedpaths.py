@@ -25,6 +25,7 @@ from app.learning.active import run_active_loop, selection_scores
 from app.learning.blas import single_threaded_blas
 from app.learning.config import TrainConfig, load_config
 from app.learning.model import ATGPRegressor
+from app.learning.prepared import predict_prepared, prepare
 from app.learning.preprocessing import PreprocessingChain, flatten
 from app.learning.reference import predict_row_major
 from app.learning.source_domain import synthetic_source
@@ -258,18 +259,18 @@ def test_non_linear_kernel_is_unchanged(small: dict[str, Any]) -> None:
 def test_prepared_inputs_give_predict_numbers(small: dict[str, Any]) -> None:
     model = _fit(small, 25, angle_squares="largest")
     dh = sample_dh(served_module.FAST_CHUNK + 5, 8, study=SPEC_STUDY)
-    prepared = model.prepare(dh)
+    prepared = prepare(model, dh)
     mean, std = model.predict(dh, return_std=True)
-    p_mean, p_std = model.predict_prepared(prepared)
+    p_mean, p_std = predict_prepared(model, prepared)
     assert p_mean is not None and p_std is not None
     np.testing.assert_array_equal(p_mean, mean)
     np.testing.assert_array_equal(p_std, std)
-    only_std = model.predict_prepared(prepared, mean=False)[1]
+    only_std = predict_prepared(model, prepared, mean=False)[1]
     assert only_std is not None
     np.testing.assert_array_equal(only_std, std)
     other = _fit(small, 25, angle_squares="all")
     with pytest.raises(ValueError, match="prepared"):
-        other.predict_prepared(prepared)
+        predict_prepared(other, prepared)
 
 
 # -- domain ----------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.learning.config import TrainConfig, load_config
 from app.learning.model import ATGPRegressor
+from app.learning.prepared import noise_std_mm, one_more_label, predict_prepared, prepare
 from app.learning.preprocessing import PreprocessingChain
 from app.learning.stopping import _flip_probability, check_selection_target, check_settled, stop_rule
 
@@ -38,7 +39,7 @@ def pool() -> dict[str, Any]:
 def _settled(pool: dict[str, Any], n: int, noise_mm: float = 0.005, **config: Any) -> Any:
     dh = pool["dh"]
     model = ATGPRegressor(chain=pool["chain"], study=SPEC_STUDY, features="linear", prior="dh").fit(dh[:n], _arm(dh[:n], noise_mm))
-    prepared = model.prepare(dh)
+    prepared = prepare(model, dh)
     return check_settled(
         load_config("default", **config), model, prepared, SPEC_STUDY, n, bool(model.determined_.all())
     ), model, prepared
@@ -50,7 +51,7 @@ def test_it_stops_on_a_noise_dominated_model(pool: dict[str, Any]) -> None:
     check, model, _ = _settled(pool, 30)
     assert check.rule == "settled" and check.met
     assert check.figures["std_to_noise"] < 1.0 and check.figures["flips"] < 0.0025
-    assert 0.003 < float(np.median(model.noise_std_mm())) < 0.007  # it learnt the tracker's 0.005 mm
+    assert 0.003 < float(np.median(noise_std_mm(model))) < 0.007  # it learnt the tracker's 0.005 mm
     assert check.criterion == max(check.figures[k] / check.thresholds[k] for k in check.thresholds) <= 1
 
 
@@ -76,7 +77,7 @@ def test_a_noisier_tracker_needs_more_labels_for_the_same_verdicts(pool: dict[st
 
 def test_the_pf_threshold_is_a_share_of_the_pools_interval(pool: dict[str, Any]) -> None:
     check, model, prepared = _settled(pool, 20, stop_pf_shift=0.25)
-    mean, _ = model.predict_prepared(prepared, std=False)
+    mean, _ = predict_prepared(model, prepared, std=False)
     passing = (deviation_mm(mean, SPEC_STUDY.nominal_trajectory_mm()) <= SPEC_STUDY.tolerance_mm).all(axis=1)
     lo, hi = FailureEstimate(POOL, int((~passing).sum())).pf_ci95
     assert check.thresholds["pf_shift"] == pytest.approx(0.25 * (hi - lo) / 2)
@@ -88,9 +89,9 @@ def test_flip_probability_against_sampled_moves(pool: dict[str, Any]) -> None:
     """The closed form (steps independent, first order in the move) against moves drawn
     from its own normals and the verdicts recomputed exactly."""
     _, model, prepared = _settled(pool, 12, noise_mm=0.02)
-    mean, _ = model.predict_prepared(prepared, std=False)
+    mean, _ = predict_prepared(model, prepared, std=False)
     assert mean is not None
-    move = model.one_more_label(prepared, 12)
+    move = one_more_label(model, prepared, 12)
     nominal, tol = SPEC_STUDY.nominal_trajectory_mm(), SPEC_STUDY.tolerance_mm
     dev = deviation_mm(mean, nominal)
     passing = (dev <= tol).all(axis=1)
