@@ -47,7 +47,7 @@ CHILD = r"""
 import json, sys, tempfile, time, resource
 from collections import defaultdict
 from pathlib import Path
-import app, app.learning.active as A, app.learning.model as M, app.learning.preprocessing as P, app.bundles.store as S, app.runs.train as T
+import app, app.learning.active as A, app.learning.model as M, app.learning.preprocessing as P, app.bundles.publishing as S, app.runs.train as T
 from app.domain.study import SPEC_STUDY
 from app.learning.config import load_config
 
