@@ -24,7 +24,7 @@ from app.api.errors import ApiProblem, FieldError, invalid_input
 from app.api.gcpause import gc_paused
 from app.api.runtime import Catalog, Loaded
 from app.api.schemas import Options, request_models
-from app.domain.study import InputError
+from app.domain.study_io import InputError
 from app.files.npzfile import read_npy_header
 
 __all__ = ["Layout", "check_batch_size", "check_dh", "dh_from_json", "dh_from_npy", "may_hold_booleans", "wrong_shape"]

@@ -21,6 +21,7 @@ from pydantic.types import FailFast
 from app.bundles.manifest import Artifact, Manifest
 from app.domain.study import SPEC_STUDY, Study
 from app.domain.study import Tolerance as StepTolerance
+from app.domain.study_io import io_schema
 from app.scoring import outputs_of
 
 __all__ = [
@@ -166,7 +167,7 @@ _FULL_MANIFEST = Manifest(
     config={"preset": "default", "seed": 0, "pool_size": 20000, "max_labels": 30},
     seed=0,
     model={"features": "kinematic", "kernel": "linear", "angle_squares": "largest", "prior": "none"},
-    schema_=SPEC_STUDY.io_schema(),
+    schema_=io_schema(SPEC_STUDY),
     nominal_mm=SPEC_STUDY.nominal_trajectory_mm()[:1].tolist(),
     tolerance_mm=1.35,
     fallback_std_mm=[0.0026, 0.0027, 0.0011],
@@ -232,7 +233,7 @@ def model_schema(ref: dict[str, str], study: Study) -> dict[str, Any]:
                 }
                 for j, name in enumerate(study.columns)
             ],
-            "convention": study.io_schema()["input"]["convention"],
+            "convention": io_schema(study)["input"]["convention"],
         },
         "outputs": [
             {

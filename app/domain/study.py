@@ -5,7 +5,7 @@ A study file is parsed by :func:`load_study` (or :meth:`Study.from_dict`) into a
 problem": its columns and their units, the nominal matrix, trajectory and orientations,
 the exact kinematics of its arm (a DH table in either convention or a URDF chain, and a
 tool), the spreads of its uncertain columns, the bounds a DH matrix must keep
-(:meth:`Study.check_dh`), and a canonical JSON form for manifests (:meth:`Study.to_dict`),
+(:meth:`Study.check_dh`, :mod:`app.domain.study_io`), and a canonical JSON form for manifests (:meth:`Study.to_dict`),
 which holds a URDF robot's text so that a bundle never needs the file. :data:`SPEC_STUDY`
 is SPEC's problem as a study: the command line's default. Below the command line every
 function takes its study as a required argument, so that none silently means the UR5.
@@ -27,6 +27,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from app.domain import study_io
 from app.domain.chain import Chain, rotvec_deg
 from app.domain.columns import Column, Tool, build_chain, dh_columns, urdf_columns
 from app.domain.kinematics import DHLayout, forward_kinematics
@@ -48,7 +49,6 @@ from app.domain.studyfile import (
     spreads_of,
     validate,
 )
-from app.errors import BadInput
 
 __all__ = [
     "ANGLE_LIMIT_DEG",
@@ -57,7 +57,6 @@ __all__ = [
     "SPEC_STUDY",
     "TOLERANCE_MAX_MM",
     "Column",
-    "InputError",
     "Spread",
     "Study",
     "StudyError",
@@ -74,17 +73,6 @@ MAX_CHUNK_VALUES = 1 << 24
 # zero, so that the sign rule holds for every draw (P(beyond 6 std) ≈ 2e-9).
 _SIGN_MARGIN_STD = 6.0
 Target = Literal["position_mm", "rotvec_deg"]
-
-
-class InputError(BadInput):
-    """DH matrices that do not fit a study; ``errors`` lists ``{"loc", "msg", "type"}`` entries.
-
-    ``loc`` indexes the (n, T, C) array: ``[trajectory, step, column]``.
-    """
-
-    def __init__(self, message: str, errors: list[dict[str, Any]]) -> None:
-        super().__init__(message)
-        self.errors = errors
 
 
 @dataclass(frozen=True, eq=False)
@@ -268,26 +256,9 @@ class Study:
     # -- bounds ---------------------------------------------------------------------------
     @cached_property
     def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
-        """Per column ``(low, high, low_exclusive, high_exclusive)``.
-
-        Angles within ±360 deg; a DH length keeps its nominal's sign (STUDY.md): positive
-        nominal (0, 10,000] mm, negative [−10,000, 0), zero [−10,000, 10,000]; other
-        lengths (origins, the tool) within ±10,000 mm.
-        """
-        low, high = np.empty(self.n_columns), np.empty(self.n_columns)
-        low_x, high_x = np.zeros(self.n_columns, bool), np.zeros(self.n_columns, bool)
-        for j, column in enumerate(self.column_info):
-            if column.angle:
-                low[j], high[j] = -ANGLE_LIMIT_DEG, ANGLE_LIMIT_DEG
-            elif column.dh_length and column.nominal > 0:
-                low[j], high[j], low_x[j] = 0.0, LENGTH_MAX_MM, True
-            elif column.dh_length and column.nominal < 0:
-                low[j], high[j], high_x[j] = -LENGTH_MAX_MM, 0.0, True
-            else:
-                low[j], high[j] = -LENGTH_MAX_MM, LENGTH_MAX_MM
-        for a in (low, high, low_x, high_x):
-            a.setflags(write=False)
-        return low, high, low_x, high_x
+        """Per column ``(low, high, low_exclusive, high_exclusive)``
+        (:func:`app.domain.study_io.column_bounds`)."""
+        return study_io.column_bounds(self)
 
     def describe_bounds(self, j: int) -> str:
         low, high, low_x, high_x = (float(b[j]) for b in self.bounds)
@@ -295,61 +266,16 @@ class Study:
         return f"{'(' if low_x else '['}{low:g}, {high:g}{')' if high_x else ']'} {unit}"
 
     def check_dh(self, dh: NDArray[np.generic], max_errors: int = 10, first: int = 0) -> NDArray[np.float64]:
-        """``dh`` as float64 if it is (n, T, C), real, finite and in bounds; else InputError.
-
-        The one check of a study's input, for the service and the command line alike. The
-        error lists up to ``max_errors`` offending entries, each naming its column;
-        trajectories are numbered from ``first`` (a chunk's offset in a larger file).
-        """
-        shape = (self.n_steps, self.n_columns)
-        if dh.dtype.kind not in "fiu":
-            raise InputError(f"expected real numbers, got dtype {dh.dtype}", [_err([], f"dtype {dh.dtype}", "dtype")])
-        if dh.ndim != 3 or dh.shape[1:] != shape:
-            msg = f"expected shape (n, {shape[0]}, {shape[1]}) for study {self.name}, got {dh.shape}"
-            raise InputError(msg, [_err([], msg, "shape")])
-        arr = np.asarray(dh, dtype=np.float64)
-        bad = self._out_of_bounds(arr)
-        if bad is None:
-            return arr
-        errors = []
-        for i, t, j in np.argwhere(bad)[:max_errors].tolist():
-            value, name = float(arr[i, t, j]), self.columns[j]
-            if not math.isfinite(value):
-                errors.append(_err([first + i, t, j], f"{name} must be a finite number, got {value}", "finite_number"))
-            else:
-                msg = f"{name} = {value:g} {self.units[j]} is outside {self.describe_bounds(j)}"
-                errors.append(_err([first + i, t, j], msg, "out_of_range"))
-        count = int(np.count_nonzero(bad))
-        head = errors[0]
-        more = f" (and {count - 1} more)" if count > 1 else ""
-        where = "trajectory {}, step {}".format(*head["loc"][:2])
-        raise InputError(f"{where}: {head['msg']}{more}", errors)
+        """``dh`` as float64 if it is (n, T, C), real, finite and in bounds; else InputError: the
+        one check of a study's input (:func:`app.domain.study_io.check_dh`)."""
+        return study_io.check_dh(self, dh, max_errors, first)
 
     @cached_property
-    def _open_bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def open_bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The bounds as an open interval per column: ``low < x < high`` exactly when ``x``
         is in :attr:`bounds` (an inclusive bound moved to the next float outward)."""
         low, high, low_x, high_x = self.bounds
         return np.where(low_x, low, np.nextafter(low, -np.inf)), np.where(high_x, high, np.nextafter(high, np.inf))
-
-    def _out_of_bounds(self, arr: NDArray[np.float64]) -> NDArray[np.bool_] | None:
-        """Mask of bad entries, or None when every entry is finite and in bounds (the common
-        case: checked in row blocks without building the mask)."""
-        low, high, low_x, high_x = self.bounds
-        open_low, open_high = self._open_bounds
-        rows = arr.reshape(-1, self.n_columns)
-
-        def bad_of(part: NDArray[np.float64]) -> NDArray[np.bool_]:
-            above = np.where(low_x, part > low, part >= low)
-            below = np.where(high_x, part < high, part <= high)
-            return ~(above & below)  # NaN compares False: bad
-
-        block = 16384
-        for start in range(0, len(rows), block):
-            part = rows[start : start + block]
-            if not ((part > open_low) & (part < open_high)).all():  # NaN compares False: not all
-                return bad_of(rows).reshape(arr.shape)
-        return None
 
     # -- uncertainty ----------------------------------------------------------------------
     def draw_groups(self) -> list[tuple[str, str, list[Spread]]]:
@@ -369,47 +295,6 @@ class Study:
     def uncertain_columns(self) -> tuple[str, ...]:
         """Columns with a non-zero spread, in column order."""
         return tuple(s.column for s in self.spreads if s.std > 0)
-
-    def io_schema(self) -> dict[str, Any]:
-        """The input and output of a surrogate of this study: names, units, shapes."""
-        if self.urdf is not None:
-            convention = (
-                f"URDF chain {self.urdf.base} → {self.urdf.tip} of {self.urdf.file}: theta_i turns joint i "
-                "about its axis from the URDF's zero; origins T(xyz) Rz(yaw) Ry(pitch) Rx(roll)"
-            )
-        elif self.convention == "modified":
-            convention = "modified DH, T_i = Rx(alpha_i) Tx(a_i) Rz(theta_i) Tz(d_i) (row i holds a_(i-1), alpha_(i-1))"
-        else:
-            convention = "standard DH, T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)"
-        frame = "base at the origin, " + ("the tool centre point" if self.tool is not None else "no tool offset")
-        if self.flange_mm:
-            frame += f" (after the {self.flange_mm:g} mm flange)"
-        schema: dict[str, Any] = {
-            "input": {
-                "name": "dh",
-                "shape": [self.n_steps, self.n_columns],
-                "columns": list(self.columns),
-                "units": dict(zip(self.columns, self.units, strict=True)),
-                "bounds": {c: self.describe_bounds(j) for j, c in enumerate(self.columns)},
-                "convention": convention + "; row t = time step t",
-            },
-            "output": {
-                "name": "position_mm",
-                "shape": [self.n_steps, 3],
-                "columns": ["x", "y", "z"],
-                "units": "mm",
-                "frame": frame,
-            },
-        }
-        if self.orientation:
-            schema["orientation"] = {
-                "name": "rotvec_deg",
-                "shape": [self.n_steps, 3],
-                "units": "deg",
-                "frame": "rotation vector of R_nominal^T R, in the nominal tool frame",
-                "tolerance_deg": self.orientation_tolerance_deg,
-            }
-        return schema
 
     # -- serialisation --------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -446,10 +331,6 @@ class Study:
 
     def __hash__(self) -> int:
         return hash(json.dumps(self.to_dict(), sort_keys=True))
-
-
-def _err(loc: list[Any], msg: str, kind: str) -> dict[str, Any]:
-    return {"loc": loc, "msg": msg, "type": kind}
 
 
 def _columns(

@@ -28,7 +28,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from app.domain.positions import check_positions
-from app.domain.study import InputError, Study
+from app.domain.study import Study
+from app.domain.study_io import InputError
 from app.errors import BadFile, BadInput
 from app.files.npzfile import check_npy, check_npz, read_npy_header
 

@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from app.bundles import publishing, store
 from app.bundles.load import model_files
 from app.domain.study import Study
+from app.domain.study_io import io_schema
 from app.domain.uncertainty import sample_dh
 from app.errors import BadInput
 from app.files.datasets import DataError, check_measured, load_labelled, load_rotations
@@ -152,7 +153,7 @@ def run_training(
         "seed": config.seed,
         "study": study.to_dict(),
         "model": model.get_model_params(),
-        "schema": study.io_schema(),
+        "schema": io_schema(study),
         "nominal_mm": study.nominal_trajectory_mm().tolist(),
         "tolerance_mm": study.tolerance_mm,
         "fallback_std_mm": model.fallback_std_mm_.tolist(),

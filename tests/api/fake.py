@@ -24,6 +24,7 @@ from app.api import main
 from app.api.runtime import Plan
 from app.api.settings import Settings
 from app.domain.study import SPEC_STUDY, Study, load_study
+from app.domain.study_io import io_schema
 from app.scoring import ServedModel
 
 NAME = "ur5-atgp"
@@ -81,7 +82,7 @@ def manifest(name: str, version: str, study: Study) -> dict[str, Any]:
         "seed": 0,
         "study": study.to_dict(),
         "model": {"features": "exact"},
-        "schema": study.io_schema(),
+        "schema": io_schema(study),
         "nominal_mm": study.nominal_trajectory_mm(),  # an array, as a careless trainer might leave it
         "tolerance_mm": study.tolerance_mm,
         "fallback_std_mm": [FALLBACK_STD_MM] * 3,

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from app.domain.study import SPEC_STUDY
+from app.domain.study_io import io_schema
 from app.scoring import ServedModel, outputs_of, score
 
 from .. import fake
@@ -68,7 +69,7 @@ def test_the_manifest_and_schema_are_the_model_s(client: TestClient, name: str) 
     study = fake.served_model().study if name == fake.NAME else fake.OTHER_STUDY
     manifest = client.get(f"/v1/models/{name}").json()
     assert (manifest["name"], manifest["study"]["name"]) == (name, study.name)
-    assert manifest["schema"] == json.loads(json.dumps(study.io_schema()))
+    assert manifest["schema"] == json.loads(json.dumps(io_schema(study)))
     schema = client.get(f"/v1/models/{name}/schema").json()
     assert schema["model"] == {"name": name, "version": "fake-1"} and schema["study"] == study.name
     assert schema["input"]["shape"] == [study.n_steps, study.n_columns]
