@@ -47,7 +47,7 @@ CHILD = r"""
 import json, sys, tempfile, time, resource
 from collections import defaultdict
 from pathlib import Path
-import app, app.learning.active as A, app.learning.model as M, app.learning.preprocessing as P, app.bundles.store as S, app.runs.train as T
+import app, app.learning.active as A, app.learning.model as M, app.learning.preprocessing as P, app.bundles.publishing as S, app.runs.train as T
 from app.domain.study import SPEC_STUDY
 from app.learning.config import load_config
 
@@ -72,7 +72,8 @@ wrap(T, "forward_kinematics", "fk")
 wrap(P.PreprocessingChain, "fit", "chain")
 wrap(A, "synthetic_source", "source")
 wrap(M.ATGPRegressor, "fit", "fit")
-wrap(M.ATGPRegressor, "prepare", "prepare")
+wrap(M.ATGPRegressor, "prepare", "prepare")  # a baseline's: a method then
+wrap(A, "prepare", "prepare")
 wrap(A, "_prepared_scores" if hasattr(A, "_prepared_scores") else "selection_scores", "select")
 wrap(S, "publish", "publish")
 history = []
