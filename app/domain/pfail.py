@@ -194,8 +194,8 @@ class _Conditioned:
         for start in range(0, len(rows), step):
             r = rows[start : start + step]
             a = self.a[r, None]
-            b = self.b[r] @ lin
-            c = self.c[r] @ quad
+            b = np.einsum("mk,kn->mn", self.b[r], lin)
+            c = np.einsum("mk,kn->mn", self.c[r], quad)
             d = b * b - a * c
             if near_only:  # P(outside | η) = Φ(−ζ₊), ζ₊ = −C / (B + √D)
                 root = np.sqrt(np.maximum(d, 0.0), out=d)
@@ -207,7 +207,7 @@ class _Conditioned:
                 q = np.where(hit, -(b + np.copysign(root, b)), 1.0)
                 z1, z2 = q / a, c / q
                 p_out = np.where(hit, ndtr(-np.maximum(z1, z2)) + ndtr(np.minimum(z1, z2)), 1.0)
-            out[start : start + step] = p_out @ weights
+            out[start : start + step] = np.einsum("mn,n->m", p_out, weights)
         return out
 
 

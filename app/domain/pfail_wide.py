@@ -75,7 +75,7 @@ def _talbot(x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float6
             den = 1.0 + 2.0 * a * nodes  # Im > 0 off the first node: the principal root is the branch
             exponent -= b * nodes / den
             root *= np.sqrt(den)
-        out[part] = 1.0 - ((np.exp(exponent) / root) @ weights).real
+        out[part] = 1.0 - np.einsum("mn,n->m", np.exp(exponent) / root, weights).real
     return out
 
 
@@ -99,7 +99,7 @@ def _narrow_conditioned(
     xb = np.where(broad[:, None], np.repeat(x, k, axis=1), 0.0)
     sb = np.where(broad[:, None], np.repeat(s, k, axis=1), 0.0)
     inside = 1.0 - _talbot(xb, sb, t_rest)
-    return np.asarray(1.0 - inside.reshape(len(t), k) @ weights, dtype=np.float64)
+    return np.asarray(1.0 - np.einsum("mn,n->m", inside.reshape(len(t), k), weights), dtype=np.float64)
 
 
 def _small_ball(x: NDArray[np.float64], s: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -271,3 +271,22 @@ def test_random_steps_at_every_scale_of_tolerance_against_sampling() -> None:
 def test_a_tolerance_far_above_everything_passes_at_once() -> None:
     mean = np.array([[1.0, -2.0, 0.5]])
     np.testing.assert_array_equal(p_fail(mean, np.full((1, 3), 0.01), ORIGIN, 1e3), [0.0])
+
+
+def test_a_steps_p_fail_does_not_depend_on_the_steps_beside_it() -> None:
+    """Steps of every path (saturated, Gauss–Hermite of each order, directional, pfail_wide's
+    two integrals) scored all at once and in slices of odd sizes: the same bits. The
+    quadratures group their steps into blocks; a block's rows must not round apart."""
+    rng = np.random.default_rng(23)
+    n = 6000
+    direction = rng.normal(size=(n, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    std = np.exp(rng.uniform(np.log(0.002), np.log(3.0), (n, 1))) * np.exp(rng.normal(0, 0.8, (n, 3)))
+    std[rng.random((n, 3)) < 0.05] = 0.0  # some axes exactly known
+    spread = np.sqrt(np.sum((direction * std) ** 2, axis=1))
+    mean = direction * np.maximum(TOL + rng.uniform(-3, 3, n) * spread, 0.0)[:, None]
+    whole = p_fail(mean, std, ORIGIN, TOL)
+    assert np.mean((whole > 1e-9) & (whole < 1 - 1e-9)) > 0.5  # most steps reach a quadrature
+    for size in (1, 7, 333, 2049):
+        parts = [p_fail(mean[i : i + size], std[i : i + size], ORIGIN, TOL) for i in range(0, n, size)]
+        np.testing.assert_array_equal(np.concatenate(parts), whole, strict=True)
