@@ -165,7 +165,8 @@ def main() -> None:
             SECTION,
             "",
             f"`python bench/bench_score_file.py --samples {args.samples} --repeats {args.repeats}` (seed 5, default "
-            f"preset, chunks of 65,536). {machine_note()}; load average {load_start} at the start, {load_end} at the "
+            "preset; each command with its default chunks, 8,192 for an NPZ here, 65,536 before; `score()` alone "
+            f"in chunks of 65,536). {machine_note()}; load average {load_start} at the start, {load_end} at the "
             "end. Interleaved runs, each a fresh process started outside the checkout (so that each `app/` comes "
             "from its own PYTHONPATH).",
             "",
@@ -174,7 +175,7 @@ def main() -> None:
             *notes,
             "",
             "How the command runs: it lays the NPZ out once and writes each chunk's rows in place "
-            "(`app/files/npzfile.py`) while two threads read, check and score the next chunks "
+            "(`app/files/npzfile.py`) while two threads read, check and score the next chunks of 8,192 "
             "(`app/runs/scorefile.py`); it imports no scikit-learn, scipy or joblib (the bundle is data), "
             "and no FastAPI (`app/api/__init__.py` imports nothing).",
             "",

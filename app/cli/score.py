@@ -83,8 +83,8 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--chunk",
         type=positive_int,
-        help="trajectories per chunk (and per Zarr chunk); default 65536, fewer for a long path (at most 2^24 "
-        "DH values a chunk)",
+        help="trajectories per chunk (and per Zarr chunk); default 65536 (8192 for an .npz output, scored by two "
+        "threads while it is written), fewer for a long path (at most 2^24 DH values a chunk)",
     )
     add_cluster(p)
     add_common(p)

@@ -48,6 +48,15 @@ __all__ = ["Counts", "ZarrSink", "score_chunk", "score_file"]
 
 
 THREADS = min(2, os.cpu_count() or 1)  # scoring threads of an .npz run
+CHUNK = 65536  # trajectories per chunk by default: a task of about a second on a cluster worker
+# An .npz run's chunks are scored by THREADS threads while this one writes: smaller chunks keep
+# the pipeline full from the first write to the last, and their temporaries stay in the
+# threads' heaps instead of fresh pages (550,000 trajectories: ~0.9x the time of chunks of
+# CHUNK, a third of the peak memory; docs/benchmarks.md). A multiple of the surrogate's blocks
+# of 2,048 (app.learning.served.FAST_CHUNK), so every trajectory meets the same BLAS calls as
+# in chunks of CHUNK, and p_fail does not depend on the steps beside it: the file holds the
+# numbers of chunks of CHUNK, bit for bit.
+NPZ_CHUNK = 8192
 SUMMARY_KEY = "summary_json"  # the NPZ member; the Zarr group's attribute is "summary"
 
 
@@ -185,10 +194,10 @@ def score_file(
     anything is read or written."""
     runner = runner or InProcess(model)
     what = what or source.path
-    chunk = model.study.chunk(65536) if chunk is None else chunk
+    kind = None if out is None else out.suffix
+    chunk = model.study.chunk(NPZ_CHUNK if kind == ".npz" else CHUNK) if chunk is None else chunk
     tol = model.tolerance_mm if tolerance_mm is None else float(tolerance_mm)
     parts = chunks(source.n, chunk)
-    kind = None if out is None else out.suffix
     if kind not in (None, ".npz", ".zarr"):
         raise DataError(f"{out}: --out must end in .npz or .zarr")
     if not isinstance(runner, InProcess):

@@ -65,6 +65,22 @@ def test_npz_equals_scoring_at_once(model: ServedModel, dh: np.ndarray, expected
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dh.npy", "out.npz"]
 
 
+def test_an_npz_by_default_holds_the_numbers_of_chunks_of_65536(model: ServedModel, tmp_path: Path) -> None:
+    """Its smaller default chunks (NPZ_CHUNK, a multiple of the surrogate's blocks) change
+    nothing: bit for bit the outputs of the Zarr run's default chunks."""
+    dh = sample_dh(20_000, 13, study=SPEC_STUDY)
+    source = open_dh(_save(tmp_path / "dh.npy", dh), study=model.study)
+    progress: list[int] = []
+    npz = score_file(model, source, tmp_path / "out.npz", progress=progress.append)
+    assert progress == [8192, 16384, 20000]
+    assert score_file(model, source, tmp_path / "out.zarr") == npz
+    group = zarr.open_group(str(tmp_path / "out.zarr"), mode="r")
+    assert group[OUTPUTS[0].name].chunks[0] == 20_000  # one chunk: min(65536, n)
+    with np.load(tmp_path / "out.npz") as f:
+        for o in OUTPUTS:
+            np.testing.assert_array_equal(f[o.name], group[o.name][:], strict=True)
+
+
 def test_zarr_is_chunked_compressed_and_equal(model: ServedModel, dh: np.ndarray, expected: dict, tmp_path: Path) -> None:
     np.save(tmp_path / "dh.npy", dh)
     doc = score_file(model, open_dh(tmp_path / "dh.npy", study=model.study), tmp_path / "out.zarr", chunk=CHUNK, tolerance_mm=1.2)
