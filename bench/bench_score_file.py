@@ -65,14 +65,24 @@ def timed_child(argv: list[str], env: dict[str, str], cwd: Path) -> tuple[float,
         return seconds, usage.ru_maxrss / 1024, out.read()
 
 
-def _scores_equal(ours: Path, theirs: Path) -> tuple[bool, bool]:
-    """(the arrays both files hold are equal bit for bit, the summaries' Pf figures are equal)."""
+def _compare(ours: Path, theirs: Path) -> tuple[list[str], bool]:
+    """What differs between the arrays both files hold (one phrase per differing array:
+    how many values, by how much at most, relative), and whether n, failures and Pf agree."""
     with np.load(ours) as a, np.load(theirs) as b:
-        common = [k for k in b.files if k in a.files and k != SUMMARY]
-        arrays = bool(common) and all(np.array_equal(a[k], b[k]) and a[k].dtype == b[k].dtype for k in common)
-        keys = ("n", "failures", "pf")
+        differ = []
+        for k in (k for k in b.files if k in a.files and k != SUMMARY):
+            x, y = a[k], b[k]
+            if x.dtype != y.dtype or x.shape != y.shape:
+                differ.append(f"{k}: {x.dtype}{x.shape} against {y.dtype}{y.shape}")
+                continue
+            bad = x != y
+            if bad.any():
+                worst = "" if x.dtype == bool else (
+                    f", by at most {float(np.max(np.abs(x[bad] - y[bad]) / np.abs(y[bad]))):.1e} relative"
+                )
+                differ.append(f"{k}: {int(bad.sum()):,} of {x.size:,} values{worst}")
         summary_a, summary_b = (json.loads(str(f[SUMMARY])) for f in (a, b))
-        return arrays, all(summary_a[k] == summary_b[k] for k in keys)
+        return differ, all(summary_a[k] == summary_b[k] for k in ("n", "failures", "pf"))
 
 
 def main() -> None:
@@ -127,7 +137,7 @@ def main() -> None:
         argv = [sys.executable, "-c", SCORE_ONLY, str(store), str(data)]
         score_only.append(float(timed_child(argv, env | {"PYTHONPATH": str(ROOT)}, work)[2].strip()))
     load_end = load_average()
-    same_arrays, same_pf = _scores_equal(outs[ours], outs[theirs])
+    differ, same_pf = _compare(outs[ours], outs[theirs])
     med = {name: statistics.median(t) for name, t in times.items()}
     med_score = statistics.median(score_only)
     ratio = med[ours] / med[theirs]
@@ -155,10 +165,12 @@ def main() -> None:
             f"(**{'met' if ratio <= TARGET_S / FILED_S else 'NOT met'}**), {ratio * FILED_S:.2f} s on that day's "
             "machine."
         )
+    arrays = "every array both files hold is identical (bit for bit)" if not differ else (
+        "the arrays both files hold are identical (bit for bit) but " + "; ".join(differ)
+    )
     notes.append(
-        f"- The arrays both files hold are {'identical' if same_arrays else 'DIFFERENT'} (bit for bit), and so "
-        f"{'are' if same_pf else 'are NOT'} n, failures and Pf; the baseline's bundle is trained by its own code "
-        "from the same seed."
+        f"- Outputs: {arrays}; n, failures and Pf {'agree' if same_pf else 'DIFFER'}. The baseline's bundle is "
+        "trained by its own code from the same seed."
     )
     section = "\n".join(
         [
