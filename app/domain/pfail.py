@@ -45,6 +45,7 @@ _EPS_SATURATED = 1e-9  # a step is 0 or 1 when a rigorous bound puts it within t
 # Φ(−x) ≤ eps for x ≥ these: −Φ⁻¹(eps) and −Φ⁻¹(eps / 2), precomputed (scipy.special.ndtri;
 # tests/domain/test_normal.py recomputes them).
 _X_NORMAL = 5.9978070150076865
+_X_NORMAL_HALF = 6.1094102048693975
 _LOG_EPS = math.log(_EPS_SATURATED)
 
 
@@ -54,20 +55,10 @@ def _chi3_sf(x: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.asarray(2.0 * ndtr(-x) + np.sqrt(2.0 / np.pi) * x * np.exp(-0.5 * x * x), dtype=np.float64)
 
 
-def _chi3_isf(eps: float) -> float:
-    lo, hi = 0.0, 40.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if float(_chi3_sf(np.array(mid))) > eps:
-            lo = mid
-        else:
-            hi = mid
-    return hi
-
-
-_X_CHI3 = _chi3_isf(_EPS_SATURATED)  # P(‖z‖ > x) ≤ eps for x ≥ this
-_X_NORMAL_HALF = 6.1094102048693975
-_X_CHI3_HALF = _chi3_isf(_EPS_SATURATED / 2)
+# P(‖z‖ > x) ≤ eps for x ≥ these: the least such x for eps and eps / 2, by bisection on
+# _chi3_sf, precomputed (tests/domain/test_normal.py recomputes them): 45 ms of every start.
+_X_CHI3 = 6.696362843407039
+_X_CHI3_HALF = 6.801277717321589
 _DISC = 6.0  # the smooth case must be kink-free for |η| ≤ this (mass outside: e^{-18})
 # Gauss–Hermite order along each orthogonal axis from its curvature κᵢ = Cᵢᵢ / B₀, as
 # (largest κ, order); chosen from measured errors (tests/test_reliability.py).

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.special
+import scipy.stats
 
 from app.domain import pfail
 from app.domain.normal import erf, ndtr
@@ -51,3 +52,22 @@ def test_nan_stays_nan_and_shapes_are_kept() -> None:
 def test_p_fail_constants_are_scipy_s_quantiles() -> None:
     assert float(-scipy.special.ndtri(pfail._EPS_SATURATED)) == pfail._X_NORMAL
     assert float(-scipy.special.ndtri(pfail._EPS_SATURATED / 2)) == pfail._X_NORMAL_HALF
+
+
+def _chi3_isf(eps: float) -> float:
+    """The least x with P(‖z‖ > x) ≤ eps by p_fail's own chi(3) tail (bisection to the last bit)."""
+    lo, hi = 0.0, 40.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if float(pfail._chi3_sf(np.array(mid))) > eps:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def test_p_fail_chi3_constants_are_its_tail_s_quantiles() -> None:
+    for eps, x in ((pfail._EPS_SATURATED, pfail._X_CHI3), (pfail._EPS_SATURATED / 2, pfail._X_CHI3_HALF)):
+        assert _chi3_isf(eps) == x
+        assert float(pfail._chi3_sf(np.array(x))) <= eps < float(pfail._chi3_sf(np.array(np.nextafter(x, 0.0))))
+        assert abs(float(scipy.stats.chi.isf(eps, 3)) - x) <= 1e-12 * x
