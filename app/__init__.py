@@ -15,9 +15,19 @@ The packages are the layers, bottom to top; each imports only those below it
 - ``cli``: the ``atgp`` command line.
 """
 
-from importlib.metadata import PackageNotFoundError, version
+from typing import Any
 
-try:
-    __version__ = version("ur5-atgp")  # pyproject.toml's, the one place the version is written
-except PackageNotFoundError:  # a source tree run without being installed
-    __version__ = "0+unknown"
+
+def __getattr__(name: str) -> Any:
+    # The version is read from the installed metadata when asked for (the service asks):
+    # importlib.metadata costs 30 ms of every command's start that does not need it.
+    if name != "__version__":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        found = version("ur5-atgp")  # pyproject.toml's, the one place the version is written
+    except PackageNotFoundError:  # a source tree run without being installed
+        found = "0+unknown"
+    globals()["__version__"] = found
+    return found
