@@ -23,20 +23,26 @@ __all__ = ["EXIT_BUG", "build_parser", "main"]
 EXIT_BUG = 70  # EX_SOFTWARE (sysexits.h): an internal software error
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser; given the ``command`` the arguments name, ``serve``'s flags only if
+    it is that one: they are read off the service's settings, whose imports cost every
+    other command 50 ms of its start."""
     parser = argparse.ArgumentParser(
         prog="atgp", description="UR5 ATGP surrogate: simulate data, train, evaluate, score files, serve."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for family in (data, train, evaluate, reliability, score, campaign, bundles, serve):
+    for family in (data, train, evaluate, reliability, score, campaign, bundles):
         family.register(sub)
+    serve.register(sub, flags=command in (None, "serve"))
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; its exit status: 0, 1 for an error the user can fix (one line on
     stderr), 2 for bad arguments (argparse), 70 for a bug (its traceback), 130 if interrupted."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    named = next((a for a in argv if not a.startswith("-")), None)  # the command comes first
+    args = build_parser(named).parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)

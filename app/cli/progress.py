@@ -12,8 +12,6 @@ import sys
 import time
 from typing import TYPE_CHECKING, Any, TextIO
 
-from tqdm import tqdm
-
 if TYPE_CHECKING:
     from app.runs.cluster import Runner
 
@@ -35,6 +33,8 @@ class Progress:
         self._tty = not quiet and self.stream.isatty()
         self._bar: Any = None
         if self._tty:
+            from tqdm import tqdm  # here: a quiet command never imports it
+
             self._bar = tqdm(total=self.total, desc=label, unit=self.unit, file=self.stream, dynamic_ncols=True)
         self._start = _clock()
         self._last: float | None = None  # when the latest line was printed (off a terminal)
@@ -70,6 +70,8 @@ class Progress:
         assert self._unprinted is not None
         done, note, now = self._unprinted
         self._unprinted, self._last = None, now
+        from tqdm import tqdm
+
         line = tqdm.format_meter(
             done, self.total, now - self._start, prefix=self.label, unit=self.unit, postfix=note or None, ascii=True
         )

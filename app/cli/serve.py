@@ -68,12 +68,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: Any) -> None:
-    from app.api.settings import ENV_PREFIX, Settings
-
+def register(sub: Any, flags: bool = True) -> None:
+    """The ``serve`` parser; its flags only with ``flags`` (see :func:`app.cli.main.build_parser`)."""
     p = sub.add_parser(
         "serve", help="serve the HTTP API, every bundle in the store (trains the default one first if the store is empty)"
     )
+    p.set_defaults(func=cmd_serve)
+    if not flags:
+        return
+    from app.api.settings import ENV_PREFIX, Settings
+
     for name in SERVE_FLAGS:
         field = Settings.model_fields[name]
         default = "" if field.default is None else f"; default {_shown(field.default)}"
@@ -87,7 +91,6 @@ def register(sub: Any) -> None:
             options["type"] = _checker(name, field)
         p.add_argument("--" + name.replace("_", "-"), **options)
     add_common(p)
-    p.set_defaults(func=cmd_serve)
 
 
 def _shown(value: Any) -> str:
