@@ -88,23 +88,23 @@ def check_dh(study: Study, dh: NDArray[np.generic], max_errors: int = 10, first:
 
 
 def out_of_bounds(study: Study, arr: NDArray[np.float64]) -> NDArray[np.bool_] | None:
-    """Mask of bad entries, or None when every entry is finite and in bounds (the common
-    case: checked in row blocks without building the mask)."""
+    """Mask of bad entries of ``arr`` (n, T, C), or None when every entry is finite and in
+    bounds (the common case: decided from each column's least and greatest value, without
+    building the mask)."""
     low, high, low_x, high_x = study.bounds
     open_low, open_high = study.open_bounds
-    rows = arr.reshape(-1, study.n_columns)
-
-    def bad_of(part: NDArray[np.float64]) -> NDArray[np.bool_]:
-        above = np.where(low_x, part > low, part >= low)
-        below = np.where(high_x, part < high, part <= high)
-        return ~(above & below)  # NaN compares False: bad
-
-    block = 16384
-    for start in range(0, len(rows), block):
-        part = rows[start : start + block]
-        if not ((part > open_low) & (part < open_high)).all():  # NaN compares False: not all
-            return bad_of(rows).reshape(arr.shape)
-    return None
+    if not len(arr):
+        return None
+    # Every entry is inside its open interval exactly when, per column of every step, the
+    # least is above the low end and the greatest below the high end (a NaN makes both NaN,
+    # which is neither): two reductions over the trajectories, not three passes over entries.
+    flat = arr.reshape(len(arr), -1)
+    shape = (study.n_steps, study.n_columns)
+    if (flat.min(axis=0).reshape(shape) > open_low).all() and (flat.max(axis=0).reshape(shape) < open_high).all():
+        return None
+    above = np.where(low_x, arr > low, arr >= low)
+    below = np.where(high_x, arr < high, arr <= high)
+    return ~(above & below)  # NaN compares False: bad
 
 
 def io_schema(study: Study) -> dict[str, Any]:

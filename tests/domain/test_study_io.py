@@ -58,3 +58,23 @@ def test_the_open_bounds_accept_exactly_the_closed_ones() -> None:
                 assert (bad is None) is bool(lo_ok and hi_ok), (study.columns[j], value)
                 if bad is not None:
                     assert bad[0, 0, j] and bad.sum() == 1
+
+
+def test_one_bad_entry_anywhere_in_a_batch_is_found_and_only_it() -> None:
+    """The batch test reduces each column over the trajectories: a single entry just outside
+    a bound (or NaN) at any trajectory, step and column is still the one entry marked."""
+    from app.domain.uncertainty import sample_dh
+
+    dh = sample_dh(300, 3, study=SPEC_STUDY)
+    assert out_of_bounds(SPEC_STUDY, dh) is None
+    low, high, low_x, high_x = SPEC_STUDY.bounds
+    rng = np.random.default_rng(11)
+    places = [(0, 0, 0), (299, 9, 14)] + [tuple(int(v) for v in rng.integers((300, 10, 15))) for _ in range(40)]
+    for i, t, j in places:
+        outside = [np.nan, low[j] if low_x[j] else np.nextafter(low[j], -np.inf)]
+        outside.append(high[j] if high_x[j] else np.nextafter(high[j], np.inf))
+        for value in (v for v in outside if not np.isinf(v)):
+            bad_dh = dh.copy()
+            bad_dh[i, t, j] = value
+            bad = out_of_bounds(SPEC_STUDY, bad_dh)
+            assert bad is not None and bad[i, t, j] and bad.sum() == 1, (i, t, j, value)
