@@ -361,6 +361,10 @@ class ServedSurrogate:
         n = len(X)
         if n == 1:  # one trajectory (the service's single request): the same test, no buffers
             return np.array([bool((np.abs(X[0] - center) > limit).any())])
+        # None is far when each column's greatest and least value are not: x − center rounds
+        # monotonically in x, so no entry's |x − center| exceeds theirs (a NaN fails this).
+        if (X.max(axis=0) - center <= limit).all() and (center - X.min(axis=0) <= limit).all():
+            return np.zeros(n, dtype=bool)
         far = np.empty(n, dtype=bool)
         rows = max(16, _OOD_CHUNK // X.shape[1])
         buf = np.empty((min(n, rows), *X.shape[1:]))

@@ -292,6 +292,33 @@ def test_out_of_domain_equals_the_replaced_test(small: dict[str, Any]) -> None:
     np.testing.assert_array_equal(np.concatenate(one), ref[picked])
 
 
+def test_out_of_domain_of_a_batch_decided_by_its_extremes_is_the_replaced_test(small: dict[str, Any]) -> None:
+    """A batch none of whose columns' extremes is far is in domain at once: one entry at,
+    just past or beyond a limit, anywhere in the batch, is still the one trajectory flagged."""
+    model = _fit(small, 12)
+    clean = sample_dh(400, 6, study=SPEC_STUDY)
+    assert not model.out_of_domain(clean).any() and not _reference_out_of_domain(model, clean).any()
+    center = model.chain_.scaler_.center_
+    varying = model.chain_.input_filter_.mad_ > 0
+    limit = np.where(
+        varying,
+        served_module._DOMAIN_IQRS * model.chain_.scaler_.scale_,
+        served_module._FIXED_ATOL + served_module._FIXED_RTOL * np.abs(center),
+    )
+    flagged = 0
+    for i, t, j in ((0, 0, 0), (399, 9, 14), (200, 3, 6), (17, 2, 1), (123, 4, 12), (321, 9, 9)):
+        c, lim = center[t * 15 + j], limit[t * 15 + j]
+        for edge in (c + lim, c - lim):
+            for value in (edge, np.nextafter(edge, np.inf), np.nextafter(edge, -np.inf), edge + (edge - c)):
+                moved = clean.copy()
+                moved[i, t, j] = value
+                ref = _reference_out_of_domain(model, moved)
+                np.testing.assert_array_equal(model.out_of_domain(moved), ref)
+                assert not ref[np.arange(400) != i].any()
+                flagged += int(ref[i])
+    assert 0 < flagged < 6 * 2 * 4
+
+
 # -- the active loop -------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "overrides",
