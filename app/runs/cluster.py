@@ -306,15 +306,19 @@ class OnLocalCluster(Runner):
     """A local cluster started in a thread while this process scores the first chunks.
 
     Starting ``local:N`` takes seconds (N fresh interpreters importing ``distributed`` and
-    this package, the bundle verified on each), as long as several chunks. Meanwhile this
-    process runs chunks from the front, one at a time, until the cluster is up; the rest
-    go to the cluster, and always the last ``N`` chunks at least, so every run uses the
-    workers it was asked for (and a worker that refuses the bundle fails it). A chunk's
-    result does not depend on where it ran, so the results are those of any runner.
+    this package, the bundle verified on each), as long as several chunks. Meanwhile, when
+    a core is left over by the N workers, this process runs chunks from the front, one at a
+    time, until the cluster is up; the rest go to the cluster, and always the last ``N``
+    chunks at least, so every run uses the workers it was asked for (and a worker that
+    refuses the bundle fails it). With no core left over it waits: its chunks would take
+    the core the workers start on, and N workers starting on fewer cores lose more chunks
+    than it scores. A chunk's result does not depend on where it ran, so the results are
+    those of any runner.
     """
 
     def __init__(self, model: ServedModel, shipment: Shipment, workers: int) -> None:
         self.model, self.workers = model, workers
+        self.score_while_starting = workers < len(os.sched_getaffinity(0))
         self.where = f"{workers} local worker processes"
         self.chunks_here = 0  # scored in this process while the cluster started, over every map
         self._started: list[Any] = []  # what _start opened, closed in reverse order
@@ -330,7 +334,7 @@ class OnLocalCluster(Runner):
 
     def map(self, job: Callable[..., R], chunks: Sequence[Chunk], *args: Any) -> Iterator[R]:
         here = 0
-        while here < len(chunks) - self.workers and not self._cluster.done():
+        while self.score_while_starting and here < len(chunks) - self.workers and not self._cluster.done():
             yield job(self.model, chunks[here], *args)
             here += 1
             self.chunks_here += 1

@@ -143,28 +143,35 @@ def test_a_local_cluster_starts_while_another_holds_the_default_http_port(defaul
 
 
 @pytest.mark.slow
-def test_a_local_cluster_starts_while_this_process_scores_the_first_chunks(
-    default_store: Path, dh_file: Path, tmp_path: Path
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_local_cluster_starts_while_this_process_scores_the_first_chunks_if_a_core_is_left(
+    workers: int, default_store: Path, dh_file: Path, tmp_path: Path
 ) -> None:
-    """``local:N``: the first chunks here while the workers start, the last N always on
-    them; the outputs and the summary those of one process, bit for bit."""
+    """``local:N``: with a core left over by the N workers, the first chunks here while they
+    start; with none, every chunk on them (here: 2 cores, so local:1 scores here and local:2
+    waits); the last N always on the workers; outputs and summary those of one process, bit
+    for bit."""
     import dask
     import zarr
 
     model = load_served_model(default_store)
     source = open_dh(dh_file, study=model.study)
     one = score_file(model, source, tmp_path / "one.npz", chunk=100)
-    with open_runner("local:2", model, default_store) as runner:
-        assert isinstance(runner, OnLocalCluster) and runner.where == "2 local worker processes"
+    spare = workers < len(os.sched_getaffinity(0))
+    with open_runner(f"local:{workers}", model, default_store) as runner:
+        assert isinstance(runner, OnLocalCluster) and runner.where == f"{workers} local worker processes"
+        assert runner.score_while_starting is spare
         where = list(runner.map(_slow_first, chunks(400, 100)))
         counted = runner.chunks_here
         many = score_file(model, source, tmp_path / "many.zarr", chunk=100, runner=runner)
         cluster = runner._cluster.result()
         profiling = cluster.client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
     assert [index for index, _, _ in where] == [0, 1, 2, 3]
-    assert where[0][1] == os.getpid()  # the workers were not up yet: this process scored it
+    # the workers were not up yet: this process scored the first chunk, if a core was left
+    assert (where[0][1] == os.getpid()) is spare
     assert counted == sum(pid == os.getpid() for _, pid, _ in where)
-    assert os.getpid() not in {pid for _, pid, _ in where[2:]}  # the last two: always the workers'
+    assert spare or counted == 0
+    assert os.getpid() not in {pid for _, pid, _ in where[-workers:]}  # the last N: always the workers'
     assert set(profiling.values()) == {False}  # no statistical profiler on a local worker
     assert many == one
     group = zarr.open_group(str(tmp_path / "many.zarr"), mode="r")
