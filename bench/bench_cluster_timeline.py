@@ -1,14 +1,14 @@
-"""Where a ``local:1`` run's time goes, chunk by chunk: which process scored each chunk, when,
+"""Where a ``local:N`` run's time goes, chunk by chunk: which process scored each chunk, when,
 and for how long, against the same chunks in one process (run in turn).
 
-    python bench/bench_cluster_timeline.py                   # 2,000,000 trajectories, 3 repeats
-    python bench/bench_cluster_timeline.py --repeats 1
+    python bench/bench_cluster_timeline.py                   # 2,000,000 trajectories, local:1, 3 repeats
+    python bench/bench_cluster_timeline.py --workers 2 --repeats 1
 
 Uses the inputs and the store of ``bench/bench_cluster_overhead.py`` (run it first). Each
 chunk is ``app.runs.scorefile.score_chunk`` of the summary-only run, wrapped to stamp its
 start and end; prints one line per run (no document is written): the chunks this process
-scored while the workers started and their median time, when the first worker chunk began,
-the worker chunks' median, its first three, and the idle time between them.
+scored while the workers started and their median time, then per worker: when its first
+chunk began, its chunks' median, its first three, and the idle time between them.
 """
 
 from __future__ import annotations
@@ -36,13 +36,14 @@ def stamped(model: Any, chunk: Any, source: Any) -> tuple[int, float, float]:
 
 
 def _ms(values: list[float]) -> str:
-    return f"{statistics.median(values) * 1e3:.0f} ms"
+    return f"{statistics.median(values) * 1e3:.0f} ms" if values else "-"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", type=int, default=2_000_000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=1, help="N of local:N (default 1)")
     parser.add_argument("--work", type=Path, default=WORK)
     args = parser.parse_args()
 
@@ -55,24 +56,25 @@ def main() -> None:
     cloudpickle.register_pickle_by_value(sys.modules[__name__])  # stamped() on the workers
     store = args.work / "store"
     model = load_served_model(store)
-    source = open_dh(args.work / f"dh-{args.size}.npy", study=model.study)
+    data = args.work / f"dh-{args.size}.npy"  # the larger sizes are directories of linked chunks
+    source = open_dh(data if data.exists() else data.with_suffix(""), study=model.study)
     parts = chunks(source.n, 65536)
     print(f"load average {load_average()}; {len(parts)} chunks of 65,536")
     for _ in range(args.repeats):
-        for cluster in (None, "local:1"):
+        for cluster in (None, f"local:{args.workers}"):
             t0 = time.time()
             with open_runner(cluster, model, store) as runner:
                 stamps = list(runner.map(stamped, parts, source))
                 t1 = time.time()
             total, close = time.time() - t0, time.time() - t1
             here = [b - a for pid, a, b in stamps if pid == os.getpid()]
-            there = [(a, b) for pid, a, b in stamps if pid != os.getpid()]
             line = f"{cluster or 'one process'}: {total:.2f} s (close {close:.2f} s); {len(here)} chunks here, {_ms(here)}"
-            if there:
+            for pid in dict.fromkeys(pid for pid, _, _ in stamps if pid != os.getpid()):
+                there = sorted((a, b) for p, a, b in stamps if p == pid)  # in the order it ran them
                 worker = [b - a for a, b in there]
                 idle = sum(nxt[0] - prev[1] for prev, nxt in itertools.pairwise(there))
                 line += (
-                    f"; the first worker chunk began at {there[0][0] - t0:.2f} s; {len(there)} worker chunks, "
+                    f"\n  worker {pid}: first chunk at {there[0][0] - t0:.2f} s; {len(there)} chunks, "
                     f"{_ms(worker)}, the first three {', '.join(f'{w * 1e3:.0f}' for w in worker[:3])} ms; "
                     f"idle between them {idle:.2f} s"
                 )
