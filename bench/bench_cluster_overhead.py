@@ -202,8 +202,9 @@ def _section(runs: dict[tuple[int, str], list[dict[str, Any]]], sizes: list[int]
         "twice one process's time over twice their wall time (two jobs' work in that time): what two cores "
         "give two independent jobs here. *Start* is what the command waits for before scoring: the bundle "
         "read for shipping and the start thread launched; the local cluster (its scheduler, the workers, the "
-        "bundle verified on each) comes up in that thread while the client scores the first chunks, so its "
-        "start is inside *score*. *Close* stops the workers and the scheduler.",
+        "bundle verified on each) comes up in that thread, while the client scores the first chunks if the "
+        "workers leave a core over (local:1 here; local:2 waits), so its start is inside *score*. *Close* stops "
+        "the workers and the scheduler.",
     ])
 
 
