@@ -291,12 +291,18 @@ def _saturation(
     # P(out) ≤ Φ(−α(ρ² − d²) / 2g) + P(‖z‖² ≥ (1 − α)(ρ² − d²) / s_max²) for any α in [0, 1].
     # Far below the std: P(in) ≤ (4/3)πρ³ (2π)^(-3/2) / Π s, the density's maximum over the
     # ball; where that is ≤ eps the step fails (a tolerance of 5e-324 mm is decided at once).
-    with np.errstate(divide="ignore"):
-        log_ball = _LOG_BALL + 1.5 * np.log(np.maximum(t, 0.0)) - (np.log(s[0]) + np.log(s[1]) + np.log(s[2]))
-    surely_out = (t < 0.0) | ((d > rho) & ((d - rho) * d >= _X_NORMAL * g)) | (log_ball <= _LOG_EPS)
+    surely_out = (t < 0.0) | ((d > rho) & ((d - rho) * d >= _X_NORMAL * g))
     surely_in = (d <= rho) & (
         ((rho - d) >= _X_CHI3 * s_max) | ((t - d2) >= 2.0 * _X_NORMAL_HALF * g + (_X_CHI3_HALF * s_max) ** 2)
     )
+    # The ball's bound only where the others decide nothing: P(in) ≤ eps and P(out) ≤ eps
+    # cannot both hold, and its four logarithms were a fifth of this pass.
+    rest = np.flatnonzero(~(surely_out | surely_in))
+    if len(rest):
+        t_r, s_r = t[rest], s[:, rest]
+        with np.errstate(divide="ignore"):
+            log_ball = _LOG_BALL + 1.5 * np.log(np.maximum(t_r, 0.0)) - (np.log(s_r[0]) + np.log(s_r[1]) + np.log(s_r[2]))
+        surely_out[rest[log_ball <= _LOG_EPS]] = True
     out = np.where(surely_out, 1.0, np.where(surely_in, 0.0, np.nan))
     out[~finite] = np.nan
     todo = np.flatnonzero(finite & ~surely_out & ~surely_in)

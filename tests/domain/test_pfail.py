@@ -223,6 +223,18 @@ def test_a_tolerance_far_below_the_std_fails_at_once(tolerance: float) -> None:
     np.testing.assert_array_equal(p_fail(mean, std, ORIGIN, tolerance), [1.0, 1.0])
 
 
+def test_the_density_bound_decides_the_steps_the_others_leave_in_a_mixed_batch() -> None:
+    """A batch where the same tolerance is far below some steps' std (only the density's
+    bound over the ball decides them: exactly 1), far above others' (inside: exactly 0;
+    outside: exactly 1), steps shuffled: each gets its bound's value."""
+    rng = np.random.default_rng(3)
+    kind = rng.integers(0, 3, 3000)  # 0: std ≫ tolerance, 1: inside, 2: far outside
+    std = np.where(kind[:, None] == 0, 1.0, 1e-6) * rng.uniform(1.0, 2.0, (3000, 3))  # ball bound ≤ 2.6e-10
+    mean = np.where(kind[:, None] == 2, 1.0, 0.0) * np.array([0.6, -0.48, 0.64]) + rng.normal(0, 1e-7, (3000, 3))
+    got = p_fail(mean, std, ORIGIN, 1e-3)
+    np.testing.assert_array_equal(got, np.where(kind == 1, 0.0, 1.0))
+
+
 @pytest.mark.parametrize("ratio", [1e-3, 1e-2, 0.05, 0.2, 0.5, 1.0, 2.0, 4.0, 8.0])
 def test_p_fail_from_far_below_to_above_the_std_isotropic_closed_form(ratio: float) -> None:
     """Tolerances from a thousandth of the std to eight times it, the means around the nominal
