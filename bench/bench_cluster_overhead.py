@@ -124,6 +124,14 @@ def _inputs(work: Path, sizes: list[int]) -> dict[int, Path]:
     return paths
 
 
+def _warm(path: Path) -> None:
+    """Read ``path`` once, untimed: this machine pages out what has not been touched for a
+    minute (DAMON, docs/benchmarks.md), and the first run would read its input from disk."""
+    with open(path, "rb") as f:
+        while f.read(1 << 26):
+            pass
+
+
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--phases":
         store, source, cluster = sys.argv[2:5]
@@ -140,6 +148,7 @@ def main() -> None:
     if not (store / "latest").exists():
         subprocess.run([sys.executable, "-m", "app.cli", "train", "--store", str(store), "--quiet"], check=True, env=_env())
     inputs = _inputs(args.work, sorted(args.sizes))
+    _warm(inputs[min(args.sizes)])  # every size's chunks are this one file
     loads = [load_average()]
     runs: dict[tuple[int, str], list[dict[str, Any]]] = {}
     variants = ("one process", "local:1", "local:2", "two plain processes")

@@ -59,6 +59,8 @@ def main() -> None:
     data = args.work / f"dh-{args.size}.npy"  # the larger sizes are directories of linked chunks
     source = open_dh(data if data.exists() else data.with_suffix(""), study=model.study)
     parts = chunks(source.n, 65536)
+    for part in parts:  # untimed: the first run would read from disk what this machine paged out (DAMON)
+        source.read(part.start, part.stop).sum()
     print(f"load average {load_average()}; {len(parts)} chunks of 65,536")
     for _ in range(args.repeats):
         for cluster in (None, f"local:{args.workers}"):

@@ -131,10 +131,16 @@ def main() -> None:
     for _ in range(args.repeats):
         for name, (bundles, child_env) in commands.items():
             argv = [sys.executable, "-m", "app.cli", "score", "--store", str(bundles), "--input", str(data)]
-            seconds, peak, _ = timed_child([*argv, "--out", str(outs[name]), "--quiet"], child_env, work)
+            argv += ["--out", str(outs[name]), "--quiet"]
+            # This machine pages out what has not been touched for a minute (DAMON, see
+            # docs/benchmarks.md): the same command untimed first, so that each timed run starts
+            # with its libraries, bundle and input in memory, as a command run twice does.
+            timed_child(argv, child_env, work)
+            seconds, peak, _ = timed_child(argv, child_env, work)
             times[name].append(seconds)
             peaks[name] = max(peaks[name], peak)
         argv = [sys.executable, "-c", SCORE_ONLY, str(store), str(data)]
+        timed_child(argv, env | {"PYTHONPATH": str(ROOT)}, work)
         score_only.append(float(timed_child(argv, env | {"PYTHONPATH": str(ROOT)}, work)[2].strip()))
     load_end = load_average()
     differ, same_pf = _compare(outs[ours], outs[theirs])
@@ -180,7 +186,7 @@ def main() -> None:
             "preset; each command with its default chunks, 8,192 for an NPZ here, 65,536 before; `score()` alone "
             f"in chunks of 65,536). {machine_note()}; load average {load_start} at the start, {load_end} at the "
             "end. Interleaved runs, each a fresh process started outside the checkout (so that each `app/` comes "
-            "from its own PYTHONPATH).",
+            "from its own PYTHONPATH) right after an untimed run of the same command (warm page cache).",
             "",
             *rows,
             "",
