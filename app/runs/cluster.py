@@ -9,7 +9,8 @@ process and on any cluster; :meth:`Runner.map_reduce` is that loop with progress
 
 :func:`open_runner` gives the runner of ``--cluster``: none, :class:`InProcess`; ``local`` or
 ``local:N``, a ``distributed.LocalCluster`` of N single-threaded worker processes started
-for the run while this process scores the first chunks (:class:`OnLocalCluster`);
+for the run, while this process scores the first chunks if they leave a core over
+(:class:`OnLocalCluster`);
 ``tcp://HOST:PORT`` (or ``tls://``), a running scheduler. On a cluster the
 bundle's files are sent once to every worker (:class:`Shipment`, broadcast) and loaded
 there once per worker process, before the first chunk, by :func:`app.bundles.load.served_model`
@@ -303,7 +304,7 @@ def _local_cluster(workers: int) -> Any:
 
 
 class OnLocalCluster(Runner):
-    """A local cluster started in a thread while this process scores the first chunks.
+    """A local cluster started in a thread, while this process scores the first chunks if a core is left over.
 
     Starting ``local:N`` takes seconds (N fresh interpreters importing ``distributed`` and
     this package, the bundle verified on each), as long as several chunks. Meanwhile, when
