@@ -46,9 +46,9 @@ def phases(store: Path, source: Path, cluster: str | None) -> None:
     """One run in this process, timed by phase; prints them and the failures as JSON."""
     t0 = time.perf_counter()
     from app.bundles.load import load_served_model
-    from app.cli.main import keep_freed_memory
     from app.files.datasets import open_dh
     from app.runs.cluster import open_runner
+    from app.runs.heap import keep_freed_memory
     from app.runs.scorefile import score_file
 
     keep_freed_memory()  # as atgp does for every command but serve

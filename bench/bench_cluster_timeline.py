@@ -52,7 +52,9 @@ def main() -> None:
     from app.bundles.load import load_served_model
     from app.files.datasets import open_dh
     from app.runs.cluster import chunks, open_runner
+    from app.runs.heap import keep_freed_memory
 
+    keep_freed_memory()  # as atgp does for every command but serve (and every worker)
     cloudpickle.register_pickle_by_value(sys.modules[__name__])  # stamped() on the workers
     store = args.work / "store"
     model = load_served_model(store)

@@ -11,15 +11,15 @@ functions; this one builds the parser and maps errors to exit codes.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import sys
 import traceback
 from collections.abc import Callable, Sequence
 
 from app.cli import bundles, campaign, data, evaluate, reliability, score, serve, train
 from app.errors import AtgpError
+from app.runs.heap import keep_freed_memory
 
-__all__ = ["EXIT_BUG", "build_parser", "keep_freed_memory", "main"]
+__all__ = ["EXIT_BUG", "build_parser", "main"]
 
 EXIT_BUG = 70  # EX_SOFTWARE (sysexits.h): an internal software error
 
@@ -36,31 +36,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         family.register(sub)
     serve.register(sub, flags=command in (None, "serve"))
     return parser
-
-
-# glibc's mallopt parameters, and the values a command runs with (see keep_freed_memory)
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-_TRIM_BYTES, _MMAP_BYTES = 128 << 20, 32 << 20
-
-
-def keep_freed_memory() -> bool:
-    """Let the main thread's heap keep what a chunk frees for the next chunk (glibc only;
-    False elsewhere, where nothing changes).
-
-    glibc returns the top of the main heap to the system whenever more than its trim
-    threshold is free there, and adapts that threshold to the last large block freed, so a
-    chunk's temporaries of some MB came back as fresh zeroed pages every chunk: 72,000 minor
-    faults and 0.9 s of system time in 8.4 s for 2 million trajectories in one process, against
-    31,000 and 0.2 s in 7.5 s with these fixed thresholds (blocks over 32 MB still get their
-    own mapping, and at most 128 MB stays free in the heap). Worker threads, with heaps of
-    their own, never had this.
-    """
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):  # not glibc (or no dynamic libc): its own defaults
-        return False
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    return bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_BYTES) and mallopt(_M_TRIM_THRESHOLD, _TRIM_BYTES))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -923,12 +923,3 @@ def test_an_output_that_cannot_be_written_is_one_line_and_exit_1(
     assert "Not a directory" in err or "File exists" in err
     assert sorted(tmp_path.rglob("*")) == before
 
-
-def test_a_command_keeps_freed_memory_for_the_next_chunk_on_glibc() -> None:
-    """glibc accepts both fixed thresholds (docs/benchmarks.md: the main thread's chunks no
-    longer fault in fresh pages); elsewhere the call changes nothing and says so."""
-    import platform
-
-    from app.cli.main import keep_freed_memory
-
-    assert keep_freed_memory() is (platform.libc_ver()[0] == "glibc")
