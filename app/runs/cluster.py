@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from app.errors import BadInput, Unavailable
+from app.runs.heap import keep_freed_memory
 
 if TYPE_CHECKING:  # imported where used: `atgp --help` and argument checks stay light
     from app.scoring import ServedModel
@@ -140,6 +141,7 @@ def _worker_model(shipment: Shipment) -> ServedModel:
     with _MODELS_LOCK:
         model = _MODELS.get(shipment.manifest_sha256)
         if model is None:
+            keep_freed_memory()  # as `atgp` does: the chunks run in this process from now on
             key = keys.verify_key()
             if key is None and shipment.verify_key_pem is not None:
                 key = keys.verify_key_from_pem(shipment.verify_key_pem, "the shipped verify key")
@@ -269,14 +271,20 @@ def _check_dask() -> None:
         raise ClusterError(_NO_DASK)
 
 
-# Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 so that idle workers hand memory back;
-# it also turns off glibc's adaptive mmap threshold, so every chunk's large temporaries
-# are fresh pages: a chunk then took ~1.3-1.6x the time it takes in one process. A chunk's
-# memory is bounded and reused, so the local workers keep glibc's default. Their statistical
-# profiler (a stack sample every 10 ms) feeds only the dashboard, which a local cluster does
-# not serve: it cost each worker ~3 % of a core and the GIL it takes from the chunk.
+# A local cluster's workers run with fewer of Dask's periodic wake-ups. Each wakes an event
+# loop (the scheduler's and the nannies' in this process, one in every worker) that takes a
+# core and the GIL from a chunk: the health tick every 20 ms (it only logs a blocked loop,
+# and the logs are silenced), the memory monitors every 100 ms (a run's chunks hold bounded
+# memory and nothing is spilled) and the system monitor every 500 ms (it feeds the dashboard
+# and metrics, which nobody reads here). With these values a local:2 run at 4 million wakes this
+# process 620 times instead of 2,230 and each worker 280 instead of 900, and this process
+# uses 1.2 s of CPU instead of 1.8 s (docs/cluster.md). The statistical profiler (a stack
+# sample every 10 ms) feeds only the dashboard: it cost each worker ~3 % of a core.
+# The workers' heap thresholds are set where they load the bundle (keep_freed_memory).
 _WORKER_CONFIG = {
-    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
     "distributed.worker.profile.enabled": False,
 }
 

@@ -4,6 +4,7 @@ shipped and verified on every worker, a killed worker, a worker that cannot veri
 from __future__ import annotations
 
 import os
+import platform
 import signal
 import socket
 import sys
@@ -25,6 +26,7 @@ from app.domain.study import SPEC_STUDY
 from app.domain.uncertainty import sample_dh
 from app.files.datasets import DataError, open_dh
 from app.runs.cluster import (
+    _WORKER_CONFIG,
     Chunk,
     ClusterError,
     InProcess,
@@ -37,10 +39,13 @@ from app.runs.cluster import (
 )
 from app.runs.scorefile import score_file
 from app.scoring import ServedModel, outputs_of
+from runs.helpers import freed_block  # tests/ is on sys.path (the rootdir conftest)
 
 OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
-cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the jobs below, on the workers
+# the jobs below, and what they call, on the workers
+cloudpickle.register_pickle_by_value(sys.modules[__name__])
+cloudpickle.register_pickle_by_value(sys.modules[freed_block.__module__])
 
 
 def test_chunks_cover_the_run_in_order() -> None:
@@ -113,6 +118,10 @@ def _model_identity(model: ServedModel, chunk: Chunk) -> tuple[int, int]:
     return os.getpid(), id(model)
 
 
+def _freed_block(model: ServedModel, chunk: Chunk) -> tuple[bool, bool]:
+    return freed_block()  # in the thread that runs the chunks
+
+
 # -- on a LocalCluster ------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def client() -> Iterator[Any]:
@@ -165,14 +174,15 @@ def test_a_local_cluster_starts_while_this_process_scores_the_first_chunks_if_a_
         counted = runner.chunks_here
         many = score_file(model, source, tmp_path / "many.zarr", chunk=100, runner=runner)
         cluster = runner._cluster.result()
-        profiling = cluster.client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
+        config = cluster.client.run(lambda: {key: dask.config.get(key) for key in _WORKER_CONFIG})
     assert [index for index, _, _ in where] == [0, 1, 2, 3]
     # the workers were not up yet: this process scored the first chunk, if a core was left
     assert (where[0][1] == os.getpid()) is spare
     assert counted == sum(pid == os.getpid() for _, pid, _ in where)
     assert spare or counted == 0
     assert os.getpid() not in {pid for _, pid, _ in where[-workers:]}  # the last N: always the workers'
-    assert set(profiling.values()) == {False}  # no statistical profiler on a local worker
+    # no statistical profiler, fewer periodic wake-ups: on every local worker
+    assert list(config.values()) == [_WORKER_CONFIG] * workers
     assert many == one
     group = zarr.open_group(str(tmp_path / "many.zarr"), mode="r")
     with np.load(tmp_path / "one.npz") as ref:
@@ -222,6 +232,14 @@ def test_the_model_is_loaded_once_per_worker(on_cluster: OnCluster) -> None:
     seen = set(on_cluster.map(_model_identity, chunks(64, 2)))
     pids = {pid for pid, _ in seen}
     assert len(seen) == len(pids)  # one model object per worker process, reused by every chunk
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's heap thresholds")
+def test_a_worker_that_loaded_the_model_keeps_freed_memory_for_the_next_chunk(on_cluster: OnCluster) -> None:
+    # the fixture's workers were spawned with Dask's MALLOC_TRIM_THRESHOLD_=65536: without the
+    # call a chunk's 16 MB block would be a mapping of its own (tests/runs/test_heap.py)
+    assert set(on_cluster.map(_freed_block, chunks(8, 2))) == {(False, True)}
 
 
 @pytest.mark.slow
