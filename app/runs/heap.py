@@ -7,7 +7,7 @@ they spawn. Either way a chunk's temporaries of some MB came back as fresh zeroe
 every chunk: 2 million trajectories in one process took 72,000 minor faults and 0.9 s of
 system time in 8.4 s, against 31,000 and 0.2 s in 7.5 s with these thresholds (blocks
 over 32 MB still get their own mapping, and at most 128 MB stays free in a heap).
-docs/benchmarks.md has the measurements, in the main thread and in a worker's thread.
+docs/cluster.md ("What the workers need") has what Dask's setting cost a worker's chunks.
 """
 
 from __future__ import annotations
