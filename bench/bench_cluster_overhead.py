@@ -3,8 +3,9 @@
     python bench/bench_cluster_overhead.py                      # 2, 4 and 10 million, 3 repeats
     python bench/bench_cluster_overhead.py --sizes 2000000 --repeats 1 --no-write
 
-For each size, in turn and ``--repeats`` times (so that every variant sees the same
-background load):
+For each size, in turn and ``--repeats`` times, each repeat starting one variant later (so
+that every variant sees the same background load, and none always runs first while this
+machine's speed drifts); ratios are the median of each repeat's own ratio:
 
 - **one process**: ``atgp score --summary-only`` without ``--cluster``;
 - **local:1** and **local:2**: the same command with ``--cluster local:N``;
@@ -155,8 +156,10 @@ def main() -> None:
     runs: dict[tuple[int, str], list[dict[str, Any]]] = {}
     variants = ("one process", "local:1", "local:2", "two plain processes")
     for size in sorted(args.sizes):
-        for _ in range(args.repeats):
-            for variant in variants:
+        for repeat in range(args.repeats):
+            # each repeat starts one variant later, so that no variant always runs first (or
+            # last) while the machine's speed drifts
+            for variant in variants[repeat % len(variants) :] + variants[: repeat % len(variants)]:
                 if variant == "two plain processes":
                     result = _two_plain(store, inputs[size])
                 else:
@@ -172,18 +175,20 @@ def _section(runs: dict[tuple[int, str], list[dict[str, Any]]], sizes: list[int]
     rows = []
     base_failures = runs[(sizes[0], "one process")][0]["failures"]
     for size in sizes:
-        one = statistics.median(r["wall"] for r in runs[(size, "one process")])
+        ones = [r["wall"] for r in runs[(size, "one process")]]
         expected = base_failures * size // sizes[0]
         for variant in variants:
             rs = runs[(size, variant)]
             wall = statistics.median(r["wall"] for r in rs)
             same = all(r["failures"] == expected for r in rs)
+            # each repeat's own ratio to its own one-process run, then their median
+            against = statistics.median(one / r["wall"] for one, r in zip(ones, rs, strict=True))
             if variant == "one process":
                 ratio = "1.00×"
             elif variant == "local:1":
-                ratio = f"{wall / one:.2f}× one process (target ≤ 1.15×)"
+                ratio = f"{1 / against:.2f}× one process (target ≤ 1.15×)"
             else:
-                ratio = f"efficiency {one / (2 * wall) if variant == 'local:2' else 2 * one / (2 * wall):.2f}"
+                ratio = f"efficiency {against / 2 if variant == 'local:2' else against:.2f}"
                 ratio += " (target ≥ 0.7)" if variant == "local:2" else " (the ceiling)"
             inside = ""
             if "phases" in rs[0]:
@@ -201,7 +206,8 @@ def _section(runs: dict[tuple[int, str], list[dict[str, Any]]], sizes: list[int]
         "",
         f"`python bench/bench_cluster_overhead.py --repeats {repeats}`: `atgp score --summary-only` of SPEC's "
         "trajectories (seed 5; larger sizes are directories of NPY chunks linked to the smallest), each run a "
-        "fresh process timed from the outside, the variants in turn in every repeat. "
+        "fresh process timed from the outside, the variants in turn in every repeat, each repeat starting one "
+        "variant later; the ratios are medians of each repeat's own ratios. "
         f"{machine_note()}; load average before and after each repeat: {'; '.join(loads)}.",
         "",
         "| trajectories | run | wall s (median) | against one process | inside: imports / load / start / score / close s "
