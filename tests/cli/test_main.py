@@ -922,4 +922,3 @@ def test_an_output_that_cannot_be_written_is_one_line_and_exit_1(
     assert_one_line_error(err, argv[0])
     assert "Not a directory" in err or "File exists" in err
     assert sorted(tmp_path.rglob("*")) == before
-

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import ctypes
+import platform
 
 import numpy as np
 
+GLIBC = platform.libc_ver()[0] == "glibc"  # the only libc whose thresholds app.runs.heap sets
 BLOCK = 16 << 20  # bytes: a chunk's temporary is of this order (chunks of 65,536 trajectories)
 
 

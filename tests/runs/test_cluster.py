@@ -4,7 +4,6 @@ shipped and verified on every worker, a killed worker, a worker that cannot veri
 from __future__ import annotations
 
 import os
-import platform
 import signal
 import socket
 import sys
@@ -39,7 +38,7 @@ from app.runs.cluster import (
 )
 from app.runs.scorefile import score_file
 from app.scoring import ServedModel, outputs_of
-from runs.helpers import freed_block  # tests/ is on sys.path (the rootdir conftest)
+from runs.helpers import GLIBC, freed_block  # tests/ is on sys.path (the rootdir conftest)
 
 OUTPUTS = outputs_of(SPEC_STUDY)  # the outputs of a study without an orientation tolerance
 
@@ -235,7 +234,7 @@ def test_the_model_is_loaded_once_per_worker(on_cluster: OnCluster) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's heap thresholds")
+@pytest.mark.skipif(not GLIBC, reason="glibc's heap thresholds")
 def test_a_worker_that_loaded_the_model_keeps_freed_memory_for_the_next_chunk(on_cluster: OnCluster) -> None:
     # the fixture's workers were spawned with Dask's MALLOC_TRIM_THRESHOLD_=65536: without the
     # call a chunk's 16 MB block would be a mapping of its own (tests/runs/test_heap.py)

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import os
-import platform
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-GLIBC = platform.libc_ver()[0] == "glibc"
+from runs.helpers import GLIBC  # tests/ is on sys.path (the rootdir conftest)
+
 TESTS = Path(__file__).resolve().parents[1]
 
 # In a fresh interpreter whose environment is a Dask worker's (MALLOC_TRIM_THRESHOLD_=65536,
